@@ -1,0 +1,1 @@
+"""nbvh.server: the compression service (gRPC + REST). Built on nbvh.worker; see issue 5."""

@@ -1,0 +1,82 @@
+"""Build steps that pyproject.toml cannot express declaratively.
+
+* The four layer folders are mapped onto one import namespace, ``nbvh.*``.
+* Protobuf modules are generated from ``proto/**/*.proto`` at build time (never edited, never committed).
+* The native SAH BVH builder is compiled as a pybind11 extension.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from pybind11.setup_helpers import Pybind11Extension
+from setuptools import setup
+from setuptools.command.build_py import build_py
+
+ROOT = Path(__file__).resolve().parent
+LAYERS = {"proto": "proto", "client": "client", "worker": "worker", "server": "server"}
+
+
+def _packages() -> tuple[list[str], dict[str, str]]:
+    packages: list[str] = []
+    package_dir: dict[str, str] = {}
+    for layer, folder in LAYERS.items():
+        base = ROOT / folder
+        for init in sorted(base.rglob("__init__.py")):
+            rel = init.parent.relative_to(base)
+            name = ".".join(("nbvh", layer, *rel.parts)) if rel.parts else f"nbvh.{layer}"
+            packages.append(name)
+        package_dir[f"nbvh.{layer}"] = folder
+    return packages, package_dir
+
+
+def generate_protos() -> None:
+    """Compile every .proto under proto/ into *_pb2.py beside it, importable as nbvh.proto.*."""
+    from grpc_tools import protoc  # build-time dependency (pyproject build-system.requires)
+    import grpc_tools
+
+    protos = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "proto").rglob("*.proto"))
+    if not protos:
+        return
+    include = str(Path(grpc_tools.__file__).parent / "_proto")
+    out = ROOT / "build" / "protogen"
+    out.mkdir(parents=True, exist_ok=True)
+    # The virtual path "nbvh/proto=proto" makes generated imports read "from nbvh.proto.nbvh.v1 import ...".
+    args = ["protoc", f"-I{include}", "-Inbvh/proto=proto", f"--python_out={out}", f"--pyi_out={out}",
+            f"--grpc_python_out={out}", *protos]
+    cwd = os.getcwd()
+    os.chdir(ROOT)
+    try:
+        if protoc.main(args) != 0:
+            raise RuntimeError(f"protoc failed: {' '.join(args)}")
+    finally:
+        os.chdir(cwd)
+    for generated in (out / "nbvh" / "proto").rglob("*_pb2*.py*"):
+        target = ROOT / "proto" / generated.relative_to(out / "nbvh" / "proto")
+        target.write_bytes(generated.read_bytes())
+
+
+class BuildPyWithProtos(build_py):
+    def run(self) -> None:
+        generate_protos()
+        super().run()
+
+
+packages, package_dir = _packages()
+ext_modules = [
+    Pybind11Extension(
+        "nbvh.worker.bvh._sah",
+        sources=["worker/bvh/native/sah_builder.cpp"],
+        cxx_std=17,
+        extra_compile_args=["-O3"],
+    ),
+] if (ROOT / "worker/bvh/native/sah_builder.cpp").exists() else []
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "protos":
+        generate_protos()
+    else:
+        setup(packages=packages, package_dir=package_dir, ext_modules=ext_modules,
+              cmdclass={"build_py": BuildPyWithProtos})

@@ -1,0 +1,1 @@
+"""nbvh.worker: the engine. Asset import, Embree oracle, BVH, model, training, export."""
