@@ -65,14 +65,15 @@ class BuildPyWithProtos(build_py):
 
 
 packages, package_dir = _packages()
+NATIVE = {
+    "nbvh.worker.bvh._sah": "worker/bvh/native/sah_builder.cpp",
+    "nbvh.worker.engine._hashgrid_cpu": "worker/engine/native/hashgrid_cpu.cpp",
+    "nbvh.worker.engine._first_leaf_cpu": "worker/engine/native/first_leaf_cpu.cpp",
+}
 ext_modules = [
-    Pybind11Extension(
-        "nbvh.worker.bvh._sah",
-        sources=["worker/bvh/native/sah_builder.cpp"],
-        cxx_std=17,
-        extra_compile_args=["-O3"],
-    ),
-] if (ROOT / "worker/bvh/native/sah_builder.cpp").exists() else []
+    Pybind11Extension(name, sources=[source], cxx_std=17, extra_compile_args=["-O3"])
+    for name, source in NATIVE.items() if (ROOT / source).exists()
+]
 
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "protos":

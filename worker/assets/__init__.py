@@ -1,1 +1,19 @@
+"""nbvh.worker.assets: import 3D assets (glTF/GLB, OBJ, PLY, STL, USD/USDA/USDC/USDZ) as a flat TriangleScene.
 
+    >>> from nbvh.worker.assets import load_asset
+    >>> asset = load_asset("model.glb")
+    >>> asset.scene.triangle_count, asset.report.to_dict()
+
+Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``usd_import`` (format readers,
+with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and ``usd_materials`` for USD), ``triangulate``, ``normals``, ``mesh_part``
+(intermediate form, welding), ``materials`` / ``textures`` (tables, image decoding), ``paths`` (asset-root
+confinement), ``finalize`` (validation, instancing expansion), ``report``, ``limits``, ``errors``.
+"""
+from .errors import AssetError
+from .limits import ImportLimits
+from .loader import FORMATS, ImportedAsset, detect_format, load_asset
+from .report import ImportReport
+from .scene import Material, Texture, TriangleScene
+
+__all__ = ["AssetError", "FORMATS", "ImportLimits", "ImportReport", "ImportedAsset", "Material", "Texture",
+           "TriangleScene", "detect_format", "load_asset"]

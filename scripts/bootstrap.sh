@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Create .venv and install nbvh (editable: native extensions and protobuf modules are built) with its test tools.
+# Re-running is cheap: the install is skipped while the build inputs are unchanged.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+if ! "$PYTHON" -c 'import sys; assert sys.version_info >= (3, 10)' 2>/dev/null; then
+  echo "nbvh needs Python >= 3.10 (found: $("$PYTHON" --version 2>&1))" >&2
+  exit 1
+fi
+if ! command -v c++ >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    apt-get update -qq && apt-get install -y -qq g++ >/dev/null
+  else
+    echo "nbvh needs a C++17 compiler (g++ or clang++) for its native extensions" >&2
+    exit 1
+  fi
+fi
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+# Everything that changes what the install produces.
+stamp_inputs=$(cat pyproject.toml setup.py $(find proto worker client server -name '*.proto' -o -name '*.cpp' -o -name '*.h' | sort) | sha256sum | cut -c1-16)
+stamp=.venv/.nbvh-installed-$stamp_inputs
+if [ ! -f "$stamp" ] || ! .venv/bin/python -c 'import nbvh.worker.bvh._sah, nbvh.worker.engine._hashgrid_cpu, nbvh.proto.manifest' 2>/dev/null; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -e '.[test]'
+  rm -f .venv/.nbvh-installed-*
+  touch "$stamp"
+fi

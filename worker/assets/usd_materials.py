@@ -1,0 +1,246 @@
+"""UsdShade materials -> scene materials: UsdPreviewSurface ``diffuseColor`` as a constant, a UsdUVTexture, or a
+UsdPrimvarReader (the albedo then comes from a mesh primvar such as displayColor)."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+from pxr import Ar, Sdf, Usd, UsdShade
+
+from . import errors
+from .errors import AssetError
+from .materials import FALLBACK_GREY, MaterialTable
+from .paths import AssetRoot, package_file
+from .report import WarningLog
+from .textures import decode_image
+
+PREVIEW_DIFFUSE_DEFAULT = (0.18, 0.18, 0.18)
+"""UsdPreviewSurface's specified default diffuseColor."""
+
+# Surface shaders other than UsdPreviewSurface whose base colour input we understand (MaterialX standard surface,
+# OpenPBR); anything else gets the grey fallback with a warning.
+_BASE_COLOR_INPUTS = {"ND_standard_surface_surfaceshader": "base_color", "ND_open_pbr_surface_surfaceshader":
+                      "base_color", "ND_UsdPreviewSurface_surfaceshader": "diffuseColor"}
+
+
+@dataclass(frozen=True)
+class SlotMaterial:
+    """How one material slot (a mesh, or one of its materialBind GeomSubsets) gets its albedo."""
+
+    material_id: int
+    """Scene material to use."""
+    color_primvar: Optional[str] = None
+    """When set, the albedo is this primvar (as vertex colours) times the material's base colour."""
+    fallback_id: Optional[int] = None
+    """Scene material to use instead when the mesh lacks ``color_primvar``."""
+    uv_primvar: Optional[str] = None
+    """The primvar the material's texture is sampled with (None: "st", else the first texCoord primvar)."""
+
+
+class UsdMaterialResolver:
+    """Resolves and caches bound materials. Materials inside native instances are cached by their prototype
+    prim, so a thousand instances of one asset share one scene material."""
+
+    def __init__(self, table: MaterialTable, root: AssetRoot, log: WarningLog, source: str):
+        self.table = table
+        self.root = root
+        self.log = log
+        self.source = source
+        self._cache: dict[str, SlotMaterial] = {}
+        self.time = Usd.TimeCode.Default()
+
+    def for_prim(self, prim: Usd.Prim) -> SlotMaterial:
+        """The material bound to a mesh or GeomSubset (preview purpose, falling back to all-purpose bindings)."""
+        material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.preview)
+        return self.resolve(material)
+
+    def resolve(self, material: Optional[UsdShade.Material]) -> SlotMaterial:
+        if not material:
+            # Unbound geometry shows its displayColor (Hydra's fallback); without one it is plain grey.
+            return SlotMaterial(self.table.material(("<displayColor>",), "displayColor", (1.0, 1.0, 1.0)),
+                                color_primvar="displayColor", fallback_id=self.table.default_material())
+        prim = material.GetPrim()
+        key = str((prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim).GetPath())
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._cache[key] = self._build(material, key)
+        return hit
+
+    def _build(self, material: UsdShade.Material, key: str) -> SlotMaterial:
+        name = material.GetPrim().GetName()
+        shader = _surface_shader(material)
+        if shader is None:
+            self.log.warn(f"{self.source}: material {key} has no surface shader; using grey")
+            return SlotMaterial(self.table.material(key, name, FALLBACK_GREY))
+        shader_id = shader.GetShaderId() or ""
+        input_name = "diffuseColor" if shader_id == "UsdPreviewSurface" else _BASE_COLOR_INPUTS.get(shader_id)
+        if input_name is None:
+            for candidate in ("diffuseColor", "base_color", "baseColor"):
+                if shader.GetInput(candidate):
+                    input_name = candidate
+                    break
+        if input_name is None:
+            self.log.warn(f"{self.source}: material {key}: surface shader {shader_id or '(no id)'} has no base "
+                          f"colour input we understand; using grey")
+            return SlotMaterial(self.table.material(key, name, FALLBACK_GREY))
+        default = PREVIEW_DIFFUSE_DEFAULT if input_name == "diffuseColor" else FALLBACK_GREY
+        return self._from_input(shader.GetInput(input_name), default, key, name)
+
+    def _from_input(self, inp: Optional[UsdShade.Input], default, key: str, name: str) -> SlotMaterial:
+        if not inp:
+            return SlotMaterial(self.table.material(key, name, default))
+        literal = inp.Get(self.time)  # the value authored on the input itself, even when it is also connected
+        constant = _rgb(literal) if literal is not None else None
+        if inp.HasConnectedSource():
+            produced = inp.GetValueProducingAttributes()
+            if produced:
+                attr = produced[0]
+                if UsdShade.Output.IsOutput(attr):
+                    src = UsdShade.Shader(attr.GetPrim())
+                    src_id = src.GetShaderId() or ""
+                    if src_id == "UsdUVTexture":
+                        return self._textured(src, constant, key, name)
+                    if src_id.startswith("UsdPrimvarReader"):
+                        return self._primvar_reader(src, constant, key, name)
+                    self.log.warn(f"{self.source}: material {key}: base colour comes from unsupported shader "
+                                  f"{src_id or src.GetPath()}; using its constant colour")
+                else:
+                    value = attr.Get(self.time)
+                    if value is not None:
+                        constant = _rgb(value)
+        color = constant if constant is not None else default
+        return SlotMaterial(self.table.material(key, name, color))
+
+    def _primvar_reader(self, reader: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
+        varname = _string_input(reader, "varname", self.time)
+        fallback_value = _input_value(reader, "fallback", self.time)
+        fallback = _rgb(fallback_value) if fallback_value is not None else (
+            constant if constant is not None else FALLBACK_GREY)
+        fallback_id = self.table.material((key, "fallback"), name, fallback)
+        if not varname:
+            return SlotMaterial(fallback_id)
+        return SlotMaterial(self.table.material((key, "primvar", varname), name, (1.0, 1.0, 1.0)),
+                            color_primvar=varname, fallback_id=fallback_id)
+
+    def _textured(self, tex: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
+        fallback = constant if constant is not None else FALLBACK_GREY
+        # None when the st input is unconnected; the mesh then uses "st" or its first texCoord primvar
+        # (DCC exports often leave st unconnected and name the set "map1" / "UVMap").
+        uv_name = _uv_primvar(tex, self.time)
+        asset, anchor = _asset_input(tex, "file", self.time)
+        if asset is None or not asset.path:
+            self.log.warn(f"{self.source}: material {key}: texture shader {tex.GetPath()} has no file; "
+                          f"using its constant colour")
+            return SlotMaterial(self.table.material(key, name, fallback))
+        referrer = f"{self.source} ({tex.GetPath()}.inputs:file)"
+        anchored = anchor.ComputeAbsolutePath(asset.path) if anchor is not None else asset.path
+        self.root.check(anchored, referrer=referrer, what="texture")
+        resolved = asset.resolvedPath or ""
+        if resolved:
+            self.root.check(resolved, referrer=referrer, what="texture")
+        label = self._label(resolved or anchored)
+        if "<UDIM>" in asset.path.upper():
+            self.table.missing(label, "UDIM texture sets are not supported")
+            return SlotMaterial(self.table.material(key, name, fallback))
+        color_space = {"sRGB": "srgb", "raw": "raw"}.get(str(_input_value(tex, "sourceColorSpace", self.time)),
+                                                         "auto")
+        wrap = "clamp" if str(_input_value(tex, "wrapS", self.time)) == "clamp" else "repeat"
+        scale_value = _input_value(tex, "scale", self.time)
+        scale = _rgb(scale_value) if scale_value is not None else (1.0, 1.0, 1.0)
+        tid = self.table.texture((resolved or anchored, color_space), label,
+                                 lambda: self._decode(resolved, label, color_space), wrap=wrap)
+        if tid is None:
+            return SlotMaterial(self.table.material(key, name, fallback))
+        return SlotMaterial(self.table.material(key, name, scale, tid), uv_primvar=uv_name)
+
+    def _decode(self, resolved: str, label: str, color_space: str) -> np.ndarray:
+        if not resolved:
+            raise FileNotFoundError(label)
+        limits = self.table.limits
+        if package_file(resolved) != resolved:
+            # A file inside a .usdz (an uncompressed zip): let Ar's package resolver read the member.
+            asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(resolved))
+            if asset is None:
+                raise FileNotFoundError(label)
+            if asset.GetSize() > limits.max_file_bytes:
+                raise AssetError(errors.TOO_LARGE, f"texture {label!r} is {asset.GetSize()} bytes, over the limit of "
+                                 f"{limits.max_file_bytes}", source=resolved)
+            data = bytes(asset.GetBuffer())
+        else:
+            if not os.path.isfile(resolved):
+                raise FileNotFoundError(label)
+            data = self.root.read_bytes(resolved, referrer=self.source, what="texture")
+        return decode_image(data, name=label, color_space=color_space, limits=limits)
+
+    def _label(self, path: str) -> str:
+        """The texture's path relative to the asset root (package members keep their ``[member]`` suffix)."""
+        outer = package_file(path)
+        try:
+            rel = os.path.relpath(os.path.realpath(outer), self.root.path)
+        except ValueError:
+            rel = outer
+        return rel + path[len(outer):]
+
+
+def _surface_shader(material: UsdShade.Material) -> Optional[UsdShade.Shader]:
+    for context in ("", "mtlx"):  # universal render context first, then MaterialX
+        found = material.ComputeSurfaceSource(context)
+        shader = found[0] if isinstance(found, tuple) else found
+        if shader and shader.GetPrim().IsValid():
+            return shader
+    return None
+
+
+def _input_value(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> Any:
+    """An input's value, following connections to interface inputs / upstream constants; None when unset."""
+    inp = shader.GetInput(name)
+    if not inp:
+        return None
+    for attr in inp.GetValueProducingAttributes():
+        if not UsdShade.Output.IsOutput(attr):
+            value = attr.Get(time)
+            if value is not None:
+                return value
+    return inp.Get(time)
+
+
+def _string_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> Optional[str]:
+    value = _input_value(shader, name, time)
+    return str(value) if value not in (None, "") else None
+
+
+def _asset_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode
+                 ) -> tuple[Optional[Sdf.AssetPath], Optional[Sdf.Layer]]:
+    """An asset-valued input and the layer that authored it (relative paths are anchored to that layer)."""
+    inp = shader.GetInput(name)
+    if not inp:
+        return None, None
+    attrs = [a for a in inp.GetValueProducingAttributes() if not UsdShade.Output.IsOutput(a)] or [inp.GetAttr()]
+    for attr in attrs:
+        value = attr.Get(time)
+        if isinstance(value, Sdf.AssetPath):
+            stack = attr.GetPropertyStack(time)
+            return value, (stack[0].layer if stack else None)
+    return None, None
+
+
+def _uv_primvar(tex: UsdShade.Shader, time: Usd.TimeCode) -> Optional[str]:
+    """The primvar name read by the UsdPrimvarReader feeding the texture's ``st`` input."""
+    inp = tex.GetInput("st")
+    if not inp:
+        return None
+    for attr in inp.GetValueProducingAttributes():
+        if UsdShade.Output.IsOutput(attr):
+            reader = UsdShade.Shader(attr.GetPrim())
+            if (reader.GetShaderId() or "").startswith("UsdPrimvarReader"):
+                return _string_input(reader, "varname", time)
+    return None
+
+
+def _rgb(value: Any) -> tuple[float, float, float]:
+    a = np.asarray(value, dtype=np.float64).reshape(-1)
+    if a.size == 1:
+        return (float(a[0]),) * 3
+    return (float(a[0]), float(a[1]), float(a[2])) if a.size >= 3 else FALLBACK_GREY

@@ -1,0 +1,273 @@
+"""One UsdGeom.Mesh prim -> one MeshPart in the prim's local frame.
+
+Handles fan triangulation with holes, leftHanded winding, subdivision surfaces (taken as their control cage),
+GeomSubset material slots, and primvars of every interpolation (constant, uniform, vertex, varying,
+faceVarying, indexed or not). Per-corner or per-face data splits vertices exactly where values differ.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+from pxr import Usd, UsdGeom
+
+from . import errors
+from .errors import AssetError
+from .mesh_part import MeshPart, check_finite_positions, weld
+from .normals import area_weighted_vertex_normals, normalize
+from .report import WarningLog
+from .triangulate import fan_triangulate
+
+DEFAULT = Usd.TimeCode.Default()
+
+
+@dataclass
+class _Attr:
+    """A primvar mapped onto the mesh topology: ``mode`` says what one row of ``values`` belongs to."""
+
+    mode: str  # "constant" | "point" | "corner" | "face"
+    values: np.ndarray  # (n, k) float64
+
+
+@dataclass
+class MeshRead:
+    part: MeshPart
+    subdivision: bool
+
+
+def value_at_default(attr: Usd.Attribute):
+    """The attribute's value at the default time; for attributes that are only time-sampled (animated or
+    skinned geometry) the first sample, so that they still import in their initial pose."""
+    if not attr or not attr.HasAuthoredValue():
+        return attr.Get(DEFAULT) if attr else None
+    value = attr.Get(DEFAULT)
+    if value is None and attr.GetNumTimeSamples():
+        value = attr.Get(Usd.TimeCode.EarliestTime())
+    return value
+
+
+def _primvar_time(pv: UsdGeom.Primvar) -> Usd.TimeCode:
+    attr = pv.GetAttr()
+    if attr.Get(DEFAULT) is None and attr.GetNumTimeSamples():
+        return Usd.TimeCode.EarliestTime()
+    return DEFAULT
+
+
+def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: Optional[str],
+              color_primvars: Sequence[Optional[str]], name: str, source: str, log: WarningLog
+              ) -> Optional[MeshRead]:
+    """Read ``prim`` as a welded triangle mesh; None (with a warning) when it has no points or faces.
+
+    ``subsets`` are the materialBind GeomSubsets: slot 0 is the mesh's own material, slot k+1 is subsets[k].
+    ``color_primvars`` (one per slot) name the primvar each slot's material wants as vertex colour; triangles of
+    slots that want none get white, so a per-slot colour source never tints other slots.
+    """
+    mesh = UsdGeom.Mesh(prim)
+    points = np.asarray(value_at_default(mesh.GetPointsAttr()) or [], dtype=np.float64).reshape(-1, 3)
+    counts = np.asarray(value_at_default(mesh.GetFaceVertexCountsAttr()) or [], dtype=np.int64).reshape(-1)
+    indices = np.asarray(value_at_default(mesh.GetFaceVertexIndicesAttr()) or [], dtype=np.int64).reshape(-1)
+    if not len(points) or not len(counts):
+        log.warn(f"{source}: mesh {name} has no points or faces; skipped")
+        return None
+    if counts.min() < 0 or int(counts.sum()) != len(indices):
+        raise AssetError(errors.INVALID_TOPOLOGY, f"{source}: mesh {name}: faceVertexCounts sum to "
+                         f"{int(counts.sum())} but faceVertexIndices has {len(indices)} entries",
+                         source=source, where=name)
+    if indices.min() < 0 or indices.max() >= len(points):
+        bad = int(indices.min()) if indices.min() < 0 else int(indices.max())
+        raise AssetError(errors.INDEX_OUT_OF_RANGE, f"{source}: mesh {name}: faceVertexIndices references point "
+                         f"{bad}, but only {len(points)} points exist", source=source, where=name)
+    check_finite_positions(points, source=source, mesh=name)
+
+    scheme = mesh.GetSubdivisionSchemeAttr().Get()
+    subdivision = scheme not in (None, UsdGeom.Tokens.none)
+    left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    holes = value_at_default(mesh.GetHoleIndicesAttr())
+    tri = fan_triangulate(counts, holes=np.asarray(holes, np.int64) if holes is not None and len(holes) else None,
+                         flip=left_handed)
+    if tri.degenerate_faces:
+        log.warn(f"{source}: mesh {name}: {tri.degenerate_faces} faces with fewer than 3 vertices ignored")
+    n_faces, n_corners, n_points = len(counts), len(indices), len(points)
+    point_tris = indices[tri.corners]
+
+    primvars = UsdGeom.PrimvarsAPI(prim)
+
+    def mapped(values, interpolation: str, what: str) -> Optional[_Attr]:
+        return _map_interpolation(values, interpolation, n_faces, n_corners, n_points,
+                                  what=f"{source}: mesh {name}: {what}", log=log)
+
+    # Normals. USD ignores authored normals on subdivision surfaces (the limit surface defines them), and so do
+    # we; primvars:normals wins over the normals attribute, as in UsdGeomMesh.
+    computed = area_weighted_vertex_normals(points, point_tris)
+    normal_attr: Optional[_Attr] = None
+    if not subdivision:
+        pv = primvars.GetPrimvar("normals")
+        if pv and pv.HasAuthoredValue():
+            normal_attr = mapped(pv.ComputeFlattened(_primvar_time(pv)), pv.GetInterpolation(), "primvars:normals")
+        elif mesh.GetNormalsAttr().HasAuthoredValue():
+            normal_attr = mapped(value_at_default(mesh.GetNormalsAttr()), mesh.GetNormalsInterpolation(), "normals")
+
+    uv_attr: Optional[_Attr] = None
+    uv_pv = _find_uv_primvar(primvars, uv_primvar)
+    if uv_pv is not None:
+        uv_attr = mapped(uv_pv.ComputeFlattened(_primvar_time(uv_pv)), uv_pv.GetInterpolation(),
+                         f"primvars:{uv_pv.GetPrimvarName()}")
+        if uv_attr is not None and uv_attr.values.shape[1] != 2:
+            log.warn(f"{source}: mesh {name}: primvars:{uv_pv.GetPrimvarName()} is not 2-component; ignored")
+            uv_attr = None
+
+    # Material slots per face: the mesh's own material, overridden by the first subset listing the face.
+    face_slot = np.zeros(n_faces, dtype=np.int32)
+    for k, subset in enumerate(subsets):
+        ids = np.asarray(subset.GetIndicesAttr().Get(DEFAULT) or [], dtype=np.int64).reshape(-1)
+        valid = ids[(ids >= 0) & (ids < n_faces)]
+        if len(valid) != len(ids):
+            log.warn(f"{source}: mesh {name}: GeomSubset {subset.GetPrim().GetName()} lists faces that do not "
+                     f"exist; ignored")
+        free = valid[face_slot[valid] == 0]
+        if len(free) != len(valid):
+            log.warn(f"{source}: mesh {name}: GeomSubsets overlap; the first subset listing a face wins")
+        face_slot[free] = k + 1
+    tri_slot = face_slot[tri.faces]
+
+    color_attr, slot_has_color = _colors(primvars, color_primvars, tri_slot, mapped, name, source, log)
+
+    attrs = [normal_attr, uv_attr, color_attr]
+    if any(a is not None and a.mode in ("corner", "face") for a in attrs):
+        # Some data is per corner or per face: build one row per triangle corner and weld equal rows.
+        tc = tri.corners.reshape(-1)
+        pid = indices[tc]
+        per_corner = [_gather(a, pid, tc, np.repeat(tri.faces, 3)) for a in attrs]
+        per_corner[0] = computed[pid] if per_corner[0] is None else per_corner[0]
+        vertex_pid, welded, inverse = weld(pid, per_corner)
+        positions = points[vertex_pid]
+        normals = normalize(welded[0], fallback=computed[vertex_pid])
+        uvs, colors = welded[1], welded[2]
+        triangles = inverse.reshape(-1, 3)
+    else:
+        positions, triangles = points, point_tris
+        normals = computed if normal_attr is None else normalize(_per_point(normal_attr, n_points), fallback=computed)
+        uvs = _per_point(uv_attr, n_points) if uv_attr is not None else None
+        colors = _per_point(color_attr, n_points) if color_attr is not None else None
+
+    if uvs is not None and not np.isfinite(uvs).all():
+        log.warn(f"{source}: mesh {name}: NaN/inf texture coordinates set to 0")
+        uvs = np.where(np.isfinite(uvs), uvs, 0.0)
+    if colors is not None:
+        colors = np.clip(np.nan_to_num(colors, nan=1.0), 0.0, None)
+
+    part = MeshPart(name=name, positions=positions, triangles=triangles, normals=normals, slots=tri_slot,
+                    uvs=uvs, colors=colors, slot_has_color=slot_has_color)
+    return MeshRead(part=part, subdivision=subdivision)
+
+
+def _find_uv_primvar(primvars: UsdGeom.PrimvarsAPI, wanted: Optional[str]) -> Optional[UsdGeom.Primvar]:
+    """The material's texture-coordinate primvar, else "st", else the first texCoord2f-typed primvar."""
+    for candidate in (wanted, "st"):
+        if candidate:
+            pv = primvars.GetPrimvar(candidate)
+            if pv and pv.HasAuthoredValue():
+                return pv
+    if wanted:  # the material names a set that is absent: no UVs rather than the wrong ones
+        return None
+    for pv in primvars.GetPrimvarsWithAuthoredValues():
+        if pv.GetTypeName().role == "TextureCoordinate":
+            return pv
+    return None
+
+
+def _colors(primvars: UsdGeom.PrimvarsAPI, wanted: Sequence[Optional[str]], tri_slot: np.ndarray, mapped,
+            name: str, source: str, log: WarningLog) -> tuple[Optional[_Attr], list[bool]]:
+    """Vertex colours for the slots whose material reads a primvar as albedo; white on the other slots.
+
+    Returns the colour attribute and, per slot, whether its primvar was found (a slot whose primvar is missing
+    uses its material's fallback colour instead, chosen by the caller).
+    """
+    has = [False] * len(wanted)
+    used = set(np.unique(tri_slot).tolist())
+    found: dict[str, Optional[_Attr]] = {}
+    for slot, pv_name in enumerate(wanted):
+        if not pv_name or slot not in used:
+            continue
+        if pv_name not in found:
+            found[pv_name] = _color_primvar(primvars, pv_name, mapped)
+        has[slot] = found[pv_name] is not None
+    sources = {n: a for n, a in found.items() if a is not None}
+    if not sources:
+        return None, has
+    if len(sources) == 1 and all(has[s] for s in used):
+        return next(iter(sources.values())), has  # the common case: one primvar colours the whole mesh
+    # Several primvars, or some slots without one: choose per triangle by its slot, white where none applies.
+    pieces = [(sources[pv_name], tri_slot == slot) for slot, pv_name in enumerate(wanted)
+              if has[slot] and pv_name in sources]
+    return _SlotColors(pieces), has
+
+
+def _color_primvar(primvars: UsdGeom.PrimvarsAPI, pv_name: str, mapped) -> Optional[_Attr]:
+    pv = primvars.GetPrimvar(pv_name)
+    if not (pv and pv.HasAuthoredValue()):
+        return None
+    attr = mapped(pv.ComputeFlattened(_primvar_time(pv)), pv.GetInterpolation(), f"primvars:{pv_name}")
+    if attr is None:
+        return None
+    if attr.values.shape[1] >= 3:
+        attr.values = attr.values[:, :3]
+    elif attr.values.shape[1] == 1:
+        attr.values = np.repeat(attr.values, 3, axis=1)
+    else:
+        return None
+    return attr
+
+
+class _SlotColors(_Attr):
+    """Colour chosen per triangle from several attributes (each with a (T,) triangle mask); forces per-corner."""
+
+    def __init__(self, pieces: list[tuple[_Attr, np.ndarray]]):
+        super().__init__(mode="corner", values=np.empty((0, 3)))
+        self.pieces = pieces
+
+
+def _gather(a: Optional[_Attr], pid: np.ndarray, corner: np.ndarray, face: np.ndarray) -> Optional[np.ndarray]:
+    """Rows of ``a`` for every triangle corner, given the corner's point id, corner id and face id."""
+    if a is None:
+        return None
+    if isinstance(a, _SlotColors):
+        rows = np.ones((len(pid), 3))
+        for inner, tri_mask in a.pieces:
+            m = np.repeat(tri_mask, 3)
+            rows[m] = _gather(inner, pid[m], corner[m], face[m])
+        return rows
+    if a.mode == "constant":
+        return np.broadcast_to(a.values[:1], (len(pid), a.values.shape[1]))
+    if a.mode == "point":
+        return a.values[pid]
+    if a.mode == "corner":
+        return a.values[corner]
+    return a.values[face]
+
+
+def _per_point(a: _Attr, n_points: int) -> np.ndarray:
+    if a.mode == "constant":
+        return np.repeat(a.values[:1], n_points, axis=0)
+    return a.values
+
+
+def _map_interpolation(values, interpolation: str, n_faces: int, n_corners: int, n_points: int, *, what: str,
+                       log: WarningLog) -> Optional[_Attr]:
+    """Check a flattened primvar's length against its interpolation; a mismatch is a warning, not an error,
+    because a broken optional attribute should not reject the geometry."""
+    if values is None:
+        return None
+    a = np.asarray(values, dtype=np.float64)
+    if a.ndim == 1:
+        a = a.reshape(-1, 1)
+    n = len(a)
+    expected = {"constant": 1, "uniform": n_faces, "vertex": n_points, "varying": n_points,
+                "faceVarying": n_corners}.get(str(interpolation))
+    mode = {"constant": "constant", "uniform": "face", "vertex": "point", "varying": "point",
+            "faceVarying": "corner"}.get(str(interpolation))
+    if mode is None or n < 1 or (mode != "constant" and n != expected):
+        log.warn(f"{what} has {n} values for interpolation {interpolation!r} (expected {expected}); ignored")
+        return None
+    return _Attr(mode=mode, values=a)

@@ -1,0 +1,90 @@
+"""Opening a USD stage without reading anything outside the asset root.
+
+Composition follows sublayers, references and payloads wherever they point, so the layer graph is walked first
+with Sdf (one layer at a time, each dependency confined *before* it is opened); only then is the stage composed.
+Afterwards every layer the stage actually used is checked again, which also covers anything the pre-walk could
+not predict (resolver search paths, expression-valued asset paths).
+"""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from pxr import Sdf, Tf, Usd
+
+from . import errors
+from .errors import AssetError
+from .limits import ImportLimits
+from .paths import ENTRY, AssetRoot, check_file_size, package_file
+from .report import WarningLog
+
+
+def open_stage(path: Path, root: AssetRoot, limits: ImportLimits, log: WarningLog) -> Usd.Stage:
+    """Confine the layer graph, then open the stage with every payload loaded."""
+    source = str(path)
+    # Holding the layers keeps them in Sdf's registry, so composition reuses them instead of parsing again.
+    layers = confine_layer_graph(source, root, limits)
+    try:
+        stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
+    except Tf.ErrorException as exc:
+        raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage: {_tf_message(exc)}",
+                         source=source) from exc
+    if stage is None:
+        raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage", source=source)
+    for layer in stage.GetUsedLayers():
+        if layer.anonymous:  # the session layer, in memory only
+            continue
+        root.check(layer.realPath or layer.identifier, referrer=source, what="USD layer")
+    for err in stage.GetCompositionErrors():
+        log.warn(f"{source}: USD composition: {err}")
+    del layers
+    return stage
+
+
+def confine_layer_graph(entry: str, root: AssetRoot, limits: ImportLimits) -> list[Sdf.Layer]:
+    """Open the entry layer and, transitively, every sublayer/reference/payload it names (all variants
+    included), raising ``outside_reference`` for the first one outside the root and ``unreadable`` for one that
+    exists but cannot be parsed. Dependencies that do not exist are left to composition, which reports them.
+    Returns the opened layers."""
+    pending: list[tuple[str, str]] = [(entry, ENTRY)]
+    seen: set[str] = set()
+    opened: list[Sdf.Layer] = []
+    while pending:
+        identifier, referrer = pending.pop()
+        if identifier in seen:
+            continue
+        seen.add(identifier)
+        root.check(identifier, referrer=referrer, what="USD layer")
+        outer = package_file(identifier)
+        if not os.path.isfile(outer):
+            continue
+        if outer == identifier:
+            check_file_size(outer, limits)
+        try:
+            layer = Sdf.Layer.FindOrOpen(identifier)
+        except Tf.ErrorException as exc:
+            via = "" if referrer == ENTRY else f" (referenced by {referrer})"
+            raise AssetError(errors.UNREADABLE, f"{identifier}: cannot read USD layer{via}: {_tf_message(exc)}",
+                             source=identifier) from exc
+        if layer is None:
+            raise AssetError(errors.UNREADABLE, f"{identifier}: cannot read USD layer (referenced by {referrer})",
+                             source=identifier, where=referrer)
+        opened.append(layer)
+        for dep in layer.GetCompositionAssetDependencies():
+            if not dep or dep.startswith("`"):  # expression-valued: only composition can evaluate it
+                continue
+            pending.append((layer.ComputeAbsolutePath(dep), layer.identifier))
+    return opened
+
+
+_TF_ERROR = re.compile(r"Error in '[^']*' at line \d+ in file [^:]* : '(.*?)'\s*(?=Error in|$)", re.DOTALL)
+
+
+def _tf_message(exc: Exception) -> str:
+    """The human part of a pxr error ("Error in 'Func' at line N in file F : 'message'"), without C++ noise."""
+    text = str(exc).strip()
+    messages = [m.strip() for m in _TF_ERROR.findall(text)] or [text]
+    joined = "; ".join(m.replace("pxrInternal_v0_", "").strip() for m in messages if m)
+    joined = re.sub(r"\d+_\d+__pxrReserved__::", "", joined)
+    return joined[:500] or type(exc).__name__

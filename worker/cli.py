@@ -1,0 +1,179 @@
+"""``nbvh-worker``: the engine's command line (compress an asset, write the sample asset, run the demo)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from nbvh.client.bundle import BundleError
+from nbvh.worker.assets import AssetError
+from nbvh.worker.engine.config import PRESETS, CompressConfig, CutConfig, HashGridConfig, TrainConfig, preset
+from nbvh.worker.engine.config_docs import field_docs
+from nbvh.worker.engine.pipeline import CompressResult, compress_asset
+from nbvh.worker.engine.trainer import TrainProgress
+
+console = Console(stderr=True)
+
+
+def _add_compress_options(p: argparse.ArgumentParser) -> None:
+    grid, cut, train = field_docs(HashGridConfig), field_docs(CutConfig), field_docs(TrainConfig)
+    p.add_argument("--preset", default="fast", choices=sorted(PRESETS),
+                   help="starting configuration: tiny (tests), fast (CPU minutes), balanced, paper (GPU)")
+    p.add_argument("--nodes", type=int, help=cut["target_nodes"])
+    p.add_argument("--table-log2", type=int, help=grid["log2_table_size"])
+    p.add_argument("--steps", type=int, help=train["steps"])
+    p.add_argument("--batch", type=int, help=train["batch_size"])
+    p.add_argument("--lods", type=int, help=cut["lods"])
+    p.add_argument("--device", help=train["device"])
+    p.add_argument("--seed", type=int, help=train["seed"])
+    p.add_argument("--threads", type=int, help=train["threads"])
+    p.add_argument("--json", type=Path, help="also write the summary as JSON to this file")
+
+
+def config_from_args(args: argparse.Namespace) -> CompressConfig:
+    config = preset(args.preset)
+    overrides = {
+        ("cut", "target_nodes"): args.nodes, ("model.grid", "log2_table_size"): args.table_log2,
+        ("train", "steps"): args.steps, ("train", "batch_size"): args.batch, ("cut", "lods"): args.lods,
+        ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
+    }
+    for (path, name), value in overrides.items():
+        if value is not None:
+            target = config
+            for part in path.split("."):
+                target = getattr(target, part)
+            setattr(target, name, value)
+    if not 1 <= config.cut.lods <= 7:
+        raise ValueError("--lods must be in 1..7")
+    if config.cut.target_nodes < 1:
+        raise ValueError("--nodes must be >= 1")
+    return config
+
+
+def run_compress(asset: Path, out: Path, config: CompressConfig, quiet: bool = False) -> CompressResult:
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
+        task = bar.add_task("import", total=config.train.steps, info="")
+
+        def on_stage(name: str) -> None:
+            bar.update(task, description=name)
+
+        def on_progress(p: TrainProgress) -> None:
+            loss = sum(p.losses.values())
+            bar.update(task, completed=p.step, info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}")
+
+        return compress_asset(asset, out, config, on_progress, on_stage)
+
+
+def print_summary(result: CompressResult) -> None:
+    table = Table(title=f"nbvh: {result.import_report.source}", show_header=False)
+    mb = 1e6
+    rows = [
+        ("triangles", f"{result.triangles:,}"),
+        ("original (in memory)", f"{result.original_bytes / mb:.3f} MB"),
+        ("bundle", f"{result.bundle_bytes / mb:.3f} MB  ({result.bundle_path})"),
+        ("compression", f"{result.ratio:.1f}x"),
+        ("cut nodes / full BVH nodes", f"{result.cut_nodes:,} / {result.full_bvh_nodes:,}"),
+    ]
+    rows += [(f"time {k}", f"{v:.1f} s") for k, v in result.timings.items()]
+    for a in result.accuracy:
+        rows.append((f"held-out LoD {a.lod}", f"hit agreement {a.hit_agreement:.2%}, depth err "
+                     f"{a.depth_error_rel_diag:.4f} diag, normal err {a.normal_error_deg:.1f} deg, "
+                     f"albedo MAE {a.albedo_mae:.3f} ({a.rays} rays)"))
+    for w in result.import_report.warnings:
+        rows.append(("import warning", w))
+    for k, v in rows:
+        table.add_row(k, v)
+    Console().print(table)
+
+
+def cmd_compress(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    result = run_compress(args.asset, args.output, config, args.quiet)
+    print_summary(result)
+    if args.json:
+        args.json.write_text(json.dumps(result.summary(), indent=2))
+    return 0
+
+
+def cmd_sample_asset(args: argparse.Namespace) -> int:
+    from nbvh.worker.sample_asset import write_sample_asset
+
+    files = write_sample_asset(args.folder)
+    Console().print(f"wrote {files.glb}, {files.usd} and {files.texture}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The main job on the embedded default: sample asset -> bundle -> ray queries -> summary."""
+    from nbvh.client.query import NeuralBVH
+    from nbvh.worker.sample_asset import write_sample_asset
+
+    out = Path(args.out)
+    files = write_sample_asset(out / "sample")
+    config = config_from_args(args)
+    bundle = out / "sample_scene.nbvh"
+    result = run_compress(files.usd if args.usd else files.glb, bundle, config, args.quiet)
+    print_summary(result)
+    runtime = NeuralBVH.open(bundle)
+    # A pinhole camera over the scene: how a renderer would use the bundle.
+    w, h = 96, 64
+    eye, target = np.array([0.0, -3.6, 2.2]), np.array([0.0, 0.0, 0.4])
+    fwd = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    xs, ys = np.meshgrid((np.arange(w) + 0.5) / w * 2 - 1, 1 - (np.arange(h) + 0.5) / h * 2)
+    dirs = fwd + xs[..., None] * right * 0.8 + ys[..., None] * up * 0.8 * h / w
+    dirs = (dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)).reshape(-1, 3)
+    hits = runtime.closest_hit(np.broadcast_to(eye, dirs.shape), dirs)
+    light = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
+    shade = hits.albedo * (0.25 + 0.75 * np.clip(hits.normal @ light, 0, 1))[:, None]
+    image = np.where(hits.hit[:, None], shade, 0.05).reshape(h, w, 3)
+    from PIL import Image
+
+    png = out / "sample_scene_neural.png"
+    Image.fromarray((np.clip(image, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)).resize((w * 4, h * 4), 0).save(png)
+    Console().print(f"queried {len(dirs)} camera rays: {hits.hit.mean():.1%} hit; render written to {png}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("compress", help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
+    p.add_argument("asset", type=Path)
+    p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
+    _add_compress_options(p)
+    p.set_defaults(func=cmd_compress)
+    p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
+    p.add_argument("folder", type=Path)
+    p.set_defaults(func=cmd_sample_asset)
+    p = sub.add_parser("demo", help="main job: sample asset -> bundle -> queries -> summary")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("--usd", action="store_true", help="compress the USD version of the sample instead of the GLB")
+    _add_compress_options(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (AssetError, BundleError, ValueError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,174 @@
+"""Typed configuration of the model and its training. Every option is documented where it is declared; the
+command line, the presets and the bundle manifest all read these dataclasses."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class HashGridConfig:
+    """The multiresolution hash grid (Instant-NGP style) shared by all points of a segment."""
+
+    levels: int = 8
+    """Number of resolution levels."""
+    features_per_level: int = 4
+    """Feature channels stored per grid vertex and level."""
+    log2_table_size: int = 18
+    """log2 of the hash table entries per level (14..22 in the paper); sets most of the bundle's size."""
+    base_resolution: int = 8
+    """Vertices per axis at the coarsest level."""
+    per_level_scale: float = 2.0
+    """Resolution growth factor between levels (8 levels from 8 reach 1024)."""
+
+
+@dataclass
+class MLPConfig:
+    """The small fully connected network behind the encoding (no biases, as tiny-cuda-nn's)."""
+
+    width: int = 64
+    """Neurons per hidden layer."""
+    hidden_layers: int = 4
+    """Number of hidden layers (ReLU)."""
+
+
+@dataclass
+class ModelConfig:
+    """The whole neural ray-query model."""
+
+    grid: HashGridConfig = field(default_factory=HashGridConfig)
+    """Encoding of the segment points."""
+    mlp: MLPConfig = field(default_factory=MLPConfig)
+    """Network on the concatenated point features."""
+    points_per_segment: int = 3
+    """Points encoded along each leaf chord (entry ... exit, evenly spaced); their order is the direction cue."""
+
+
+@dataclass
+class CutConfig:
+    """Error-driven tree-cut optimisation (coarse to fine) and levels of detail."""
+
+    target_nodes: int = 10903
+    """Node count (inner + leaves) of the finest cut; each split adds two nodes."""
+    split_end_fraction: float = 0.3
+    """Fraction of the training steps after which the cut is frozen (3,000 of 10,000 in the paper)."""
+    min_interval: int = 8
+    """Smallest number of steps between two split events; intervals double after each event."""
+    growth: float = 3.0
+    """Initial guess of the geometric growth of splits per event (solved so the target is met exactly)."""
+    lods: int = 1
+    """Number of nested cuts (levels of detail) trained jointly, 1..7."""
+    lod_ratio: float = 4.0
+    """Node count ratio between consecutive levels of detail."""
+    box_dilation: float = 5e-4
+    """Every cut box grows by this fraction of the asset diagonal on each side. Leaves around axis-aligned faces
+    are otherwise flat (zero-length chords, which no network can learn); parents still contain their children."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and sampling."""
+
+    steps: int = 10000
+    """Optimiser steps."""
+    batch_size: int = 1 << 18
+    """Segments per step."""
+    learning_rate: float = 1e-2
+    """Adam learning rate (kept constant)."""
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    """Adam beta1, beta2."""
+    adam_eps: float = 1e-8
+    """Adam epsilon."""
+    ray_box_scale: float = 1.5
+    """Ray origins are uniform in the asset box scaled by this factor about its centre."""
+    min_survival: float = 0.005
+    """Floor of the importance-sampling survival probability max(min_survival, e(node) / e_ref)."""
+    survival_quantile: float = 1.0
+    """e_ref is this quantile of the per-node errors: 1.0 is the recipe's e_max. Lower values keep every node
+    above that quantile and raise the acceptance rate (fewer rays traced per kept sample), which is what bounds
+    training speed on a CPU."""
+    seed: int = 0
+    """Seed of every random choice (rays, initialisation); equal seeds give equal bundles on one device."""
+    device: str = "auto"
+    """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
+    mixed_precision: bool = True
+    """Use bfloat16 autocast for the MLP on CUDA (ignored on CPU)."""
+    threads: int = 0
+    """CPU threads for PyTorch and the oracle (0 = all cores)."""
+    held_out_rays: int = 1 << 15
+    """Rays from the training distribution kept aside to measure accuracy at the end."""
+
+
+@dataclass
+class CompressConfig:
+    """Everything that defines a compression job."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    cut: CutConfig = field(default_factory=CutConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    preset: str = "custom"
+    """Name of the preset this configuration started from."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "CompressConfig":
+        model = data.get("model", {})
+        return cls(
+            model=ModelConfig(grid=HashGridConfig(**model.get("grid", {})), mlp=MLPConfig(**model.get("mlp", {})),
+                              points_per_segment=model.get("points_per_segment", 3)),
+            cut=CutConfig(**data.get("cut", {})),
+            train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v for k, v in data.get("train", {}).items()}),
+            preset=data.get("preset", "custom"),
+        )
+
+
+def _preset_fast() -> CompressConfig:
+    # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes.
+    return CompressConfig(
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=16)),
+        cut=CutConfig(target_nodes=1243),
+        train=TrainConfig(steps=1500, batch_size=1 << 14),
+        preset="fast",
+    )
+
+
+def _preset_balanced() -> CompressConfig:
+    return CompressConfig(
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=18)),
+        cut=CutConfig(target_nodes=10903),
+        train=TrainConfig(steps=5000, batch_size=1 << 16),
+        preset="balanced",
+    )
+
+
+def _preset_paper() -> CompressConfig:
+    # The recipe's exact configuration; meant for a GPU.
+    return CompressConfig(preset="paper")
+
+
+def _preset_tiny() -> CompressConfig:
+    # For tests and smoke runs: seconds on a CPU, still a real (if coarse) model.
+    return CompressConfig(
+        model=ModelConfig(grid=HashGridConfig(levels=6, log2_table_size=12), mlp=MLPConfig(width=32, hidden_layers=2)),
+        cut=CutConfig(target_nodes=63, min_interval=4),
+        train=TrainConfig(steps=150, batch_size=1 << 12, held_out_rays=1 << 12),
+        preset="tiny",
+    )
+
+
+PRESETS = {"tiny": _preset_tiny, "fast": _preset_fast, "balanced": _preset_balanced, "paper": _preset_paper}
+
+
+def preset(name: str) -> CompressConfig:
+    """A fresh configuration for the named preset."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None

@@ -1,0 +1,178 @@
+"""Export the per-segment query to ONNX, written node by node so the graph is exactly the model's math and its
+weights stay where the bundle keeps them: every initializer is external data pointing into the WGHT section."""
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from nbvh.client.bundle import ModelHeader
+from nbvh.client.bundle import format as fmt
+
+OPSET = 18
+WEIGHTS_LOCATION = "nbvh:WGHT"
+"""external_data location of every initializer: the bundle's WGHT section (offsets are relative to it)."""
+INPUTS = ("entry", "exit")
+OUTPUTS = ("visibility", "depth", "normal", "albedo")
+
+
+def tensor_names(model: ModelHeader) -> list[str]:
+    return ["grid_table"] + [f"layer{i}" for i in range(len(model.tensors) - 1)]
+
+
+def _external(name: str, rows: int, cols: int, offset: int) -> TensorProto:
+    t = TensorProto()
+    t.name = name
+    t.data_type = TensorProto.FLOAT16
+    t.dims.extend([rows, cols])
+    t.data_location = TensorProto.EXTERNAL
+    for key, value in (("location", WEIGHTS_LOCATION), ("offset", str(offset)), ("length", str(rows * cols * 2))):
+        entry = t.external_data.add()
+        entry.key, entry.value = key, value
+    return t
+
+
+def build_graph(model: ModelHeader) -> onnx.ModelProto:
+    """The ONNX graph for ``model``: (entry, exit) world-space chord points -> the four decoded heads."""
+    grid = model.grid
+    L, F, P = model.levels, model.features_per_level, model.points_per_segment
+    consts: list[TensorProto] = []
+
+    def const(name: str, value: np.ndarray) -> str:
+        consts.append(numpy_helper.from_array(np.asarray(value), name))
+        return name
+
+    res = np.array([g.resolution for g in grid], np.int64)
+    const("along", np.linspace(0, 1, P, dtype=np.float32).reshape(1, P, 1))
+    const("norm_min", model.norm_min.astype(np.float32))
+    const("norm_extent", (model.norm_max - model.norm_min).astype(np.float32))
+    const("zero", np.float32(0.0))
+    const("one", np.float32(1.0))
+    const("res_m1", (res - 1).astype(np.float32).reshape(1, L, 1))
+    const("res_m2", (res - 2).astype(np.float32).reshape(1, L, 1))
+    const("res_i", res.reshape(1, L, 1, 1))
+    const("res_sq", (res * res).reshape(1, L, 1, 1))
+    const("offset", np.array([g.entry_offset for g in grid], np.int64).reshape(1, L, 1))
+    const("is_dense", np.array([g.dense for g in grid], bool).reshape(1, L, 1))
+    corners = np.array([[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], np.int64)
+    const("corners", corners.reshape(1, 1, 8, 3))
+    const("corner_sel", corners.astype(bool).reshape(1, 1, 8, 3))
+    const("primes", np.array(fmt.HASH_PRIMES, np.int64).reshape(1, 1, 1, 3))
+    const("mask", np.int64((1 << model.log2_table_size) - 1))
+    const("ax1", np.array([1], np.int64))
+    const("ax2", np.array([2], np.int64))
+    const("ax_last", np.array([-1], np.int64))
+    const("shape_points", np.array([-1, 1, 3], np.int64))
+    const("shape_features", np.array([-1, P * L * F], np.int64))
+    for i in range(3):
+        const(f"idx{i}", np.array([i], np.int64))
+    const("half", np.float32(0.5))
+    const("normal_scale", np.float32(model.normal_scale))
+    const("two", np.float32(2.0))
+    const("tiny", np.float32(1e-12))
+    for name, (a, b) in {"s_vis": (0, 1), "s_depth": (1, 2), "s_normal": (2, 5), "s_albedo": (5, 8)}.items():
+        const(name + "_a", np.array([a], np.int64))
+        const(name + "_b", np.array([b], np.int64))
+
+    n = helper.make_node
+    nodes = [
+        n("Sub", ["exit", "entry"], ["seg"]),
+        n("Unsqueeze", ["seg", "ax1"], ["seg3"]),
+        n("Unsqueeze", ["entry", "ax1"], ["entry3"]),
+        n("Mul", ["seg3", "along"], ["offs"]),
+        n("Add", ["entry3", "offs"], ["points"]),                      # (N, P, 3)
+        n("Sub", ["points", "norm_min"], ["p_shift"]),
+        n("Div", ["p_shift", "norm_extent"], ["x_raw"]),
+        n("Clip", ["x_raw", "zero", "one"], ["x_clip"]),
+        n("Reshape", ["x_clip", "shape_points"], ["x"]),               # (M, 1, 3)
+        n("Mul", ["x", "res_m1"], ["pos"]),                            # (M, L, 3)
+        n("Floor", ["pos"], ["pos_floor"]),
+        n("Min", ["pos_floor", "res_m2"], ["cell_hi"]),
+        n("Max", ["cell_hi", "zero"], ["cell"]),
+        n("Sub", ["pos", "cell"], ["frac"]),
+        n("Cast", ["cell"], ["base"], to=TensorProto.INT64),
+        n("Unsqueeze", ["base", "ax2"], ["base4"]),                     # (M, L, 1, 3)
+        n("Add", ["base4", "corners"], ["c"]),                          # (M, L, 8, 3)
+        n("Gather", ["c", "idx0"], ["cx"], axis=3),
+        n("Gather", ["c", "idx1"], ["cy"], axis=3),
+        n("Gather", ["c", "idx2"], ["cz"], axis=3),                     # (M, L, 8, 1)
+        n("Mul", ["cy", "res_i"], ["cy_r"]),
+        n("Mul", ["cz", "res_sq"], ["cz_r"]),
+        n("Add", ["cx", "cy_r"], ["d0"]),
+        n("Add", ["d0", "cz_r"], ["dense_idx"]),
+        n("Mul", ["c", "primes"], ["cp"]),
+        n("Gather", ["cp", "idx0"], ["hx"], axis=3),
+        n("Gather", ["cp", "idx1"], ["hy"], axis=3),
+        n("Gather", ["cp", "idx2"], ["hz"], axis=3),
+        n("BitwiseXor", ["hx", "hy"], ["h0"]),
+        n("BitwiseXor", ["h0", "hz"], ["h1"]),
+        n("BitwiseAnd", ["h1", "mask"], ["hash_idx"]),
+        n("Squeeze", ["dense_idx", "ax_last"], ["dense3"]),
+        n("Squeeze", ["hash_idx", "ax_last"], ["hash3"]),              # (M, L, 8)
+        n("Where", ["is_dense", "dense3", "hash3"], ["local_idx"]),
+        n("Add", ["local_idx", "offset"], ["index"]),
+        n("Unsqueeze", ["frac", "ax2"], ["frac4"]),                     # (M, L, 1, 3)
+        n("Sub", ["one", "frac4"], ["frac4_inv"]),
+        n("Where", ["corner_sel", "frac4", "frac4_inv"], ["w_axes"]),  # (M, L, 8, 3)
+        n("ReduceProd", ["w_axes", "ax_last"], ["w"], keepdims=1),     # (M, L, 8, 1)
+        n("Gather", ["grid_table", "index"], ["rows16"], axis=0),      # (M, L, 8, F)
+        n("Cast", ["rows16"], ["rows"], to=TensorProto.FLOAT),
+        n("Mul", ["rows", "w"], ["wrows"]),
+        n("ReduceSum", ["wrows", "ax2"], ["feat"], keepdims=0),        # (M, L, F)
+        n("Reshape", ["feat", "shape_features"], ["h0_in"]),           # (N, P*L*F)
+    ]
+    names = tensor_names(model)
+    h = "h0_in"
+    for i, layer in enumerate(names[1:]):
+        nodes.append(n("Cast", [layer], [f"{layer}_f"], to=TensorProto.FLOAT))
+        nodes.append(n("Gemm", [h, f"{layer}_f"], [f"{layer}_out"], transB=1))
+        if i < len(names) - 2:
+            nodes.append(n("Relu", [f"{layer}_out"], [f"{layer}_act"]))
+            h = f"{layer}_act"
+        else:
+            h = f"{layer}_out"
+    nodes += [
+        n("Sigmoid", [h], ["s"]),
+        n("Slice", ["s", "s_vis_a", "s_vis_b", "ax1"], ["visibility"]),
+        n("Slice", ["s", "s_depth_a", "s_depth_b", "ax1"], ["depth"]),
+        n("Slice", ["s", "s_albedo_a", "s_albedo_b", "ax1"], ["albedo"]),
+        n("Slice", ["s", "s_normal_a", "s_normal_b", "ax1"], ["ns"]),
+        n("Sub", ["ns", "half"], ["nc"]),
+        n("Mul", ["nc", "normal_scale"], ["nl"]),
+        n("Add", ["nl", "half"], ["n01_raw"]),
+        n("Clip", ["n01_raw", "zero", "one"], ["n01"]),
+        n("Mul", ["n01", "two"], ["n2"]),
+        n("Sub", ["n2", "one"], ["nv"]),
+        n("Mul", ["nv", "nv"], ["nsq"]),
+        n("ReduceSum", ["nsq", "ax1"], ["nsum"], keepdims=1),
+        n("Sqrt", ["nsum"], ["nlen"]),
+        n("Max", ["nlen", "tiny"], ["nlen_safe"]),
+        n("Div", ["nv", "nlen_safe"], ["normal"]),
+    ]
+    weights = [_external(name, t.rows, t.cols, t.offset) for name, t in zip(names, model.tensors)]
+    f32 = TensorProto.FLOAT
+    graph = helper.make_graph(
+        nodes, "nbvh_segment_query",
+        [helper.make_tensor_value_info(name, f32, ["N", 3]) for name in INPUTS],
+        [helper.make_tensor_value_info("visibility", f32, ["N", 1]),
+         helper.make_tensor_value_info("depth", f32, ["N", 1]),
+         helper.make_tensor_value_info("normal", f32, ["N", 3]),
+         helper.make_tensor_value_info("albedo", f32, ["N", 3])],
+        initializer=weights + consts)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="nbvh")
+    proto.doc_string = ("N-BVH per-segment query. Initializers with external location 'nbvh:WGHT' live in the "
+                        "bundle's WGHT section at the given byte offsets.")
+    return proto
+
+
+def check_graph(proto: onnx.ModelProto, tensors: list[np.ndarray]) -> None:
+    """Run the ONNX checker (with shape inference) on a copy whose external weights are inlined."""
+    inlined = onnx.ModelProto()
+    inlined.CopyFrom(proto)
+    by_name = dict(zip([t.name for t in proto.graph.initializer if t.data_location == TensorProto.EXTERNAL], tensors))
+    for init in inlined.graph.initializer:
+        if init.name in by_name:
+            del init.external_data[:]
+            init.data_location = TensorProto.DEFAULT
+            init.raw_data = np.ascontiguousarray(by_name[init.name], np.float16).tobytes()
+    onnx.checker.check_model(inlined, full_check=True)

@@ -1,0 +1,105 @@
+"""The compression job: import -> full BVH -> Embree oracle -> training -> bundle -> accuracy on held-out rays."""
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from nbvh.client.query import NeuralBVH
+from nbvh.worker.assets import ImportReport, load_asset
+from nbvh.worker.bvh import BVHConfig, build_bvh
+from nbvh.worker.engine.config import CompressConfig
+from nbvh.worker.engine.evaluate import AccuracyReport, compare, held_out_rays
+from nbvh.worker.engine.export_bundle import export_bundle
+from nbvh.worker.engine.trainer import ProgressCallback, train_nbvh
+from nbvh.worker.oracle import EmbreeOracle
+
+StageCallback = Callable[[str], None]
+"""Called with "importing", "building_bvh", "training", "exporting", "evaluating" as the job advances."""
+
+
+@dataclass
+class CompressResult:
+    bundle_path: Path
+    bundle_bytes: int
+    original_bytes: int
+    triangles: int
+    full_bvh_nodes: int
+    cut_nodes: int
+    import_report: ImportReport
+    timings: dict[str, float] = field(default_factory=dict)
+    accuracy: list[AccuracyReport] = field(default_factory=list)
+
+    @property
+    def ratio(self) -> float:
+        return self.original_bytes / max(1, self.bundle_bytes)
+
+    def summary(self) -> dict:
+        return {
+            "bundle": str(self.bundle_path), "bundle_bytes": self.bundle_bytes,
+            "original_bytes": self.original_bytes, "ratio": round(self.ratio, 2), "triangles": self.triangles,
+            "full_bvh_nodes": self.full_bvh_nodes, "cut_nodes": self.cut_nodes,
+            "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
+            "accuracy": [a.__dict__ for a in self.accuracy],
+        }
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: CompressConfig,
+                   progress: Optional[ProgressCallback] = None,
+                   stage: Optional[StageCallback] = None) -> CompressResult:
+    stage = stage or (lambda _name: None)
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    stage("importing")
+    imported = load_asset(asset)
+    scene, report = imported.scene, imported.report
+    timings["import"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    stage("building_bvh")
+    bvh = build_bvh(scene.positions, scene.triangles, BVHConfig(threads=config.train.threads))
+    timings["bvh"] = time.perf_counter() - t
+
+    oracle = EmbreeOracle(scene, threads=config.train.threads)
+    stage("training")
+    trained = train_nbvh(scene, bvh, oracle, config, progress)
+    timings["train"] = trained.seconds
+
+    t = time.perf_counter()
+    stage("exporting")
+    original = scene.in_memory_bytes(bvh.node_count)
+    source = {
+        "name": Path(asset).name, "sha256": file_sha256(asset), "format": report.format,
+        "triangles": scene.triangle_count, "vertices": scene.vertex_count, "full_bvh_nodes": bvh.node_count,
+        "in_memory_bytes": original, "meters_per_unit": report.meters_per_unit, "up_axis": report.up_axis,
+        "import_warnings": list(report.warnings),
+    }
+    bounds = scene.bounds()
+    export_bundle(out, trained, config, source, bounds)
+    timings["export"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    stage("evaluating")
+    runtime = NeuralBVH.open(out, threads=config.train.threads)
+    origins, dirs = held_out_rays(bounds, config.train.held_out_rays, config.train.ray_box_scale, config.train.seed)
+    diag = float(np.linalg.norm(bounds[1] - bounds[0]))
+    accuracy = [compare(runtime, oracle, origins, dirs, diag, lod) for lod in range(runtime.lod_count)]
+    timings["evaluate"] = time.perf_counter() - t
+    # Same sections, the manifest now carries its accuracy.
+    size = export_bundle(out, trained, config, source, bounds, [a.to_proto() for a in accuracy])
+    tree, _ = trained.cut.tree()
+    return CompressResult(Path(out), size, original, scene.triangle_count, bvh.node_count, tree.node_count, report,
+                          timings, accuracy)

@@ -1,0 +1,128 @@
+"""Training of one N-BVH: sampling, the four losses, Adam, and the error-driven tree-cut schedule."""
+from __future__ import annotations
+
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from nbvh.worker.assets.scene import TriangleScene
+from nbvh.worker.bvh import FullBVH
+from nbvh.worker.engine.config import CompressConfig
+from nbvh.worker.engine.cut import CutState, split_schedule
+from nbvh.worker.engine.losses import segment_losses
+from nbvh.worker.engine.model import NeuralBVHModel
+from nbvh.worker.engine.sampling import SegmentSampler
+from nbvh.worker.oracle import EmbreeOracle
+
+NORMALIZATION_DILATION = 1e-4
+"""The network's input box is the asset box dilated by this fraction of its diagonal (recipe: ~1e-4)."""
+DEPTH_EPSILON = 1e-3
+"""Depth is (t_hit - t_enter) / (length + eps) with eps = this fraction of the asset diagonal: the recipe's 1e-3
+for unit-sized scenes, made scale-invariant."""
+
+
+@dataclass
+class TrainProgress:
+    """What the progress callback receives (the CLI shows it as a bar; the service will stream it)."""
+
+    step: int
+    steps: int
+    losses: dict[str, float]
+    nodes: int
+    lod: int
+    elapsed_s: float
+    eta_s: float
+
+
+ProgressCallback = Callable[[TrainProgress], None]
+
+
+@dataclass
+class TrainedModel:
+    model: NeuralBVHModel
+    cut: CutState
+    norm_min: np.ndarray
+    norm_max: np.ndarray
+    depth_epsilon: float
+    device: str
+    seconds: float
+    final_losses: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' requested but no CUDA device is available")
+    return device
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def normalization_box(scene: TriangleScene) -> tuple[np.ndarray, np.ndarray, float]:
+    lo, hi = scene.bounds()
+    diag = float(np.linalg.norm(hi - lo))
+    if not np.isfinite(diag) or diag <= 0:
+        raise ValueError("the asset has an empty bounding box")
+    pad = NORMALIZATION_DILATION * diag
+    return lo - pad, hi + pad, diag
+
+
+def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
+               progress: Optional[ProgressCallback] = None, progress_every: int = 10) -> TrainedModel:
+    """Train the model and optimise the cut; deterministic for a given seed and device."""
+    tc = config.train
+    seed_everything(tc.seed)
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    device = resolve_device(tc.device)
+    norm_min, norm_max, diag = normalization_box(scene)
+    depth_eps = DEPTH_EPSILON * diag
+    model = NeuralBVHModel(config.model, norm_min, norm_max).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
+    cut = CutState(bvh, config.cut)
+    schedule = {event.step: event.splits for event in split_schedule(tc.steps, config.cut)}
+    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, depth_eps, tc.seed + 1)
+    use_amp = device.type == "cuda" and tc.mixed_precision
+    start = time.perf_counter()
+    losses_mean: dict[str, float] = {}
+    for step in range(tc.steps):
+        if step in schedule:
+            cut.split(schedule[step], step)
+        tree, compact_to_full = cut.tree()
+        err = cut.error(compact_to_full, step)
+        finite = err[np.isfinite(err)]
+        e_ref = float(np.quantile(finite, tc.survival_quantile)) if len(finite) else 1.0
+        e_ref = e_ref if e_ref > 0 else 1.0
+        survival = np.where(np.isfinite(err), np.clip(err / e_ref, tc.min_survival, 1.0), 1.0)
+        batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
+        t = {name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
+             for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")}
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+            logits = model(t["entry"], t["exit"])
+        losses = segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
+        per_sample = sum(losses.values())
+        total = per_sample.mean()
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        optimizer.step()
+        cut.record(compact_to_full[batch.nodes], per_sample.detach().float().cpu().numpy())
+        if progress is not None and (step % progress_every == 0 or step == tc.steps - 1):
+            losses_mean = {k: float(v.detach().mean()) for k, v in losses.items()}
+            elapsed = time.perf_counter() - start
+            eta = elapsed / (step + 1) * (tc.steps - step - 1)
+            progress(TrainProgress(step + 1, tc.steps, losses_mean, cut.node_count, cut.current_lod, elapsed, eta))
+    cut.finish()
+    with torch.no_grad():
+        final = {k: float(v.detach().mean()) for k, v in losses.items()}
+    return TrainedModel(model.cpu(), cut, norm_min, norm_max, depth_eps, str(device), time.perf_counter() - start,
+                        final)
