@@ -35,6 +35,8 @@ def _add_compress_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help=train["seed"])
     p.add_argument("--threads", type=int, help=train["threads"])
     p.add_argument("--json", type=Path, help="also write the summary as JSON to this file")
+    p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside "
+                                                   "(default: the entry file's folder)")
 
 
 def config_from_args(args: argparse.Namespace) -> CompressConfig:
@@ -57,7 +59,8 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
     return config
 
 
-def run_compress(asset: Path, out: Path, config: CompressConfig, quiet: bool = False) -> CompressResult:
+def run_compress(asset: Path, out: Path, config: CompressConfig, quiet: bool = False,
+                 asset_root: Optional[Path] = None) -> CompressResult:
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
@@ -70,7 +73,7 @@ def run_compress(asset: Path, out: Path, config: CompressConfig, quiet: bool = F
             loss = sum(p.losses.values())
             bar.update(task, completed=p.step, info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}")
 
-        return compress_asset(asset, out, config, on_progress, on_stage)
+        return compress_asset(asset, out, config, on_progress, on_stage, asset_root)
 
 
 def print_summary(result: CompressResult) -> None:
@@ -97,7 +100,7 @@ def print_summary(result: CompressResult) -> None:
 
 def cmd_compress(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    result = run_compress(args.asset, args.output, config, args.quiet)
+    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root)
     print_summary(result)
     if args.json:
         args.json.write_text(json.dumps(result.summary(), indent=2))

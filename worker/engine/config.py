@@ -134,7 +134,7 @@ def _preset_fast() -> CompressConfig:
     return CompressConfig(
         model=ModelConfig(grid=HashGridConfig(log2_table_size=16)),
         cut=CutConfig(target_nodes=1243),
-        train=TrainConfig(steps=1500, batch_size=1 << 14),
+        train=TrainConfig(steps=1500, batch_size=1 << 14, survival_quantile=0.5),
         preset="fast",
     )
 
@@ -143,7 +143,7 @@ def _preset_balanced() -> CompressConfig:
     return CompressConfig(
         model=ModelConfig(grid=HashGridConfig(log2_table_size=18)),
         cut=CutConfig(target_nodes=10903),
-        train=TrainConfig(steps=5000, batch_size=1 << 16),
+        train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5),
         preset="balanced",
     )
 
@@ -158,7 +158,7 @@ def _preset_tiny() -> CompressConfig:
     return CompressConfig(
         model=ModelConfig(grid=HashGridConfig(levels=6, log2_table_size=12), mlp=MLPConfig(width=32, hidden_layers=2)),
         cut=CutConfig(target_nodes=63, min_interval=4),
-        train=TrainConfig(steps=150, batch_size=1 << 12, held_out_rays=1 << 12),
+        train=TrainConfig(steps=150, batch_size=1 << 12, held_out_rays=1 << 12, survival_quantile=0.5),
         preset="tiny",
     )
 

@@ -51,12 +51,14 @@ def split_schedule(steps: int, config: CutConfig) -> list[SplitEvent]:
 
 
 def lod_targets(config: CutConfig) -> list[int]:
-    """Node count of each level of detail, coarsest first; the last one is the target."""
+    """Node count of each level of detail, coarsest first; the finest is ``target_nodes`` and each coarser one is
+    ``lod_ratio`` times smaller (a binary cut always has an odd node count; at least the root)."""
     k = max(1, min(7, config.lods))
-    targets = [max(3, int(round(config.target_nodes / config.lod_ratio ** (k - 1 - i)))) for i in range(k)]
-    targets = [t if t % 2 else t + 1 for t in targets]
+    finest = max(1, config.target_nodes | 1)
+    targets = [finest]
     for i in range(1, k):
-        targets[i] = max(targets[i], targets[i - 1] + 2)
+        wanted = int(round(finest / config.lod_ratio ** i)) | 1
+        targets.insert(0, max(1, min(wanted, targets[0] - 2)))
     return targets
 
 

@@ -58,13 +58,15 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 
 def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: CompressConfig,
-                   progress: Optional[ProgressCallback] = None,
-                   stage: Optional[StageCallback] = None) -> CompressResult:
+                   progress: Optional[ProgressCallback] = None, stage: Optional[StageCallback] = None,
+                   asset_root: str | os.PathLike | None = None) -> CompressResult:
+    """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
+    folder)."""
     stage = stage or (lambda _name: None)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     stage("importing")
-    imported = load_asset(asset)
+    imported = load_asset(asset, asset_root=asset_root)
     scene, report = imported.scene, imported.report
     timings["import"] = time.perf_counter() - t
 

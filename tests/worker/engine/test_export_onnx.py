@@ -1,0 +1,69 @@
+"""The exported ONNX graph: valid (onnx checker) and reproduced by onnxruntime within fp16 tolerance."""
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from nbvh.client.bundle import ModelHeader, weight_layout
+from nbvh.worker.engine.config import HashGridConfig, MLPConfig, ModelConfig
+from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph, tensor_names
+from nbvh.worker.engine.model import NORMAL_SCALE, NeuralBVHModel
+
+
+def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeader:
+    tensors = model.fp16_tensors()
+    entries, _ = weight_layout([t.shape for t in tensors])
+    g = config.grid
+    return ModelHeader(g.levels, g.features_per_level, g.log2_table_size, g.base_resolution, g.per_level_scale,
+                       config.points_per_segment, config.mlp.width, config.mlp.hidden_layers, 8, 1, 1,
+                       np.asarray(lo, np.float32), np.asarray(hi, np.float32), 1e-3, NORMAL_SCALE, 0.2, entries)
+
+
+@pytest.fixture(scope="module", params=[
+    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4)),
+    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
+                points_per_segment=4),
+], ids=["small", "paper-like"])
+def exported(request):
+    config = request.param
+    torch.manual_seed(0)
+    lo, hi = np.array([-1.0, -2.0, 0.5]), np.array([1.0, 1.0, 2.5])
+    model = NeuralBVHModel(config, lo, hi)
+    with torch.no_grad():
+        model.grid.table.uniform_(-0.5, 0.5)  # far from the tiny init so the encoding matters
+    header = header_for(model, config, lo, hi)
+    graph = build_graph(header)
+    tensors = model.fp16_tensors()
+    options = ort.SessionOptions()
+    options.add_external_initializers(tensor_names(header),
+                                      [ort.OrtValue.ortvalue_from_numpy(t) for t in tensors])
+    session = ort.InferenceSession(graph.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    return model, header, graph, tensors, session, lo, hi
+
+
+def test_graph_passes_the_onnx_checker(exported):
+    _, _, graph, tensors, _, _, _ = exported
+    check_graph(graph, tensors)
+    assert graph.opset_import[0].version >= 18 == OPSET
+    assert all(init.data_location == 1 for init in graph.graph.initializer if init.name.startswith(("grid", "layer")))
+
+
+def test_onnxruntime_reproduces_pytorch(exported):
+    model, _, _, tensors, session, lo, hi = exported
+    rng = np.random.default_rng(1)
+    entry = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
+    exit_ = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
+    ort_out = dict(zip(("visibility", "depth", "normal", "albedo"),
+                       session.run(None, {"entry": entry, "exit": exit_})))
+    with torch.no_grad():
+        fp32 = model.decode(model(torch.from_numpy(entry), torch.from_numpy(exit_)))
+        rounded = NeuralBVHModel(model.config, lo, hi)
+        rounded.load_fp16(tensors)
+        fp16 = rounded.decode(rounded(torch.from_numpy(entry), torch.from_numpy(exit_)))
+    for name in ("visibility", "depth", "albedo"):
+        # Exactly the stored (fp16) weights: float32 rounding only.
+        np.testing.assert_allclose(ort_out[name].reshape(fp16[name].shape), fp16[name].numpy(), atol=2e-5)
+        # Against the fp32 training weights: within fp16 tolerance.
+        np.testing.assert_allclose(ort_out[name].reshape(fp32[name].shape), fp32[name].numpy(), atol=5e-3)
+    cos = (ort_out["normal"] * fp16["normal"].numpy()).sum(1)
+    assert cos.min() > 0.9999

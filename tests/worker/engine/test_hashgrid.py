@@ -1,0 +1,77 @@
+"""The hash encoding against a direct, loop-by-loop reference implementation of its definition."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nbvh.client.bundle import format as fmt
+from nbvh.worker.engine.config import HashGridConfig, ModelConfig
+from nbvh.worker.engine.model import HashGrid, NeuralBVHModel
+
+
+def reference_encoding(x: np.ndarray, table: np.ndarray, config: HashGridConfig) -> np.ndarray:
+    levels = fmt.grid_levels(config.levels, config.log2_table_size, config.base_resolution, config.per_level_scale)
+    out = []  # noqa: the loops are the point: one corner at a time, straight from the definition
+    for p in x:
+        feats = []
+        for lv in levels:
+            pos = np.clip(p, 0, 1) * (lv.resolution - 1)
+            cell = np.clip(np.floor(pos), 0, lv.resolution - 2)
+            frac = pos - cell
+            acc = np.zeros(table.shape[1])
+            for c in range(8):
+                b = [(c >> a) & 1 for a in range(3)]
+                ix, iy, iz = (int(cell[a]) + b[a] for a in range(3))
+                if lv.dense:
+                    idx = ix + iy * lv.resolution + iz * lv.resolution ** 2
+                else:
+                    idx = (ix * 1 ^ iy * 2654435761 ^ iz * 805459861) % (1 << config.log2_table_size)
+                w = math.prod(frac[a] if b[a] else 1 - frac[a] for a in range(3))
+                acc += w * table[lv.entry_offset + idx]
+            feats.append(acc)
+        out.append(np.concatenate(feats))
+    return np.array(out)
+
+
+CONFIG = HashGridConfig(levels=5, features_per_level=2, log2_table_size=10, base_resolution=4, per_level_scale=2.0)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_encoding_matches_reference(fused):
+    grid = HashGrid(CONFIG)
+    grid.use_fused = fused
+    with torch.no_grad():
+        grid.table.uniform_(-1, 1)
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.random((40, 3)), [[0, 0, 0], [1, 1, 1], [1, 0, 0.5]]]).astype(np.float32)
+    got = grid(torch.from_numpy(x)).detach().numpy()
+    want = reference_encoding(x.astype(np.float64), grid.table.detach().numpy().astype(np.float64), CONFIG)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+
+
+def test_levels_dense_then_hashed():
+    levels = fmt.grid_levels(CONFIG.levels, CONFIG.log2_table_size, CONFIG.base_resolution, CONFIG.per_level_scale)
+    assert [lv.resolution for lv in levels] == [4, 8, 16, 32, 64]
+    assert [lv.dense for lv in levels] == [True, True, False, False, False]  # 16^3 = 4096 > 1024
+    assert levels[-1].entry_offset == 64 + 512 + 2 * 1024
+
+
+def test_fused_gradient_equals_autograd_reference():
+    grid = HashGrid(CONFIG)
+    x = torch.rand(500, 3)
+    g = torch.randn(500, CONFIG.levels * CONFIG.features_per_level)
+    grads = []
+    for fused in (True, False):
+        grid.use_fused = fused
+        grid.table.grad = None
+        grid(x).backward(g)
+        grads.append(grid.table.grad.clone())
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-5, rtol=1e-5)
+
+
+def test_parameter_counts_match_the_recipe():
+    for log2, grid_params in ((18, 5_392_384), (14, 411_648)):
+        model = NeuralBVHModel(ModelConfig(grid=HashGridConfig(log2_table_size=log2)), np.zeros(3), np.ones(3))
+        assert model.grid.table.numel() == grid_params
+        assert sum(layer.weight.numel() for layer in model.layers) == 96 * 64 + 3 * 64 * 64 + 64 * 8
