@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -118,34 +117,26 @@ def cmd_sample_asset(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on the embedded default: sample asset -> bundle -> ray queries -> summary."""
     from nbvh.client.query import NeuralBVH
+    from nbvh.worker.assets import load_asset
+    from nbvh.worker.engine.preview import render_comparison
+    from nbvh.worker.oracle import EmbreeOracle
     from nbvh.worker.sample_asset import write_sample_asset
 
     out = Path(args.out)
     files = write_sample_asset(out / "sample")
+    asset = files.usd if args.usd else files.glb
     config = config_from_args(args)
     bundle = out / "sample_scene.nbvh"
-    result = run_compress(files.usd if args.usd else files.glb, bundle, config, args.quiet)
+    result = run_compress(asset, bundle, config, args.quiet)
     print_summary(result)
-    runtime = NeuralBVH.open(bundle)
-    # A pinhole camera over the scene: how a renderer would use the bundle.
-    w, h = 96, 64
-    eye, target = np.array([0.0, -3.6, 2.2]), np.array([0.0, 0.0, 0.4])
-    fwd = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    xs, ys = np.meshgrid((np.arange(w) + 0.5) / w * 2 - 1, 1 - (np.arange(h) + 0.5) / h * 2)
-    dirs = fwd + xs[..., None] * right * 0.8 + ys[..., None] * up * 0.8 * h / w
-    dirs = (dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)).reshape(-1, 3)
-    hits = runtime.closest_hit(np.broadcast_to(eye, dirs.shape), dirs)
-    light = np.array([0.4, -0.5, 0.75]) / np.linalg.norm([0.4, -0.5, 0.75])
-    shade = hits.albedo * (0.25 + 0.75 * np.clip(hits.normal @ light, 0, 1))[:, None]
-    image = np.where(hits.hit[:, None], shade, 0.05).reshape(h, w, 3)
-    from PIL import Image
-
-    png = out / "sample_scene_neural.png"
-    Image.fromarray((np.clip(image, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)).resize((w * 4, h * 4), 0).save(png)
-    Console().print(f"queried {len(dirs)} camera rays: {hits.hit.mean():.1%} hit; render written to {png}")
+    # Query the bundle as a renderer would: camera rays through the Python runtime, next to Embree's answer.
+    scene = load_asset(asset).scene
+    png = out / "sample_scene_preview.png"
+    pixels = render_comparison(NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png,
+                               up_axis=result.import_report.up_axis)
+    Console().print(f"camera rays: {pixels['pixel_hit_agreement']:.2%} of pixels agree with Embree on hit/miss, "
+                    f"mean shading error {pixels['pixel_mean_abs_error']:.4f}; "
+                    f"reference | neural | error written to {png}")
     return 0
 
 

@@ -26,9 +26,14 @@ def checker_texture(size: int = 128, tiles: int = 8) -> Image.Image:
     return Image.fromarray(rgb, "RGB")
 
 
+Z_UP_TO_Y_UP = trimesh.transformations.rotation_matrix(-np.pi / 2, (1, 0, 0))
+"""The scene is modelled Z-up and stored Y-up, glTF's convention (USD stages say upAxis = Y)."""
+
+
 def sample_meshes() -> list[tuple[str, trimesh.Trimesh, tuple[float, float, float] | None]]:
-    """(name, mesh with UVs where textured, constant linear colour or None for textured)."""
-    sphere = trimesh.creation.uv_sphere(radius=0.6, count=[32, 48])
+    """(name, mesh with UVs where textured, constant linear colour or None for textured). About 100k triangles,
+    so the bundle is much smaller than the original, as with real assets."""
+    sphere = trimesh.creation.uv_sphere(radius=0.6, count=[160, 320])
     # Spherical UVs: u from longitude, v from latitude (v up).
     v = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
     uv = np.stack([0.5 + np.arctan2(v[:, 1], v[:, 0]) / (2 * np.pi), 0.5 + np.arcsin(np.clip(v[:, 2], -1, 1)) / np.pi],
@@ -37,13 +42,16 @@ def sample_meshes() -> list[tuple[str, trimesh.Trimesh, tuple[float, float, floa
     sphere.apply_translation((0.0, 0.0, 0.6))
     box = trimesh.creation.box(extents=(0.5, 0.5, 0.9))
     box.apply_translation((1.1, 0.2, 0.45))
-    torus = trimesh.creation.torus(major_radius=0.45, minor_radius=0.13, major_sections=48, minor_sections=16)
+    torus = trimesh.creation.torus(major_radius=0.45, minor_radius=0.13, major_sections=256, minor_sections=96)
     torus.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
     torus.apply_translation((-1.1, -0.1, 0.58))
     ground = trimesh.creation.box(extents=(3.6, 2.4, 0.05))
     ground.apply_translation((0, 0, -0.025))
-    return [("sphere", sphere, None), ("block", box, (0.7, 0.12, 0.1)), ("ring", torus, (0.1, 0.55, 0.2)),
-            ("ground", ground, (0.6, 0.6, 0.62))]
+    meshes = [("sphere", sphere, None), ("block", box, (0.7, 0.12, 0.1)), ("ring", torus, (0.1, 0.55, 0.2)),
+              ("ground", ground, (0.6, 0.6, 0.62))]
+    for _, mesh, _ in meshes:
+        mesh.apply_transform(Z_UP_TO_Y_UP)
+    return meshes
 
 
 def write_sample_glb(path: Path, texture: Image.Image) -> None:
@@ -66,7 +74,7 @@ def write_sample_usd(path: Path, texture_name: str) -> None:
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade
 
     stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     root = UsdGeom.Xform.Define(stage, "/Sample")
     stage.SetDefaultPrim(root.GetPrim())

@@ -130,9 +130,9 @@ class CompressConfig:
 
 
 def _preset_fast() -> CompressConfig:
-    # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes.
+    # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes; the paper's smallest table (2^14).
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=16)),
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=14)),
         cut=CutConfig(target_nodes=1243),
         train=TrainConfig(steps=1500, batch_size=1 << 14, survival_quantile=0.5),
         preset="fast",
