@@ -76,8 +76,8 @@ class Blob:
     def entry(self, tag: str, name: str):
         return self._get(64 + 32 * self.index(tag), ENTRY_FIELDS[name])
 
-    def set_entry(self, tag: str, **fields) -> "Blob":
-        base = 64 + 32 * self.index(tag)
+    def set_entry(self, which: str, /, **fields) -> "Blob":
+        base = 64 + 32 * self.index(which)
         for k, v in fields.items():
             self._set(base, ENTRY_FIELDS[k], v)
         return self
@@ -227,7 +227,7 @@ def test_write_bundle_returns_size_and_rewrites_in_place(tmp_path, parts, bundle
 def test_write_bundle_refuses_inconsistent_inputs(tmp_path, parts):
     path = tmp_path / "x.nbvh"
     with pytest.raises(ValueError, match="NODE_DTYPE"):
-        write_bundle(path, parts.manifest, parts.header, parts.nodes.astype([("a", "<f8", 4)]), parts.tensors, b"")
+        write_bundle(path, parts.manifest, parts.header, np.zeros(5, [("a", "<f8", 4)]), parts.tensors, b"")
     with pytest.raises(ValueError, match="tensors given"):
         write_bundle(path, parts.manifest, parts.header, parts.nodes, parts.tensors[:2], b"")
     bad = list(parts.tensors)
