@@ -1,6 +1,7 @@
 """Write and read .nbvh bundles (layout: docs/bundle-format.md)."""
 from __future__ import annotations
 
+import json
 import mmap
 import os
 import zlib
@@ -73,6 +74,9 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
         if array.shape != (entry.rows, entry.cols):
             raise ValueError(f"tensor shape {array.shape} != header {(entry.rows, entry.cols)}")
         weights[entry.offset:entry.offset + entry.nbytes] = array.tobytes()
+    stored = BundleManifest()
+    stored.CopyFrom(manifest)  # the caller's message stays as it was
+    manifest = stored
     manifest.schema = MANIFEST_SCHEMA
     manifest.format_major, manifest.format_minor = fmt.FORMAT_MAJOR, fmt.FORMAT_MINOR
     sections = [
@@ -212,8 +216,11 @@ def decode_bundle(buf: memoryview | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES
     _validate_nodes(nodes, model)
     manifest = BundleManifest()
     try:
-        json_format.Parse(bytes(section(fmt.TAG_MANIFEST)).decode("utf-8"), manifest, ignore_unknown_fields=True)
-    except (json_format.ParseError, UnicodeDecodeError) as exc:
+        document = json.loads(bytes(section(fmt.TAG_MANIFEST)).decode("utf-8"))
+        if not isinstance(document, dict):
+            raise ValueError(f"the top level is a JSON {type(document).__name__}, not an object")
+        json_format.ParseDict(document, manifest, ignore_unknown_fields=True)
+    except (json_format.ParseError, UnicodeDecodeError, ValueError) as exc:
         raise BundleError("corrupt", f"MANI: manifest is not valid nbvh.v1 JSON: {exc}") from exc
     manifest.bundle_bytes = len(buf)
     return Bundle(manifest, model, nodes, weights, bytes(section(fmt.TAG_ONNX)), file_size=len(buf),

@@ -76,6 +76,8 @@ def grid_levels(levels: int, log2_table_size: int, base_resolution: int, per_lev
     """The multiresolution grid's levels. Level l has ``floor(base * scale**l)`` vertices per axis (vertex i at
     normalised coordinate i / (res - 1)); a level is stored densely when res**3 fits the table, hashed otherwise."""
     table = 1 << log2_table_size
+    # MODL stores the scale as float32: derive levels from that value so writer and reader always agree.
+    per_level_scale = float(np.float32(per_level_scale))
     out: list[GridLevel] = []
     offset = 0
     for level in range(levels):

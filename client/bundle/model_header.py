@@ -63,6 +63,8 @@ class ModelHeader:
         return [(self.grid_entries, self.features_per_level)] + self.layer_shapes()
 
     def pack(self) -> bytes:
+        if len(self.tensors) > fmt.MAX_TENSORS:
+            raise ValueError(f"{len(self.tensors)} tensors do not fit the MODL table ({fmt.MAX_TENSORS})")
         grid = self.grid
         fixed = fmt.MODEL_FIXED.pack(
             self.levels, self.features_per_level, self.log2_table_size, self.base_resolution,
@@ -94,7 +96,8 @@ class ModelHeader:
             (2 <= base_res <= 1 << 16, f"base_resolution = {base_res}"),
             (1.0 <= scale <= 4.0, f"per_level_scale = {scale}"),
             (2 <= points <= 64, f"points_per_segment = {points} (2..64)"),
-            (1 <= width <= 1024 and 1 <= hidden <= 16, f"MLP {hidden} x {width}"),
+            (1 <= width <= 1024 and 1 <= hidden <= fmt.MAX_TENSORS - 2, f"MLP {hidden} x {width} "
+                                                                          f"(at most {fmt.MAX_TENSORS - 2} layers)"),
             (outputs == 8, f"output_count = {outputs} (this version reads 8)"),
             (1 <= lods <= 16, f"lod_count = {lods} (1..16)"),
             (nodes >= 1, f"node_count = {nodes}"),

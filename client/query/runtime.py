@@ -86,10 +86,10 @@ class NeuralBVH:
         return self._trace(origins, directions, tmin, tmax, lod, any_hit=True).hit
 
     def _trace(self, origins, directions, tmin, tmax, lod, any_hit: bool) -> QueryResult:
-        o = np.asarray(origins, np.float64).reshape(-1, 3)
-        d = np.asarray(directions, np.float64).reshape(-1, 3)
-        if o.shape != d.shape:
-            raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+        o = np.asarray(origins, np.float64)
+        d = np.asarray(directions, np.float64)
+        if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
+            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
         n = len(o)
         tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
@@ -122,7 +122,8 @@ class NeuralBVH:
             out = self.segment_query(ro + t_from[:, None] * rd, ro + t_to[:, None] * rd)
             evaluated += len(rays)
             length = tb - ta
-            step = out["depth"].astype(np.float64) * (length + eps)
+            # depth_epsilon is a world length; t is in units of the direction's length.
+            step = out["depth"].astype(np.float64) * (length + eps / np.linalg.norm(rd, axis=1))
             t_hit = np.where(inside, tb - step, ta + step)
             accept = ((out["visibility"] > 0.5) & (t_hit >= tmin[rays]) & (t_hit <= best[rays])
                       & (~inside | (t_hit - tmin[rays] >= guard * length)))

@@ -29,7 +29,7 @@ def random_tree(rng: np.random.Generator, splits: int, lod_starts: tuple[int, ..
         leaves += [first, first + 1]
     n = len(child)
     centre = rng.uniform(-1, 1, (n, 3))
-    half = rng.uniform(0.05, 0.4, (n, 3))
+    half = rng.uniform(0.15, 0.7, (n, 3))
     bmin, bmax = centre - half, centre + half
     child = np.array(child, np.int64)
     for i in range(n - 1, -1, -1):
@@ -151,7 +151,7 @@ def tree_and_rays(request):
     seed, splits, lod_starts = request.param
     rng = np.random.default_rng(seed)
     tree = random_tree(rng, splits, lod_starts)
-    o, d = random_rays(rng, 150)
+    o, d = random_rays(rng, 200)
     return tree, o, d
 
 
@@ -353,8 +353,7 @@ def test_safe_inverse_keeps_the_sign_of_zero():
 def test_axis_parallel_rays():
     tree = small_tree()
     o = np.array([[0.5, 0.5, -1], [0.5, 0.5, 3], [1.5, 1.5, -1], [2.5, 0.5, -1], [0.5, -1, 0.5], [1.5, 0.25, 0.5]])
-    d = np.array([[0, 0, 1], [-0.0, 0.0, -1], [0.0, -0.0, 1], [0, 0, 1], [0, 1, 0], [-0.0, 0, 0.0]], float)
-    d[5] = [0.0, 1.0, -0.0]
+    d = np.array([[0, 0, 1], [-0.0, 0.0, -1], [0.0, -0.0, 1], [0, 0, 1], [0, 1, 0], [0.0, 1.0, -0.0]], float)
     leaf, t0, t1 = first_leaf(tree, o, d, np.ones(6, np.int64))
     assert leaf.tolist() == [1, 1, 4, -1, 1, 3]
     np.testing.assert_allclose(t0[[0, 1, 2, 4]], [1, 2, 1, 1])
