@@ -44,6 +44,17 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         table.add_row(f"section {tag}", f"{size:,} B")
     t = bundle.manifest.training
     table.add_row("training", f"{t.steps} steps x {t.batch_size} on {t.device}, {t.seconds:.1f} s, preset {t.preset}")
+    if bundle.manifest.HasField("quality"):
+        q = bundle.manifest.quality
+        table.add_row("quality", f"FLIP {q.flip:.4f} (mean LDR-FLIP, {q.views} validation views {q.width}x{q.height}), "
+                                 f"hit mismatch {q.hit_mismatch:.2%}, depth err {q.depth_error_rel_diag:.4f} diag, "
+                                 f"normal err {q.normal_error_deg:.1f} deg, albedo PSNR {q.albedo_psnr_db:.1f} dB")
+        limits = [f"stopped by {q.stopped_by}"]
+        if q.target_flip:
+            limits.append(f"target FLIP {q.target_flip:g}")
+        if q.max_bytes:
+            limits.append(f"max bytes {q.max_bytes:,}" + (f" ({q.budget})" if q.budget else ""))
+        table.add_row("limits", ", ".join(limits))
     for a in bundle.manifest.accuracy:
         table.add_row(f"accuracy LoD {a.lod}", f"hit agreement {a.hit_agreement:.2%}, depth err "
                                                f"{a.depth_error_rel_diag:.4f} diag, normal err "

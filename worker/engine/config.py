@@ -102,12 +102,31 @@ class TrainConfig:
 
 
 @dataclass
+class TargetConfig:
+    """What a pipeline asks for instead of (or on top of) explicit sizes: a byte budget and a quality target."""
+
+    max_bytes: int = 0
+    """Largest bundle in bytes (0: no limit). Table size, then node count, are chosen to fit; always honoured."""
+    target_flip: float = 0.0
+    """Stop training once the mean LDR FLIP of the validation renders is at most this (0: train all steps)."""
+    check_every: int = 250
+    """Steps between two validation checks of ``target_flip`` (after the cut is frozen)."""
+    validation_views: int = 3
+    """Orbit cameras of the validation renders (also the quality report in the manifest)."""
+    validation_width: int = 192
+    """Width of the validation renders."""
+    validation_height: int = 144
+    """Height of the validation renders."""
+
+
+@dataclass
 class CompressConfig:
     """Everything that defines a compression job."""
 
     model: ModelConfig = field(default_factory=ModelConfig)
     cut: CutConfig = field(default_factory=CutConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    targets: TargetConfig = field(default_factory=TargetConfig)
     preset: str = "custom"
     """Name of the preset this configuration started from."""
 
@@ -125,6 +144,7 @@ class CompressConfig:
                               points_per_segment=model.get("points_per_segment", 3)),
             cut=CutConfig(**data.get("cut", {})),
             train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v for k, v in data.get("train", {}).items()}),
+            targets=TargetConfig(**data.get("targets", {})),
             preset=data.get("preset", "custom"),
         )
 

@@ -7,7 +7,7 @@ import os
 import numpy as np
 
 from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
-from nbvh.proto.manifest import Accuracy, BundleManifest, LodCut, OutputHead
+from nbvh.proto.manifest import Accuracy, BundleManifest, LodCut, OutputHead, Quality
 from nbvh.worker.engine.config import CompressConfig
 from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph
 from nbvh.worker.engine.model import NORMAL_SCALE, OUTPUTS
@@ -80,10 +80,13 @@ def build_manifest(trained: TrainedModel, config: CompressConfig, header: ModelH
 
 
 def export_bundle(path: str | os.PathLike, trained: TrainedModel, config: CompressConfig, source: dict,
-                  asset_bounds: tuple[np.ndarray, np.ndarray], accuracy: list[Accuracy] | None = None) -> int:
+                  asset_bounds: tuple[np.ndarray, np.ndarray], accuracy: list[Accuracy] | None = None,
+                  quality: Quality | None = None) -> int:
     """Write the bundle (validated ONNX graph included); returns its size in bytes."""
     header, tensors = model_header(trained, config)
     graph = build_graph(header)
     check_graph(graph, tensors)
-    manifest = build_manifest(trained, config, header, source, asset_bounds, config.train.steps, accuracy)
+    manifest = build_manifest(trained, config, header, source, asset_bounds, trained.steps_done, accuracy)
+    if quality is not None:
+        manifest.quality.CopyFrom(quality)
     return write_bundle(path, manifest, header, trained.cut.node_records(), tensors, graph.SerializeToString())

@@ -9,8 +9,10 @@ from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
+from google.protobuf import json_format
 
 from nbvh.client.query import NeuralBVH
+from nbvh.proto.manifest import Quality
 from nbvh.worker.assets import ImportReport, load_asset
 from nbvh.worker.bvh import BVHConfig, build_bvh
 from nbvh.worker.engine.config import CompressConfig
@@ -34,6 +36,12 @@ class CompressResult:
     import_report: ImportReport
     timings: dict[str, float] = field(default_factory=dict)
     accuracy: list[AccuracyReport] = field(default_factory=list)
+    quality: Optional[Quality] = None
+    """Validation-render quality (FLIP etc.) and which limit stopped training."""
+    flip_checks: list[tuple[int, float]] = field(default_factory=list)
+    """(step, validation FLIP) of every --target-flip check."""
+    config: Optional[CompressConfig] = None
+    """The configuration actually trained (after fitting a byte budget)."""
 
     @property
     def ratio(self) -> float:
@@ -46,6 +54,9 @@ class CompressResult:
             "full_bvh_nodes": self.full_bvh_nodes, "cut_nodes": self.cut_nodes,
             "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
             "accuracy": [a.__dict__ for a in self.accuracy],
+            "quality": json_format.MessageToDict(self.quality, preserving_proto_field_name=True) if self.quality else None,
+            "flip_checks": self.flip_checks,
+            "table_log2": self.config.model.grid.log2_table_size if self.config else None,
         }
 
 
@@ -61,8 +72,16 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
                    progress: Optional[ProgressCallback] = None, stage: Optional[StageCallback] = None,
                    asset_root: str | os.PathLike | None = None) -> CompressResult:
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
-    folder)."""
+    folder). ``config.targets`` may ask for a byte budget and/or a FLIP target."""
+    from nbvh.worker.engine.budget import fit_to_budget
+    from nbvh.worker.fidelity.validation import ValidationRenders
+
     stage = stage or (lambda _name: None)
+    targets = config.targets
+    budget_note = ""
+    if targets.max_bytes:
+        choice = fit_to_budget(config, targets.max_bytes)
+        config, budget_note = choice.config, choice.reason
     timings: dict[str, float] = {}
     t = time.perf_counter()
     stage("importing")
@@ -76,12 +95,6 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
     timings["bvh"] = time.perf_counter() - t
 
     oracle = EmbreeOracle(scene, threads=config.train.threads)
-    stage("training")
-    trained = train_nbvh(scene, bvh, oracle, config, progress)
-    timings["train"] = trained.seconds
-
-    t = time.perf_counter()
-    stage("exporting")
     original = scene.in_memory_bytes(bvh.node_count)
     source = {
         "name": Path(asset).name, "sha256": file_sha256(asset), "format": report.format,
@@ -90,6 +103,23 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
         "import_warnings": list(report.warnings),
     }
     bounds = scene.bounds()
+    validation = ValidationRenders(oracle, bounds, report.up_axis, targets)
+    checks: list[tuple[int, float]] = []
+
+    def check(step: int, partial) -> bool:
+        export_bundle(out, partial, config, source, bounds)
+        flip = validation.score(NeuralBVH.open(out, threads=config.train.threads)).flip
+        checks.append((step, flip))
+        stage(f"training (step {step}: validation FLIP {flip:.4f})")
+        return flip <= targets.target_flip
+
+    stage("training")
+    trained = train_nbvh(scene, bvh, oracle, config, progress,
+                         checkpoint=check if targets.target_flip > 0 else None, checkpoint_every=targets.check_every)
+    timings["train"] = trained.seconds
+
+    t = time.perf_counter()
+    stage("exporting")
     export_bundle(out, trained, config, source, bounds)
     timings["export"] = time.perf_counter() - t
 
@@ -99,9 +129,17 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
     origins, dirs = held_out_rays(bounds, config.train.held_out_rays, config.train.ray_box_scale, config.train.seed)
     diag = float(np.linalg.norm(bounds[1] - bounds[0]))
     accuracy = [compare(runtime, oracle, origins, dirs, diag, lod) for lod in range(runtime.lod_count)]
+    metrics = validation.score(runtime)
+    if targets.target_flip > 0:
+        stopped_by = "target_flip" if metrics.flip <= targets.target_flip else "max_steps"
+    else:
+        stopped_by = "steps"
+    quality = validation.quality(metrics, stopped_by, budget_note)
     timings["evaluate"] = time.perf_counter() - t
-    # Same sections, the manifest now carries its accuracy.
-    size = export_bundle(out, trained, config, source, bounds, [a.to_proto() for a in accuracy])
+    # Same sections; the manifest now carries its accuracy and quality report.
+    size = export_bundle(out, trained, config, source, bounds, [a.to_proto() for a in accuracy], quality)
+    if targets.max_bytes and size > targets.max_bytes:  # cannot happen unless the overhead margin is wrong
+        raise RuntimeError(f"bundle is {size} bytes, over --max-bytes {targets.max_bytes}")
     tree, _ = trained.cut.tree()
     return CompressResult(Path(out), size, original, scene.triangle_count, bvh.node_count, tree.node_count, report,
-                          timings, accuracy)
+                          timings, accuracy, quality=quality, flip_checks=checks, config=config)

@@ -39,6 +39,9 @@ class TrainProgress:
 
 
 ProgressCallback = Callable[[TrainProgress], None]
+CheckpointCallback = Callable[[int, "TrainedModel"], bool]
+"""Called every ``checkpoint_every`` steps once the cut is frozen, with the step and the model so far; returning
+True stops training there (used by ``--target-flip``)."""
 
 
 @dataclass
@@ -51,6 +54,9 @@ class TrainedModel:
     device: str
     seconds: float
     final_losses: dict[str, float] = field(default_factory=dict)
+    steps_done: int = 0
+    stopped_by: str = "steps"
+    """"steps" (the configured step count) or "checkpoint" (the checkpoint callback asked to stop)."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -78,7 +84,8 @@ def normalization_box(scene: TriangleScene) -> tuple[np.ndarray, np.ndarray, flo
 
 
 def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
-               progress: Optional[ProgressCallback] = None, progress_every: int = 10) -> TrainedModel:
+               progress: Optional[ProgressCallback] = None, progress_every: int = 10,
+               checkpoint: Optional[CheckpointCallback] = None, checkpoint_every: int = 250) -> TrainedModel:
     """Train the model and optimise the cut; deterministic for a given seed and device."""
     tc = config.train
     seed_everything(tc.seed)
@@ -95,6 +102,8 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     use_amp = device.type == "cuda" and tc.mixed_precision
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}
+    split_end = max([0] + list(schedule))
+    result = TrainedModel(model, cut, norm_min, norm_max, depth_eps, str(device), 0.0)
     for step in range(tc.steps):
         if step in schedule:
             cut.split(schedule[step], step)
@@ -121,8 +130,16 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
             elapsed = time.perf_counter() - start
             eta = elapsed / (step + 1) * (tc.steps - step - 1)
             progress(TrainProgress(step + 1, tc.steps, losses_mean, cut.node_count, cut.current_lod, elapsed, eta))
+        result.steps_done = step + 1
+        if (checkpoint is not None and step + 1 > split_end and (step + 1) % checkpoint_every == 0
+                and step + 1 < tc.steps):
+            cut.finish()
+            result.seconds = time.perf_counter() - start
+            if checkpoint(step + 1, result):
+                result.stopped_by = "checkpoint"
+                break
     cut.finish()
-    with torch.no_grad():
-        final = {k: float(v.detach().mean()) for k, v in losses.items()}
-    return TrainedModel(model.cpu(), cut, norm_min, norm_max, depth_eps, str(device), time.perf_counter() - start,
-                        final)
+    result.final_losses = {k: float(v.detach().mean()) for k, v in losses.items()}
+    result.seconds = time.perf_counter() - start
+    result.model = model.cpu()
+    return result
