@@ -13,7 +13,8 @@ from rich.table import Table
 
 from nbvh.client.bundle import BundleError
 from nbvh.worker.assets import AssetError
-from nbvh.worker.engine.config import PRESETS, CompressConfig, CutConfig, HashGridConfig, TrainConfig, preset
+from nbvh.worker.engine.config import (PRESETS, CompressConfig, CutConfig, HashGridConfig, TargetConfig, TrainConfig,
+                                      preset)
 from nbvh.worker.engine.config_docs import field_docs
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
@@ -33,6 +34,8 @@ def _add_compress_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help=train["device"])
     p.add_argument("--seed", type=int, help=train["seed"])
     p.add_argument("--threads", type=int, help=train["threads"])
+    p.add_argument("--max-bytes", type=int, help=field_docs(TargetConfig)["max_bytes"])
+    p.add_argument("--target-flip", type=float, help=field_docs(TargetConfig)["target_flip"])
     p.add_argument("--json", type=Path, help="also write the summary as JSON to this file")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside "
                                                    "(default: the entry file's folder)")
@@ -44,6 +47,7 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
         ("cut", "target_nodes"): args.nodes, ("model.grid", "log2_table_size"): args.table_log2,
         ("train", "steps"): args.steps, ("train", "batch_size"): args.batch, ("cut", "lods"): args.lods,
         ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
+        ("targets", "max_bytes"): args.max_bytes, ("targets", "target_flip"): args.target_flip,
     }
     for (path, name), value in overrides.items():
         if value is not None:
@@ -86,6 +90,11 @@ def print_summary(result: CompressResult) -> None:
         ("cut nodes / full BVH nodes", f"{result.cut_nodes:,} / {result.full_bvh_nodes:,}"),
     ]
     rows += [(f"time {k}", f"{v:.1f} s") for k, v in result.timings.items()]
+    if result.quality is not None:
+        q = result.quality
+        rows.append(("validation renders", f"FLIP {q.flip:.4f}, hit mismatch {q.hit_mismatch:.2%}, normal err "
+                                           f"{q.normal_error_deg:.1f} deg ({q.views} views {q.width}x{q.height}); "
+                                           f"stopped by {q.stopped_by}" + (f"; {q.budget}" if q.budget else "")))
     for a in result.accuracy:
         rows.append((f"held-out LoD {a.lod}", f"hit agreement {a.hit_agreement:.2%}, depth err "
                      f"{a.depth_error_rel_diag:.4f} diag, normal err {a.normal_error_deg:.1f} deg, "
@@ -140,6 +149,43 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Renders and metrics of a bundle against its original (or of a hybrid scene against all-triangles)."""
+    from nbvh.worker.fidelity.report import EvalConfig, evaluate_bundle, evaluate_scene
+
+    config = EvalConfig(views=args.views, width=args.width, height=args.height, cameras=args.cameras,
+                        baseline=not args.no_baseline, lod=args.lod)
+    log = (lambda m: None) if args.quiet else (lambda m: console.print(m))
+    if args.scene:
+        if args.bundle or args.asset:
+            raise ValueError("give either --scene or BUNDLE ASSET, not both")
+        report = evaluate_scene(args.scene, args.out, config, log)
+        memory = report["memory"]
+        table = Table(title=f"hybrid scene {args.scene}", show_header=False)
+        table.add_row("mean FLIP (hybrid vs all triangles)", f"{report['mean']['hybrid']['flip']:.4f}")
+        for key in ("neural_bytes", "classical_bytes", "total_bytes", "all_triangles_bytes"):
+            table.add_row(key.replace("_", " "), f"{memory[key] / 1e6:.3f} MB")
+    else:
+        if not (args.bundle and args.asset):
+            raise ValueError("eval needs BUNDLE and ASSET (or --scene SCENE.json)")
+        report = evaluate_bundle(args.bundle, args.asset, args.out, config, args.asset_root, log)
+        table = Table(title=f"{args.bundle} vs {args.asset}")
+        table.add_column("")
+        columns = list(report["mean"])
+        for name in columns:
+            table.add_column(name)
+        for metric in ("flip", "hit_mismatch", "depth_error_rel_diag", "normal_error_deg", "albedo_psnr_db"):
+            table.add_row(metric, *[f"{report['mean'][n][metric]:.4f}" for n in columns])
+        sizes = report["sizes"]
+        table.add_row("runtime MB", f"{sizes['bundle_bytes'] / 1e6:.3f}",
+                      *([f"{report['decimation']['runtime_bytes'] / 1e6:.3f}"] if "decimation" in report else []))
+        table.add_row("original MB / ratio", f"{sizes['original_bytes'] / 1e6:.3f} / {sizes['ratio']:.1f}x")
+        table.add_row("Draco on disk MB", f"{sizes['draco_bytes'] / 1e6:.3f}")
+    Console().print(table)
+    Console().print(f"renders, EXRs and metrics.json in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -149,6 +195,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     _add_compress_options(p)
     p.set_defaults(func=cmd_compress)
+    p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
+    p.add_argument("bundle", type=Path, nargs="?")
+    p.add_argument("asset", type=Path, nargs="?")
+    p.add_argument("--scene", type=Path, help="hybrid scene JSON (bundles + triangle assets) instead")
+    p.add_argument("--out", type=Path, required=True, help="folder for EXRs, PNGs and metrics.json")
+    p.add_argument("--cameras", type=Path, help="JSON list of cameras (default: an orbit framing the asset)")
+    p.add_argument("--views", type=int, default=4, help="orbit cameras")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--lod", type=int, help="level of detail (default finest)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
+    p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
+    p.set_defaults(func=cmd_eval)
     p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_sample_asset)

@@ -1,0 +1,320 @@
+"""Classical baselines: runtime bytes, decimation to a byte budget, Draco size (small procedural meshes)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from nbvh.worker.assets.scene import Material, Texture, TriangleScene
+from nbvh.worker.bvh import build_bvh
+from nbvh.worker.fidelity.baselines import Decimated, decimate_to_bytes, draco_bytes, runtime_bytes
+
+RED = np.array([0.9, 0.1, 0.1], np.float32)
+BLUE = np.array([0.1, 0.1, 0.9], np.float32)
+
+
+def sphere_scene(subdivisions: int = 4, *, two_colours: bool = False, colours: bool = False,
+                 inverted_normals: bool = False, offset=(0.0, 0.0, 0.0)) -> TriangleScene:
+    m = trimesh.creation.icosphere(subdivisions)
+    pos = (m.vertices + np.asarray(offset)).astype(np.float32)
+    normals = m.vertex_normals.astype(np.float32) * (-1.0 if inverted_normals else 1.0)
+    tri = m.faces.astype(np.int32)
+    mats = [Material("red", RED)]
+    ids = np.zeros(len(tri), np.int32)
+    if two_colours:
+        mats.append(Material("blue", BLUE))
+        ids = (m.vertices[m.faces].mean(axis=1)[:, 2] < 0).astype(np.int32)
+    vc = ((m.vertices + 1.0) * 0.5).astype(np.float32) if colours else None
+    return TriangleScene(positions=pos, triangles=tri, normals=normals, material_ids=ids, materials=mats,
+                         vertex_colors=vc)
+
+
+def wavy(x, y):
+    return 0.05 * np.sin(6.0 * x) * np.cos(5.0 * y)
+
+
+def grid_scene(n: int = 40, *, seam: bool = False, texture: int = 16) -> TriangleScene:
+    """A wavy unit quad grid, uv = (x, y), one textured material. With ``seam`` the column x = 0.5 is split:
+    triangles right of it use duplicated vertices whose uv is (x + 1, y) (two UV charts)."""
+    xs, ys = np.meshgrid(np.linspace(0.0, 1.0, n + 1), np.linspace(0.0, 1.0, n + 1))
+    x, y = xs.ravel(), ys.ravel()
+    pos = np.stack([x, y, wavy(x, y)], axis=1)
+    uv = np.stack([x, y], axis=1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    tri = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    if seam:
+        right = pos[tri].mean(axis=1)[:, 0] > 0.5
+        dup = np.flatnonzero(x >= 0.5 - 1e-9)            # the right half's vertices, seam column included
+        remap = np.arange(len(pos))
+        remap[dup] = len(pos) + np.arange(dup.size)
+        pos = np.concatenate([pos, pos[dup]])
+        uv = np.concatenate([uv, uv[dup] + (1.0, 0.0)])
+        tri = np.where(right[:, None], remap[tri], tri)
+        keep = np.unique(tri)                            # drop the left copies only the right half used
+        compact = np.full(len(pos), -1)
+        compact[keep] = np.arange(keep.size)
+        pos, uv, tri = pos[keep], uv[keep], compact[tri]
+    mesh = trimesh.Trimesh(pos, tri, process=False)
+    rng = np.random.default_rng(0)
+    tex = Texture("checker", rng.random((texture, texture, 3)).astype(np.float32))
+    return TriangleScene(positions=pos.astype(np.float32), triangles=tri.astype(np.int32),
+                         normals=mesh.vertex_normals.astype(np.float32),
+                         material_ids=np.zeros(len(tri), np.int32), materials=[Material("tex", texture=0)],
+                         textures=[tex], uvs=uv.astype(np.float32))
+
+
+# -- runtime_bytes -------------------------------------------------------------------------------------------
+
+
+def test_runtime_bytes_formula_quad():
+    # 4 vertices, 2 triangles (one BVH leaf), uvs, a 2x2 texture: 4*(12+12+8) + 2*12 + 2*2*4 + 1*32 = 200
+    scene = TriangleScene(
+        positions=np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32),
+        triangles=np.array([[0, 1, 2], [0, 2, 3]], np.int32), normals=np.tile([0, 0, 1], (4, 1)).astype(np.float32),
+        material_ids=np.zeros(2, np.int32), materials=[Material("m", texture=0)],
+        textures=[Texture("t", np.zeros((2, 2, 3), np.float32))], uvs=np.zeros((4, 2), np.float32))
+    assert runtime_bytes(scene) == 200
+
+
+def test_runtime_bytes_formula_sphere():
+    scene = sphere_scene(4)
+    assert (scene.vertex_count, scene.triangle_count) == (2562, 5120)
+    nodes = build_bvh(scene.positions, scene.triangles).node_count
+    assert 5120 - 1 <= nodes <= 2 * 5120 - 1          # leaves of 1-2 triangles in a binary tree
+    assert runtime_bytes(scene) == 24 * 2562 + 12 * 5120 + 32 * nodes
+
+
+# -- decimate_to_bytes -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fraction", [0.7, 0.4, 0.15, 0.04])
+def test_decimate_hits_target(fraction):
+    scene = sphere_scene(4)
+    target = int(runtime_bytes(scene) * fraction)
+    d = decimate_to_bytes(scene, target)
+    assert isinstance(d, Decimated)
+    assert d.warning is None
+    assert target * 0.98 <= d.runtime_bytes <= target
+    assert d.runtime_bytes == runtime_bytes(d.scene)
+    assert d.target_bytes == target
+    assert d.triangles == d.scene.triangle_count < scene.triangle_count
+    assert d.reduction == pytest.approx(1.0 - d.triangles / scene.triangle_count)
+    assert 1 <= d.runs <= 6
+    d.scene.validate()
+    # still a sphere: vertices near the unit sphere, normals unit and outward
+    r = np.linalg.norm(d.scene.positions, axis=1)
+    assert np.all(np.abs(r - 1.0) < 0.1)
+    assert np.allclose(np.linalg.norm(d.scene.normals, axis=1), 1.0, atol=1e-5)
+    assert np.all(np.einsum("ij,ij->i", d.scene.normals, d.scene.positions / r[:, None]) > 0.8)
+
+
+def test_decimate_tighter_tolerance():
+    scene = sphere_scene(4)
+    target = int(runtime_bytes(scene) * 0.3)
+    d = decimate_to_bytes(scene, target, tolerance=0.005)
+    assert d.warning is None and target * 0.995 <= d.runtime_bytes <= target
+
+
+def test_target_above_original_returns_it_unchanged():
+    scene = sphere_scene(3)
+    b = runtime_bytes(scene)
+    for target in (b, 10 * b):
+        d = decimate_to_bytes(scene, target)
+        assert d.scene is scene
+        assert (d.runtime_bytes, d.triangles, d.reduction, d.warning) == (b, scene.triangle_count, 0.0, None)
+
+
+def test_unreachable_target_gives_minimum_with_warning():
+    scene = sphere_scene(4)
+    d = decimate_to_bytes(scene, 100)
+    assert d.warning is not None and "smallest" in d.warning
+    assert d.runtime_bytes > 100
+    assert d.runtime_bytes == runtime_bytes(d.scene)
+    assert 1 <= d.triangles <= 8
+    d.scene.validate()
+
+
+def test_textures_alone_exceed_target():
+    scene = grid_scene(20, texture=64)                     # 64 * 64 * 4 = 16 KiB of texels
+    d = decimate_to_bytes(scene, 10_000)
+    assert d.warning is not None and "textures" in d.warning
+    assert d.scene.textures[0] is scene.textures[0]
+    assert d.runtime_bytes > 16384 and d.triangles <= 8
+    d.scene.validate()
+
+
+def flat_shaded(scene: TriangleScene) -> TriangleScene:
+    """Every corner its own vertex with the face normal (as a hard-edged glTF stores it)."""
+    corners = scene.triangles.reshape(-1)
+    pos = scene.positions[corners]
+    tri = np.arange(corners.size, dtype=np.int32).reshape(-1, 3)
+    p = pos[tri]
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    return TriangleScene(positions=pos, triangles=tri, normals=np.repeat(fn, 3, axis=0).astype(np.float32),
+                         material_ids=scene.material_ids.copy(), materials=scene.materials)
+
+
+def test_flat_shaded_mesh_is_welded_before_decimation():
+    scene = flat_shaded(sphere_scene(4))
+    assert scene.vertex_count == 3 * 5120
+    target = int(runtime_bytes(scene) * 0.1)
+    d = decimate_to_bytes(scene, target)
+    out = d.scene
+    assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
+    assert _border_vertices(out).shape[0] == 0            # closed: decimated as one surface, not 5120 islands
+    assert out.vertex_count < 0.6 * out.triangle_count
+    r = np.linalg.norm(out.positions, axis=1)
+    assert np.all(np.abs(r - 1.0) < 0.1)
+    assert np.all(np.einsum("ij,ij->i", out.normals, out.positions / r[:, None]) > 0.9)  # smooth normals
+
+
+def test_welded_full_mesh_that_fits_is_returned_with_a_warning():
+    scene = flat_shaded(sphere_scene(3))
+    welded_full = 24 * 642 + 12 * 1280 + 32 * build_bvh(scene.positions, scene.triangles).node_count
+    d = decimate_to_bytes(scene, int(welded_full * 1.2))
+    assert d.triangles == 1280 and d.reduction == 0.0
+    assert d.scene.vertex_count == 642
+    assert d.warning is not None and "no decimation needed" in d.warning
+
+
+def test_two_materials_stay_on_their_sides():
+    scene = sphere_scene(4, two_colours=True)
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.1))
+    out = d.scene
+    assert len(out.materials) == 2 and out.materials[1].name == "blue"
+    z = out.positions[out.triangles].mean(axis=1)[:, 2]
+    assert np.all(out.material_ids[z > 0.15] == 0)
+    assert np.all(out.material_ids[z < -0.15] == 1)
+    assert (out.material_ids == 0).sum() > 50 and (out.material_ids == 1).sum() > 50
+
+
+def test_vertex_colours_follow_the_surface():
+    scene = sphere_scene(4, colours=True)
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.1))
+    out = d.scene
+    assert out.vertex_colors is not None and out.vertex_colors.shape == (out.vertex_count, 3)
+    expected = (out.positions / np.linalg.norm(out.positions, axis=1, keepdims=True) + 1.0) * 0.5
+    assert np.abs(out.vertex_colors - expected).max() < 0.05
+
+
+def test_inverted_normals_keep_their_orientation():
+    scene = sphere_scene(4, inverted_normals=True)
+    out = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.2)).scene
+    radial = out.positions / np.linalg.norm(out.positions, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", out.normals, radial) < -0.8)
+
+
+def test_uvs_interpolated_on_the_surface():
+    scene = grid_scene(40)
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.5))
+    out = d.scene
+    assert d.warning is None and out.uvs is not None and out.uvs.shape == (out.vertex_count, 2)
+    assert out.textures[0] is scene.textures[0] and out.materials[0].texture == 0
+    assert np.abs(out.uvs - out.positions[:, :2]).max() < 0.01
+    assert np.all(out.uvs >= -1e-6) and np.all(out.uvs <= 1 + 1e-6)
+
+
+def _border_vertices(scene: TriangleScene) -> np.ndarray:
+    """Positions of the vertices on border edges (edges of one triangle) once welded by position."""
+    welded, weld = np.unique(scene.positions, axis=0, return_inverse=True)
+    t = weld.reshape(-1)[scene.triangles]
+    edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    assert counts.max() <= 2
+    return welded[np.unique(uniq[counts == 1])]
+
+
+def test_uv_seam_stays_split_and_closed():
+    scene = grid_scene(40, seam=True)
+    assert scene.vertex_count == 41 * 41 + 41
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.3))
+    out = d.scene
+    assert d.warning is None
+    offset = out.uvs[:, 0] - out.positions[:, 0]          # 0 on the left chart, 1 on the right one
+    chart = np.rint(offset)
+    assert set(np.unique(chart)) == {0.0, 1.0}
+    assert np.all(np.abs(out.uvs[:, 1] - out.positions[:, 1]) < 0.01)
+    corner_chart = chart[out.triangles]
+    assert np.all(corner_chart == corner_chart[:, :1])     # no triangle mixes the two charts
+    cx = out.positions[out.triangles].mean(axis=1)[:, 0]
+    far = (cx < 0.4) | (cx > 0.6)
+    assert np.all(corner_chart[cx < 0.4] == 0) and np.all(corner_chart[cx > 0.6] == 1)
+    assert np.abs(offset - chart)[np.unique(out.triangles[far])].max() < 0.01
+    # welded by position, the decimated surface's only border is the square's outline: no crack at the seam
+    border = _border_vertices(out)
+    assert np.minimum.reduce([border[:, 0], 1 - border[:, 0], border[:, 1], 1 - border[:, 1]]).max() < 0.03
+
+
+def test_multi_part_scene():
+    a = sphere_scene(3, offset=(-2.0, 0.0, 0.0))
+    b = sphere_scene(3, offset=(2.0, 0.0, 0.0))
+    scene = TriangleScene(
+        positions=np.concatenate([a.positions, b.positions]),
+        triangles=np.concatenate([a.triangles, b.triangles + a.vertex_count]),
+        normals=np.concatenate([a.normals, b.normals]),
+        material_ids=np.concatenate([np.zeros(a.triangle_count, np.int32), np.ones(b.triangle_count, np.int32)]),
+        materials=[Material("red", RED), Material("blue", BLUE)])
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.2))
+    out = d.scene
+    assert d.warning is None
+    x = out.positions[out.triangles].mean(axis=1)[:, 0]
+    assert np.all(out.material_ids[x < 0] == 0) and np.all(out.material_ids[x > 0] == 1)
+    assert 0.3 < (x < 0).mean() < 0.7
+
+
+def test_deterministic():
+    scene = grid_scene(30, seam=True)
+    target = int(runtime_bytes(scene) * 0.25)
+    d1, d2 = decimate_to_bytes(scene, target), decimate_to_bytes(scene, target)
+    assert d1.runtime_bytes == d2.runtime_bytes and d1.runs == d2.runs
+    for name in ("positions", "triangles", "normals", "material_ids", "uvs"):
+        assert np.array_equal(getattr(d1.scene, name), getattr(d2.scene, name)), name
+
+
+def test_bad_arguments():
+    scene = sphere_scene(2)
+    with pytest.raises(ValueError):
+        decimate_to_bytes(scene, 0)
+    with pytest.raises(ValueError):
+        decimate_to_bytes(scene, 1000, tolerance=1.5)
+
+
+# -- draco_bytes -------------------------------------------------------------------------------------------------
+
+
+def test_draco_bytes_positive_and_smaller_than_raw():
+    scene = sphere_scene(4)
+    raw = scene.positions.nbytes + scene.triangles.nbytes       # float32 positions, int32 indices
+    size = draco_bytes(scene)
+    assert 0 < size < raw / 4
+
+
+def test_draco_bytes_grows_with_quantization_bits():
+    scene = sphere_scene(4)
+    sizes = [draco_bytes(scene, quantization_bits=q) for q in (8, 11, 14, 20)]
+    assert sizes == sorted(sizes) and len(set(sizes)) == 4
+
+
+def test_draco_bytes_counts_uvs_and_textures():
+    scene = grid_scene(20)
+    bare = TriangleScene(positions=scene.positions, triangles=scene.triangles, normals=scene.normals,
+                         material_ids=scene.material_ids, materials=[Material("plain")])
+    with_uv = TriangleScene(positions=scene.positions, triangles=scene.triangles, normals=scene.normals,
+                            material_ids=scene.material_ids, materials=[Material("plain")], uvs=scene.uvs)
+    b, u, full = draco_bytes(bare), draco_bytes(with_uv), draco_bytes(scene)
+    assert 0 < b < u < full
+    assert full - u > 16 * 16 * 3 * 0.5                    # the random 16x16 texture barely compresses
+    assert draco_bytes(scene, include_normals=True) > full
+
+
+def test_draco_bytes_per_material():
+    one = sphere_scene(4)
+    two = sphere_scene(4, two_colours=True)
+    assert draco_bytes(two) > draco_bytes(one)            # two primitives; the equator vertices twice
+
+
+def test_draco_bytes_counts_vertex_colours():
+    plain, coloured = sphere_scene(4), sphere_scene(4, colours=True)
+    assert draco_bytes(coloured) > draco_bytes(plain) == draco_bytes(coloured, include_vertex_colors=False)

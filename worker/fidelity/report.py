@@ -1,0 +1,170 @@
+"""Fidelity evaluation of a bundle against its original: renders from the same cameras (EXR + PNG previews),
+the paper's metric (mean LDR FLIP of the shaded images), geometric metrics on renders and on held-out rays, the
+paper's size accounting, and the quadric-decimation baseline at the same runtime bytes."""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+from PIL import Image
+
+from nbvh.client.bundle import read_bundle
+from nbvh.client.query import NeuralBVH
+from nbvh.worker.assets import load_asset
+from nbvh.worker.bvh import build_bvh
+from nbvh.worker.engine.evaluate import compare, held_out_rays
+from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
+from nbvh.worker.fidelity.exr_io import write_exr
+from nbvh.worker.fidelity.hybrid import HybridScene
+from nbvh.worker.fidelity.metrics import Channels, aggregate, compare_views, error_map_png, linear_to_srgb
+from nbvh.worker.fidelity.render import (Camera, NeuralTracer, Tracer, TriangleTracer, load_cameras, orbit_cameras,
+                                         render)
+from nbvh.worker.oracle import EmbreeOracle
+
+
+@dataclass
+class EvalConfig:
+    """What ``nbvh-worker eval`` renders and compares."""
+
+    views: int = 4
+    """Orbit cameras around the asset (ignored when ``cameras`` is given)."""
+    width: int = 320
+    """Image width in pixels."""
+    height: int = 240
+    """Image height in pixels."""
+    cameras: Optional[Path] = None
+    """JSON file of cameras (see render.load_cameras) instead of the default orbit."""
+    baseline: bool = True
+    """Also decimate the original to the bundle's runtime bytes and score it the same way."""
+    held_out_rays: int = 1 << 15
+    """Rays from the training distribution for the geometric metrics."""
+    lod: Optional[int] = None
+    """Level of detail to render (default: finest)."""
+
+
+def _json_safe(value):
+    """metrics.json is strict JSON: NaN and inf (e.g. no pixel hit in both renders) become null."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _png(linear: np.ndarray) -> Image.Image:
+    return Image.fromarray((linear_to_srgb(linear) * 255 + 0.5).astype(np.uint8))
+
+
+def _exr_channels(prefix: str, c: Channels) -> dict[str, np.ndarray]:
+    return {f"{prefix}.shaded": c.shaded, f"{prefix}.albedo": c.albedo, f"{prefix}.normal": c.normal,
+            f"{prefix}.depth": c.depth, f"{prefix}.hit": c.hit.astype(np.float32)}
+
+
+def render_views(out: Path, cameras: list[Camera], tracers: dict[str, Tracer], diagonal: float,
+                 log: Callable[[str], None]) -> dict[str, list]:
+    """Render every camera with every tracer ("reference" first), write EXR + PNGs, return per-view metrics."""
+    per_view: dict[str, list] = {name: [] for name in tracers if name != "reference"}
+    for i, cam in enumerate(cameras):
+        renders = {name: render(tracer, cam) for name, tracer in tracers.items()}
+        ref = renders["reference"]
+        channels: dict[str, np.ndarray] = {}
+        row = [_png(ref.shaded)]
+        for name, c in renders.items():
+            channels.update(_exr_channels(name, c))
+            _png(c.shaded).save(out / f"view{i:02d}_{name}.png")
+            if name == "reference":
+                continue
+            metrics, flip_map = compare_views(ref, c, diagonal)
+            per_view[name].append(metrics)
+            channels[f"{name}.flip"] = flip_map.astype(np.float32)
+            error_map_png(flip_map).save(out / f"view{i:02d}_{name}_flip.png")
+            row += [_png(c.shaded), error_map_png(flip_map).convert("RGB")]
+            log(f"view {i}: {name} FLIP {metrics.flip:.4f}")
+        write_exr(out / f"view{i:02d}.exr", channels)
+        strip = Image.new("RGB", (cam.width * len(row), cam.height))
+        for k, img in enumerate(row):
+            strip.paste(img, (k * cam.width, 0))
+        strip.save(out / f"view{i:02d}_side_by_side.png")
+    return per_view
+
+
+def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLike, out_dir: str | os.PathLike,
+                    config: EvalConfig = EvalConfig(), asset_root: str | os.PathLike | None = None,
+                    log: Callable[[str], None] = lambda _m: None) -> dict:
+    """Score a bundle against its original; writes view EXRs, PNGs and metrics.json into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bundle = read_bundle(bundle_path)
+    runtime = NeuralBVH(bundle)
+    imported = load_asset(asset_path, asset_root=asset_root)
+    scene = imported.scene
+    bvh_nodes = build_bvh(scene.positions, scene.triangles).node_count
+    oracle = EmbreeOracle(scene)
+    lo, hi = scene.bounds()
+    diagonal = float(np.linalg.norm(hi - lo))
+    cameras = load_cameras(config.cameras) if config.cameras else orbit_cameras(
+        (lo, hi), imported.report.up_axis, config.views, config.width, config.height)
+    tracers: dict[str, Tracer] = {"reference": TriangleTracer(oracle), "nbvh": NeuralTracer(runtime, config.lod)}
+    sizes = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
+             "draco_bytes": draco_bytes(scene)}
+    sizes["ratio"] = sizes["original_bytes"] / sizes["bundle_bytes"]
+    report: dict = {"bundle": str(bundle_path), "asset": str(asset_path), "triangles": scene.triangle_count,
+                    "sizes": sizes, "cameras": [c.to_dict() for c in cameras]}
+    decimated_oracle = None
+    if config.baseline:
+        t = time.perf_counter()
+        dec = decimate_to_bytes(scene, bundle.file_size)
+        decimated_oracle = EmbreeOracle(dec.scene)
+        tracers["decimated"] = TriangleTracer(decimated_oracle)
+        report["decimation"] = {"triangles": dec.triangles, "runtime_bytes": dec.runtime_bytes,
+                                "target_bytes": dec.target_bytes, "seconds": time.perf_counter() - t}
+        log(f"decimated to {dec.triangles:,} triangles ({dec.runtime_bytes:,} B) for {bundle.file_size:,} B")
+    per_view = render_views(out, cameras, tracers, diagonal, log)
+    report["views"] = {name: [m.to_dict() for m in views] for name, views in per_view.items()}
+    report["mean"] = {name: aggregate(views).to_dict() for name, views in per_view.items()}
+    # Geometric metrics on held-out rays from the training distribution.
+    origins, dirs = held_out_rays((lo, hi), config.held_out_rays, 1.5, seed=int(bundle.manifest.training.seed))
+    acc = compare(runtime, oracle, origins, dirs, diagonal, config.lod)
+    report["held_out"] = {"nbvh": acc.__dict__}
+    if decimated_oracle is not None:
+        report["held_out"]["decimated"] = _held_out_triangles(decimated_oracle, oracle, origins, dirs, diagonal)
+    (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2))
+    return report
+
+
+def _held_out_triangles(test: EmbreeOracle, ref: EmbreeOracle, origins, dirs, diagonal: float) -> dict:
+    a = ref.closest_hit(origins.astype(np.float32), dirs.astype(np.float32))
+    b = test.closest_hit(origins.astype(np.float32), dirs.astype(np.float32))
+    both = a.hit & b.hit
+    cos = np.clip(np.sum(a.normal[both] * b.normal[both], axis=1), -1, 1)
+    return {"rays": len(origins), "hit_agreement": float(np.mean(a.hit == b.hit)),
+            "depth_error_rel_diag": float(np.mean(np.abs(a.t[both] - b.t[both])) / diagonal) if both.any() else None,
+            "normal_error_deg": float(np.degrees(np.arccos(cos)).mean()) if both.any() else None,
+            "albedo_mae": float(np.abs(a.albedo[both] - b.albedo[both]).mean()) if both.any() else None}
+
+
+def evaluate_scene(scene_path: str | os.PathLike, out_dir: str | os.PathLike, config: EvalConfig = EvalConfig(),
+                   log: Callable[[str], None] = lambda _m: None) -> dict:
+    """Render a hybrid scene (bundles + triangle assets, closest hit wins) against its all-triangle reference."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    hybrid = HybridScene.load(scene_path)
+    lo, hi = hybrid.bounds()
+    cameras = load_cameras(config.cameras) if config.cameras else orbit_cameras(
+        (lo, hi), "Y", config.views, config.width, config.height)
+    per_view = render_views(out, cameras, {"reference": hybrid.tracer(neural=False), "hybrid": hybrid.tracer()},
+                            float(np.linalg.norm(hi - lo)), log)
+    report = {"scene": str(scene_path), "memory": hybrid.memory(), "cameras": [c.to_dict() for c in cameras],
+              "views": {k: [m.to_dict() for m in v] for k, v in per_view.items()},
+              "mean": {k: aggregate(v).to_dict() for k, v in per_view.items()}}
+    (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2))
+    return report
