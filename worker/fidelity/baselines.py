@@ -2,9 +2,10 @@
 
 * :func:`runtime_bytes` -- the in-memory size of a triangle asset as the paper counts it (vertex arrays,
   triangles, decoded textures and the full BVH, whose nodes are counted by building it).
-* :func:`decimate_to_bytes` -- quadric edge-collapse decimation (``fast_simplification``) of the whole scene to
-  the largest mesh whose :func:`runtime_bytes` fits a byte budget, keeping albedo (materials, UVs, vertex
-  colours) and giving it smooth recomputed normals.
+* :func:`decimate_to_bytes` -- quadric edge-collapse decimation (``fast_simplification``) of the scene, part by
+  connected part with one shared reduction ratio (no part vanishes), to the largest mesh whose
+  :func:`runtime_bytes` fits a byte budget, keeping albedo (materials, UVs, vertex colours) and giving it smooth
+  recomputed normals.
 * :func:`draco_bytes` -- the on-disk size of the asset compressed with Draco (geometry, UVs, vertex colours) plus
   its textures as PNG.
 
@@ -29,8 +30,15 @@ __all__ = ["Decimated", "decimate_to_bytes", "draco_bytes", "runtime_bytes"]
 
 _MAX_RUNS = 12
 """Most decimation runs one :func:`decimate_to_bytes` call makes in its search (2-4 are typical)."""
+_PART_FLOOR = 12
+"""Fewest triangles a connected part is decimated to while the budget allows (a part with fewer is kept whole).
+12 is a closed box: a block, a bolt or a leaf stays recognisable instead of vanishing, as in production
+decimators. Only a target too small for every part at its floor lowers the floors, all together, to
+:data:`_MIN_TARGET_COUNT`."""
 _MIN_TARGET_COUNT = 4
-"""Smallest triangle target tried ("the minimum"); doubled while fast_simplification returns nothing."""
+"""Smallest per-part floor (a tetrahedron): "the minimum" mesh keeps ``min(part triangles, 4)`` per part."""
+_MAX_RESPLITS = 8
+"""Most times one run re-splits its target after parts stalled above theirs (1-2 in practice)."""
 _CANDIDATES = 8
 """Original triangles (nearest centroids) examined for each exact nearest-triangle query."""
 
@@ -138,12 +146,14 @@ def _row_ids(*columns: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Run:
-    """One decimation run: fast_simplification's output plus the split vertices and their byte count."""
+    """One decimation run: the parts' fast_simplification outputs plus the split vertices and their byte count."""
 
-    target_count: int
-    points: np.ndarray        # (J, 3) float64 decimated welded vertices
-    faces: np.ndarray         # (T', 3) int32 into points
-    collapses: np.ndarray     # fast_simplification's collapse history, for the replay
+    target_count: int         # nominal total triangle target, split over the parts by _Prepared.targets
+    part_floor: int           # the per-part floor of this run (_PART_FLOOR unless the target forced it lower)
+    at_minimum: bool          # every part at its smallest target: this run is the minimum mesh
+    points: np.ndarray        # (J, 3) float64 decimated welded vertices, part by part in part order
+    faces: np.ndarray         # (T', 3) int32 into points, part by part
+    collapses: np.ndarray     # (K, 2) int64 collapse history of all parts, in _Prepared's sorted-vertex space
     source: np.ndarray        # (T',) index into _Prepared.kept: the original triangle behind each output one
     vertex_keys: np.ndarray   # (V',) sorted keys j * charts + chart of the output (split) vertices
     triangles: np.ndarray     # (T', 3) int32 into the split vertices
@@ -151,7 +161,7 @@ class _Run:
 
 
 class _Prepared:
-    """Per-scene data shared by every run of one search: the welded mesh, charts and search trees."""
+    """Per-scene data shared by every run of one search: the welded mesh, its parts, charts and search trees."""
 
     def __init__(self, scene: TriangleScene) -> None:
         scene.validate()
@@ -170,7 +180,8 @@ class _Prepared:
             raise ValueError("the scene has no triangle with three distinct vertex positions to decimate")
         self.kept_tri = tri[self.kept]                                    # split-vertex indices
         self.kept_tri_w = np.ascontiguousarray(tri_w[self.kept], dtype=np.int32)
-        # 2. Charts: connected components of the triangles over vertices welded by (position, uv, colour).
+        self._init_parts()
+        # 3. Charts: connected components of the triangles over vertices welded by (position, uv, colour).
         #    A decimated vertex gets one copy per chart it touches, so seams stay split and keep their albedo.
         attrs = [pos32] + [a for a in (scene.uvs, scene.vertex_colors) if a is not None]
         attr_ids = weld if len(attrs) == 1 else _row_ids(*attrs)
@@ -181,7 +192,7 @@ class _Prepared:
         graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
         self.chart_count, comp = connected_components(graph, directed=False)
         self.chart = comp[a[:, 0]].astype(np.int64)                      # (Tk,) chart of each kept triangle
-        # 3. Original kept triangles as float64 corner arrays and a centroid tree for nearest-triangle queries.
+        # 4. Original kept triangles as float64 corner arrays and a centroid tree for nearest-triangle queries.
         p64 = pos32.astype(np.float64)
         self.corners = (p64[self.kept_tri[:, 0]], p64[self.kept_tri[:, 1]], p64[self.kept_tri[:, 2]])
         self.centroids = (self.corners[0] + self.corners[1] + self.corners[2]) / 3.0
@@ -189,55 +200,217 @@ class _Prepared:
         lo, hi = self.weld_positions.min(axis=0), self.weld_positions.max(axis=0)
         self.chart_spacing = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
         self._chart_tree: Optional[cKDTree] = None
+        self._part_tree: Optional[cKDTree] = None
         self.texture_bytes = int(sum(t.nbytes_decoded for t in scene.textures))
         self.has_uvs = scene.uvs is not None
 
+    def _init_parts(self) -> None:
+        """2. Parts: connected components of the kept triangles over the welded vertices, each decimated alone.
+
+        Sets up the *sorted-vertex space*: the welded vertices used by kept triangles ordered by part, then by
+        welded id, so part ``p`` owns the contiguous range ``part_vstart[p] : + part_vcount[p]`` (and its
+        triangles, ordered by part stably, the range ``part_tstart[p] : + part_tri[p]``). A part's local vertex
+        index is its offset in that range, which is what fast_simplification sees and reports collapses in.
+        """
+        tw = self.kept_tri_w.astype(np.int64)
+        nw = self.weld_positions.shape[0]
+        graph = coo_matrix((np.ones(2 * tw.shape[0], dtype=np.int8),
+                            (np.concatenate([tw[:, 0], tw[:, 1]]), np.concatenate([tw[:, 1], tw[:, 2]]))),
+                           shape=(nw, nw))
+        _, label = connected_components(graph, directed=False)
+        used = np.unique(tw)                                              # ascending welded ids
+        part_labels, v_part = np.unique(label[used], return_inverse=True)
+        v_part = v_part.reshape(-1)
+        self.part_count = int(part_labels.size)
+        self.tri_part = np.searchsorted(part_labels, label[tw[:, 0]]).astype(np.int64)  # (Tk,) part, kept order
+        perm = np.argsort(v_part, kind="stable")
+        self.order_v = used[perm]                                          # sorted-vertex index -> welded id
+        self.sv_part = v_part[perm]                                        # part of each sorted vertex
+        sv_of_weld = np.full(nw, -1, dtype=np.int64)
+        sv_of_weld[self.order_v] = np.arange(self.order_v.size)
+        self.part_vcount = np.bincount(v_part, minlength=self.part_count).astype(np.int64)
+        self.part_vstart = np.concatenate([[0], np.cumsum(self.part_vcount)[:-1]]).astype(np.int64)
+        self.tri_order = np.argsort(self.tri_part, kind="stable")         # sorted-triangle index -> kept index
+        self.st_part = self.tri_part[self.tri_order]
+        self.part_tri = np.bincount(self.tri_part, minlength=self.part_count).astype(np.int64)
+        self.part_tstart = np.concatenate([[0], np.cumsum(self.part_tri)[:-1]]).astype(np.int64)
+        self.faces_sv = sv_of_weld[tw[self.tri_order]]                     # (Tk, 3) in sorted-vertex space
+        self.faces_local = np.ascontiguousarray(
+            self.faces_sv - self.part_vstart[self.st_part][:, None], dtype=np.int32)
+        self.weld_sorted = np.ascontiguousarray(self.weld_positions[self.order_v])
+        self.min_count = int(np.minimum(self.part_tri, _MIN_TARGET_COUNT).sum())
+        self.part_stall = np.zeros(self.part_count, dtype=np.int64)
+        """Per part, the fewest triangles fast_simplification returned for a smaller target (0: never stalled):
+        its iteration limit and flip test can leave a part far above a small target (a UV sphere's 288-valent
+        pole fans stop it at 6-9 % of its triangles), so the part is held there and the ratio is solved over the
+        others."""
+        self.stall_piece: dict[int, tuple] = {}
+        """The stalled result of each part in :attr:`part_stall`, reused for a target of exactly that count."""
+
+    def targets(self, count: int) -> tuple[np.ndarray, int]:
+        """Split a total triangle target over the parts: ``(per-part targets, per-part floor)``.
+
+        Every part gets ``clip(r * n, lower, n)`` triangles (``n`` its triangle count, ``lower`` the larger of
+        ``min(n, floor)`` and the part's known stall count) for one shared reduction ratio ``r``, rounded by
+        largest remainder (ties to the lower part index) so the targets sum to ``count`` exactly (when the lower
+        bounds leave room). ``floor`` is :data:`_PART_FLOOR`, or the largest smaller value (at least
+        :data:`_MIN_TARGET_COUNT`) whose lower bounds alone fit ``count``. ``count`` is clipped to
+        ``[min_count, kept triangles]``.
+        """
+        n = self.part_tri
+        count = int(min(max(count, self.min_count), int(n.sum())))
+        floor = _PART_FLOOR
+        while floor > _MIN_TARGET_COUNT and int(np.maximum(np.minimum(n, floor), self.part_stall).sum()) > count:
+            floor -= 1
+        f = np.maximum(np.minimum(n, floor), self.part_stall)
+        if int(f.sum()) >= count:
+            return f, floor
+        nf = n.astype(np.float64)
+        lo_r, hi_r = 0.0, 1.0                            # sum clip(r n, f, n) is monotone, continuous in r
+        for _ in range(64):
+            mid = 0.5 * (lo_r + hi_r)
+            if np.clip(mid * nf, f, n).sum() < count:
+                lo_r = mid
+            else:
+                hi_r = mid
+        x = np.clip(hi_r * nf, f, n)
+        t = np.minimum(np.maximum(np.floor(x).astype(np.int64), f), n)
+        frac = x - t
+        rem = count - int(t.sum())
+        while rem > 0:                                   # one pass in practice (rem < number of fractional x)
+            idx = np.flatnonzero(t < n)
+            idx = idx[np.lexsort((idx, -frac[idx]))][:rem]
+            t[idx] += 1
+            frac[idx] = -1.0
+            rem -= idx.size
+        while rem < 0:                                   # only after float slop
+            idx = np.flatnonzero(t > f)
+            idx = idx[np.lexsort((-idx, frac[idx]))][:-rem]
+            t[idx] -= 1
+            rem += idx.size
+        return t, floor
+
     # -- nearest original triangle -----------------------------------------------------------------------------
 
-    def nearest_triangles(self, points: np.ndarray, charts: Optional[np.ndarray] = None
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Index into ``kept`` of the original triangle nearest to each point (restricted to ``charts[i]``
-        when given), the squared distance and the barycentric weights of the closest point on it.
+    def nearest_triangles(self, points: np.ndarray, charts: Optional[np.ndarray] = None,
+                          parts: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Index into ``kept`` of the original triangle nearest to each point (restricted to chart ``charts[i]``
+        or part ``parts[i]`` when given), the squared distance and the barycentric weights of the closest
+        point on it.
 
         The exact point-triangle distance is minimised over the triangles with the ``_CANDIDATES`` nearest
-        centroids (a chart-restricted search appends ``chart * spacing`` as a 4th coordinate, farther than any
-        distance inside the scene, so the nearest centroids of the same chart always come first).
+        centroids (of the point's chart / part when restricted). A restricted search asks the plain tree first
+        and re-asks, for the points with a candidate outside their group, a tree with ``group * spacing`` as a
+        4th coordinate, farther than any distance inside the scene, so the group's nearest centroids come first
+        (where all plain candidates are in the group, both trees give the same ones).
         """
         k = min(_CANDIDATES, self.kept.size)
-        if charts is None:
-            _, idx = self.tree.query(points, k=k)
+        if charts is not None:
+            groups, labels = charts, self.chart
+        elif parts is not None and self.part_count > 1:
+            groups, labels = parts, self.tri_part
         else:
-            if self._chart_tree is None:
-                self._chart_tree = cKDTree(np.column_stack(
-                    [self.centroids, self.chart.astype(np.float64) * self.chart_spacing]))
-            q = np.column_stack([points, charts.astype(np.float64) * self.chart_spacing])
-            _, idx = self._chart_tree.query(q, k=k)
-        idx = idx.reshape(points.shape[0], k)
+            groups = labels = None
+        idx = self.tree.query(points, k=k)[1].reshape(points.shape[0], k)
+        if groups is not None:
+            redo = np.flatnonzero(np.any(labels[idx] != groups[:, None], axis=1))
+            if redo.size:
+                tree = self._group_tree(charts is not None)
+                q = np.column_stack([points[redo], groups[redo].astype(np.float64) * self.chart_spacing])
+                idx[redo] = tree.query(q, k=k)[1].reshape(redo.size, k)
         flat = idx.reshape(-1)
         rep = np.repeat(points, k, axis=0)
         d2, w = _closest_on_triangles(rep, self.corners[0][flat], self.corners[1][flat], self.corners[2][flat])
         d2 = d2.reshape(-1, k)
-        if charts is not None:
-            d2 = np.where(self.chart[idx] == charts[:, None], d2, np.inf)
+        if groups is not None:
+            d2 = np.where(labels[idx] == groups[:, None], d2, np.inf)
         best = np.argmin(d2, axis=1)
         rows = np.arange(points.shape[0])
         return idx[rows, best], d2[rows, best], w.reshape(-1, k, 3)[rows, best]
 
+    def _group_tree(self, by_chart: bool) -> cKDTree:
+        """The (lazily built) centroid tree with ``chart * spacing`` or ``part * spacing`` as 4th coordinate."""
+        tree = self._chart_tree if by_chart else self._part_tree
+        if tree is None:
+            labels = self.chart if by_chart else self.tri_part
+            tree = cKDTree(np.column_stack([self.centroids, labels.astype(np.float64) * self.chart_spacing]))
+            if by_chart:
+                self._chart_tree = tree
+            else:
+                self._part_tree = tree
+        return tree
+
     # -- one run -----------------------------------------------------------------------------------------------
 
-    def run(self, target_count: int, agg: float) -> Optional[_Run]:
-        """Decimate the welded mesh to ``target_count`` triangles, split per chart and count the bytes."""
-        import fast_simplification
+    def run(self, target_count: int, agg: float) -> _Run:
+        """Decimate every part to its share of ``target_count`` triangles, split per chart, count the bytes.
 
-        target_count = int(min(max(target_count, 1), self.kept.size))
-        points, faces, collapses = fast_simplification.simplify(
-            self.weld_positions, self.kept_tri_w, target_count=target_count, agg=agg, return_collapses=True)
-        faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-        if faces.shape[0] == 0:
-            return None
-        points = np.asarray(points, dtype=np.float64)
-        centroids = points[faces].mean(axis=1)
-        source, _, _ = self.nearest_triangles(centroids)
+        A part whose target is its whole triangle count is copied, not decimated; a decimated part that comes
+        back below its floor (fast_simplification can overshoot a target by a collapse or two) is redone with a
+        correspondingly higher target, or kept whole once that reaches its triangle count. A part that stalls
+        above its target records that count (``part_stall``) and the split is redone, so the other parts get
+        the triangles it could not give up (parts whose target did not change are not decimated again).
+        """
+        n = self.part_tri
+        done: dict[int, tuple[int, Optional[tuple]]] = {}   # part -> (its target, its piece or None: whole)
+        for _ in range(_MAX_RESPLITS):
+            targets, floor = self.targets(target_count)
+            stalled = False
+            for p in np.flatnonzero(targets < n).tolist():
+                target = int(targets[p])
+                if p in done and done[p][0] == target:
+                    continue
+                if target == self.part_stall[p] and p in self.stall_piece:
+                    done[p] = (target, self.stall_piece[p])
+                    continue
+                piece, stall = self._decimate_part(p, target, min(int(n[p]), floor), agg)
+                done[p] = (target, piece)
+                if stall and (self.part_stall[p] == 0 or stall < self.part_stall[p]):
+                    self.part_stall[p] = stall
+                    self.stall_piece[p] = piece    # also the part's result for a target of exactly `stall`
+                    stalled = True
+            if not stalled:
+                break
+        at_minimum = floor == _MIN_TARGET_COUNT and bool(np.all(
+            targets == np.maximum(np.minimum(n, _MIN_TARGET_COUNT), self.part_stall)))
+        whole = np.ones(self.part_count, dtype=bool)
+        out_v, out_t = self.part_vcount.copy(), n.copy()
+        pieces = []
+        for p in np.flatnonzero(targets < n).tolist():
+            piece = done[p][1]
+            if piece is None:
+                continue
+            whole[p] = False
+            out_v[p], out_t[p] = piece[1].shape[0], piece[2].shape[0]
+            pieces.append(piece)
+
+        # Assemble part by part in part order: whole parts vectorised, decimated ones piece by piece.
+        vo = np.concatenate([[0], np.cumsum(out_v)[:-1]]).astype(np.int64)
+        to = np.concatenate([[0], np.cumsum(out_t)[:-1]]).astype(np.int64)
+        points = np.empty((int(out_v.sum()), 3), dtype=np.float64)
+        faces = np.empty((int(out_t.sum()), 3), dtype=np.int64)
+        sv = np.flatnonzero(whole[self.sv_part])
+        pv = self.sv_part[sv]
+        points[vo[pv] + sv - self.part_vstart[pv]] = self.weld_sorted[sv]
+        st = np.flatnonzero(whole[self.st_part])
+        pt = self.st_part[st]
+        whole_rows = to[pt] + st - self.part_tstart[pt]
+        faces[whole_rows] = self.faces_local[st] + vo[pt][:, None]
+        for p, pts, fcs, _ in pieces:
+            points[vo[p]:vo[p] + pts.shape[0]] = pts
+            faces[to[p]:to[p] + fcs.shape[0]] = fcs + vo[p]
+        collapses = (np.concatenate([c.reshape(-1, 2) for *_, c in pieces]) if pieces
+                     else np.zeros((0, 2), dtype=np.int64))
+        face_part = np.repeat(np.arange(self.part_count), out_t)
+
+        # Material / chart source: a copied triangle is its own; a decimated one takes its part's nearest.
+        source = np.empty(faces.shape[0], dtype=np.int64)
+        source[whole_rows] = self.tri_order[st]
+        decimated = np.ones(faces.shape[0], dtype=bool)
+        decimated[whole_rows] = False
+        if decimated.any():
+            centroids = points[faces[decimated]].mean(axis=1)
+            source[decimated] = self.nearest_triangles(centroids, parts=face_part[decimated])[0]
         keys = faces * self.chart_count + self.chart[source][:, None]
         vertex_keys, inverse = np.unique(keys.reshape(-1), return_inverse=True)
         triangles = inverse.reshape(-1, 3).astype(np.int32)
@@ -248,30 +421,73 @@ class _Prepared:
             material_ids=np.zeros(triangles.shape[0], np.int32), materials=self.scene.materials,
             textures=self.scene.textures,
             uvs=np.zeros((positions.shape[0], 2), np.float32) if self.has_uvs else None)
-        return _Run(target_count, points, faces.astype(np.int32), collapses, source, vertex_keys, triangles,
-                    int(counting.in_memory_bytes(nodes)))
+        return _Run(int(target_count), floor, at_minimum, points, faces.astype(np.int32), collapses, source,
+                    vertex_keys, triangles, int(counting.in_memory_bytes(nodes)))
+
+    def _decimate_part(self, p: int, target: int, need: int, agg: float) -> tuple[Optional[tuple], int]:
+        """Part ``p`` simplified to ``target`` triangles, with at least ``need``: a result below it is redone
+        with the target raised by the deficit. Returns ``((p, points, faces, collapses in sorted-vertex space)
+        or None -- keep the part whole, once the target reaches its triangle count --, stall)``, ``stall`` the
+        triangle count when fast_simplification stopped above the target it was given, else 0."""
+        import fast_simplification
+
+        vs, nv = int(self.part_vstart[p]), int(self.part_vcount[p])
+        ts, nt = int(self.part_tstart[p]), int(self.part_tri[p])
+        pts_in, faces_in = self.weld_sorted[vs:vs + nv], self.faces_local[ts:ts + nt]
+        while target < nt:
+            pts, fcs, col = fast_simplification.simplify(pts_in, faces_in, target_count=target, agg=agg,
+                                                         return_collapses=True)
+            fcs = np.asarray(fcs).reshape(-1, 3)
+            got = fcs.shape[0]
+            if got >= need:
+                piece = (p, np.asarray(pts, dtype=np.float64), fcs, np.asarray(col, dtype=np.int64) + vs)
+                return piece, (got if got > target else 0)
+            target += need - got
+        return None, 0
+
+    def vertex_mapping(self, run: _Run) -> Optional[np.ndarray]:
+        """(welded vertices,) index of the decimated vertex each original welded vertex collapsed into (-1 for
+        none), from the collapse history; None if replaying it does not reproduce ``run.faces`` exactly.
+
+        fast_simplification only deletes the triangles holding both ends of a collapse and compacts vertices
+        and triangles in their original order, so following every vertex's collapses to its final vertex
+        (pointer jumping), the original triangles that stay non-degenerate, renumbered over the final vertices
+        in sorted-vertex order, must be ``run.faces`` -- which is checked (the same replay as
+        ``fast_simplification.replay_simplification``, done for all parts at once).
+        """
+        parent = np.arange(self.order_v.size, dtype=np.int64)
+        if run.collapses.size:
+            parent[run.collapses[:, 1]] = run.collapses[:, 0]
+        while True:
+            nxt = parent[parent]
+            if np.array_equal(nxt, parent):
+                break
+            parent = nxt
+        m = parent[self.faces_sv]
+        alive = (m[:, 0] != m[:, 1]) & (m[:, 1] != m[:, 2]) & (m[:, 0] != m[:, 2])
+        final = np.unique(m[alive])
+        if final.size != run.points.shape[0]:
+            return None
+        index = np.full(parent.size, -1, dtype=np.int64)
+        index[final] = np.arange(final.size)
+        if not np.array_equal(index[m[alive]], run.faces):
+            return None
+        mapping = np.full(self.weld_positions.shape[0], -1, dtype=np.int64)
+        mapping[self.order_v] = index[parent]
+        return mapping
 
     # -- attributes of the chosen run --------------------------------------------------------------------------
 
     def finish(self, run: _Run) -> TriangleScene:
         """Build the decimated scene of ``run``: positions, triangles, materials, uvs, colours, normals."""
-        import fast_simplification
-
         scene, charts = self.scene, self.chart_count
         vj = run.vertex_keys // charts                  # decimated welded vertex of each split vertex
         vc = run.vertex_keys % charts                   # its chart
         vpos = run.points[vj]
         nv = vj.size
 
-        # Which original (welded) vertices collapsed into each decimated vertex: the replay's mapping.
-        mapping = None
-        try:
-            _, rfaces, rmap = fast_simplification.replay_simplification(
-                self.weld_positions, self.kept_tri_w, run.collapses)
-            if np.array_equal(np.asarray(rfaces).reshape(-1, 3), run.faces):
-                mapping = np.asarray(rmap, dtype=np.int64)
-        except Exception:  # pragma: no cover - a replay failure only costs the topological restriction
-            mapping = None
+        # Which original (welded) vertices collapsed into each decimated vertex: the replayed collapses.
+        mapping = self.vertex_mapping(run)
         if mapping is None:  # pragma: no cover - nearest decimated vertex as the cluster proxy
             mapping = cKDTree(run.points).query(self.weld_positions)[1].astype(np.int64)
 
@@ -351,45 +567,64 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
                       agg: float = 7.0) -> Decimated:
     """Quadric-decimate ``scene`` to the largest mesh whose :func:`runtime_bytes` is ``<= target_bytes``.
 
-    **Search.** Each run decimates the full original with ``fast_simplification.simplify(target_count=N)``
-    (Fast-Quadric-Mesh-Simplification; ``agg`` is its aggressiveness) and measures the result's exact runtime
-    bytes (split vertices counted, BVH built). N is searched by regula falsi on a bracket -- the first guess
-    from a bytes-linear-in-triangles model through the original, later ones interpolated between the
-    largest fitting and smallest non-fitting run, bisection when interpolation stalls -- until a run lands in
-    ``[target * (1 - tolerance), target]``, the bracket closes, or ``_MAX_RUNS`` runs. 2-4 runs are typical.
+    **Parts.** After welding vertices by exact position, the scene's connected parts (components over shared
+    welded vertices) are decimated one by one with ``fast_simplification.simplify`` (Fast-Quadric-Mesh-
+    Simplification; ``agg`` is its aggressiveness), all with one shared reduction ratio ``r``: a part of ``n``
+    triangles gets the target ``clip(r * n, min(n, 12), n)`` (``_PART_FLOOR``; targets rounded by largest
+    remainder so they sum to the run's total ``N``). So no part vanishes: a part of at most 12 triangles is
+    copied as is, a larger one keeps at least 12 (a closed box) -- a 12-triangle block next to a 200k-triangle
+    sphere stays a block, as in production decimators. (Decimating the whole scene as one mesh lets the
+    collapse-error threshold, global to one ``simplify`` call, delete small parts entirely at small budgets;
+    fast_simplification exposes no error threshold that several calls could share, so the ratio is what is
+    shared.) Parts already at their target are not decimated at all and are copied vectorised, so scenes with
+    many small parts (instances, foliage) cost one cheap ``simplify`` call per part that is actually reduced
+    (calling them one by one measured faster than one merged call, and a merged call could starve a part).
+    Only when a target is too small for every part at 12 triangles do the floors shrink, all together, down
+    to ``min(n, 4)`` (a tetrahedron: "the minimum"), and :attr:`Decimated.warning` says so. A part that
+    fast_simplification cannot bring down to its target (its iteration limit / flip test stall, e.g. on a UV
+    sphere's high-valence poles) is held at the count it reached and the ratio is solved over the other parts,
+    so they use the bytes it could not give up.
+
+    **Search.** Each run splits a total target ``N`` over the parts as above, decimates them from the original
+    and measures the result's exact runtime bytes (split vertices counted, BVH built). ``N`` is searched by
+    regula falsi on a bracket -- the first guess from a bytes-linear-in-triangles model through the original,
+    later ones interpolated between the largest fitting and smallest non-fitting run, bisection when
+    interpolation stalls -- until a run lands in ``[target * (1 - tolerance), target]``, the bracket closes,
+    or ``_MAX_RUNS`` runs. 2-4 runs are typical.
 
     * The scene already fits: it is returned unchanged (the same object), ``reduction`` 0.
     * Textures are kept as they are and their decoded bytes count. If they alone reach the target, or even
-      the minimum (``target_count`` 4, i.e. fast_simplification's floor) does not fit, the minimum is returned
-      with :attr:`Decimated.warning` set and ``runtime_bytes > target_bytes``.
+      the minimum does not fit, the minimum is returned with :attr:`Decimated.warning` set and
+      ``runtime_bytes > target_bytes``.
     * Welding can make even the undecimated mesh smaller than the original (a flat-shaded mesh stores every
       corner separately); if that full-count mesh fits it is returned (``reduction`` 0) with a warning saying
       the target was not approached.
 
-    **Topology.** The whole scene is decimated at once as one mesh (disconnected parts are fine; a part can
-    vanish at tiny budgets), after welding vertices by exact position, so UV / normal seams do not become
-    borders that would be decimated independently on each side and open cracks. Triangles degenerate after
-    welding (two corners at one position) are dropped. Material boundaries are not constrained, so they
-    become as coarse as the surrounding mesh.
+    **Topology.** Vertices are welded by exact position before decimation, so UV / normal seams do not become
+    borders that would be decimated independently on each side and open cracks (and do not cut a surface into
+    separate parts). Triangles degenerate after welding (two corners at one position) are dropped. Material
+    boundaries are not constrained, so they become as coarse as the surrounding mesh.
 
     **Attributes** (albedo is kept):
 
-    * material of an output triangle: that of the original triangle nearest to its centroid (exact
-      point-triangle distance over the triangles with the 8 nearest centroids);
+    * material of an output triangle: that of the original triangle of the same part nearest to its centroid
+      (exact point-triangle distance over the part's triangles with the 8 nearest centroids), so a part
+      touching another (a block on the ground) keeps its own material; a part copied whole keeps its own;
     * UV charts: original triangles connected through vertices equal in (position, uv, colour) form charts;
       an output vertex gets one copy per chart of the triangles using it (chart = that of the triangle's
       material source), so UV / colour seams stay split and are counted in the bytes;
     * UV / vertex colour of an output vertex copy: interpolated (barycentric) at the closest point of the
       original surface of its chart. Candidates: (a) the chart's original triangles touching a vertex that
-      collapsed into it, from ``fast_simplification.replay_simplification``'s vertex mapping (original ->
-      decimated vertex; the replay reproduces ``simplify``'s faces exactly, which is checked), and (b) the
-      chart's triangles with the 8 nearest centroids, because quadric placement can move a vertex beyond the
-      triangles of its own collapse cluster (on a wavy grid (a) alone mis-assigned UVs by up to 0.015).
-      (a) guarantees the topologically right triangles are considered even when they are large (centroid
-      far); the chart restriction keeps seams apart. Why not the nearest original vertex (cKDTree): it can
-      be up to an original edge away -- a visible albedo shift on coarse meshes, exactly wrong on linear
-      UVs -- and it ignores charts (at a seam it picks either side). Why not the mapping alone: it names a
-      collapsed-in vertex, not a point on the surface, and the choice among a cluster's vertices is arbitrary;
+      collapsed into it, from the replayed collapse history (original -> decimated vertex, as
+      ``fast_simplification.replay_simplification`` computes it; the replay reproduces ``simplify``'s faces
+      exactly, which is checked), and (b) the chart's triangles with the 8 nearest centroids, because quadric
+      placement can move a vertex beyond the triangles of its own collapse cluster (on a wavy grid (a) alone
+      mis-assigned UVs by up to 0.015). (a) guarantees the topologically right triangles are considered even
+      when they are large (centroid far); the chart restriction keeps seams apart. Why not the nearest
+      original vertex (cKDTree): it can be up to an original edge away -- a visible albedo shift on coarse
+      meshes, exactly wrong on linear UVs -- and it ignores charts (at a seam it picks either side). Why not
+      the mapping alone: it names a collapsed-in vertex, not a point on the surface, and the choice among a
+      cluster's vertices is arbitrary;
     * normals: recomputed area-weighted from the decimated geometry over welded vertices (smooth shading,
       hard edges and seams smoothed), flipped per vertex where they disagree with the original normal
       interpolated as above, so the source's orientation convention is kept.
@@ -414,15 +649,13 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
 
     def minimum() -> _Run:
         nonlocal runs
-        count = _MIN_TARGET_COUNT
-        while True:
-            r = prep.run(count, agg)
-            runs += 1
-            if r is not None:
-                return r
-            if count >= total:  # pragma: no cover - fast_simplification never empties a full-count run
-                raise ValueError("fast_simplification returned an empty mesh")
-            count = min(2 * count, total)
+        runs += 1
+        return prep.run(prep.min_count, agg)
+
+    def below_minimum(r: _Run) -> str:
+        return (f"target {target} B is below the smallest decimated mesh ({r.faces.shape[0]} triangles, {r.bytes} "
+                f"B, each of the {prep.part_count} parts kept at >= min(its triangles, {r.part_floor})); "
+                f"returned that minimum")
 
     def result(r: _Run, warning: Optional[str]) -> Decimated:
         out = prep.finish(r)
@@ -438,7 +671,7 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
     # Smallest non-fitting count; the original is the first anchor, one past the largest count a run can use
     # (welding may make the full-count run smaller than the original, even small enough to fit).
     hi_count, hi_bytes = total + 1, float(original_bytes)
-    floor = _MIN_TARGET_COUNT
+    floor = prep.min_count
     same_side = 0
     last_side = 0
     while runs < _MAX_RUNS:
@@ -457,18 +690,16 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
         if lo is None and count <= floor:  # the minimum decides: it fits (search up from it) or nothing does
             r = minimum()
             if r.bytes > target:
-                return result(r, f"target {target} B is below the smallest decimated mesh ({r.faces.shape[0]} "
-                                 f"triangles, {r.bytes} B); returned that minimum")
+                return result(r, below_minimum(r))
             lo, last_side, same_side = r, 1, 1
             if r.bytes >= window_low:
                 break
             continue
         r = prep.run(count, agg)
         runs += 1
-        if r is None:
-            floor = count + 1
-            continue
         side = 1 if r.bytes <= target else -1
+        if side < 0 and r.at_minimum and lo is None:  # parts stalled: this already is the minimum, too large
+            return result(r, below_minimum(r))
         same_side = same_side + 1 if side == last_side else 1
         last_side = side
         if side > 0:
@@ -481,18 +712,20 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
     if lo is None:
         r = minimum()
         if r.bytes > target:
-            return result(r, f"target {target} B is below the smallest decimated mesh ({r.faces.shape[0]} "
-                             f"triangles, {r.bytes} B); returned that minimum")
+            return result(r, below_minimum(r))
         lo = r
-    warning = None
+    notes = []
     if lo.bytes < window_low and lo.target_count >= total:
-        warning = (f"no decimation needed: the re-indexed full mesh (vertices welded by position, split only at "
-                   f"UV / colour seams, smooth normals) takes {lo.bytes} B, "
-                   f"{100.0 * (1.0 - lo.bytes / target):.2f}% below the target")
+        notes.append(f"no decimation needed: the re-indexed full mesh (vertices welded by position, split only at "
+                     f"UV / colour seams, smooth normals) takes {lo.bytes} B, "
+                     f"{100.0 * (1.0 - lo.bytes / target):.2f}% below the target")
     elif lo.bytes < window_low:
-        warning = (f"best fitting mesh ({lo.bytes} B) is {100.0 * (1.0 - lo.bytes / target):.2f}% below the "
-                   f"target, outside the {100.0 * tolerance:g}% tolerance, after {runs} runs")
-    return result(lo, warning)
+        notes.append(f"best fitting mesh ({lo.bytes} B) is {100.0 * (1.0 - lo.bytes / target):.2f}% below the "
+                     f"target, outside the {100.0 * tolerance:g}% tolerance, after {runs} runs")
+    if lo.part_floor < _PART_FLOOR and prep.part_count > 1:
+        notes.append(f"the target leaves no room for {_PART_FLOOR} triangles in each of the {prep.part_count} "
+                     f"parts: parts were kept at >= min(their triangles, {lo.part_floor})")
+    return result(lo, "; ".join(notes) if notes else None)
 
 
 def _linear_to_srgb8(rgb: np.ndarray) -> np.ndarray:

@@ -281,6 +281,143 @@ def test_bad_arguments():
         decimate_to_bytes(scene, 1000, tolerance=1.5)
 
 
+
+# -- decimate_to_bytes: parts ----------------------------------------------------------------------------------
+
+
+def parts_scene(*meshes: trimesh.Trimesh) -> TriangleScene:
+    """One scene of the given trimesh parts, part i with its own material i."""
+    pos = np.concatenate([m.vertices for m in meshes]).astype(np.float32)
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
+    tri = np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]).astype(np.int32)
+    normals = np.concatenate([m.vertex_normals for m in meshes]).astype(np.float32)
+    ids = np.concatenate([np.full(len(m.faces), i, np.int32) for i, m in enumerate(meshes)])
+    mats = [Material(f"part{i}", np.array([0.1 + 0.8 * i / len(meshes), 0.5, 0.5], np.float32))
+            for i in range(len(meshes))]
+    return TriangleScene(positions=pos, triangles=tri, normals=normals, material_ids=ids, materials=mats)
+
+
+def box_at(size, centre) -> trimesh.Trimesh:
+    b = trimesh.creation.box(np.broadcast_to(np.asarray(size, float), (3,)))
+    b.apply_translation(centre)
+    return b
+
+
+def test_small_part_is_not_deleted():
+    # A 20k-triangle sphere, a 12-triangle block standing on a 12-triangle ground slab, at 1.2 % of the bytes:
+    # decimated as one mesh, the block's collapses cost less quadric error than the sphere's, so it vanished.
+    sphere = trimesh.creation.icosphere(5)
+    block = box_at(0.1, (2.0, 0.0, -0.95))
+    ground = box_at((6.0, 3.0, 0.02), (0.5, 0.0, -1.01))
+    scene = parts_scene(sphere, block, ground)
+    target = int(runtime_bytes(scene) * 0.012)              # ~15 kB: one collapse is ~2-4 % of it
+    d = decimate_to_bytes(scene, target)
+    assert target * 0.97 <= d.runtime_bytes <= target
+    assert d.warning is None or "tolerance" in d.warning
+    out = d.scene
+    out.validate()
+    counts = np.bincount(out.material_ids, minlength=3)
+    assert counts[1] == 12 and counts[2] == 12              # parts of <= 12 triangles are copied whole
+    assert 100 < counts[0] < 300
+    block_tri = out.positions[out.triangles[out.material_ids == 1]].reshape(-1, 3)
+    assert np.allclose(np.sort(np.unique(block_tri, axis=0), axis=0),
+                       np.sort(np.unique(block.vertices.astype(np.float32), axis=0), axis=0))
+    # the block touches the ground slab: each keeps its own material (the source is searched per part)
+    ground_z = out.positions[out.triangles[out.material_ids == 2]].reshape(-1, 3)[:, 2]
+    assert np.all(ground_z < -0.99)
+
+
+def test_many_small_parts_and_one_sphere_hit_the_budget():
+    rng = np.random.default_rng(1)
+    tet = trimesh.Trimesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.05,
+                          [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], process=False)
+    tets = []
+    for i in range(200):
+        t = tet.copy()
+        t.apply_translation([3.0 + (i % 20) * 0.1, (i // 20) * 0.1, rng.uniform(-0.5, 0.5)])
+        tets.append(t)
+    sphere = trimesh.creation.icosphere(5)
+    scene = parts_scene(sphere, trimesh.util.concatenate(tets))   # material 1 for all 200 tetrahedra
+    target = int(runtime_bytes(scene) * 0.15)                # the tetrahedra alone take ~4 % of the bytes
+    d = decimate_to_bytes(scene, target)
+    assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
+    counts = np.bincount(d.scene.material_ids, minlength=2)
+    assert counts[1] == 800                                  # every tetrahedron kept
+    assert 1000 < counts[0] < 0.2 * sphere.faces.shape[0]
+    d2 = decimate_to_bytes(scene, target)
+    assert np.array_equal(d.scene.positions, d2.scene.positions)
+    assert np.array_equal(d.scene.triangles, d2.scene.triangles)
+
+
+def test_parts_share_one_reduction_ratio():
+    fine = sphere_scene(4, offset=(-2.0, 0.0, 0.0))           # 5120 triangles
+    coarse_mesh = trimesh.creation.icosphere(3)               # 1280 triangles
+    coarse_mesh.apply_translation((2.0, 0.0, 0.0))
+    scene = parts_scene(trimesh.Trimesh(fine.positions, fine.triangles, process=False), coarse_mesh)
+    d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.2))
+    assert d.warning is None
+    counts = np.bincount(d.scene.material_ids, minlength=2)
+    kept = counts / np.array([5120, 1280])
+    assert 0.05 < kept[0] < 0.5 and abs(kept[0] - kept[1]) < 3.0 / 1280
+
+
+def test_every_part_keeps_at_least_the_floor():
+    ico = trimesh.creation.icosphere(1)                       # 80 triangles each
+    small = [ico.copy().apply_translation((3.0 * (i + 1), 0.0, 0.0)) for i in range(30)]
+    scene = parts_scene(trimesh.creation.icosphere(5), *small)
+    target = int(runtime_bytes(scene) * 0.03)                 # a shared ratio below 12 / 80
+    d = decimate_to_bytes(scene, target)
+    assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
+    counts = np.bincount(d.scene.material_ids, minlength=31)
+    assert counts[1:].min() >= 12 and counts[1:].max() <= 14
+    d.scene.validate()
+
+
+def test_floors_shrink_only_when_the_budget_leaves_no_room():
+    ico = trimesh.creation.icosphere(2)                       # 320 triangles each
+    scene = parts_scene(*[ico.copy().apply_translation((3.0 * i, 0.0, 0.0)) for i in range(40)])
+    floor_bytes = runtime_bytes(decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.04)).scene)
+    target = int(floor_bytes * 0.7)                           # less than 40 parts at 12 triangles each
+    d = decimate_to_bytes(scene, target)
+    assert d.runtime_bytes <= target
+    assert d.warning is not None and "no room for 12" in d.warning
+    counts = np.bincount(d.scene.material_ids, minlength=40)
+    assert counts.min() >= 4 and counts.max() < 12
+
+
+def test_a_part_that_stalls_leaves_its_share_to_the_others():
+    # fast_simplification cannot collapse a UV sphere's pole fans: it stalls at ~9 % whatever the target.
+    uv = trimesh.creation.uv_sphere(count=[72, 144])          # 40320 triangles
+    ico = trimesh.creation.icosphere(4)                        # 5120 triangles
+    ico.apply_translation((3.0, 0.0, 0.0))
+    scene = parts_scene(uv, ico)
+    target = int(runtime_bytes(scene) * 0.09)
+    d = decimate_to_bytes(scene, target)
+    assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
+    counts = np.bincount(d.scene.material_ids, minlength=2)
+    assert counts[0] > 0.08 * 40320                            # stalled above its 9 % share
+    assert 0.02 * 5120 < counts[1] < 0.09 * 5120               # so the icosphere gave up more
+
+
+def test_targets_split_by_one_ratio_with_floors():
+    from nbvh.worker.fidelity.baselines import _Prepared
+
+    ico = trimesh.creation.icosphere(1)
+    parts = [trimesh.creation.icosphere(4), ico.copy().apply_translation((3.0, 0, 0)), box_at(0.5, (6.0, 0, 0)),
+             trimesh.Trimesh([[9, 0, 0], [10, 0, 0], [9, 1, 0]], [[0, 1, 2]], process=False)]
+    prep = _Prepared(parts_scene(*parts))
+    n = prep.part_tri
+    assert sorted(n.tolist()) == [1, 12, 80, 5120]
+    assert prep.min_count == 4 + 4 + 4 + 1
+    for count in (prep.min_count, 20, 29, 30, 100, 500, 1000, 3333, int(n.sum()) - 1, int(n.sum())):
+        t, floor = prep.targets(count)
+        assert int(t.sum()) == count
+        assert np.all(t <= n) and np.all(t >= np.minimum(n, floor))
+    t, floor = prep.targets(1000)
+    assert floor == 12 and t[n == 1] == 1 and t[n == 12] == 12
+    r = t[n == 5120] / 5120
+    assert abs(t[n == 80] - max(12, r * 80)) <= 1
+
 # -- draco_bytes -------------------------------------------------------------------------------------------------
 
 
