@@ -1,0 +1,147 @@
+# nbvh native runtime: reads .nbvh bundles (docs/bundle-format.md) and answers ray queries on the CPU.
+# Standard library + threads only.
+cmake_minimum_required(VERSION 3.16)
+project(nbvh_runtime VERSION 0.1.0 LANGUAGES C CXX)
+
+option(NBVH_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
+option(NBVH_BUILD_TESTS "Build the GoogleTest suite and the parity tool" ON)
+
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_POSITION_INDEPENDENT_CODE ON)
+
+find_package(Threads REQUIRED)
+include(GNUInstallDirs)
+include(CMakePackageConfigHelpers)
+
+set(NBVH_WARNINGS -Wall -Wextra)
+set(NBVH_OPT $<$<OR:$<CONFIG:Release>,$<CONFIG:RelWithDebInfo>>:-O3>)
+set(NBVH_SAN_FLAGS -fsanitize=address,undefined -fno-omit-frame-pointer)
+
+function(nbvh_apply_flags target)
+  target_compile_options(${target} PRIVATE ${NBVH_WARNINGS} ${NBVH_OPT} -ffp-contract=off)
+  if(NBVH_SANITIZE)
+    target_compile_options(${target} PRIVATE ${NBVH_SAN_FLAGS})
+    target_link_options(${target} PRIVATE ${NBVH_SAN_FLAGS})
+  endif()
+endfunction()
+
+set(NBVH_SOURCES
+  src/crc32.cpp
+  src/half.cpp
+  src/mapped_file.cpp
+  src/bundle.cpp
+  src/evaluator.cpp
+  src/thread_pool.cpp
+  src/runtime.cpp
+  src/c_api.cpp
+)
+
+# Compiled once (position independent), linked into both libraries.
+add_library(nbvh_runtime_objects OBJECT ${NBVH_SOURCES})
+target_include_directories(nbvh_runtime_objects
+  PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include>
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_compile_definitions(nbvh_runtime_objects PRIVATE NBVH_BUILDING_LIBRARY)
+set_target_properties(nbvh_runtime_objects PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
+target_link_libraries(nbvh_runtime_objects PUBLIC Threads::Threads)
+nbvh_apply_flags(nbvh_runtime_objects)
+# The kernels pass 256-bit vectors between static functions of one file; no ABI is crossed.
+set_source_files_properties(src/evaluator.cpp PROPERTIES COMPILE_OPTIONS -Wno-psabi)
+
+add_library(nbvh_runtime STATIC $<TARGET_OBJECTS:nbvh_runtime_objects>)
+add_library(nbvh_runtime_shared SHARED $<TARGET_OBJECTS:nbvh_runtime_objects>)
+set_target_properties(nbvh_runtime_shared PROPERTIES
+  OUTPUT_NAME nbvh_runtime
+  VERSION ${PROJECT_VERSION}
+  SOVERSION ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
+foreach(lib nbvh_runtime nbvh_runtime_shared)
+  target_include_directories(${lib} PUBLIC
+    $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include>
+    $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
+  target_link_libraries(${lib} PUBLIC Threads::Threads)
+  target_compile_features(${lib} PUBLIC cxx_std_17)
+  if(NBVH_SANITIZE)
+    target_link_options(${lib} INTERFACE ${NBVH_SAN_FLAGS})
+  endif()
+endforeach()
+add_library(nbvh::runtime ALIAS nbvh_runtime_shared)
+add_library(nbvh::runtime_static ALIAS nbvh_runtime)
+
+# ---- install: headers, both libraries, CMake package (nbvh::runtime, nbvh::runtime_static), pkg-config -----
+install(DIRECTORY include/nbvh DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+set_target_properties(nbvh_runtime_shared PROPERTIES EXPORT_NAME runtime)
+set_target_properties(nbvh_runtime PROPERTIES EXPORT_NAME runtime_static)
+install(TARGETS nbvh_runtime nbvh_runtime_shared EXPORT nbvh_runtimeTargets
+  ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR}
+  LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR}
+  RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR}
+  INCLUDES DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+set(NBVH_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/nbvh_runtime)
+install(EXPORT nbvh_runtimeTargets NAMESPACE nbvh:: DESTINATION ${NBVH_CMAKE_DIR})
+configure_package_config_file(cmake/nbvh_runtimeConfig.cmake.in
+  ${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtimeConfig.cmake INSTALL_DESTINATION ${NBVH_CMAKE_DIR})
+write_basic_package_version_file(${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtimeConfigVersion.cmake
+  VERSION ${PROJECT_VERSION} COMPATIBILITY SameMinorVersion)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtimeConfig.cmake
+  ${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtimeConfigVersion.cmake DESTINATION ${NBVH_CMAKE_DIR})
+# The .pc file is relocatable (prefix relative to its own folder), so `cmake --install --prefix X` works too.
+if(IS_ABSOLUTE "${CMAKE_INSTALL_LIBDIR}")
+  set(NBVH_PC_PREFIX "${CMAKE_INSTALL_PREFIX}")
+  set(NBVH_PC_LIBDIR "${CMAKE_INSTALL_LIBDIR}")
+else()
+  file(RELATIVE_PATH NBVH_PC_UP "/prefix/${CMAKE_INSTALL_LIBDIR}/pkgconfig" "/prefix")
+  string(REGEX REPLACE "/$" "" NBVH_PC_UP "${NBVH_PC_UP}")
+  set(NBVH_PC_PREFIX "\${pcfiledir}/${NBVH_PC_UP}")
+  set(NBVH_PC_LIBDIR "\${prefix}/${CMAKE_INSTALL_LIBDIR}")
+endif()
+if(IS_ABSOLUTE "${CMAKE_INSTALL_INCLUDEDIR}")
+  set(NBVH_PC_INCLUDEDIR "${CMAKE_INSTALL_INCLUDEDIR}")
+else()
+  set(NBVH_PC_INCLUDEDIR "\${prefix}/${CMAKE_INSTALL_INCLUDEDIR}")
+endif()
+configure_file(cmake/nbvh_runtime.pc.in ${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtime.pc @ONLY)
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/nbvh_runtime.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
+
+# ---- tests ---------------------------------------------------------------------------------------------------
+if(NBVH_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest QUIET)
+  if(NOT GTest_FOUND AND EXISTS /usr/src/googletest/CMakeLists.txt)
+    set(INSTALL_GTEST OFF CACHE BOOL "" FORCE)
+    set(BUILD_GMOCK OFF CACHE BOOL "" FORCE)
+    add_subdirectory(/usr/src/googletest ${CMAKE_CURRENT_BINARY_DIR}/googletest EXCLUDE_FROM_ALL)
+    add_library(GTest::gtest_main ALIAS gtest_main)
+  endif()
+
+  # The parity tool: compares this runtime with vectors written by the Python reference
+  # (tests/client/runtime/test_parity_vectors.py). Usage: nbvh_runtime_parity <folder>.
+  # Test tooling reads the vector index with nlohmann/json (Debian: nlohmann-json3-dev); the library needs nothing.
+  find_package(nlohmann_json 3 REQUIRED)
+  add_executable(nbvh_runtime_parity tests/parity_main.cpp)
+  target_include_directories(nbvh_runtime_parity PRIVATE tests)
+  target_link_libraries(nbvh_runtime_parity PRIVATE nbvh_runtime nlohmann_json::nlohmann_json)
+  nbvh_apply_flags(nbvh_runtime_parity)
+
+  if(TARGET GTest::gtest_main)
+    include(GoogleTest)
+    add_executable(nbvh_runtime_tests
+      tests/test_crc_half.cpp
+      tests/test_reader.cpp
+      tests/test_evaluator.cpp
+      tests/test_traversal.cpp
+      tests/test_c_api.cpp
+      tests/test_bundle_builder.cpp)
+    target_include_directories(nbvh_runtime_tests PRIVATE src tests)
+    target_link_libraries(nbvh_runtime_tests PRIVATE nbvh_runtime GTest::gtest_main)
+    nbvh_apply_flags(nbvh_runtime_tests)
+    gtest_discover_tests(nbvh_runtime_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+  else()
+    message(WARNING "GoogleTest not found: the unit tests are not built (apt-get install libgtest-dev)")
+  endif()
+endif()

@@ -1,0 +1,412 @@
+// Ray queries: the traversal of docs/bundle-format.md §8, decision for decision the one of the Python reference
+// runtime (nbvh.client.query.runtime / traversal): float64 ray arithmetic, near child first, culling against the
+// best hit when an entry is popped, one leaf per ray per round, leaves evaluated in batches by the network.
+//
+// Each task takes a chunk of rays and runs the reference's wavefront on it: every active ray is advanced to its
+// next leaf, all these leaf chords are evaluated (blocks of 64), hits are accepted, repeat. Per ray this is
+// exactly the sequence of decisions of the reference, so results do not depend on chunking or threads.
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "aligned_buffer.hpp"
+#include "evaluator.hpp"
+#include "nbvh/runtime.hpp"
+#include "thread_pool.hpp"
+
+namespace nbvh {
+namespace {
+
+using detail::AlignedBuffer;
+using detail::kLanes;
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+constexpr std::size_t kMaxChunk = 512;                 // rays per task
+constexpr std::size_t kStackBudget = std::size_t(4) << 20;  // bytes of traversal stack per thread, at most
+constexpr std::size_t kSegmentsPerTask = 4 * kLanes;
+
+struct ThreadScratch {
+  detail::EvalScratch eval;
+  AlignedBuffer<double> o, d, inv;            // 3 per ray
+  AlignedBuffer<double> tmin, tmax, best;     // 1 per ray
+  AlignedBuffer<std::int32_t> lod;
+  AlignedBuffer<std::uint8_t> hit;
+  AlignedBuffer<std::uint32_t> sp;
+  AlignedBuffer<std::uint32_t> stack_node;    // capacity per ray
+  AlignedBuffer<double> stack_t;
+  AlignedBuffer<std::uint32_t> active;
+  AlignedBuffer<std::uint32_t> seg_ray, seg_node;
+  alignas(64) float entry[3 * kLanes];
+  alignas(64) float exit[3 * kLanes];
+  double seg_ta[kLanes], seg_tb[kLanes];
+  bool seg_inside[kLanes];
+  std::uint64_t segments = 0;
+
+  std::size_t bytes() const {
+    return eval.bytes() + o.bytes() + d.bytes() + inv.bytes() + tmin.bytes() + tmax.bytes() + best.bytes() +
+           lod.bytes() + hit.bytes() + sp.bytes() + stack_node.bytes() + stack_t.bytes() + active.bytes() +
+           seg_ray.bytes() + seg_node.bytes() + sizeof(*this);
+  }
+};
+
+inline void slab(const double* o, const double* inv, const Node& n, double& t0, double& t1) {
+  double lo = -kInf, hi = kInf;
+  for (int k = 0; k < 3; ++k) {
+    const double a = (double(n.bmin[k]) - o[k]) * inv[k];
+    const double b = (double(n.bmax[k]) - o[k]) * inv[k];
+    const double mn = a < b ? a : b, mx = a < b ? b : a;  // np.minimum / np.maximum (no NaN can occur here)
+    lo = k == 0 ? mn : (lo < mn ? mn : lo);
+    hi = k == 0 ? mx : (hi < mx ? hi : mx);
+  }
+  t0 = lo;
+  t1 = hi;
+}
+
+inline double max_d(double a, double b) { return a < b ? b : a; }
+
+}  // namespace
+
+struct Runtime::Impl {
+  Bundle bundle;
+  detail::Evaluator evaluator;
+  detail::ThreadPool pool;
+  std::vector<ThreadScratch> scratch;
+  std::mutex query_mutex;
+  const Node* nodes;
+  std::uint32_t stack_capacity;
+  std::size_t chunk;
+  double depth_epsilon, self_hit_guard;
+  std::int32_t finest;
+
+  Impl(Bundle b, const OpenOptions& options)
+      : bundle(std::move(b)),
+        evaluator(bundle, options.fp32_weights, options.portable_kernels),
+        pool(options.threads ? options.threads : std::max(1u, std::thread::hardware_concurrency())),
+        scratch(pool.size()),
+        nodes(bundle.nodes()) {
+    const ModelHeader& m = bundle.model();
+    depth_epsilon = m.depth_epsilon;
+    self_hit_guard = m.self_hit_guard;
+    finest = std::int32_t(m.lod_count) - 1;
+    // Depth of the tree (children come after their parents, so one forward pass). A ray's stack never holds
+    // more than depth + 1 entries: each expansion pops one entry and pushes at most two, one level deeper.
+    const std::uint32_t n = bundle.node_count();
+    std::vector<std::uint32_t> depth(n, 0);
+    std::uint32_t deepest = 0;
+    for (std::uint32_t i = 0; i < n; ++i) {
+      deepest = std::max(deepest, depth[i]);
+      if (const std::uint32_t c = nodes[i].child) {
+        depth[c] = std::max(depth[c], depth[i] + 1);
+        depth[c + 1] = std::max(depth[c + 1], depth[i] + 1);
+      }
+    }
+    stack_capacity = deepest + 2;
+    const std::size_t per_ray = std::size_t(stack_capacity) * (sizeof(std::uint32_t) + sizeof(double));
+    chunk = std::clamp<std::size_t>(kStackBudget / per_ray, 16, kMaxChunk);
+    for (ThreadScratch& s : scratch) {
+      evaluator.init_scratch(s.eval);
+      s.o.resize(3 * chunk);
+      s.d.resize(3 * chunk);
+      s.inv.resize(3 * chunk);
+      s.tmin.resize(chunk);
+      s.tmax.resize(chunk);
+      s.best.resize(chunk);
+      s.lod.resize(chunk);
+      s.hit.resize(chunk);
+      s.sp.resize(chunk);
+      s.stack_node.resize(chunk * stack_capacity);
+      s.stack_t.resize(chunk * stack_capacity);
+      s.active.resize(chunk);
+      s.seg_ray.resize(chunk);
+      s.seg_node.resize(chunk);
+    }
+  }
+
+  bool is_leaf(std::uint32_t node, std::int32_t lod) const {
+    const std::uint32_t c = nodes[node].child;
+    return c == 0 || std::int32_t(nodes[c].lod) > lod;
+  }
+
+  // Pops entries of ray r until a leaf not culled by best; returns it, or UINT32_MAX when the stack runs out.
+  std::uint32_t advance(ThreadScratch& s, std::uint32_t r) const {
+    std::uint32_t sp = s.sp[r];
+    std::uint32_t* stack_node = s.stack_node.data() + std::size_t(r) * stack_capacity;
+    double* stack_t = s.stack_t.data() + std::size_t(r) * stack_capacity;
+    const double* o = s.o.data() + 3 * r;
+    const double* inv = s.inv.data() + 3 * r;
+    const double tmin = s.tmin[r], tmax = s.tmax[r], best = s.best[r];
+    const std::int32_t lod = s.lod[r];
+    std::uint32_t found = std::numeric_limits<std::uint32_t>::max();
+    while (sp > 0) {
+      --sp;
+      const std::uint32_t node = stack_node[sp];
+      const double t_near = stack_t[sp];
+      if (!(t_near <= best)) continue;  // culled
+      if (is_leaf(node, lod)) {
+        found = node;
+        break;
+      }
+      const std::uint32_t c = nodes[node].child;
+      double ta0, ta1, tb0, tb1;
+      slab(o, inv, nodes[c], ta0, ta1);
+      slab(o, inv, nodes[c + 1], tb0, tb1);
+      const bool a_first = max_d(ta0, tmin) <= max_d(tb0, tmin);  // a tie goes to the first child
+      const std::uint32_t near = a_first ? c : c + 1, far = a_first ? c + 1 : c;
+      const double n0 = a_first ? ta0 : tb0, n1 = a_first ? ta1 : tb1;
+      const double f0 = a_first ? tb0 : ta0, f1 = a_first ? tb1 : ta1;
+      if (f0 <= f1 && f1 >= tmin && f0 <= tmax && sp < stack_capacity) {
+        stack_node[sp] = far;
+        stack_t[sp] = max_d(f0, tmin);
+        ++sp;
+      }
+      if (n0 <= n1 && n1 >= tmin && n0 <= tmax && sp < stack_capacity) {
+        stack_node[sp] = near;
+        stack_t[sp] = max_d(n0, tmin);
+        ++sp;
+      }
+    }
+    s.sp[r] = sp;
+    return found;
+  }
+
+  // Traces rays [begin, begin + count) of the batch with scratch s.
+  void trace_chunk(ThreadScratch& s, const Rays& rays, std::size_t begin, std::size_t count, bool any_hit,
+                   nbvh_hit* hits, std::uint8_t* occluded) const {
+    for (std::size_t i = 0; i < count; ++i) {
+      const std::size_t g = begin + i;
+      double o[3], d[3];
+      bool valid = true;
+      double abs_sum = 0;
+      for (int k = 0; k < 3; ++k) {
+        o[k] = rays.origins[3 * g + k];
+        d[k] = rays.directions[3 * g + k];
+        valid = valid && std::isfinite(o[k]) && std::isfinite(d[k]);
+      }
+      abs_sum = (std::fabs(d[0]) + std::fabs(d[1])) + std::fabs(d[2]);
+      valid = valid && abs_sum > 0;
+      const double tmin = rays.tmin ? double(rays.tmin[g]) : 0.0;
+      double tmax = rays.tmax ? double(rays.tmax[g]) : kInf;
+      if (!valid) {  // invalid rays overlap nothing and simply miss
+        for (int k = 0; k < 3; ++k) {
+          o[k] = 0;
+          d[k] = 1;
+        }
+        tmax = -kInf;
+      }
+      for (int k = 0; k < 3; ++k) {
+        s.o[3 * i + k] = o[k];
+        s.d[3 * i + k] = d[k];
+        const double dk = std::fabs(d[k]) < 1e-30 ? std::copysign(1e-30, d[k]) : d[k];
+        s.inv[3 * i + k] = 1.0 / dk;
+      }
+      s.tmin[i] = tmin;
+      s.tmax[i] = tmax;
+      s.best[i] = tmax;
+      s.lod[i] = rays.lods ? rays.lods[g] : finest;
+      s.hit[i] = 0;
+      s.sp[i] = 0;
+      double t0, t1;
+      slab(s.o.data() + 3 * i, s.inv.data() + 3 * i, nodes[0], t0, t1);
+      if (t0 <= t1 && t1 >= tmin && t0 <= tmax) {
+        s.stack_node[i * stack_capacity] = 0;
+        s.stack_t[i * stack_capacity] = max_d(t0, tmin);
+        s.sp[i] = 1;
+      }
+      if (hits) {
+        nbvh_hit& h = hits[g];
+        h.t = std::numeric_limits<float>::infinity();
+        h.normal[0] = h.normal[1] = h.normal[2] = 0;
+        h.albedo[0] = h.albedo[1] = h.albedo[2] = 0;
+        h.hit = 0;
+      }
+    }
+    std::size_t n_active = 0;
+    for (std::size_t i = 0; i < count; ++i)
+      if (s.sp[i]) s.active[n_active++] = std::uint32_t(i);
+
+    const double eps = depth_epsilon, guard = self_hit_guard;
+    while (n_active) {
+      // One round: every active ray to its next leaf.
+      std::size_t n_seg = 0, kept = 0;
+      for (std::size_t a = 0; a < n_active; ++a) {
+        const std::uint32_t r = s.active[a];
+        const std::uint32_t leaf = advance(s, r);
+        if (leaf == std::numeric_limits<std::uint32_t>::max()) continue;
+        s.seg_ray[n_seg] = r;
+        s.seg_node[n_seg] = leaf;
+        ++n_seg;
+        s.active[kept++] = r;
+      }
+      n_active = kept;
+      s.segments += n_seg;
+      // Evaluate the round's leaf chords, 64 at a time.
+      for (std::size_t b0 = 0; b0 < n_seg; b0 += kLanes) {
+        const int nb = int(std::min<std::size_t>(kLanes, n_seg - b0));
+        for (int j = 0; j < nb; ++j) {
+          const std::uint32_t r = s.seg_ray[b0 + j];
+          const double* o = s.o.data() + 3 * r;
+          const double* d = s.d.data() + 3 * r;
+          double ta, tb;
+          slab(o, s.inv.data() + 3 * r, nodes[s.seg_node[b0 + j]], ta, tb);
+          const bool inside = ta < s.tmin[r];  // the ray starts inside the box: reversed chord
+          const double t_from = inside ? tb : ta, t_to = inside ? ta : tb;
+          for (int k = 0; k < 3; ++k) {
+            s.entry[3 * j + k] = float(o[k] + t_from * d[k]);
+            s.exit[3 * j + k] = float(o[k] + t_to * d[k]);
+          }
+          s.seg_ta[j] = ta;
+          s.seg_tb[j] = tb;
+          s.seg_inside[j] = inside;
+        }
+        evaluator.evaluate(s.entry, s.exit, nb, s.eval);
+        const detail::BlockOutput& out = s.eval.out;
+        for (int j = 0; j < nb; ++j) {
+          const std::uint32_t r = s.seg_ray[b0 + j];
+          const double* d = s.d.data() + 3 * r;
+          const double ta = s.seg_ta[j], tb = s.seg_tb[j];
+          const bool inside = s.seg_inside[j];
+          const double length = tb - ta;
+          const double norm = std::sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]);
+          // depth_epsilon is a world length; t is in units of the direction's length.
+          const double step = double(out.depth[j]) * (length + eps / norm);
+          const double t_hit = inside ? tb - step : ta + step;
+          const double tmin = s.tmin[r];
+          const bool accept = out.visibility[j] > 0.5f && t_hit >= tmin && t_hit <= s.best[r] &&
+                              (!inside || t_hit - tmin >= guard * length);
+          if (!accept) continue;
+          s.best[r] = t_hit;
+          s.hit[r] = 1;
+          if (hits) {
+            nbvh_hit& h = hits[begin + r];
+            for (int k = 0; k < 3; ++k) {
+              h.normal[k] = out.normal[k][j];
+              h.albedo[k] = out.albedo[k][j];
+            }
+          }
+          if (any_hit) s.sp[r] = 0;
+        }
+      }
+    }
+    for (std::size_t i = 0; i < count; ++i) {
+      if (hits && s.hit[i]) {
+        hits[begin + i].hit = 1;
+        hits[begin + i].t = float(s.best[i]);
+      }
+      if (occluded) occluded[begin + i] = s.hit[i];
+    }
+  }
+
+  QueryStats trace(const Rays& rays, bool any_hit, nbvh_hit* hits, std::uint8_t* occluded) {
+    if (rays.count == 0) return {};
+    if (!rays.origins || !rays.directions || (!hits && !occluded))
+      throw Error(Status::invalid_argument, "origins, directions and the output array must not be null");
+    if (rays.lods)
+      for (std::size_t i = 0; i < rays.count; ++i)
+        if (rays.lods[i] < 0 || rays.lods[i] > finest)
+          throw Error(Status::invalid_argument, "lod must be in 0.." + std::to_string(finest) + " (ray " +
+                                                    std::to_string(i) + " asks for " + std::to_string(rays.lods[i]) +
+                                                    ")");
+    std::lock_guard<std::mutex> lock(query_mutex);
+    // Enough tasks for every thread to get several (dynamic balance), none larger than the scratch.
+    const std::size_t per_thread = (rays.count + 4 * pool.size() - 1) / (4 * pool.size());
+    const std::size_t size = std::clamp<std::size_t>((per_thread + 15) / 16 * 16, 64, chunk);
+    const std::size_t tasks = (rays.count + size - 1) / size;
+    for (ThreadScratch& s : scratch) s.segments = 0;
+    auto task = [&](std::size_t t, unsigned worker) {
+      const std::size_t begin = t * size;
+      trace_chunk(scratch[worker], rays, begin, std::min(size, rays.count - begin), any_hit, hits, occluded);
+    };
+    pool.for_each(tasks, task);
+    QueryStats stats;
+    for (const ThreadScratch& s : scratch) stats.segments_evaluated += s.segments;
+    return stats;
+  }
+
+  void segment_query(const float* entry, const float* exit, std::size_t n, const SegmentOutputs& out) {
+    if (n == 0) return;
+    if (!entry || !exit) throw Error(Status::invalid_argument, "entry and exit must not be null");
+    std::lock_guard<std::mutex> lock(query_mutex);
+    const std::size_t tasks = (n + kSegmentsPerTask - 1) / kSegmentsPerTask;
+    auto task = [&](std::size_t t, unsigned worker) {
+      ThreadScratch& s = scratch[worker];
+      const std::size_t end = std::min(n, (t + 1) * kSegmentsPerTask);
+      for (std::size_t b0 = t * kSegmentsPerTask; b0 < end; b0 += kLanes) {
+        const int nb = int(std::min<std::size_t>(kLanes, end - b0));
+        evaluator.evaluate(entry + 3 * b0, exit + 3 * b0, nb, s.eval);
+        const detail::BlockOutput& o = s.eval.out;
+        for (int j = 0; j < nb; ++j) {
+          const std::size_t i = b0 + j;
+          if (out.visibility) out.visibility[i] = o.visibility[j];
+          if (out.depth) out.depth[i] = o.depth[j];
+          for (int k = 0; k < 3; ++k) {
+            if (out.normal) out.normal[3 * i + k] = o.normal[k][j];
+            if (out.albedo) out.albedo[3 * i + k] = o.albedo[k][j];
+          }
+        }
+      }
+    };
+    pool.for_each(tasks, task);
+  }
+};
+
+std::unique_ptr<Runtime> Runtime::open(const std::string& path, const OpenOptions& options) {
+  return std::make_unique<Runtime>(Bundle::open(path, options.max_bytes), options);
+}
+
+Runtime::Runtime(Bundle bundle, const OpenOptions& options)
+    : impl_(std::make_unique<Impl>(std::move(bundle), options)) {}
+
+Runtime::~Runtime() = default;
+
+const Bundle& Runtime::bundle() const { return impl_->bundle; }
+unsigned Runtime::threads() const { return impl_->pool.size(); }
+std::uint32_t Runtime::lod_count() const { return impl_->bundle.model().lod_count; }
+const char* Runtime::kernels() const { return impl_->evaluator.kernels(); }
+
+nbvh_bundle_info Runtime::info() const {
+  const Bundle& b = impl_->bundle;
+  const ModelHeader& m = b.model();
+  nbvh_bundle_info info{};
+  info.format_major = b.format_major();
+  info.format_minor = b.format_minor();
+  info.node_count = m.node_count;
+  info.lod_count = m.lod_count;
+  info.levels = m.levels;
+  info.features_per_level = m.features_per_level;
+  info.log2_table_size = m.log2_table_size;
+  info.base_resolution = m.base_resolution;
+  info.points_per_segment = m.points_per_segment;
+  info.mlp_width = m.mlp_width;
+  info.mlp_hidden_layers = m.mlp_hidden_layers;
+  info.threads = impl_->pool.size();
+  info.fp32_weights = impl_->evaluator.fp32() ? 1 : 0;
+  for (int k = 0; k < 3; ++k) {
+    info.bounds_min[k] = b.nodes()[0].bmin[k];
+    info.bounds_max[k] = b.nodes()[0].bmax[k];
+    info.norm_min[k] = m.norm_min[k];
+    info.norm_max[k] = m.norm_max[k];
+  }
+  info.depth_epsilon = m.depth_epsilon;
+  info.normal_scale = m.normal_scale;
+  info.self_hit_guard = m.self_hit_guard;
+  info.file_bytes = b.file_size();
+  info.weight_bytes = b.weights_size();
+  std::uint64_t owned = impl_->evaluator.owned_bytes();
+  for (const ThreadScratch& s : impl_->scratch) owned += s.bytes();
+  info.owned_bytes = owned;
+  return info;
+}
+
+QueryStats Runtime::closest_hit(const Rays& rays, nbvh_hit* out) { return impl_->trace(rays, false, out, nullptr); }
+
+QueryStats Runtime::occluded(const Rays& rays, std::uint8_t* out) { return impl_->trace(rays, true, nullptr, out); }
+
+void Runtime::segment_query(const float* entry, const float* exit, std::size_t n, const SegmentOutputs& out) {
+  impl_->segment_query(entry, exit, n, out);
+}
+
+}  // namespace nbvh
