@@ -77,7 +77,7 @@ def load_rays(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 def cmd_query(args: argparse.Namespace) -> int:
     from nbvh.client.query import NeuralBVH
 
-    runtime = NeuralBVH.open(args.bundle, threads=args.threads)
+    runtime = NeuralBVH.open(args.bundle, threads=args.threads, backend=args.backend)
     o, d, tmin, tmax = load_rays(args.rays)
     out = np.zeros(len(o), HIT_DTYPE)
     if args.any_hit:
@@ -86,7 +86,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         r = runtime.closest_hit(o, d, tmin, tmax, lod=args.lod)
         out["hit"], out["t"], out["normal"], out["albedo"] = r.hit, r.t, r.normal, r.albedo
     np.save(args.output, out)
-    Console(stderr=True).print(f"{len(o)} rays, {out['hit'].mean():.1%} hit -> {args.output}")
+    Console(stderr=True).print(f"{len(o)} rays, {out['hit'].mean():.1%} hit ({runtime.backend}) -> {args.output}")
     return 0
 
 
@@ -103,7 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="hits .npy (fields hit, t, normal, albedo)")
     p.add_argument("--lod", type=int, default=None, help="level of detail (0 = coarsest; default finest)")
     p.add_argument("--any-hit", action="store_true", help="occlusion only (shadow rays)")
-    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = all cores)")
+    p.add_argument("--threads", type=int, default=0, help="query threads (0 = all cores)")
+    p.add_argument("--backend", choices=["auto", "native", "onnxruntime"], default="auto",
+                   help="native C++ runtime (fast path, used when built) or the onnxruntime reference path")
     p.set_defaults(func=cmd_query)
     return parser
 

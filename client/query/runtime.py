@@ -35,22 +35,51 @@ class QueryResult:
     """Leaf segments sent to the network (cost statistics)."""
 
 
+BACKENDS = ("auto", "native", "onnxruntime")
+
+
 class NeuralBVH:
-    """An opened bundle that answers closest-hit and any-hit ray queries."""
+    """An opened bundle that answers closest-hit and any-hit ray queries.
+
+    ``backend``: "native" is the C++ runtime through its C API (the fast path; needs the bundle's file and a built
+    runtime), "onnxruntime" the reference path here, "auto" the native one whenever it can be used."""
 
     def __init__(self, bundle: Bundle | str | os.PathLike, *, threads: int = 0,
-                 chunk: int = DEFAULT_CHUNK) -> None:
+                 chunk: int = DEFAULT_CHUNK, backend: str = "auto") -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}")
         self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
         self.model = self.bundle.model
         self.tree = CutTree.from_records(self.bundle.nodes)
         self.chunk = int(chunk)
+        self.native = None
+        if backend != "onnxruntime":
+            from nbvh.client.query import native
+
+            if native.available() and self.bundle.path is not None:
+                self.native = native.NativeBundle(self.bundle.path, threads)
+            elif backend == "native":
+                raise RuntimeError("the native backend needs a built runtime (scripts/build_runtime.sh) and a bundle "
+                                   "opened from a file")
+        self.backend = "native" if self.native is not None else "onnxruntime"
+        self._threads = threads
+        self._session = None
+
+    @property
+    def session(self) -> ort.InferenceSession:
+        """The onnxruntime session of the reference path (created on first use)."""
+        if self._session is None:
+            self._session = self._create_session(self._threads)
+        return self._session
+
+    def _create_session(self, threads: int) -> ort.InferenceSession:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or os.cpu_count() or 1
         options.inter_op_num_threads = 1
         names = ["grid_table"] + [f"layer{i}" for i in range(len(self.model.tensors) - 1)]
         values = [ort.OrtValue.ortvalue_from_numpy(np.array(self.bundle.tensor(i))) for i in range(len(names))]
         options.add_external_initializers(names, values)
-        self.session = ort.InferenceSession(self.bundle.onnx, options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(self.bundle.onnx, options, providers=["CPUExecutionProvider"])
 
     @classmethod
     def open(cls, path: str | os.PathLike, **kwargs) -> "NeuralBVH":
@@ -62,6 +91,8 @@ class NeuralBVH:
 
     def segment_query(self, entry: np.ndarray, exit_: np.ndarray) -> dict[str, np.ndarray]:
         """Raw network answers for chords: visibility probability, depth fraction, unit normal, albedo."""
+        if self.native is not None:
+            return self.native.segment_query(entry, exit_)
         vis, depth, normal, albedo = self.session.run(
             None, {"entry": np.ascontiguousarray(entry, np.float32), "exit": np.ascontiguousarray(exit_, np.float32)})
         return {"visibility": vis[:, 0], "depth": depth[:, 0], "normal": normal, "albedo": albedo}
@@ -94,6 +125,16 @@ class NeuralBVH:
         tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
         lods = self._lods(lod, n)
+        if self.native is not None:
+            if any_hit:
+                hit = self.native.occluded(o, d, tmin, tmax, lods)
+                return QueryResult(hit, np.where(hit, 0, np.inf).astype(np.float32), np.zeros((n, 3), np.float32),
+                                   np.zeros((n, 3), np.float32))
+            out = self.native.closest_hit(o, d, tmin, tmax, lods)
+            hit = out["hit"].astype(bool)
+            return QueryResult(hit, np.where(hit, out["t"], np.inf).astype(np.float32),
+                               np.where(hit[:, None], out["normal"], 0).astype(np.float32),
+                               np.where(hit[:, None], out["albedo"], 0).astype(np.float32))
         result = QueryResult(np.zeros(n, bool), np.full(n, np.inf, np.float32), np.zeros((n, 3), np.float32),
                              np.zeros((n, 3), np.float32))
         for start in range(0, n, self.chunk):

@@ -73,7 +73,7 @@ def make_runtime(tmp_path, tree: CutTree, *, threshold=-math.inf, depth=0.25, ep
     path = tmp_path / name
     write_bundle(path, BundleManifest(producer="test"), header, records(tree), tensors,
                  analytic_graph(header, threshold, depth))
-    return NeuralBVH(path, chunk=chunk, threads=1)
+    return NeuralBVH(path, chunk=chunk, threads=1, backend="onnxruntime")
 
 
 def random_tree(rng, splits: int, lod_starts=()) -> CutTree:
@@ -340,7 +340,8 @@ def test_open_and_construct_from_bundle(scene, tmp_path):
     rt = make_runtime(tmp_path, tree, threshold=-0.2)
     path = tmp_path / "a.nbvh"
     o, d = rays(np.random.default_rng(40), 50)
-    for other in (NeuralBVH.open(path), NeuralBVH(read_bundle(path)), NeuralBVH(str(path))):
+    for other in (NeuralBVH.open(path, backend="onnxruntime"), NeuralBVH(read_bundle(path), backend="onnxruntime"),
+                  NeuralBVH(str(path), backend="onnxruntime")):
         np.testing.assert_array_equal(other.closest_hit(o, d).t, rt.closest_hit(o, d).t)
     out = rt.segment_query(np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 2.0, 3.0]]))
     assert set(out) == {"visibility", "depth", "normal", "albedo"}

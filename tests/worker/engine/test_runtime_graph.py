@@ -155,7 +155,7 @@ def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 1
 def setup(request, tmp_path_factory):
     tree = random_tree(np.random.default_rng(4), 30, lod_starts=(10,))
     path, tensors = build(tmp_path_factory.mktemp(request.param), request.param, tree)
-    return SimpleNamespace(name=request.param, tree=tree, path=path, tensors=tensors, rt=NeuralBVH(path, threads=1),
+    return SimpleNamespace(name=request.param, tree=tree, path=path, tensors=tensors, rt=NeuralBVH(path, threads=1, backend="onnxruntime"),
                            spec=parse_bundle(path.read_bytes()))
 
 
@@ -281,7 +281,7 @@ def test_closest_hit_equals_brute_force_over_leaves(setup, lod):
 
 
 def test_chunk_sizes_give_identical_results(setup):
-    small = NeuralBVH(setup.path, chunk=7, threads=1)
+    small = NeuralBVH(setup.path, chunk=7, threads=1, backend="onnxruntime")
     rng = np.random.default_rng(8)
     o = rng.uniform(-1.5, 1.5, (400, 3))
     d = rng.normal(size=(400, 3))
@@ -315,3 +315,22 @@ def test_per_ray_lod_array(setup):
         np.testing.assert_array_equal(mixed.normal[sel], single.normal[sel])
     coarse, fine = setup.rt.closest_hit(o, d, lod=0), setup.rt.closest_hit(o, d, lod=1)
     assert (coarse.t != fine.t).any()  # the two cuts really differ
+
+
+def test_native_backend_agrees_with_onnxruntime(setup):
+    from nbvh.client.query import native
+
+    if not native.available():
+        pytest.skip("the C++ runtime is not built (scripts/build_runtime.sh)")
+    fast = NeuralBVH(setup.path, backend="native")
+    assert fast.backend == "native"
+    rng = np.random.default_rng(11)
+    lo, hi = setup.rt.tree.bmin[0], setup.rt.tree.bmax[0]
+    o = rng.uniform(lo - 0.5 * (hi - lo), hi + 0.5 * (hi - lo), (3000, 3))
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a, b = setup.rt.closest_hit(o, d), fast.closest_hit(o, d)
+    assert np.mean(a.hit == b.hit) >= 0.999
+    both = a.hit & b.hit
+    np.testing.assert_allclose(a.t[both], b.t[both], rtol=1e-3, atol=1e-4)
+    np.testing.assert_array_equal(fast.occluded(o, d), b.hit)
