@@ -76,25 +76,6 @@ def make_runtime(tmp_path, tree: CutTree, *, threshold=-math.inf, depth=0.25, ep
     return NeuralBVH(path, chunk=chunk, threads=1, backend="onnxruntime")
 
 
-def random_tree(rng, splits: int, lod_starts=()) -> CutTree:
-    child, lod, leaves = [0], [0], [0]
-    for k in range(splits):
-        parent = leaves.pop(int(rng.integers(len(leaves))))
-        child[parent] = len(child)
-        level = sum(k >= s for s in lod_starts)
-        leaves += [len(child), len(child) + 1]
-        child += [0, 0]
-        lod += [level, level]
-    n = len(child)
-    centre, half = rng.uniform(-1, 1, (n, 3)), rng.uniform(0.15, 0.6, (n, 3))
-    bmin, bmax = centre - half, centre + half
-    for i in range(n - 1, -1, -1):
-        if child[i]:
-            c = child[i]
-            bmin[i], bmax[i] = np.minimum(bmin[c], bmin[c + 1]), np.maximum(bmax[c], bmax[c + 1])
-    return CutTree(bmin.astype(np.float32), bmax.astype(np.float32), np.array(child, np.int64), np.array(lod, np.int64))
-
-
 def unit_box() -> CutTree:
     return CutTree(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.zeros(1, np.int64),
                    np.zeros(1, np.int64))
@@ -157,9 +138,9 @@ def rays(rng, n):
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(tmp_path_factory, random_cut_tree):
     rng = np.random.default_rng(3)
-    tree = random_tree(rng, 30, lod_starts=(10,))
+    tree = random_cut_tree(rng, 30, lod_starts=(10,))
     return tree, make_runtime(tmp_path_factory.mktemp("rt"), tree, threshold=-0.2, depth=0.25)
 
 

@@ -107,25 +107,6 @@ CONFIGS = {
 }
 
 
-def random_tree(rng, splits: int, lod_starts=()) -> CutTree:
-    child, lod, leaves = [0], [0], [0]
-    for k in range(splits):
-        parent = leaves.pop(int(rng.integers(len(leaves))))
-        child[parent] = len(child)
-        level = sum(k >= s for s in lod_starts)
-        leaves += [len(child), len(child) + 1]
-        child += [0, 0]
-        lod += [level, level]
-    n = len(child)
-    centre, half = rng.uniform(-1, 1, (n, 3)), rng.uniform(0.15, 0.6, (n, 3))
-    bmin, bmax = centre - half, centre + half
-    for i in range(n - 1, -1, -1):
-        if child[i]:
-            c = child[i]
-            bmin[i], bmax[i] = np.minimum(bmin[c], bmin[c + 1]), np.maximum(bmax[c], bmax[c + 1])
-    return CutTree(bmin.astype(np.float32), bmax.astype(np.float32), np.array(child, np.int64), np.array(lod, np.int64))
-
-
 def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 15):
     header = ModelHeader(**CONFIGS[name], output_count=8, lod_count=tree.lod_count, node_count=tree.node_count,
                          norm_min=np.full(3, -1.2, np.float32), norm_max=np.array([1.2, 1.3, 1.1], np.float32),
@@ -152,8 +133,8 @@ def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 1
 
 
 @pytest.fixture(scope="module", params=list(CONFIGS))
-def setup(request, tmp_path_factory):
-    tree = random_tree(np.random.default_rng(4), 30, lod_starts=(10,))
+def setup(request, tmp_path_factory, random_cut_tree):
+    tree = random_cut_tree(np.random.default_rng(4), 30, lod_starts=(10,))
     path, tensors = build(tmp_path_factory.mktemp(request.param), request.param, tree)
     return SimpleNamespace(name=request.param, tree=tree, path=path, tensors=tensors, rt=NeuralBVH(path, threads=1, backend="onnxruntime"),
                            spec=parse_bundle(path.read_bytes()))
