@@ -7,6 +7,13 @@ scripts/bootstrap.sh
 export NBVH_TEST_ASSETS=${NBVH_TEST_ASSETS:-../shared/assets}
 if [ -f client/runtime/CMakeLists.txt ]; then
   scripts/build_runtime.sh build/runtime Release
+  # A small trained bundle for the C++ tests that need a real network (the Embree adapter's).
+  if [ ! -f build/test-bundles/sample_scene.nbvh ]; then
+    .venv/bin/nbvh-worker sample-asset build/test-bundles/sample >/dev/null
+    .venv/bin/nbvh-worker -q compress build/test-bundles/sample/sample_scene.glb \
+      -o build/test-bundles/sample_scene.nbvh --preset tiny --steps 120 >/dev/null
+  fi
+  export NBVH_TEST_BUNDLE=$PWD/build/test-bundles/sample_scene.nbvh
   ctest --test-dir build/runtime --output-on-failure
   if [ "${CI:-}" = "true" ]; then
     scripts/build_runtime.sh build/runtime-sanitize Debug -DNBVH_SANITIZE=ON

@@ -1,0 +1,333 @@
+// nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles and OBJ triangle meshes.
+//
+//   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.pfm (linear float RGB)
+//   options: --width W --height H --spp N --bounces B --seed S --threads T
+//
+// Scene (JSON, paths relative to the scene file; see docs/runtime.md "Embree adapter and nbvh-trace"):
+//   {"image": {"width": 320, "height": 240, "spp": 16, "bounces": 3, "seed": 1},
+//    "camera": {"position": [x,y,z], "look_at": [x,y,z], "up": [0,1,0], "fov_deg": 40},  // optional: auto-framed
+//    "environment": [r,g,b], "ray_epsilon": 1e-4,  // bounce-origin offset, fraction of the scene radius
+//    "objects": [{"bundle": "a.nbvh", "transform": [16 floats, row-major], "lod": -1},
+//                {"obj": "m.obj", "transform": [...], "albedo": [r,g,b]}]}
+// Diffuse (Lambertian) surfaces only, lit by the constant environment; fixed seed, so renders are reproducible.
+#include <embree3/rtcore.h>
+#include <tiny_obj_loader.h>
+#define STB_IMAGE_WRITE_IMPLEMENTATION
+#include <stb/stb_image_write.h>
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <limits>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <stdexcept>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "nbvh/embree_adapter.hpp"
+
+namespace {
+
+using json = nlohmann::json;
+using Vec = std::array<float, 3>;
+using Mat = std::array<float, 16>;
+
+Vec add(Vec a, Vec b) { return {a[0] + b[0], a[1] + b[1], a[2] + b[2]}; }
+Vec sub(Vec a, Vec b) { return {a[0] - b[0], a[1] - b[1], a[2] - b[2]}; }
+Vec mul(Vec a, float s) { return {a[0] * s, a[1] * s, a[2] * s}; }
+Vec mul(Vec a, Vec b) { return {a[0] * b[0], a[1] * b[1], a[2] * b[2]}; }
+float dot(Vec a, Vec b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+Vec cross(Vec a, Vec b) { return {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]}; }
+Vec normalize(Vec a) {
+  const float l = std::sqrt(dot(a, a));
+  return l > 0 ? mul(a, 1.f / l) : a;
+}
+
+Vec vec3(const json& j, Vec fallback) {
+  if (j.is_null()) return fallback;
+  if (!j.is_array() || j.size() != 3) throw std::runtime_error("expected a 3-vector: " + j.dump());
+  return {j[0].get<float>(), j[1].get<float>(), j[2].get<float>()};
+}
+Mat mat4(const json& j) {
+  Mat m{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  if (j.is_null()) return m;
+  if (!j.is_array() || j.size() != 16) throw std::runtime_error("transform must be 16 numbers (row-major 4x4)");
+  for (int i = 0; i < 16; ++i) m[i] = j[i].get<float>();
+  return m;
+}
+
+// PCG32 (O'Neill), one stream per pixel sample: renders do not depend on the thread count.
+struct Rng {
+  std::uint64_t state;
+  Rng(std::uint64_t seed, std::uint64_t pixel, std::uint64_t sample) {
+    std::uint64_t z = seed * 0x9E3779B97F4A7C15ull ^ (pixel * 0xBF58476D1CE4E5B9ull) ^ (sample * 0x94D049BB133111EBull);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    state = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    next();
+  }
+  std::uint32_t next() {
+    const std::uint64_t old = state;
+    state = old * 6364136223846793005ull + 1442695040888963407ull;
+    const std::uint32_t x = std::uint32_t(((old >> 18) ^ old) >> 27), r = std::uint32_t(old >> 59);
+    return (x >> r) | (x << ((32 - r) & 31));
+  }
+  float uniform() { return float(next() >> 8) * (1.f / 16777216.f); }
+};
+
+struct Camera {
+  Vec position, forward, right, up;
+  float tan_half;
+};
+
+struct Scene {
+  RTCDevice device = nullptr;
+  RTCScene scene = nullptr;
+  std::vector<std::unique_ptr<nbvh::embree::NeuralGeometry>> neural;
+  std::vector<Vec> albedo;        // by geomID (triangle meshes)
+  std::vector<bool> is_neural;    // by geomID
+  Vec environment{1, 1, 1};
+  ~Scene() {
+    neural.clear();
+    if (scene) rtcReleaseScene(scene);
+    if (device) rtcReleaseDevice(device);
+  }
+};
+
+void set_slot(Scene& s, unsigned id, bool neural, Vec albedo) {
+  if (s.albedo.size() <= id) {
+    s.albedo.resize(id + 1);
+    s.is_neural.resize(id + 1);
+  }
+  s.albedo[id] = albedo;
+  s.is_neural[id] = neural;
+}
+
+void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
+  tinyobj::attrib_t attrib;
+  std::vector<tinyobj::shape_t> shapes;
+  std::vector<tinyobj::material_t> materials;
+  std::string warn, err;
+  if (!tinyobj::LoadObj(&attrib, &shapes, &materials, &warn, &err, path.c_str(), nullptr, true))
+    throw std::runtime_error("cannot load " + path + ": " + err);
+  const std::size_t nv = attrib.vertices.size() / 3;
+  std::size_t nt = 0;
+  for (const auto& sh : shapes) nt += sh.mesh.indices.size() / 3;
+  RTCGeometry g = rtcNewGeometry(s.device, RTC_GEOMETRY_TYPE_TRIANGLE);
+  auto* v = static_cast<float*>(
+      rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), nv));
+  for (std::size_t i = 0; i < nv; ++i) {
+    const float* p = &attrib.vertices[3 * i];
+    for (int r = 0; r < 3; ++r) v[3 * i + r] = m[4 * r] * p[0] + m[4 * r + 1] * p[1] + m[4 * r + 2] * p[2] + m[4 * r + 3];
+  }
+  auto* idx = static_cast<unsigned*>(
+      rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), nt));
+  std::size_t k = 0;
+  for (const auto& sh : shapes)
+    for (const auto& ix : sh.mesh.indices) idx[k++] = unsigned(ix.vertex_index);
+  rtcCommitGeometry(g);
+  set_slot(s, rtcAttachGeometry(s.scene, g), false, albedo);
+  rtcReleaseGeometry(g);
+  std::printf("  obj    %s: %zu vertices, %zu triangles\n", path.c_str(), nv, nt);
+}
+
+std::string resolve(const std::string& base, const std::string& p) {
+  if (p.empty() || p[0] == '/') return p;
+  const auto slash = base.find_last_of('/');
+  return slash == std::string::npos ? p : base.substr(0, slash + 1) + p;
+}
+
+struct Settings {
+  int width = 320, height = 240, spp = 16, bounces = 3, threads = 0;
+  std::uint64_t seed = 1;
+};
+
+Vec trace(const Scene& s, Vec o, Vec d, int bounces, float eps, Rng& rng, std::uint64_t& rays) {
+  Vec radiance{0, 0, 0}, beta{1, 1, 1};
+  for (int depth = 0;; ++depth) {
+    nbvh::embree::HitAttributes attr;
+    nbvh::embree::IntersectContext ctx(&attr);
+    RTCRayHit rh{};
+    rh.ray.org_x = o[0], rh.ray.org_y = o[1], rh.ray.org_z = o[2];
+    rh.ray.dir_x = d[0], rh.ray.dir_y = d[1], rh.ray.dir_z = d[2];
+    rh.ray.tnear = 0.f;
+    rh.ray.tfar = std::numeric_limits<float>::infinity();
+    rh.ray.mask = 0xffffffffu;
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    rtcIntersect1(s.scene, ctx.embree(), &rh);
+    ++rays;
+    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return add(radiance, mul(beta, s.environment));
+    if (depth == bounces) return radiance;
+    const unsigned id = rh.hit.geomID;
+    const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]} : s.albedo[id];
+    Vec n = normalize({rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z});
+    if (dot(n, d) > 0) n = mul(n, -1.f);
+    beta = mul(beta, albedo);
+    if (std::max({beta[0], beta[1], beta[2]}) <= 0.f) return radiance;
+    o = add(add(o, mul(d, rh.ray.tfar)), mul(n, eps));
+    // Cosine-weighted direction about n (the Lambertian pdf cancels cos/pi).
+    const float r1 = rng.uniform(), r2 = rng.uniform();
+    const float phi = 6.2831853f * r1, sr = std::sqrt(r2);
+    const Vec t = normalize(std::fabs(n[0]) > 0.5f ? cross(n, {0, 1, 0}) : cross(n, {1, 0, 0}));
+    const Vec b = cross(n, t);
+    d = normalize(add(add(mul(t, std::cos(phi) * sr), mul(b, std::sin(phi) * sr)), mul(n, std::sqrt(1.f - r2))));
+  }
+}
+
+void write_pfm(const std::string& path, int w, int h, const std::vector<float>& rgb) {
+  std::ofstream f(path, std::ios::binary);
+  f << "PF\n" << w << " " << h << "\n-1.0\n";  // negative scale: little-endian; rows bottom to top
+  for (int y = h - 1; y >= 0; --y) f.write(reinterpret_cast<const char*>(&rgb[std::size_t(y) * w * 3]), w * 3 * 4);
+  if (!f) throw std::runtime_error("cannot write " + path);
+}
+
+std::uint8_t to_srgb8(float v) {
+  v = std::min(std::max(v, 0.f), 1.f);
+  v = v <= 0.0031308f ? 12.92f * v : 1.055f * std::pow(v, 1.f / 2.4f) - 0.055f;
+  return std::uint8_t(std::lround(v * 255.f));
+}
+
+int run(int argc, char** argv) {
+  if (argc < 3) {
+    std::fprintf(stderr,
+                 "usage: nbvh-trace scene.json out [--width W] [--height H] [--spp N] [--bounces B] [--seed S]"
+                 " [--threads T]\n  writes out.png (sRGB) and out.pfm (linear)\n");
+    return 2;
+  }
+  const std::string scene_path = argv[1], out = argv[2];
+  std::ifstream in(scene_path);
+  if (!in) throw std::runtime_error("cannot read " + scene_path);
+  const json doc = json::parse(in);
+
+  Settings cfg;
+  const json img = doc.value("image", json::object());
+  cfg.width = img.value("width", cfg.width);
+  cfg.height = img.value("height", cfg.height);
+  cfg.spp = img.value("spp", cfg.spp);
+  cfg.bounces = img.value("bounces", cfg.bounces);
+  cfg.seed = img.value("seed", cfg.seed);
+  for (int i = 3; i < argc; i += 2) {
+    const std::string k = argv[i];
+    if (i + 1 >= argc) throw std::runtime_error("option " + k + " needs a value");
+    const long v = std::stol(argv[i + 1]);
+    if (k == "--width") cfg.width = int(v);
+    else if (k == "--height") cfg.height = int(v);
+    else if (k == "--spp") cfg.spp = int(v);
+    else if (k == "--bounces") cfg.bounces = int(v);
+    else if (k == "--seed") cfg.seed = std::uint64_t(v);
+    else if (k == "--threads") cfg.threads = int(v);
+    else throw std::runtime_error("unknown option " + k);
+  }
+  if (cfg.width <= 0 || cfg.height <= 0 || cfg.spp <= 0 || cfg.bounces < 0) throw std::runtime_error("bad image settings");
+  const unsigned threads = cfg.threads > 0 ? unsigned(cfg.threads) : std::max(1u, std::thread::hardware_concurrency());
+
+  Scene s;
+  s.device = rtcNewDevice(("threads=" + std::to_string(threads)).c_str());
+  if (!s.device) throw std::runtime_error("rtcNewDevice failed");
+  s.scene = rtcNewScene(s.device);
+  s.environment = vec3(doc.value("environment", json()), s.environment);
+  std::printf("scene %s\n", scene_path.c_str());
+  for (const json& o : doc.at("objects")) {
+    const Mat m = mat4(o.value("transform", json()));
+    if (o.contains("bundle")) {
+      const std::string p = resolve(scene_path, o["bundle"].get<std::string>());
+      nbvh::OpenOptions opt;
+      opt.threads = 1;  // the renderer's threads share the handle; it serialises its queries
+      auto rt = std::shared_ptr<nbvh::Runtime>(nbvh::Runtime::open(p, opt));
+      nbvh::embree::GeometryOptions go;
+      go.transform = m;
+      go.lod = o.value("lod", -1);
+      s.neural.push_back(std::make_unique<nbvh::embree::NeuralGeometry>(s.device, rt, go));
+      set_slot(s, s.neural.back()->attach(s.scene), true, {0, 0, 0});
+      std::printf("  bundle %s: %u nodes, %u LoDs, kernels %s\n", p.c_str(), rt->info().node_count, rt->lod_count(),
+                  rt->kernels());
+    } else if (o.contains("obj")) {
+      add_obj(s, resolve(scene_path, o["obj"].get<std::string>()), m, vec3(o.value("albedo", json()), {0.7f, 0.7f, 0.7f}));
+    } else {
+      throw std::runtime_error("object needs \"bundle\" or \"obj\": " + o.dump());
+    }
+  }
+  rtcCommitScene(s.scene);
+  RTCBounds sb;
+  rtcGetSceneBounds(s.scene, &sb);
+  const Vec lo{sb.lower_x, sb.lower_y, sb.lower_z}, hi{sb.upper_x, sb.upper_y, sb.upper_z};
+  const Vec center = mul(add(lo, hi), 0.5f);
+  const float radius = 0.5f * std::sqrt(dot(sub(hi, lo), sub(hi, lo)));
+  if (!(radius > 0) || !std::isfinite(radius)) throw std::runtime_error("empty scene");
+
+  const json cj = doc.value("camera", json::object());
+  const float fov = cj.value("fov_deg", 40.f);
+  const Vec look = vec3(cj.value("look_at", json()), center);
+  const Vec pos = vec3(cj.value("position", json()), add(center, {0.f, 0.35f * radius, radius / std::tan(fov * 0.00872665f) * 1.1f}));
+  const Vec upv = vec3(cj.value("up", json()), {0, 1, 0});
+  Camera cam;
+  cam.position = pos;
+  cam.forward = normalize(sub(look, pos));
+  cam.right = normalize(cross(cam.forward, upv));
+  cam.up = cross(cam.right, cam.forward);
+  cam.tan_half = std::tan(fov * 0.00872665f);  // degrees -> half-angle radians
+  // Offset of bounce origins along the normal, as a fraction of the scene radius.
+  const float eps = doc.value("ray_epsilon", 1e-4f) * radius;
+
+  std::vector<float> image(std::size_t(cfg.width) * cfg.height * 3, 0.f);
+  std::atomic<int> next_row{0};
+  std::atomic<std::uint64_t> total_rays{0};
+  const auto t0 = std::chrono::steady_clock::now();
+  auto worker = [&] {
+    std::uint64_t rays = 0;
+    for (int y; (y = next_row.fetch_add(1)) < cfg.height;) {
+      for (int x = 0; x < cfg.width; ++x) {
+        const std::uint64_t pixel = std::uint64_t(y) * cfg.width + x;
+        Vec sum{0, 0, 0};
+        for (int smp = 0; smp < cfg.spp; ++smp) {
+          Rng rng(cfg.seed, pixel, std::uint64_t(smp));
+          const float aspect = float(cfg.width) / float(cfg.height);
+          const float px = (2.f * (x + rng.uniform()) / cfg.width - 1.f) * cam.tan_half * aspect;
+          const float py = (1.f - 2.f * (y + rng.uniform()) / cfg.height) * cam.tan_half;
+          const Vec d = normalize(add(cam.forward, add(mul(cam.right, px), mul(cam.up, py))));
+          sum = add(sum, trace(s, cam.position, d, cfg.bounces, eps, rng, rays));
+        }
+        for (int c = 0; c < 3; ++c) image[pixel * 3 + c] = sum[c] / float(cfg.spp);
+      }
+    }
+    total_rays += rays;
+  };
+  std::vector<std::thread> pool;
+  for (unsigned i = 1; i < threads; ++i) pool.emplace_back(worker);
+  worker();
+  for (auto& t : pool) t.join();
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+  std::vector<std::uint8_t> ldr(image.size());
+  for (std::size_t i = 0; i < image.size(); ++i) ldr[i] = to_srgb8(image[i]);
+  if (!stbi_write_png((out + ".png").c_str(), cfg.width, cfg.height, 3, ldr.data(), cfg.width * 3))
+    throw std::runtime_error("cannot write " + out + ".png");
+  write_pfm(out + ".pfm", cfg.width, cfg.height, image);
+  std::uint64_t failures = 0;
+  for (const auto& g : s.neural) failures += g->failures();
+  std::printf("rendered %dx%d, %d spp, %d bounces, seed %llu on %u threads: %.2f s, %llu rays (%.0f rays/s)%s\n",
+              cfg.width, cfg.height, cfg.spp, cfg.bounces, (unsigned long long)cfg.seed, threads, secs,
+              (unsigned long long)total_rays.load(), total_rays.load() / std::max(secs, 1e-9),
+              failures ? " (neural query failures!)" : "");
+  std::printf("wrote %s.png and %s.pfm\n", out.c_str(), out.c_str());
+  return failures ? 1 : 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  try {
+    return run(argc, argv);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "nbvh-trace: %s\n", e.what());
+    return 1;
+  }
+}
