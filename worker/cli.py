@@ -189,13 +189,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    # -q is accepted after the command too (scripts pass their arguments after it); SUPPRESS keeps the value
+    # given before the command when it is not repeated.
+    quiet = argparse.ArgumentParser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bar")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("compress", help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
+    p = sub.add_parser("compress", parents=[quiet],
+                       help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     _add_compress_options(p)
     p.set_defaults(func=cmd_compress)
-    p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
+    p = sub.add_parser("eval", parents=[quiet],
+                       help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
     p.add_argument("asset", type=Path, nargs="?")
     p.add_argument("--scene", type=Path, help="hybrid scene JSON (bundles + triangle assets) instead")
@@ -208,10 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
     p.set_defaults(func=cmd_eval)
-    p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
+    p = sub.add_parser("sample-asset", parents=[quiet], help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_sample_asset)
-    p = sub.add_parser("demo", help="main job: sample asset -> bundle -> queries -> summary")
+    p = sub.add_parser("demo", parents=[quiet], help="main job: sample asset -> bundle -> queries -> summary")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--usd", action="store_true", help="compress the USD version of the sample instead of the GLB")
     _add_compress_options(p)

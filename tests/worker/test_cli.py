@@ -71,3 +71,11 @@ def test_sample_asset_glb_and_usd_agree(sample):
     assert glb.scene.triangle_count == usd.scene.triangle_count > 5000
     assert glb.report.textures and usd.report.textures and not usd.report.missing_textures
     np.testing.assert_allclose(glb.scene.bounds()[0], usd.scene.bounds()[0], atol=1e-5)
+
+
+def test_quiet_flag_before_or_after_the_command():
+    from nbvh.worker.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["-q", "demo"]).quiet and parser.parse_args(["demo", "-q"]).quiet
+    assert not parser.parse_args(["demo"]).quiet
