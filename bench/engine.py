@@ -24,7 +24,7 @@ from nbvh.client.query import NeuralBVH
 from nbvh.worker.assets import load_asset
 from nbvh.worker.cli import config_from_args, _add_compress_options
 from nbvh.worker.engine.pipeline import compress_asset
-from nbvh.worker.engine.preview import render_comparison
+from nbvh.worker.fidelity.preview import render_comparison
 from nbvh.worker.oracle import EmbreeOracle
 
 DEFAULT_ASSETS = ["medium/stanford-bunny.obj", "medium/armadillo_100k.obj", "medium/stanford_dragon_vrip_res2.ply"]

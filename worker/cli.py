@@ -127,7 +127,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """The main job on the embedded default: sample asset -> bundle -> ray queries -> summary."""
     from nbvh.client.query import NeuralBVH
     from nbvh.worker.assets import load_asset
-    from nbvh.worker.engine.preview import render_comparison
+    from nbvh.worker.fidelity.preview import render_comparison
     from nbvh.worker.oracle import EmbreeOracle
     from nbvh.worker.sample_asset import write_sample_asset
 

@@ -39,10 +39,15 @@ def compare(runtime: NeuralBVH, oracle: EmbreeOracle, origins: np.ndarray, direc
     """Closest-hit queries through the bundle vs Embree on the original triangles."""
     ref = oracle.closest_hit(origins.astype(np.float32), directions.astype(np.float32))
     got = runtime.closest_hit(origins, directions, lod=lod)
+    return compare_hits(ref, got, diag, runtime.lod_count - 1 if lod is None else lod)
+
+
+def compare_hits(ref, got, diag: float, lod: int = 0) -> AccuracyReport:
+    """Agreement of two answers to the same rays (anything with hit, t, normal, albedo arrays)."""
     both = ref.hit & got.hit
     depth = float(np.mean(np.abs(got.t[both] - ref.t[both])) / diag) if both.any() else float("nan")
     cos = np.clip(np.sum(got.normal[both] * ref.normal[both], axis=1), -1, 1)
     normal = float(np.degrees(np.arccos(cos)).mean()) if both.any() else float("nan")
     albedo = float(np.abs(got.albedo[both] - ref.albedo[both]).mean()) if both.any() else float("nan")
-    return AccuracyReport(len(origins), runtime.lod_count - 1 if lod is None else lod,
-                          float(np.mean(ref.hit == got.hit)), depth, normal, albedo, int(both.sum()))
+    return AccuracyReport(len(ref.hit), lod, float(np.mean(ref.hit == got.hit)), depth, normal, albedo,
+                          int(both.sum()))

@@ -17,7 +17,7 @@ from nbvh.client.bundle import read_bundle
 from nbvh.client.query import NeuralBVH
 from nbvh.worker.assets import load_asset
 from nbvh.worker.bvh import build_bvh
-from nbvh.worker.engine.evaluate import compare, held_out_rays
+from nbvh.worker.engine.evaluate import compare, compare_hits, held_out_rays
 from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
 from nbvh.worker.fidelity.exr_io import write_exr
 from nbvh.worker.fidelity.hybrid import HybridScene
@@ -142,14 +142,8 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
 
 
 def _held_out_triangles(test: EmbreeOracle, ref: EmbreeOracle, origins, dirs, diagonal: float) -> dict:
-    a = ref.closest_hit(origins.astype(np.float32), dirs.astype(np.float32))
-    b = test.closest_hit(origins.astype(np.float32), dirs.astype(np.float32))
-    both = a.hit & b.hit
-    cos = np.clip(np.sum(a.normal[both] * b.normal[both], axis=1), -1, 1)
-    return {"rays": len(origins), "hit_agreement": float(np.mean(a.hit == b.hit)),
-            "depth_error_rel_diag": float(np.mean(np.abs(a.t[both] - b.t[both])) / diagonal) if both.any() else None,
-            "normal_error_deg": float(np.degrees(np.arccos(cos)).mean()) if both.any() else None,
-            "albedo_mae": float(np.abs(a.albedo[both] - b.albedo[both]).mean()) if both.any() else None}
+    o32, d32 = origins.astype(np.float32), dirs.astype(np.float32)
+    return compare_hits(ref.closest_hit(o32, d32), test.closest_hit(o32, d32), diagonal).__dict__
 
 
 def evaluate_scene(scene_path: str | os.PathLike, out_dir: str | os.PathLike, config: EvalConfig = EvalConfig(),
