@@ -1,4 +1,4 @@
-"""``nbvh``: the SDK's command line (inspect a bundle, query it with rays)."""
+"""``nbvh``: the SDK's command line (inspect a bundle, query it with rays, submit and follow jobs)."""
 from __future__ import annotations
 
 import argparse
@@ -12,7 +12,9 @@ from google.protobuf import json_format
 from rich.console import Console
 from rich.table import Table
 
+from nbvh.client.api.errors import ApiError
 from nbvh.client.bundle import BundleError, read_bundle
+from nbvh.client.jobs_cli import add_commands as add_job_commands
 
 HIT_DTYPE = np.dtype([("hit", "?"), ("t", "<f4"), ("normal", "<f4", 3), ("albedo", "<f4", 3)])
 """Record of ``nbvh query``'s output .npy (one per input ray)."""
@@ -91,7 +93,8 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nbvh", description="nbvh SDK: inspect and query N-BVH bundles")
+    parser = argparse.ArgumentParser(prog="nbvh", description="nbvh SDK: inspect and query N-BVH bundles; "
+                                                                "submit assets to the compression service")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("inspect", help="validate a bundle and print its manifest, sections and quality")
     p.add_argument("bundle", type=Path)
@@ -107,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["auto", "native", "onnxruntime"], default="auto",
                    help="native C++ runtime (fast path, used when built) or the onnxruntime reference path")
     p.set_defaults(func=cmd_query)
+    add_job_commands(sub)
     return parser
 
 
@@ -114,7 +118,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (BundleError, ValueError, OSError) as exc:
+    except (BundleError, ApiError, ValueError, OSError) as exc:
         Console(stderr=True).print(f"[red]error:[/red] {exc}")
         return 2
 

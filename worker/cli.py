@@ -186,6 +186,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run_job(args: argparse.Namespace) -> int:
+    from nbvh.worker.jobs.runner import main as run_job_main
+
+    return run_job_main(args.job_dir, args.events_fd)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -222,6 +228,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--usd", action="store_true", help="compress the USD version of the sample instead of the GLB")
     _add_compress_options(p)
     p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("run-job", help="run one service job (started by the server's dispatcher, one per process)")
+    p.add_argument("job_dir", type=Path, help="folder holding job.json; results go to its out/")
+    p.add_argument("--events-fd", type=int, required=True, help="file descriptor for JSON-line job events")
+    p.set_defaults(func=cmd_run_job)
     return parser
 
 

@@ -1,0 +1,120 @@
+"""The asyncio client (grpc.aio), for tools that already run an event loop. Same methods as :class:`Client`."""
+from __future__ import annotations
+
+import asyncio
+import os
+from pathlib import Path
+from typing import AsyncIterator, Callable, Optional
+
+import grpc
+
+from nbvh.client.api.errors import ApiError, from_rpc_error
+from nbvh.client.api.settings import ClientSettings
+from nbvh.client.api.sync_client import TERMINAL_EVENTS, _file_sha256, channel_options, credentials_for
+from nbvh.client.api.upload import UploadProgress, make_spec, prepare_upload, request_stream
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
+
+
+class AsyncClient:
+    def __init__(self, server: Optional[str] = None, token: Optional[str] = None, *, profile: Optional[str] = None,
+                 ca_file: Optional[str] = None):
+        self.settings = ClientSettings.resolve(server, token, profile, ca_file)
+        creds = credentials_for(self.settings)
+        self._channel = grpc.aio.secure_channel(self.settings.target, creds, channel_options()) if creds else \
+            grpc.aio.insecure_channel(self.settings.target, channel_options())
+        self._stub = pb_grpc.CompressionServiceStub(self._channel)
+        self._metadata = (("authorization", f"Bearer {self.settings.token}"),) if self.settings.token else ()
+
+    async def close(self) -> None:
+        await self._channel.close()
+
+    async def __aenter__(self) -> "AsyncClient":
+        return self
+
+    async def __aexit__(self, *_exc) -> None:
+        await self.close()
+
+    async def _call(self, method, request):
+        try:
+            return await method(request, metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise from_rpc_error(exc) from None
+
+    async def submit(self, asset: str | os.PathLike, spec: Optional[pb.JobSpec] = None, *, root_file: str = "",
+                     on_upload: Optional[UploadProgress] = None, **spec_fields) -> pb.Job:
+        full_spec = make_spec(spec, **spec_fields)
+        with prepare_upload(asset, root_file) as upload:
+            try:
+                return await self._stub.CreateJob(request_stream(upload, full_spec, on_upload),
+                                                  metadata=self._metadata)
+            except grpc.RpcError as exc:
+                raise from_rpc_error(exc) from None
+
+    async def get(self, job_id: str) -> pb.Job:
+        return await self._call(self._stub.GetJob, pb.GetJobRequest(id=job_id))
+
+    async def list(self, filter: str = "", page_size: int = 50) -> AsyncIterator[pb.Job]:
+        token = ""
+        while True:
+            page = await self._call(self._stub.ListJobs, pb.ListJobsRequest(page_size=page_size, page_token=token,
+                                                                            filter=filter))
+            for job in page.jobs:
+                yield job
+            token = page.next_page_token
+            if not token:
+                return
+
+    async def watch(self, job_id: str, after_sequence: int = 0) -> AsyncIterator[pb.JobEvent]:
+        last, retries = after_sequence, 0
+        while True:
+            try:
+                async for event in self._stub.WatchJob(pb.WatchJobRequest(id=job_id, after_sequence=last),
+                                                       metadata=self._metadata):
+                    last, retries = event.sequence, 0
+                    yield event
+                    if event.type in TERMINAL_EVENTS:
+                        return
+                return
+            except grpc.RpcError as exc:
+                if exc.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.INTERNAL) or retries >= 30:
+                    raise from_rpc_error(exc) from None
+                retries += 1
+                await asyncio.sleep(min(2.0, 0.2 * retries))
+
+    async def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None) -> pb.Job:
+        async for event in self.watch(job_id):
+            if on_event:
+                on_event(event)
+        return await self.get(job_id)
+
+    async def cancel(self, job_id: str) -> pb.Job:
+        return await self._call(self._stub.CancelJob, pb.CancelJobRequest(id=job_id))
+
+    async def delete(self, job_id: str) -> None:
+        await self._call(self._stub.DeleteJob, pb.DeleteJobRequest(id=job_id))
+
+    async def report(self, job_id: str) -> pb.Report:
+        return await self._call(self._stub.GetReport, pb.GetReportRequest(id=job_id))
+
+    async def download(self, job_id: str, out: str | os.PathLike) -> Path:
+        """Whole-file download to ``out`` via ``out.part`` with the sha256 checked (resumes a previous .part)."""
+        out = Path(out)
+        part = out.with_name(out.name + ".part")
+        offset = part.stat().st_size if part.exists() else 0
+        expected = ""
+        try:
+            with open(part, "ab") as f:
+                async for chunk in self._stub.DownloadBundle(pb.DownloadBundleRequest(id=job_id, offset=offset),
+                                                             metadata=self._metadata):
+                    f.write(chunk.data)
+                    offset += len(chunk.data)
+                    expected = chunk.sha256
+        except grpc.RpcError as exc:
+            raise from_rpc_error(exc) from None
+        expected = expected or (await self.get(job_id)).bundle.sha256
+        if _file_sha256(part) != expected:
+            part.unlink(missing_ok=True)
+            raise ApiError("DATA_LOSS", "downloaded bundle does not match its sha256; download again")
+        os.replace(part, out)
+        return out

@@ -1,0 +1,92 @@
+"""What both clients send: the JobSpec from keyword arguments, and the asset (a file, or a folder zipped on the
+fly) as an UploadHeader followed by chunks."""
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import zipfile
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Optional
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+CHUNK_BYTES = 1 << 20
+UploadProgress = Callable[[int, int], None]
+"""Called with (bytes sent, total bytes)."""
+
+_DEVICES = {"": pb.DEVICE_UNSPECIFIED, "auto": pb.DEVICE_UNSPECIFIED, "cpu": pb.DEVICE_CPU, "gpu": pb.DEVICE_GPU,
+            "cuda": pb.DEVICE_GPU}
+
+
+def make_spec(spec: Optional[pb.JobSpec] = None, *, preset: str = "", max_bytes: int = 0, target_flip: float = 0.0,
+              lods: int = 0, nodes: int = 0, table_log2: int = 0, steps: int = 0, seed: int = 0, name: str = "",
+              labels: Optional[dict[str, str]] = None, device: str = "") -> pb.JobSpec:
+    out = pb.JobSpec()
+    if spec is not None:
+        out.CopyFrom(spec)
+    for field, value in (("preset", preset), ("max_bytes", max_bytes), ("target_flip", target_flip),
+                         ("lods", lods), ("nodes", nodes), ("table_log2", table_log2), ("steps", steps),
+                         ("seed", seed), ("display_name", name)):
+        if value:
+            setattr(out, field, value)
+    out.labels.update(labels or {})
+    if device.lower() not in _DEVICES:
+        raise ValueError(f"device must be one of auto, cpu, gpu; got {device!r}")
+    if device:
+        out.device = _DEVICES[device.lower()]
+    return out
+
+
+@dataclass
+class PreparedUpload:
+    path: Path
+    filename: str
+    root_file: str
+    size: int
+    sha256: str
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(CHUNK_BYTES):
+            h.update(block)
+    return h.hexdigest()
+
+
+@contextmanager
+def prepare_upload(asset: str | os.PathLike, root_file: str = "") -> Iterator[PreparedUpload]:
+    """A file is sent as is; a folder is zipped into a temporary file (``root_file`` names the asset inside)."""
+    asset = Path(asset)
+    if asset.is_dir():
+        if not root_file:
+            raise ValueError(f"{asset} is a folder: name the asset file inside it (root_file)")
+        if not (asset / root_file).is_file():
+            raise ValueError(f"{asset / root_file} does not exist")
+        with tempfile.TemporaryDirectory(prefix="nbvh-upload-") as tmp:
+            archive = Path(tmp) / f"{asset.name or 'asset'}.zip"
+            with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as z:
+                for path in sorted(asset.rglob("*")):
+                    if path.is_file() and not path.is_symlink():
+                        z.write(path, path.relative_to(asset).as_posix())
+            yield PreparedUpload(archive, archive.name, root_file, archive.stat().st_size, _digest(archive))
+        return
+    if not asset.is_file():
+        raise FileNotFoundError(f"{asset} does not exist")
+    yield PreparedUpload(asset, asset.name, root_file, asset.stat().st_size, _digest(asset))
+
+
+def request_stream(upload: PreparedUpload, spec: pb.JobSpec, on_progress: Optional[UploadProgress] = None,
+                   chunk_bytes: int = CHUNK_BYTES) -> Iterator[pb.CreateJobRequest]:
+    yield pb.CreateJobRequest(header=pb.UploadHeader(spec=spec, filename=upload.filename, root_file=upload.root_file,
+                                                     size=upload.size, sha256=upload.sha256))
+    sent = 0
+    with open(upload.path, "rb") as f:
+        while block := f.read(chunk_bytes):
+            sent += len(block)
+            yield pb.CreateJobRequest(chunk=block)
+            if on_progress:
+                on_progress(sent, upload.size)

@@ -1,0 +1,154 @@
+"""``nbvh-server``: run the service, manage API tokens, sweep expired jobs, run the end-to-end demo."""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from rich.console import Console
+from rich.table import Table
+
+from nbvh.server.config import ServerConfig
+
+console = Console()
+_FLAGS = ("data_dir", "host", "grpc_port", "http_port", "database_url", "workers", "worker_threads",
+          "max_upload_bytes", "max_active_jobs_per_tenant", "job_timeout_s", "max_attempts", "retention_s",
+          "cleanup_interval_s", "tls_cert", "tls_key")
+
+
+def _field_docs() -> dict[str, str]:
+    from nbvh.worker.engine.config_docs import field_docs
+
+    return field_docs(ServerConfig)
+
+
+def _add_config_flags(p: argparse.ArgumentParser, names: Sequence[str] = _FLAGS) -> None:
+    docs = _field_docs()
+    types = {f.name: f.type for f in dataclasses.fields(ServerConfig)}
+    for name in names:
+        kind = {"int": int, "float": float, "Path": Path}.get(str(types[name]), str)
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None, help=docs.get(name, ""))
+    p.add_argument("--require-auth", action="store_true", default=None, help=docs.get("require_auth", ""))
+    p.add_argument("--no-preview", dest="preview", action="store_false", default=None,
+                   help="skip the preview image in job reports")
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    overrides = {name: getattr(args, name, None) for name in (*_FLAGS, "require_auth", "preview")}
+    return ServerConfig.from_env(**overrides)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from nbvh.server.app import serve_forever
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    asyncio.run(serve_forever(config_from_args(args), args.ports_file))
+    return 0
+
+
+def _store(args: argparse.Namespace):
+    from nbvh.server.store.jobs import JobStore
+
+    config = config_from_args(args)
+    Path(config.data_dir).mkdir(parents=True, exist_ok=True)
+    return JobStore(config.database)
+
+
+def cmd_token_create(args: argparse.Namespace) -> int:
+    from nbvh.server.auth import create_token
+
+    token = create_token(_store(args), args.tenant, args.description)
+    if args.quiet:
+        print(token.secret)
+    else:
+        console.print(f"token [bold]{token.id}[/bold] for tenant [bold]{token.tenant}[/bold] "
+                      "(shown once; only its hash is stored):")
+        print(token.secret)
+    return 0
+
+
+def cmd_token_list(args: argparse.Namespace) -> int:
+    import datetime
+
+    table = Table("id", "tenant", "created", "revoked", "description")
+    for t in _store(args).tokens():
+        stamp = lambda s: datetime.datetime.fromtimestamp(s).isoformat(timespec="seconds") if s else ""  # noqa: E731
+        table.add_row(t.id, t.tenant, stamp(t.created), stamp(t.revoked), t.description)
+    console.print(table)
+    return 0
+
+
+def cmd_token_revoke(args: argparse.Namespace) -> int:
+    if not _store(args).revoke_token(args.id):
+        console.print(f"[red]error:[/red] no active token {args.id!r}")
+        return 1
+    console.print(f"revoked token {args.id}")
+    return 0
+
+
+def cmd_cleanup(args: argparse.Namespace) -> int:
+    from nbvh.server.core import ServiceCore
+
+    core = ServiceCore(config_from_args(args))
+    removed = core.cleanup()
+    console.print(f"removed {removed} expired jobs and every unreferenced blob")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from nbvh.server.demo import run_demo
+
+    return run_demo(Path(args.out), args.preset, quiet=args.quiet)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nbvh-server", description="nbvh compression service")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("serve", help="serve gRPC and REST until SIGINT/SIGTERM")
+    _add_config_flags(p)
+    p.add_argument("--ports-file", type=Path, help="write the bound ports as JSON here once serving")
+    p.set_defaults(func=cmd_serve)
+
+    token = sub.add_parser("token", help="create, list and revoke API tokens").add_subparsers(dest="token_command",
+                                                                                               required=True)
+    p = token.add_parser("create", help="create a token for a tenant and print it (once)")
+    p.add_argument("--tenant", required=True)
+    p.add_argument("--description", default="")
+    p.add_argument("-q", "--quiet", action="store_true", help="print only the token")
+    _add_config_flags(p, ("data_dir", "database_url"))
+    p.set_defaults(func=cmd_token_create)
+    p = token.add_parser("list", help="list tokens (never their secrets)")
+    _add_config_flags(p, ("data_dir", "database_url"))
+    p.set_defaults(func=cmd_token_list)
+    p = token.add_parser("revoke", help="revoke a token by id")
+    p.add_argument("id")
+    _add_config_flags(p, ("data_dir", "database_url"))
+    p.set_defaults(func=cmd_token_revoke)
+
+    p = sub.add_parser("cleanup", help="delete expired jobs and unreferenced blobs now")
+    _add_config_flags(p, ("data_dir", "database_url", "retention_s"))
+    p.set_defaults(func=cmd_cleanup)
+
+    p = sub.add_parser("demo", help="main job: embedded server, submit the sample asset, watch, download, query")
+    p.add_argument("--out", default="out/demo", help="output folder (server data, bundle, preview)")
+    p.add_argument("--preset", default="fast")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, RuntimeError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

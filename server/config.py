@@ -1,0 +1,94 @@
+"""Every setting of ``nbvh-server``; each field is also a ``serve`` flag and an ``NBVH_SERVER_<NAME>`` variable."""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class ServerConfig:
+    """How one server process runs. The embedded default needs nothing but a data folder."""
+
+    data_dir: Path = Path("nbvh-data")
+    """Where the job database (SQLite), the blob store and job scratch folders live."""
+    host: str = "127.0.0.1"
+    """Interface to bind. Anything but loopback requires at least one API token (``nbvh-server token create``)."""
+    grpc_port: int = 50051
+    """gRPC port (0: pick a free one)."""
+    http_port: int = 8080
+    """REST port (0: pick a free one; -1: no REST server)."""
+    database_url: str = ""
+    """SQLAlchemy URL of the job store (empty: SQLite in ``data_dir/jobs.sqlite``)."""
+    workers: int = 1
+    """Jobs trained at the same time, each in a process of its own."""
+    worker_threads: int = 0
+    """CPU threads per job (0: the machine's cores divided by ``workers``)."""
+    max_upload_bytes: int = 2 << 30
+    """Largest accepted upload (single file or zip)."""
+    max_unpacked_bytes: int = 8 << 30
+    """Largest total size of an uploaded zip once extracted."""
+    max_archive_files: int = 10_000
+    """Most files in an uploaded zip."""
+    max_active_jobs_per_tenant: int = 20
+    """Queued plus running jobs one tenant may have; more are refused (RESOURCE_EXHAUSTED / HTTP 429)."""
+    job_timeout_s: float = 6 * 3600.0
+    """A job running longer is killed and failed with TIMEOUT."""
+    max_attempts: int = 2
+    """Worker runs per job: a job whose worker crashed or was lost (server restart) runs again until this."""
+    retention_s: float = 7 * 24 * 3600.0
+    """Finished jobs, their events and unshared blobs are deleted this long after they end (0: keep forever)."""
+    cleanup_interval_s: float = 600.0
+    """How often the retention sweep runs."""
+    preview: bool = True
+    """Render a reference | neural | error preview image into each job's report."""
+    tls_cert: str = ""
+    """PEM certificate chain; with ``tls_key``, gRPC and REST serve TLS only."""
+    tls_key: str = ""
+    """PEM private key for ``tls_cert``."""
+    require_auth: bool = False
+    """Require a bearer token even when none exists yet (otherwise a server with no tokens is open on loopback)."""
+    grpc_max_message_bytes: int = 8 << 20
+    """Largest single gRPC message (upload chunks are 1 MiB)."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Settings for pluggable stores and dispatchers that this build does not know about."""
+
+    @property
+    def database(self) -> str:
+        return self.database_url or f"sqlite:///{Path(self.data_dir).resolve() / 'jobs.sqlite'}"
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_cert and self.tls_key)
+
+    def threads_per_job(self) -> int:
+        return self.worker_threads or max(1, (os.cpu_count() or 1) // max(1, self.workers))
+
+    @classmethod
+    def from_env(cls, **overrides: Any) -> "ServerConfig":
+        """Defaults, then ``NBVH_SERVER_*`` environment variables, then ``overrides`` (the CLI's flags)."""
+        config = cls()
+        for f in dataclasses.fields(cls):
+            raw = os.environ.get(f"NBVH_SERVER_{f.name.upper()}")
+            if raw is not None and f.name != "extra":
+                setattr(config, f.name, _parse(f.type, raw))
+        for name, value in overrides.items():
+            if value is not None:
+                setattr(config, name, value)
+        config.data_dir = Path(config.data_dir)
+        return config
+
+
+def _parse(type_name: Any, raw: str) -> Any:
+    kind = str(type_name)
+    if kind == "bool":
+        return raw.strip().lower() in ("1", "true", "yes", "on")
+    if kind == "int":
+        return int(raw)
+    if kind == "float":
+        return float(raw)
+    if kind == "Path":
+        return Path(raw)
+    return raw

@@ -1,0 +1,323 @@
+"""The service itself, independent of the wire: gRPC (``grpc_api``) and REST (``rest_api``) are thin faces over
+one :class:`ServiceCore`, so both behave identically and are tested against the same rules."""
+from __future__ import annotations
+
+import asyncio
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import AsyncIterator, Optional
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server import transitions
+from nbvh.server.config import ServerConfig
+from nbvh.server.dispatch.local import LocalDispatcher
+from nbvh.server.events import EventHub
+from nbvh.server.metrics import ServiceMetrics
+from nbvh.server.reports import ReportStore, StoredReport
+from nbvh.server.store.blobs import LocalBlobStore
+from nbvh.server.store.jobs import ACTIVE_STATES, JobStore, NotFound, new_job_id, now_timestamp
+from nbvh.worker.assets import AssetError
+from nbvh.worker.assets.package import PackageLimits, inspect_upload
+from nbvh.worker.jobs.spec import SpecError, spec_key, validate_spec
+
+TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
+WATCH_POLL_S = 2.0
+DOWNLOAD_CHUNK = 1 << 20
+MAX_PAGE_SIZE = 500
+
+
+@dataclass
+class ServiceError(Exception):
+    """An error the caller can act on. ``status`` is a gRPC status name; REST maps it to an HTTP status."""
+
+    status: str
+    message: str
+    reason: str = ""
+    """Stable machine-readable code (e.g. "ASSET_UNSAFE_ARCHIVE", "UPLOAD_TOO_LARGE")."""
+    field_violations: list[tuple[str, str]] = field(default_factory=list)
+    """(field, what is wrong) for INVALID_ARGUMENT."""
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def invalid(message: str, reason: str, field_name: str = "") -> ServiceError:
+    return ServiceError("INVALID_ARGUMENT", message, reason, [(field_name, message)] if field_name else [])
+
+
+class ServiceCore:
+    def __init__(self, config: ServerConfig):
+        self.config = config
+        data = Path(config.data_dir)
+        data.mkdir(parents=True, exist_ok=True)
+        self.store = JobStore(config.database)
+        self.blobs = LocalBlobStore(data / "blobs")
+        self.reports = ReportStore(self.blobs, data / "reports")
+        self.hub = EventHub()
+        self.metrics = ServiceMetrics()
+        self.limits = PackageLimits(max_upload_bytes=config.max_upload_bytes,
+                                    max_unpacked_bytes=config.max_unpacked_bytes, max_files=config.max_archive_files)
+        self.dispatcher = LocalDispatcher(
+            self.store, self.blobs, self.reports, self.hub, self.metrics, data / "jobs", slots=config.workers,
+            threads_per_job=config.threads_per_job(), job_timeout_s=config.job_timeout_s,
+            max_attempts=config.max_attempts, preview=config.preview, package_limits=self.limits)
+        self._cleanup_task: Optional[asyncio.Task] = None
+
+    async def start(self) -> None:
+        await self.dispatcher.start()
+        if self.config.retention_s > 0:
+            self._cleanup_task = asyncio.create_task(self._cleanup_loop())
+
+    async def stop(self) -> None:
+        if self._cleanup_task:
+            self._cleanup_task.cancel()
+        await self.dispatcher.stop()
+        self.store.close()
+
+    def ready(self) -> bool:
+        try:
+            self.store.count_active("")
+            return self.blobs.root.is_dir()
+        except Exception:
+            return False
+
+    # -- create ------------------------------------------------------------------------------------------------------
+    async def create_job(self, tenant: str, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> pb.Job:
+        try:
+            return await self._create_job(tenant, header, chunks)
+        except ServiceError as exc:
+            self.metrics.rejected.labels(code=exc.reason or exc.status).inc()
+            raise
+
+    async def _create_job(self, tenant: str, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> pb.Job:
+        self._check_header(header)
+        if self.store.count_active(tenant) >= self.config.max_active_jobs_per_tenant:
+            raise ServiceError("RESOURCE_EXHAUSTED", f"tenant {tenant!r} already has "
+                               f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
+                               "finish or cancel them", "TOO_MANY_ACTIVE_JOBS")
+        digest, size = await self._receive(header, chunks)
+        try:
+            await asyncio.to_thread(inspect_upload, self.blobs.local_path(digest), header.filename,
+                                    header.root_file, self.limits)
+        except AssetError as exc:
+            self._drop_blob(digest)
+            raise invalid(f"{header.filename}: {exc.message}", f"ASSET_{exc.code.upper()}", "asset") from None
+        return self._register(tenant, header, digest, size)
+
+    def _check_header(self, header: pb.UploadHeader) -> None:
+        if not header.filename or "/" in header.filename or "\\" in header.filename or header.filename in (".", ".."):
+            raise invalid("header.filename must be a plain file name such as 'chair.glb'", "BAD_FILENAME",
+                          "header.filename")
+        if header.size > self.config.max_upload_bytes:
+            raise invalid(f"upload of {header.size} bytes exceeds this server's limit of "
+                          f"{self.config.max_upload_bytes} bytes", "UPLOAD_TOO_LARGE", "header.size")
+        if header.sha256 and (len(header.sha256) != 64 or any(c not in "0123456789abcdef" for c in header.sha256)):
+            raise invalid("header.sha256 must be 64 lowercase hex digits", "BAD_CHECKSUM", "header.sha256")
+        if header.spec.device == pb.DEVICE_GPU and not self.dispatcher.has_gpu:
+            raise ServiceError("FAILED_PRECONDITION", "spec.device is GPU but this server has no GPU worker",
+                               "NO_GPU_WORKER", [("spec.device", "no GPU worker")])
+        try:
+            validate_spec(header.spec)
+        except SpecError as exc:
+            raise invalid(str(exc), "INVALID_SPEC", f"spec.{exc.field}") from None
+
+    async def _receive(self, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> tuple[str, int]:
+        limit = self.config.max_upload_bytes
+        writer = self.blobs.writer()
+        try:
+            async for chunk in chunks:
+                writer.write(chunk)
+                if writer.size > limit:
+                    raise invalid(f"upload exceeds this server's limit of {limit} bytes", "UPLOAD_TOO_LARGE", "asset")
+                if header.size and writer.size > header.size:
+                    raise invalid(f"upload is larger than the {header.size} bytes its header announced",
+                                  "SIZE_MISMATCH", "header.size")
+            if writer.size == 0:
+                raise invalid(f"{header.filename}: the upload is empty", "ASSET_EMPTY_UPLOAD", "asset")
+            if header.size and writer.size != header.size:
+                raise invalid(f"upload ended after {writer.size} of the {header.size} bytes its header announced "
+                              "(interrupted?)", "SIZE_MISMATCH", "header.size")
+            if header.sha256 and writer.hexdigest != header.sha256:
+                raise invalid(f"upload sha256 is {writer.hexdigest}, not the {header.sha256} its header announced",
+                              "CHECKSUM_MISMATCH", "header.sha256")
+            written = await asyncio.to_thread(writer.commit)  # fsync + rename before the job is acknowledged
+        except BaseException:
+            writer.abort()
+            raise
+        self.metrics.upload_bytes.inc(written.size)
+        return written.digest, written.size
+
+    def _register(self, tenant: str, header: pb.UploadHeader, digest: str, size: int) -> pb.Job:
+        spec = pb.JobSpec()
+        spec.CopyFrom(header.spec)
+        if not spec.display_name:
+            spec.display_name = header.filename
+        job = pb.Job(id=new_job_id(), spec=spec, tenant=tenant, asset_filename=header.filename, asset_sha256=digest,
+                     asset_size=size)
+        job.name = f"jobs/{job.id}"
+        job.create_time.CopyFrom(now_timestamp())
+        cache_key = f"{digest}:{header.root_file}:{spec_key(spec)}"
+        earlier = self.store.find_succeeded(tenant, cache_key)
+        if earlier is not None and self.blobs.exists(earlier.bundle.sha256):
+            event = transitions.succeeded(job, earlier.bundle, cached=True)
+            job.progress.CopyFrom(earlier.progress)
+            self.store.create(job, header.root_file, cache_key, first_event=event)
+            self.reports.copy(earlier.id, job.id)
+            self.metrics.submitted.labels(cached="true").inc()
+            return job
+        event = transitions.queued(job)
+        self.store.create(job, header.root_file, cache_key, first_event=event)
+        self.metrics.submitted.labels(cached="false").inc()
+        self.dispatcher.submit(job.id)
+        return job
+
+    # -- read --------------------------------------------------------------------------------------------------------
+    def get_job(self, tenant: str, job_id: str) -> pb.Job:
+        try:
+            job = self.store.get(job_id)
+        except NotFound:
+            job = None
+        if job is None or job.tenant != tenant:  # another tenant's job does not exist, as far as this caller knows
+            raise ServiceError("NOT_FOUND", f"no job {job_id!r}", "JOB_NOT_FOUND")
+        return job
+
+    def list_jobs(self, tenant: str, page_size: int = 0, page_token: str = "", filter_text: str = "") \
+            -> tuple[list[pb.Job], str]:
+        states, labels = parse_filter(filter_text)
+        size = min(page_size or 50, MAX_PAGE_SIZE)
+        try:
+            return self.store.list(tenant, size, page_token, states, labels)
+        except ValueError as exc:
+            raise invalid(str(exc), "BAD_PAGE_TOKEN", "page_token") from None
+
+    async def watch(self, tenant: str, job_id: str, after: int = 0) -> AsyncIterator[pb.JobEvent]:
+        """Every event after ``after``, live, until the job ends (or immediately, for an ended job)."""
+        self.get_job(tenant, job_id)
+        seq = after
+        while True:
+            events = self.store.events_after(job_id, seq)
+            for event in events:
+                seq = event.sequence
+                yield event
+                if event.type in TERMINAL_EVENTS:
+                    return
+            if not events:
+                try:
+                    job = self.store.get(job_id)
+                except NotFound:
+                    return
+                if job.done and not self.store.events_after(job_id, seq):
+                    return
+                await self.hub.wait(job_id, WATCH_POLL_S)
+
+    # -- change ------------------------------------------------------------------------------------------------------
+    async def cancel(self, tenant: str, job_id: str, reason: str = "cancelled by the client") -> pb.Job:
+        job = self.get_job(tenant, job_id)
+        if job.done:
+            raise ServiceError("FAILED_PRECONDITION", f"job {job_id} already ended "
+                               f"({pb.JobState.Name(job.state)}); nothing to cancel", "JOB_ENDED")
+        if self.dispatcher.cancel(job_id, reason):
+            # The process is killed; the dispatcher records CANCELLED once it has reaped it (milliseconds).
+            deadline = time.monotonic() + 30.0
+            while not job.done and time.monotonic() < deadline:
+                await self.hub.wait(job_id, 0.05)
+                job = self.store.get(job_id)
+            return job
+        # Queued (or between dequeue and spawn: the dispatcher checks for this after spawning).
+        job, _ = self.store.update(job_id, lambda j: None if j.done else transitions.cancelled(j, reason))
+        self.hub.notify(job_id)
+        return job
+
+    async def delete(self, tenant: str, job_id: str) -> None:
+        job = self.get_job(tenant, job_id)
+        if job.state in ACTIVE_STATES and not job.done:
+            await self.cancel(tenant, job_id, "deleted by the client")
+        self.store.delete(job_id)
+        self.reports.delete(job_id)
+        self.hub.notify(job_id)
+        for digest in (job.bundle.sha256, job.asset_sha256):
+            if digest:
+                self._drop_blob(digest)
+
+    def _drop_blob(self, digest: str) -> None:
+        if not self.store.blob_in_use(digest) and digest not in self.reports.referenced_blobs():
+            self.blobs.delete(digest)
+
+    # -- bundle and report -------------------------------------------------------------------------------------------
+    def bundle_info(self, tenant: str, job_id: str) -> pb.BundleInfo:
+        job = self.get_job(tenant, job_id)
+        if job.state != pb.SUCCEEDED:
+            raise ServiceError("FAILED_PRECONDITION", f"job {job_id} is {pb.JobState.Name(job.state)}; the bundle "
+                               "exists once it SUCCEEDED", "BUNDLE_NOT_READY")
+        return job.bundle
+
+    async def read_bundle(self, tenant: str, job_id: str, offset: int = 0, end: Optional[int] = None,
+                          chunk: int = DOWNLOAD_CHUNK) -> AsyncIterator[bytes]:
+        info = self.bundle_info(tenant, job_id)
+        stop = info.size if end is None else min(end, info.size)
+        if offset > info.size:
+            raise ServiceError("OUT_OF_RANGE", f"offset {offset} is past the bundle's {info.size} bytes",
+                               "BAD_OFFSET")
+        with self.blobs.open(info.sha256) as f:
+            f.seek(offset)
+            position = offset
+            while position < stop:
+                data = f.read(min(chunk, stop - position))
+                if not data:
+                    break
+                position += len(data)
+                self.metrics.download_bytes.inc(len(data))
+                yield data
+                await asyncio.sleep(0)
+
+    def report(self, tenant: str, job_id: str, with_images: bool = True) -> StoredReport:
+        self.get_job(tenant, job_id)
+        report = self.reports.load(job_id, with_images)
+        if report is None:
+            raise ServiceError("NOT_FOUND", f"job {job_id} has no report (reports exist for succeeded jobs)",
+                               "REPORT_NOT_FOUND")
+        return report
+
+    # -- retention ---------------------------------------------------------------------------------------------------
+    async def _cleanup_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.config.cleanup_interval_s)
+            await asyncio.to_thread(self.cleanup)
+
+    def cleanup(self, now: Optional[float] = None) -> int:
+        """Delete jobs that ended more than ``retention_s`` ago, then every blob nothing references."""
+        now = time.time() if now is None else now
+        expired = self.store.ended_before(now - self.config.retention_s)
+        for job_id in expired:
+            self.store.delete(job_id)
+            self.reports.delete(job_id)
+            shutil.rmtree(self.dispatcher.work_dir / job_id, ignore_errors=True)
+        referenced = self.store.referenced_blobs() | self.reports.referenced_blobs()
+        for digest in list(self.blobs.digests()):
+            if digest not in referenced:
+                self.blobs.delete(digest)
+        return len(expired)
+
+
+def parse_filter(text: str) -> tuple[list[int], dict[str, str]]:
+    """"state=RUNNING,QUEUED label.shot=sq010" -> ([RUNNING, QUEUED], {"shot": "sq010"})."""
+    states: list[int] = []
+    labels: dict[str, str] = {}
+    for term in text.split():
+        key, sep, value = term.partition("=")
+        if not sep or not value:
+            raise invalid(f"filter term {term!r} is not key=value", "BAD_FILTER", "filter")
+        if key == "state":
+            for name in value.split(","):
+                try:
+                    states.append(pb.JobState.Value(name.upper()))
+                except ValueError:
+                    raise invalid(f"unknown state {name!r} in filter; use QUEUED, RUNNING, SUCCEEDED, FAILED or "
+                                  "CANCELLED", "BAD_FILTER", "filter") from None
+        elif key.startswith("label.") and len(key) > 6:
+            labels[key[6:]] = value
+        else:
+            raise invalid(f"unknown filter key {key!r}; use state=... or label.<key>=...", "BAD_FILTER", "filter")
+    return states, labels

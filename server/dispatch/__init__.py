@@ -1,0 +1,1 @@
+"""nbvh.server.dispatch: runs queued jobs. ``local`` runs each job in a worker process on this machine."""

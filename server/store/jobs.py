@@ -1,0 +1,280 @@
+"""Job records, their event logs and API tokens, in SQL through SQLAlchemy Core (SQLite in WAL mode by default).
+
+A job is stored as its ``nbvh.v1.Job`` message plus the columns that queries filter on. Every change to a job
+and the event announcing it are written in one transaction (:meth:`JobStore.update`), so the event log and the
+record never disagree, and a watcher that replays the log sees exactly what happened.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, Optional, Sequence
+
+import sqlalchemy as sa
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+TERMINAL_STATES = frozenset({pb.SUCCEEDED, pb.FAILED, pb.CANCELLED})
+ACTIVE_STATES = frozenset({pb.QUEUED, pb.RUNNING})
+
+metadata = sa.MetaData()
+jobs_table = sa.Table(
+    "jobs", metadata,
+    sa.Column("id", sa.String(40), primary_key=True),
+    sa.Column("tenant", sa.String(128), nullable=False, index=True),
+    sa.Column("state", sa.Integer, nullable=False, index=True),
+    sa.Column("create_time", sa.Float, nullable=False, index=True),
+    sa.Column("end_time", sa.Float, nullable=True),
+    sa.Column("cache_key", sa.String(140), nullable=False, index=True),
+    sa.Column("asset_sha", sa.String(64), nullable=False, index=True),
+    sa.Column("bundle_sha", sa.String(64), nullable=True, index=True),
+    sa.Column("root_file", sa.Text, nullable=False, default=""),
+    sa.Column("last_seq", sa.Integer, nullable=False, default=0),
+    sa.Column("data", sa.LargeBinary, nullable=False),
+)
+labels_table = sa.Table(
+    "job_labels", metadata,
+    sa.Column("job_id", sa.String(40), sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("key", sa.String(256), primary_key=True),
+    sa.Column("value", sa.String(256), nullable=False),
+    sa.Index("ix_job_labels_key_value", "key", "value"),
+)
+events_table = sa.Table(
+    "job_events", metadata,
+    sa.Column("job_id", sa.String(40), sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("seq", sa.Integer, primary_key=True),
+    sa.Column("data", sa.LargeBinary, nullable=False),
+)
+tokens_table = sa.Table(
+    "api_tokens", metadata,
+    sa.Column("id", sa.String(16), primary_key=True),
+    sa.Column("tenant", sa.String(128), nullable=False),
+    sa.Column("token_hash", sa.String(64), nullable=False, unique=True),
+    sa.Column("description", sa.Text, nullable=False, default=""),
+    sa.Column("created", sa.Float, nullable=False),
+    sa.Column("revoked", sa.Float, nullable=True),
+)
+
+
+def new_job_id() -> str:
+    """Sortable by creation time (millisecond hex prefix), unguessable (random suffix)."""
+    return f"{int(time.time() * 1000):011x}{secrets.token_hex(6)}"
+
+
+def now_timestamp() -> Timestamp:
+    ts = Timestamp()
+    ts.GetCurrentTime()
+    return ts
+
+
+@dataclass
+class JobRow:
+    job: pb.Job
+    root_file: str
+    cache_key: str
+
+
+@dataclass
+class TokenRow:
+    id: str
+    tenant: str
+    description: str
+    created: float
+    revoked: Optional[float]
+
+
+class NotFound(KeyError):
+    pass
+
+
+def _encode_page(create_time: float, job_id: str) -> str:
+    return base64.urlsafe_b64encode(json.dumps([create_time, job_id]).encode()).decode()
+
+
+def decode_page_token(token: str) -> tuple[float, str]:
+    try:
+        create_time, job_id = json.loads(base64.urlsafe_b64decode(token.encode()))
+        return float(create_time), str(job_id)
+    except Exception:
+        raise ValueError("page_token is not one this server issued") from None
+
+
+class JobStore:
+    def __init__(self, url: str):
+        self.url = url
+        sqlite = url.startswith("sqlite")
+        self.engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False} if sqlite else {},
+                                       pool_pre_ping=not sqlite)
+        if sqlite:
+            sa.event.listen(self.engine, "connect", _sqlite_pragmas)
+        metadata.create_all(self.engine)
+        # One writer at a time inside this process; SQLite serialises writers across processes itself.
+        self._lock = threading.RLock()
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # -- jobs --------------------------------------------------------------------------------------------------
+    def create(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent] = None) -> None:
+        with self._lock, self.engine.begin() as db:
+            seq = 0
+            if first_event is not None:
+                seq = 1
+                first_event.sequence = 1
+                first_event.job_id = job.id
+            db.execute(jobs_table.insert().values(
+                id=job.id, tenant=job.tenant, state=job.state, create_time=job.create_time.ToNanoseconds() / 1e9,
+                end_time=None, cache_key=cache_key, asset_sha=job.asset_sha256,
+                bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
+                data=job.SerializeToString()))
+            if job.spec.labels:
+                db.execute(labels_table.insert(), [{"job_id": job.id, "key": k, "value": v}
+                                                   for k, v in job.spec.labels.items()])
+            if first_event is not None:
+                db.execute(events_table.insert().values(job_id=job.id, seq=1, data=first_event.SerializeToString()))
+
+    def get(self, job_id: str) -> pb.Job:
+        return self.get_row(job_id).job
+
+    def get_row(self, job_id: str) -> JobRow:
+        with self.engine.connect() as db:
+            row = db.execute(sa.select(jobs_table.c.data, jobs_table.c.root_file, jobs_table.c.cache_key)
+                             .where(jobs_table.c.id == job_id)).first()
+        if row is None:
+            raise NotFound(job_id)
+        return JobRow(pb.Job.FromString(row.data), row.root_file, row.cache_key)
+
+    def update(self, job_id: str, mutate: Callable[[pb.Job], Optional[pb.JobEvent]]) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+        """Read the job, let ``mutate`` change it in place and return the event announcing the change (or None),
+        then write both in one transaction. ``mutate`` may raise to abort without writing."""
+        with self._lock, self.engine.begin() as db:
+            row = db.execute(sa.select(jobs_table.c.data, jobs_table.c.last_seq)
+                             .where(jobs_table.c.id == job_id).with_for_update()).first()
+            if row is None:
+                raise NotFound(job_id)
+            job = pb.Job.FromString(row.data)
+            event = mutate(job)
+            seq = row.last_seq
+            values = dict(state=job.state, bundle_sha=job.bundle.sha256 or None, data=job.SerializeToString(),
+                          end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None)
+            if event is not None:
+                seq += 1
+                event.job_id, event.sequence = job_id, seq
+                event.state = job.state
+                if not event.HasField("time"):
+                    event.time.CopyFrom(now_timestamp())
+                db.execute(events_table.insert().values(job_id=job_id, seq=seq, data=event.SerializeToString()))
+            db.execute(jobs_table.update().where(jobs_table.c.id == job_id).values(last_seq=seq, **values))
+        return job, event
+
+    def list(self, tenant: str, page_size: int, page_token: str = "", states: Sequence[int] = (),
+             labels: dict[str, str] | None = None) -> tuple[list[pb.Job], str]:
+        q = sa.select(jobs_table.c.data, jobs_table.c.create_time, jobs_table.c.id).where(jobs_table.c.tenant == tenant)
+        if states:
+            q = q.where(jobs_table.c.state.in_(list(states)))
+        for key, value in (labels or {}).items():
+            q = q.where(sa.exists().where(labels_table.c.job_id == jobs_table.c.id, labels_table.c.key == key,
+                                          labels_table.c.value == value))
+        if page_token:
+            t, last_id = decode_page_token(page_token)
+            q = q.where(sa.or_(jobs_table.c.create_time < t,
+                               sa.and_(jobs_table.c.create_time == t, jobs_table.c.id < last_id)))
+        q = q.order_by(jobs_table.c.create_time.desc(), jobs_table.c.id.desc()).limit(page_size + 1)
+        with self.engine.connect() as db:
+            rows = db.execute(q).all()
+        more = len(rows) > page_size
+        rows = rows[:page_size]
+        token = _encode_page(rows[-1].create_time, rows[-1].id) if more and rows else ""
+        return [pb.Job.FromString(r.data) for r in rows], token
+
+    def ids_in_states(self, states: Iterable[int]) -> list[str]:
+        """Oldest first: the order queued jobs are run in."""
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(jobs_table.c.id).where(jobs_table.c.state.in_(list(states)))
+                              .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
+        return [r.id for r in rows]
+
+    def count_active(self, tenant: str) -> int:
+        with self.engine.connect() as db:
+            return db.execute(sa.select(sa.func.count()).select_from(jobs_table).where(
+                jobs_table.c.tenant == tenant, jobs_table.c.state.in_(list(ACTIVE_STATES)))).scalar_one()
+
+    def find_succeeded(self, tenant: str, cache_key: str) -> Optional[pb.Job]:
+        with self.engine.connect() as db:
+            row = db.execute(sa.select(jobs_table.c.data).where(
+                jobs_table.c.tenant == tenant, jobs_table.c.cache_key == cache_key,
+                jobs_table.c.state == pb.SUCCEEDED, jobs_table.c.bundle_sha.is_not(None))
+                .order_by(jobs_table.c.create_time.desc()).limit(1)).first()
+        return pb.Job.FromString(row.data) if row else None
+
+    def events_after(self, job_id: str, after: int, limit: int = 1000) -> list[pb.JobEvent]:
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(events_table.c.data).where(
+                events_table.c.job_id == job_id, events_table.c.seq > after)
+                .order_by(events_table.c.seq).limit(limit)).all()
+        return [pb.JobEvent.FromString(r.data) for r in rows]
+
+    def delete(self, job_id: str) -> None:
+        with self._lock, self.engine.begin() as db:
+            for table in (events_table, labels_table):
+                db.execute(table.delete().where(table.c.job_id == job_id))
+            db.execute(jobs_table.delete().where(jobs_table.c.id == job_id))
+
+    def ended_before(self, cutoff: float) -> list[str]:
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(jobs_table.c.id).where(
+                jobs_table.c.state.in_(list(TERMINAL_STATES)), jobs_table.c.end_time < cutoff)).all()
+        return [r.id for r in rows]
+
+    def blob_in_use(self, digest: str) -> bool:
+        with self.engine.connect() as db:
+            return db.execute(sa.select(jobs_table.c.id).where(
+                sa.or_(jobs_table.c.asset_sha == digest, jobs_table.c.bundle_sha == digest)).limit(1)).first() is not None
+
+    def referenced_blobs(self) -> set[str]:
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(jobs_table.c.asset_sha, jobs_table.c.bundle_sha)).all()
+        return {d for r in rows for d in (r.asset_sha, r.bundle_sha) if d}
+
+    # -- API tokens ----------------------------------------------------------------------------------------------
+    def add_token(self, token_id: str, tenant: str, token_hash: str, description: str) -> None:
+        with self._lock, self.engine.begin() as db:
+            db.execute(tokens_table.insert().values(id=token_id, tenant=tenant, token_hash=token_hash,
+                                                    description=description, created=time.time(), revoked=None))
+
+    def token_tenant(self, token_hash: str) -> Optional[str]:
+        with self.engine.connect() as db:
+            row = db.execute(sa.select(tokens_table.c.tenant).where(
+                tokens_table.c.token_hash == token_hash, tokens_table.c.revoked.is_(None))).first()
+        return row.tenant if row else None
+
+    def has_tokens(self) -> bool:
+        with self.engine.connect() as db:
+            return db.execute(sa.select(tokens_table.c.id).where(tokens_table.c.revoked.is_(None)).limit(1)).first() \
+                is not None
+
+    def tokens(self) -> list[TokenRow]:
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(tokens_table).order_by(tokens_table.c.created)).all()
+        return [TokenRow(r.id, r.tenant, r.description, r.created, r.revoked) for r in rows]
+
+    def revoke_token(self, token_id: str) -> bool:
+        with self._lock, self.engine.begin() as db:
+            result = db.execute(tokens_table.update().where(tokens_table.c.id == token_id,
+                                                            tokens_table.c.revoked.is_(None))
+                                .values(revoked=time.time()))
+        return result.rowcount > 0
+
+
+def _sqlite_pragmas(dbapi_connection, _record) -> None:
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA journal_mode=WAL")   # readers never block the writer, and the reverse
+    cursor.execute("PRAGMA synchronous=FULL")   # an acknowledged job survives power loss
+    cursor.execute("PRAGMA foreign_keys=ON")
+    cursor.execute("PRAGMA busy_timeout=30000")
+    cursor.close()

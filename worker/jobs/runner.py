@@ -1,0 +1,140 @@
+"""Run one compression job in this process: unpack the upload, compress, write the report, report events.
+
+The dispatcher starts ``nbvh-worker run-job JOB_DIR --events-fd N`` per job, so a crash, an out-of-memory kill
+or a cancel ends this process only. ``JOB_DIR/job.json`` says what to do (:class:`JobFiles`); results go to
+``JOB_DIR/out/``. Exit status: 0 done, 2 the job failed for a reason retrying cannot fix (its ``failed`` event
+says why), anything else a crash the dispatcher may retry.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shutil
+import signal
+import sys
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from google.protobuf import json_format
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
+from nbvh.worker.jobs.spec import SpecError, spec_to_config
+
+EXIT_DONE, EXIT_JOB_FAILED = 0, 2
+BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME = "bundle.nbvh", "metrics.json", "preview.png"
+
+
+@dataclass
+class JobFiles:
+    """The contents of ``job.json``, written by the dispatcher."""
+
+    job_id: str
+    """The service's job id (for log lines only)."""
+    upload: str
+    """Path of the uploaded file (a single asset or a .zip)."""
+    filename: str
+    """The name the client uploaded it under; its extension says what it is."""
+    spec_json: str
+    """The JobSpec as proto JSON."""
+    root_file: str = ""
+    """For a .zip: the asset file inside it (empty: the only asset file in the archive)."""
+    threads: int = 0
+    """CPU threads for training and ray tracing (0: all)."""
+    preview: bool = True
+    """Render reference | neural | error after training (adds an import and two small renders)."""
+    limits: dict = field(default_factory=dict)
+    """PackageLimits fields for unpacking the upload (empty: the defaults)."""
+
+    def save(self, job_dir: Path) -> None:
+        (job_dir / "job.json").write_text(json.dumps(asdict(self), indent=2))
+
+    @classmethod
+    def load(cls, job_dir: Path) -> "JobFiles":
+        return cls(**json.loads((job_dir / "job.json").read_text()))
+
+
+def die_with_parent() -> None:
+    """Linux: SIGKILL this process when the process that started it dies, so a killed server leaves no orphan
+    training a job that the restarted server will run again."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def run_job(job_dir: Path, events: EventWriter) -> int:
+    from nbvh.worker.assets import AssetError
+    from nbvh.worker.assets.package import PackageLimits, sniff_asset, unpack_upload
+
+    job = JobFiles.load(job_dir)
+    out = job_dir / "out"
+    shutil.rmtree(out, ignore_errors=True)  # a retried attempt starts clean
+    out.mkdir(parents=True)
+    try:
+        spec = json_format.Parse(job.spec_json, pb.JobSpec())
+        config = spec_to_config(spec, threads=job.threads)
+        events.emit(STAGE, stage="importing", message=f"unpacking {job.filename}")
+        package_dir = job_dir / "asset"
+        shutil.rmtree(package_dir, ignore_errors=True)
+        unpacked = unpack_upload(Path(job.upload), job.filename, package_dir, root_file=job.root_file,
+                                 limits=PackageLimits(**job.limits))
+        sniff_asset(unpacked.entry)
+    except SpecError as exc:
+        events.emit(FAILED, code="INVALID_SPEC", message=str(exc))
+        return EXIT_JOB_FAILED
+    except AssetError as exc:
+        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=exc.message)
+        return EXIT_JOB_FAILED
+
+    from nbvh.worker.engine.pipeline import compress_asset
+
+    def on_progress(p) -> None:
+        events.emit(PROGRESS, step=p.step, steps=p.steps, losses=p.losses, nodes=p.nodes, lod=p.lod,
+                    elapsed_s=p.elapsed_s, eta_s=p.eta_s)
+
+    bundle = out / BUNDLE_NAME
+    try:
+        result = compress_asset(unpacked.entry, bundle, config, progress=on_progress,
+                                stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
+                                asset_root=unpacked.root)
+    except AssetError as exc:
+        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=exc.message)
+        return EXIT_JOB_FAILED
+    summary = result.summary()
+    summary["bundle"] = BUNDLE_NAME
+    images = []
+    if job.preview:
+        images.append(str(_write_preview(unpacked, bundle, out / PREVIEW_NAME, result.import_report.up_axis,
+                                         summary)))
+    report = out / REPORT_NAME
+    report.write_text(json.dumps(summary, indent=2, default=str))
+    events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
+    return EXIT_DONE
+
+
+def _write_preview(unpacked, bundle: Path, png: Path, up_axis: str, summary: dict) -> Path:
+    from nbvh.client.query import NeuralBVH
+    from nbvh.worker.assets import load_asset
+    from nbvh.worker.fidelity.preview import render_comparison
+    from nbvh.worker.oracle import EmbreeOracle
+
+    scene = load_asset(unpacked.entry, asset_root=unpacked.root).scene
+    summary["preview"] = render_comparison(NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png,
+                                           up_axis=up_axis)
+    return png
+
+
+def main(job_dir: Path, events_fd: int) -> int:
+    die_with_parent()
+    events = EventWriter(events_fd)
+    try:
+        return run_job(job_dir, events)
+    except Exception:  # a bug or an environment failure: report it, exit non-zero so the dispatcher may retry
+        traceback.print_exc(file=sys.stderr)
+        raise
+    finally:
+        events.close()
