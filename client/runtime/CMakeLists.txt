@@ -176,13 +176,28 @@ if(NBVH_WITH_EMBREE)
 
   find_package(nlohmann_json 3 QUIET)
   find_package(tinyobjloader QUIET)
+  find_package(OpenEXR 3 CONFIG QUIET)
   find_path(NBVH_STB_INCLUDE_DIR stb/stb_image_write.h)
-  if(nlohmann_json_FOUND AND tinyobjloader_FOUND AND NBVH_STB_INCLUDE_DIR)
+  if(nlohmann_json_FOUND AND tinyobjloader_FOUND AND OpenEXR_FOUND AND NBVH_STB_INCLUDE_DIR)
     add_executable(nbvh-trace examples/nbvh_trace/main.cpp)
     target_include_directories(nbvh-trace PRIVATE ${NBVH_STB_INCLUDE_DIR})
-    target_link_libraries(nbvh-trace PRIVATE nbvh_embree nlohmann_json::nlohmann_json tinyobjloader::tinyobjloader)
+    target_link_libraries(nbvh-trace PRIVATE nbvh_embree nlohmann_json::nlohmann_json tinyobjloader::tinyobjloader
+      OpenEXR::OpenEXR)
     nbvh_apply_flags(nbvh-trace)
+    if(NBVH_BUILD_TESTS AND TARGET GTest::gtest_main)
+      # Renders through the nbvh-trace executable and reads its EXR and PNG back.
+      add_executable(nbvh_trace_tests tests/test_nbvh_trace.cpp)
+      target_include_directories(nbvh_trace_tests PRIVATE ${NBVH_STB_INCLUDE_DIR})
+      target_link_libraries(nbvh_trace_tests PRIVATE nbvh_runtime OpenEXR::OpenEXR GTest::gtest_main)
+      target_compile_definitions(nbvh_trace_tests PRIVATE
+        NBVH_TRACE_EXE="$<TARGET_FILE:nbvh-trace>"
+        NBVH_GROUND_OBJ="${CMAKE_CURRENT_SOURCE_DIR}/examples/nbvh_trace/scenes/ground.obj"
+        NBVH_SAMPLE_BUNDLE="${CMAKE_CURRENT_SOURCE_DIR}/../../bench/results/sample_scene.nbvh")
+      nbvh_apply_flags(nbvh_trace_tests)
+      add_dependencies(nbvh_trace_tests nbvh-trace)
+      gtest_discover_tests(nbvh_trace_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+    endif()
   else()
-    message(STATUS "nbvh-trace not built: needs nlohmann-json3-dev, libtinyobjloader-dev and libstb-dev")
+    message(STATUS "nbvh-trace not built: needs nlohmann-json3-dev, libtinyobjloader-dev, libopenexr-dev and libstb-dev")
   endif()
 endif()

@@ -1,6 +1,6 @@
 // nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles and OBJ triangle meshes.
 //
-//   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.pfm (linear float RGB)
+//   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.exr (linear float RGB, OpenEXR)
 //   options: --width W --height H --spp N --bounces B --seed S --threads T
 //
 // Scene (JSON, paths relative to the scene file; see docs/runtime.md "Embree adapter and nbvh-trace"):
@@ -10,6 +10,10 @@
 //    "objects": [{"bundle": "a.nbvh", "transform": [16 floats, row-major], "lod": -1},
 //                {"obj": "m.obj", "transform": [...], "albedo": [r,g,b]}]}
 // Diffuse (Lambertian) surfaces only, lit by the constant environment; fixed seed, so renders are reproducible.
+#include <OpenEXR/ImfChannelList.h>
+#include <OpenEXR/ImfFrameBuffer.h>
+#include <OpenEXR/ImfHeader.h>
+#include <OpenEXR/ImfOutputFile.h>
 #include <embree3/rtcore.h>
 #include <tiny_obj_loader.h>
 #define STB_IMAGE_WRITE_IMPLEMENTATION
@@ -182,11 +186,21 @@ Vec trace(const Scene& s, Vec o, Vec d, int bounces, float eps, Rng& rng, std::u
   }
 }
 
-void write_pfm(const std::string& path, int w, int h, const std::vector<float>& rgb) {
-  std::ofstream f(path, std::ios::binary);
-  f << "PF\n" << w << " " << h << "\n-1.0\n";  // negative scale: little-endian; rows bottom to top
-  for (int y = h - 1; y >= 0; --y) f.write(reinterpret_cast<const char*>(&rgb[std::size_t(y) * w * 3]), w * 3 * 4);
-  if (!f) throw std::runtime_error("cannot write " + path);
+// Full float channels (not half): the HDR output is meant for measurements, so it keeps what the tracer summed.
+void write_exr(const std::string& path, int w, int h, const std::vector<float>& rgb) {
+  Imf::Header header(w, h);
+  header.compression() = Imf::ZIP_COMPRESSION;
+  const char* names[3] = {"R", "G", "B"};
+  Imf::FrameBuffer fb;
+  for (int c = 0; c < 3; ++c) {
+    header.channels().insert(names[c], Imf::Channel(Imf::FLOAT));
+    // Slices point into the interleaved buffer; OpenEXR only reads through them.
+    char* base = const_cast<char*>(reinterpret_cast<const char*>(rgb.data() + c));
+    fb.insert(names[c], Imf::Slice(Imf::FLOAT, base, 3 * sizeof(float), std::size_t(w) * 3 * sizeof(float)));
+  }
+  Imf::OutputFile file(path.c_str(), header);
+  file.setFrameBuffer(fb);
+  file.writePixels(h);
 }
 
 std::uint8_t to_srgb8(float v) {
@@ -199,7 +213,7 @@ int run(int argc, char** argv) {
   if (argc < 3) {
     std::fprintf(stderr,
                  "usage: nbvh-trace scene.json out [--width W] [--height H] [--spp N] [--bounces B] [--seed S]"
-                 " [--threads T]\n  writes out.png (sRGB) and out.pfm (linear)\n");
+                 " [--threads T]\n  writes out.png (sRGB) and out.exr (linear)\n");
     return 2;
   }
   const std::string scene_path = argv[1], out = argv[2];
@@ -310,14 +324,14 @@ int run(int argc, char** argv) {
   for (std::size_t i = 0; i < image.size(); ++i) ldr[i] = to_srgb8(image[i]);
   if (!stbi_write_png((out + ".png").c_str(), cfg.width, cfg.height, 3, ldr.data(), cfg.width * 3))
     throw std::runtime_error("cannot write " + out + ".png");
-  write_pfm(out + ".pfm", cfg.width, cfg.height, image);
+  write_exr(out + ".exr", cfg.width, cfg.height, image);
   std::uint64_t failures = 0;
   for (const auto& g : s.neural) failures += g->failures();
   std::printf("rendered %dx%d, %d spp, %d bounces, seed %llu on %u threads: %.2f s, %llu rays (%.0f rays/s)%s\n",
               cfg.width, cfg.height, cfg.spp, cfg.bounces, (unsigned long long)cfg.seed, threads, secs,
               (unsigned long long)total_rays.load(), total_rays.load() / std::max(secs, 1e-9),
               failures ? " (neural query failures!)" : "");
-  std::printf("wrote %s.png and %s.pfm\n", out.c_str(), out.c_str());
+  std::printf("wrote %s.png and %s.exr\n", out.c_str(), out.c_str());
   return failures ? 1 : 0;
 }
 
