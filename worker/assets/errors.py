@@ -5,9 +5,11 @@ from typing import Final, Optional
 
 # Reason codes. Callers (the server's upload endpoint, the CLI) branch on these, so they are stable strings.
 EMPTY: Final = "empty"
-"""The asset holds no renderable triangles (point cloud, USD stage without visible meshes, ...)."""
+"""The asset holds no renderable triangles (point cloud, USD stage without visible meshes, ...), or an upload is
+an empty file or an archive without files."""
 UNSUPPORTED_FORMAT: Final = "unsupported_format"
-"""The file extension is not one of the supported formats."""
+"""The file extension is not one of the supported formats (or an archive member uses a compression method that
+cannot be read)."""
 NOT_FOUND: Final = "not_found"
 """The entry file (or a required, non-texture dependency such as a glTF buffer) does not exist."""
 UNREADABLE: Final = "unreadable"
@@ -21,10 +23,37 @@ INVALID_TOPOLOGY: Final = "invalid_topology"
 OUTSIDE_REFERENCE: Final = "outside_reference"
 """A referenced file (layer, buffer, texture) resolves outside the asset root, symlinks included."""
 TOO_LARGE: Final = "too_large"
-"""The asset exceeds one of the :class:`~nbvh.worker.assets.limits.ImportLimits`."""
+"""The asset exceeds one of the :class:`~nbvh.worker.assets.limits.ImportLimits`, or an upload exceeds
+``PackageLimits.max_upload_bytes`` / declares more than ``max_unpacked_bytes`` uncompressed."""
+
+# Upload intake (nbvh.worker.assets.package): what can be wrong with an uploaded file or .zip before any import.
+NOT_AN_ASSET: Final = "not_an_asset"
+"""The content is recognisably something else (an image, a document, an archive) or the chosen root file is not
+an asset type, or a .zip holds no asset file at all."""
+TRUNCATED: Final = "truncated"
+"""The upload ends early: a GLB or USDC shorter than its header says, a .zip without its end-of-archive record,
+compressed data that stops before its end marker."""
+UNSAFE_ARCHIVE: Final = "unsafe_archive"
+"""An archive member would land outside the unpack folder (``..``, absolute path, drive letter), is a symlink or
+another non-regular file, is named twice, or is both a file and a folder."""
+ARCHIVE_BOMB: Final = "archive_bomb"
+"""An archive inflates suspiciously: compression ratio over the limit, members sharing compressed data, or a member
+that decompresses past the size its header declares."""
+TOO_MANY_FILES: Final = "too_many_files"
+"""An archive has more members than the upload limits allow."""
+PATH_TOO_LONG: Final = "path_too_long"
+"""An archive member's path is nested too deep, is too long, or has a component longer than a file name can be."""
+ENCRYPTED: Final = "encrypted"
+"""An archive member is encrypted; uploads must be readable without a password."""
+ROOT_FILE_MISSING: Final = "root_file_missing"
+"""The root file named for a .zip upload is not in the archive (or a root file was named for a single-file upload)."""
+ROOT_FILE_AMBIGUOUS: Final = "root_file_ambiguous"
+"""A .zip holds several asset files and no root file was named to say which one to import."""
 
 ALL_CODES: Final = frozenset({EMPTY, UNSUPPORTED_FORMAT, NOT_FOUND, UNREADABLE, NON_FINITE, INDEX_OUT_OF_RANGE,
-                              INVALID_TOPOLOGY, OUTSIDE_REFERENCE, TOO_LARGE})
+                              INVALID_TOPOLOGY, OUTSIDE_REFERENCE, TOO_LARGE, NOT_AN_ASSET, TRUNCATED,
+                              UNSAFE_ARCHIVE, ARCHIVE_BOMB, TOO_MANY_FILES, PATH_TOO_LONG, ENCRYPTED,
+                              ROOT_FILE_MISSING, ROOT_FILE_AMBIGUOUS})
 
 
 class AssetError(ValueError):
