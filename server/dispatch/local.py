@@ -100,11 +100,16 @@ class LocalDispatcher:
         _kill_group(run.process)
         return True
 
-    async def stop(self) -> None:
+    async def stop(self, timeout_s: float = 30.0) -> None:
+        """Kill running workers and let their slots record the jobs as queued again, then end the slots."""
         self._stopping = True
-        for run in self._running.values():
+        for run in list(self._running.values()):
             run.stop_reason = "shutdown"
             _kill_group(run.process)
+        deadline = time.monotonic() + timeout_s
+        while self._running and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0)  # the slots' _finish runs right after their process is reaped
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)

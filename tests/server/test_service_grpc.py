@@ -1,0 +1,180 @@
+"""End to end over gRPC on loopback: a real server, real worker processes, a tiny preset."""
+from __future__ import annotations
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from nbvh.client import ApiError, AsyncClient, Client
+from nbvh.client.query import NeuralBVH
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.worker.assets import load_asset
+from nbvh.worker.oracle import EmbreeOracle
+
+from conftest import TINY_SPEC, write_test_glb
+
+pytestmark = pytest.mark.slow
+
+
+def test_submit_watch_download_query(server, test_glb, tmp_path):
+    with Client(server.grpc_target) as client:
+        uploads = []
+        job = client.submit(test_glb, **TINY_SPEC, name="parts", labels={"shot": "sq010"},
+                            on_upload=lambda sent, total: uploads.append((sent, total)))
+        assert job.state == pb.QUEUED and not job.done and job.name == f"jobs/{job.id}"
+        assert uploads[-1] == (test_glb.stat().st_size, test_glb.stat().st_size)
+        events = list(client.watch(job.id))
+        seqs = [e.sequence for e in events]
+        assert seqs == list(range(1, len(seqs) + 1))
+        kinds = [e.type for e in events]
+        assert kinds[0] == pb.EVENT_QUEUED and kinds[-1] == pb.EVENT_DONE
+        stages = [e.stage for e in events if e.type == pb.EVENT_STAGE]
+        for stage in (pb.STAGE_IMPORTING, pb.STAGE_BUILDING_BVH, pb.STAGE_TRAINING, pb.STAGE_EXPORTING,
+                      pb.STAGE_EVALUATING):
+            assert stage in stages
+        progress = [e.progress for e in events if e.type == pb.EVENT_PROGRESS]
+        assert progress and progress[-1].step == progress[-1].total_steps == TINY_SPEC["steps"]
+        assert set(progress[-1].losses) == {"visibility", "depth", "normal", "albedo"}
+        assert progress[-1].nodes > 1
+
+        job = client.get(job.id)
+        assert job.state == pb.SUCCEEDED and job.done and job.attempts == 1
+        assert job.bundle.size > 0 and job.bundle.ratio > 0 and job.bundle.hit_agreement > 0.8
+        bundle = client.download(job.id, tmp_path / "parts.nbvh")
+        assert bundle.stat().st_size == job.bundle.size
+
+        # The bundle answers ray queries that agree with Embree on the original asset.
+        runtime = NeuralBVH.open(bundle)
+        scene = load_asset(test_glb).scene
+        lo, hi = scene.bounds()
+        rng = np.random.default_rng(1)
+        origins = np.tile((lo + hi) / 2 + np.array([0, 0, 3.0 * np.linalg.norm(hi - lo)]), (4096, 1))
+        targets = rng.uniform(lo, hi, (4096, 3))
+        dirs = targets - origins
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        got = runtime.closest_hit(origins.astype(np.float32), dirs.astype(np.float32)).hit
+        want = EmbreeOracle(scene).closest_hit(origins, dirs).hit
+        assert np.mean(got == want) > 0.9
+
+        report = client.report(job.id)
+        assert '"ratio"' in report.metrics_json
+        assert [i.name for i in report.images] == ["preview.png"] and report.images[0].data[:4] == b"\x89PNG"
+
+        listed = list(client.list(filter="label.shot=sq010 state=SUCCEEDED"))
+        assert [j.id for j in listed] == [job.id]
+        assert list(client.list(filter="label.shot=other")) == []
+
+
+def test_identical_submission_returns_the_bundle_at_once(server, test_glb, tmp_path):
+    with Client(server.grpc_target) as client:
+        first = client.wait(client.submit(test_glb, **TINY_SPEC).id)
+        again = client.submit(test_glb, **TINY_SPEC, name="another name", labels={"k": "v"})
+        assert again.state == pb.SUCCEEDED and again.cached and again.done
+        assert again.bundle.sha256 == first.bundle.sha256 and again.id != first.id
+        assert [e.type for e in client.watch(again.id)] == [pb.EVENT_DONE]
+        assert client.download(again.id, tmp_path / "b.nbvh").stat().st_size == first.bundle.size
+        other = client.submit(test_glb, preset="tiny", steps=TINY_SPEC["steps"] + 1)
+        assert not other.cached and other.state == pb.QUEUED  # a different spec trains again
+        client.cancel(other.id)
+
+
+def test_cancel_mid_training(server, tmp_path):
+    asset = write_test_glb(tmp_path / "long.glb", seed=7)
+    with Client(server.grpc_target) as client:
+        job = client.submit(asset, preset="tiny", steps=100_000)
+        for event in client.watch(job.id):
+            if event.type == pb.EVENT_PROGRESS:
+                break
+        cancelled = client.cancel(job.id)
+        assert cancelled.state == pb.CANCELLED and cancelled.done
+        assert cancelled.error.code == "CANCELLED"
+        assert [e.type for e in client.watch(job.id)][-1] == pb.EVENT_CANCELLED
+        with pytest.raises(ApiError) as err:
+            client.download(job.id, tmp_path / "x.nbvh")
+        assert err.value.status == "FAILED_PRECONDITION" and err.value.reason == "BUNDLE_NOT_READY"
+        with pytest.raises(ApiError) as err:
+            client.cancel(job.id)
+        assert err.value.reason == "JOB_ENDED"
+        # The slot is free again: the next job runs.
+        assert client.wait(client.submit(asset, **TINY_SPEC).id).state == pb.SUCCEEDED
+
+
+def test_resumable_download(server, test_glb, tmp_path):
+    with Client(server.grpc_target) as client:
+        job = client.wait(client.submit(test_glb, **TINY_SPEC).id)
+        whole = client.download(job.id, tmp_path / "whole.nbvh").read_bytes()
+        part = tmp_path / "resumed.nbvh.part"
+        part.write_bytes(whole[:1000])
+        assert client.download(job.id, tmp_path / "resumed.nbvh").read_bytes() == whole
+        part.write_bytes(b"x" * 1000)  # a corrupt partial file is caught by the checksum
+        with pytest.raises(ApiError) as err:
+            client.download(job.id, tmp_path / "resumed.nbvh")
+        assert err.value.status == "DATA_LOSS" and not part.exists()
+        chunks = list(grpc_stub(server).DownloadBundle(pb.DownloadBundleRequest(id=job.id, offset=len(whole) - 10)))
+        assert chunks[0].offset == len(whole) - 10 and b"".join(c.data for c in chunks) == whole[-10:]
+        assert chunks[0].sha256 == job.bundle.sha256 and chunks[0].total_size == len(whole)
+
+
+def grpc_stub(endpoints):
+    from nbvh.proto.nbvh.v1 import service_pb2_grpc
+
+    return service_pb2_grpc.CompressionServiceStub(grpc.insecure_channel(endpoints.grpc_target))
+
+
+def test_invalid_requests_carry_details(server, test_glb):
+    with Client(server.grpc_target) as client:
+        with pytest.raises(ApiError) as err:
+            client.submit(test_glb, preset="huge")
+        assert err.value.status == "INVALID_ARGUMENT" and err.value.reason == "INVALID_SPEC"
+        assert err.value.field_violations[0][0] == "spec.preset" and "tiny" in err.value.message
+        with pytest.raises(ApiError) as err:
+            client.get("does-not-exist")
+        assert err.value.status == "NOT_FOUND"
+        with pytest.raises(ApiError) as err:
+            list(client.list(filter="colour=red"))
+        assert err.value.reason == "BAD_FILTER"
+    stub = grpc_stub(server)
+    header = pb.UploadHeader(filename="parts.glb", size=test_glb.stat().st_size + 5)
+    data = test_glb.read_bytes()
+    with pytest.raises(grpc.RpcError) as err:
+        stub.CreateJob(iter([pb.CreateJobRequest(header=header), pb.CreateJobRequest(chunk=data)]))
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "announced" in err.value.details()
+    with pytest.raises(grpc.RpcError) as err:
+        stub.CreateJob(iter([pb.CreateJobRequest(chunk=data)]))
+    assert "UploadHeader" in err.value.details()
+    header = pb.UploadHeader(filename="parts.glb", sha256="0" * 64)
+    with pytest.raises(grpc.RpcError) as err:
+        stub.CreateJob(iter([pb.CreateJobRequest(header=header), pb.CreateJobRequest(chunk=data)]))
+    assert "sha256" in err.value.details()
+
+
+def test_health_and_reflection(server):
+    channel = grpc.insecure_channel(server.grpc_target)
+    health = health_pb2_grpc.HealthStub(channel)
+    for name in ("", "nbvh.v1.CompressionService"):
+        assert health.Check(health_pb2.HealthCheckRequest(service=name)).status == \
+            health_pb2.HealthCheckResponse.SERVING
+    reflect = reflection_pb2_grpc.ServerReflectionStub(channel)
+    reply = next(reflect.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
+    names = {s.name for s in reply.list_services_response.service}
+    assert {"nbvh.v1.CompressionService", "grpc.health.v1.Health"} <= names
+
+
+def test_async_client(server, tmp_path):
+    import asyncio
+
+    asset = write_test_glb(tmp_path / "async.glb", seed=3)
+
+    async def main():
+        async with AsyncClient(server.grpc_target) as client:
+            job = await client.submit(asset, **TINY_SPEC)
+            types = [e.type async for e in client.watch(job.id)]
+            assert types[-1] == pb.EVENT_DONE
+            done = await client.get(job.id)
+            path = await client.download(job.id, tmp_path / "async.nbvh")
+            assert path.stat().st_size == done.bundle.size
+            assert [j.id async for j in client.list()][0] == job.id
+
+    asyncio.run(main())
