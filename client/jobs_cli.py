@@ -19,7 +19,7 @@ from rich.table import Table
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
 out = Console()
 EXIT_JOB_FAILED, EXIT_INTERRUPTED = 1, 3
 

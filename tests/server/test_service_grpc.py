@@ -13,7 +13,7 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.worker.assets import load_asset
 from nbvh.worker.oracle import EmbreeOracle
 
-from conftest import TINY_SPEC, write_test_glb
+from service_fixtures import TINY_SPEC, write_test_glb
 
 pytestmark = pytest.mark.slow
 

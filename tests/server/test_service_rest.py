@@ -7,7 +7,7 @@ import json
 import httpx
 import pytest
 
-from conftest import TINY_SPEC, write_test_glb
+from service_fixtures import TINY_SPEC, write_test_glb
 
 pytestmark = pytest.mark.slow
 SPEC = json.dumps(TINY_SPEC)
