@@ -129,7 +129,7 @@ class JobStore:
                 first_event.job_id = job.id
             db.execute(jobs_table.insert().values(
                 id=job.id, tenant=job.tenant, state=job.state, create_time=job.create_time.ToNanoseconds() / 1e9,
-                end_time=None, cache_key=cache_key, asset_sha=job.asset_sha256,
+                end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None, cache_key=cache_key, asset_sha=job.asset_sha256,
                 bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
                 data=job.SerializeToString()))
             if job.spec.labels:
