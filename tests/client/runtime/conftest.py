@@ -40,3 +40,13 @@ def cmake() -> str:
 def runtime_source() -> Path:
     """client/runtime, the CMake project of the native runtime."""
     return RUNTIME_SOURCE
+
+
+@pytest.fixture(scope="session")
+def trace_exe() -> Path:
+    """The nbvh-trace example path tracer of the build folder (built with the Embree adapter)."""
+    exe = runtime_build_dir() / "nbvh-trace"
+    if not exe.is_file() or not os.access(exe, os.X_OK):
+        pytest.skip(f"nbvh-trace is not built ({exe} missing; it needs Embree, nlohmann-json, tinyobjloader, stb and "
+                    f"OpenEXR: scripts/build_runtime.sh installs them)")
+    return exe

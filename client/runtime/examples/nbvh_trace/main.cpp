@@ -1,12 +1,13 @@
 // nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles and OBJ triangle meshes.
 //
 //   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.exr (linear float RGB, OpenEXR)
-//   options: --width W --height H --spp N --bounces B --seed S --threads T
+//   options: --width W --height H --spp N --bounces B --seed S --threads T --neural-tnear K
 //
 // Scene (JSON, paths relative to the scene file; see docs/runtime.md "Embree adapter and nbvh-trace"):
 //   {"image": {"width": 320, "height": 240, "spp": 16, "bounces": 3, "seed": 1},
 //    "camera": {"position": [x,y,z], "look_at": [x,y,z], "up": [0,1,0], "fov_deg": 40},  // optional: auto-framed
 //    "environment": [r,g,b], "ray_epsilon": 1e-4,  // bounce-origin offset, fraction of the scene radius
+//    "neural_tnear": 3,  // bounces off a bundle ignore hits closer than K x its held-out depth error
 //    "objects": [{"bundle": "a.nbvh", "transform": [16 floats, row-major], "lod": -1},
 //                {"obj": "m.obj", "transform": [...], "albedo": [r,g,b]}]}
 // Diffuse (Lambertian) surfaces only, lit by the constant environment; fixed seed, so renders are reproducible.
@@ -97,6 +98,7 @@ struct Scene {
   std::vector<std::unique_ptr<nbvh::embree::NeuralGeometry>> neural;
   std::vector<Vec> albedo;        // by geomID (triangle meshes)
   std::vector<bool> is_neural;    // by geomID
+  std::vector<float> self_hit;    // by geomID: tnear of rays leaving that surface (world units)
   Vec environment{1, 1, 1};
   ~Scene() {
     neural.clear();
@@ -105,13 +107,15 @@ struct Scene {
   }
 };
 
-void set_slot(Scene& s, unsigned id, bool neural, Vec albedo) {
+void set_slot(Scene& s, unsigned id, bool neural, Vec albedo, float self_hit = 0.f) {
   if (s.albedo.size() <= id) {
     s.albedo.resize(id + 1);
     s.is_neural.resize(id + 1);
+    s.self_hit.resize(id + 1);
   }
   s.albedo[id] = albedo;
   s.is_neural[id] = neural;
+  s.self_hit[id] = self_hit;
 }
 
 void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
@@ -142,6 +146,50 @@ void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
   std::printf("  obj    %s: %zu vertices, %zu triangles\n", path.c_str(), nv, nt);
 }
 
+// How far a bundle's surface may lie from the one it was trained on, as an object-space length: the mean |t - t_ref|
+// of its held-out rays (MANI `accuracy`, a fraction of the asset diagonal; docs/bundle-format.md §6.1) at `lod`.
+// Bundles without that record fall back to 5 depth epsilons (1e-3 of the diagonal each), about the error measured
+// on the tiny and fast presets. Why this matters: see the bounce in trace().
+double surface_error(const nbvh::Bundle& b, std::uint32_t lod) {
+  const double fallback = 5.0 * b.model().depth_epsilon;
+  const nbvh::Bundle::Section* mani = nullptr;
+  for (const auto& sec : b.sections())
+    if (std::strcmp(sec.tag, "MANI") == 0) mani = &sec;
+  if (!mani) return fallback;
+  const auto* text = reinterpret_cast<const char*>(b.data() + mani->offset);
+  const json m = json::parse(text, text + mani->size, nullptr, /*allow_exceptions=*/false);
+  // Readers must accept the proto field names and their lowerCamelCase JSON names (§6.1).
+  auto field = [](const json& j, const char* snake, const char* camel = nullptr) -> const json& {
+    static const json none;
+    if (!j.is_object()) return none;
+    auto it = j.find(snake);
+    if (it == j.end() && camel) it = j.find(camel);
+    return it == j.end() ? none : *it;
+  };
+  auto number = [](const json& j) { return j.is_number() ? j.get<double>() : 0.0; };
+  const json& bounds = field(m, "asset_bounds", "assetBounds");
+  double diag2 = 0;
+  for (const char* axis : {"x", "y", "z"}) {
+    const double e = number(field(field(bounds, "max"), axis)) - number(field(field(bounds, "min"), axis));
+    diag2 += e * e;
+  }
+  const json& accuracy = field(m, "accuracy");
+  if (!accuracy.is_array() || !(diag2 > 0)) return fallback;
+  for (const json& a : accuracy) {
+    const double err = number(field(a, "depth_error_rel_diag", "depthErrorRelDiag"));
+    if (number(field(a, "lod")) == lod && err > 0) return err * std::sqrt(diag2);  // proto3 JSON leaves lod 0 out
+  }
+  return fallback;
+}
+
+// Largest length factor of the affine transform's linear part (its largest column norm): object -> world lengths.
+double max_scale(const Mat& m) {
+  double best = 0;
+  for (int c = 0; c < 3; ++c)
+    best = std::max(best, std::sqrt(double(m[c]) * m[c] + double(m[4 + c]) * m[4 + c] + double(m[8 + c]) * m[8 + c]));
+  return best;
+}
+
 std::string resolve(const std::string& base, const std::string& p) {
   if (p.empty() || p[0] == '/') return p;
   const auto slash = base.find_last_of('/');
@@ -151,17 +199,19 @@ std::string resolve(const std::string& base, const std::string& p) {
 struct Settings {
   int width = 320, height = 240, spp = 16, bounces = 3, threads = 0;
   std::uint64_t seed = 1;
+  double neural_tnear = 3.0;
 };
 
 Vec trace(const Scene& s, Vec o, Vec d, int bounces, float eps, Rng& rng, std::uint64_t& rays) {
   Vec radiance{0, 0, 0}, beta{1, 1, 1};
+  float tnear = 0.f;
   for (int depth = 0;; ++depth) {
     nbvh::embree::HitAttributes attr;
     nbvh::embree::IntersectContext ctx(&attr);
     RTCRayHit rh{};
     rh.ray.org_x = o[0], rh.ray.org_y = o[1], rh.ray.org_z = o[2];
     rh.ray.dir_x = d[0], rh.ray.dir_y = d[1], rh.ray.dir_z = d[2];
-    rh.ray.tnear = 0.f;
+    rh.ray.tnear = tnear;
     rh.ray.tfar = std::numeric_limits<float>::infinity();
     rh.ray.mask = 0xffffffffu;
     rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
@@ -177,6 +227,12 @@ Vec trace(const Scene& s, Vec o, Vec d, int bounces, float eps, Rng& rng, std::u
     beta = mul(beta, albedo);
     if (std::max({beta[0], beta[1], beta[2]}) <= 0.f) return radiance;
     o = add(add(o, mul(d, rh.ray.tfar)), mul(n, eps));
+    // A neural hit point is only as exact as the network's depth: it lies up to a few held-out depth errors in
+    // front of or behind the surface the next ray sees, so a bounce can start under that surface. The runtime's
+    // self-hit guard covers only the leaf boxes the bounce starts in (reversed chords); a box entered just after
+    // the origin is a forward chord, which re-hits the surface at once: a dark speckle. A tnear of a few errors
+    // skips that band, and every box entered before tnear becomes a guarded reversed chord too.
+    tnear = s.self_hit[id];
     // Cosine-weighted direction about n (the Lambertian pdf cancels cos/pi).
     const float r1 = rng.uniform(), r2 = rng.uniform();
     const float phi = 6.2831853f * r1, sr = std::sqrt(r2);
@@ -228,19 +284,22 @@ int run(int argc, char** argv) {
   cfg.spp = img.value("spp", cfg.spp);
   cfg.bounces = img.value("bounces", cfg.bounces);
   cfg.seed = img.value("seed", cfg.seed);
+  cfg.neural_tnear = doc.value("neural_tnear", cfg.neural_tnear);
   for (int i = 3; i < argc; i += 2) {
     const std::string k = argv[i];
     if (i + 1 >= argc) throw std::runtime_error("option " + k + " needs a value");
-    const long v = std::stol(argv[i + 1]);
+    const long v = k == "--neural-tnear" ? 0 : std::stol(argv[i + 1]);
     if (k == "--width") cfg.width = int(v);
     else if (k == "--height") cfg.height = int(v);
     else if (k == "--spp") cfg.spp = int(v);
     else if (k == "--bounces") cfg.bounces = int(v);
     else if (k == "--seed") cfg.seed = std::uint64_t(v);
     else if (k == "--threads") cfg.threads = int(v);
+    else if (k == "--neural-tnear") cfg.neural_tnear = std::stod(argv[i + 1]);
     else throw std::runtime_error("unknown option " + k);
   }
-  if (cfg.width <= 0 || cfg.height <= 0 || cfg.spp <= 0 || cfg.bounces < 0) throw std::runtime_error("bad image settings");
+  if (cfg.width <= 0 || cfg.height <= 0 || cfg.spp <= 0 || cfg.bounces < 0 || !(cfg.neural_tnear >= 0))
+    throw std::runtime_error("bad image settings");
   const unsigned threads = cfg.threads > 0 ? unsigned(cfg.threads) : std::max(1u, std::thread::hardware_concurrency());
 
   Scene s;
@@ -260,9 +319,11 @@ int run(int argc, char** argv) {
       go.transform = m;
       go.lod = o.value("lod", -1);
       s.neural.push_back(std::make_unique<nbvh::embree::NeuralGeometry>(s.device, rt, go));
-      set_slot(s, s.neural.back()->attach(s.scene), true, {0, 0, 0});
-      std::printf("  bundle %s: %u nodes, %u LoDs, kernels %s\n", p.c_str(), rt->info().node_count, rt->lod_count(),
-                  rt->kernels());
+      const std::uint32_t lod = go.lod < 0 ? rt->lod_count() - 1 : std::uint32_t(go.lod);
+      const double error = surface_error(rt->bundle(), lod) * max_scale(m);
+      set_slot(s, s.neural.back()->attach(s.scene), true, {0, 0, 0}, float(cfg.neural_tnear * error));
+      std::printf("  bundle %s: %u nodes, %u LoDs, kernels %s, held-out depth error %.4g (bounce tnear %.4g)\n",
+                  p.c_str(), rt->info().node_count, rt->lod_count(), rt->kernels(), error, cfg.neural_tnear * error);
     } else if (o.contains("obj")) {
       add_obj(s, resolve(scene_path, o["obj"].get<std::string>()), m, vec3(o.value("albedo", json()), {0.7f, 0.7f, 0.7f}));
     } else {
