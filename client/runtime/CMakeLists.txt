@@ -160,10 +160,18 @@ if(NBVH_WITH_EMBREE)
     find_package(embree 3 REQUIRED)
   endif()
   add_library(nbvh_embree STATIC embree/src/embree_adapter.cpp)
-  target_include_directories(nbvh_embree PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/embree/include>)
+  target_include_directories(nbvh_embree PUBLIC
+    $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/embree/include>
+    $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
   target_link_libraries(nbvh_embree PUBLIC nbvh_runtime embree)
   nbvh_apply_flags(nbvh_embree)
   add_library(nbvh::embree ALIAS nbvh_embree)
+  # Installed as the package's `embree` component: its own export set, loaded by the package config only when
+  # that file exists, so a package built without Embree stays usable (and says so when the component is asked for).
+  set_target_properties(nbvh_embree PROPERTIES EXPORT_NAME embree)
+  install(FILES embree/include/nbvh/embree_adapter.hpp DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/nbvh)
+  install(TARGETS nbvh_embree EXPORT nbvh_runtimeEmbreeTargets ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR})
+  install(EXPORT nbvh_runtimeEmbreeTargets NAMESPACE nbvh:: DESTINATION ${NBVH_CMAKE_DIR})
 
   if(NBVH_BUILD_TESTS AND TARGET GTest::gtest_main)
     add_executable(nbvh_embree_tests tests/test_embree_adapter.cpp)

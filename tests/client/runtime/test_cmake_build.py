@@ -1,6 +1,7 @@
 """The native runtime builds, passes its own tests, installs, and can be consumed from outside the source tree:
-a C program through pkg-config and a C++ program through find_package(nbvh_runtime), both tracing rays through a
-bundle and agreeing with the Python reference runtime."""
+a C program through pkg-config, a C++ program through find_package(nbvh_runtime) and a C++ program using the
+Embree adapter through find_package(nbvh_runtime COMPONENTS embree), all tracing rays through a bundle and agreeing
+with the Python reference runtime."""
 from __future__ import annotations
 
 import os
@@ -87,6 +88,77 @@ add_executable(trace_shared main.cpp)
 target_link_libraries(trace_shared PRIVATE nbvh::runtime)
 add_executable(trace_static main.cpp)
 target_link_libraries(trace_static PRIVATE nbvh::runtime_static)
+"""
+
+EMBREE_PROGRAM = r"""
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+#include <memory>
+#include <type_traits>
+#include <embree3/rtcore.h>
+#include <nbvh/embree_adapter.hpp>
+
+// The bundle as Embree user geometry beside a triangle quad in the plane z = -0.25 (below the bundle's unit box);
+// one line per ray: 0 miss / 1 bundle / 2 quad, t, unit Ng, albedo.
+int main(int argc, char** argv) {
+  if (argc != 3) return 2;
+  try {
+    std::unique_ptr<std::remove_pointer_t<RTCDevice>, void (*)(RTCDevice)> device(rtcNewDevice("threads=1"),
+                                                                                  rtcReleaseDevice);
+    std::unique_ptr<std::remove_pointer_t<RTCScene>, void (*)(RTCScene)> scene(rtcNewScene(device.get()),
+                                                                               rtcReleaseScene);
+    auto runtime = std::shared_ptr<nbvh::Runtime>(nbvh::Runtime::open(argv[1], nbvh::OpenOptions{1}));
+    nbvh::embree::NeuralGeometry neural(device.get(), runtime);
+    const unsigned neural_id = neural.attach(scene.get());
+    RTCGeometry quad = rtcNewGeometry(device.get(), RTC_GEOMETRY_TYPE_TRIANGLE);
+    auto* v = static_cast<float*>(rtcSetNewGeometryBuffer(quad, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3,
+                                                          3 * sizeof(float), 4));
+    const float corners[12] = {-2, -2, -0.25f, 3, -2, -0.25f, 3, 3, -0.25f, -2, 3, -0.25f};
+    for (int i = 0; i < 12; ++i) v[i] = corners[i];
+    auto* idx = static_cast<unsigned*>(rtcSetNewGeometryBuffer(quad, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3,
+                                                               3 * sizeof(unsigned), 2));
+    const unsigned tris[6] = {0, 1, 2, 0, 2, 3};
+    for (int i = 0; i < 6; ++i) idx[i] = tris[i];
+    rtcCommitGeometry(quad);
+    const unsigned quad_id = rtcAttachGeometry(scene.get(), quad);
+    rtcReleaseGeometry(quad);
+    rtcCommitScene(scene.get());
+    std::ifstream in(argv[2]);
+    float r[6];
+    while (in >> r[0] >> r[1] >> r[2] >> r[3] >> r[4] >> r[5]) {
+      RTCRayHit rh{};
+      rh.ray.org_x = r[0], rh.ray.org_y = r[1], rh.ray.org_z = r[2];
+      rh.ray.dir_x = r[3], rh.ray.dir_y = r[4], rh.ray.dir_z = r[5];
+      rh.ray.tfar = INFINITY;
+      rh.ray.mask = 0xffffffffu;
+      rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+      nbvh::embree::HitAttributes attr;
+      nbvh::embree::IntersectContext context(&attr);
+      rtcIntersect1(scene.get(), context.embree(), &rh);
+      const unsigned id = rh.hit.geomID;
+      const int kind = id == neural_id ? 1 : id == quad_id ? 2 : 0;
+      const float len = std::sqrt(rh.hit.Ng_x * rh.hit.Ng_x + rh.hit.Ng_y * rh.hit.Ng_y + rh.hit.Ng_z * rh.hit.Ng_z);
+      const float s = len > 0 ? 1 / len : 0;
+      std::printf("%d %.9g %.9g %.9g %.9g %.9g %.9g %.9g\n", kind, kind ? rh.ray.tfar : INFINITY, rh.hit.Ng_x * s,
+                  rh.hit.Ng_y * s, rh.hit.Ng_z * s, attr.albedo[0], attr.albedo[1], attr.albedo[2]);
+    }
+    if (neural.failures()) return 1;
+  } catch (const nbvh::Error& e) {
+    std::cerr << nbvh::status_name(e.status()) << ": " << e.what() << "\n";
+    return 1;
+  }
+  return 0;
+}
+"""
+
+EMBREE_CMAKE = """
+cmake_minimum_required(VERSION 3.16)
+project(embree_consumer CXX)
+find_package(nbvh_runtime 0.1 REQUIRED COMPONENTS embree)
+add_executable(trace_embree main.cpp)
+target_link_libraries(trace_embree PRIVATE nbvh::embree)
 """
 
 
@@ -206,3 +278,41 @@ def test_cpp_program_through_find_package(installed, scene, tmp_path, cmake):
     bundle, rays, expected = scene
     for name in ("trace_shared", "trace_static"):
         check(run([build / name, bundle, rays], timeout=60).stdout, expected)
+
+
+def test_embree_adapter_through_find_package(installed, scene, tmp_path, cmake):
+    """The adapter is the package's `embree` component (nbvh::embree): a program that puts the bundle next to a
+    triangle quad in one Embree scene gets the bundle's own answers where it is closer and the quad's elsewhere."""
+    if not any(installed.rglob("libnbvh_embree.a")):
+        pytest.skip("the package was built without Embree (apt-get install libembree-dev)")
+    libdir = next(p.parent for p in installed.rglob("libnbvh_embree.a"))
+    assert (installed / "include" / "nbvh" / "embree_adapter.hpp").is_file()
+    assert (libdir / "cmake" / "nbvh_runtime" / "nbvh_runtimeEmbreeTargets.cmake").is_file()
+    project = tmp_path / "embree-consumer"
+    project.mkdir()
+    (project / "main.cpp").write_text(EMBREE_PROGRAM)
+    (project / "CMakeLists.txt").write_text(EMBREE_CMAKE)
+    build = tmp_path / "embree-consumer-build"
+    run([cmake, "-S", project, "-B", build, "-DCMAKE_BUILD_TYPE=Release", f"-DCMAKE_PREFIX_PATH={installed}"],
+        timeout=300)
+    run([cmake, "--build", build, "-j2"], timeout=600)
+    bundle, rays, expected = scene
+    got = parse(run([build / "trace_embree", bundle, rays], timeout=60).stdout)
+    o, d = np.loadtxt(rays, dtype=np.float32)[:, :3], np.loadtxt(rays, dtype=np.float32)[:, 3:]
+    # The quad z = -0.25, x and y in [-2, 3], in float64 (Embree's float32 answer agrees to ~1e-6).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_quad = (-0.25 - o[:, 2].astype(np.float64)) / d[:, 2]
+    p = o + t_quad[:, None] * d
+    on_quad = (t_quad >= 0) & np.all((p[:, :2] >= -2) & (p[:, :2] <= 3), axis=1)
+    t_quad = np.where(on_quad, t_quad, np.inf)
+    t_neural = np.where(expected.hit, expected.t, np.inf)
+    kind = np.where(t_neural < t_quad, 1, np.where(on_quad, 2, 0))
+    assert (kind == 1).any() and (kind == 2).any() and (kind == 0).any()
+    np.testing.assert_array_equal(got[:, 0], kind)
+    neural, quad = kind == 1, kind == 2
+    np.testing.assert_allclose(got[neural, 1], expected.t[neural], rtol=1e-5, atol=1e-6)
+    unit = expected.normal[neural] / np.linalg.norm(expected.normal[neural], axis=1, keepdims=True)
+    np.testing.assert_allclose(got[neural, 2:5], unit, atol=1e-4)
+    np.testing.assert_allclose(got[neural, 5:8], expected.albedo[neural], atol=1e-6)
+    np.testing.assert_allclose(got[quad, 1], t_quad[quad], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.abs(got[quad, 4]), 1.0, atol=1e-6)
