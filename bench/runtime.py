@@ -2,9 +2,10 @@
 (1 and 2 threads), the onnxruntime reference path, and Embree on the original triangles; plus the achieved MLP
 GFLOP/s of the native path against this machine's FMA peak.
 
-    python bench/runtime.py BUNDLE ASSET [--rays 65536]
+    python bench/runtime.py BUNDLE ASSET [--rays 65536] [--repeat 3] [--out bench/results/runtime.json]
 
-Prints a table and writes bench/results/runtime.json.
+Prints a table and writes the JSON file. Exits 1 when the native runtime's hits disagree with the reference on more
+than 0.1 % of the rays (so the short run in scripts/test.sh is a check, not only a timing).
 """
 from __future__ import annotations
 
@@ -38,13 +39,23 @@ def cpu_peak_gflops(threads: int) -> tuple[float, str]:
     return threads * ghz * 2 * 8 * 2, f"{threads} x {ghz:.2f} GHz x 2 FMA x 8 lanes x 2"
 
 
-def timed(fn, repeat: int) -> float:
+MIN_AGREEMENT = 0.999
+
+
+def timed(fn, repeat: int, min_seconds: float = 0.25) -> float:
+    """Best seconds per call over ``repeat`` rounds. A round calls ``fn`` until ``min_seconds`` have passed: a few
+    thousand rays take about a millisecond, far below the timer's and the scheduler's noise."""
     fn()  # warm-up
     best = float("inf")
     for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
+        calls, start = 0, time.perf_counter()
+        while True:
+            fn()
+            calls += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_seconds:
+                break
+        best = min(best, elapsed / calls)
     return best
 
 
@@ -97,8 +108,13 @@ def main() -> int:
         print(f"{r['path']} | {r['threads']} | {r['rays_per_s']:,.0f} | {extra}")
     print(f"native / onnxruntime: {native_1['rays_per_s'] / onnx['rays_per_s']:.1f}x; "
           f"Embree / native (1 thread): {embree_1['rays_per_s'] / native_1['rays_per_s']:.1f}x")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rays": len(origins), "segments": segments, "rows": rows}, indent=2))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"bundle": str(args.bundle), "asset": str(args.asset), "rays": len(origins),
+                                    "segments": segments, "rows": rows}, indent=2))
+    worst = min(r["hit_agreement_vs_reference"] for r in rows if "hit_agreement_vs_reference" in r)
+    if worst < MIN_AGREEMENT:
+        print(f"native vs reference hit agreement {worst:.4%} < {MIN_AGREEMENT:.1%}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -18,6 +18,10 @@ if [ -f client/runtime/CMakeLists.txt ]; then
   if [ "${CI:-}" = "true" ]; then
     scripts/build_runtime.sh build/runtime-sanitize Debug -DNBVH_SANITIZE=ON
     ASAN_OPTIONS=detect_leaks=1 ctest --test-dir build/runtime-sanitize --output-on-failure
+    # The runtime benchmark, short (a few seconds): it must keep running, and it fails when the native runtime's
+    # hits drift from the reference's.
+    .venv/bin/python bench/runtime.py build/test-bundles/sample_scene.nbvh build/test-bundles/sample/sample_scene.glb \
+      --rays 4096 --repeat 2 --out bench/results/runtime_ci.json
   fi
   export NBVH_RUNTIME_BUILD=build/runtime
 fi
