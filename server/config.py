@@ -21,7 +21,26 @@ class ServerConfig:
     http_port: int = 8080
     """REST port (0: pick a free one; -1: no REST server)."""
     database_url: str = ""
-    """SQLAlchemy URL of the job store (empty: SQLite in ``data_dir/jobs.sqlite``)."""
+    """SQLAlchemy URL of the job store (empty: SQLite in ``data_dir/jobs.sqlite``; e.g.
+    ``postgresql+psycopg://user:password@host/nbvh`` for several replicas)."""
+    blob_url: str = ""
+    """Where uploads, bundles and reports live (empty: ``data_dir/blobs`` on local disk; ``s3://bucket/prefix``:
+    S3-compatible object storage, credentials from the usual AWS_* variables)."""
+    s3_endpoint_url: str = ""
+    """S3 endpoint for non-AWS object stores (e.g. ``http://minio:9000``)."""
+    s3_public_endpoint_url: str = ""
+    """Endpoint written into presigned URLs, when workers and clients reach the store at another address."""
+    s3_region: str = ""
+    """S3 region (default: AWS_DEFAULT_REGION, else us-east-1)."""
+    broker_url: str = ""
+    """Redis URL of the Celery broker and event bus (empty: the embedded dispatcher runs jobs on this machine).
+    With a broker, jobs go to ``nbvh-worker serve`` processes and this server keeps no state of its own."""
+    heartbeat_timeout_s: float = 30.0
+    """A running job whose worker sent no heartbeat for this long is considered lost (distributed mode)."""
+    presign_expiry_s: int = 6 * 3600
+    """Lifetime of presigned URLs handed to workers (asset download, result upload) and REST clients."""
+    blob_grace_s: float = 3600.0
+    """The retention sweep never deletes a blob younger than this (an upload may be about to be registered)."""
     workers: int = 1
     """Jobs trained at the same time, each in a process of its own."""
     worker_threads: int = 0

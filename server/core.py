@@ -3,7 +3,9 @@ one :class:`ServiceCore`, so both behave identically and are tested against the 
 from __future__ import annotations
 
 import asyncio
-import shutil
+import hashlib
+import os
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,10 +14,9 @@ from typing import AsyncIterator, Optional
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
-from nbvh.server.dispatch.local import LocalDispatcher
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
-from nbvh.server.reports import ReportStore, StoredReport
+from nbvh.server.reports import StoredReport, load_report, report_image
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import ACTIVE_STATES, JobStore, NotFound, new_job_id, now_timestamp
 from nbvh.worker.assets import AssetError
@@ -53,19 +54,40 @@ class ServiceCore:
         data = Path(config.data_dir)
         data.mkdir(parents=True, exist_ok=True)
         self.store = JobStore(config.database)
-        self.blobs = LocalBlobStore(data / "blobs")
-        self.reports = ReportStore(self.blobs, data / "reports")
-        self.hub = EventHub()
+        if config.blob_url:
+            from nbvh.server.store.s3_blobs import S3BlobStore
+
+            self.blobs = S3BlobStore(config.blob_url, config.s3_endpoint_url, config.s3_region,
+                                     config.s3_public_endpoint_url)
+        else:
+            self.blobs = LocalBlobStore(data / "blobs")
+        self.incoming = data / "incoming"
+        self.incoming.mkdir(exist_ok=True)
+        for stale in self.incoming.iterdir():  # uploads cut off by a crash; never acknowledged
+            stale.unlink(missing_ok=True)
         self.metrics = ServiceMetrics()
         self.limits = PackageLimits(max_upload_bytes=config.max_upload_bytes,
                                     max_unpacked_bytes=config.max_unpacked_bytes, max_files=config.max_archive_files)
-        self.dispatcher = LocalDispatcher(
-            self.store, self.blobs, self.reports, self.hub, self.metrics, data / "jobs", slots=config.workers,
-            threads_per_job=config.threads_per_job(), job_timeout_s=config.job_timeout_s,
-            max_attempts=config.max_attempts, preview=config.preview, package_limits=self.limits)
+        if config.broker_url:
+            from nbvh.server.dispatch.celery import CeleryDispatcher
+            from nbvh.server.events import RedisEventHub
+
+            self.hub = RedisEventHub(config.broker_url)
+            self.dispatcher = CeleryDispatcher(self.store, self.blobs, self.hub, self.metrics, config, self.limits)
+        else:
+            from nbvh.server.dispatch.local import LocalDispatcher
+
+            self.hub = EventHub()
+            self.dispatcher = LocalDispatcher(
+                self.store, self.blobs, self.hub, self.metrics, data / "jobs", slots=config.workers,
+                threads_per_job=config.threads_per_job(), job_timeout_s=config.job_timeout_s,
+                max_attempts=config.max_attempts, preview=config.preview, package_limits=self.limits)
+        # Digests of uploads between "stored" and "job recorded": no delete or sweep may remove them meanwhile.
+        self._pending_digests: dict[str, int] = {}
         self._cleanup_task: Optional[asyncio.Task] = None
 
     async def start(self) -> None:
+        await self.hub.start()
         await self.dispatcher.start()
         if self.config.retention_s > 0:
             self._cleanup_task = asyncio.create_task(self._cleanup_loop())
@@ -74,12 +96,13 @@ class ServiceCore:
         if self._cleanup_task:
             self._cleanup_task.cancel()
         await self.dispatcher.stop()
+        await self.hub.stop()
         self.store.close()
 
     def ready(self) -> bool:
         try:
             self.store.count_active("")
-            return self.blobs.root.is_dir()
+            return self.blobs.ready() and self.dispatcher.ready()
         except Exception:
             return False
 
@@ -97,14 +120,24 @@ class ServiceCore:
             raise ServiceError("RESOURCE_EXHAUSTED", f"tenant {tenant!r} already has "
                                f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
                                "finish or cancel them", "TOO_MANY_ACTIVE_JOBS")
-        digest, size = await self._receive(header, chunks)
+        spool, digest, size = await self._receive(header, chunks)
         try:
-            await asyncio.to_thread(inspect_upload, self.blobs.local_path(digest), header.filename,
-                                    header.root_file, self.limits)
-        except AssetError as exc:
-            self._drop_blob(digest)
-            raise invalid(f"{header.filename}: {exc.message}", f"ASSET_{exc.code.upper()}", "asset") from None
-        return self._register(tenant, header, digest, size)
+            try:
+                await asyncio.to_thread(inspect_upload, spool, header.filename, header.root_file, self.limits)
+            except AssetError as exc:
+                raise invalid(exc.message, f"ASSET_{exc.code.upper()}", "asset") from None
+            self._pending_digests[digest] = self._pending_digests.get(digest, 0) + 1
+            try:
+                # Durable before the job exists: local disk renames the fsynced spool file into place, S3 answers
+                # the PUT only once the object is stored.
+                await asyncio.to_thread(self.blobs.put_file, spool, digest, True)
+                return self._register(tenant, header, digest, size)
+            finally:
+                self._pending_digests[digest] -= 1
+                if not self._pending_digests[digest]:
+                    del self._pending_digests[digest]
+        finally:
+            spool.unlink(missing_ok=True)
 
     def _check_header(self, header: pb.UploadHeader) -> None:
         if not header.filename or "/" in header.filename or "\\" in header.filename or header.filename in (".", ".."):
@@ -123,31 +156,40 @@ class ServiceCore:
         except SpecError as exc:
             raise invalid(str(exc), "INVALID_SPEC", f"spec.{exc.field}") from None
 
-    async def _receive(self, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> tuple[str, int]:
+    async def _receive(self, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> tuple[Path, str, int]:
+        """Stream the upload into a private spool file (hashing as it arrives), checked and fsynced."""
         limit = self.config.max_upload_bytes
-        writer = self.blobs.writer()
+        fd, name = tempfile.mkstemp(prefix="upload-", dir=self.incoming)
+        spool = Path(name)
+        digest = hashlib.sha256()
+        size = 0
         try:
-            async for chunk in chunks:
-                writer.write(chunk)
-                if writer.size > limit:
-                    raise invalid(f"upload exceeds this server's limit of {limit} bytes", "UPLOAD_TOO_LARGE", "asset")
-                if header.size and writer.size > header.size:
-                    raise invalid(f"upload is larger than the {header.size} bytes its header announced",
-                                  "SIZE_MISMATCH", "header.size")
-            if writer.size == 0:
-                raise invalid(f"{header.filename}: the upload is empty", "ASSET_EMPTY_UPLOAD", "asset")
-            if header.size and writer.size != header.size:
-                raise invalid(f"upload ended after {writer.size} of the {header.size} bytes its header announced "
-                              "(interrupted?)", "SIZE_MISMATCH", "header.size")
-            if header.sha256 and writer.hexdigest != header.sha256:
-                raise invalid(f"upload sha256 is {writer.hexdigest}, not the {header.sha256} its header announced",
-                              "CHECKSUM_MISMATCH", "header.sha256")
-            written = await asyncio.to_thread(writer.commit)  # fsync + rename before the job is acknowledged
+            with os.fdopen(fd, "wb") as f:
+                async for chunk in chunks:
+                    size += len(chunk)
+                    if size > limit:
+                        raise invalid(f"upload exceeds this server's limit of {limit} bytes", "UPLOAD_TOO_LARGE",
+                                      "asset")
+                    if header.size and size > header.size:
+                        raise invalid(f"upload is larger than the {header.size} bytes its header announced",
+                                      "SIZE_MISMATCH", "header.size")
+                    f.write(chunk)
+                    digest.update(chunk)
+                if size == 0:
+                    raise invalid(f"{header.filename}: the upload is empty (0 bytes)", "ASSET_EMPTY", "asset")
+                if header.size and size != header.size:
+                    raise invalid(f"upload ended after {size} of the {header.size} bytes its header announced "
+                                  "(interrupted?)", "SIZE_MISMATCH", "header.size")
+                if header.sha256 and digest.hexdigest() != header.sha256:
+                    raise invalid(f"upload sha256 is {digest.hexdigest()}, not the {header.sha256} its header "
+                                  "announced", "CHECKSUM_MISMATCH", "header.sha256")
+                f.flush()
+                await asyncio.to_thread(os.fsync, f.fileno())
         except BaseException:
-            writer.abort()
+            spool.unlink(missing_ok=True)
             raise
-        self.metrics.upload_bytes.inc(written.size)
-        return written.digest, written.size
+        self.metrics.upload_bytes.inc(size)
+        return spool, digest.hexdigest(), size
 
     def _register(self, tenant: str, header: pb.UploadHeader, digest: str, size: int) -> pb.Job:
         spec = pb.JobSpec()
@@ -161,10 +203,9 @@ class ServiceCore:
         cache_key = f"{digest}:{header.root_file}:{spec_key(spec)}"
         earlier = self.store.find_succeeded(tenant, cache_key)
         if earlier is not None and self.blobs.exists(earlier.bundle.sha256):
-            event = transitions.succeeded(job, earlier.bundle, cached=True)
+            event = transitions.succeeded(job, earlier.bundle, cached=True, report_files=earlier.report_files)
             job.progress.CopyFrom(earlier.progress)
             self.store.create(job, header.root_file, cache_key, first_event=event)
-            self.reports.copy(earlier.id, job.id)
             self.metrics.submitted.labels(cached="true").inc()
             return job
         event = transitions.queued(job)
@@ -235,14 +276,14 @@ class ServiceCore:
         if job.state in ACTIVE_STATES and not job.done:
             await self.cancel(tenant, job_id, "deleted by the client")
         self.store.delete(job_id)
-        self.reports.delete(job_id)
         self.hub.notify(job_id)
-        for digest in (job.bundle.sha256, job.asset_sha256):
+        self.dispatcher.forget(job_id)
+        for digest in (job.bundle.sha256, job.asset_sha256, *(f.sha256 for f in job.report_files)):
             if digest:
-                self._drop_blob(digest)
+                await asyncio.to_thread(self._drop_blob, digest)
 
     def _drop_blob(self, digest: str) -> None:
-        if not self.store.blob_in_use(digest) and digest not in self.reports.referenced_blobs():
+        if digest not in self._pending_digests and digest not in self.store.referenced_blobs():
             self.blobs.delete(digest)
 
     # -- bundle and report -------------------------------------------------------------------------------------------
@@ -260,21 +301,24 @@ class ServiceCore:
         if offset > info.size:
             raise ServiceError("OUT_OF_RANGE", f"offset {offset} is past the bundle's {info.size} bytes",
                                "BAD_OFFSET")
-        with self.blobs.open(info.sha256) as f:
-            f.seek(offset)
-            position = offset
-            while position < stop:
-                data = f.read(min(chunk, stop - position))
-                if not data:
-                    break
-                position += len(data)
-                self.metrics.download_bytes.inc(len(data))
-                yield data
-                await asyncio.sleep(0)
+        pieces = self.blobs.iter_range(info.sha256, offset, stop, chunk)
+        while True:
+            data = await asyncio.to_thread(next, pieces, None)  # S3 reads block; keep the loop serving others
+            if data is None:
+                return
+            self.metrics.download_bytes.inc(len(data))
+            yield data
+
+    def download_url(self, tenant: str, job_id: str) -> Optional[str]:
+        """A presigned URL of the bundle when the blob store can make one (S3), for clients that fetch directly."""
+        info = self.bundle_info(tenant, job_id)
+        return self.blobs.download_url(info.sha256, f"{job_id}.nbvh", self.config.presign_expiry_s)
+
+    def report_image(self, tenant: str, job_id: str, name: str) -> Optional[tuple[str, bytes]]:
+        return report_image(self.blobs, self.get_job(tenant, job_id), name)
 
     def report(self, tenant: str, job_id: str, with_images: bool = True) -> StoredReport:
-        self.get_job(tenant, job_id)
-        report = self.reports.load(job_id, with_images)
+        report = load_report(self.blobs, self.get_job(tenant, job_id), with_images)
         if report is None:
             raise ServiceError("NOT_FOUND", f"job {job_id} has no report (reports exist for succeeded jobs)",
                                "REPORT_NOT_FOUND")
@@ -287,16 +331,16 @@ class ServiceCore:
             await asyncio.to_thread(self.cleanup)
 
     def cleanup(self, now: Optional[float] = None) -> int:
-        """Delete jobs that ended more than ``retention_s`` ago, then every blob nothing references."""
+        """Delete jobs that ended more than ``retention_s`` ago, then every blob nothing references (and that is
+        older than ``blob_grace_s``, so an upload about to be registered by any replica is safe)."""
         now = time.time() if now is None else now
         expired = self.store.ended_before(now - self.config.retention_s)
         for job_id in expired:
             self.store.delete(job_id)
-            self.reports.delete(job_id)
-            shutil.rmtree(self.dispatcher.work_dir / job_id, ignore_errors=True)
-        referenced = self.store.referenced_blobs() | self.reports.referenced_blobs()
+            self.dispatcher.forget(job_id)
+        referenced = self.store.referenced_blobs() | set(self._pending_digests)
         for digest in list(self.blobs.digests()):
-            if digest not in referenced:
+            if digest not in referenced and self.blobs.modified(digest) < now - self.config.blob_grace_s:
                 self.blobs.delete(digest)
         return len(expired)
 

@@ -7,12 +7,23 @@ from collections import defaultdict
 
 
 class EventHub:
+    """In-process: the embedded default, where the dispatcher and every watcher share this process."""
+
     def __init__(self) -> None:
         self._waiters: dict[str, set[asyncio.Event]] = defaultdict(set)
 
-    def notify(self, job_id: str) -> None:
+    async def start(self) -> None:
+        pass
+
+    async def stop(self) -> None:
+        pass
+
+    def wake_local(self, job_id: str) -> None:
         for waiter in self._waiters.get(job_id, ()):
             waiter.set()
+
+    def notify(self, job_id: str) -> None:
+        self.wake_local(job_id)
 
     async def wait(self, job_id: str, timeout: float) -> None:
         waiter = asyncio.Event()
@@ -25,3 +36,50 @@ class EventHub:
             self._waiters[job_id].discard(waiter)
             if not self._waiters[job_id]:
                 del self._waiters[job_id]
+
+
+class RedisEventHub(EventHub):
+    """Across server replicas: a job's new event is announced on a Redis channel, and every replica wakes its own
+    watchers of that job. Losing a message (Redis restarting) only delays a watcher to its next poll."""
+
+    CHANNEL_PREFIX = "nbvh:notify:"
+
+    def __init__(self, url: str) -> None:
+        super().__init__()
+        import redis.asyncio as aioredis
+
+        self._redis = aioredis.Redis.from_url(url)
+        self._task: asyncio.Task | None = None
+
+    async def start(self) -> None:
+        self._task = asyncio.create_task(self._listen(), name="nbvh-notify")
+
+    async def stop(self) -> None:
+        if self._task:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        await self._redis.aclose()
+
+    def notify(self, job_id: str) -> None:
+        self.wake_local(job_id)
+        asyncio.get_running_loop().create_task(self._publish(job_id))
+
+    async def _publish(self, job_id: str) -> None:
+        try:
+            await self._redis.publish(self.CHANNEL_PREFIX + job_id, b"1")
+        except Exception:  # watchers poll the store anyway
+            pass
+
+    async def _listen(self) -> None:
+        while True:
+            try:
+                pubsub = self._redis.pubsub()
+                await pubsub.psubscribe(self.CHANNEL_PREFIX + "*")
+                async for message in pubsub.listen():
+                    if message.get("type") == "pmessage":
+                        channel = message["channel"].decode()
+                        self.wake_local(channel[len(self.CHANNEL_PREFIX):])
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                await asyncio.sleep(1.0)  # Redis away: watchers fall back to polling until it is back

@@ -1,14 +1,14 @@
-"""Per-job reports (the compression summary as JSON plus preview images), kept in the blob store and indexed by
-a small JSON file per job so that retention and the API find them without a schema of their own."""
+"""Per-job reports: the compression summary (metrics.json) and preview images, stored as blobs and listed in the
+job record (``Job.report_files``), so any server replica can serve them and retention finds them."""
 from __future__ import annotations
 
-import json
 import mimetypes
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
-from nbvh.server.store.blobs import LocalBlobStore
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+METRICS_NAME = "metrics.json"
 
 
 @dataclass
@@ -18,55 +18,33 @@ class StoredReport:
     """(name, media type, bytes)."""
 
 
-class ReportStore:
-    def __init__(self, blobs: LocalBlobStore, index_dir: Path):
-        self.blobs = blobs
-        self.index_dir = Path(index_dir)
-        self.index_dir.mkdir(parents=True, exist_ok=True)
+def media_type(name: str) -> str:
+    return mimetypes.guess_type(name)[0] or "application/octet-stream"
 
-    def _index(self, job_id: str) -> Path:
-        return self.index_dir / f"{job_id}.json"
 
-    def save(self, job_id: str, metrics: Path, images: list[Path]) -> None:
-        entry = {"metrics": self.blobs.put_file(metrics),
-                 "images": {p.name: self.blobs.put_file(p) for p in images if p.is_file()}}
-        tmp = self._index(job_id).with_suffix(".tmp")
-        tmp.write_text(json.dumps(entry))
-        tmp.replace(self._index(job_id))
+def store_report_files(blobs, files: list[Path]) -> list[pb.ReportFile]:
+    """Put each file in the blob store; the entries to record in the job."""
+    out = []
+    for path in files:
+        if path.is_file():
+            digest = blobs.put_file(path)
+            out.append(pb.ReportFile(name=path.name, media_type=media_type(path.name), sha256=digest,
+                                     size=path.stat().st_size))
+    return out
 
-    def copy(self, source_job: str, job_id: str) -> None:
-        """A cached job shares its report with the job that built the bundle."""
-        if self._index(source_job).is_file():
-            self._index(job_id).write_text(self._index(source_job).read_text())
 
-    def load(self, job_id: str, with_images: bool = True) -> Optional[StoredReport]:
-        try:
-            entry = json.loads(self._index(job_id).read_text())
-        except FileNotFoundError:
-            return None
-        with self.blobs.open(entry["metrics"]) as f:
-            metrics = f.read().decode()
-        images = []
-        if with_images:
-            for name, digest in entry["images"].items():
-                with self.blobs.open(digest) as f:
-                    images.append((name, mimetypes.guess_type(name)[0] or "application/octet-stream", f.read()))
-        return StoredReport(metrics, images)
-
-    def image(self, job_id: str, name: str) -> Optional[tuple[str, bytes]]:
-        report = self.load(job_id)
-        for image_name, media_type, data in (report.images if report else []):
-            if image_name == name:
-                return media_type, data
+def load_report(blobs, job: pb.Job, with_images: bool = True) -> StoredReport | None:
+    files = {f.name: f for f in job.report_files}
+    if METRICS_NAME not in files:
         return None
+    metrics = blobs.read_all(files[METRICS_NAME].sha256).decode()
+    images = [(f.name, f.media_type, blobs.read_all(f.sha256) if with_images else b"")
+              for f in job.report_files if f.name != METRICS_NAME]
+    return StoredReport(metrics, images)
 
-    def delete(self, job_id: str) -> None:
-        self._index(job_id).unlink(missing_ok=True)
 
-    def referenced_blobs(self) -> set[str]:
-        digests: set[str] = set()
-        for index in self.index_dir.glob("*.json"):
-            entry = json.loads(index.read_text())
-            digests.add(entry["metrics"])
-            digests.update(entry["images"].values())
-        return digests
+def report_image(blobs, job: pb.Job, name: str) -> tuple[str, bytes] | None:
+    for f in job.report_files:
+        if f.name == name and name != METRICS_NAME:
+            return f.media_type, blobs.read_all(f.sha256)
+    return None

@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from google.protobuf import json_format
 from google.protobuf.message import Message
 from starlette.datastructures import UploadFile
+from starlette.requests import ClientDisconnect
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.auth import Authenticator, Unauthenticated
@@ -24,6 +25,8 @@ HTTP_STATUS = {"INVALID_ARGUMENT": 400, "OUT_OF_RANGE": 416, "UNAUTHENTICATED": 
                "UNAVAILABLE": 503}
 PROBLEM_TYPE = "https://nbvh.dev/problems/"
 UPLOAD_READ = 1 << 20
+MULTIPART_SLACK = 64 << 10
+"""Multipart framing and form fields around the file part."""
 
 
 def to_json(message: Message) -> dict[str, Any]:
@@ -78,6 +81,21 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
                          sha256: str = "") -> JSONResponse:
         who = tenant(request)
         content_type = request.headers.get("content-type", "")
+        length = request.headers.get("content-length")
+        # Refuse before reading a byte when the body announces more than the limit (multipart parsing would
+        # otherwise spool the whole body to a temporary file first).
+        if length and length.isdigit() and int(length) > core.config.max_upload_bytes + MULTIPART_SLACK:
+            raise invalid(f"upload of {length} bytes exceeds this server's limit of {core.config.max_upload_bytes} "
+                          "bytes", "UPLOAD_TOO_LARGE", "asset")
+        try:
+            return await _create(request, who, content_type, length, filename, root_file, spec, sha256)
+        except ClientDisconnect:
+            core.metrics.rejected.labels(code="CLIENT_DISCONNECTED").inc()
+            return problem(400, "Bad request", "the client closed the connection before the upload ended",
+                           "CLIENT_DISCONNECTED")
+
+    async def _create(request: Request, who: str, content_type: str, length: Optional[str], filename: str,
+                      root_file: str, spec: str, sha256: str) -> JSONResponse:
         if content_type.startswith("multipart/form-data"):
             form = await request.form(max_files=1, max_fields=8)
             upload = form.get("file")
@@ -89,7 +107,6 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
                                      sha256=str(form.get("sha256") or sha256))
             chunks = _read_upload(upload)
         else:
-            length = request.headers.get("content-length")
             header = pb.UploadHeader(spec=_parse_spec(spec), filename=filename, root_file=root_file, sha256=sha256,
                                      size=int(length) if length and length.isdigit() else 0)
             chunks = request.stream()
@@ -159,7 +176,7 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
 
     @app.get("/v1/jobs/{job_id}/report/{name}", summary="One image of a job's report")
     async def report_image(request: Request, job_id: str, name: str) -> Response:
-        found = core.reports.image(core.get_job(tenant(request), job_id).id, name)
+        found = core.report_image(tenant(request), job_id, name)
         if found is None:
             raise ServiceError("NOT_FOUND", f"job {job_id} has no report image {name!r}", "REPORT_NOT_FOUND")
         return Response(found[1], media_type=found[0])

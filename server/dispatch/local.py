@@ -23,8 +23,8 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
-from nbvh.server.reports import ReportStore
-from nbvh.server.store.blobs import LocalBlobStore
+from nbvh.server.reports import store_report_files
+from nbvh.server.store.blobs import BlobStore
 from nbvh.server.store.jobs import JobStore, NotFound
 from nbvh.worker.assets.package import PackageLimits
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line
@@ -45,8 +45,7 @@ class _Running:
 @dataclass
 class LocalDispatcher:
     store: JobStore
-    blobs: LocalBlobStore
-    reports: ReportStore
+    blobs: BlobStore
     hub: EventHub
     metrics: ServiceMetrics
     work_dir: Path
@@ -90,6 +89,13 @@ class LocalDispatcher:
 
     def running(self) -> int:
         return len(self._running)
+
+    def ready(self) -> bool:
+        return not self._stopping
+
+    def forget(self, job_id: str) -> None:
+        """The job was deleted: drop its scratch folder (a running job was cancelled first)."""
+        shutil.rmtree(self.work_dir / job_id, ignore_errors=True)
 
     def cancel(self, job_id: str, message: str) -> bool:
         """Kill a running job's process; False when it is not running here."""
@@ -148,7 +154,15 @@ class LocalDispatcher:
         self.metrics.submit_to_start.observe(time.time() - job.create_time.ToNanoseconds() / 1e9)
         job_dir = self.work_dir / job_id
         job_dir.mkdir(parents=True, exist_ok=True)
-        JobFiles(job_id=job_id, upload=str(self.blobs.local_path(job.asset_sha256)), filename=job.asset_filename,
+        upload = job_dir / "upload"
+        try:
+            await asyncio.to_thread(self.blobs.fetch, job.asset_sha256, upload)
+        except Exception as exc:  # the upload vanished or the store is down: nothing a retry here would change
+            log.exception("fetching the upload of job %s", job_id)
+            self._update(job_id, lambda j: transitions.failed(j, "UPLOAD_UNAVAILABLE",
+                                                              f"the uploaded asset cannot be read: {exc}"))
+            return
+        JobFiles(job_id=job_id, upload=str(upload), filename=job.asset_filename,
                  spec_json=_spec_json(job.spec), root_file=row.root_file, threads=self.threads_per_job,
                  preview=self.preview,
                  limits=dataclasses.asdict(self.package_limits) if self.package_limits else {}).save(job_dir)
@@ -211,8 +225,8 @@ class LocalDispatcher:
                 self._update(job_id, lambda j: None if j.done else transitions.failed(
                     j, "TIMEOUT", f"the job ran longer than the server's limit of {self.job_timeout_s:.0f} s"))
             elif rc == 0 and outcome.get("type") == DONE:
-                info = self._store_results(job_id, outcome)
-                self._update(job_id, lambda j: None if j.done else transitions.succeeded(j, info))
+                info, files = self._store_results(job_id, outcome)
+                self._update(job_id, lambda j: None if j.done else transitions.succeeded(j, info, report_files=files))
             elif outcome.get("type") == FAILED or rc == EXIT_JOB_FAILED:
                 code = outcome.get("code", "JOB_FAILED")
                 message = outcome.get("message") or _log_tail(job_dir)
@@ -224,8 +238,12 @@ class LocalDispatcher:
         job = self._safe_get(job_id)
         if job is not None and job.done:
             self.metrics.finished.labels(state=pb.JobState.Name(job.state)).inc()
-            if job.state != pb.FAILED:  # a failed job's folder keeps the worker log until retention removes it
+            if job.state != pb.FAILED:
                 shutil.rmtree(job_dir, ignore_errors=True)
+            else:  # keep only what explains the failure (job.json, worker.log) until retention removes the job
+                for bulky in ("asset", "out", "upload"):
+                    path = job_dir / bulky
+                    shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
         elif job is not None and job.state == pb.QUEUED and not self._stopping:
             self.submit(job_id)
 
@@ -241,23 +259,26 @@ class LocalDispatcher:
             self._update(job_id, lambda j: transitions.failed(
                 j, "WORKER_CRASHED", f"the worker {how} on all {j.attempts} attempts; last log lines:\n{tail}"))
 
-    def _store_results(self, job_id: str, outcome: dict) -> pb.BundleInfo:
+    def _store_results(self, job_id: str, outcome: dict) -> tuple[pb.BundleInfo, list[pb.ReportFile]]:
         bundle_path = Path(outcome["bundle"])
         digest = self.blobs.put_file(bundle_path)
-        summary = outcome.get("summary") or {}
-        self.reports.save(job_id, Path(outcome["report"]), [Path(p) for p in outcome.get("images", [])])
-        accuracy = summary.get("accuracy") or [{}]
-        return pb.BundleInfo(size=self.blobs.size(digest), sha256=digest,
-                             original_bytes=int(summary.get("original_bytes", 0)),
-                             ratio=float(summary.get("ratio", 0.0)), triangles=int(summary.get("triangles", 0)),
-                             cut_nodes=int(summary.get("cut_nodes", 0)),
-                             hit_agreement=float(accuracy[-1].get("hit_agreement", 0.0)))
+        files = store_report_files(self.blobs, [Path(outcome["report"]), *(Path(p) for p in outcome.get("images", []))])
+        return bundle_info(digest, bundle_path.stat().st_size, outcome.get("summary") or {}), files
 
     def _safe_get(self, job_id: str) -> Optional[pb.Job]:
         try:
             return self.store.get(job_id)
         except NotFound:
             return None
+
+
+def bundle_info(digest: str, size: int, summary: dict) -> pb.BundleInfo:
+    """What the job record says of its bundle, from the worker's summary (the finest LoD's accuracy)."""
+    accuracy = summary.get("accuracy") or [{}]
+    return pb.BundleInfo(size=size, sha256=digest, original_bytes=int(summary.get("original_bytes", 0)),
+                         ratio=float(summary.get("ratio", 0.0)), triangles=int(summary.get("triangles", 0)),
+                         cut_nodes=int(summary.get("cut_nodes", 0)),
+                         hit_agreement=float(accuracy[-1].get("hit_agreement", 0.0)))
 
 
 def _spec_json(spec: pb.JobSpec) -> str:

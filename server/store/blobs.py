@@ -12,7 +12,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator, Protocol
+from typing import BinaryIO, Iterator, Optional, Protocol
 
 _HEX = frozenset("0123456789abcdef")
 
@@ -22,16 +22,37 @@ class BlobNotFound(KeyError):
 
 
 class BlobStore(Protocol):
-    """What the service needs of a blob store (issue 6 adds S3 behind the same methods)."""
+    """What the service needs of a blob store: local disk (:class:`LocalBlobStore`) or S3 (``s3_blobs``).
 
-    def writer(self) -> "BlobWriter": ...
-    def put_file(self, path: Path) -> str: ...
-    def open(self, digest: str) -> BinaryIO: ...
+    Blobs are named by their SHA-256. "Staging" objects are a worker's results under a per-run key, invisible
+    to readers of blobs until the server has checked their digest and adopted them."""
+
+    def put_file(self, path: Path, digest: Optional[str] = None, move: bool = False) -> str: ...
+    def read_all(self, digest: str) -> bytes: ...
+    def iter_range(self, digest: str, start: int, end: int, chunk: int) -> Iterator[bytes]: ...
+    def fetch(self, digest: str, dest: Path) -> None: ...
     def size(self, digest: str) -> int: ...
     def exists(self, digest: str) -> bool: ...
     def delete(self, digest: str) -> None: ...
-    def local_path(self, digest: str) -> Path: ...
     def digests(self) -> Iterator[str]: ...
+    def ready(self) -> bool: ...
+    def asset_url(self, digest: str, expires_s: int) -> str: ...
+    def staging_url(self, key: str, expires_s: int) -> str: ...
+    def adopt_staging(self, key: str, expected_sha256: str) -> int: ...
+    def delete_staging(self, prefix: str) -> None: ...
+    def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]: ...
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+class ChecksumMismatch(ValueError):
+    pass
 
 
 def fsync_dir(path: Path) -> None:
@@ -104,12 +125,87 @@ class LocalBlobStore:
     def writer(self) -> BlobWriter:
         return BlobWriter(self)
 
-    def put_file(self, path: Path) -> str:
-        """Copy a finished file into the store (the source stays where it is)."""
+    def put_file(self, path: Path, digest: Optional[str] = None, move: bool = False) -> str:
+        """Store a finished file. ``move``: take the file itself (same filesystem: a rename, no copy); ``digest``:
+        its SHA-256 when the caller already computed it while writing."""
+        if move and digest and os.stat(path).st_dev == os.stat(self.root).st_dev:
+            _fsync_file(path)
+            self._adopt(Path(path), digest)
+            return digest
         with self.writer() as w, open(path, "rb") as f:
             while block := f.read(1 << 20):
                 w.write(block)
-            return w.commit().digest
+            written = w.commit().digest
+        if move:
+            Path(path).unlink(missing_ok=True)
+        return written
+
+    def read_all(self, digest: str) -> bytes:
+        with self.open(digest) as f:
+            return f.read()
+
+    def iter_range(self, digest: str, start: int, end: int, chunk: int = 1 << 20) -> Iterator[bytes]:
+        with self.open(digest) as f:
+            f.seek(start)
+            position = start
+            while position < end:
+                data = f.read(min(chunk, end - position))
+                if not data:
+                    return
+                position += len(data)
+                yield data
+
+    def fetch(self, digest: str, dest: Path) -> None:
+        """A local copy for a worker: a hard link when possible (blobs are never modified in place)."""
+        source = self.local_path(digest)
+        if not source.is_file():
+            raise BlobNotFound(digest)
+        Path(dest).unlink(missing_ok=True)
+        try:
+            os.link(source, dest)
+        except OSError:
+            shutil.copyfile(source, dest)
+
+    def ready(self) -> bool:
+        return self.root.is_dir() and os.access(self.root, os.W_OK)
+
+    def modified(self, digest: str) -> float:
+        try:
+            return self.local_path(digest).stat().st_mtime
+        except FileNotFoundError:
+            return 0.0
+
+    # -- staging, for workers on this machine (file:// URLs) ---------------------------------------------------------
+    def _staging_path(self, key: str) -> Path:
+        path = (self.root / "staging" / key).resolve()
+        if not str(path).startswith(str((self.root / "staging").resolve()) + os.sep):
+            raise ValueError(f"staging key {key!r} escapes the store")
+        return path
+
+    def asset_url(self, digest: str, expires_s: int) -> str:
+        return self.local_path(digest).resolve().as_uri()
+
+    def staging_url(self, key: str, expires_s: int) -> str:
+        path = self._staging_path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.as_uri()
+
+    def adopt_staging(self, key: str, expected_sha256: str) -> int:
+        path = self._staging_path(key)
+        if not path.is_file():
+            raise BlobNotFound(f"staging object {key}")
+        actual = file_sha256(path)
+        if actual != expected_sha256:
+            raise ChecksumMismatch(f"{key}: sha256 {actual}, the worker reported {expected_sha256}")
+        size = path.stat().st_size
+        self.put_file(path, actual, move=True)
+        return size
+
+    def delete_staging(self, prefix: str) -> None:
+        shutil.rmtree(self._staging_path(prefix), ignore_errors=True)
+
+    def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]:
+        return None  # served by the API itself
 
     def _adopt(self, tmp: Path, digest: str) -> None:
         final = self.local_path(digest)
@@ -139,9 +235,15 @@ class LocalBlobStore:
         self.local_path(digest).unlink(missing_ok=True)
 
     def digests(self) -> Iterator[str]:
-        for folder in self.root.iterdir():
+        for folder in list(self.root.iterdir()):
             if folder.is_dir() and len(folder.name) == 2:
                 yield from (p.name for p in folder.iterdir() if p.is_file())
 
-    def copy_to(self, digest: str, dest: Path) -> None:
-        shutil.copyfile(self.local_path(digest), dest)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

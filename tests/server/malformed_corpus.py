@@ -203,9 +203,6 @@ MISSING_LAYER_BUG = ("worker/assets/usd_stage.py confine_layer_graph: a search-p
                      "the worker's working directory, so the job fails ASSET_OUTSIDE_REFERENCE ('resolves to "
                      "<server cwd>/missing.usda') instead of what @./missing.usda@ gets: composition reports the "
                      "missing layer and the empty stage fails ASSET_EMPTY")
-EMPTY_REASON_BUG = ("server/core.py ServiceCore._receive answers a 0-byte upload with reason ASSET_EMPTY_UPLOAD, "
-                    "which is not an AssetError code (docs/uploads.md: 0 bytes -> `empty`, so ASSET_EMPTY, as an "
-                    "empty .zip already gets)")
 
 CASES: tuple[Case, ...] = (
     # --- single files ---
@@ -219,7 +216,7 @@ CASES: tuple[Case, ...] = (
          ("the extension .exe", ".glb", ".zip")),
     Case("txt", "readme.txt", lambda: b"just some notes\n", "ASSET_UNSUPPORTED_FORMAT", ("the extension .txt",)),
     Case("no-extension", "model", lambda: b"v 0 0 0\n", "ASSET_UNSUPPORTED_FORMAT", ("without an extension",)),
-    Case("empty-file", "empty.glb", lambda: b"", "ASSET_EMPTY", ("empty.glb", "empty"), known_bug=EMPTY_REASON_BUG),
+    Case("empty-file", "empty.glb", lambda: b"", "ASSET_EMPTY", ("empty.glb", "empty")),
     Case("root-file-for-single-file", "single.glb", lambda: glb_bytes(3), "ASSET_ROOT_FILE_MISSING",
          ("'other.glb'", "not a .zip"), root_file="other.glb"),
     Case("at-the-size-limit", "exact.glb", lambda: b"\x00\x01" * (MAX_UPLOAD // 2), "ASSET_UNREADABLE",

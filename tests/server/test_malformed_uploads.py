@@ -307,12 +307,7 @@ def test_accepted_then_failed_with_the_exact_code(campaign, case_id, surface):
         assert got["state"] == "FAILED" and got["error"]["code"] == case.reason
 
 
-FOLDER_BUG = ("server/dispatch/local.py LocalDispatcher._finish keeps a FAILED job's whole folder until retention, "
-              "including asset/, the unpacked copy of the upload (up to max_unpacked_bytes), not only worker.log")
-
-
-@pytest.mark.parametrize("case_id, surface", _params(
-    ACCEPTED, lambda c: (pytest.mark.xfail(strict=True, reason=FOLDER_BUG),) if c.unpacks else ()))
+@pytest.mark.parametrize("case_id, surface", _params(ACCEPTED, lambda c: ()))
 def test_failed_job_folder_keeps_the_log_not_the_upload(campaign, case_id, surface):
     o = campaign.outcomes[(case_id, surface)]
     campaign.client.wait(o.job_id)
@@ -324,17 +319,11 @@ def test_failed_job_folder_keeps_the_log_not_the_upload(campaign, case_id, surfa
 
 # --- messages ---------------------------------------------------------------------------------------------------
 
-@pytest.mark.xfail(strict=True, reason="server/core.py ServiceCore._create_job prefixes the AssetError message "
-                   "with the filename, but PackageError messages already start with it: \"slip.zip: 'slip.zip': "
-                   "member '../evil.glb' ...\"")
 def test_rejection_names_the_upload_once(campaign):
     o = campaign.outcomes[("zip-slip", "grpc")]
     assert o.message.count("slip.zip") == 1, o.message
 
 
-@pytest.mark.xfail(strict=True, reason="worker/assets/paths.py AssetRoot.check (via worker/jobs/runner.py) puts "
-                   "the worker's absolute paths (data_dir/jobs/<id>/asset/...) into the outside_reference message "
-                   "that the tenant reads")
 def test_failure_messages_do_not_reveal_server_paths(campaign):
     o = campaign.outcomes[("gltf-absolute-reference", "grpc")]
     message = campaign.client.wait(o.job_id).error.message
@@ -383,6 +372,7 @@ def test_nothing_of_the_rejected_uploads_lingers(campaign):
     core = campaign.server.server.core
     blobs = campaign.data_dir / "blobs"
     assert sorted(p.name for p in blobs.glob(".incoming-*")) == [], "a partial upload was left in the blob store"
+    assert list((campaign.data_dir / "incoming").iterdir()) == [], "an upload spool file was left behind"
 
     # Jobs: the good one and the acknowledged bad ones, nothing else.
     accepted_ids = {o.job_id for o in campaign.accepted()}
@@ -390,7 +380,7 @@ def test_nothing_of_the_rejected_uploads_lingers(campaign):
     # Blobs: exactly what those jobs (and the good job's report) reference.
     good = campaign.client.get(campaign.good.id)
     expected = {good.asset_sha256, good.bundle.sha256} | {o.digest for o in campaign.accepted()} | \
-        core.reports.referenced_blobs()
+        {f.sha256 for f in good.report_files}
     assert set(core.blobs.digests()) == expected
     # Job folders: only acknowledged jobs ever get one (the good job's went when it succeeded).
     folders = {p.name for p in (campaign.data_dir / "jobs").iterdir()}
@@ -421,9 +411,6 @@ def test_deleting_a_failed_job_removes_its_upload(campaign):
     assert campaign.blob_exists(good.asset_sha256) and campaign.blob_exists(good.bundle.sha256)
 
 
-@pytest.mark.xfail(strict=True, reason="server/core.py ServiceCore.delete drops the job row, report and blobs but "
-                   "not data_dir/jobs/<id> (worker.log, job.json, the unpacked asset); cleanup() only removes "
-                   "folders of jobs it expires itself, so a deleted job's folder is never removed")
 def test_deleted_jobs_leave_no_folder(campaign):
     assert campaign.deleted, "runs after test_deleting_a_failed_job_removes_its_upload"
     left = [job_id for job_id in campaign.deleted if (campaign.data_dir / "jobs" / job_id).exists()]
@@ -434,10 +421,6 @@ def test_deleted_jobs_leave_no_folder(campaign):
 
 # --- a rejected upload must not take a concurrent good upload's blob with it --------------------------------------
 
-@pytest.mark.xfail(strict=True, reason="server/core.py ServiceCore._create_job commits the upload to the "
-                   "content-addressed store before inspect_upload and registers the job only after it; a rejected "
-                   "upload of the same bytes (_drop_blob: blob_in_use is still False) deletes the blob in between, "
-                   "so the valid upload is refused with ASSET_NOT_FOUND (or registered without its blob)")
 def test_rejected_duplicate_keeps_a_concurrent_uploads_blob(tmp_path, monkeypatch):
     import nbvh.server.core as core_module
 

@@ -87,7 +87,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
         events.emit(FAILED, code="INVALID_SPEC", message=str(exc))
         return EXIT_JOB_FAILED
     except AssetError as exc:
-        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=exc.message)
+        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
         return EXIT_JOB_FAILED
 
     from nbvh.worker.engine.pipeline import compress_asset
@@ -102,7 +102,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
                                 stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
                                 asset_root=unpacked.root)
     except AssetError as exc:
-        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=exc.message)
+        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
         return EXIT_JOB_FAILED
     summary = result.summary()
     summary["bundle"] = BUNDLE_NAME
@@ -114,6 +114,15 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
     return EXIT_DONE
+
+
+def _tenant_view(message: str, job_dir: Path) -> str:
+    """The message as the uploader should read it: paths inside the unpacked package relative to it, and no
+    other path of the worker machine."""
+    for folder, shown in ((job_dir / "asset", "<package>"), (job_dir, "<job>"), (Path.cwd(), "<worker>")):
+        for form in {str(folder), str(folder.resolve())}:
+            message = message.replace(form + os.sep, shown + "/").replace(form, shown)
+    return message
 
 
 def _write_preview(unpacked, bundle: Path, png: Path, up_axis: str, summary: dict) -> Path:
