@@ -1,0 +1,598 @@
+"""Service load check: N concurrent clients against a real ``nbvh-server serve`` process on loopback.
+
+    python bench/service.py                                   # 20 clients, 1 worker slot, 20 MB uploads, 40 steps
+    python bench/service.py --clients 8 --workers 2 --upload-mb 50
+
+Phase 1, upload throughput: every client uploads an asset of its own (``--upload-mb``, a random-vertex mesh as GLB,
+so the bytes are incompressible and distinct) at the same moment, over gRPC (``Client.submit``: the client hashes
+the file, streams 1 MiB chunks, the server hashes, fsyncs and sniffs it before acknowledging) and over REST
+(raw-body ``POST /v1/jobs`` with ``sha256``, through httpx), alternating for ``--rounds`` rounds each; the round with
+the median aggregate rate is reported. Per-client and aggregate MB/s, from the call to the acknowledgement. Phase 1
+has a server of its own with no worker slots (``--workers 0``), so no worker process is spawned (and killed)
+next to the uploads being measured; each phase-1 job is cancelled and deleted once acknowledged.
+
+Phase 2, submit-to-start latency and job throughput: every client submits a small distinct asset (a sphere and a
+box, moved by the client's seed, so no cache hit) with preset tiny, watches its events until the job ends,
+downloads the bundle and checks its sha256 against the job record. With fewer worker slots than clients the jobs
+queue; besides the submit-to-start distribution this reports the dispatch gap (a job's start minus the later of
+its acknowledgement and the most recent job end before it: the time a free slot and a waiting job spend apart)
+and the worker boot (the dispatcher's start event to the worker process's first event: interpreter + imports).
+
+Each client is a process of its own: gRPC channels in one process share one HTTP/2 connection (the global
+subchannel pool), which is not what N machines do. All times are wall-clock seconds on this one machine, so the
+server's timestamps and the clients' compare directly.
+
+With the defaults this takes about 4 minutes on 2 cores, nearly all of it the 20 tiny jobs queued on one slot
+(about 9 s each, a third of that the worker process starting); ``--clients 5`` is a one-minute check.
+
+Prints tables, writes bench/results/service.json and bench/results/service_timeline.png (queued / booting /
+running bar per job). Exits 1 when any job did not succeed, was served from the cache, or a bundle's sha256
+does not match; 2 when the server or a client failed.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parents[1]
+MB = 1e6
+
+
+# -- assets -----------------------------------------------------------------------------------------------------------
+def write_noise_glb(path: Path, size_bytes: int, seed: int) -> int:
+    """A mesh of random vertices and random faces, about ``size_bytes`` as GLB (float32 positions, uint32 indices:
+    18 bytes per face at two faces per vertex). Random bits do not compress, and each seed gives other bytes."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    faces = max(2, int(size_bytes / 18))
+    verts = max(3, faces // 2)
+    mesh = trimesh.Trimesh(rng.standard_normal((verts, 3)).astype(np.float32),
+                           rng.integers(0, verts, (faces, 3)).astype(np.uint32), process=False)
+    mesh.export(path)
+    return path.stat().st_size
+
+
+def write_small_glb(path: Path, seed: int) -> int:
+    """A sphere and a box (about 1.3k triangles) that a tiny job trains in seconds; the seed moves both parts."""
+    import trimesh
+
+    rng = np.random.default_rng(seed)
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.6)
+    sphere.apply_translation(rng.uniform(-0.2, 0.2, 3))
+    box = trimesh.creation.box(extents=(0.8, 0.5, 0.7))
+    box.apply_translation(np.array([1.0, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, 3))
+    trimesh.Scene([sphere, box]).export(path)
+    return path.stat().st_size
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+# -- the server ---------------------------------------------------------------------------------------------------
+class ServerProcess:
+    def __init__(self, folder: Path, workers: int):
+        folder.mkdir(parents=True, exist_ok=True)
+        self.folder = folder
+        self.log = folder / "server.log"
+        ports = folder / "ports.json"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "nbvh.server.cli", "serve", "--data-dir", str(folder / "data"), "--grpc-port", "0",
+             "--http-port", "0", "--ports-file", str(ports), "--workers", str(workers), "--worker-threads", "1",
+             "--max-active-jobs-per-tenant", "100000"],
+            stdout=open(self.log, "wb"), stderr=subprocess.STDOUT, cwd=REPO)
+        deadline = time.monotonic() + 120
+        while not ports.exists():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"nbvh-server did not start:\n{self.log_tail()}")
+            time.sleep(0.05)
+        bound = json.loads(ports.read_text())
+        self.target = f"127.0.0.1:{bound['grpc']}"
+        self.url = f"http://127.0.0.1:{bound['http']}"
+
+    def log_tail(self, chars: int = 3000) -> str:
+        try:
+            return self.log.read_text(errors="replace")[-chars:]
+        except OSError:
+            return "(no log)"
+
+    def metrics(self) -> dict[str, float]:
+        """The server's Prometheus samples, "name{label=value,...}" -> value."""
+        import httpx
+        from prometheus_client.parser import text_string_to_metric_families
+
+        text = httpx.get(f"{self.url}/metrics", timeout=10).text
+        out = {}
+        for family in text_string_to_metric_families(text):
+            for s in family.samples:
+                labels = ",".join(f"{k}={v}" for k, v in sorted(s.labels.items()))
+                out[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
+        return out
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+# -- client processes (module level: they are spawned) ---------------------------------------------------------------
+def _client_main(kind: str, index: int, args: dict, barrier, results) -> None:
+    try:
+        fn = {"upload": _uploads, "job": _job}[kind]
+        results.put(fn(index, barrier, **args))
+    except Exception as exc:  # reported to the parent, which fails the run
+        import traceback
+
+        results.put({"index": index, "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()})
+        try:
+            barrier.abort()
+        except Exception:
+            pass
+
+
+def _uploads(index: int, barrier, target: str, url: str, asset: str, steps: int, plan: list[str]) -> dict:
+    """One upload per entry of ``plan`` ("grpc" / "rest"), each released with all other clients' by the barrier."""
+    import httpx
+
+    from nbvh.client import ApiError, Client
+
+    rounds = []
+    spec = json.dumps({"preset": "tiny", "steps": steps})
+    with Client(target) as client, httpx.Client(base_url=url, timeout=600) as http:
+        list(client.list(page_size=1))  # both connections open before the clock starts
+        http.get("/healthz").raise_for_status()
+        for step, surface in enumerate(plan):
+            barrier.wait()
+            if surface == "grpc":
+                sent: list[tuple[float, int]] = []
+                t0 = time.time()
+                job = client.submit(asset, preset="tiny", steps=steps,
+                                    on_upload=lambda n, _total: sent.append((time.time(), n)))
+                t1 = time.time()
+                attempts = job.attempts
+                try:
+                    attempts = client.cancel(job.id).attempts
+                except ApiError:
+                    pass
+                client.delete(job.id)
+                row = {"job": job.id, "bytes": job.asset_size, "asset_sha256": job.asset_sha256,
+                       "t_first_chunk_sent": sent[0][0] if sent else t0,
+                       "t_last_chunk_sent": sent[-1][0] if sent else t1}
+            else:
+                t0 = time.time()
+                digest = file_sha256(Path(asset))  # what the gRPC client does too, so both do the same work
+                with open(asset, "rb") as f:
+                    response = http.post("/v1/jobs", content=f, headers={"content-type": "application/octet-stream"},
+                                         params={"filename": Path(asset).name, "spec": spec, "sha256": digest})
+                t1 = time.time()
+                response.raise_for_status()
+                job = response.json()
+                cancel = http.post(f"/v1/jobs/{job['id']}:cancel")
+                attempts = int(cancel.json().get("attempts", 0)) if cancel.status_code == 200 else 0
+                http.delete(f"/v1/jobs/{job['id']}").raise_for_status()
+                row = {"job": job["id"], "bytes": int(job["asset_size"]), "asset_sha256": job["asset_sha256"]}
+            rounds.append({"index": index, "step": step, "surface": surface, "t_call": t0, "t_ack": t1,
+                           "worker_started": attempts > 0, **row})
+    return {"index": index, "rounds": rounds}
+
+
+def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str) -> dict:
+    from nbvh.client import Client
+    from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+    seconds = lambda ts: ts.ToNanoseconds() / 1e9  # noqa: E731
+    with Client(target) as client:
+        list(client.list(page_size=1))
+        barrier.wait()
+        t0 = time.time()
+        job = client.submit(asset, preset="tiny", steps=steps)
+        t1 = time.time()
+        events = []
+        for e in client.watch(job.id):
+            events.append({"seq": e.sequence, "type": pb.EventType.Name(e.type), "stage": pb.Stage.Name(e.stage),
+                           "time": seconds(e.time), "arrived": time.time(), "message": e.message[:200]})
+        t_end_seen = time.time()
+        final = client.get(job.id)
+        out = Path(out_dir) / f"client{index:02d}.nbvh"
+        sha_ok, error = False, ""
+        if final.state == pb.SUCCEEDED:
+            try:
+                client.download(job.id, out)  # checks the stream's sha256 itself
+                sha_ok = file_sha256(out) == final.bundle.sha256
+            except Exception as exc:
+                error = f"download: {exc}"
+        t_downloaded = time.time()
+    return {"index": index, "job": job.id, "asset_bytes": final.asset_size, "state": pb.JobState.Name(final.state),
+            "cached": final.cached, "attempts": final.attempts, "error": error or final.error.message,
+            "bundle_bytes": final.bundle.size, "bundle_sha256": final.bundle.sha256, "sha256_ok": sha_ok,
+            "t_call": t0, "t_ack": t1, "t_end_seen": t_end_seen, "t_downloaded": t_downloaded,
+            "create_time": seconds(final.create_time), "start_time": seconds(final.start_time),
+            "end_time": seconds(final.end_time), "watch_started": t1, "events": events}
+
+
+def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int = 1) -> tuple[list[float], list[dict]]:
+    """Spawn one process per client, release them together ``releases`` times (each client waits on the barrier
+    that often: a release happens once every client finished its previous step), return (release times, results
+    by index)."""
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(len(per_client) + 1)
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_client_main, args=(kind, i, a, barrier, results), daemon=True)
+             for i, a in enumerate(per_client)]
+    for p in procs:
+        p.start()
+    try:
+        released = []
+        deadline = time.monotonic() + timeout
+        for step in range(releases):  # first: every client has imported, connected and is waiting
+            barrier.wait(timeout=180 if step == 0 else max(1.0, deadline - time.monotonic()))
+            released.append(time.time())
+        out = []
+        while len(out) < len(procs):
+            try:
+                out.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
+            except Exception:
+                raise TimeoutError(f"{kind}: {len(procs) - len(out)} clients did not finish in {timeout:.0f} s")
+    except Exception:
+        for p in procs:
+            if p.is_alive():
+                p.kill()
+        for p in procs:
+            p.join(timeout=10)
+        try:
+            while True:  # a client that failed before the barrier says why
+                r = results.get_nowait()
+                if "error" in r and "traceback" in r:
+                    print(f"client {r['index']}: {r['traceback']}", file=sys.stderr)
+        except Exception:
+            pass
+        raise
+    for p in procs:
+        p.join(timeout=30)
+    failed = [r for r in out if "traceback" in r]
+    if failed:
+        raise RuntimeError(f"{kind}: {len(failed)} clients failed; first: {failed[0]['traceback']}")
+    return released, sorted(out, key=lambda r: r["index"])
+
+
+# -- analysis ----------------------------------------------------------------------------------------------------------
+def dist(values) -> dict[str, float]:
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "min": float(v.min()), "p50": float(np.percentile(v, 50)),
+            "p90": float(np.percentile(v, 90)), "max": float(v.max()), "mean": float(v.mean())}
+
+
+def upload_summary(surface: str, rounds: list[list[dict]], expected: dict[int, str]) -> dict:
+    """The round with the median aggregate rate is the headline; every round's aggregate is kept."""
+    summaries = [upload_round(surface, rows, expected) for rows in rounds]
+    order = sorted(range(len(summaries)), key=lambda i: summaries[i]["aggregate_mb_per_s"])
+    median = dict(summaries[order[len(order) // 2]])
+    median["rounds"] = len(summaries)
+    median["aggregate_mb_per_s_each_round"] = [x["aggregate_mb_per_s"] for x in summaries]
+    median["digests_ok"] = all(x["digests_ok"] for x in summaries)
+    median["workers_started"] = sum(x["workers_started"] for x in summaries)
+    return median
+
+
+def upload_round(surface: str, rows: list[dict], expected: dict[int, str]) -> dict:
+    total = sum(r["bytes"] for r in rows)
+    first = min(r["t_call"] for r in rows)
+    last = max(r["t_ack"] for r in rows)
+    for r in rows:
+        r["seconds"] = r["t_ack"] - r["t_call"]
+        r["mb_per_s"] = r["bytes"] / MB / r["seconds"]
+        if "t_first_chunk_sent" in r:  # on_upload fires as gRPC takes each chunk from the request iterator
+            r["before_first_chunk_s"] = r["t_first_chunk_sent"] - r["t_call"]  # the client's sha256 pass, header
+            r["after_last_chunk_s"] = r["t_ack"] - r["t_last_chunk_sent"]  # drain, server fsync + sniff + register
+        r["digest_ok"] = r["asset_sha256"] == expected[r["index"]]
+    return {"surface": surface, "clients": len(rows), "total_mb": total / MB, "wall_s": last - first,
+            "aggregate_mb_per_s": total / MB / (last - first), "per_client_mb_per_s": dist(r["mb_per_s"] for r in rows),
+            "per_client_s": dist(r["seconds"] for r in rows),
+            "before_first_chunk_s": dist(r.get("before_first_chunk_s") for r in rows),
+            "after_last_chunk_s": dist(r.get("after_last_chunk_s") for r in rows),
+            "workers_started": sum(r["worker_started"] for r in rows),
+            "digests_ok": all(r["digest_ok"] for r in rows), "clients_detail": rows}
+
+
+def job_summary(released: float, rows: list[dict], workers: int) -> dict:
+    by_start = sorted((r for r in rows if r["start_time"] > 0), key=lambda r: r["start_time"])
+    ends = sorted(r["end_time"] for r in rows if r["end_time"] > 0)
+    for r in rows:
+        r["submit_s"] = r["t_ack"] - r["t_call"]
+        r["submit_to_start_s"] = r["start_time"] - r["create_time"] if r["start_time"] > 0 else None
+        stages = [e for e in r["events"] if e["type"] == "EVENT_STAGE"]
+        r["first_stage_seen_s"] = stages[0]["arrived"] - r["t_ack"] if stages else None
+        # the dispatcher writes the first STAGE event ("worker started"); the worker process writes the next one
+        r["worker_boot_s"] = stages[1]["time"] - stages[0]["time"] if len(stages) > 1 else None
+        r["first_worker_event_time"] = stages[1]["time"] if len(stages) > 1 else r["start_time"]
+        r["run_s"] = r["end_time"] - r["start_time"] if r["start_time"] > 0 and r["end_time"] > 0 else None
+        marks = stages + [e for e in r["events"] if e["type"] in ("EVENT_DONE", "EVENT_FAILED", "EVENT_CANCELLED")]
+        r["stage_s"] = {}
+        for i, (a, b) in enumerate(zip(marks, marks[1:])):  # a stage lasts until the next stage (or the end) event
+            name = "worker boot" if i == 0 else (a["message"].split() or ["?"])[0]
+            r["stage_s"][name] = r["stage_s"].get(name, 0.0) + b["time"] - a["time"]
+        r["end_to_end_s"] = r["t_end_seen"] - r["t_call"]
+        r["end_to_end_with_download_s"] = r["t_downloaded"] - r["t_call"]
+        # watch delivery: server event time to arrival at the watcher (events written after the watch began)
+        r["delivery_s"] = [e["arrived"] - e["time"] for e in r["events"] if e["time"] >= r["watch_started"]]
+    gaps = []
+    for r in by_start:
+        freed = [e for e in ends if e <= r["start_time"]]
+        ready = max(r["create_time"], freed[-1]) if freed else r["create_time"]
+        r["dispatch_gap_s"] = r["start_time"] - ready
+        # "queue-free": the job was waiting when a slot freed (it was acknowledged before that job ended)
+        if freed and r["create_time"] < freed[-1]:
+            gaps.append(r["dispatch_gap_s"])
+    first_call = min(r["t_call"] for r in rows)
+    makespan = max(r["t_end_seen"] for r in rows) - first_call
+    runs = [r["run_s"] for r in rows if r["run_s"] is not None]
+    return {
+        "clients": len(rows), "workers": workers,
+        "states": {s: sum(r["state"] == s for r in rows) for s in sorted({r["state"] for r in rows})},
+        "cached": sum(r["cached"] for r in rows), "sha256_ok": sum(r["sha256_ok"] for r in rows),
+        "retries": sum(max(0, r["attempts"] - 1) for r in rows),
+        "makespan_s": makespan, "jobs_per_minute": len(rows) / makespan * 60,
+        "ideal_makespan_s": sum(runs) / workers if runs else None,
+        "slot_utilisation": (sum(runs) / workers / makespan) if runs else None,
+        "submit_s": dist(r["submit_s"] for r in rows),
+        "submit_to_start_s": dist(r["submit_to_start_s"] for r in rows),
+        "first_stage_seen_s": dist(r["first_stage_seen_s"] for r in rows),
+        "dispatch_gap_s": dist(gaps), "dispatch_gap_all_s": dist(r.get("dispatch_gap_s") for r in rows),
+        "worker_boot_s": dist(r["worker_boot_s"] for r in rows),
+        "run_s": dist(runs),
+        "stage_mean_s": {name: float(np.mean([r["stage_s"].get(name, 0.0) for r in rows]))
+                         for name in dict.fromkeys(n for r in rows for n in r["stage_s"])},
+        "end_to_end_s": dist(r["end_to_end_s"] for r in rows),
+        "end_to_end_with_download_s": dist(r["end_to_end_with_download_s"] for r in rows),
+        "event_delivery_s": dist(d for r in rows for d in r["delivery_s"]),
+        "jobs": rows,
+    }
+
+
+def histogram_delta(before: dict, after: dict, name: str) -> dict:
+    """One histogram's samples over phase 2 only (after minus before), with the bucket counts."""
+    out: dict[str, Any] = {}
+    for key, value in after.items():
+        if key.startswith(name):
+            out[key] = value - before.get(key, 0.0)
+    count = out.get(f"{name}_count", 0.0)
+    return {"count": count, "sum": out.get(f"{name}_sum", 0.0),
+            "mean": out.get(f"{name}_sum", 0.0) / count if count else None,
+            "buckets": {k.split("le=")[1].rstrip("}"): v for k, v in out.items() if "_bucket" in k}}
+
+
+# -- output ------------------------------------------------------------------------------------------------------------
+def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = sorted(jobs, key=lambda r: (r["create_time"], r["index"]))
+    fig, ax = plt.subplots(figsize=(10, 0.32 * len(order) + 1.6))
+    for y, r in enumerate(order):
+        c, s, w, e = (r["create_time"] - released, r["start_time"] - released,
+                      r["first_worker_event_time"] - released, r["end_time"] - released)
+        ax.barh(y, r["t_ack"] - r["t_call"], left=r["t_call"] - released, color="#d62728", height=0.6)
+        ax.barh(y, s - c, left=c, color="#c7c7c7", height=0.6)
+        ax.barh(y, w - s, left=s, color="#ff7f0e", height=0.6)
+        ax.barh(y, e - w, left=w, color="#1f77b4", height=0.6)
+        ax.plot([r["t_end_seen"] - released], [y], "k|", markersize=8)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    ax.set_yticks(range(len(order)), [f"client {r['index']}" for r in order], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlim(left=0)
+    ax.set_xlabel("seconds since the clients were released")
+    ax.set_title(f"{len(order)} concurrent clients, {workers} worker slot{'s' if workers > 1 else ''}, "
+                 "jobs in submission order", fontsize=10, pad=24)
+    ax.legend(handles=[Patch(color="#d62728", label="submit call"), Patch(color="#c7c7c7", label="queued"),
+                       Patch(color="#ff7f0e", label="worker boot"), Patch(color="#1f77b4", label="running"),
+                       Line2D([], [], color="k", marker="|", linestyle="", label="DONE seen by the watcher")],
+              loc="lower center", bbox_to_anchor=(0.5, 1.06), ncol=5, fontsize=8, frameon=False)
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def print_tables(uploads: list[dict], jobs: dict, hist: dict, header: str) -> None:
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=170)
+    console.print(header)
+    t = Table("surface", "clients", "MB each", "aggregate MB/s", "per-client MB/s p50 (min-max)",
+              "call s p50 / max", "pre-send s p50", "tail s p50", "wall s", box=box.MARKDOWN,
+              title="Phase 1: concurrent uploads over loopback, median round (pre-send: call to first chunk "
+                    "taken, the client's sha256 pass; tail: last chunk taken to acknowledgement)")
+    for u in uploads:
+        pc, ps, a, b = u["per_client_mb_per_s"], u["per_client_s"], u["before_first_chunk_s"], u["after_last_chunk_s"]
+        t.add_row(u["surface"].split()[0], str(u["clients"]), f"{u['total_mb'] / u['clients']:.1f}",
+                  f"{u['aggregate_mb_per_s']:.1f}", f"{pc['p50']:.1f} ({pc['min']:.1f}-{pc['max']:.1f})",
+                  f"{ps['p50']:.2f} / {ps['max']:.2f}", f"{a['p50']:.2f}" if a.get("n") else "-",
+                  f"{b['p50']:.2f}" if b.get("n") else "-", f"{u['wall_s']:.2f}")
+    t.caption = "aggregate MB/s of every round: " + "; ".join(
+        f"{u['surface'].split()[0]} " + ", ".join(f"{x:.0f}" for x in u["aggregate_mb_per_s_each_round"])
+        for u in uploads)
+    if uploads:
+        console.print(t)
+    t = Table("measure", "p50", "p90", "max", "mean", box=box.MARKDOWN,
+              title=f"Phase 2: {jobs['clients']} jobs (tiny), {jobs['workers']} worker slot(s)")
+    rows = [("submit call (upload + ack)", "submit_s", 1e3, "ms"),
+            ("submit-to-start (server: start - create)", "submit_to_start_s", 1, "s"),
+            ("submit-to-start (watcher: first STAGE seen - ack)", "first_stage_seen_s", 1, "s"),
+            ("dispatch gap, queued jobs (start - previous end)", "dispatch_gap_s", 1e3, "ms"),
+            ("worker boot (start event - worker's first event)", "worker_boot_s", 1, "s"),
+            ("run (start - end)", "run_s", 1, "s"),
+            ("end to end (submit call - DONE seen)", "end_to_end_s", 1, "s"),
+            ("end to end + download", "end_to_end_with_download_s", 1, "s"),
+            ("event delivery (event time - arrival at watcher)", "event_delivery_s", 1e3, "ms")]
+    for label, key, scale, unit in rows:
+        d = jobs[key]
+        if not d.get("n"):
+            t.add_row(label, "-", "-", "-", "-")
+            continue
+        fmt = (lambda x: f"{x * scale:.1f} {unit}") if unit == "ms" else (lambda x: f"{x:.2f} {unit}")
+        t.add_row(f"{label} [n={d['n']}]", fmt(d["p50"]), fmt(d["p90"]), fmt(d["max"]), fmt(d["mean"]))
+    console.print(t)
+    console.print("mean seconds per stage of a run: " + ", ".join(
+        f"{name} {sec:.2f}" for name, sec in jobs["stage_mean_s"].items()))
+    mean = f"{hist['mean']:.3f} s" if hist.get("mean") is not None else "-"
+    console.print(f"jobs/minute {jobs['jobs_per_minute']:.2f} (makespan {jobs['makespan_s']:.1f} s; sum of runs / "
+                  f"slots {jobs['ideal_makespan_s']:.1f} s, slot utilisation {jobs['slot_utilisation']:.0%}); "
+                  f"states {jobs['states']}, cached {jobs['cached']}, retries {jobs['retries']}, "
+                  f"bundles sha256 ok {jobs['sha256_ok']}/{jobs['clients']}; "
+                  f"server nbvh_submit_to_start_seconds: count {hist['count']:.0f}, mean {mean}")
+
+
+def source_state() -> dict[str, Any]:
+    """The commit measured, and the service files that differ from it (a bench run on a tree being edited)."""
+    def git(*cmd: str) -> str:
+        try:
+            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=30).stdout.rstrip("\n")
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    dirty = git("status", "--porcelain", "--", "server", "client/api", "proto", "worker/jobs")
+    return {"commit": git("rev-parse", "HEAD"), "uncommitted_service_files": [l[3:] for l in dirty.splitlines()]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--clients", type=int, default=20, help="concurrent clients (processes)")
+    parser.add_argument("--workers", type=int, default=1, help="server worker slots (jobs trained at once)")
+    parser.add_argument("--upload-mb", type=float, default=20.0, help="phase-1 asset size per client, MB (0: skip)")
+    parser.add_argument("--steps", type=int, default=40, help="training steps of the phase-2 jobs (preset tiny)")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="phase-1 rounds per surface, gRPC and REST alternating; the median round is reported")
+    parser.add_argument("--no-rest", action="store_true", help="phase 1 over gRPC only")
+    parser.add_argument("--timeout", type=float, default=1800, help="seconds a phase may take before it fails")
+    parser.add_argument("--keep", type=Path, help="keep assets, bundles and the server's data in this folder")
+    parser.add_argument("--out", type=Path, default=RESULTS / "service.json")
+    args = parser.parse_args()
+    if args.keep:
+        shutil.rmtree(args.keep, ignore_errors=True)
+        args.keep.mkdir(parents=True)
+        folder = args.keep
+    else:
+        folder = Path(tempfile.mkdtemp(prefix="nbvh-bench-service-"))
+    (folder / "assets").mkdir(exist_ok=True)
+    (folder / "bundles").mkdir(exist_ok=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    server: Optional[ServerProcess] = None
+    load_before = os.getloadavg()
+    try:
+        t = time.perf_counter()
+        big, big_sha = [], {}
+        if args.upload_mb > 0:
+            for i in range(args.clients):
+                p = folder / "assets" / f"noise{i:02d}.glb"
+                write_noise_glb(p, int(args.upload_mb * MB), seed=1000 + i)
+                big.append(p)
+                big_sha[i] = file_sha256(p)
+        small = []
+        for i in range(args.clients):
+            p = folder / "assets" / f"parts{i:02d}.glb"
+            write_small_glb(p, seed=i)
+            small.append(p)
+        print(f"assets generated in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+        uploads = []
+        if big:
+            # phase 1 gets a server without worker slots: nothing is dispatched, so no worker process is spawned
+            # (and killed) next to the uploads being measured; phase 2 gets a fresh one
+            server = ServerProcess(folder / "upload-server", workers=0)
+            plan = ["grpc", "rest"] * args.rounds if not args.no_rest else ["grpc"] * args.rounds
+            _, rows = run_clients("upload", [dict(target=server.target, url=server.url, asset=str(p),
+                                                  steps=args.steps, plan=plan) for p in big],
+                                  args.timeout, releases=len(plan))
+            steps = [r for client in rows for r in client["rounds"]]
+            for surface, label in (("grpc", "gRPC (CreateJob stream)"), ("rest", "REST (raw-body POST)")):
+                per_round = [[r for r in steps if r["step"] == i] for i, name in enumerate(plan) if name == surface]
+                if per_round:
+                    uploads.append(upload_summary(label, per_round, big_sha))
+                    print(f"{label}: aggregate MB/s per round " + ", ".join(
+                        f"{x:.1f}" for x in uploads[-1]["aggregate_mb_per_s_each_round"]), file=sys.stderr,
+                        flush=True)
+
+            server.stop()
+        server = ServerProcess(folder / "job-server", args.workers)
+        print(f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s)", file=sys.stderr,
+              flush=True)
+        before = server.metrics()
+        (released,), rows = run_clients("job", [dict(target=server.target, asset=str(p), steps=args.steps,
+                                                     out_dir=str(folder / "bundles")) for p in small], args.timeout)
+        after = server.metrics()
+        jobs = job_summary(released, rows, args.workers)
+        hist = histogram_delta(before, after, "nbvh_submit_to_start_seconds")
+        png = args.out.with_name(args.out.stem + "_timeline.png")
+        plot_timeline(rows, released, png, args.workers)
+
+        header = (f"{args.clients} clients (one process each), server with {args.workers} worker slot(s) x 1 thread, "
+                  f"{os.cpu_count()} CPUs, loopback; phase-2 jobs: preset tiny, {args.steps} steps; 1-minute load "
+                  f"average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after (other processes included)")
+        print_tables(uploads, jobs, hist, header)
+        args.out.write_text(json.dumps({
+            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+            "load_average_before": load_before, "load_average_after": os.getloadavg(), "source": source_state(),
+            "config": {"clients": args.clients, "workers": args.workers, "worker_threads": 1,
+                       "upload_mb": args.upload_mb, "steps": args.steps, "preset": "tiny"},
+            "uploads": uploads, "jobs": jobs, "server_submit_to_start_histogram": hist,
+            "server_metrics_after": after, "timeline_png": str(png)}, indent=2))
+        print(f"wrote {args.out} and {png}", file=sys.stderr)
+        problems = []
+        if jobs["states"].get("SUCCEEDED", 0) != args.clients:
+            problems.append(f"job states {jobs['states']}: " + "; ".join(
+                f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
+        if jobs["sha256_ok"] != args.clients:
+            problems.append(f"only {jobs['sha256_ok']}/{args.clients} downloaded bundles match their sha256")
+        if jobs["cached"]:
+            problems.append(f"{jobs['cached']} phase-2 jobs were served from the cache (assets not distinct?)")
+        for u in uploads:
+            if not u["digests_ok"]:
+                problems.append(f"{u['surface']}: the server's asset sha256 differs from the uploaded file's")
+        for p in problems:
+            print(f"FAIL: {p}", file=sys.stderr)
+        return 1 if problems else 0
+    except Exception as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        if server is not None:
+            print(f"server log tail:\n{server.log_tail()}", file=sys.stderr)
+        return 2
+    finally:
+        if server is not None:
+            server.stop()
+        if not args.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
