@@ -15,7 +15,9 @@ from rich.table import Table
 from nbvh.server.config import ServerConfig
 
 console = Console()
-_FLAGS = ("data_dir", "host", "grpc_port", "http_port", "database_url", "workers", "worker_threads",
+_FLAGS = ("data_dir", "host", "grpc_port", "http_port", "database_url", "blob_url", "s3_endpoint_url",
+          "s3_public_endpoint_url", "s3_region", "broker_url", "default_queue", "heartbeat_timeout_s",
+          "presign_expiry_s", "workers", "worker_threads",
           "max_upload_bytes", "max_active_jobs_per_tenant", "job_timeout_s", "max_attempts", "retention_s",
           "cleanup_interval_s", "tls_cert", "tls_key")
 

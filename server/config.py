@@ -35,6 +35,8 @@ class ServerConfig:
     broker_url: str = ""
     """Redis URL of the Celery broker and event bus (empty: the embedded dispatcher runs jobs on this machine).
     With a broker, jobs go to ``nbvh-worker serve`` processes and this server keeps no state of its own."""
+    default_queue: str = "cpu"
+    """Queue ("gpu" or "cpu") of jobs whose spec names no device (distributed mode)."""
     heartbeat_timeout_s: float = 30.0
     """A running job whose worker sent no heartbeat for this long is considered lost (distributed mode)."""
     presign_expiry_s: int = 6 * 3600

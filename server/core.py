@@ -206,6 +206,7 @@ class ServiceCore:
             event = transitions.succeeded(job, earlier.bundle, cached=True, report_files=earlier.report_files)
             job.progress.CopyFrom(earlier.progress)
             self.store.create(job, header.root_file, cache_key, first_event=event)
+            self.metrics.observe_event(event)
             self.metrics.submitted.labels(cached="true").inc()
             return job
         event = transitions.queued(job)
@@ -267,8 +268,9 @@ class ServiceCore:
                 job = self.store.get(job_id)
             return job
         # Queued (or between dequeue and spawn: the dispatcher checks for this after spawning).
-        job, _ = self.store.update(job_id, lambda j: None if j.done else transitions.cancelled(j, reason))
+        job, event = self.store.update(job_id, lambda j: None if j.done else transitions.cancelled(j, reason))
         self.hub.notify(job_id)
+        self.metrics.observe_event(event)
         return job
 
     async def delete(self, tenant: str, job_id: str) -> None:

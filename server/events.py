@@ -11,9 +11,21 @@ class EventHub:
 
     def __init__(self) -> None:
         self._waiters: dict[str, set[asyncio.Event]] = defaultdict(set)
+        self._loop: asyncio.AbstractEventLoop | None = None
 
     async def start(self) -> None:
-        pass
+        self._loop = asyncio.get_running_loop()
+
+    def _on_loop(self, callback, *args) -> None:
+        """Run ``callback`` on the server's loop: the dispatcher applies events from worker threads too."""
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if self._loop is None or running is self._loop:
+            callback(*args)
+        else:
+            self._loop.call_soon_threadsafe(callback, *args)
 
     async def stop(self) -> None:
         pass
@@ -23,7 +35,7 @@ class EventHub:
             waiter.set()
 
     def notify(self, job_id: str) -> None:
-        self.wake_local(job_id)
+        self._on_loop(self.wake_local, job_id)
 
     async def wait(self, job_id: str, timeout: float) -> None:
         waiter = asyncio.Event()
@@ -52,6 +64,7 @@ class RedisEventHub(EventHub):
         self._task: asyncio.Task | None = None
 
     async def start(self) -> None:
+        await super().start()
         self._task = asyncio.create_task(self._listen(), name="nbvh-notify")
 
     async def stop(self) -> None:
@@ -61,6 +74,9 @@ class RedisEventHub(EventHub):
         await self._redis.aclose()
 
     def notify(self, job_id: str) -> None:
+        self._on_loop(self._notify_in_loop, job_id)
+
+    def _notify_in_loop(self, job_id: str) -> None:
         self.wake_local(job_id)
         asyncio.get_running_loop().create_task(self._publish(job_id))
 

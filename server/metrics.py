@@ -23,5 +23,13 @@ class ServiceMetrics:
         self.requests = Counter("nbvh_requests", "API calls, by surface, method and outcome",
                                 ["surface", "method", "code"], registry=r)
 
+    def observe_event(self, event) -> None:
+        """Count a job's terminal event (every path that ends a job writes exactly one)."""
+        from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+        state = {pb.EVENT_DONE: "SUCCEEDED", pb.EVENT_FAILED: "FAILED", pb.EVENT_CANCELLED: "CANCELLED"}
+        if event is not None and event.type in state:
+            self.finished.labels(state=state[event.type]).inc()
+
     def exposition(self) -> bytes:
         return generate_latest(self.registry)

@@ -60,15 +60,21 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         status = HTTP_STATUS.get(exc.status, 500)
-        core.metrics.requests.labels(surface="rest", method=_request.method, code=exc.status).inc()
         return problem(status, exc.status.replace("_", " ").capitalize(), exc.message, exc.reason or exc.status,
                        exc.field_violations)
 
     @app.exception_handler(Unauthenticated)
     async def unauthenticated(_request: Request, exc: Unauthenticated) -> JSONResponse:
-        core.metrics.requests.labels(surface="rest", method=_request.method, code="UNAUTHENTICATED").inc()
         return problem(401, "Unauthenticated", str(exc), "UNAUTHENTICATED",
                        headers={"WWW-Authenticate": 'Bearer realm="nbvh"'})
+
+    @app.middleware("http")
+    async def count_requests(request: Request, call_next):
+        response = await call_next(request)
+        route = getattr(request.scope.get("route"), "path", "unmatched")
+        core.metrics.requests.labels(surface="rest", method=f"{request.method} {route}",
+                                     code=str(response.status_code)).inc()
+        return response
 
     def tenant(request: Request) -> str:
         return auth.tenant_for(request.headers.get("authorization"))
@@ -111,7 +117,6 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
                                      size=int(length) if length and length.isdigit() else 0)
             chunks = request.stream()
         job = await core.create_job(who, header, chunks)
-        core.metrics.requests.labels(surface="rest", method="POST", code="OK").inc()
         return JSONResponse(to_json(job), status_code=201, headers={"Location": f"/v1/jobs/{job.id}"})
 
     @app.get("/v1/jobs", summary="List jobs, newest first")

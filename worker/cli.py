@@ -192,6 +192,15 @@ def cmd_run_job(args: argparse.Namespace) -> int:
     return run_job_main(args.job_dir, args.events_fd)
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from nbvh.worker.jobs.celery_app import serve
+    from nbvh.worker.jobs.remote import WorkerSettings
+
+    serve(WorkerSettings.from_env(broker_url=args.broker_url, queues=args.queues, threads=args.threads,
+                                  scratch_dir=args.scratch_dir, name=args.name))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -232,6 +241,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("job_dir", type=Path, help="folder holding job.json; results go to its out/")
     p.add_argument("--events-fd", type=int, required=True, help="file descriptor for JSON-line job events")
     p.set_defaults(func=cmd_run_job)
+    p = sub.add_parser("serve", help="distributed worker: consume jobs from the service's queues (Celery/Redis)")
+    p.add_argument("--broker-url", help="Redis URL (env NBVH_WORKER_BROKER_URL; default redis://localhost:6379/0)")
+    p.add_argument("--queues", help="comma-separated: gpu, cpu (env NBVH_WORKER_QUEUES; default cpu)")
+    p.add_argument("--threads", type=int, help="CPU threads per job (env NBVH_WORKER_THREADS; 0 = all)")
+    p.add_argument("--scratch-dir", type=Path, help="job scratch folder (env NBVH_WORKER_SCRATCH_DIR)")
+    p.add_argument("--name", help="worker name (default host-pid)")
+    p.set_defaults(func=cmd_serve)
     return parser
 
 

@@ -97,24 +97,33 @@ class AsyncClient:
     async def report(self, job_id: str) -> pb.Report:
         return await self._call(self._stub.GetReport, pb.GetReportRequest(id=job_id))
 
-    async def download(self, job_id: str, out: str | os.PathLike) -> Path:
-        """Whole-file download to ``out`` via ``out.part`` with the sha256 checked (resumes a previous .part)."""
+    async def download(self, job_id: str, out: str | os.PathLike, resume: bool = True) -> Path:
+        """As :meth:`Client.download`: via ``out.part`` (resumed), offsets checked, the sha256 checked."""
         out = Path(out)
         part = out.with_name(out.name + ".part")
+        if not resume:
+            part.unlink(missing_ok=True)
         offset = part.stat().st_size if part.exists() else 0
         expected = ""
         try:
             with open(part, "ab") as f:
                 async for chunk in self._stub.DownloadBundle(pb.DownloadBundleRequest(id=job_id, offset=offset),
                                                              metadata=self._metadata):
+                    if chunk.offset != offset:
+                        raise ApiError("DATA_LOSS", f"chunk at offset {chunk.offset}, expected {offset}")
                     f.write(chunk.data)
                     offset += len(chunk.data)
                     expected = chunk.sha256
         except grpc.RpcError as exc:
-            raise from_rpc_error(exc) from None
+            error = from_rpc_error(exc)
+            if error.status == "OUT_OF_RANGE" and resume:  # a stale .part longer than this bundle: start over
+                part.unlink(missing_ok=True)
+                return await self.download(job_id, out, resume=False)
+            raise error from None
         expected = expected or (await self.get(job_id)).bundle.sha256
         if _file_sha256(part) != expected:
             part.unlink(missing_ok=True)
-            raise ApiError("DATA_LOSS", "downloaded bundle does not match its sha256; download again")
+            raise ApiError("DATA_LOSS", "downloaded bundle does not match its sha256; the partial file was removed, "
+                                        "download again")
         os.replace(part, out)
         return out

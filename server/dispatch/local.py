@@ -141,6 +141,7 @@ class LocalDispatcher:
         job, event = self.store.update(job_id, mutate)
         if event is not None:
             self.hub.notify(job_id)
+            self.metrics.observe_event(event)
         return job
 
     async def _run(self, job_id: str) -> None:
@@ -237,7 +238,6 @@ class LocalDispatcher:
             pass  # deleted while running
         job = self._safe_get(job_id)
         if job is not None and job.done:
-            self.metrics.finished.labels(state=pb.JobState.Name(job.state)).inc()
             if job.state != pb.FAILED:
                 shutil.rmtree(job_dir, ignore_errors=True)
             else:  # keep only what explains the failure (job.json, worker.log) until retention removes the job

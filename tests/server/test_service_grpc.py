@@ -175,6 +175,8 @@ def test_async_client(server, tmp_path):
             done = await client.get(job.id)
             path = await client.download(job.id, tmp_path / "async.nbvh")
             assert path.stat().st_size == done.bundle.size
+            (tmp_path / "stale.nbvh.part").write_bytes(b"x" * (done.bundle.size + 10))  # longer than the bundle
+            assert (await client.download(job.id, tmp_path / "stale.nbvh")).read_bytes() == path.read_bytes()
             assert [j.id async for j in client.list()][0] == job.id
 
     asyncio.run(main())

@@ -116,6 +116,8 @@ def test_openapi_health_ready_metrics(server, test_glb):
                   content=test_glb.read_bytes())
         metrics = http.get("/metrics").text
         assert 'nbvh_uploads_rejected_total{code="INVALID_SPEC"} 1.0' in metrics
+        assert 'nbvh_requests_total{code="400",method="POST /v1/jobs",surface="rest"} 1.0' in metrics
+        assert 'nbvh_requests_total{code="200",method="GET /healthz",surface="rest"} 1.0' in metrics
         assert "nbvh_submit_to_start_seconds_bucket" in metrics
 
 
@@ -143,3 +145,5 @@ def test_list_paging(server, tmp_path):
         for job_id in ids:
             client.cancel(job_id)
         assert {j.state for j in client.list()} == {5}  # CANCELLED
+        metrics = httpx.get(f"{server.http_url}/metrics").text
+        assert 'nbvh_jobs_finished_total{state="CANCELLED"} 5.0' in metrics

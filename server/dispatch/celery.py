@@ -1,0 +1,322 @@
+"""The distributed dispatcher: jobs go to ``nbvh-worker serve`` processes through Celery on Redis.
+
+Every server replica runs this same code and keeps no state of its own: the job store (PostgreSQL) is the
+truth, Redis carries the queue, run ids, worker claims and the event stream.
+
+* **Dispatch**: a job gets a fresh run id (in its record and in ``nbvh:run:<job>``), then a task message with
+  presigned URLs for its asset and results goes to the queue of the hardware its spec asks for.
+* **Events**: workers append to the ``nbvh:events`` stream; replicas read it as one consumer group, so each event
+  is applied once, in a transaction with its job change, by whichever replica got it. Events of a run that is no
+  longer the job's current run are ignored, so a retried job never records two outcomes or two bundles.
+* **Results**: on "done" the replica downloads each staged result, checks it against the digest the worker
+  reported, and adopts it as a blob; only then does the job become SUCCEEDED.
+* **Lost workers**: a RUNNING job whose worker claim expired (no heartbeat for ``heartbeat_timeout_s``) is
+  dispatched again with a new run id, until ``max_attempts``; then it fails with WORKER_LOST.
+* **Lost sends**: a QUEUED job whose message was never confirmed sent (Redis down at that moment) is sent again.
+"""
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import logging
+import os
+import secrets
+import socket
+import time
+from typing import Optional
+
+import redis.asyncio as aioredis
+from google.protobuf import json_format
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server import transitions
+from nbvh.server.config import ServerConfig
+from nbvh.server.dispatch.local import bundle_info
+from nbvh.server.metrics import ServiceMetrics
+from nbvh.server.reports import media_type
+from nbvh.server.store.blobs import BlobStore
+from nbvh.server.store.jobs import JobStore, NotFound
+from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.jobs.celery_app import TASK_NAME, make_app
+from nbvh.worker.jobs.remote import EVENTS_STREAM, RemoteJob, cancel_key, claim_key, message_of, run_key
+from nbvh.worker.jobs.runner import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
+
+log = logging.getLogger("nbvh.server.dispatch.celery")
+GROUP = "nbvh-servers"
+SENT_TTL_S = 14 * 24 * 3600
+RESEND_AFTER_S = 20.0
+
+
+def sent_key(run_id: str) -> str:
+    return f"nbvh:sent:{run_id}"
+
+
+class CeleryDispatcher:
+    def __init__(self, store: JobStore, blobs: BlobStore, hub, metrics: ServiceMetrics, config: ServerConfig,
+                 limits: PackageLimits):
+        self.store, self.blobs, self.hub, self.metrics, self.config, self.limits = \
+            store, blobs, hub, metrics, config, limits
+        self.redis = aioredis.Redis.from_url(config.broker_url, socket_timeout=10, socket_connect_timeout=5)
+        self.celery = make_app(config.broker_url)
+        self.consumer = f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
+        self._tasks: list[asyncio.Task] = []
+        self._missing_since: dict[str, float] = {}
+        self._redis_ok = False
+
+    @property
+    def has_gpu(self) -> bool:
+        return True  # GPU jobs wait in the gpu queue until a GPU worker takes them
+
+    def ready(self) -> bool:
+        return self._redis_ok
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        try:
+            await self.redis.xgroup_create(EVENTS_STREAM, GROUP, id="0", mkstream=True)
+        except aioredis.ResponseError as exc:
+            if "BUSYGROUP" not in str(exc):
+                raise
+        self._redis_ok = True
+        self._tasks = [asyncio.create_task(self._consume(), name="nbvh-consume"),
+                       asyncio.create_task(self._watchdog(), name="nbvh-watchdog")]
+
+    async def stop(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self.redis.aclose()
+
+    def _update(self, job_id: str, mutate) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+        job, event = self.store.update(job_id, mutate)
+        if event is not None:
+            self.hub.notify(job_id)
+            self.metrics.observe_event(event)
+        return job, event
+
+    # -- dispatch ----------------------------------------------------------------------------------------------------
+    def submit(self, job_id: str) -> None:
+        asyncio.get_running_loop().create_task(self._dispatch(job_id, new_run=True))
+
+    async def _dispatch(self, job_id: str, new_run: bool) -> None:
+        try:
+            if new_run:
+                run_id = secrets.token_hex(8)
+
+                def assign(job: pb.Job) -> None:
+                    job.run_id = run_id
+                job, _ = await asyncio.to_thread(self.store.update, job_id, assign)
+            else:
+                job = await asyncio.to_thread(self.store.get, job_id)
+            if job.state != pb.QUEUED:
+                return
+            message = await asyncio.to_thread(self._message, job)
+            await self.redis.set(run_key(job_id), job.run_id, ex=SENT_TTL_S)
+            queue = self._queue(job.spec)
+            await asyncio.to_thread(self.celery.send_task, TASK_NAME, args=[message_of(message)], queue=queue)
+            await self.redis.set(sent_key(job.run_id), queue, ex=SENT_TTL_S)
+            self.metrics.queue_depth.set(await self.redis.llen(queue))
+        except NotFound:
+            return
+        except Exception:  # Redis away: the watchdog sends it again once it is back
+            log.warning("dispatching job %s failed; it stays queued and is sent again later", job_id, exc_info=True)
+
+    def _queue(self, spec: pb.JobSpec) -> str:
+        if spec.device == pb.DEVICE_GPU:
+            return "gpu"
+        if spec.device == pb.DEVICE_CPU:
+            return "cpu"
+        return self.config.default_queue
+
+    def _message(self, job: pb.Job) -> RemoteJob:
+        row = self.store.get_row(job.id)
+        expiry = self.config.presign_expiry_s
+        results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry)
+                   for name in (BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME)}
+        return RemoteJob(job_id=job.id, run_id=job.run_id, spec_json=json_format.MessageToJson(job.spec),
+                         filename=job.asset_filename, asset_url=self.blobs.asset_url(job.asset_sha256, expiry),
+                         asset_sha256=job.asset_sha256, result_urls=results, root_file=row.root_file,
+                         limits=dataclasses.asdict(self.limits), preview=self.config.preview,
+                         timeout_s=self.config.job_timeout_s)
+
+    # -- cancel ------------------------------------------------------------------------------------------------------
+    def cancel(self, job_id: str, message: str) -> bool:
+        """Ask the worker to stop; the API records CANCELLED itself at once (returns False), and the worker's
+        late events for that run are then ignored."""
+        try:
+            job = self.store.get(job_id)
+        except NotFound:
+            return False
+        if job.run_id:
+            asyncio.get_running_loop().create_task(self._request_stop(job.run_id))
+        return False
+
+    async def _request_stop(self, run_id: str) -> None:
+        try:
+            await self.redis.set(cancel_key(run_id), "1", ex=SENT_TTL_S)
+        except Exception:
+            log.warning("could not post the cancel request of run %s", run_id, exc_info=True)
+
+    def forget(self, job_id: str) -> None:
+        try:
+            self.blobs.delete_staging(job_id)
+        except Exception:
+            log.warning("could not delete the staging objects of job %s", job_id, exc_info=True)
+
+    # -- events ------------------------------------------------------------------------------------------------------
+    async def _consume(self) -> None:
+        backlog = True  # first this consumer's own unacknowledged entries (a crash mid-apply), then new ones
+        while True:
+            try:
+                reply = await self.redis.xreadgroup(GROUP, self.consumer, {EVENTS_STREAM: "0" if backlog else ">"},
+                                                    count=100, block=1000)
+                self._redis_ok = True
+                entries = reply[0][1] if reply else []
+                if backlog and not entries:
+                    backlog = False
+                    continue
+                for entry_id, fields in entries:
+                    await asyncio.to_thread(self._apply, fields)
+                    await self.redis.xack(EVENTS_STREAM, GROUP, entry_id)
+                await self._claim_abandoned()
+            except asyncio.CancelledError:
+                raise
+            except (aioredis.ConnectionError, aioredis.TimeoutError, OSError):
+                self._redis_ok = False
+                await asyncio.sleep(1.0)
+            except Exception:
+                log.exception("applying job events")
+                await asyncio.sleep(1.0)
+
+    async def _claim_abandoned(self) -> None:
+        """Entries a dead replica read but never acknowledged go to this one after 30 s."""
+        reply = await self.redis.xautoclaim(EVENTS_STREAM, GROUP, self.consumer, min_idle_time=30_000, count=100)
+        for entry_id, fields in reply[1]:
+            if fields:
+                await asyncio.to_thread(self._apply, fields)
+            await self.redis.xack(EVENTS_STREAM, GROUP, entry_id)
+
+    def _apply(self, fields: dict) -> None:
+        job_id, run_id = fields[b"job_id"].decode(), fields[b"run_id"].decode()
+        event = json.loads(fields[b"event"])
+        kind = event.get("type")
+
+        def current(job: pb.Job) -> bool:
+            return job.run_id == run_id and not job.done
+
+        try:
+            if kind == "started":
+                job, applied = self._update(job_id, lambda j: transitions.started(j)
+                                            if current(j) and j.state == pb.QUEUED else None)
+                if applied is not None:
+                    self.metrics.submit_to_start.observe(time.time() - job.create_time.ToNanoseconds() / 1e9)
+            elif kind == "stage":
+                self._update(job_id, lambda j: transitions.stage(j, event.get("stage", ""), event.get("message", ""))
+                             if current(j) else None)
+            elif kind == "progress":
+                self._update(job_id, lambda j: transitions.progress(j, event) if current(j) else None)
+            elif kind == "done":
+                self._done(job_id, run_id, event)
+            elif kind == "failed":
+                self._update(job_id, lambda j: transitions.failed(j, event.get("code", "JOB_FAILED"),
+                                                                  event.get("message", "")) if current(j) else None)
+            elif kind == "stopped" and event.get("reason") == "timeout":
+                self._update(job_id, lambda j: transitions.failed(
+                    j, "TIMEOUT", f"the job ran longer than the server's limit of {self.config.job_timeout_s:.0f} s")
+                    if current(j) else None)
+            elif kind == "crashed":
+                self._lost(job_id, run_id, "WORKER_CRASHED", event.get("message", "the worker crashed"))
+        except NotFound:
+            self.forget(job_id)  # deleted meanwhile
+        except transitions.InvalidTransition:
+            pass
+
+    def _done(self, job_id: str, run_id: str, event: dict) -> None:
+        job = self.store.get(job_id)
+        if job.run_id != run_id or job.done:
+            self.blobs.delete_staging(f"{job_id}/{run_id}")  # a superseded run's results: never visible
+            return
+        files = event.get("files", {})
+        report_files = []
+        try:
+            bundle = files[BUNDLE_NAME]
+            size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{BUNDLE_NAME}", bundle["sha256"])
+            for name, entry in files.items():
+                if name != BUNDLE_NAME:
+                    report_size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{name}", entry["sha256"])
+                    report_files.append(pb.ReportFile(name=name, media_type=media_type(name),
+                                                      sha256=entry["sha256"], size=report_size))
+        except Exception as exc:
+            log.warning("job %s: results of run %s failed verification", job_id, run_id, exc_info=True)
+            self._lost(job_id, run_id, "RESULT_CORRUPT", f"the worker's results failed verification: {exc}")
+            return
+        info = bundle_info(bundle["sha256"], size, event.get("summary") or {})
+        self._update(job_id, lambda j: transitions.succeeded(j, info, report_files=report_files)
+                     if j.run_id == run_id and not j.done else None)
+        self.blobs.delete_staging(f"{job_id}/{run_id}")
+
+    def _lost(self, job_id: str, run_id: str, code: str, reason: str) -> None:
+        """The run ended without a result: run the job again (new run id) or fail it when out of attempts."""
+        retry = {"yes": False}
+
+        def decide(job: pb.Job):
+            if job.run_id != run_id or job.done:
+                return None
+            if job.attempts < self.config.max_attempts:
+                retry["yes"] = True
+                return transitions.retry(job, reason)
+            return transitions.failed(job, code, f"{reason} (after {job.attempts} attempts)")
+
+        self._update(job_id, decide)
+        if retry["yes"]:
+            asyncio.run_coroutine_threadsafe(self._dispatch(job_id, new_run=True), self._loop)
+
+    # -- watchdog: lost workers, lost sends, timeouts ------------------------------------------------------------------
+    async def _watchdog(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        interval = max(1.0, self.config.heartbeat_timeout_s / 6)
+        while True:
+            await asyncio.sleep(interval)
+            try:
+                await self._check_running()
+                await self._check_queued()
+                self._redis_ok = True
+            except asyncio.CancelledError:
+                raise
+            except (aioredis.ConnectionError, aioredis.TimeoutError, OSError):
+                self._redis_ok = False  # no verdicts while Redis is away: claims cannot be read
+                self._missing_since.clear()
+            except Exception:
+                log.exception("watchdog")
+
+    async def _check_running(self) -> None:
+        now = time.monotonic()
+        running = await asyncio.to_thread(self.store.ids_in_states, [pb.RUNNING])
+        for job_id in running:
+            job = await asyncio.to_thread(self.store.get, job_id)
+            if not job.run_id:
+                continue
+            claim = await self.redis.get(claim_key(job.run_id))
+            if claim is not None and claim != b"done":
+                self._missing_since.pop(job_id, None)
+                continue
+            first = self._missing_since.setdefault(job_id, now)
+            if now - first >= self.config.heartbeat_timeout_s:
+                self._missing_since.pop(job_id, None)
+                await asyncio.to_thread(self._lost, job_id, job.run_id, "WORKER_LOST",
+                                        "the worker stopped sending heartbeats (lost or killed)")
+        for job_id in list(self._missing_since):
+            if job_id not in running:
+                del self._missing_since[job_id]
+
+    async def _check_queued(self) -> None:
+        for job_id in await asyncio.to_thread(self.store.ids_in_states, [pb.QUEUED]):
+            job = await asyncio.to_thread(self.store.get, job_id)
+            age = time.time() - job.create_time.ToNanoseconds() / 1e9
+            if age < RESEND_AFTER_S:
+                continue
+            if not job.run_id:
+                await self._dispatch(job_id, new_run=True)
+            elif not await self.redis.exists(sent_key(job.run_id)):
+                await self._dispatch(job_id, new_run=False)
