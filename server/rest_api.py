@@ -6,6 +6,7 @@ requests, the offending fields in ``invalid_params``.
 """
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any, AsyncIterator, Optional
 
@@ -171,6 +172,19 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         headers["Content-Length"] = str(end - start)
         return StreamingResponse(core.read_bundle(who, job_id, start, end), status_code=206,
                                  media_type="application/x-nbvh", headers=headers)
+
+    @app.get("/v1/jobs/{job_id}/bundle:url", summary="A presigned URL to fetch the bundle from object storage",
+             description="With an S3 blob store: a time-limited URL that downloads the bundle straight from the "
+                         "store (no traffic through this server). Without one: 409 PRESIGN_UNAVAILABLE; use "
+                         "/bundle.")
+    async def bundle_url(request: Request, job_id: str) -> dict:
+        who = tenant(request)
+        info = core.bundle_info(who, job_id)
+        url = await asyncio.to_thread(core.download_url, who, job_id)
+        if url is None:
+            raise ServiceError("FAILED_PRECONDITION", "this server keeps bundles on local disk; download them from "
+                               f"/v1/jobs/{job_id}/bundle", "PRESIGN_UNAVAILABLE")
+        return {"url": url, "expires_in": core.config.presign_expiry_s, "sha256": info.sha256, "size": info.size}
 
     @app.get("/v1/jobs/{job_id}/report", summary="Metrics of a finished job, with links to its images")
     async def report(request: Request, job_id: str) -> dict:

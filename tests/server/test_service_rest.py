@@ -60,6 +60,8 @@ def test_multipart_submit_events_range_download_report(server, test_glb):
         bad = http.get(f"/v1/jobs/{job['id']}/bundle", headers={"Range": f"bytes={size + 5}-"})
         assert bad.status_code == 416 and bad.headers["content-type"] == "application/problem+json"
 
+        unsigned = http.get(f"/v1/jobs/{job['id']}/bundle:url")
+        assert unsigned.status_code == 409 and unsigned.json()["code"] == "PRESIGN_UNAVAILABLE"  # local disk
         report = http.get(f"/v1/jobs/{job['id']}/report").json()
         assert report["metrics"]["cut_nodes"] == int(done["bundle"]["cut_nodes"])
         image = http.get(report["images"][0]["url"])
