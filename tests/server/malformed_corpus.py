@@ -198,11 +198,6 @@ def _gltf_single(uri: str) -> bytes:
     return gltf_with_buffer_uri(uri)[0]
 
 
-MISSING_LAYER_BUG = ("worker/assets/usd_stage.py confine_layer_graph: a search-path style reference (@missing.usda@, "
-                     "no ./) to a layer that does not exist stays unanchored, and AssetRoot.check resolves it against "
-                     "the worker's working directory, so the job fails ASSET_OUTSIDE_REFERENCE ('resolves to "
-                     "<server cwd>/missing.usda') instead of what @./missing.usda@ gets: composition reports the "
-                     "missing layer and the empty stage fails ASSET_EMPTY")
 
 CASES: tuple[Case, ...] = (
     # --- single files ---
@@ -308,8 +303,7 @@ CASES: tuple[Case, ...] = (
     Case("usda-absolute-reference", "abs.usda", lambda: usda_referencing("/etc/hosts"), "ASSET_OUTSIDE_REFERENCE",
          ("'/etc/hosts'", "USD layer", "outside the asset root"), accepted=True, unpacks=True, surfaces=("grpc",)),
     Case("usda-missing-layer", "dangling.usda", lambda: usda_referencing("missing.usda", own_mesh=False),
-         "ASSET_EMPTY", ("no triangles",), accepted=True, unpacks=True, surfaces=("grpc",),
-         known_bug=MISSING_LAYER_BUG),
+         "ASSET_EMPTY", ("no triangles",), accepted=True, unpacks=True, surfaces=("grpc",)),
 )
 
 GOOD_BYTES_CASE_ID = "good-bytes-with-root-file"

@@ -74,7 +74,12 @@ def confine_layer_graph(entry: str, root: AssetRoot, limits: ImportLimits) -> li
         for dep in layer.GetCompositionAssetDependencies():
             if not dep or dep.startswith("`"):  # expression-valued: only composition can evaluate it
                 continue
-            pending.append((layer.ComputeAbsolutePath(dep), layer.identifier))
+            resolved = layer.ComputeAbsolutePath(dep)
+            if not os.path.isabs(package_file(resolved)) and layer.realPath:
+                # A search-path style name (no "./") that the resolver could not find stays relative; anchor it
+                # to the referencing layer, as a relative reference is, never to the worker's working folder.
+                resolved = os.path.join(os.path.dirname(layer.realPath), resolved)
+            pending.append((resolved, layer.identifier))
     return opened
 
 
