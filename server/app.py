@@ -74,9 +74,10 @@ class Server:
             credentials = grpc.ssl_server_credentials(
                 [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())])
         await self.core.start()
-        self._grpc, grpc_port, _ = await build_grpc_server(self.core, self.auth, config.host, config.grpc_port,
-                                                           credentials, config.grpc_max_message_bytes)
+        self._grpc, grpc_port, self._health = await build_grpc_server(
+            self.core, self.auth, config.host, config.grpc_port, credentials, config.grpc_max_message_bytes)
         await self._grpc.start()
+        self._health_task = asyncio.create_task(self._follow_readiness(), name="nbvh-health")
         http_port = -1
         if config.http_port >= 0:
             sock = socket.socket(socket.AF_INET6 if ":" in config.host else socket.AF_INET, socket.SOCK_STREAM)
@@ -95,7 +96,28 @@ class Server:
                                    config.host, config.tls)
         return self.endpoints
 
+    async def _follow_readiness(self, interval_s: float = 5.0) -> None:
+        """gRPC health mirrors /readyz: NOT_SERVING while the job store, blob store or broker is unreachable, so
+        load balancers and Kubernetes probes route around a replica that cannot do its work."""
+        from grpc_health.v1 import health_pb2
+
+        from nbvh.server.grpc_api import SERVICE_NAME
+
+        serving = True
+        while True:
+            await asyncio.sleep(interval_s)
+            ready = await asyncio.to_thread(self.core.ready)
+            if ready != serving:
+                serving = ready
+                status = health_pb2.HealthCheckResponse.SERVING if ready else \
+                    health_pb2.HealthCheckResponse.NOT_SERVING
+                for name in ("", SERVICE_NAME):
+                    await self._health.set(name, status)
+                log.warning("readiness changed: %s", "ready" if ready else "not ready")
+
     async def stop(self) -> None:
+        if getattr(self, "_health_task", None) is not None:
+            self._health_task.cancel()
         if self._http is not None:
             self._http.should_exit = True
             if self._http_task is not None:
