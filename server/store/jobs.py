@@ -1,8 +1,13 @@
-"""Job records, their event logs and API tokens, in SQL through SQLAlchemy Core (SQLite in WAL mode by default).
+"""Job records, their event logs and API tokens, in SQL through SQLAlchemy Core: SQLite in WAL mode by default,
+PostgreSQL for several server replicas sharing one store. The schema is made and migrated by Alembic
+(:mod:`nbvh.server.store.migrate`) when a store opens.
 
 A job is stored as its ``nbvh.v1.Job`` message plus the columns that queries filter on. Every change to a job
 and the event announcing it are written in one transaction (:meth:`JobStore.update`), so the event log and the
-record never disagree, and a watcher that replays the log sees exactly what happened.
+record never disagree, and a watcher that replays the log sees exactly what happened. The job's row is locked for
+the read-modify-write (``SELECT ... FOR UPDATE`` on PostgreSQL; on SQLite, which has no row locks, writing
+transactions start with ``BEGIN IMMEDIATE`` and so hold the file's write lock from their first read), so updates
+from several threads, processes or replicas queue up instead of overwriting each other.
 """
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import json
 import secrets
 import threading
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Callable, Iterable, Optional, Sequence
 
@@ -18,11 +24,21 @@ import sqlalchemy as sa
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server.store.migrate import upgrade
 
 TERMINAL_STATES = frozenset({pb.SUCCEEDED, pb.FAILED, pb.CANCELLED})
 ACTIVE_STATES = frozenset({pb.QUEUED, pb.RUNNING})
 
-metadata = sa.MetaData()
+# Stable constraint names on every backend (PostgreSQL would otherwise pick its own, SQLite none), so that
+# migrations can name what they alter. Revision 0001 spells these names out.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+metadata = sa.MetaData(naming_convention=NAMING_CONVENTION)
 jobs_table = sa.Table(
     "jobs", metadata,
     sa.Column("id", sa.String(40), primary_key=True),
@@ -107,21 +123,35 @@ def decode_page_token(token: str) -> tuple[float, str]:
 class JobStore:
     def __init__(self, url: str):
         self.url = url
-        sqlite = url.startswith("sqlite")
-        self.engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False} if sqlite else {},
-                                       pool_pre_ping=not sqlite)
+        parsed = sa.make_url(url)
+        sqlite = parsed.get_backend_name() == "sqlite"
+        self._lock: AbstractContextManager[object]
         if sqlite:
+            self.engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False})
             sa.event.listen(self.engine, "connect", _sqlite_pragmas)
-        metadata.create_all(self.engine)
-        # One writer at a time inside this process; SQLite serialises writers across processes itself.
-        self._lock = threading.RLock()
+            sa.event.listen(self.engine, "begin", _sqlite_begin)
+            # One writer at a time inside this process: SQLite has one write lock per file anyway, and waiting here
+            # is cheaper than spinning on its busy handler.
+            self._lock = threading.RLock()
+        else:
+            # A server runs store calls on the event loop and on asyncio's default executor (at most 32 threads):
+            # 8 connections kept open, up to 32 under load. Pre-ping replaces connections the server dropped (a
+            # restart, a failover, an idle timeout in a pooler between us and it) before a request trips on them.
+            self.engine = sa.create_engine(url, pool_size=8, max_overflow=24, pool_pre_ping=True)
+            # Row locks (SELECT ... FOR UPDATE in update()) serialise what must be serialised across processes and
+            # replicas alike; a process-wide lock on top would only keep unrelated jobs waiting.
+            self._lock = nullcontext()
+        # Transactions that write begin through this: on SQLite they take the write lock up front (_sqlite_begin).
+        self._writer = self.engine.execution_options(**{_WRITE_OPTION: True})
+        # An in-memory SQLite database exists only inside this engine, so it is migrated through it.
+        upgrade(self.engine if sqlite and parsed.database in (None, "", ":memory:") else url)
 
     def close(self) -> None:
         self.engine.dispose()
 
     # -- jobs --------------------------------------------------------------------------------------------------
     def create(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent] = None) -> None:
-        with self._lock, self.engine.begin() as db:
+        with self._lock, self._writer.begin() as db:
             seq = 0
             if first_event is not None:
                 seq = 1
@@ -152,7 +182,7 @@ class JobStore:
     def update(self, job_id: str, mutate: Callable[[pb.Job], Optional[pb.JobEvent]]) -> tuple[pb.Job, Optional[pb.JobEvent]]:
         """Read the job, let ``mutate`` change it in place and return the event announcing the change (or None),
         then write both in one transaction. ``mutate`` may raise to abort without writing."""
-        with self._lock, self.engine.begin() as db:
+        with self._lock, self._writer.begin() as db:
             row = db.execute(sa.select(jobs_table.c.data, jobs_table.c.last_seq)
                              .where(jobs_table.c.id == job_id).with_for_update()).first()
             if row is None:
@@ -220,7 +250,7 @@ class JobStore:
         return [pb.JobEvent.FromString(r.data) for r in rows]
 
     def delete(self, job_id: str) -> None:
-        with self._lock, self.engine.begin() as db:
+        with self._lock, self._writer.begin() as db:
             for table in (events_table, labels_table):
                 db.execute(table.delete().where(table.c.job_id == job_id))
             db.execute(jobs_table.delete().where(jobs_table.c.id == job_id))
@@ -237,13 +267,17 @@ class JobStore:
                 sa.or_(jobs_table.c.asset_sha == digest, jobs_table.c.bundle_sha == digest)).limit(1)).first() is not None
 
     def referenced_blobs(self) -> set[str]:
+        """Every blob some job needs: its upload, its bundle and its report files (kept in the record itself)."""
         with self.engine.connect() as db:
-            rows = db.execute(sa.select(jobs_table.c.asset_sha, jobs_table.c.bundle_sha)).all()
-        return {d for r in rows for d in (r.asset_sha, r.bundle_sha) if d}
+            rows = db.execute(sa.select(jobs_table.c.asset_sha, jobs_table.c.bundle_sha, jobs_table.c.data)).all()
+        digests = {d for r in rows for d in (r.asset_sha, r.bundle_sha) if d}
+        for r in rows:
+            digests.update(f.sha256 for f in pb.Job.FromString(r.data).report_files)
+        return digests
 
     # -- API tokens ----------------------------------------------------------------------------------------------
     def add_token(self, token_id: str, tenant: str, token_hash: str, description: str) -> None:
-        with self._lock, self.engine.begin() as db:
+        with self._lock, self._writer.begin() as db:
             db.execute(tokens_table.insert().values(id=token_id, tenant=tenant, token_hash=token_hash,
                                                     description=description, created=time.time(), revoked=None))
 
@@ -264,17 +298,30 @@ class JobStore:
         return [TokenRow(r.id, r.tenant, r.description, r.created, r.revoked) for r in rows]
 
     def revoke_token(self, token_id: str) -> bool:
-        with self._lock, self.engine.begin() as db:
+        with self._lock, self._writer.begin() as db:
             result = db.execute(tokens_table.update().where(tokens_table.c.id == token_id,
                                                             tokens_table.c.revoked.is_(None))
                                 .values(revoked=time.time()))
         return result.rowcount > 0
 
 
+_WRITE_OPTION = "nbvh_writes"
+
+
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
+    # Transactions are begun by _sqlite_begin, not by the sqlite3 module, which would begin them only at the first
+    # INSERT or UPDATE: too late for update(), which must not let another process write between its read and write.
+    dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")   # readers never block the writer, and the reverse
     cursor.execute("PRAGMA synchronous=FULL")   # an acknowledged job survives power loss
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")
     cursor.close()
+
+
+def _sqlite_begin(connection: sa.Connection) -> None:
+    # Writers take the write lock before their first read (other processes' writers wait on busy_timeout); readers
+    # begin deferred and, in WAL mode, read a snapshot without blocking anyone.
+    writes = connection.get_execution_options().get(_WRITE_OPTION, False)
+    connection.exec_driver_sql("BEGIN IMMEDIATE" if writes else "BEGIN")
