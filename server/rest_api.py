@@ -92,12 +92,12 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         # Refuse before reading a byte when the body announces more than the limit (multipart parsing would
         # otherwise spool the whole body to a temporary file first).
         if length and length.isdigit() and int(length) > core.config.max_upload_bytes + MULTIPART_SLACK:
+            core.metrics.rejected.labels(code="UPLOAD_TOO_LARGE").inc()
             raise invalid(f"upload of {length} bytes exceeds this server's limit of {core.config.max_upload_bytes} "
                           "bytes", "UPLOAD_TOO_LARGE", "asset")
         try:
             return await _create(request, who, content_type, length, filename, root_file, spec, sha256)
-        except ClientDisconnect:
-            core.metrics.rejected.labels(code="CLIENT_DISCONNECTED").inc()
+        except ClientDisconnect:  # not a refusal: nobody is left to read the answer
             return problem(400, "Bad request", "the client closed the connection before the upload ended",
                            "CLIENT_DISCONNECTED")
 
