@@ -4,6 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh
+scripts/install_services.sh  # PostgreSQL, Redis, MinIO: started on loopback by the distributed-mode tests
 export NBVH_TEST_ASSETS=${NBVH_TEST_ASSETS:-../shared/assets}
 if [ -f client/runtime/CMakeLists.txt ]; then
   scripts/build_runtime.sh build/runtime Release
