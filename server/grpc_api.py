@@ -40,23 +40,30 @@ def error_status(exc: ServiceError) -> grpc.Status:
 
 
 def _handles_errors(method):
-    """Turn ServiceError / Unauthenticated into the matching gRPC status (unary and server-streaming methods)."""
+    """Turn ServiceError / Unauthenticated / bugs into the matching gRPC status, for unary and server-streaming
+    methods alike."""
+    async def fail(self, name: str, exc: Exception, context) -> None:
+        if isinstance(exc, ServiceError):
+            self._count(name, exc.status)
+            await context.abort_with_status(error_status(exc))
+        elif isinstance(exc, Unauthenticated):
+            self._count(name, "UNAUTHENTICATED")
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
+        else:  # a bug, not the caller's fault: log it here, tell the caller no internals
+            log.error("gRPC %s failed", name, exc_info=exc)
+            self._count(name, "INTERNAL")
+            await context.abort(grpc.StatusCode.INTERNAL, f"internal error in {name}; the server log has the details")
+
     if getattr(method, "_streams", False):
         @functools.wraps(method)
         async def streaming(self, request, context):
             try:
                 async for item in method(self, request, context):
                     yield item
-            except ServiceError as exc:
-                self._count(method.__name__, exc.status)
-                await context.abort_with_status(error_status(exc))
-            except Unauthenticated as exc:
-                self._count(method.__name__, "UNAUTHENTICATED")
-                await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
+            except grpc.aio.AbortError:
+                raise
             except Exception as exc:
-                if isinstance(exc, grpc.aio.AbortError):
-                    raise
-                await self._internal(method.__name__, context)
+                await fail(self, method.__name__, exc, context)
             else:
                 self._count(method.__name__, "OK")
         return streaming
@@ -65,16 +72,10 @@ def _handles_errors(method):
     async def unary(self, request, context):
         try:
             result = await method(self, request, context)
-        except ServiceError as exc:
-            self._count(method.__name__, exc.status)
-            await context.abort_with_status(error_status(exc))
-        except Unauthenticated as exc:
-            self._count(method.__name__, "UNAUTHENTICATED")
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, str(exc))
+        except grpc.aio.AbortError:
+            raise
         except Exception as exc:
-            if isinstance(exc, grpc.aio.AbortError):
-                raise
-            await self._internal(method.__name__, context)
+            await fail(self, method.__name__, exc, context)
         self._count(method.__name__, "OK")
         return result
     return unary
@@ -93,12 +94,6 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
     def _tenant(self, context: grpc.aio.ServicerContext) -> str:
         metadata = dict(context.invocation_metadata() or ())
         return self.auth.tenant_for(metadata.get("authorization"))
-
-    async def _internal(self, method: str, context) -> None:
-        """A bug, not the caller's fault: log it here, tell the caller no internals."""
-        log.exception("gRPC %s failed", method)
-        self._count(method, "INTERNAL")
-        await context.abort(grpc.StatusCode.INTERNAL, f"internal error in {method}; the server log has the details")
 
     def _count(self, method: str, code: str) -> None:
         self.core.metrics.requests.labels(surface="grpc", method=method, code=code).inc()

@@ -10,7 +10,8 @@ import grpc
 
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
-from nbvh.client.api.sync_client import TERMINAL_EVENTS, _file_sha256, channel_options, credentials_for
+from nbvh.client.api.sync_client import TERMINAL_EVENTS, channel_options, credentials_for
+from nbvh.client.digest import file_sha256
 from nbvh.client.api.upload import UploadProgress, make_spec, prepare_upload, request_stream
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
@@ -121,7 +122,7 @@ class AsyncClient:
                 return await self.download(job_id, out, resume=False)
             raise error from None
         expected = expected or (await self.get(job_id)).bundle.sha256
-        if _file_sha256(part) != expected:
+        if file_sha256(part) != expected:
             part.unlink(missing_ok=True)
             raise ApiError("DATA_LOSS", "downloaded bundle does not match its sha256; the partial file was removed, "
                                         "download again")

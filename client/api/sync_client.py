@@ -1,7 +1,6 @@
 """The blocking client, for DCC tool scripts and the CLI."""
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from pathlib import Path
@@ -11,6 +10,7 @@ import grpc
 
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
+from nbvh.client.digest import file_sha256
 from nbvh.client.api.upload import UploadProgress, make_spec, prepare_upload, request_stream
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
@@ -157,7 +157,7 @@ class Client:
         if not expected:  # the .part already held the whole file: ask for its checksum
             info = self.get(job_id).bundle
             expected, total = info.sha256, info.size
-        digest = _file_sha256(part)
+        digest = file_sha256(part)
         if digest != expected:
             part.unlink(missing_ok=True)
             raise ApiError("DATA_LOSS", f"downloaded bundle sha256 {digest} != {expected}; the partial file was "
@@ -165,10 +165,3 @@ class Client:
         os.replace(part, out)
         return out
 
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()

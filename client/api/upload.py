@@ -2,7 +2,6 @@
 fly) as an UploadHeader followed by chunks."""
 from __future__ import annotations
 
-import hashlib
 import os
 import tempfile
 import zipfile
@@ -11,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator, Optional
 
+from nbvh.client.digest import file_sha256
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 CHUNK_BYTES = 1 << 20
@@ -49,14 +49,6 @@ class PreparedUpload:
     sha256: str
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(CHUNK_BYTES):
-            h.update(block)
-    return h.hexdigest()
-
-
 @contextmanager
 def prepare_upload(asset: str | os.PathLike, root_file: str = "") -> Iterator[PreparedUpload]:
     """A file is sent as is; a folder is zipped into a temporary file (``root_file`` names the asset inside)."""
@@ -72,11 +64,11 @@ def prepare_upload(asset: str | os.PathLike, root_file: str = "") -> Iterator[Pr
                 for path in sorted(asset.rglob("*")):
                     if path.is_file() and not path.is_symlink():
                         z.write(path, path.relative_to(asset).as_posix())
-            yield PreparedUpload(archive, archive.name, root_file, archive.stat().st_size, _digest(archive))
+            yield PreparedUpload(archive, archive.name, root_file, archive.stat().st_size, file_sha256(archive))
         return
     if not asset.is_file():
         raise FileNotFoundError(f"{asset} does not exist")
-    yield PreparedUpload(asset, asset.name, root_file, asset.stat().st_size, _digest(asset))
+    yield PreparedUpload(asset, asset.name, root_file, asset.stat().st_size, file_sha256(asset))
 
 
 def request_stream(upload: PreparedUpload, spec: pb.JobSpec, on_progress: Optional[UploadProgress] = None,

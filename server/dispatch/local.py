@@ -28,10 +28,9 @@ from nbvh.server.store.blobs import BlobStore
 from nbvh.server.store.jobs import JobStore, NotFound
 from nbvh.worker.assets.package import PackageLimits
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line
-from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, JobFiles
+from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, JobFiles, log_tail
 
 log = logging.getLogger("nbvh.server.dispatch")
-LOG_TAIL_BYTES = 4000
 
 
 @dataclass
@@ -230,7 +229,7 @@ class LocalDispatcher:
                 self._update(job_id, lambda j: None if j.done else transitions.succeeded(j, info, report_files=files))
             elif outcome.get("type") == FAILED or rc == EXIT_JOB_FAILED:
                 code = outcome.get("code", "JOB_FAILED")
-                message = outcome.get("message") or _log_tail(job_dir)
+                message = outcome.get("message") or log_tail(job_dir)
                 self._update(job_id, lambda j: None if j.done else transitions.failed(j, code, message))
             else:
                 self._crashed(job_id, job_dir, rc)
@@ -255,7 +254,7 @@ class LocalDispatcher:
         if job.attempts < self.max_attempts:
             self._update(job_id, lambda j: transitions.retry(j, f"the worker {how}"))
         else:
-            tail = _log_tail(job_dir)
+            tail = log_tail(job_dir)
             self._update(job_id, lambda j: transitions.failed(
                 j, "WORKER_CRASHED", f"the worker {how} on all {j.attempts} attempts; last log lines:\n{tail}"))
 
@@ -293,12 +292,3 @@ def _kill_group(process: asyncio.subprocess.Process) -> None:
     except ProcessLookupError:
         pass
 
-
-def _log_tail(job_dir: Path) -> str:
-    path = job_dir / "worker.log"
-    try:
-        with open(path, "rb") as f:
-            f.seek(max(0, path.stat().st_size - LOG_TAIL_BYTES))
-            return f.read().decode("utf-8", "replace").strip()
-    except OSError:
-        return "(no worker log)"

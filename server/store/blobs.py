@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator, Optional, Protocol
 
+from nbvh.client.digest import file_sha256
+
 _HEX = frozenset("0123456789abcdef")
 
 
@@ -43,19 +45,12 @@ class BlobStore(Protocol):
     def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]: ...
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 class ChecksumMismatch(ValueError):
     pass
 
 
-def fsync_dir(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """fsync a file or a folder (a folder: so a rename inside it is durable)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -129,7 +124,7 @@ class LocalBlobStore:
         """Store a finished file. ``move``: take the file itself (same filesystem: a rename, no copy); ``digest``:
         its SHA-256 when the caller already computed it while writing."""
         if move and digest and os.stat(path).st_dev == os.stat(self.root).st_dev:
-            _fsync_file(path)
+            fsync_path(path)
             self._adopt(Path(path), digest)
             return digest
         with self.writer() as w, open(path, "rb") as f:
@@ -211,7 +206,7 @@ class LocalBlobStore:
         final = self.local_path(digest)
         final.parent.mkdir(exist_ok=True)
         os.replace(tmp, final)
-        fsync_dir(final.parent)
+        fsync_path(final.parent)
 
     def open(self, digest: str) -> BinaryIO:
         try:
@@ -240,10 +235,3 @@ class LocalBlobStore:
                 yield from (p.name for p in folder.iterdir() if p.is_file())
 
 
-
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

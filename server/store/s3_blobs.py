@@ -21,7 +21,8 @@ from boto3.s3.transfer import TransferConfig
 from botocore.config import Config
 from botocore.exceptions import ClientError
 
-from nbvh.server.store.blobs import BlobNotFound, ChecksumMismatch, file_sha256
+from nbvh.client.digest import file_sha256
+from nbvh.server.store.blobs import BlobNotFound, ChecksumMismatch
 
 _HEX = frozenset("0123456789abcdef")
 MULTIPART_THRESHOLD = 16 << 20

@@ -1,7 +1,6 @@
 """The compression job: import -> full BVH -> Embree oracle -> training -> bundle -> accuracy on held-out rays."""
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -11,6 +10,7 @@ from typing import Callable, Optional
 import numpy as np
 from google.protobuf import json_format
 
+from nbvh.client.digest import file_sha256
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import Quality
 from nbvh.worker.assets import ImportReport, load_asset
@@ -58,14 +58,6 @@ class CompressResult:
             "flip_checks": self.flip_checks,
             "table_log2": self.config.model.grid.log2_table_size if self.config else None,
         }
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: CompressConfig,

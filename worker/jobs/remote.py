@@ -33,14 +33,14 @@ from typing import Any, Optional
 
 import redis
 
+from nbvh.client.digest import file_sha256
 from nbvh.worker.jobs import transport
 from nbvh.worker.jobs.events import DONE, FAILED, parse_event_line
-from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, JobFiles
+from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, JobFiles, log_tail
 
 log = logging.getLogger("nbvh.worker.remote")
 EVENTS_STREAM = "nbvh:events"
 EVENTS_MAXLEN = 1_000_000
-LOG_TAIL_BYTES = 4000
 
 
 def run_key(job_id: str) -> str:
@@ -255,10 +255,10 @@ def _run(job: RemoteJob, settings: WorkerSettings, job_dir: Path, events: EventP
         return _upload_results(job, job_dir, final, events)
     if final.get("type") == FAILED or rc == EXIT_JOB_FAILED:
         events.emit("failed", code=final.get("code", "JOB_FAILED"),
-                    message=final.get("message") or _log_tail(job_dir))
+                    message=final.get("message") or log_tail(job_dir))
         return "failed"
     how = f"killed by signal {signal.Signals(-rc).name}" if rc < 0 else f"exited with status {rc}"
-    events.emit("crashed", message=f"the job process {how}; last log lines:\n{_log_tail(job_dir)}")
+    events.emit("crashed", message=f"the job process {how}; last log lines:\n{log_tail(job_dir)}")
     return "crashed"
 
 
@@ -272,21 +272,12 @@ def _upload_results(job: RemoteJob, job_dir: Path, final: dict, events: EventPub
         if url is None or not path.is_file():
             continue
         transport.put(path, url)
-        uploaded[name] = {"sha256": transport.digest_of(path), "size": path.stat().st_size}
+        uploaded[name] = {"sha256": file_sha256(path), "size": path.stat().st_size}
     if BUNDLE_NAME not in uploaded:
         raise RuntimeError(f"the job produced no {BUNDLE_NAME} in {out}")
     events.emit("done", files=uploaded, summary=final.get("summary") or {})
     return "done"
 
-
-def _log_tail(job_dir: Path) -> str:
-    path = job_dir / "worker.log"
-    try:
-        with open(path, "rb") as f:
-            f.seek(max(0, path.stat().st_size - LOG_TAIL_BYTES))
-            return f.read().decode("utf-8", "replace").strip()
-    except OSError:
-        return "(no worker log)"
 
 
 def message_of(job: RemoteJob) -> dict:

@@ -56,6 +56,21 @@ class JobFiles:
         return cls(**json.loads((job_dir / "job.json").read_text()))
 
 
+LOG_NAME = "worker.log"
+LOG_TAIL_BYTES = 4000
+
+
+def log_tail(job_dir: Path, limit: int = LOG_TAIL_BYTES) -> str:
+    """The end of a job's worker log: what a crash report shows of it."""
+    path = job_dir / LOG_NAME
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - limit))
+            return f.read().decode("utf-8", "replace").strip()
+    except OSError:
+        return "(no worker log)"
+
+
 def die_with_parent() -> None:
     """Linux: SIGKILL this process when the process that started it dies, so a killed server leaves no orphan
     training a job that the restarted server will run again."""

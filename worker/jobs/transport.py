@@ -2,7 +2,6 @@
 machine, ``http(s)://`` for presigned S3 URLs (so a worker needs no storage credentials of its own)."""
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import time
@@ -10,6 +9,8 @@ from pathlib import Path
 from urllib.parse import unquote, urlparse
 
 import httpx
+
+from nbvh.client.digest import file_sha256
 
 RETRIES = 5
 
@@ -50,7 +51,7 @@ def fetch(url: str, dest: Path, sha256: str) -> None:
                     f.write(block)
 
     _retrying(download, "downloading the asset")
-    if digest_of(tmp) != sha256:
+    if file_sha256(tmp) != sha256:
         tmp.unlink(missing_ok=True)
         raise TransferError(f"the downloaded asset does not match its sha256 {sha256}")
     os.replace(tmp, dest)
@@ -72,10 +73,3 @@ def put(path: Path, url: str) -> None:
 
     _retrying(upload, f"uploading {path.name}")
 
-
-def digest_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
