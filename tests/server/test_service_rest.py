@@ -26,7 +26,7 @@ def sse_events(response: httpx.Response) -> list[dict]:
     return events
 
 
-def test_multipart_submit_events_range_download_report(server, test_glb):
+def test_multipart_submit_events_range_download_report(server, test_glb, tmp_path):
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
         with open(test_glb, "rb") as f:
             r = http.post("/v1/jobs", files={"file": ("parts.glb", f, "model/gltf-binary")},
@@ -52,6 +52,16 @@ def test_multipart_submit_events_range_download_report(server, test_glb):
         assert whole.status_code == 200 and len(whole.content) == size
         assert hashlib.sha256(whole.content).hexdigest() == digest == whole.headers["x-nbvh-sha256"]
         assert whole.headers["accept-ranges"] == "bytes"
+        # The downloaded bundle answers ray queries, like one fetched over gRPC.
+        import numpy as np
+
+        from nbvh.client.query import NeuralBVH
+
+        (tmp_path / "rest.nbvh").write_bytes(whole.content)
+        runtime = NeuralBVH.open(tmp_path / "rest.nbvh")
+        hits = runtime.closest_hit(np.array([[0.0, 0.0, 5.0], [0.0, 0.0, 5.0]], np.float32),
+                                   np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], np.float32))
+        assert hits.hit[0] and not hits.hit[1]  # straight at the sphere, and away from everything
         part = http.get(f"/v1/jobs/{job['id']}/bundle", headers={"Range": "bytes=100-199"})
         assert part.status_code == 206 and part.content == whole.content[100:200]
         assert part.headers["content-range"] == f"bytes 100-199/{size}"
