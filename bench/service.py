@@ -28,6 +28,38 @@ With the defaults this takes about 4 minutes on 2 cores, nearly all of it the 20
 Prints tables, writes bench/results/service.json and bench/results/service_timeline.png (queued / booting /
 running bar per job). Exits 1 when any job did not succeed, was served from the cache, or a bundle's sha256
 does not match; 2 when the server or a client failed.
+
+Distributed mode (issue 6): ``--distributed`` runs phase 2 only, the same ``--clients`` assets in each of these
+configurations, one after the other (``--embedded-last`` moves the first to the end):
+
+    python bench/service.py --distributed                     # embedded 1 slot, then 1 and 2 workers; 20 jobs each
+    python bench/service.py --distributed --clients 4 --workers-list 2 --no-embedded     # a one-minute check
+
+* embedded, 1 slot: ``nbvh-server --workers 1 --worker-threads 1`` as above (SQLite, local blobs), the baseline;
+* distributed, N workers, for each N of ``--workers-list`` (default 1,2): Redis, MinIO (one bucket) and PostgreSQL
+  (durable settings) started by ``bench/cluster.py``, ``--replicas`` (default 2) ``nbvh-server`` replicas on a fresh
+  database and blob prefix per N, and N ``nbvh-worker serve --queues cpu --threads 1`` processes, started and ready
+  (Celery's "ready.") before the clients are released. Client i submits to replica i mod R, and watches and
+  downloads through it.
+
+Besides the phase-2 figures, a distributed run reads the workers' own events from the ``nbvh:events`` stream (worker
+clock; one machine, so every clock is the same): which worker ran each job, the dispatch gap on the worker's clock
+(its "done" to its next "started": the job records' end_time is stamped later, once a replica adopted the results
+from S3, so start_time minus the previous end_time is often negative), the worker boot including the asset download,
+and each event's path worker -> replica applying it -> watcher, with a count of worker events the watcher never got
+or got out of the worker's order. For every configuration, CPU seconds from /proc, from the release to the last
+download: per job by part (servers, workers with their job processes, PostgreSQL + Redis + MinIO, clients) and the
+share of the machine's CPUs that processes outside this bench used meanwhile (other sessions on a shared machine;
+the load average before and after each run is recorded too). Timings from configurations that ran while other
+processes took a different share of the CPUs do not compare directly: look at that row first.
+
+With the defaults this took 6 to 7 minutes on 2 shared cores (about 2 minutes per configuration; starting the
+cluster takes seconds). Prints one table (a column per configuration, jobs/minute ratios to the first), writes
+bench/results/service_distributed.json and one timeline PNG per configuration
+(service_distributed_timeline_<configuration>.png, each job's worker on its label). Exits 1 when any job did not
+succeed, was served from the cache, ran more than once or a bundle's sha256 does not match; 2 when a part failed
+or a binary is missing (redis-server, minio, PostgreSQL: see bench/cluster.py). Every process and folder it starts
+is stopped and removed at the end, also on Ctrl-C, SIGTERM or SIGHUP.
 """
 from __future__ import annotations
 
@@ -215,7 +247,8 @@ def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str)
         events = []
         for e in client.watch(job.id):
             events.append({"seq": e.sequence, "type": pb.EventType.Name(e.type), "stage": pb.Stage.Name(e.stage),
-                           "time": seconds(e.time), "arrived": time.time(), "message": e.message[:200]})
+                           "time": seconds(e.time), "arrived": time.time(), "message": e.message[:200],
+                           "step": e.progress.step})
         t_end_seen = time.time()
         final = client.get(job.id)
         out = Path(out_dir) / f"client{index:02d}.nbvh"
@@ -227,7 +260,8 @@ def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str)
             except Exception as exc:
                 error = f"download: {exc}"
         t_downloaded = time.time()
-    return {"index": index, "job": job.id, "asset_bytes": final.asset_size, "state": pb.JobState.Name(final.state),
+    return {"index": index, "job": job.id, "target": target, "run_id": final.run_id,
+            "asset_bytes": final.asset_size, "state": pb.JobState.Name(final.state),
             "cached": final.cached, "attempts": final.attempts, "error": error or final.error.message,
             "bundle_bytes": final.bundle.size, "bundle_sha256": final.bundle.sha256, "sha256_ok": sha_ok,
             "t_call": t0, "t_ack": t1, "t_end_seen": t_end_seen, "t_downloaded": t_downloaded,
@@ -235,10 +269,11 @@ def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str)
             "end_time": seconds(final.end_time), "watch_started": t1, "events": events}
 
 
-def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int = 1) -> tuple[list[float], list[dict]]:
+def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int = 1,
+                on_release=None) -> tuple[list[float], list[dict]]:
     """Spawn one process per client, release them together ``releases`` times (each client waits on the barrier
     that often: a release happens once every client finished its previous step), return (release times, results
-    by index)."""
+    by index). ``on_release()`` is called right after each release."""
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(len(per_client) + 1)
     results = ctx.Queue()
@@ -252,13 +287,15 @@ def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int
         for step in range(releases):  # first: every client has imported, connected and is waiting
             barrier.wait(timeout=180 if step == 0 else max(1.0, deadline - time.monotonic()))
             released.append(time.time())
+            if on_release is not None:
+                on_release()
         out = []
         while len(out) < len(procs):
             try:
                 out.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
             except Exception:
                 raise TimeoutError(f"{kind}: {len(procs) - len(out)} clients did not finish in {timeout:.0f} s")
-    except Exception:
+    except BaseException:  # Ctrl-C and SIGTERM (SystemExit) too: no client outlives the bench
         for p in procs:
             if p.is_alive():
                 p.kill()
@@ -389,7 +426,8 @@ def histogram_delta(before: dict, after: dict, name: str) -> dict:
 
 
 # -- output ------------------------------------------------------------------------------------------------------------
-def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int) -> None:
+def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int, title: Optional[str] = None,
+                  label=lambda r: f"client {r['index']}") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -408,11 +446,11 @@ def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int) -
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    ax.set_yticks(range(len(order)), [f"client {r['index']}" for r in order], fontsize=7)
+    ax.set_yticks(range(len(order)), [label(r) for r in order], fontsize=7)
     ax.invert_yaxis()
     ax.set_xlim(left=0)
     ax.set_xlabel("seconds since the clients were released")
-    ax.set_title(f"{len(order)} concurrent clients, {workers} worker slot{'s' if workers > 1 else ''}, "
+    ax.set_title(title or f"{len(order)} concurrent clients, {workers} worker slot{'s' if workers > 1 else ''}, "
                  "jobs in submission order", fontsize=10, pad=24)
     ax.legend(handles=[Patch(color="#d62728", label="submit call"), Patch(color="#c7c7c7", label="queued"),
                        Patch(color="#ff7f0e", label="worker boot"), Patch(color="#1f77b4", label="running"),
@@ -486,6 +524,362 @@ def source_state() -> dict[str, Any]:
     return {"commit": git("rev-parse", "HEAD"), "uncommitted_service_files": [l[3:] for l in dirty.splitlines()]}
 
 
+# -- distributed mode ------------------------------------------------------------------------------------------------
+def read_stream(redis_url: str, job_ids: set[str]) -> dict[str, list[dict]]:
+    """The workers' own events for these jobs from the ``nbvh:events`` stream, in stream order, worker clock."""
+    import redis
+
+    client = redis.Redis.from_url(redis_url)
+    out: dict[str, list[dict]] = {j: [] for j in job_ids}
+    try:
+        for entry_id, fields in client.xrange("nbvh:events"):
+            job_id = fields[b"job_id"].decode()
+            if job_id not in out:
+                continue
+            event = json.loads(fields[b"event"])
+            out[job_id].append({"id": entry_id.decode(), "run_id": fields[b"run_id"].decode(),
+                                "worker": fields[b"worker"].decode(), "type": event.get("type"),
+                                "time": float(event.get("time", 0.0)), "message": event.get("message", ""),
+                                "step": event.get("step")})
+    finally:
+        client.close()
+    return out
+
+
+def _worker_key(e: dict):
+    return {"started": ("started",), "stage": ("stage", e["message"]), "progress": ("progress", e["step"]),
+            "done": ("done",)}.get(e["type"])
+
+
+def _watcher_key(e: dict):
+    if e["type"] == "EVENT_STAGE":
+        return ("started",) if e["message"].startswith("worker started") else ("stage", e["message"])
+    return {"EVENT_PROGRESS": ("progress", e["step"]), "EVENT_DONE": ("done",)}.get(e["type"])
+
+
+def worker_side(rows: list[dict], stream: dict[str, list[dict]]) -> None:
+    """Adds to each job what its worker says: which worker ran it, the worker-clock start / first stage / done, and
+    each worker event matched to the event the watcher received for it (worker -> replica -> watcher)."""
+    for r in rows:
+        entries = stream.get(r["job"], [])
+        r["runs_started"] = len({e["run_id"] for e in entries if e["type"] == "started"})
+        mine = [e for e in entries if e["run_id"] == r["run_id"]]
+        started = next((e for e in mine if e["type"] == "started"), None)
+        done = next((e for e in mine if e["type"] == "done"), None)
+        stages = [e for e in mine if e["type"] == "stage"]
+        r["worker"] = started["worker"] if started else None
+        r["w_started"] = started["time"] if started else None
+        r["w_done"] = done["time"] if done else None
+        r["worker_boot_worker_clock_s"] = stages[0]["time"] - started["time"] if started and stages else None
+        pending: dict[tuple, list[int]] = {}
+        for i, e in enumerate(mine):
+            if (k := _worker_key(e)) is not None:
+                pending.setdefault(k, []).append(i)
+        matched = []  # (index in the worker's order, watcher event), in the watcher's order
+        for c in r["events"]:
+            k = _watcher_key(c)
+            if k is not None and pending.get(k):
+                matched.append((pending[k].pop(0), c))
+        r["worker_events"] = sum(_worker_key(e) is not None for e in mine)
+        r["worker_events_not_seen"] = sum(len(v) for v in pending.values())
+        r["worker_events_reordered"] = sum(b < a for (a, _), (b, _) in zip(matched, matched[1:]))
+        r["worker_to_watcher_s"] = [c["arrived"] - mine[i]["time"] for i, c in matched
+                                    if mine[i]["time"] >= r["watch_started"]]
+        r["worker_to_apply_s"] = [c["time"] - mine[i]["time"] for i, c in matched]
+
+
+def slot_gaps(rows: list[dict], start: str, end: str) -> list[float]:
+    """Dispatch gap on each worker: a job's start minus the end of the job before it on the same worker, for jobs
+    that were already acknowledged (waiting) when that job ended."""
+    by_worker: dict[str, list[dict]] = {}
+    for r in rows:
+        if r.get("worker") is not None and r.get(start) and r.get(end):
+            by_worker.setdefault(r["worker"], []).append(r)
+    gaps = []
+    for jobs in by_worker.values():
+        jobs.sort(key=lambda r: r[start])
+        gaps += [b[start] - a[end] for a, b in zip(jobs, jobs[1:]) if b["create_time"] < a[end]]
+    return gaps
+
+
+def run_summary(mode: str, workers: int, released: float, rows: list[dict], hist: dict,
+                stream: Optional[dict] = None, ready_s: Optional[list[float]] = None) -> dict:
+    s = job_summary(released, rows, workers)
+    if stream is None:  # embedded, one slot: every job on it
+        assert workers == 1
+        for r in rows:
+            r["worker"] = "slot"
+    else:
+        worker_side(rows, stream)
+    s.update(mode=mode, released=released, server_submit_to_start_histogram=hist,
+             dispatch_gap_slot_s=dist(slot_gaps(rows, "start_time", "end_time")),
+             jobs_per_replica={t: sum(r["target"] == t for r in rows) for t in sorted({r["target"] for r in rows})})
+    if stream is not None:
+        s.update(
+            dispatch_gap_worker_clock_s=dist(slot_gaps(rows, "w_started", "w_done")),
+            worker_boot_worker_clock_s=dist(r["worker_boot_worker_clock_s"] for r in rows),
+            event_delivery_from_worker_s=dist(d for r in rows for d in r["worker_to_watcher_s"]),
+            event_apply_lag_s=dist(d for r in rows for d in r["worker_to_apply_s"]),
+            jobs_per_worker={w: sum(r["worker"] == w for r in rows) for w in sorted({str(r["worker"]) for r in rows})},
+            runs_started=sum(r["runs_started"] for r in rows),
+            worker_events=sum(r["worker_events"] for r in rows),
+            worker_events_not_seen=sum(r["worker_events_not_seen"] for r in rows),
+            worker_events_reordered=sum(r["worker_events_reordered"] for r in rows),
+            worker_process_ready_s=ready_s)
+    # The table's row, start minus the previous end on the same worker: the embedded dispatcher stamps both in the
+    # server; a distributed worker stamps its own "done" and next "started" (the records' end_time is later: a
+    # replica stamps it after adopting the results from S3, by when the worker may well have started the next job).
+    if stream is not None:
+        s["dispatch_gap_server_record_s"] = s["dispatch_gap_slot_s"]
+        s["dispatch_gap_s"] = s["dispatch_gap_worker_clock_s"]
+    else:
+        s["dispatch_gap_s"] = s["dispatch_gap_slot_s"]
+    return s
+
+
+def run_problems(run: dict) -> list[str]:
+    rows, n, name = run["jobs"], run["clients"], run["name"]
+    out = []
+    if run["states"].get("SUCCEEDED", 0) != n:
+        out.append(f"{name}: job states {run['states']}: " + "; ".join(
+            f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
+    if run["sha256_ok"] != n:
+        out.append(f"{name}: only {run['sha256_ok']}/{n} downloaded bundles match their sha256")
+    if run["cached"]:
+        out.append(f"{name}: {run['cached']} jobs were served from the cache (assets not distinct?)")
+    if run.get("runs_started", n) != n:
+        out.append(f"{name}: {run['runs_started']} worker runs started for {n} jobs (a job ran more than once)")
+    return out
+
+
+def print_comparison(runs: list[dict], header: str) -> None:
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console(width=200)
+    console.print(header)
+    t = Table("measure (p50 / p90 / max)", *[r["name"] for r in runs], box=box.MARKDOWN,
+              title=f"Phase 2, {runs[0]['clients']} tiny jobs from concurrent clients: embedded server vs distributed")
+
+    def d3(key: str, ms: bool = False):
+        def cell(run: dict) -> str:
+            d = run.get(key)
+            if not d or not d.get("n"):
+                return "-"
+            f = (lambda x: f"{x * 1e3:.0f}") if ms else (lambda x: f"{x:.2f}")
+            return f"{f(d['p50'])} / {f(d['p90'])} / {f(d['max'])}" + (" ms" if ms else " s") + f" [n={d['n']}]"
+        return cell
+
+    base = runs[0]["jobs_per_minute"]
+    rows = [
+        ("jobs / minute", lambda r: f"{r['jobs_per_minute']:.2f}"),
+        (f"  ratio to {runs[0]['name']}", lambda r: f"{r['jobs_per_minute'] / base:.2f}x"),
+        ("makespan (first submit call - last DONE seen)", lambda r: f"{r['makespan_s']:.1f} s"),
+        ("worker utilisation (sum of runs / workers / makespan)", lambda r: f"{r['slot_utilisation']:.0%}"),
+        ("submit call (upload + ack)", d3("submit_s", ms=True)),
+        ("submit-to-start (server: start - create)", d3("submit_to_start_s")),
+        ("submit-to-start (watcher: first STAGE seen - ack)", d3("first_stage_seen_s")),
+        ("dispatch gap, queued jobs (start - prev. end, same worker)", d3("dispatch_gap_s", ms=True)),
+        ("  distributed: job records (start_time - prev. end_time)", d3("dispatch_gap_server_record_s", ms=True)),
+        ("worker boot (start event - job process's first event)", d3("worker_boot_s")),
+        ("  same, worker clock (incl. asset download from S3)", d3("worker_boot_worker_clock_s")),
+        ("run (start - end, server)", d3("run_s")),
+        ("end to end + download", d3("end_to_end_with_download_s")),
+        ("event delivery (server event time - watcher arrival)", d3("event_delivery_s", ms=True)),
+        ("  worker -> watcher (worker clock - arrival)", d3("event_delivery_from_worker_s", ms=True)),
+        ("  worker -> applied by a replica", d3("event_apply_lag_s", ms=True)),
+        ("worker process start (spawn - Celery ready)", lambda r: ", ".join(
+            f"{x:.1f}" for x in r["worker_process_ready_s"]) + " s" if r.get("worker_process_ready_s") else "-"),
+        ("jobs per worker", lambda r: ", ".join(f"{k} {v}" for k, v in r["jobs_per_worker"].items())
+         if r.get("jobs_per_worker") else "-"),
+        ("states / sha256 ok / retries", lambda r: f"{r['states']} / {r['sha256_ok']}/{r['clients']} / "
+                                                   f"{r['retries']}"),
+        ("worker events not seen by the watcher / reordered", lambda r: f"{r['worker_events_not_seen']} / "
+         f"{r['worker_events_reordered']} of {r['worker_events']}" if "worker_events" in r else "-"),
+        ("load average (1 min) before -> after", lambda r: f"{r['load_before'][0]:.1f} -> {r['load_after'][0]:.1f}"),
+        ("CPU s per job: all of this bench", lambda r: f"{r['cpu_s_per_job']['bench']:.2f}"),
+        ("  nbvh-server (embedded: incl. job processes)", lambda r: f"{r['cpu_s_per_job'].get('server (incl. job processes)', r['cpu_s_per_job'].get('server replicas', 0)):.2f}"),
+        ("  workers incl. job processes", lambda r: f"{r['cpu_s_per_job']['workers (incl. job processes)']:.2f}"
+         if "workers (incl. job processes)" in r["cpu_s_per_job"] else "-"),
+        ("  postgres + redis + minio", lambda r: "{:.2f}".format(sum(r["cpu_s_per_job"].get(k, 0.0) for k in (
+            "postgres", "redis", "minio"))) if "postgres" in r["cpu_s_per_job"] else "-"),
+        (f"  clients ({runs[0]['clients']} processes) + bench", lambda r: f"{r['cpu_s_per_job']['clients and bench']:.2f}"),
+        (f"other sessions' share of the {os.cpu_count()} CPUs during the run",
+         lambda r: f"{r['other_processes_cpu_share']:.0%}"),
+    ]
+    for label, cell in rows:
+        t.add_row(label, *[cell(r) for r in runs])
+    console.print(t)
+    for r in runs:
+        console.print(f"{r['name']}: mean seconds per stage: " + ", ".join(
+            f"{name} {sec:.2f}" for name, sec in r["stage_mean_s"].items()))
+
+
+def phase2(targets: list[str], assets: list[Path], steps: int, out_dir: Path, timeout: float, cpu_parts):
+    """Every client process submits its asset to ``targets[i % len(targets)]`` (submissions alternate between the
+    replicas), watches and downloads through that same replica. Returns (release time, rows, CPU seconds from the
+    release to the last client's end, by part: ``cpu_parts()`` names the pids)."""
+    from cluster import cpu_delta, cpu_snapshot
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    before: dict[str, float] = {}
+    (released,), rows = run_clients("job", [dict(target=targets[i % len(targets)], asset=str(p), steps=steps,
+                                                 out_dir=str(out_dir)) for i, p in enumerate(assets)], timeout,
+                                    on_release=lambda: before.update(cpu_snapshot(cpu_parts())))
+    return released, rows, cpu_delta(before, cpu_snapshot(cpu_parts()))
+
+
+def main_distributed(args: argparse.Namespace) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from cluster import Cluster, MissingBinary, ServerReplica, exit_on_sigterm
+
+    exit_on_sigterm()  # SIGTERM / SIGHUP unwind like Ctrl-C: every process and folder below is cleaned up
+    workers_list = [int(x) for x in args.workers_list.split(",") if x.strip()]
+    out = args.out or RESULTS / "service_distributed.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.keep:
+        shutil.rmtree(args.keep, ignore_errors=True)
+        args.keep.mkdir(parents=True)
+        folder = args.keep
+    else:
+        folder = Path(tempfile.mkdtemp(prefix="nbvh-bench-distributed-"))
+    preview = [] if args.preview else ["--no-preview"]
+    load_before, t_begin = os.getloadavg(), time.time()
+    runs: list[dict] = []
+    embedded: Optional[ServerReplica] = None
+    startup: dict[str, float] = {}
+
+    def measured(name: str, mode: str, workers: int, released: float, rows: list[dict], hist: dict,
+                 load: tuple, cpu: dict, **extra) -> None:
+        run = run_summary(mode, workers, released, rows, hist, **extra)
+        window = max(r["t_downloaded"] for r in rows) - released
+        run.update(name=name, replicas=len({r["target"] for r in rows}), load_before=load,
+                   load_after=os.getloadavg(), cpu_s=cpu, cpu_window_s=window,
+                   cpu_s_per_job={k: v / len(rows) for k, v in cpu.items()},
+                   other_processes_cpu_share=cpu["other processes"] / ((os.cpu_count() or 1) * window))
+        png = out.with_name(f"{out.stem}_timeline_{name.replace(' ', '_').replace(',', '')}.png")
+        worker = (lambda r: f"client {r['index']} · {r['worker']}") if mode == "distributed" else \
+            (lambda r: f"client {r['index']}")
+        plot_timeline(rows, released, png, workers, label=worker, title=(
+            f"{name}: {len(rows)} tiny jobs from concurrent clients, in submission order"))
+        run["timeline_png"] = str(png)
+        runs.append(run)
+        print(f"{name}: {run['jobs_per_minute']:.2f} jobs/minute, makespan {run['makespan_s']:.1f} s, states "
+              f"{run['states']}", file=sys.stderr, flush=True)
+
+    try:
+        t = time.perf_counter()
+        assets = []
+        for i in range(args.clients):  # the same assets in every configuration (each has a store of its own)
+            p = folder / "assets" / f"parts{i:02d}.glb"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            write_small_glb(p, seed=i)
+            assets.append(p)
+        print(f"assets generated in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+        def run_embedded() -> None:
+            nonlocal embedded
+            load = os.getloadavg()
+            embedded = ServerReplica(folder / "embedded", "embedded server",
+                                     ["--workers", "1", "--worker-threads", "1", "--max-active-jobs-per-tenant",
+                                      "100000", *preview], {})
+            embedded.start()
+            print(f"embedded server up ({embedded.target}), 1 worker slot", file=sys.stderr, flush=True)
+            server_pid = embedded.proc.pid
+            released, rows, cpu = phase2([embedded.target], assets, args.steps, folder / "bundles" / "embedded",
+                                         args.timeout, lambda: {"server (incl. job processes)": [server_pid]})
+            hist = histogram_delta({}, embedded.metrics(), "nbvh_submit_to_start_seconds")
+            embedded.stop()
+            embedded = None
+            measured("embedded, 1 slot", "embedded", 1, released, rows, hist, load, cpu)
+
+        if not args.no_embedded and not args.embedded_last:
+            run_embedded()
+        t = time.perf_counter()
+        with Cluster(folder / "cluster", heartbeat_timeout_s=args.heartbeat_timeout,
+                     preview=args.preview) as cluster:
+            try:
+                print(f"Redis, MinIO, PostgreSQL up in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+                for n in workers_list:
+                    assert cluster.postgres is not None and cluster.redis is not None
+                    load = os.getloadavg()
+                    database = cluster.postgres.create_database(f"nbvh_bench_{n}w")
+                    servers = cluster.start_servers(args.replicas, database, prefix=f"run-{n}w")
+                    ready = cluster.start_workers(n)
+                    startup[f"{n}w servers"] = cluster.startup_s["servers"]
+                    print(f"{args.replicas} server replica(s) ({', '.join(s.target for s in servers)}) and {n} "
+                          f"worker(s) up", file=sys.stderr, flush=True)
+                    released, rows, cpu = phase2([s.target for s in servers], assets, args.steps,
+                                                 folder / "bundles" / f"{n}w", args.timeout, cluster.cpu_parts)
+                    cluster.check_alive()
+                    stream = read_stream(cluster.redis.url, {r["job"] for r in rows})
+                    total: dict[str, float] = {}
+                    for s in servers:
+                        for k, v in s.metrics().items():
+                            total[k] = total.get(k, 0.0) + v
+                    hist = histogram_delta({}, total, "nbvh_submit_to_start_seconds")
+                    cluster.stop_workers()
+                    cluster.stop_servers()
+                    measured(f"distributed, {n} worker{'s' if n > 1 else ''}", "distributed", n, released, rows, hist,
+                             load, cpu, stream=stream, ready_s=ready)
+                startup.update({k: v for k, v in cluster.startup_s.items() if k != "servers"})
+            except Exception:
+                print(f"cluster logs:\n{cluster.logs()}", file=sys.stderr)
+                raise
+        if not args.no_embedded and args.embedded_last:
+            run_embedded()
+        runs.sort(key=lambda r: r["mode"] != "embedded")  # the embedded run is the table's first column
+    except MissingBinary as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, SystemExit) as exc:  # Ctrl-C, SIGTERM, SIGHUP: the cluster is stopped by now
+        print(f"interrupted ({type(exc).__name__}); stopping what is left and removing {folder}", file=sys.stderr)
+        return 130 if isinstance(exc, KeyboardInterrupt) else int(exc.code or 1)
+    except Exception as exc:
+        import traceback
+
+        traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        if embedded is not None:
+            print(f"embedded server log tail:\n{embedded.log_tail()}", file=sys.stderr)
+        return 2
+    finally:
+        if embedded is not None:
+            embedded.stop()
+        if not args.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    load_after = os.getloadavg()
+    header = (f"{args.clients} clients (one process each) per configuration, tiny preset, {args.steps} steps, preview "
+              f"{'on' if args.preview else 'off'}; embedded: nbvh-server --workers 1 --worker-threads 1 (SQLite, "
+              f"local blobs); distributed: {args.replicas} nbvh-server replica(s) (submissions alternate) + PostgreSQL"
+              f" + MinIO + Redis, N x nbvh-worker serve --threads 1; {os.cpu_count()} CPUs shared with other "
+              f"sessions, loopback; 1-minute load average {load_before[0]:.1f} before, {load_after[0]:.1f} after; "
+              f"wall {time.time() - t_begin:.0f} s")
+    print_comparison(runs, header)
+    by_name = {r["name"]: r for r in runs}
+    ratios = {f"{r['name']} / {runs[0]['name']}": r["jobs_per_minute"] / runs[0]["jobs_per_minute"]
+              for r in runs[1:]}
+    dist_runs = [r for r in runs if r["mode"] == "distributed"]
+    for a, b in zip(dist_runs, dist_runs[1:]):
+        ratios[f"{b['name']} / {a['name']}"] = b["jobs_per_minute"] / a["jobs_per_minute"]
+    print("jobs/minute ratios: " + "; ".join(f"{k} {v:.2f}x" for k, v in ratios.items()))
+    out.write_text(json.dumps({
+        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        "load_average_before": load_before, "load_average_after": load_after, "wall_s": time.time() - t_begin,
+        "source": source_state(),
+        "config": {"clients": args.clients, "steps": args.steps, "preset": "tiny", "preview": args.preview,
+                   "replicas": args.replicas, "workers_list": workers_list, "worker_threads": 1,
+                   "embedded": not args.no_embedded, "embedded_last": args.embedded_last,
+                   "heartbeat_timeout_s": args.heartbeat_timeout},
+        "startup_s": startup, "jobs_per_minute_ratios": ratios, "runs": list(by_name.values())}, indent=2))
+    print(f"wrote {out} and " + ", ".join(r["timeline_png"] for r in runs), file=sys.stderr)
+    problems = [p for r in runs for p in run_problems(r)]
+    for p in problems:
+        print(f"FAIL: {p}", file=sys.stderr)
+    return 1 if problems else 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, default=20, help="concurrent clients (processes)")
@@ -497,8 +891,24 @@ def main() -> int:
     parser.add_argument("--no-rest", action="store_true", help="phase 1 over gRPC only")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds a phase may take before it fails")
     parser.add_argument("--keep", type=Path, help="keep assets, bundles and the server's data in this folder")
-    parser.add_argument("--out", type=Path, default=RESULTS / "service.json")
+    parser.add_argument("--out", type=Path, help="results JSON (default bench/results/service.json, "
+                                                 "service_distributed.json with --distributed)")
+    g = parser.add_argument_group("distributed mode (issue 6)")
+    g.add_argument("--distributed", action="store_true",
+                   help="phase 2 only, on an embedded 1-slot server and on a distributed cluster per --workers-list")
+    g.add_argument("--workers-list", default="1,2", help="worker processes of each distributed run")
+    g.add_argument("--replicas", type=int, default=2, help="nbvh-server replicas; submissions alternate")
+    g.add_argument("--no-embedded", action="store_true", help="skip the embedded 1-slot comparison run")
+    g.add_argument("--embedded-last", action="store_true",
+                   help="run the embedded comparison after the distributed runs (default: first), to see order effects")
+    g.add_argument("--no-preview", dest="preview", action="store_false",
+                   help="jobs render no preview image (all configurations)")
+    g.add_argument("--heartbeat-timeout", type=float,
+                   help="NBVH_SERVER_HEARTBEAT_TIMEOUT_S of the replicas (default: the server's)")
     args = parser.parse_args()
+    if args.distributed:
+        return main_distributed(args)
+    args.out = args.out or RESULTS / "service.json"
     if args.keep:
         shutil.rmtree(args.keep, ignore_errors=True)
         args.keep.mkdir(parents=True)
