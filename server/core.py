@@ -116,7 +116,8 @@ class ServiceCore:
 
     async def _create_job(self, tenant: str, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> pb.Job:
         self._check_header(header)
-        if self.store.count_active(tenant) >= self.config.max_active_jobs_per_tenant:
+        # Store calls leave the event loop: on PostgreSQL each is a network round trip.
+        if await asyncio.to_thread(self.store.count_active, tenant) >= self.config.max_active_jobs_per_tenant:
             raise ServiceError("RESOURCE_EXHAUSTED", f"tenant {tenant!r} already has "
                                f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
                                "finish or cancel them", "TOO_MANY_ACTIVE_JOBS")
@@ -131,7 +132,10 @@ class ServiceCore:
                 # Durable before the job exists: local disk renames the fsynced spool file into place, S3 answers
                 # the PUT only once the object is stored.
                 await asyncio.to_thread(self.blobs.put_file, spool, digest, True)
-                return self._register(tenant, header, digest, size)
+                job = await asyncio.to_thread(self._register, tenant, header, digest, size)
+                if job.state == pb.QUEUED:
+                    self.dispatcher.submit(job.id)
+                return job
             finally:
                 self._pending_digests[digest] -= 1
                 if not self._pending_digests[digest]:
@@ -212,7 +216,6 @@ class ServiceCore:
         event = transitions.queued(job)
         self.store.create(job, header.root_file, cache_key, first_event=event)
         self.metrics.submitted.labels(cached="false").inc()
-        self.dispatcher.submit(job.id)
         return job
 
     # -- read --------------------------------------------------------------------------------------------------------
@@ -236,10 +239,10 @@ class ServiceCore:
 
     async def watch(self, tenant: str, job_id: str, after: int = 0) -> AsyncIterator[pb.JobEvent]:
         """Every event after ``after``, live, until the job ends (or immediately, for an ended job)."""
-        self.get_job(tenant, job_id)
+        await asyncio.to_thread(self.get_job, tenant, job_id)
         seq = after
         while True:
-            events = self.store.events_after(job_id, seq)
+            events = await asyncio.to_thread(self.store.events_after, job_id, seq)
             for event in events:
                 seq = event.sequence
                 yield event
@@ -247,10 +250,10 @@ class ServiceCore:
                     return
             if not events:
                 try:
-                    job = self.store.get(job_id)
+                    job = await asyncio.to_thread(self.store.get, job_id)
                 except NotFound:
                     return
-                if job.done and not self.store.events_after(job_id, seq):
+                if job.done and not await asyncio.to_thread(self.store.events_after, job_id, seq):
                     return
                 await self.hub.wait(job_id, WATCH_POLL_S)
 

@@ -42,15 +42,22 @@ def started(job: pb.Job) -> pb.JobEvent:
 
 
 def stage(job: pb.Job, name: str, message: str = "") -> Optional[pb.JobEvent]:
+    """Stages only move forward within a run: with several server replicas applying a worker's events, a late
+    one must not send the job back (a retry starts over from STAGE_QUEUED)."""
     if job.state != pb.RUNNING:
         return None
-    job.stage = STAGES.get(name, job.stage)
+    new = STAGES.get(name, job.stage)
+    if new < job.stage:
+        return None
+    job.stage = new
     job.message = message or name
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
 def progress(job: pb.Job, report: dict[str, Any]) -> Optional[pb.JobEvent]:
-    if job.state != pb.RUNNING:
+    if job.state != pb.RUNNING or job.stage > pb.STAGE_TRAINING:
+        return None  # a late report (another replica applied "exporting" first) changes nothing
+    if int(report.get("step", 0)) < job.progress.step:
         return None
     p = job.progress
     p.Clear()

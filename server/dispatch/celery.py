@@ -206,6 +206,11 @@ class CeleryDispatcher:
             return job.run_id == run_id and not job.done
 
         try:
+            if kind != "started":
+                # Replicas apply a worker's events in parallel: this one may overtake "started". The run began
+                # regardless, so record that first (exactly once: started() needs QUEUED).
+                self._update(job_id, lambda j: transitions.started(j) if current(j) and j.state == pb.QUEUED
+                             else None)
             if kind == "started":
                 job, applied = self._update(job_id, lambda j: transitions.started(j)
                                             if current(j) and j.state == pb.QUEUED else None)

@@ -111,3 +111,19 @@ def test_spec_to_config_and_cache_key():
         with pytest.raises(SpecError) as err:
             spec_to_config(bad)
         assert err.value.field == field
+
+
+def test_late_worker_events_never_move_a_job_backwards():
+    """Replicas apply one worker's events in parallel, so a stage or progress report can arrive late."""
+    job = make_job()
+    transitions.queued(job)
+    transitions.started(job)
+    assert transitions.stage(job, "training") is not None
+    assert transitions.progress(job, {"step": 30, "steps": 40}) is not None
+    assert transitions.progress(job, {"step": 20, "steps": 40}) is None and job.progress.step == 30
+    assert transitions.stage(job, "exporting") is not None
+    assert transitions.progress(job, {"step": 40, "steps": 40}) is None and job.stage == pb.STAGE_EXPORTING
+    assert transitions.stage(job, "importing") is None and job.stage == pb.STAGE_EXPORTING
+    transitions.retry(job, "worker lost")
+    transitions.started(job)
+    assert job.stage == pb.STAGE_IMPORTING and transitions.stage(job, "building_bvh") is not None

@@ -47,6 +47,11 @@ def serve(settings) -> None:
     """Consume the queues until SIGTERM (warm shutdown: the running job finishes first)."""
     global _settings
     _settings = settings
+    import logging
+
+    # httpx logs every request URL at INFO, and presigned URLs are credentials: keep them out of worker logs.
+    for noisy in ("httpx", "httpcore"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     settings.scratch_dir.mkdir(parents=True, exist_ok=True)
     app = make_app(settings.broker_url)
     queues = [q.strip() for q in settings.queues.split(",") if q.strip()]
