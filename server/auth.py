@@ -7,7 +7,6 @@ server refuses to bind anything but loopback in that state (see ``app.check_bind
 from __future__ import annotations
 
 import hashlib
-import hmac
 import ipaddress
 import secrets
 from dataclasses import dataclass
@@ -74,7 +73,3 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
-
-
-def constant_time_equal(a: str, b: str) -> bool:
-    return hmac.compare_digest(a.encode(), b.encode())

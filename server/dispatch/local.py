@@ -159,8 +159,8 @@ class LocalDispatcher:
             await asyncio.to_thread(self.blobs.fetch, job.asset_sha256, upload)
         except Exception as exc:  # the upload vanished or the store is down: nothing a retry here would change
             log.exception("fetching the upload of job %s", job_id)
-            self._update(job_id, lambda j: transitions.failed(j, "UPLOAD_UNAVAILABLE",
-                                                              f"the uploaded asset cannot be read: {exc}"))
+            reason = f"the uploaded asset cannot be read: {exc}"
+            self._update(job_id, lambda j: transitions.failed(j, "UPLOAD_UNAVAILABLE", reason))
             return
         JobFiles(job_id=job_id, upload=str(upload), filename=job.asset_filename,
                  spec_json=_spec_json(job.spec), root_file=row.root_file, threads=self.threads_per_job,
