@@ -283,13 +283,20 @@ class ServiceCore:
         self.store.delete(job_id)
         self.hub.notify(job_id)
         self.dispatcher.forget(job_id)
-        for digest in (job.bundle.sha256, job.asset_sha256, *(f.sha256 for f in job.report_files)):
-            if digest:
-                await asyncio.to_thread(self._drop_blob, digest)
+        await asyncio.to_thread(self._drop_blobs, job)
 
-    def _drop_blob(self, digest: str) -> None:
-        if digest not in self._pending_digests and digest not in self.store.referenced_blobs():
-            self.blobs.delete(digest)
+    def _drop_blobs(self, job: pb.Job) -> None:
+        """Delete the deleted job's blobs that no other job uses (indexed lookups, no table scan). Report files
+        are shared exactly when the bundle is (a cached job copies its report), so they go with the bundle."""
+        if job.asset_sha256 and not self._in_use(job.asset_sha256):
+            self.blobs.delete(job.asset_sha256)
+        if job.bundle.sha256 and not self._in_use(job.bundle.sha256):
+            self.blobs.delete(job.bundle.sha256)
+            for f in job.report_files:
+                self.blobs.delete(f.sha256)
+
+    def _in_use(self, digest: str) -> bool:
+        return digest in self._pending_digests or self.store.blob_in_use(digest)
 
     # -- bundle and report -------------------------------------------------------------------------------------------
     def bundle_info(self, tenant: str, job_id: str) -> pb.BundleInfo:

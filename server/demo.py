@@ -35,32 +35,14 @@ def run_demo(out: Path, preset: str = "fast", quiet: bool = False) -> int:
     with BackgroundServer(config) as endpoints:
         console.print(f"embedded server: gRPC {endpoints.grpc_target}, REST {endpoints.http_url} "
                       f"(data in {config.data_dir})")
-        with Client(endpoints.grpc_target) as client, _bars(quiet) as bars:
-            upload = bars.add_task("upload", total=files.glb.stat().st_size, info="")
-            t0 = time.perf_counter()
-            job = client.submit(files.glb, preset=preset, name="sample scene", labels={"source": "demo"},
-                                on_upload=lambda sent, total: bars.update(upload, completed=sent, total=total))
-            train = bars.add_task("train", total=None, info=pb.JobState.Name(job.state).lower())
-
-            def show(event: pb.JobEvent) -> None:
-                if event.type == pb.EVENT_PROGRESS:
-                    p = event.progress
-                    loss = sum(p.losses.values())
-                    bars.update(train, total=p.total_steps, completed=p.step,
-                                info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}  eta {p.eta_seconds:.0f}s")
-                else:
-                    bars.update(train, info=event.message[:60])
-
-            job = client.wait(job.id, on_event=show)
-            if job.state == pb.SUCCEEDED:
-                bars.update(train, completed=job.progress.total_steps or 1, total=job.progress.total_steps or 1)
-            elapsed = time.perf_counter() - t0
-        if job.state != pb.SUCCEEDED:
-            console.print(f"[red]job {job.id} {pb.JobState.Name(job.state)}:[/red] {job.error.code}: "
-                          f"{job.error.message}")
-            return 1
-        bundle_path = client_download(endpoints.grpc_target, job.id, out / "sample_scene.nbvh")
-        report = Client(endpoints.grpc_target).report(job.id)
+        with Client(endpoints.grpc_target) as client:
+            job, elapsed = _submit_and_watch(client, files.glb, preset, quiet)
+            if job.state != pb.SUCCEEDED:
+                console.print(f"[red]job {job.id} {pb.JobState.Name(job.state)}:[/red] {job.error.code}: "
+                              f"{job.error.message}")
+                return 1
+            bundle_path = client.download(job.id, out / "sample_scene.nbvh")
+            report = client.report(job.id)
         for image in report.images:
             (out / image.name).write_bytes(image.data)
 
@@ -91,9 +73,28 @@ def run_demo(out: Path, preset: str = "fast", quiet: bool = False) -> int:
     return 0
 
 
-def client_download(target: str, job_id: str, path: Path) -> Path:
-    with Client(target) as client:
-        return client.download(job_id, path)
+def _submit_and_watch(client: Client, asset: Path, preset: str, quiet: bool) -> tuple[pb.Job, float]:
+    """Upload with a progress bar, then follow training from the job's events; the final job and the seconds."""
+    with _bars(quiet) as bars:
+        upload = bars.add_task("upload", total=asset.stat().st_size, info="")
+        t0 = time.perf_counter()
+        job = client.submit(asset, preset=preset, name="sample scene", labels={"source": "demo"},
+                            on_upload=lambda sent, total: bars.update(upload, completed=sent, total=total))
+        train = bars.add_task("train", total=None, info=pb.JobState.Name(job.state).lower())
+
+        def show(event: pb.JobEvent) -> None:
+            if event.type == pb.EVENT_PROGRESS:
+                p = event.progress
+                loss = sum(p.losses.values())
+                bars.update(train, total=p.total_steps, completed=p.step,
+                            info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}  eta {p.eta_seconds:.0f}s")
+            else:
+                bars.update(train, info=event.message[:60])
+
+        job = client.wait(job.id, on_event=show)
+        if job.state == pb.SUCCEEDED:
+            bars.update(train, completed=job.progress.total_steps or 1, total=job.progress.total_steps or 1)
+    return job, time.perf_counter() - t0
 
 
 def _bars(quiet: bool) -> Progress:

@@ -165,7 +165,7 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
 async def build_grpc_server(core: ServiceCore, auth: Authenticator, host: str, port: int,
                             credentials: Optional[grpc.ServerCredentials] = None,
                             max_message_bytes: int = 8 << 20) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
-    """A started-ready (not yet started) server and the port it bound."""
+    """The server with every service registered (not started yet), the port it bound and its health servicer."""
     server = grpc.aio.server(options=[("grpc.max_receive_message_length", max_message_bytes),
                                       ("grpc.max_send_message_length", max_message_bytes)])
     pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth), server)

@@ -74,8 +74,6 @@ def progress(job: pb.Job, report: dict[str, Any]) -> Optional[pb.JobEvent]:
 
 def succeeded(job: pb.Job, bundle: pb.BundleInfo, cached: bool = False,
               report_files: list[pb.ReportFile] | tuple = ()) -> pb.JobEvent:
-    if job.state == pb.QUEUED:  # distributed mode: the worker's "started" event may be applied after this one
-        job.attempts = max(job.attempts, 1)
     job.state, job.stage, job.done = pb.SUCCEEDED, pb.STAGE_DONE, True
     job.bundle.CopyFrom(bundle)
     del job.report_files[:]
