@@ -3,10 +3,15 @@
 # e.g. -m "not slow"). With CI=true the C++ tests also run under AddressSanitizer + UBSan.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Where the time goes, in every log (CI's limit is on the whole run).
+phase() { echo "== test.sh: $* (at ${SECONDS}s)" >&2; }
+phase "bootstrap"
 scripts/bootstrap.sh
+phase "services"
 scripts/install_services.sh  # PostgreSQL, Redis, MinIO: started on loopback by the distributed-mode tests
 export NBVH_TEST_ASSETS=${NBVH_TEST_ASSETS:-../shared/assets}
 if [ -f client/runtime/CMakeLists.txt ]; then
+  phase "native runtime"
   scripts/build_runtime.sh build/runtime Release
   # A small trained bundle for the C++ tests that need a real network (the Embree adapter's).
   if [ ! -f build/test-bundles/sample_scene.nbvh ]; then
@@ -17,6 +22,7 @@ if [ -f client/runtime/CMakeLists.txt ]; then
   export NBVH_TEST_BUNDLE=$PWD/build/test-bundles/sample_scene.nbvh
   ctest --test-dir build/runtime --output-on-failure
   if [ "${CI:-}" = "true" ]; then
+    phase "native runtime under ASan/UBSan"
     scripts/build_runtime.sh build/runtime-sanitize Debug -DNBVH_SANITIZE=ON
     ASAN_OPTIONS=detect_leaks=1 ctest --test-dir build/runtime-sanitize --output-on-failure
     # The runtime benchmark, short (a few seconds): it must keep running, and it fails when the native runtime's
@@ -26,4 +32,7 @@ if [ -f client/runtime/CMakeLists.txt ]; then
   fi
   export NBVH_RUNTIME_BUILD=build/runtime
 fi
-exec .venv/bin/python -m pytest "$@"
+phase "pytest"
+durations=()
+[ "${CI:-}" = "true" ] && durations=(--durations=40)
+exec .venv/bin/python -m pytest "${durations[@]}" "$@"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 import os
 from pathlib import Path
 from typing import AsyncIterator, Callable, Optional
@@ -66,12 +67,16 @@ class AsyncClient:
             if not token:
                 return
 
-    async def watch(self, job_id: str, after_sequence: int = 0) -> AsyncIterator[pb.JobEvent]:
+    async def watch(self, job_id: str, after_sequence: int = 0,
+                    timeout_s: Optional[float] = None) -> AsyncIterator[pb.JobEvent]:
+        """As :meth:`Client.watch`."""
         last, retries = after_sequence, 0
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             try:
+                remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
                 async for event in self._stub.WatchJob(pb.WatchJobRequest(id=job_id, after_sequence=last),
-                                                       metadata=self._metadata):
+                                                       metadata=self._metadata, timeout=remaining):
                     last, retries = event.sequence, 0
                     yield event
                     if event.type in TERMINAL_EVENTS:
@@ -83,8 +88,10 @@ class AsyncClient:
                 retries += 1
                 await asyncio.sleep(min(2.0, 0.2 * retries))
 
-    async def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None) -> pb.Job:
-        async for event in self.watch(job_id):
+    async def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None,
+                   timeout_s: Optional[float] = None) -> pb.Job:
+        """As :meth:`Client.wait`."""
+        async for event in self.watch(job_id, timeout_s=timeout_s):
             if on_event:
                 on_event(event)
         return await self.get(job_id)

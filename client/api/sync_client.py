@@ -88,15 +88,18 @@ class Client:
             if not token:
                 return
 
-    def watch(self, job_id: str, after_sequence: int = 0) -> Iterator[pb.JobEvent]:
+    def watch(self, job_id: str, after_sequence: int = 0, timeout_s: Optional[float] = None) -> Iterator[pb.JobEvent]:
         """Events of the job (after ``after_sequence``) until it ends. Reconnects when the stream breaks, resuming
-        after the last event received, so a server restart or a dropped connection loses no event."""
+        after the last event received, so a server restart or a dropped connection loses no event. With
+        ``timeout_s``, gives up after that many seconds in all with ``ApiError`` status DEADLINE_EXCEEDED."""
         last = after_sequence
         retries = 0
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             try:
+                remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
                 stream = self._stub.WatchJob(pb.WatchJobRequest(id=job_id, after_sequence=last),
-                                             metadata=self._metadata)
+                                             metadata=self._metadata, timeout=remaining)
                 for event in stream:
                     last, retries = event.sequence, 0
                     yield event
@@ -109,9 +112,11 @@ class Client:
                 retries += 1
                 time.sleep(min(2.0, 0.2 * retries))
 
-    def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None) -> pb.Job:
-        """Block until the job ends; returns the final job."""
-        for event in self.watch(job_id):
+    def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None,
+             timeout_s: Optional[float] = None) -> pb.Job:
+        """Block until the job ends (or ``timeout_s`` passes: ``ApiError`` DEADLINE_EXCEEDED); returns the final
+        job."""
+        for event in self.watch(job_id, timeout_s=timeout_s):
             if on_event:
                 on_event(event)
         return self.get(job_id)

@@ -4,7 +4,10 @@ Every server replica runs this same code and keeps no state of its own: the job 
 truth, Redis carries the queue, run ids, worker claims and the event stream.
 
 * **Dispatch**: a job gets a fresh run id (in its record and in ``nbvh:run:<job>``), then a task message with
-  presigned URLs for its asset and results goes to the queue of the hardware its spec asks for.
+  presigned URLs for its asset and results goes to the queue of the hardware its spec asks for. A run id is
+  created only in the transaction that decides the job needs one (first dispatch, or the retry of a lost run),
+  so replicas that reach the same verdict at once create one run, not one each. Run ids carry a generation,
+  and ``nbvh:run:<job>`` only ever moves to a later one, so a late or repeated send can never point it back.
 * **Events**: workers append to the ``nbvh:events`` stream; replicas read it as one consumer group, so each event
   is applied once, in a transaction with its job change, by whichever replica got it. Events of a run that is no
   longer the job's current run are ignored, so a retried job never records two outcomes or two bundles.
@@ -46,6 +49,30 @@ log = logging.getLogger("nbvh.server.dispatch.celery")
 GROUP = "nbvh-servers"
 SENT_TTL_S = 14 * 24 * 3600
 RESEND_AFTER_S = 20.0
+DONE_OUTCOME_GRACE_S = 300.0
+# KEYS[1] = nbvh:run:<job>; ARGV = run id, its generation, ttl. Sets the key unless it already names a later run
+# (or another run of the same generation, which the job store's serialised assignments rule out); 1 when set.
+_MOVE_RUN = """
+local current = redis.call('GET', KEYS[1])
+if current and current ~= ARGV[1] then
+  local generation = tonumber(string.match(current, '^(%d+)-')) or 0
+  if generation >= tonumber(ARGV[2]) then
+    return 0
+  end
+end
+redis.call('SET', KEYS[1], ARGV[1], 'EX', tonumber(ARGV[3]))
+return 1
+"""
+
+
+def run_generation(run_id: str) -> int:
+    """Run ids are ``<generation>-<random>``; the generation counts the job's runs (0: none, or an older id)."""
+    head, sep, _ = run_id.partition("-")
+    return int(head) if sep and head.isdigit() else 0
+
+
+def next_run_id(current: str) -> str:
+    return f"{run_generation(current) + 1}-{secrets.token_hex(8)}"
 
 
 def sent_key(run_id: str) -> str:
@@ -61,7 +88,7 @@ class CeleryDispatcher:
         self.celery = make_app(config.broker_url)
         self.consumer = f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
         self._tasks: list[asyncio.Task] = []
-        self._missing_since: dict[str, float] = {}
+        self._missing_since: dict[str, float] = {}  # run id -> when its claim was first seen missing
         self._redis_ok = False
 
     @property
@@ -97,25 +124,37 @@ class CeleryDispatcher:
 
     # -- dispatch ----------------------------------------------------------------------------------------------------
     def submit(self, job_id: str) -> None:
-        asyncio.get_running_loop().create_task(self._dispatch(job_id, new_run=True))
+        asyncio.get_running_loop().create_task(self._first_run(job_id))
 
-    async def _dispatch(self, job_id: str, new_run: bool) -> None:
+    async def _first_run(self, job_id: str) -> None:
+        """Give a queued job that has no run yet its run id, then send it. Whoever loses the race to assign it
+        (another replica's watchdog) leaves the send to the winner."""
+        assigned = {}
+
+        def assign(job: pb.Job) -> None:
+            if job.state == pb.QUEUED and not job.run_id:
+                job.run_id = assigned["run"] = next_run_id("")
         try:
-            if new_run:
-                run_id = secrets.token_hex(8)
+            await asyncio.to_thread(self.store.update, job_id, assign)
+        except NotFound:
+            return
+        if "run" in assigned:
+            await self._send(job_id, assigned["run"])
 
-                def assign(job: pb.Job) -> None:
-                    job.run_id = run_id
-                job, _ = await asyncio.to_thread(self.store.update, job_id, assign)
-            else:
-                job = await asyncio.to_thread(self.store.get, job_id)
-            if job.state != pb.QUEUED:
+    async def _send(self, job_id: str, run_id: str) -> None:
+        """Send the task message of run ``run_id`` if it is still the job's run."""
+        try:
+            job = await asyncio.to_thread(self.store.get, job_id)
+            if job.state != pb.QUEUED or job.run_id != run_id:
                 return
             message = await asyncio.to_thread(self._message, job)
-            await self.redis.set(run_key(job_id), job.run_id, ex=SENT_TTL_S)
+            moved = await self.redis.eval(_MOVE_RUN, 1, run_key(job_id), run_id, run_generation(run_id), SENT_TTL_S)
+            if not moved:
+                log.warning("job %s: run %s is no longer the broker's run for it; not sent", job_id, run_id)
+                return
             queue = self._queue(job.spec)
             await asyncio.to_thread(self.celery.send_task, TASK_NAME, args=[message_of(message)], queue=queue)
-            await self.redis.set(sent_key(job.run_id), queue, ex=SENT_TTL_S)
+            await self.redis.set(sent_key(run_id), queue, ex=SENT_TTL_S)
             self.metrics.queue_depth.set(await self.redis.llen(queue))
         except NotFound:
             return
@@ -262,20 +301,25 @@ class CeleryDispatcher:
         self.blobs.delete_staging(f"{job_id}/{run_id}")
 
     def _lost(self, job_id: str, run_id: str, code: str, reason: str) -> None:
-        """The run ended without a result: run the job again (new run id) or fail it when out of attempts."""
-        retry = {"yes": False}
+        """Run ``run_id`` ended without a result: run the job again or fail it when out of attempts. The retry and
+        its new run id are one transaction, so a second replica judging the same run lost finds the job on
+        another run and does nothing."""
+        new_run = next_run_id(run_id)
+        retried = {"yes": False}
 
         def decide(job: pb.Job):
-            if job.run_id != run_id or job.done:
+            if job.run_id != run_id or job.done or job.state != pb.RUNNING:
                 return None
             if job.attempts < self.config.max_attempts:
-                retry["yes"] = True
-                return transitions.retry(job, reason)
+                retried["yes"] = True
+                event = transitions.retry(job, reason)
+                job.run_id = new_run
+                return event
             return transitions.failed(job, code, f"{reason} (after {job.attempts} attempts)")
 
         self._update(job_id, decide)
-        if retry["yes"]:
-            asyncio.run_coroutine_threadsafe(self._dispatch(job_id, new_run=True), self._loop)
+        if retried["yes"]:
+            asyncio.run_coroutine_threadsafe(self._send(job_id, new_run), self._loop)
 
     # -- watchdog: lost workers, lost sends, timeouts ------------------------------------------------------------------
     async def _watchdog(self) -> None:
@@ -296,24 +340,29 @@ class CeleryDispatcher:
                 log.exception("watchdog")
 
     async def _check_running(self) -> None:
+        """A run whose claim expired is lost. A claim that says "done" means the worker ended the run and its
+        outcome event is in the stream, so that run only counts as lost when no outcome was applied for a long
+        while (an event that could not be published before the worker exited)."""
         now = time.monotonic()
-        running = await asyncio.to_thread(self.store.ids_in_states, [pb.RUNNING])
-        for job_id in running:
+        seen: set[str] = set()
+        for job_id in await asyncio.to_thread(self.store.ids_in_states, [pb.RUNNING]):
             job = await asyncio.to_thread(self.store.get, job_id)
-            if not job.run_id:
+            if job.state != pb.RUNNING or not job.run_id:
                 continue
             claim = await self.redis.get(claim_key(job.run_id))
             if claim is not None and claim != b"done":
-                self._missing_since.pop(job_id, None)
                 continue
-            first = self._missing_since.setdefault(job_id, now)
-            if now - first >= self.config.heartbeat_timeout_s:
-                self._missing_since.pop(job_id, None)
+            seen.add(job.run_id)
+            first = self._missing_since.setdefault(job.run_id, now)
+            patience = self.config.heartbeat_timeout_s if claim is None else DONE_OUTCOME_GRACE_S
+            if now - first >= patience:
+                del self._missing_since[job.run_id]
                 await asyncio.to_thread(self._lost, job_id, job.run_id, "WORKER_LOST",
-                                        "the worker stopped sending heartbeats (lost or killed)")
-        for job_id in list(self._missing_since):
-            if job_id not in running:
-                del self._missing_since[job_id]
+                                        "the worker stopped sending heartbeats (lost or killed)" if claim is None
+                                        else "the worker ended the run but its outcome never arrived")
+        for run_id in list(self._missing_since):
+            if run_id not in seen:
+                del self._missing_since[run_id]
 
     async def _check_queued(self) -> None:
         for job_id in await asyncio.to_thread(self.store.ids_in_states, [pb.QUEUED]):
@@ -322,6 +371,6 @@ class CeleryDispatcher:
             if age < RESEND_AFTER_S:
                 continue
             if not job.run_id:
-                await self._dispatch(job_id, new_run=True)
+                await self._first_run(job_id)
             elif not await self.redis.exists(sent_key(job.run_id)):
-                await self._dispatch(job_id, new_run=False)
+                await self._send(job_id, job.run_id)

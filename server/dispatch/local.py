@@ -28,7 +28,7 @@ from nbvh.server.store.blobs import BlobStore
 from nbvh.server.store.jobs import JobStore, NotFound
 from nbvh.worker.assets.package import PackageLimits
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line
-from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, JobFiles, log_tail
+from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, PARENT_PID_VARIABLE, JobFiles, log_tail
 
 log = logging.getLogger("nbvh.server.dispatch")
 
@@ -172,7 +172,8 @@ class LocalDispatcher:
             process = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd", str(write_fd),
                 stdin=asyncio.subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
-                start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                start_new_session=True,
+                env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
         finally:
             os.close(write_fd)
             log_file.close()

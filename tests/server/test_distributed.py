@@ -19,6 +19,7 @@ from service_fixtures import ServerProcess, write_test_glb
 pytestmark = pytest.mark.slow
 JOBS = int(os.environ.get("NBVH_DISTRIBUTED_JOBS", "50"))
 SPEC = dict(preset="tiny", steps=20)
+WAIT_S = 300.0  # a job that takes longer than this is stuck: fail, saying which, rather than hang the suite
 
 
 class Cluster:
@@ -72,7 +73,8 @@ def test_jobs_submitted_across_both_servers_all_finish(cluster, tmp_path):
             jobs.append(client.submit(asset, **SPEC, labels={"batch": "fifty"}))
     with cluster.client(0) as a, cluster.client(1) as b:
         for i, job in enumerate(jobs):
-            done = (a if i % 2 else b).wait(job.id)  # watched through the other replica than it was sent to
+            # Watched through the other replica than the one it was sent to.
+            done = (a if i % 2 else b).wait(job.id, timeout_s=WAIT_S)
             assert done.state == pb.SUCCEEDED, (done.error.code, done.error.message)
         for i, job in enumerate(jobs[:5]):
             path = (a, b)[i % 2].download(job.id, tmp_path / f"{job.id}.nbvh")
@@ -103,10 +105,10 @@ def test_killing_a_worker_moves_its_job_to_the_other(cluster, tmp_path):
         victim = next(w for w in cluster.workers if w.name == owner)
         victim.kill()
         try:
-            done = client.wait(job.id)
+            done = client.wait(job.id, timeout_s=WAIT_S)
             assert done.state == pb.SUCCEEDED, done.error.message
             assert done.attempts == 2
-            types = [e.type for e in client.watch(job.id)]
+            types = [e.type for e in client.watch(job.id, timeout_s=WAIT_S)]
             assert pb.EVENT_RETRY in types
         finally:
             victim.start()
@@ -117,14 +119,14 @@ def test_a_killed_server_s_clients_resume_through_the_other(cluster, tmp_path):
     with cluster.client(0) as a:
         job = a.submit(asset, preset="tiny", steps=300)
         seen = []
-        for event in a.watch(job.id):
+        for event in a.watch(job.id, timeout_s=WAIT_S):
             seen.append(event.sequence)
             if event.type == pb.EVENT_PROGRESS:
                 break
     cluster.servers[0].kill()
     try:
         with cluster.client(1) as b:
-            rest = [e.sequence for e in b.watch(job.id, after_sequence=seen[-1])]
+            rest = [e.sequence for e in b.watch(job.id, after_sequence=seen[-1], timeout_s=WAIT_S)]
             assert rest[0] == seen[-1] + 1 and rest == list(range(rest[0], rest[0] + len(rest)))
             done = b.get(job.id)
             assert done.state == pb.SUCCEEDED
@@ -147,7 +149,7 @@ def test_stopping_redis_briefly_delays_jobs_but_loses_none(cluster, tmp_path):
         during = client.submit(late, **SPEC)  # accepted while the broker is down; sent once it is back
         cluster.redis.start()
         for job in (*jobs, during):
-            done = client.wait(job.id)
+            done = client.wait(job.id, timeout_s=WAIT_S)
             assert done.state == pb.SUCCEEDED, (done.error.code, done.error.message)
 
 

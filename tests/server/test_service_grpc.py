@@ -1,6 +1,8 @@
 """End to end over gRPC on loopback: a real server, real worker processes, a tiny preset."""
 from __future__ import annotations
 
+import time
+
 import grpc
 import numpy as np
 import pytest
@@ -87,6 +89,10 @@ def test_cancel_mid_training(server, tmp_path):
         for event in client.watch(job.id):
             if event.type == pb.EVENT_PROGRESS:
                 break
+        started = time.monotonic()
+        with pytest.raises(ApiError) as err:  # a bounded wait gives up, saying so
+            client.wait(job.id, timeout_s=1.0)
+        assert err.value.status == "DEADLINE_EXCEEDED" and time.monotonic() - started < 10
         cancelled = client.cancel(job.id)
         assert cancelled.state == pb.CANCELLED and cancelled.done
         assert cancelled.error.code == "CANCELLED"
@@ -170,7 +176,7 @@ def test_async_client(server, tmp_path):
     async def main():
         async with AsyncClient(server.grpc_target) as client:
             job = await client.submit(asset, **TINY_SPEC)
-            types = [e.type async for e in client.watch(job.id)]
+            types = [e.type async for e in client.watch(job.id, timeout_s=300)]
             assert types[-1] == pb.EVENT_DONE
             done = await client.get(job.id)
             path = await client.download(job.id, tmp_path / "async.nbvh")

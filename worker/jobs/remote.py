@@ -36,7 +36,7 @@ import redis
 from nbvh.client.digest import file_sha256
 from nbvh.worker.jobs import transport
 from nbvh.worker.jobs.events import DONE, FAILED, parse_event_line
-from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, JobFiles, log_tail
+from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, PARENT_PID_VARIABLE, JobFiles, log_tail
 
 log = logging.getLogger("nbvh.worker.remote")
 EVENTS_STREAM = "nbvh:events"
@@ -234,7 +234,7 @@ def _run(job: RemoteJob, settings: WorkerSettings, job_dir: Path, events: EventP
         process = subprocess.Popen(
             [sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd", str(write_fd)],
             stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
     os.close(write_fd)
     heartbeat.process = process
     final: dict = {}

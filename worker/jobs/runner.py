@@ -23,7 +23,7 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
 from nbvh.worker.jobs.spec import SpecError, spec_to_config
 
-EXIT_DONE, EXIT_JOB_FAILED = 0, 2
+EXIT_DONE, EXIT_JOB_FAILED, EXIT_ORPHANED = 0, 2, 3
 BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME = "bundle.nbvh", "metrics.json", "preview.png"
 
 
@@ -71,14 +71,22 @@ def log_tail(job_dir: Path, limit: int = LOG_TAIL_BYTES) -> str:
         return "(no worker log)"
 
 
+PARENT_PID_VARIABLE = "NBVH_PARENT_PID"
+"""Set by whoever starts ``run-job`` to its own pid, so the job process can tell that it was orphaned at birth."""
+
+
 def die_with_parent() -> None:
-    """Linux: SIGKILL this process when the process that started it dies, so a killed server leaves no orphan
-    training a job that the restarted server will run again."""
+    """Linux: SIGKILL this process when the process that started it dies, so a killed server or worker leaves no
+    orphan training a job that will run again elsewhere. A parent that died before the request took effect shows
+    as a changed parent pid: exit then."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
-        pass
+        return
+    expected = os.environ.get(PARENT_PID_VARIABLE, "")
+    if expected.isdigit() and os.getppid() != int(expected):
+        os._exit(EXIT_ORPHANED)
 
 
 def run_job(job_dir: Path, events: EventWriter) -> int:

@@ -1,0 +1,143 @@
+"""The distributed dispatcher's run protocol with two replicas on one real Redis and one job store: every replica
+runs the same watchdog, so two of them can judge the same run lost at the same moment. One new run must come
+of it, and the broker's record of the job's run must agree with the job store's."""
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+
+import pytest
+import redis
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server import transitions
+from nbvh.server.config import ServerConfig
+from nbvh.server.dispatch.celery import _MOVE_RUN, CeleryDispatcher, next_run_id, run_generation
+from nbvh.server.events import EventHub
+from nbvh.server.metrics import ServiceMetrics
+from nbvh.server.store.blobs import LocalBlobStore
+from nbvh.server.store.jobs import JobStore, new_job_id, now_timestamp
+from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.jobs.remote import claim_key, run_key
+
+from infra_services import RedisServer
+
+
+@pytest.fixture(scope="module")
+def broker(tmp_path_factory):
+    server = RedisServer(tmp_path_factory.mktemp("redis")).start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def replicas(root: Path, broker_url: str, count: int = 2) -> list[CeleryDispatcher]:
+    """Dispatchers with stores of their own over the same database and blob folder, as server replicas have."""
+    config = ServerConfig(data_dir=root, broker_url=broker_url, max_attempts=2)
+    return [CeleryDispatcher(JobStore(f"sqlite:///{root / 'jobs.sqlite'}"), LocalBlobStore(root / "blobs"),
+                             EventHub(), ServiceMetrics(), config, PackageLimits()) for _ in range(count)]
+
+
+def queued_job(replica: CeleryDispatcher) -> str:
+    with replica.blobs.writer() as w:
+        w.write(b"glTF asset bytes")
+        digest = w.commit().digest
+    job = pb.Job(id=new_job_id(), tenant="t", asset_sha256=digest, asset_filename="a.glb",
+                 spec=pb.JobSpec(preset="tiny"))
+    job.create_time.CopyFrom(now_timestamp())
+    replica.store.create(job, "", "key", first_event=transitions.queued(job))
+    return job.id
+
+
+def sent_runs(r: redis.Redis, queue: str = "cpu") -> list[str]:
+    """Run ids of the task messages waiting in a Celery queue (kombu's Redis list, base64 JSON bodies)."""
+    import base64
+
+    runs = []
+    for raw in r.lrange(queue, 0, -1):
+        body = json.loads(base64.b64decode(json.loads(raw)["body"]))
+        runs.append(body[0][0]["run_id"])
+    return runs
+
+
+def test_run_ids_count_generations():
+    first = next_run_id("")
+    assert run_generation(first) == 1 and run_generation(next_run_id(first)) == 2
+    assert run_generation("") == 0 and run_generation("abcdef") == 0 and first != next_run_id("")
+
+
+def test_two_replicas_give_a_lost_run_one_successor(broker, tmp_path):
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        a, b = replicas(tmp_path, broker.url)
+        for replica in (a, b):
+            replica._loop = asyncio.get_running_loop()
+        job_id = queued_job(a)
+        # Both replicas dispatch the new job at once (one from submit, one from its watchdog): one run.
+        await asyncio.gather(a._first_run(job_id), b._first_run(job_id))
+        first = a.store.get(job_id).run_id
+        assert sent_runs(r) == [first] and r.get(run_key(job_id)).decode() == first
+        a._apply({b"job_id": job_id.encode(), b"run_id": first.encode(), b"event": b'{"type": "started"}'})
+        assert b.store.get(job_id).state == pb.RUNNING
+
+        # The worker vanished; both watchdogs judge the run lost in the same instant.
+        await asyncio.gather(*(asyncio.to_thread(rep._lost, job_id, first, "WORKER_LOST", "no heartbeat")
+                               for rep in (a, b)))
+        for _ in range(100):
+            if len(sent_runs(r)) > 1:
+                break
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.2)  # room for a second (wrong) send to show up
+        job = a.store.get(job_id)
+        assert job.state == pb.QUEUED and run_generation(job.run_id) == 2
+        assert sorted(sent_runs(r)) == sorted([first, job.run_id])  # one message per run, no more
+        assert r.get(run_key(job_id)).decode() == job.run_id
+        retries = [e for e in a.store.events_after(job_id, 0) if e.type == pb.EVENT_RETRY]
+        assert len(retries) == 1
+
+        # The old run's late "started" or "crashed" events change nothing now.
+        b._apply({b"job_id": job_id.encode(), b"run_id": first.encode(), b"event": b'{"type": "crashed"}'})
+        assert a.store.get(job_id).run_id == job.run_id and a.store.get(job_id).state == pb.QUEUED
+        # A resend of the superseded run is refused by the store check, and the broker's key never goes back.
+        await a._send(job_id, first)
+        assert await a.redis.eval(_MOVE_RUN, 1, run_key(job_id), first, 1, 60) == 0
+        assert r.get(run_key(job_id)).decode() == job.run_id and len(sent_runs(r)) == 2
+        for replica in (a, b):
+            await replica.redis.aclose()
+            replica.store.close()
+
+    asyncio.run(scenario())
+
+
+def test_watchdog_waits_for_the_outcome_of_a_run_the_worker_ended(broker, tmp_path):
+    """A "done" claim means the run's outcome event is on its way through the stream (replicas may lag behind
+    it): no retry. A claim that expired means the worker is gone: retry."""
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        (replica,) = replicas(tmp_path, broker.url, count=1)
+        replica.config.heartbeat_timeout_s = 0.0
+        replica._loop = asyncio.get_running_loop()
+        ended, vanished = queued_job(replica), queued_job(replica)
+        runs = {}
+        for job_id in (ended, vanished):
+            await replica._first_run(job_id)
+            runs[job_id] = replica.store.get(job_id).run_id
+            replica._apply({b"job_id": job_id.encode(), b"run_id": runs[job_id].encode(),
+                            b"event": b'{"type": "started"}'})
+        r.set(claim_key(runs[ended]), "done")
+        for _ in range(3):
+            await replica._check_running()
+        await asyncio.sleep(0.2)
+        assert replica.store.get(ended).state == pb.RUNNING and replica.store.get(ended).run_id == runs[ended]
+        lost = replica.store.get(vanished)
+        assert lost.state == pb.QUEUED and run_generation(lost.run_id) == 2 and "heartbeats" in lost.message
+        await replica.redis.aclose()
+        replica.store.close()
+
+    asyncio.run(scenario())
