@@ -50,6 +50,26 @@ GROUP = "nbvh-servers"
 SENT_TTL_S = 14 * 24 * 3600
 RESEND_AFTER_S = 20.0
 DONE_OUTCOME_GRACE_S = 300.0
+WATCHDOG_LEASE_KEY = "nbvh:watchdog"
+# KEYS[1] = the lease; ARGV = this replica's name, lease in ms. Takes the lease when free, extends it when held.
+_HOLD_LEASE = """
+local holder = redis.call('GET', KEYS[1])
+if holder == ARGV[1] then
+  redis.call('PEXPIRE', KEYS[1], tonumber(ARGV[2]))
+  return 1
+end
+if not holder then
+  redis.call('SET', KEYS[1], ARGV[1], 'PX', tonumber(ARGV[2]))
+  return 1
+end
+return 0
+"""
+_RELEASE_LEASE = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then
+  return redis.call('DEL', KEYS[1])
+end
+return 0
+"""
 # KEYS[1] = nbvh:run:<job>; ARGV = run id, its generation, ttl. Sets the key unless it already names a later run
 # (or another run of the same generation, which the job store's serialised assignments rule out); 1 when set.
 _MOVE_RUN = """
@@ -113,6 +133,7 @@ class CeleryDispatcher:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        await self._release_lease()  # a replica stopping on purpose hands the watchdog over at once
         await self.redis.aclose()
 
     def _update(self, job_id: str, mutate) -> tuple[pb.Job, Optional[pb.JobEvent]]:
@@ -323,14 +344,21 @@ class CeleryDispatcher:
 
     # -- watchdog: lost workers, lost sends, timeouts ------------------------------------------------------------------
     async def _watchdog(self) -> None:
+        """One replica at a time scans (it holds the lease); the others stand by to take over when it lapses. The
+        lease saves work, not correctness: two replicas scanning at once reach one outcome (see ``_lost``)."""
         self._loop = asyncio.get_running_loop()
         interval = max(1.0, self.config.heartbeat_timeout_s / 6)
+        lease_ms = int(max(3 * interval, 5.0) * 1000)
         while True:
             await asyncio.sleep(interval)
             try:
+                leader = await self.redis.eval(_HOLD_LEASE, 1, WATCHDOG_LEASE_KEY, self.consumer, lease_ms)
+                self._redis_ok = True
+                if not leader:
+                    self._missing_since.clear()  # a new leader starts its own count
+                    continue
                 await self._check_running()
                 await self._check_queued()
-                self._redis_ok = True
             except asyncio.CancelledError:
                 raise
             except (aioredis.ConnectionError, aioredis.TimeoutError, OSError):
@@ -339,17 +367,21 @@ class CeleryDispatcher:
             except Exception:
                 log.exception("watchdog")
 
+    async def _release_lease(self) -> None:
+        try:
+            await self.redis.eval(_RELEASE_LEASE, 1, WATCHDOG_LEASE_KEY, self.consumer)
+        except Exception:
+            pass  # it lapses on its own
+
     async def _check_running(self) -> None:
         """A run whose claim expired is lost. A claim that says "done" means the worker ended the run and its
         outcome event is in the stream, so that run only counts as lost when no outcome was applied for a long
         while (an event that could not be published before the worker exited)."""
         now = time.monotonic()
+        jobs = [j for j in await asyncio.to_thread(self.store.jobs_in_states, [pb.RUNNING]) if j.run_id]
+        claims = await self.redis.mget([claim_key(j.run_id) for j in jobs]) if jobs else []
         seen: set[str] = set()
-        for job_id in await asyncio.to_thread(self.store.ids_in_states, [pb.RUNNING]):
-            job = await asyncio.to_thread(self.store.get, job_id)
-            if job.state != pb.RUNNING or not job.run_id:
-                continue
-            claim = await self.redis.get(claim_key(job.run_id))
+        for job, claim in zip(jobs, claims):
             if claim is not None and claim != b"done":
                 continue
             seen.add(job.run_id)
@@ -357,7 +389,7 @@ class CeleryDispatcher:
             patience = self.config.heartbeat_timeout_s if claim is None else DONE_OUTCOME_GRACE_S
             if now - first >= patience:
                 del self._missing_since[job.run_id]
-                await asyncio.to_thread(self._lost, job_id, job.run_id, "WORKER_LOST",
+                await asyncio.to_thread(self._lost, job.id, job.run_id, "WORKER_LOST",
                                         "the worker stopped sending heartbeats (lost or killed)" if claim is None
                                         else "the worker ended the run but its outcome never arrived")
         for run_id in list(self._missing_since):
@@ -365,12 +397,13 @@ class CeleryDispatcher:
                 del self._missing_since[run_id]
 
     async def _check_queued(self) -> None:
-        for job_id in await asyncio.to_thread(self.store.ids_in_states, [pb.QUEUED]):
-            job = await asyncio.to_thread(self.store.get, job_id)
-            age = time.time() - job.create_time.ToNanoseconds() / 1e9
-            if age < RESEND_AFTER_S:
-                continue
-            if not job.run_id:
-                await self._first_run(job_id)
-            elif not await self.redis.exists(sent_key(job.run_id)):
-                await self._send(job_id, job.run_id)
+        """Queued jobs whose send was never confirmed (Redis was away) are sent again."""
+        jobs = await asyncio.to_thread(self.store.jobs_in_states, [pb.QUEUED], time.time() - RESEND_AFTER_S)
+        unassigned = [j for j in jobs if not j.run_id]
+        assigned = [j for j in jobs if j.run_id]
+        sent = await self.redis.mget([sent_key(j.run_id) for j in assigned]) if assigned else []
+        for job in unassigned:
+            await self._first_run(job.id)
+        for job, confirmation in zip(assigned, sent):
+            if confirmation is None:
+                await self._send(job.id, job.run_id)

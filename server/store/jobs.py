@@ -229,6 +229,15 @@ class JobStore:
                               .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
         return [r.id for r in rows]
 
+    def jobs_in_states(self, states: Iterable[int], created_before: Optional[float] = None) -> list[pb.Job]:
+        """The jobs themselves, oldest first, in one query (the distributed watchdog's scan)."""
+        q = sa.select(jobs_table.c.data).where(jobs_table.c.state.in_(list(states)))
+        if created_before is not None:
+            q = q.where(jobs_table.c.create_time < created_before)
+        with self.engine.connect() as db:
+            rows = db.execute(q.order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
+        return [pb.Job.FromString(r.data) for r in rows]
+
     def count_active(self, tenant: str) -> int:
         with self.engine.connect() as db:
             return db.execute(sa.select(sa.func.count()).select_from(jobs_table).where(

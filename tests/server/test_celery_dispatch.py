@@ -13,7 +13,8 @@ import redis
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
-from nbvh.server.dispatch.celery import _MOVE_RUN, CeleryDispatcher, next_run_id, run_generation
+from nbvh.server.dispatch.celery import (_HOLD_LEASE, _MOVE_RUN, WATCHDOG_LEASE_KEY, CeleryDispatcher, next_run_id,
+                                         run_generation, sent_key)
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
@@ -40,13 +41,13 @@ def replicas(root: Path, broker_url: str, count: int = 2) -> list[CeleryDispatch
                              EventHub(), ServiceMetrics(), config, PackageLimits()) for _ in range(count)]
 
 
-def queued_job(replica: CeleryDispatcher) -> str:
+def queued_job(replica: CeleryDispatcher, age_s: float = 0.0) -> str:
     with replica.blobs.writer() as w:
         w.write(b"glTF asset bytes")
         digest = w.commit().digest
     job = pb.Job(id=new_job_id(), tenant="t", asset_sha256=digest, asset_filename="a.glb",
                  spec=pb.JobSpec(preset="tiny"))
-    job.create_time.CopyFrom(now_timestamp())
+    job.create_time.FromNanoseconds(now_timestamp().ToNanoseconds() - int(age_s * 1e9))
     replica.store.create(job, "", "key", first_event=transitions.queued(job))
     return job.id
 
@@ -137,6 +138,53 @@ def test_watchdog_waits_for_the_outcome_of_a_run_the_worker_ended(broker, tmp_pa
         assert replica.store.get(ended).state == pb.RUNNING and replica.store.get(ended).run_id == runs[ended]
         lost = replica.store.get(vanished)
         assert lost.state == pb.QUEUED and run_generation(lost.run_id) == 2 and "heartbeats" in lost.message
+        await replica.redis.aclose()
+        replica.store.close()
+
+    asyncio.run(scenario())
+
+
+def test_one_replica_at_a_time_holds_the_watchdog_lease(broker, tmp_path):
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        a, b = replicas(tmp_path, broker.url)
+
+        async def hold(replica: CeleryDispatcher, lease_ms: int = 400) -> int:
+            return await replica.redis.eval(_HOLD_LEASE, 1, WATCHDOG_LEASE_KEY, replica.consumer, lease_ms)
+
+        assert await hold(a) == 1 and await hold(b) == 0
+        assert await hold(a) == 1  # renewed by its holder
+        await asyncio.sleep(0.6)  # the holder stopped renewing: the lease lapses and the other takes over
+        assert await hold(b) == 1 and await hold(a) == 0
+        await b._release_lease()  # handed over at once by a replica that stops on purpose
+        assert await hold(a) == 1
+        await b._release_lease()  # releasing a lease one does not hold leaves it alone
+        assert r.get(WATCHDOG_LEASE_KEY).decode() == a.consumer
+        for replica in (a, b):
+            await replica.redis.aclose()
+            replica.store.close()
+
+    asyncio.run(scenario())
+
+
+def test_watchdog_sends_again_what_was_never_confirmed_sent(broker, tmp_path):
+    """Redis went away between recording a run and sending it: the watchdog sends it (once old enough that the
+    first send cannot still be in flight), and leaves young jobs alone."""
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        (replica,) = replicas(tmp_path, broker.url, count=1)
+        replica._loop = asyncio.get_running_loop()
+        old, young = queued_job(replica, age_s=3600), queued_job(replica)
+        for job_id in (old, young):
+            await replica._first_run(job_id)
+        r.delete("cpu", *(sent_key(replica.store.get(j).run_id) for j in (old, young)))  # as if never sent
+        await replica._check_queued()
+        assert sent_runs(r) == [replica.store.get(old).run_id]
+        assert r.exists(sent_key(replica.store.get(old).run_id))
         await replica.redis.aclose()
         replica.store.close()
 
