@@ -10,6 +10,7 @@ import argparse
 import datetime
 import json
 from pathlib import Path
+from typing import Optional
 
 from google.protobuf import json_format
 from rich.console import Console
@@ -17,11 +18,12 @@ from rich.progress import (BarColumn, DownloadColumn, Progress, TextColumn, Time
                            TimeRemainingColumn, TransferSpeedColumn)
 from rich.table import Table
 
+from nbvh.client.api.errors import ApiError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
 out = Console()
-EXIT_JOB_FAILED, EXIT_INTERRUPTED = 1, 3
+EXIT_JOB_FAILED, EXIT_INTERRUPTED, EXIT_TIMEOUT = 1, 3, 4
 
 
 def _client(args: argparse.Namespace):
@@ -61,11 +63,13 @@ def _training_bar(quiet: bool) -> Progress:
                     disable=quiet, transient=False)
 
 
-def watch_with_progress(client, job_id: str, quiet: bool, after: int = 0) -> pb.Job:
-    """Follow the job's events with a progress bar (training steps, losses, nodes, ETA) until it ends."""
+def watch_with_progress(client, job_id: str, quiet: bool, after: int = 0,
+                        timeout_s: Optional[float] = None) -> pb.Job:
+    """Follow the job's events with a progress bar (training steps, losses, nodes, ETA) until it ends (or
+    ``timeout_s`` passes: ApiError DEADLINE_EXCEEDED)."""
     with _training_bar(quiet) as bar:
         task = bar.add_task("queued", total=None, info="")
-        for event in client.watch(job_id, after):
+        for event in client.watch(job_id, after, timeout_s=timeout_s):
             if event.type == pb.EVENT_PROGRESS:
                 p = event.progress
                 losses = "  ".join(f"{k} {v:.4f}" for k, v in sorted(p.losses.items()))
@@ -102,6 +106,12 @@ def _download(client, job_id: str, output: Path, quiet: bool) -> Path:
     return path
 
 
+def _timed_out(job_id: str, timeout_s: float) -> int:
+    console.print(f"[yellow]gave up watching after {timeout_s:g} s[/yellow]; job {job_id} keeps running "
+                  f"(nbvh jobs watch {job_id})")
+    return EXIT_TIMEOUT
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
     with _client(args) as client:
         size = args.asset.stat().st_size if args.asset.is_file() else None
@@ -121,10 +131,14 @@ def cmd_submit(args: argparse.Namespace) -> int:
             print(job.id)
             return 0
         try:
-            job = watch_with_progress(client, job.id, args.quiet) if not job.done else job
+            job = watch_with_progress(client, job.id, args.quiet, timeout_s=args.timeout) if not job.done else job
         except KeyboardInterrupt:
             console.print(f"stopped watching; job {job.id} keeps running (nbvh jobs watch {job.id})")
             return EXIT_INTERRUPTED
+        except ApiError as exc:
+            if exc.status != "DEADLINE_EXCEEDED":
+                raise
+            return _timed_out(job.id, args.timeout)
         code = _finish(client, job, args.output, args.quiet)
         if args.json:
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
@@ -159,9 +173,13 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     with _client(args) as client:
         try:
-            job = watch_with_progress(client, args.id, args.quiet, args.after)
+            job = watch_with_progress(client, args.id, args.quiet, args.after, timeout_s=args.timeout)
         except KeyboardInterrupt:
             return EXIT_INTERRUPTED
+        except ApiError as exc:
+            if exc.status != "DEADLINE_EXCEEDED":
+                raise
+            return _timed_out(args.id, args.timeout)
         return _finish(client, job, args.output, args.quiet)
 
 
@@ -221,6 +239,8 @@ def add_commands(sub) -> None:
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
     p.add_argument("--wait", action="store_true", help="follow the job with a progress bar until it ends")
     p.add_argument("-o", "--output", type=Path, help="download the bundle here when done (implies --wait)")
+    p.add_argument("--timeout", type=float, metavar="SECONDS",
+                   help="with --wait: stop watching after this long, exit status 4 (the job keeps running)")
     p.add_argument("--json", action="store_true", help="print the job as JSON")
     p.set_defaults(func=cmd_submit)
 
@@ -237,6 +257,8 @@ def add_commands(sub) -> None:
     p = jobs.add_parser("watch", parents=[conn], help="follow a job's progress until it ends")
     p.add_argument("id")
     p.add_argument("--after", type=int, default=0, help="replay only events after this sequence number")
+    p.add_argument("--timeout", type=float, metavar="SECONDS",
+                   help="stop watching after this long, exit status 4 (the job keeps running)")
     p.add_argument("-o", "--output", type=Path, help="download the bundle when done")
     p.set_defaults(func=cmd_watch)
     p = jobs.add_parser("cancel", parents=[conn])

@@ -39,8 +39,10 @@ class ServerConfig:
     """Queue ("gpu" or "cpu") of jobs whose spec names no device (distributed mode)."""
     heartbeat_timeout_s: float = 30.0
     """A running job whose worker sent no heartbeat for this long is considered lost (distributed mode)."""
-    presign_expiry_s: int = 6 * 3600
-    """Lifetime of presigned URLs handed to workers (asset download, result upload) and REST clients."""
+    presign_expiry_s: int = 24 * 3600
+    """Lifetime of presigned URLs handed to workers (asset download, result upload) and REST clients; at most
+    7 days (S3's limit), and more than ``job_timeout_s`` + 30 min in distributed mode. A task message that waits
+    in its queue until its URLs have less than ``job_timeout_s`` + 30 min left is replaced by a fresh one."""
     blob_grace_s: float = 3600.0
     """The retention sweep never deletes a blob younger than this (an upload may be about to be registered)."""
     workers: int = 1

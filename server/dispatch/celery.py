@@ -96,7 +96,38 @@ def next_run_id(current: str) -> str:
 
 
 def sent_key(run_id: str) -> str:
+    """Set once the run's task message is in its queue: "<unix time sent> <queue>"."""
     return f"nbvh:sent:{run_id}"
+
+
+def sent_time(confirmation: bytes) -> float:
+    head = confirmation.split(b" ", 1)[0]
+    try:
+        return float(head)
+    except ValueError:
+        return 0.0  # a confirmation without a time: treat its message as old (it is refreshed once)
+
+
+MAX_PRESIGN_EXPIRY_S = 7 * 24 * 3600
+"""S3's limit on a presigned URL's lifetime (SigV4)."""
+REFRESH_MARGIN_S = 1800.0
+
+
+def refresh_after_s(config: ServerConfig) -> float:
+    """How long a task message may wait in its queue: its presigned URLs must still outlive a job that starts
+    then and runs to the time limit (uploads included)."""
+    return config.presign_expiry_s - config.job_timeout_s - REFRESH_MARGIN_S
+
+
+def check_presign_expiry(config: ServerConfig) -> None:
+    if config.presign_expiry_s > MAX_PRESIGN_EXPIRY_S:
+        raise ValueError(f"presign_expiry_s is {config.presign_expiry_s} s; S3 accepts at most "
+                         f"{MAX_PRESIGN_EXPIRY_S} s (7 days)")
+    if refresh_after_s(config) < RESEND_AFTER_S:
+        raise ValueError(
+            f"presign_expiry_s ({config.presign_expiry_s} s) must exceed job_timeout_s ({config.job_timeout_s:.0f} s) "
+            f"by more than {REFRESH_MARGIN_S + RESEND_AFTER_S:.0f} s: the URLs a worker gets must outlive the longest "
+            "job it may run")
 
 
 class CeleryDispatcher:
@@ -104,6 +135,7 @@ class CeleryDispatcher:
                  limits: PackageLimits):
         self.store, self.blobs, self.hub, self.metrics, self.config, self.limits = \
             store, blobs, hub, metrics, config, limits
+        check_presign_expiry(config)
         self.redis = aioredis.Redis.from_url(config.broker_url, socket_timeout=10, socket_connect_timeout=5)
         self.celery = make_app(config.broker_url)
         self.consumer = f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
@@ -175,7 +207,7 @@ class CeleryDispatcher:
                 return
             queue = self._queue(job.spec)
             await asyncio.to_thread(self.celery.send_task, TASK_NAME, args=[message_of(message)], queue=queue)
-            await self.redis.set(sent_key(run_id), queue, ex=SENT_TTL_S)
+            await self.redis.set(sent_key(run_id), f"{time.time():.3f} {queue}", ex=SENT_TTL_S)
             self.metrics.queue_depth.set(await self.redis.llen(queue))
         except NotFound:
             return
@@ -397,13 +429,31 @@ class CeleryDispatcher:
                 del self._missing_since[run_id]
 
     async def _check_queued(self) -> None:
-        """Queued jobs whose send was never confirmed (Redis was away) are sent again."""
+        """Queued jobs whose send was never confirmed (Redis was away) are sent again; a message that waited so
+        long that its presigned URLs could expire during the job is replaced by a fresh one (a new run, so the
+        old message is dropped as stale when a worker takes it)."""
         jobs = await asyncio.to_thread(self.store.jobs_in_states, [pb.QUEUED], time.time() - RESEND_AFTER_S)
         unassigned = [j for j in jobs if not j.run_id]
         assigned = [j for j in jobs if j.run_id]
-        sent = await self.redis.mget([sent_key(j.run_id) for j in assigned]) if assigned else []
+        keys = [sent_key(j.run_id) for j in assigned] + [claim_key(j.run_id) for j in assigned]
+        replies = await self.redis.mget(keys) if assigned else []
+        sent, claims = replies[:len(assigned)], replies[len(assigned):]
         for job in unassigned:
             await self._first_run(job.id)
-        for job, confirmation in zip(assigned, sent):
+        stale_before = time.time() - refresh_after_s(self.config)
+        for job, confirmation, claim in zip(assigned, sent, claims):
             if confirmation is None:
                 await self._send(job.id, job.run_id)
+            elif claim is None and sent_time(confirmation) < stale_before:
+                await self._refresh(job.id, job.run_id)
+
+    async def _refresh(self, job_id: str, run_id: str) -> None:
+        new_run = next_run_id(run_id)
+
+        def supersede(job: pb.Job) -> None:
+            if job.state == pb.QUEUED and job.run_id == run_id:
+                job.run_id = new_run
+        job, _ = await asyncio.to_thread(self.store.update, job_id, supersede)
+        if job.run_id == new_run:
+            log.info("job %s waited in its queue past the URL refresh age: run %s replaces %s", job_id, new_run, run_id)
+            await self._send(job_id, new_run)

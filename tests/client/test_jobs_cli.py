@@ -56,6 +56,8 @@ def test_submit_wait_download_and_jobs_commands(tmp_path):
 
         queued = nbvh("submit", str(asset), "--preset", "tiny", "--steps", "100000", env=env)
         job_id = queued.stdout.strip()
+        bounded = nbvh("jobs", "watch", job_id, "-q", "--timeout", "2", env=env)
+        assert bounded.returncode == 4 and "gave up watching after 2 s" in bounded.stderr, bounded.stderr
         assert nbvh("jobs", "cancel", job_id, env=env).returncode == 0
         failed = nbvh("jobs", "watch", job_id, "-q", env=env)
         assert failed.returncode == 1 and "CANCELLED" in failed.stderr

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -13,8 +14,9 @@ import redis
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
-from nbvh.server.dispatch.celery import (_HOLD_LEASE, _MOVE_RUN, WATCHDOG_LEASE_KEY, CeleryDispatcher, next_run_id,
-                                         run_generation, sent_key)
+from nbvh.server.dispatch.celery import (_HOLD_LEASE, _MOVE_RUN, WATCHDOG_LEASE_KEY, CeleryDispatcher,
+                                         check_presign_expiry, next_run_id, refresh_after_s, run_generation,
+                                         sent_key)
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
@@ -189,3 +191,40 @@ def test_watchdog_sends_again_what_was_never_confirmed_sent(broker, tmp_path):
         replica.store.close()
 
     asyncio.run(scenario())
+
+
+def test_a_message_that_waited_too_long_is_replaced_by_a_fresh_one(broker, tmp_path):
+    """Its presigned URLs must outlive the job a worker starts from it: past the refresh age a queued job gets a
+    new run (fresh URLs) unless a worker already claimed the old one; the old message is then stale."""
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        (replica,) = replicas(tmp_path, broker.url, count=1)
+        replica._loop = asyncio.get_running_loop()
+        waited, taken, recent = (queued_job(replica, age_s=3600) for _ in range(3))
+        for job_id in (waited, taken, recent):
+            await replica._first_run(job_id)
+        runs = {j: replica.store.get(j).run_id for j in (waited, taken, recent)}
+        long_ago = time.time() - refresh_after_s(replica.config) - 60
+        for job_id in (waited, taken):
+            r.set(sent_key(runs[job_id]), f"{long_ago:.3f} cpu")
+        r.set(claim_key(runs[taken]), "worker-7")  # a worker is starting it: leave it be
+        await replica._check_queued()
+        fresh = replica.store.get(waited).run_id
+        assert run_generation(fresh) == 2 and r.get(run_key(waited)).decode() == fresh
+        assert sorted(sent_runs(r)) == sorted([*runs.values(), fresh])
+        assert replica.store.get(taken).run_id == runs[taken] and replica.store.get(recent).run_id == runs[recent]
+        assert [e.type for e in replica.store.events_after(waited, 0)] == [pb.EVENT_QUEUED]  # nothing to tell
+        await replica.redis.aclose()
+        replica.store.close()
+
+    asyncio.run(scenario())
+
+
+def test_presigned_urls_must_outlive_the_longest_job(tmp_path):
+    for expiry, timeout, what in ((3600, 6 * 3600.0, "must exceed job_timeout_s"),
+                                  (8 * 24 * 3600, 3600.0, "at most 604800 s")):
+        with pytest.raises(ValueError, match=what):
+            check_presign_expiry(ServerConfig(data_dir=tmp_path, presign_expiry_s=expiry, job_timeout_s=timeout))
+    check_presign_expiry(ServerConfig(data_dir=tmp_path))  # the defaults pass
