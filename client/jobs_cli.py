@@ -122,6 +122,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
                                 lods=args.lods or 0, nodes=args.nodes or 0, table_log2=args.table_log2 or 0,
                                 steps=args.steps or 0, seed=args.seed or 0, name=args.name or "",
                                 labels=_labels(args.label), device=args.device or "",
+                                request_id=args.request_id,
                                 on_upload=lambda sent, total: bar.update(task, completed=sent, total=total))
         if args.json and not (args.wait or args.output):
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
@@ -237,6 +238,9 @@ def add_commands(sub) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "gpu"])
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
+    p.add_argument("--request-id", metavar="ID",
+                   help="this submission's id (default: a new UUID): running the command again with the same id "
+                        "and asset returns the job the first run created instead of a second one")
     p.add_argument("--wait", action="store_true", help="follow the job with a progress bar until it ends")
     p.add_argument("-o", "--output", type=Path, help="download the bundle here when done (implies --wait)")
     p.add_argument("--timeout", type=float, metavar="SECONDS",

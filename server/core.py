@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import os
+import re
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
 from nbvh.server.store.blobs import LocalBlobStore
-from nbvh.server.store.jobs import ACTIVE_STATES, JobStore, NotFound, new_job_id, now_timestamp
+from nbvh.server.store.jobs import ACTIVE_STATES, DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
 from nbvh.worker.assets import AssetError
 from nbvh.worker.assets.package import PackageLimits, inspect_upload
 from nbvh.worker.jobs.spec import SpecError, spec_key, validate_spec
@@ -27,6 +28,7 @@ TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED}
 WATCH_POLL_S = 2.0
 DOWNLOAD_CHUNK = 1 << 20
 MAX_PAGE_SIZE = 500
+REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 
 
 @dataclass
@@ -117,6 +119,15 @@ class ServiceCore:
     async def _create_job(self, tenant: str, header: pb.UploadHeader, chunks: AsyncIterator[bytes]) -> pb.Job:
         self._check_header(header)
         # Store calls leave the event loop: on PostgreSQL each is a network round trip.
+        earlier = None
+        if header.request_id:
+            earlier = await asyncio.to_thread(self.store.find_by_request, tenant, header.request_id)
+        if earlier is not None:
+            # A retry of a submission that was recorded: read the upload to be sure it is the same one, but do
+            # not count it against the tenant's limit (it adds no job).
+            spool, digest, _ = await self._receive(header, chunks)
+            spool.unlink(missing_ok=True)
+            return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
         if await asyncio.to_thread(self.store.count_active, tenant) >= self.config.max_active_jobs_per_tenant:
             raise ServiceError("RESOURCE_EXHAUSTED", f"tenant {tenant!r} already has "
                                f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
@@ -132,7 +143,11 @@ class ServiceCore:
                 # Durable before the job exists: local disk renames the fsynced spool file into place, S3 answers
                 # the PUT only once the object is stored.
                 await asyncio.to_thread(self.blobs.put_file, spool, digest, True)
-                job = await asyncio.to_thread(self._register, tenant, header, digest, size)
+                try:
+                    job = await asyncio.to_thread(self._register, tenant, header, digest, size)
+                except DuplicateRequest:  # the same request_id, sent twice at once: the other one got there first
+                    earlier = await asyncio.to_thread(self.store.find_by_request, tenant, header.request_id)
+                    return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
                 if job.state == pb.QUEUED:
                     self.dispatcher.submit(job.id)
                 return job
@@ -143,6 +158,29 @@ class ServiceCore:
         finally:
             spool.unlink(missing_ok=True)
 
+    def _repeated_request(self, earlier: pb.Job, header: pb.UploadHeader, digest: str) -> pb.Job:
+        """The job an earlier submission with this request_id created, if this one asks for the same thing."""
+        spec = self._effective_spec(header)
+        differences = [what for what, same in (("asset bytes", earlier.asset_sha256 == digest),
+                                               ("file name", earlier.asset_filename == header.filename),
+                                               ("root file", self.store.get_row(earlier.id).root_file
+                                                == header.root_file),
+                                               ("spec", earlier.spec == spec)) if not same]
+        if differences:
+            raise ServiceError("ALREADY_EXISTS", f"request_id {header.request_id!r} was already used by job "
+                               f"{earlier.id} for a different submission ({', '.join(differences)} differ); use a "
+                               "new request_id for a new submission", "REQUEST_ID_REUSED",
+                               [("header.request_id", "already used for a different submission")])
+        return earlier
+
+    @staticmethod
+    def _effective_spec(header: pb.UploadHeader) -> pb.JobSpec:
+        spec = pb.JobSpec()
+        spec.CopyFrom(header.spec)
+        if not spec.display_name:
+            spec.display_name = header.filename
+        return spec
+
     def _check_header(self, header: pb.UploadHeader) -> None:
         if not header.filename or "/" in header.filename or "\\" in header.filename or header.filename in (".", ".."):
             raise invalid("header.filename must be a plain file name such as 'chair.glb'", "BAD_FILENAME",
@@ -152,6 +190,9 @@ class ServiceCore:
                           f"{self.config.max_upload_bytes} bytes", "UPLOAD_TOO_LARGE", "header.size")
         if header.sha256 and (len(header.sha256) != 64 or any(c not in "0123456789abcdef" for c in header.sha256)):
             raise invalid("header.sha256 must be 64 lowercase hex digits", "BAD_CHECKSUM", "header.sha256")
+        if header.request_id and not REQUEST_ID.fullmatch(header.request_id):
+            raise invalid("header.request_id must be 1 to 128 of A-Z a-z 0-9 . _ : - (a UUID, say)",
+                          "BAD_REQUEST_ID", "header.request_id")
         if header.spec.device == pb.DEVICE_GPU and not self.dispatcher.has_gpu:
             raise ServiceError("FAILED_PRECONDITION", "spec.device is GPU but this server has no GPU worker",
                                "NO_GPU_WORKER", [("spec.device", "no GPU worker")])
@@ -196,12 +237,9 @@ class ServiceCore:
         return spool, digest.hexdigest(), size
 
     def _register(self, tenant: str, header: pb.UploadHeader, digest: str, size: int) -> pb.Job:
-        spec = pb.JobSpec()
-        spec.CopyFrom(header.spec)
-        if not spec.display_name:
-            spec.display_name = header.filename
+        spec = self._effective_spec(header)
         job = pb.Job(id=new_job_id(), spec=spec, tenant=tenant, asset_filename=header.filename, asset_sha256=digest,
-                     asset_size=size)
+                     asset_size=size, request_id=header.request_id)
         job.name = f"jobs/{job.id}"
         job.create_time.CopyFrom(now_timestamp())
         cache_key = f"{digest}:{header.root_file}:{spec_key(spec)}"

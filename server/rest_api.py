@@ -22,8 +22,8 @@ from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError, invalid
 
 HTTP_STATUS = {"INVALID_ARGUMENT": 400, "OUT_OF_RANGE": 416, "UNAUTHENTICATED": 401, "PERMISSION_DENIED": 403,
-               "NOT_FOUND": 404, "FAILED_PRECONDITION": 409, "RESOURCE_EXHAUSTED": 429, "INTERNAL": 500,
-               "UNAVAILABLE": 503}
+               "NOT_FOUND": 404, "ALREADY_EXISTS": 409, "FAILED_PRECONDITION": 409, "RESOURCE_EXHAUSTED": 429,
+               "INTERNAL": 500, "UNAVAILABLE": 503}
 PROBLEM_TYPE = "https://nbvh.dev/problems/"
 UPLOAD_READ = 1 << 20
 MULTIPART_SLACK = 64 << 10
@@ -83,7 +83,9 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
     @app.post("/v1/jobs", status_code=201, summary="Create a job by uploading an asset",
               description="Either multipart/form-data with a `file` part (plus optional `spec` JSON and "
                           "`root_file` fields), or the raw asset bytes as the body with `filename` (and optional "
-                          "`root_file`, `spec` JSON, `sha256`) as query parameters. The bytes are streamed to disk.")
+                          "`root_file`, `spec` JSON, `sha256`) as query parameters. The bytes are streamed to disk. "
+                          "An `Idempotency-Key` header (up to 128 of A-Z a-z 0-9 . _ : -) makes a retry safe: the "
+                          "same key with the same bytes and spec answers the job the first request created.")
     async def create_job(request: Request, filename: str = "", root_file: str = "", spec: str = "",
                          sha256: str = "") -> JSONResponse:
         who = tenant(request)
@@ -117,6 +119,8 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             header = pb.UploadHeader(spec=_parse_spec(spec), filename=filename, root_file=root_file, sha256=sha256,
                                      size=int(length) if length and length.isdigit() else 0)
             chunks = request.stream()
+        # The Idempotency-Key header (IETF httpapi draft) is the REST spelling of UploadHeader.request_id.
+        header.request_id = request.headers.get("idempotency-key", "")
         job = await core.create_job(who, header, chunks)
         return JSONResponse(to_json(job), status_code=201, headers={"Location": f"/v1/jobs/{job.id}"})
 

@@ -11,9 +11,9 @@ import grpc
 
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
-from nbvh.client.api.sync_client import TERMINAL_EVENTS, channel_options, credentials_for
+from nbvh.client.api.sync_client import SUBMIT_RETRIES, TERMINAL_EVENTS, channel_options, credentials_for
 from nbvh.client.digest import file_sha256
-from nbvh.client.api.upload import UploadProgress, make_spec, prepare_upload, request_stream
+from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 
@@ -44,14 +44,22 @@ class AsyncClient:
             raise from_rpc_error(exc) from None
 
     async def submit(self, asset: str | os.PathLike, spec: Optional[pb.JobSpec] = None, *, root_file: str = "",
-                     on_upload: Optional[UploadProgress] = None, **spec_fields) -> pb.Job:
+                     on_upload: Optional[UploadProgress] = None, request_id: Optional[str] = None,
+                     retries: int = SUBMIT_RETRIES, **spec_fields) -> pb.Job:
+        """As :meth:`Client.submit` (retried on UNAVAILABLE with the same request id)."""
         full_spec = make_spec(spec, **spec_fields)
+        request_id = request_id or new_request_id()
         with prepare_upload(asset, root_file) as upload:
-            try:
-                return await self._stub.CreateJob(request_stream(upload, full_spec, on_upload),
-                                                  metadata=self._metadata)
-            except grpc.RpcError as exc:
-                raise from_rpc_error(exc) from None
+            for attempt in range(retries + 1):
+                try:
+                    return await self._stub.CreateJob(request_stream(upload, full_spec, on_upload,
+                                                                     request_id=request_id),
+                                                      metadata=self._metadata)
+                except grpc.RpcError as exc:
+                    if exc.code() != grpc.StatusCode.UNAVAILABLE or attempt == retries:
+                        raise from_rpc_error(exc) from None
+                await asyncio.sleep(min(5.0, 0.5 * 2 ** attempt))
+        raise AssertionError("unreachable")
 
     async def get(self, job_id: str) -> pb.Job:
         return await self._call(self._stub.GetJob, pb.GetJobRequest(id=job_id))

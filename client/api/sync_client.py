@@ -11,11 +11,13 @@ import grpc
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
 from nbvh.client.digest import file_sha256
-from nbvh.client.api.upload import UploadProgress, make_spec, prepare_upload, request_stream
+from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 
 TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
+SUBMIT_RETRIES = 3
+"""How many times a submit is sent again after a connection failure (with the same request id)."""
 DownloadProgress = Callable[[int, int], None]
 MAX_MESSAGE = 8 << 20
 
@@ -62,13 +64,27 @@ class Client:
 
     # -- jobs ------------------------------------------------------------------------------------------------------
     def submit(self, asset: str | os.PathLike, spec: Optional[pb.JobSpec] = None, *, root_file: str = "",
-               on_upload: Optional[UploadProgress] = None, **spec_fields) -> pb.Job:
+               on_upload: Optional[UploadProgress] = None, request_id: Optional[str] = None,
+               retries: int = SUBMIT_RETRIES, **spec_fields) -> pb.Job:
         """Upload ``asset`` (a file, or a folder with ``root_file`` naming the asset in it) and create a job.
         ``spec_fields``: preset, max_bytes, target_flip, lods, nodes, table_log2, steps, seed, name, labels,
-        device."""
+        device.
+
+        The submission carries ``request_id`` (a new UUID when not given). When the connection fails (UNAVAILABLE)
+        the upload is sent again, up to ``retries`` times, with the same id, so a lost answer never makes a second
+        job: the server answers the job the first attempt created."""
         full_spec = make_spec(spec, **spec_fields)
+        request_id = request_id or new_request_id()
         with prepare_upload(asset, root_file) as upload:
-            return self._call(self._stub.CreateJob, request_stream(upload, full_spec, on_upload))
+            for attempt in range(retries + 1):
+                try:
+                    return self._call(self._stub.CreateJob,
+                                      request_stream(upload, full_spec, on_upload, request_id=request_id))
+                except ApiError as exc:
+                    if exc.status != "UNAVAILABLE" or attempt == retries:
+                        raise
+                    time.sleep(min(5.0, 0.5 * 2 ** attempt))
+        raise AssertionError("unreachable")
 
     def get(self, job_id: str) -> pb.Job:
         return self._call(self._stub.GetJob, pb.GetJobRequest(id=job_id))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import uuid
 import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -71,10 +72,15 @@ def prepare_upload(asset: str | os.PathLike, root_file: str = "") -> Iterator[Pr
     yield PreparedUpload(asset, asset.name, root_file, asset.stat().st_size, file_sha256(asset))
 
 
+def new_request_id() -> str:
+    """A submission's request id: a retry that repeats it gets the job the first attempt created."""
+    return uuid.uuid4().hex
+
+
 def request_stream(upload: PreparedUpload, spec: pb.JobSpec, on_progress: Optional[UploadProgress] = None,
-                   chunk_bytes: int = CHUNK_BYTES) -> Iterator[pb.CreateJobRequest]:
+                   chunk_bytes: int = CHUNK_BYTES, request_id: str = "") -> Iterator[pb.CreateJobRequest]:
     yield pb.CreateJobRequest(header=pb.UploadHeader(spec=spec, filename=upload.filename, root_file=upload.root_file,
-                                                     size=upload.size, sha256=upload.sha256))
+                                                     size=upload.size, sha256=upload.sha256, request_id=request_id))
     sent = 0
     with open(upload.path, "rb") as f:
         while block := f.read(chunk_bytes):

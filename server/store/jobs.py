@@ -52,6 +52,9 @@ jobs_table = sa.Table(
     sa.Column("root_file", sa.Text, nullable=False, default=""),
     sa.Column("last_seq", sa.Integer, nullable=False, default=0),
     sa.Column("data", sa.LargeBinary, nullable=False),
+    sa.Column("request_id", sa.String(128), nullable=True),
+    # A tenant's request ids are unique (NULLs, the submissions without one, are not compared).
+    sa.Index("ix_jobs_tenant_request_id", "tenant", "request_id", unique=True),
 )
 labels_table = sa.Table(
     "job_labels", metadata,
@@ -104,6 +107,10 @@ class TokenRow:
     revoked: Optional[float]
 
 
+class DuplicateRequest(Exception):
+    """Another job of the tenant holds this request id (two submissions with it raced)."""
+
+
 class NotFound(KeyError):
     pass
 
@@ -151,6 +158,21 @@ class JobStore:
 
     # -- jobs --------------------------------------------------------------------------------------------------
     def create(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent] = None) -> None:
+        """Insert the job (and its first event); raises :class:`DuplicateRequest` when its request id is taken."""
+        try:
+            self._insert(job, root_file, cache_key, first_event)
+        except sa.exc.IntegrityError:
+            if job.request_id and self.find_by_request(job.tenant, job.request_id) is not None:
+                raise DuplicateRequest(job.request_id) from None
+            raise
+
+    def find_by_request(self, tenant: str, request_id: str) -> Optional[pb.Job]:
+        with self.engine.connect() as db:
+            row = db.execute(sa.select(jobs_table.c.data).where(jobs_table.c.tenant == tenant,
+                                                                jobs_table.c.request_id == request_id)).first()
+        return pb.Job.FromString(row.data) if row else None
+
+    def _insert(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent]) -> None:
         with self._lock, self._writer.begin() as db:
             seq = 0
             if first_event is not None:
@@ -159,9 +181,9 @@ class JobStore:
                 first_event.job_id = job.id
             db.execute(jobs_table.insert().values(
                 id=job.id, tenant=job.tenant, state=job.state, create_time=job.create_time.ToNanoseconds() / 1e9,
-                end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None, cache_key=cache_key, asset_sha=job.asset_sha256,
-                bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
-                data=job.SerializeToString()))
+                end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None,
+                cache_key=cache_key, asset_sha=job.asset_sha256, bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
+                data=job.SerializeToString(), request_id=job.request_id or None))
             if job.spec.labels:
                 db.execute(labels_table.insert(), [{"job_id": job.id, "key": k, "value": v}
                                                    for k, v in job.spec.labels.items()])

@@ -156,6 +156,79 @@ def test_invalid_requests_carry_details(server, test_glb):
     assert "sha256" in err.value.details()
 
 
+def test_a_repeated_request_id_returns_the_first_job(server, tmp_path):
+    """A retried submit (same request id, same bytes and spec) answers the first job; reusing the id for
+    something else is refused; two submits with one id racing each other make one job."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    asset = write_test_glb(tmp_path / "retry.glb", seed=41)
+    other = write_test_glb(tmp_path / "other.glb", seed=42)
+    long = dict(preset="tiny", steps=100_000)
+    with Client(server.grpc_target) as client:
+        first = client.submit(asset, request_id="shot-0420:take-3", **long)
+        again = client.submit(asset, request_id="shot-0420:take-3", **long)
+        assert again.id == first.id and again.request_id == "shot-0420:take-3"
+        assert [j.id for j in client.list()].count(first.id) == 1
+        for changed, what in ((dict(asset=other), "asset bytes"), (dict(steps=99_999), "spec")):
+            with pytest.raises(ApiError) as err:
+                client.submit(changed.get("asset", asset), request_id="shot-0420:take-3",
+                              **{**long, **{k: v for k, v in changed.items() if k != "asset"}})
+            assert (err.value.status, err.value.reason) == ("ALREADY_EXISTS", "REQUEST_ID_REUSED")
+            assert first.id in err.value.message and what in err.value.message
+        with pytest.raises(ApiError) as err:
+            client.submit(asset, request_id="no spaces allowed", **long)
+        assert err.value.reason == "BAD_REQUEST_ID" and err.value.field_violations[0][0] == "header.request_id"
+        with ThreadPoolExecutor(4) as pool:
+            raced = list(pool.map(lambda _: client.submit(other, request_id="race-1", **long).id, range(4)))
+        assert len(set(raced)) == 1
+        before = {j.id for j in client.list()}
+        assert client.submit(asset, **long).id not in before  # no request id given: a new one each time
+        for job in client.list():
+            if not job.done:
+                client.cancel(job.id)
+        client.delete(first.id)  # a deleted job frees its request id
+        reborn = client.submit(asset, request_id="shot-0420:take-3", **long)
+        assert reborn.id != first.id
+        client.cancel(reborn.id)
+
+
+def test_submit_retries_until_the_server_answers(tmp_path):
+    """A submit sent while the server is not up yet (a restart, a rollout) is sent again with its request id."""
+    import socket
+    import threading
+
+    from nbvh.server.app import BackgroundServer
+
+    from service_fixtures import fast_config
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    asset = write_test_glb(tmp_path / "early.glb", seed=61)
+    result: dict = {}
+
+    def submit() -> None:
+        with Client(f"127.0.0.1:{port}") as client:
+            try:
+                result["job"] = client.submit(asset, preset="tiny", steps=100_000, retries=4)
+            except ApiError as exc:
+                result["error"] = exc
+
+    sender = threading.Thread(target=submit)
+    sender.start()
+    time.sleep(0.3)  # the first attempt has failed by now
+    with BackgroundServer(fast_config(tmp_path / "data", grpc_port=port, http_port=-1)) as server:
+        sender.join(timeout=60)
+        assert "error" not in result, result.get("error")
+        with Client(server.grpc_target) as client:
+            assert [j.id for j in client.list()] == [result["job"].id]
+            client.cancel(result["job"].id)
+    with Client(f"127.0.0.1:{port}") as client:  # nobody there at all: UNAVAILABLE once the retries are spent
+        with pytest.raises(ApiError) as err:
+            client.submit(asset, retries=1)
+        assert err.value.status == "UNAVAILABLE"
+
+
 def test_health_and_reflection(server):
     channel = grpc.insecure_channel(server.grpc_target)
     health = health_pb2_grpc.HealthStub(channel)

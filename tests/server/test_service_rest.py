@@ -159,3 +159,27 @@ def test_list_paging(server, tmp_path):
         assert {j.state for j in client.list()} == {5}  # CANCELLED
         metrics = httpx.get(f"{server.http_url}/metrics").text
         assert 'nbvh_jobs_finished_total{state="CANCELLED"} 5.0' in metrics
+
+
+def test_idempotency_key_makes_a_retried_upload_safe(server, tmp_path):
+    asset = write_test_glb(tmp_path / "key.glb", seed=51).read_bytes()
+    spec = json.dumps({"preset": "tiny", "steps": 100000})
+    with httpx.Client(base_url=server.http_url, timeout=60) as http:
+        def post(body: bytes, key: str, multipart: bool = False) -> httpx.Response:
+            headers = {"Idempotency-Key": key}
+            if multipart:
+                return http.post("/v1/jobs", files={"file": ("key.glb", body, "model/gltf-binary")},
+                                 data={"spec": spec}, headers=headers)
+            return http.post("/v1/jobs", params={"filename": "key.glb", "spec": spec}, content=body, headers=headers)
+
+        first = post(asset, "8d1f7a52-0b7e-4c55-9d0e-1f4b3f6c2a10")
+        assert first.status_code == 201, first.text
+        again = post(asset, "8d1f7a52-0b7e-4c55-9d0e-1f4b3f6c2a10", multipart=True)  # the same bytes, either way
+        assert again.status_code == 201 and again.json()["id"] == first.json()["id"]
+        assert again.headers["location"] == first.headers["location"]
+        assert first.json()["request_id"] == "8d1f7a52-0b7e-4c55-9d0e-1f4b3f6c2a10"
+        reused = post(asset[:-4] + b"\0\0\0\0", "8d1f7a52-0b7e-4c55-9d0e-1f4b3f6c2a10")
+        assert reused.status_code == 409 and reused.json()["code"] == "REQUEST_ID_REUSED", reused.text
+        bad = post(asset, "x" * 129)
+        assert bad.status_code == 400 and bad.json()["code"] == "BAD_REQUEST_ID"
+        assert http.post(f"/v1/jobs/{first.json()['id']}:cancel").status_code == 200

@@ -9,7 +9,7 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.core import ServiceError, parse_filter
 from nbvh.server.store.blobs import BlobNotFound, LocalBlobStore
-from nbvh.server.store.jobs import JobStore, NotFound, new_job_id, now_timestamp
+from nbvh.server.store.jobs import DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
 from nbvh.worker.jobs.spec import SpecError, spec_key, spec_to_config
 
 
@@ -127,3 +127,24 @@ def test_late_worker_events_never_move_a_job_backwards():
     transitions.retry(job, "worker lost")
     transitions.started(job)
     assert job.stage == pb.STAGE_IMPORTING and transitions.stage(job, "building_bvh") is not None
+
+
+def test_request_ids_are_unique_per_tenant(store):
+    first = make_job("a")
+    first.request_id = "req-1"
+    store.create(first, "", "k", first_event=transitions.queued(first))
+    clash = make_job("a")
+    clash.request_id = "req-1"
+    with pytest.raises(DuplicateRequest):
+        store.create(clash, "", "k", first_event=transitions.queued(clash))
+    with pytest.raises(NotFound):
+        store.get(clash.id)  # nothing of the refused job was written
+    elsewhere = make_job("b")
+    elsewhere.request_id = "req-1"  # another tenant's ids are its own
+    store.create(elsewhere, "", "k")
+    for _ in range(2):  # jobs without a request id never collide
+        store.create(make_job("a"), "", "k")
+    assert store.find_by_request("a", "req-1").id == first.id and store.find_by_request("b", "req-1").id == elsewhere.id
+    assert store.find_by_request("a", "req-2") is None
+    store.delete(first.id)
+    assert store.find_by_request("a", "req-1") is None

@@ -201,11 +201,13 @@ def test_replicas_starting_together_migrate_once(any_database):
 
 
 def test_database_made_before_migrations_is_adopted(any_database):
-    # What JobStore did before it had migrations: create_all, no version table.
+    # What JobStore did before it had migrations: create_all of the schema of then (revision 0001's), and no
+    # version table.
+    migrate.upgrade(any_database, migrate.INITIAL_REVISION)
     engine = sa.create_engine(any_database)
     try:
-        metadata.create_all(engine)
         with engine.begin() as conn:
+            conn.execute(sa.text("DROP TABLE alembic_version"))
             conn.execute(sa.text("INSERT INTO api_tokens (id, tenant, token_hash, description, created) "
                                  "VALUES ('old', 'studio', :h, '', 1.0)"), {"h": "f" * 64})
     finally:
@@ -226,3 +228,29 @@ def test_unknown_newer_revision_is_refused(any_database):
         engine.dispose()
     with pytest.raises(RuntimeError, match="9999"):
         JobStore(any_database)
+
+
+def test_upgrade_to_request_ids_keeps_existing_jobs(any_database):
+    """A database at revision 0001 with jobs in it: opening the store adds the request ids (0002); old jobs have
+    none, and new ones can use them."""
+    migrate.upgrade(any_database, "0001")
+    old = pb.Job(id=new_job_id(), tenant="studio", state=pb.SUCCEEDED, asset_sha256="a" * 64)
+    old.create_time.CopyFrom(now_timestamp())
+    engine = sa.create_engine(any_database)
+    try:
+        with engine.begin() as conn:
+            conn.execute(sa.text("INSERT INTO jobs (id, tenant, state, create_time, cache_key, asset_sha, root_file, "
+                                 "last_seq, data) VALUES (:id, 'studio', :state, 1.0, 'k', :sha, '', 0, :data)"),
+                         {"id": old.id, "state": pb.SUCCEEDED, "sha": "a" * 64, "data": old.SerializeToString()})
+    finally:
+        engine.dispose()
+    store = JobStore(any_database)
+    try:
+        assert migrate.current_revision(any_database) == migrate.head_revision() == "0002"
+        assert store.get(old.id).asset_sha256 == "a" * 64 and store.find_by_request("studio", "") is None
+        new = pb.Job(id=new_job_id(), tenant="studio", asset_sha256="b" * 64, request_id="r-1")
+        new.create_time.CopyFrom(now_timestamp())
+        store.create(new, "", "k2")
+        assert store.find_by_request("studio", "r-1").id == new.id
+    finally:
+        store.close()

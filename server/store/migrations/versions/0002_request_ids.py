@@ -1,0 +1,30 @@
+"""Request ids: a client-chosen id per submission, unique per tenant, so a retried submit returns its first job.
+
+Revision ID: 0002
+Revises: 0001
+Create Date: 2026-12-12
+"""
+from __future__ import annotations
+
+from typing import Sequence, Union
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "0002"
+down_revision: Union[str, Sequence[str], None] = "0001"
+branch_labels: Union[str, Sequence[str], None] = None
+depends_on: Union[str, Sequence[str], None] = None
+
+
+def upgrade() -> None:
+    # Nullable and without a default: existing jobs had no request id, and NULLs never collide in the index.
+    op.add_column("jobs", sa.Column("request_id", sa.String(128), nullable=True))
+    op.create_index("ix_jobs_tenant_request_id", "jobs", ["tenant", "request_id"], unique=True)
+
+
+def downgrade() -> None:
+    op.drop_index("ix_jobs_tenant_request_id", table_name="jobs")
+    # Batch mode: SQLite rebuilds the table where it cannot drop a column in place.
+    with op.batch_alter_table("jobs") as batch:
+        batch.drop_column("request_id")
