@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 import os
 import re
 import tempfile
@@ -16,6 +17,7 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
 from nbvh.server.events import EventHub
+from nbvh.server.followers import RESOLVE_INTERVAL_S, resolve_followers
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
 from nbvh.server.store.blobs import LocalBlobStore
@@ -27,6 +29,7 @@ from nbvh.worker.jobs.spec import SpecError, spec_key, validate_spec
 TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
 WATCH_POLL_S = 2.0
 DOWNLOAD_CHUNK = 1 << 20
+log = logging.getLogger("nbvh.server.core")
 MAX_PAGE_SIZE = 500
 REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 
@@ -87,16 +90,19 @@ class ServiceCore:
         # Digests of uploads between "stored" and "job recorded": no delete or sweep may remove them meanwhile.
         self._pending_digests: dict[str, int] = {}
         self._cleanup_task: Optional[asyncio.Task] = None
+        self._follow_task: Optional[asyncio.Task] = None
 
     async def start(self) -> None:
         await self.hub.start()
         await self.dispatcher.start()
         if self.config.retention_s > 0:
             self._cleanup_task = asyncio.create_task(self._cleanup_loop())
+        self._follow_task = asyncio.create_task(self._follow_loop())
 
     async def stop(self) -> None:
-        if self._cleanup_task:
-            self._cleanup_task.cancel()
+        for task in (self._cleanup_task, self._follow_task):
+            if task:
+                task.cancel()
         await self.dispatcher.stop()
         await self.hub.stop()
         self.store.close()
@@ -148,7 +154,7 @@ class ServiceCore:
                 except DuplicateRequest:  # the same request_id, sent twice at once: the other one got there first
                     earlier = await asyncio.to_thread(self.store.find_by_request, tenant, header.request_id)
                     return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
-                if job.state == pb.QUEUED:
+                if job.state == pb.QUEUED and not job.follows:
                     self.dispatcher.submit(job.id)
                 return job
             finally:
@@ -251,9 +257,12 @@ class ServiceCore:
             self.metrics.observe_event(event)
             self.metrics.submitted.labels(cached="true").inc()
             return job
+        leader = self.store.find_in_flight(tenant, cache_key)
+        if leader is not None:
+            job.follows = leader.id  # trains only if that job ends without a bundle (see followers.py)
         event = transitions.queued(job)
         self.store.create(job, header.root_file, cache_key, first_event=event)
-        self.metrics.submitted.labels(cached="false").inc()
+        self.metrics.submitted.labels(cached="following" if leader is not None else "false").inc()
         return job
 
     # -- read --------------------------------------------------------------------------------------------------------
@@ -373,6 +382,25 @@ class ServiceCore:
             raise ServiceError("NOT_FOUND", f"job {job_id} has no report (reports exist for succeeded jobs)",
                                "REPORT_NOT_FOUND")
         return report
+
+    # -- followers ---------------------------------------------------------------------------------------------------
+    async def _follow_loop(self) -> None:
+        while True:
+            await asyncio.sleep(RESOLVE_INTERVAL_S)
+            try:
+                for job_id in await asyncio.to_thread(resolve_followers, self.store, self.blobs, self._change):
+                    self.dispatcher.submit(job_id)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # the database may be briefly away: try again next round
+                log.warning("settling jobs that wait for identical ones failed", exc_info=True)
+
+    def _change(self, job_id: str, mutate) -> Optional[pb.JobEvent]:
+        _, event = self.store.update(job_id, mutate)
+        if event is not None:
+            self.hub.notify(job_id)
+            self.metrics.observe_event(event)
+        return event
 
     # -- retention ---------------------------------------------------------------------------------------------------
     async def _cleanup_loop(self) -> None:

@@ -10,7 +10,8 @@ class ServiceMetrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
-        self.submitted = Counter("nbvh_jobs_submitted", "Jobs accepted, by whether the bundle came from the cache",
+        self.submitted = Counter("nbvh_jobs_submitted", "Jobs accepted, by whether the bundle came from the cache "
+                                 "(true), will come from an identical job in flight (following) or is trained (false)",
                                  ["cached"], registry=r)
         self.rejected = Counter("nbvh_uploads_rejected", "Uploads refused, by reason code", ["code"], registry=r)
         self.finished = Counter("nbvh_jobs_finished", "Jobs that reached a terminal state", ["state"], registry=r)

@@ -27,8 +27,19 @@ def _event(kind: int, job: pb.Job, message: str = "") -> pb.JobEvent:
 
 
 def queued(job: pb.Job) -> pb.JobEvent:
-    job.state, job.stage, job.message = pb.QUEUED, pb.STAGE_QUEUED, "queued"
-    return _event(pb.EVENT_QUEUED, job, "queued")
+    job.state, job.stage = pb.QUEUED, pb.STAGE_QUEUED
+    job.message = (f"queued: waiting for job {job.follows}, which compresses the same asset with the same spec"
+                   if job.follows else "queued")
+    return _event(pb.EVENT_QUEUED, job, job.message)
+
+
+def follow(job: pb.Job, leader_id: str, message: str) -> Optional[pb.JobEvent]:
+    """A follower whose job ended without a bundle: wait for ``leader_id`` instead, or ("") train itself."""
+    if job.state != pb.QUEUED or job.done:
+        return None
+    job.follows = leader_id
+    job.message = message
+    return _event(pb.EVENT_STAGE, job, message)
 
 
 def started(job: pb.Job) -> pb.JobEvent:

@@ -185,7 +185,7 @@ class CeleryDispatcher:
         assigned = {}
 
         def assign(job: pb.Job) -> None:
-            if job.state == pb.QUEUED and not job.run_id:
+            if job.state == pb.QUEUED and not job.run_id and not job.follows:  # followers wait (followers.py)
                 job.run_id = assigned["run"] = next_run_id("")
         try:
             await asyncio.to_thread(self.store.update, job_id, assign)
@@ -433,7 +433,7 @@ class CeleryDispatcher:
         long that its presigned URLs could expire during the job is replaced by a fresh one (a new run, so the
         old message is dropped as stale when a worker takes it)."""
         jobs = await asyncio.to_thread(self.store.jobs_in_states, [pb.QUEUED], time.time() - RESEND_AFTER_S)
-        unassigned = [j for j in jobs if not j.run_id]
+        unassigned = [j for j in jobs if not j.run_id and not j.follows]
         assigned = [j for j in jobs if j.run_id]
         keys = [sent_key(j.run_id) for j in assigned] + [claim_key(j.run_id) for j in assigned]
         replies = await self.redis.mget(keys) if assigned else []

@@ -68,8 +68,9 @@ class LocalDispatcher:
     async def start(self) -> None:
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self._recover()
-        for job_id in self.store.ids_in_states([pb.QUEUED]):
-            self._queue.put_nowait(job_id)
+        for job in self.store.jobs_in_states([pb.QUEUED]):
+            if not job.follows:  # a follower waits for its leader's outcome (followers.py), not for a slot
+                self._queue.put_nowait(job.id)
         self.metrics.queue_depth.set(self._queue.qsize())
         self._tasks = [asyncio.create_task(self._slot(i), name=f"nbvh-slot-{i}") for i in range(self.slots)]
 

@@ -53,6 +53,7 @@ jobs_table = sa.Table(
     sa.Column("last_seq", sa.Integer, nullable=False, default=0),
     sa.Column("data", sa.LargeBinary, nullable=False),
     sa.Column("request_id", sa.String(128), nullable=True),
+    sa.Column("follows", sa.String(40), nullable=True, index=True),
     # A tenant's request ids are unique (NULLs, the submissions without one, are not compared).
     sa.Index("ix_jobs_tenant_request_id", "tenant", "request_id", unique=True),
 )
@@ -183,7 +184,7 @@ class JobStore:
                 id=job.id, tenant=job.tenant, state=job.state, create_time=job.create_time.ToNanoseconds() / 1e9,
                 end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None,
                 cache_key=cache_key, asset_sha=job.asset_sha256, bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
-                data=job.SerializeToString(), request_id=job.request_id or None))
+                data=job.SerializeToString(), request_id=job.request_id or None, follows=job.follows or None))
             if job.spec.labels:
                 db.execute(labels_table.insert(), [{"job_id": job.id, "key": k, "value": v}
                                                    for k, v in job.spec.labels.items()])
@@ -213,6 +214,7 @@ class JobStore:
             event = mutate(job)
             seq = row.last_seq
             values = dict(state=job.state, bundle_sha=job.bundle.sha256 or None, data=job.SerializeToString(),
+                          follows=job.follows or None,
                           end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None)
             if event is not None:
                 seq += 1
@@ -258,6 +260,23 @@ class JobStore:
             q = q.where(jobs_table.c.create_time < created_before)
         with self.engine.connect() as db:
             rows = db.execute(q.order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
+        return [pb.Job.FromString(r.data) for r in rows]
+
+    def find_in_flight(self, tenant: str, cache_key: str) -> Optional[pb.Job]:
+        """The oldest queued or running job of the tenant with this cache key that trains itself (follows none)."""
+        with self.engine.connect() as db:
+            row = db.execute(sa.select(jobs_table.c.data).where(
+                jobs_table.c.tenant == tenant, jobs_table.c.cache_key == cache_key,
+                jobs_table.c.state.in_(list(ACTIVE_STATES)), jobs_table.c.follows.is_(None))
+                .order_by(jobs_table.c.create_time, jobs_table.c.id).limit(1)).first()
+        return pb.Job.FromString(row.data) if row else None
+
+    def queued_followers(self) -> list[pb.Job]:
+        """Queued jobs waiting for an identical job, oldest first (an indexed query: cheap to poll)."""
+        with self.engine.connect() as db:
+            rows = db.execute(sa.select(jobs_table.c.data).where(jobs_table.c.follows.is_not(None),
+                                                                 jobs_table.c.state == pb.QUEUED)
+                              .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
         return [pb.Job.FromString(r.data) for r in rows]
 
     def count_active(self, tenant: str) -> int:

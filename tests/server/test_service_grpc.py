@@ -82,6 +82,47 @@ def test_identical_submission_returns_the_bundle_at_once(server, test_glb, tmp_p
         client.cancel(other.id)
 
 
+def test_identical_submissions_in_flight_train_once(server, tmp_path):
+    asset = write_test_glb(tmp_path / "twice.glb", seed=71)
+    with Client(server.grpc_target) as client:
+        leader = client.submit(asset, **TINY_SPEC)
+        follower = client.submit(asset, **TINY_SPEC, name="the same prop, another shot")
+        assert follower.follows == leader.id and follower.state == pb.QUEUED and leader.id in follower.message
+        done = client.wait(follower.id, timeout_s=300)
+        trained = client.get(leader.id)
+        assert trained.state == pb.SUCCEEDED and not trained.cached and trained.attempts == 1
+        assert done.state == pb.SUCCEEDED and done.cached and done.attempts == 0  # never ran a worker
+        assert done.bundle.sha256 == trained.bundle.sha256 and done.spec.display_name == "the same prop, another shot"
+        assert [e.type for e in client.watch(follower.id)] == [pb.EVENT_QUEUED, pb.EVENT_DONE]
+        assert client.report(follower.id).metrics_json == client.report(leader.id).metrics_json
+
+
+def test_when_the_leader_ends_without_a_bundle_its_oldest_follower_trains(server, tmp_path):
+    asset = write_test_glb(tmp_path / "shared.glb", seed=72)
+    long = dict(preset="tiny", steps=100_000)
+
+    def until(predicate, what: str, timeout: float = 60.0) -> pb.Job:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if (found := predicate()) is not None:
+                return found
+            time.sleep(0.05)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    with Client(server.grpc_target) as client:
+        leader = client.submit(asset, **long)
+        second, third = client.submit(asset, **long), client.submit(asset, **long)
+        assert second.follows == third.follows == leader.id
+        client.cancel(leader.id)
+        running = until(lambda: j if (j := client.get(second.id)).state == pb.RUNNING else None, "the follower to run")
+        assert running.follows == "" and running.attempts == 1
+        assert until(lambda: j if (j := client.get(third.id)).follows == second.id else None,
+                     "the last follower to follow the new leader").state == pb.QUEUED
+        client.delete(second.id)  # deleted, not just failed: the last one trains itself too
+        until(lambda: j if (j := client.get(third.id)).state == pb.RUNNING else None, "the last follower to run")
+        client.cancel(third.id)
+
+
 def test_cancel_mid_training(server, tmp_path):
     asset = write_test_glb(tmp_path / "long.glb", seed=7)
     with Client(server.grpc_target) as client:

@@ -1,4 +1,7 @@
-"""Request ids: a client-chosen id per submission, unique per tenant, so a retried submit returns its first job.
+"""Request ids and followers.
+
+``request_id``: a client-chosen id per submission, unique per tenant, so a retried submit returns its first job.
+``follows``: the in-flight job an identical submission waits for instead of training again.
 
 Revision ID: 0002
 Revises: 0001
@@ -21,10 +24,14 @@ def upgrade() -> None:
     # Nullable and without a default: existing jobs had no request id, and NULLs never collide in the index.
     op.add_column("jobs", sa.Column("request_id", sa.String(128), nullable=True))
     op.create_index("ix_jobs_tenant_request_id", "jobs", ["tenant", "request_id"], unique=True)
+    op.add_column("jobs", sa.Column("follows", sa.String(40), nullable=True))
+    op.create_index("ix_jobs_follows", "jobs", ["follows"])
 
 
 def downgrade() -> None:
+    op.drop_index("ix_jobs_follows", table_name="jobs")
     op.drop_index("ix_jobs_tenant_request_id", table_name="jobs")
     # Batch mode: SQLite rebuilds the table where it cannot drop a column in place.
     with op.batch_alter_table("jobs") as batch:
+        batch.drop_column("follows")
         batch.drop_column("request_id")
