@@ -153,6 +153,9 @@ class ServiceCore:
                     job = await asyncio.to_thread(self._register, tenant, header, digest, size)
                 except DuplicateRequest:  # the same request_id, sent twice at once: the other one got there first
                     earlier = await asyncio.to_thread(self.store.find_by_request, tenant, header.request_id)
+                    if earlier is None:  # and was deleted in between
+                        raise ServiceError("UNAVAILABLE", "a concurrent submission with this request_id was just "
+                                           "deleted; send it again", "REQUEST_ID_RACE") from None
                     return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
                 if job.state == pb.QUEUED and not job.follows:
                     self.dispatcher.submit(job.id)

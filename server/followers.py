@@ -45,7 +45,12 @@ def resolve_followers(store: JobStore, blobs: BlobStore, update: Update) -> list
             for follower in followers:
                 update(follower.id, _take_bundle(leader))
             continue
-        how = "was deleted" if leader is None else f"ended {pb.JobState.Name(leader.state)} without a bundle"
+        if leader is None:
+            how = "was deleted"
+        elif leader.state == pb.SUCCEEDED:
+            how = "succeeded but its bundle is gone (retention)"
+        else:
+            how = f"ended {pb.JobState.Name(leader.state)} without a bundle"
         first, rest = followers[0], followers[1:]
         if update(first.id, _follow(leader_id, "", f"job {leader_id} {how}; this job trains itself")) is not None:
             dispatch.append(first.id)

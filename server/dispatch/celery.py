@@ -141,6 +141,7 @@ class CeleryDispatcher:
         self.consumer = f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
         self._tasks: list[asyncio.Task] = []
         self._missing_since: dict[str, float] = {}  # run id -> when its claim was first seen missing
+        self._sending: set[str] = set()  # run ids whose message this replica is sending now
         self._redis_ok = False
 
     @property
@@ -195,7 +196,17 @@ class CeleryDispatcher:
             await self._send(job_id, assigned["run"])
 
     async def _send(self, job_id: str, run_id: str) -> None:
-        """Send the task message of run ``run_id`` if it is still the job's run."""
+        """Send the task message of run ``run_id`` if it is still the job's run (and not being sent right now by
+        this replica: a retry's send and the watchdog's resend scan can meet)."""
+        if run_id in self._sending:
+            return
+        self._sending.add(run_id)
+        try:
+            await self._send_now(job_id, run_id)
+        finally:
+            self._sending.discard(run_id)
+
+    async def _send_now(self, job_id: str, run_id: str) -> None:
         try:
             job = await asyncio.to_thread(self.store.get, job_id)
             if job.state != pb.QUEUED or job.run_id != run_id:

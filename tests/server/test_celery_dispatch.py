@@ -187,6 +187,10 @@ def test_watchdog_sends_again_what_was_never_confirmed_sent(broker, tmp_path):
         await replica._check_queued()
         assert sent_runs(r) == [replica.store.get(old).run_id]
         assert r.exists(sent_key(replica.store.get(old).run_id))
+        # A retry's send and the resend scan meeting on one replica send the message once.
+        r.delete("cpu")
+        await asyncio.gather(*(replica._send(old, replica.store.get(old).run_id) for _ in range(2)))
+        assert sent_runs(r) == [replica.store.get(old).run_id]
         await replica.redis.aclose()
         replica.store.close()
 
