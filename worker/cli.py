@@ -197,7 +197,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from nbvh.worker.jobs.remote import WorkerSettings
 
     serve(WorkerSettings.from_env(broker_url=args.broker_url, queues=args.queues, threads=args.threads,
-                                  scratch_dir=args.scratch_dir, name=args.name))
+                                  scratch_dir=args.scratch_dir, name=args.name, warm_runner=args.warm_runner))
     return 0
 
 
@@ -247,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="CPU threads per job (env NBVH_WORKER_THREADS; 0 = all)")
     p.add_argument("--scratch-dir", type=Path, help="job scratch folder (env NBVH_WORKER_SCRATCH_DIR)")
     p.add_argument("--name", help="worker name (default host-pid)")
+    p.add_argument("--warm-runner", action=argparse.BooleanOptionalAction, default=None,
+                   help="fork jobs from a process with torch imported (default; env NBVH_WORKER_WARM_RUNNER), or "
+                        "start a fresh interpreter per job (--no-warm-runner)")
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -53,6 +53,10 @@ def serve(settings) -> None:
     for noisy in ("httpx", "httpcore"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     settings.scratch_dir.mkdir(parents=True, exist_ok=True)
+    if settings.warm_runner:
+        from nbvh.worker.jobs.remote import warm_runner
+
+        warm_runner()  # the fork server imports torch and the engine now, not during the first job
     app = make_app(settings.broker_url)
     queues = [q.strip() for q in settings.queues.split(",") if q.strip()]
     unknown = set(queues) - set(QUEUES)

@@ -29,7 +29,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import redis
 
@@ -37,6 +37,9 @@ from nbvh.client.digest import file_sha256
 from nbvh.worker.jobs import transport
 from nbvh.worker.jobs.events import DONE, FAILED, parse_event_line
 from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, PARENT_PID_VARIABLE, JobFiles, log_tail
+
+if TYPE_CHECKING:
+    from nbvh.worker.jobs.warm import WarmRunner
 
 log = logging.getLogger("nbvh.worker.remote")
 EVENTS_STREAM = "nbvh:events"
@@ -91,15 +94,25 @@ class WorkerSettings:
     """A claim not refreshed for this long expires: the service then treats this worker as lost."""
     name: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}")
     """Worker name in claims and events."""
+    warm_runner: bool = True
+    """Fork each job from a process that imported torch and the engine once (``warm.py``) instead of starting a
+    fresh ``nbvh-worker run-job`` interpreter (1.5 to 2.5 s of imports per job)."""
 
     @classmethod
     def from_env(cls, **overrides: Any) -> "WorkerSettings":
         settings = cls()
-        for f in ("broker_url", "queues", "threads", "scratch_dir", "heartbeat_s", "claim_ttl_s", "name"):
+        for f in ("broker_url", "queues", "threads", "scratch_dir", "heartbeat_s", "claim_ttl_s", "name",
+                  "warm_runner"):
             raw = os.environ.get(f"NBVH_WORKER_{f.upper()}")
             if raw is not None:
                 current = getattr(settings, f)
-                setattr(settings, f, type(current)(raw) if not isinstance(current, Path) else Path(raw))
+                if isinstance(current, bool):
+                    value: Any = raw.strip().lower() in ("1", "true", "yes", "on")
+                elif isinstance(current, Path):
+                    value = Path(raw)
+                else:
+                    value = type(current)(raw)
+                setattr(settings, f, value)
         for key, value in overrides.items():
             if value is not None:
                 setattr(settings, key, value)
@@ -229,13 +242,7 @@ def _run(job: RemoteJob, settings: WorkerSettings, job_dir: Path, events: EventP
     transport.fetch(job.asset_url, upload, job.asset_sha256)
     JobFiles(job_id=job.job_id, upload=str(upload), filename=job.filename, spec_json=job.spec_json,
              root_file=job.root_file, threads=settings.threads, preview=job.preview, limits=job.limits).save(job_dir)
-    read_fd, write_fd = os.pipe()
-    with open(job_dir / "worker.log", "ab") as log_file:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd", str(write_fd)],
-            stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
-    os.close(write_fd)
+    process, read_fd = _start_job_process(job_dir, settings)
     heartbeat.process = process
     final: dict = {}
     with os.fdopen(read_fd, "r", encoding="utf-8", errors="replace") as lines:
@@ -260,6 +267,35 @@ def _run(job: RemoteJob, settings: WorkerSettings, job_dir: Path, events: EventP
     how = f"killed by signal {signal.Signals(-rc).name}" if rc < 0 else f"exited with status {rc}"
     events.emit("crashed", message=f"the job process {how}; last log lines:\n{log_tail(job_dir)}")
     return "crashed"
+
+
+_warm: Optional["WarmRunner"] = None
+
+
+def warm_runner() -> "WarmRunner":
+    """The worker's fork server (started, with its imports, on first use; ``serve`` starts it up front)."""
+    global _warm
+    if _warm is None:
+        from nbvh.worker.jobs.warm import WarmRunner
+
+        _warm = WarmRunner()
+        _warm.warm_up()
+    return _warm
+
+
+def _start_job_process(job_dir: Path, settings: WorkerSettings):
+    """The job's process (forked warm, or a fresh ``run-job`` interpreter) and the read end of its events."""
+    if settings.warm_runner:
+        job = warm_runner().start(job_dir, job_dir / "worker.log")
+        return job, job.events_fd
+    read_fd, write_fd = os.pipe()
+    with open(job_dir / "worker.log", "ab") as log_file:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd", str(write_fd)],
+            stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
+            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
+    os.close(write_fd)
+    return process, read_fd
 
 
 def _upload_results(job: RemoteJob, job_dir: Path, final: dict, events: EventPublisher) -> str:
