@@ -16,7 +16,7 @@ from typing import AsyncIterator, Optional
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
-from nbvh.server.events import EventHub
+from nbvh.server.events import EventHub, record_change
 from nbvh.server.followers import RESOLVE_INTERVAL_S, resolve_followers
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
@@ -321,9 +321,8 @@ class ServiceCore:
                 job = self.store.get(job_id)
             return job
         # Queued (or between dequeue and spawn: the dispatcher checks for this after spawning).
-        job, event = self.store.update(job_id, lambda j: None if j.done else transitions.cancelled(j, reason))
-        self.hub.notify(job_id)
-        self.metrics.observe_event(event)
+        job, _ = record_change(self.store, self.hub, self.metrics, job_id,
+                               lambda j: None if j.done else transitions.cancelled(j, reason))
         return job
 
     async def delete(self, tenant: str, job_id: str) -> None:
@@ -399,11 +398,7 @@ class ServiceCore:
                 log.warning("settling jobs that wait for identical ones failed", exc_info=True)
 
     def _change(self, job_id: str, mutate) -> Optional[pb.JobEvent]:
-        _, event = self.store.update(job_id, mutate)
-        if event is not None:
-            self.hub.notify(job_id)
-            self.metrics.observe_event(event)
-        return event
+        return record_change(self.store, self.hub, self.metrics, job_id, mutate)[1]
 
     # -- retention ---------------------------------------------------------------------------------------------------
     async def _cleanup_loop(self) -> None:

@@ -4,6 +4,17 @@ from __future__ import annotations
 
 import asyncio
 from collections import defaultdict
+from typing import Callable, Optional
+
+
+def record_change(store, hub, metrics, job_id: str, mutate: Callable) -> tuple:
+    """``store.update(job_id, mutate)``, then wake the job's watchers and count the event when there is one: what
+    every path that changes a job (core, dispatchers, followers) does. Returns (job, event or None)."""
+    job, event = store.update(job_id, mutate)
+    if event is not None:
+        hub.notify(job_id)
+        metrics.observe_event(event)
+    return job, event
 
 
 class EventHub:

@@ -36,6 +36,7 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
 from nbvh.server.dispatch.local import bundle_info
+from nbvh.server.events import record_change
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import media_type
 from nbvh.server.store.blobs import BlobStore
@@ -170,30 +171,32 @@ class CeleryDispatcher:
         await self.redis.aclose()
 
     def _update(self, job_id: str, mutate) -> tuple[pb.Job, Optional[pb.JobEvent]]:
-        job, event = self.store.update(job_id, mutate)
-        if event is not None:
-            self.hub.notify(job_id)
-            self.metrics.observe_event(event)
-        return job, event
+        return record_change(self.store, self.hub, self.metrics, job_id, mutate)
 
     # -- dispatch ----------------------------------------------------------------------------------------------------
     def submit(self, job_id: str) -> None:
         asyncio.get_running_loop().create_task(self._first_run(job_id))
 
     async def _first_run(self, job_id: str) -> None:
-        """Give a queued job that has no run yet its run id, then send it. Whoever loses the race to assign it
-        (another replica's watchdog) leaves the send to the winner."""
-        assigned = {}
+        await self._next_run(job_id, current="")
+
+    async def _next_run(self, job_id: str, current: str) -> None:
+        """Give a queued job that is still on run ``current`` ("" for none yet: its first) a new run and send it.
+        Whoever loses the race to assign it (another replica's watchdog) leaves the send to the winner."""
+        new_run = next_run_id(current)
 
         def assign(job: pb.Job) -> None:
-            if job.state == pb.QUEUED and not job.run_id and not job.follows:  # followers wait (followers.py)
-                job.run_id = assigned["run"] = next_run_id("")
+            if job.state == pb.QUEUED and job.run_id == current and not job.follows:  # followers wait
+                job.run_id = new_run
         try:
-            await asyncio.to_thread(self.store.update, job_id, assign)
+            job, _ = await asyncio.to_thread(self.store.update, job_id, assign)
         except NotFound:
             return
-        if "run" in assigned:
-            await self._send(job_id, assigned["run"])
+        if job.run_id == new_run:
+            if current:
+                log.info("job %s: run %s replaces %s (its message waited past the URL refresh age)", job_id, new_run,
+                         current)
+            await self._send(job_id, new_run)
 
     async def _send(self, job_id: str, run_id: str) -> None:
         """Send the task message of run ``run_id`` if it is still the job's run (and not being sent right now by
@@ -456,15 +459,4 @@ class CeleryDispatcher:
             if confirmation is None:
                 await self._send(job.id, job.run_id)
             elif claim is None and sent_time(confirmation) < stale_before:
-                await self._refresh(job.id, job.run_id)
-
-    async def _refresh(self, job_id: str, run_id: str) -> None:
-        new_run = next_run_id(run_id)
-
-        def supersede(job: pb.Job) -> None:
-            if job.state == pb.QUEUED and job.run_id == run_id:
-                job.run_id = new_run
-        job, _ = await asyncio.to_thread(self.store.update, job_id, supersede)
-        if job.run_id == new_run:
-            log.info("job %s waited in its queue past the URL refresh age: run %s replaces %s", job_id, new_run, run_id)
-            await self._send(job_id, new_run)
+                await self._next_run(job.id, current=job.run_id)

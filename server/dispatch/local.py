@@ -21,7 +21,7 @@ from typing import Optional
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
-from nbvh.server.events import EventHub
+from nbvh.server.events import EventHub, record_change
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import store_report_files
 from nbvh.server.store.blobs import BlobStore
@@ -138,11 +138,7 @@ class LocalDispatcher:
                     pass
 
     def _update(self, job_id: str, mutate) -> pb.Job:
-        job, event = self.store.update(job_id, mutate)
-        if event is not None:
-            self.hub.notify(job_id)
-            self.metrics.observe_event(event)
-        return job
+        return record_change(self.store, self.hub, self.metrics, job_id, mutate)[0]
 
     async def _run(self, job_id: str) -> None:
         try:
