@@ -153,7 +153,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """Renders and metrics of a bundle against its original (or of a hybrid scene against all-triangles)."""
     from nbvh.worker.fidelity.report import EvalConfig, evaluate_bundle, evaluate_scene
 
-    config = EvalConfig(views=args.views, width=args.width, height=args.height, cameras=args.cameras,
+    config = EvalConfig(views=args.views, width=args.width, height=args.height, framing=args.framing,
+                        fill=args.fill, cameras=args.cameras,
                         baseline=not args.no_baseline, lod=args.lod)
     log = (lambda m: None) if args.quiet else (lambda m: console.print(m))
     if args.scene:
@@ -221,10 +222,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", type=Path, nargs="?")
     p.add_argument("--scene", type=Path, help="hybrid scene JSON (bundles + triangle assets) instead")
     p.add_argument("--out", type=Path, required=True, help="folder for EXRs, PNGs and metrics.json")
-    p.add_argument("--cameras", type=Path, help="JSON list of cameras (default: an orbit framing the asset)")
-    p.add_argument("--views", type=int, default=4, help="orbit cameras")
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--cameras", type=Path, help="JSON list of cameras (default: --views cameras framing the asset)")
+    from nbvh.worker.fidelity.report import EvalConfig  # the renderer's imports only when the CLI is built
+
+    eval_docs = field_docs(EvalConfig)
+    p.add_argument("--views", type=int, default=EvalConfig.views, help=eval_docs["views"])
+    p.add_argument("--width", type=int, default=EvalConfig.width, help=eval_docs["width"])
+    p.add_argument("--height", type=int, default=EvalConfig.height, help=eval_docs["height"])
+    p.add_argument("--framing", choices=["fill", "orbit"], default=EvalConfig.framing, help=eval_docs["framing"])
+    p.add_argument("--fill", type=float, default=EvalConfig.fill, help=eval_docs["fill"])
     p.add_argument("--lod", type=int, help="level of detail (default finest)")
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")

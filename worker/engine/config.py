@@ -113,7 +113,7 @@ class TargetConfig:
     """Steps between two validation checks of ``target_flip`` (after the cut is frozen)."""
     validation_views: int = 3
     """Orbit cameras of the validation renders (also the quality report in the manifest)."""
-    validation_width: int = 192
+    validation_width: int = 256
     """Width of the validation renders."""
     validation_height: int = 144
     """Height of the validation renders."""

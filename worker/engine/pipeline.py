@@ -1,6 +1,7 @@
 """The compression job: import -> full BVH -> Embree oracle -> training -> bundle -> accuracy on held-out rays."""
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -66,14 +67,14 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
     folder). ``config.targets`` may ask for a byte budget and/or a FLIP target."""
     from nbvh.worker.engine.budget import fit_to_budget
+    from nbvh.worker.fidelity.render import framing_points
     from nbvh.worker.fidelity.validation import ValidationRenders
 
     stage = stage or (lambda _name: None)
     targets = config.targets
     budget_note = ""
-    if targets.max_bytes:
-        choice = fit_to_budget(config, targets.max_bytes)
-        config, budget_note = choice.config, choice.reason
+    if targets.max_bytes:  # fail fast, before the import, when no bundle can be that small
+        fit_to_budget(config, targets.max_bytes)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     stage("importing")
@@ -94,8 +95,12 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
         "in_memory_bytes": original, "meters_per_unit": report.meters_per_unit, "up_axis": report.up_axis,
         "import_warnings": list(report.warnings),
     }
+    if targets.max_bytes:  # now the full BVH's size (the most nodes a cut can have) and the manifest's are known
+        choice = fit_to_budget(config, targets.max_bytes, full_bvh_nodes=bvh.node_count,
+                               source_bytes=len(json.dumps(source)))
+        config, budget_note = choice.config, choice.reason
     bounds = scene.bounds()
-    validation = ValidationRenders(oracle, bounds, report.up_axis, targets)
+    validation = ValidationRenders(oracle, framing_points(scene.positions, scene.triangles), report.up_axis, targets)
     checks: list[tuple[int, float]] = []
 
     def check(step: int, partial) -> bool:

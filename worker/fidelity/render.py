@@ -84,6 +84,74 @@ def orbit_cameras(bounds: tuple[np.ndarray, np.ndarray], up_axis: str = "Y", vie
     return cams
 
 
+def framing_points(positions: np.ndarray, triangles: np.ndarray | None = None, limit: int = 65536) -> np.ndarray:
+    """Up to ``limit`` of the vertices the triangles use (all of them without ``triangles``), a deterministic
+    stride, for :func:`framed_cameras`."""
+    pts = np.asarray(positions, float).reshape(-1, 3)
+    if triangles is not None and len(triangles):
+        pts = pts[np.unique(np.asarray(triangles))]
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    stride = max(1, int(np.ceil(len(pts) / limit)))
+    return pts[::stride]
+
+
+def framed_cameras(points: np.ndarray, up_axis: str = "Y", views: int = 4, width: int = 1920, height: int = 1080,
+                   fill: float = 0.95, elevation_deg: float = 25.0, fov_deg: float = 40.0,
+                   azimuth0_deg: float = 35.0) -> list[Camera]:
+    """``views`` cameras evenly around the asset, each placed so the asset fills the frame (the paper's views).
+
+    For each direction the camera looks along, the tightest perspective frustum around ``points`` is solved in
+    closed form: per image axis, every point p (camera-frame coordinates u across, w along the view) must satisfy
+    |u - s| <= a (w + D) with a = fill * tan(half fov of that axis); the smallest D and its shift s are
+    D = (R - L) / 2a, s = (R + L) / 2 with L = min(u + a w), R = max(u - a w). The larger D of the two axes wins,
+    so the asset touches ``fill`` of the limiting axis on both sides; the other axis is then centred in the image."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if len(pts) == 0 or not np.isfinite(pts).all():
+        raise ValueError("framing needs at least one finite point")
+    if not 0 < fill <= 1:
+        raise ValueError(f"fill must be in (0, 1], got {fill}")
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    up = up_vector(up_axis)
+    a_axis = np.array([1.0, 0.0, 0.0])
+    b_axis = np.cross(up, a_axis)
+    el = np.radians(elevation_deg)
+    tan_v = np.tan(np.radians(fov_deg) / 2)
+    tan_h = tan_v * width / height
+    cams = []
+    for i in range(views):
+        az = np.radians(azimuth0_deg) + 2 * np.pi * i / views
+        offset = np.cos(el) * (np.sin(az) * a_axis + np.cos(az) * b_axis) + np.sin(el) * up
+        forward = -offset / np.linalg.norm(offset)
+        right = np.cross(forward, up)
+        right /= np.linalg.norm(right)
+        cam_up = np.cross(right, forward)
+        rel = pts - centre
+        w = rel @ forward
+        shift, distance = [], []
+        for axis, tan in ((right, tan_h), (cam_up, tan_v)):
+            u = rel @ axis
+            a = fill * tan
+            lo_edge, hi_edge = float(np.min(u + a * w)), float(np.max(u - a * w))
+            distance.append((hi_edge - lo_edge) / (2 * a))
+            shift.append((hi_edge + lo_edge) / 2)
+        # A single point (or a flat set seen edge-on) has no extent: keep a small positive distance.
+        d = max(max(distance), 1e-6 * (1.0 + float(np.abs(rel).max())))
+        # The limiting axis touches both edges; the other has slack, and its plane-space midpoint is off-centre
+        # under perspective, so centre it in the image instead (the NDC extent is monotone in the shift).
+        other = 1 if distance[0] >= distance[1] else 0
+        u = rel @ (cam_up if other else right)
+        depth = np.maximum(w + d, 1e-12)
+        lo_s, hi_s = float(u.min()), float(u.max())
+        for _ in range(60):
+            mid = 0.5 * (lo_s + hi_s)
+            ndc = (u - mid) / depth
+            lo_s, hi_s = (mid, hi_s) if ndc.max() + ndc.min() > 0 else (lo_s, mid)
+        shift[other] = 0.5 * (lo_s + hi_s)
+        target = centre + shift[0] * right + shift[1] * cam_up
+        cams.append(Camera(target - forward * d, target, up, fov_deg, width, height))
+    return cams
+
+
 def load_cameras(path: str | Path) -> list[Camera]:
     """A JSON list of cameras: {"eye": [x,y,z], "target": [...], "up": [...], "fov_deg", "width", "height"}."""
     data = json.loads(Path(path).read_text())

@@ -22,8 +22,8 @@ from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
 from nbvh.worker.fidelity.exr_io import write_exr
 from nbvh.worker.fidelity.hybrid import HybridScene
 from nbvh.worker.fidelity.metrics import Channels, aggregate, compare_views, error_map_png, linear_to_srgb
-from nbvh.worker.fidelity.render import (Camera, NeuralTracer, Tracer, TriangleTracer, load_cameras, orbit_cameras,
-                                         render)
+from nbvh.worker.fidelity.render import (Camera, NeuralTracer, Tracer, TriangleTracer, framed_cameras,
+                                         framing_points, load_cameras, orbit_cameras, render)
 from nbvh.worker.oracle import EmbreeOracle
 
 
@@ -32,11 +32,17 @@ class EvalConfig:
     """What ``nbvh-worker eval`` renders and compares."""
 
     views: int = 4
-    """Orbit cameras around the asset (ignored when ``cameras`` is given)."""
-    width: int = 320
-    """Image width in pixels."""
-    height: int = 240
+    """Cameras around the asset (ignored when ``cameras`` is given)."""
+    width: int = 960
+    """Image width in pixels. The default is half the paper's 1920x1080 in each axis (a quarter of the rays), so
+    a routine ``eval`` takes seconds; ``bench/fidelity.py`` scores at the full 1920x1080."""
+    height: int = 540
     """Image height in pixels."""
+    framing: str = "fill"
+    """"fill": each camera is placed so the asset fills ``fill`` of the frame (the paper's full-screen views);
+    "orbit": the camera frames the asset's bounding sphere (the asset covers about a third of the image)."""
+    fill: float = 0.95
+    """Fraction of the limiting image axis the asset spans under ``framing="fill"``."""
     cameras: Optional[Path] = None
     """JSON file of cameras (see render.load_cameras) instead of the default orbit."""
     baseline: bool = True
@@ -69,13 +75,37 @@ def _exr_channels(prefix: str, c: Channels) -> dict[str, np.ndarray]:
             f"{prefix}.depth": c.depth, f"{prefix}.hit": c.hit.astype(np.float32)}
 
 
+def eval_cameras(config: EvalConfig, points: np.ndarray, up_axis: str) -> list[Camera]:
+    """The cameras ``config`` asks for: its JSON file, or ``views`` cameras framing ``points``."""
+    if config.cameras:
+        return load_cameras(config.cameras)
+    if config.framing == "fill":
+        return framed_cameras(points, up_axis, config.views, config.width, config.height, config.fill)
+    if config.framing == "orbit":
+        pts = np.asarray(points, float)
+        return orbit_cameras((pts.min(axis=0), pts.max(axis=0)), up_axis, config.views, config.width, config.height)
+    raise ValueError(f"unknown framing {config.framing!r}; choose 'fill' or 'orbit'")
+
+
+def framing_record(config: EvalConfig, cameras: list[Camera], coverage: list[float]) -> dict:
+    """What metrics.json says about the views: how they were framed, their size, how much of each the asset
+    covers (fraction of the reference's pixels that hit it)."""
+    return {"mode": "cameras_file" if config.cameras else config.framing,
+            "fill": config.fill if (config.framing == "fill" and not config.cameras) else None,
+            "resolutions": sorted({f"{c.width}x{c.height}" for c in cameras}), "views": len(cameras),
+            "coverage": coverage, "mean_coverage": float(np.mean(coverage)) if coverage else None}
+
+
 def render_views(out: Path, cameras: list[Camera], tracers: dict[str, Tracer], diagonal: float,
-                 log: Callable[[str], None]) -> dict[str, list]:
-    """Render every camera with every tracer ("reference" first), write EXR + PNGs, return per-view metrics."""
+                 log: Callable[[str], None]) -> tuple[dict[str, list], list[float]]:
+    """Render every camera with every tracer ("reference" first), write EXR + PNGs; return per-view metrics and
+    the fraction of each view's pixels that hit the reference."""
     per_view: dict[str, list] = {name: [] for name in tracers if name != "reference"}
+    coverage: list[float] = []
     for i, cam in enumerate(cameras):
         renders = {name: render(tracer, cam) for name, tracer in tracers.items()}
         ref = renders["reference"]
+        coverage.append(float(ref.hit.mean()))
         channels: dict[str, np.ndarray] = {}
         row = [_png(ref.shaded)]
         for name, c in renders.items():
@@ -94,7 +124,7 @@ def render_views(out: Path, cameras: list[Camera], tracers: dict[str, Tracer], d
         for k, img in enumerate(row):
             strip.paste(img, (k * cam.width, 0))
         strip.save(out / f"view{i:02d}_side_by_side.png")
-    return per_view
+    return per_view, coverage
 
 
 def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLike, out_dir: str | os.PathLike,
@@ -111,8 +141,7 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
     oracle = EmbreeOracle(scene)
     lo, hi = scene.bounds()
     diagonal = float(np.linalg.norm(hi - lo))
-    cameras = load_cameras(config.cameras) if config.cameras else orbit_cameras(
-        (lo, hi), imported.report.up_axis, config.views, config.width, config.height)
+    cameras = eval_cameras(config, framing_points(scene.positions, scene.triangles), imported.report.up_axis)
     tracers: dict[str, Tracer] = {"reference": TriangleTracer(oracle), "nbvh": NeuralTracer(runtime, config.lod)}
     sizes = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
              "draco_bytes": draco_bytes(scene)}
@@ -128,7 +157,8 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
         report["decimation"] = {"triangles": dec.triangles, "runtime_bytes": dec.runtime_bytes,
                                 "target_bytes": dec.target_bytes, "seconds": time.perf_counter() - t}
         log(f"decimated to {dec.triangles:,} triangles ({dec.runtime_bytes:,} B) for {bundle.file_size:,} B")
-    per_view = render_views(out, cameras, tracers, diagonal, log)
+    per_view, coverage = render_views(out, cameras, tracers, diagonal, log)
+    report["framing"] = framing_record(config, cameras, coverage)
     report["views"] = {name: [m.to_dict() for m in views] for name, views in per_view.items()}
     report["mean"] = {name: aggregate(views).to_dict() for name, views in per_view.items()}
     # Geometric metrics on held-out rays from the training distribution.
@@ -153,11 +183,12 @@ def evaluate_scene(scene_path: str | os.PathLike, out_dir: str | os.PathLike, co
     out.mkdir(parents=True, exist_ok=True)
     hybrid = HybridScene.load(scene_path)
     lo, hi = hybrid.bounds()
-    cameras = load_cameras(config.cameras) if config.cameras else orbit_cameras(
-        (lo, hi), "Y", config.views, config.width, config.height)
-    per_view = render_views(out, cameras, {"reference": hybrid.tracer(neural=False), "hybrid": hybrid.tracer()},
-                            float(np.linalg.norm(hi - lo)), log)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cameras = eval_cameras(config, corners, "Y")
+    per_view, coverage = render_views(out, cameras, {"reference": hybrid.tracer(neural=False),
+                                                     "hybrid": hybrid.tracer()}, float(np.linalg.norm(hi - lo)), log)
     report = {"scene": str(scene_path), "memory": hybrid.memory(), "cameras": [c.to_dict() for c in cameras],
+              "framing": framing_record(config, cameras, coverage),
               "views": {k: [m.to_dict() for m in v] for k, v in per_view.items()},
               "mean": {k: aggregate(v).to_dict() for k, v in per_view.items()}}
     (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2))

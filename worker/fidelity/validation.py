@@ -1,4 +1,4 @@
-"""The trainer's own validation renders: a few orbit views of the original (Embree) and of the bundle (runtime),
+"""The trainer's own validation renders: a few frame-filling views of the original (Embree) and of the bundle (runtime),
 scored with the paper's metric. Used for ``--target-flip`` and for the quality report in every manifest."""
 from __future__ import annotations
 
@@ -8,20 +8,20 @@ from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import Quality
 from nbvh.worker.engine.config import TargetConfig
 from nbvh.worker.fidelity.metrics import ViewMetrics, aggregate, compare_views
-from nbvh.worker.fidelity.render import NeuralTracer, TriangleTracer, orbit_cameras, render
+from nbvh.worker.fidelity.render import NeuralTracer, TriangleTracer, framed_cameras, render
 from nbvh.worker.oracle import EmbreeOracle
 
 
 class ValidationRenders:
     """Reference renders are made once; each check renders only the bundle."""
 
-    def __init__(self, oracle: EmbreeOracle, bounds: tuple[np.ndarray, np.ndarray], up_axis: str,
-                 targets: TargetConfig) -> None:
-        lo, hi = bounds
+    def __init__(self, oracle: EmbreeOracle, points: np.ndarray, up_axis: str, targets: TargetConfig) -> None:
+        """``points``: the asset's vertices (or a subset) the views are framed on."""
+        lo, hi = np.min(points, axis=0), np.max(points, axis=0)
         self.diagonal = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
-        # Offset from the evaluation orbit so validation views are not the views reported by `eval`.
-        self.cameras = orbit_cameras(bounds, up_axis, targets.validation_views, targets.validation_width,
-                                     targets.validation_height, elevation_deg=35.0)
+        # Frame-filling like `eval`, but from other directions so validation views are not the reported views.
+        self.cameras = framed_cameras(points, up_axis, targets.validation_views, targets.validation_width,
+                                      targets.validation_height, elevation_deg=35.0, azimuth0_deg=75.0)
         self.references = [render(TriangleTracer(oracle), cam) for cam in self.cameras]
         self.targets = targets
 

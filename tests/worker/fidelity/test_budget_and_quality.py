@@ -4,7 +4,7 @@ import pytest
 import trimesh
 
 from nbvh.client.bundle import read_bundle
-from nbvh.worker.engine.budget import fit_to_budget, predicted_bytes
+from nbvh.worker.engine.budget import QualityModel, fit_to_budget, predicted_bytes
 from nbvh.worker.engine.config import preset
 from nbvh.worker.engine.pipeline import compress_asset
 
@@ -12,26 +12,60 @@ from nbvh.worker.engine.pipeline import compress_asset
 @pytest.fixture(scope="module")
 def asset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("asset")
-    mesh = trimesh.util.concatenate([trimesh.creation.icosphere(3),
+    # 20k triangles: a full BVH of 40k nodes, so even the largest budget below is spent on nodes, not capped.
+    mesh = trimesh.util.concatenate([trimesh.creation.icosphere(5),
                                      trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0, 0))])
     path = folder / "shapes.ply"
     mesh.export(path)
     return path
 
 
-def test_budget_prefers_the_largest_table_that_keeps_the_nodes():
+def test_budget_is_never_exceeded_and_is_spent():
     config = preset("fast")
-    choice = fit_to_budget(config, 1_250_000)
-    assert choice.config.model.grid.log2_table_size == 14 and choice.config.cut.target_nodes == 1243
-    assert choice.predicted_bytes <= 1_250_000
-    assert config.model.grid.log2_table_size == 14  # the input config is not modified
-    big = fit_to_budget(config, 40_000_000).config
-    assert big.model.grid.log2_table_size == 20
-    tiny = fit_to_budget(config, 70_000).config
-    assert tiny.model.grid.log2_table_size == 8 and tiny.cut.target_nodes < 1243
-    assert predicted_bytes(tiny, tiny.cut.target_nodes) <= 70_000
+    for budget in [64_000, 70_000, 110_000, 333_333, 1_250_000, 1_300_000, 4_000_000, 40_000_000]:
+        choice = fit_to_budget(config, budget, full_bvh_nodes=400_001)
+        chosen = choice.config
+        assert predicted_bytes(chosen, chosen.cut.target_nodes) == choice.predicted_bytes <= budget
+        assert choice.predicted_bytes >= 0.97 * budget, choice.reason
+        assert chosen.cut.target_nodes % 2 == 1  # a binary cut
+        # No other table size that fits is predicted better.
+        assert all(c.score <= choice.candidates[0].score for c in choice.candidates)
+        assert all(c.predicted_bytes <= budget for c in choice.candidates)
+    assert config.model.grid.log2_table_size == 14 and config.cut.target_nodes == 1243  # input not modified
     with pytest.raises(ValueError, match="below the smallest possible bundle"):
         fit_to_budget(config, 1000)
+
+
+def test_budget_search_trades_table_for_nodes():
+    config = preset("fast")
+    # The fast preset's own 1,243 nodes at 2^14 leave 30 % of 1.3 MB unused; the search spends it on nodes.
+    choice = fit_to_budget(config, 1_300_000, full_bvh_nodes=400_001)
+    assert choice.config.cut.target_nodes > 1243 * 4
+    assert "1,300,000" in choice.reason and "runner-up" in choice.reason
+    # More bytes never choose a smaller table or a worse prediction.
+    picks = [fit_to_budget(config, b, full_bvh_nodes=400_001).candidates[0] for b in (2e5, 5e5, 1e6, 2e6, 8e6)]
+    assert [p.log2_table for p in picks] == sorted(p.log2_table for p in picks)
+    assert [p.score for p in picks] == sorted(p.score for p in picks)
+
+
+def test_budget_caps_nodes_at_the_full_bvh_and_then_grows_the_table():
+    config = preset("fast")
+    small_asset = fit_to_budget(config, 2_000_000, full_bvh_nodes=2_001)
+    assert small_asset.config.cut.target_nodes == 2_001 and "every node of the full BVH" in small_asset.reason
+    assert small_asset.config.model.grid.log2_table_size >= fit_to_budget(
+        config, 2_000_000, full_bvh_nodes=400_001).config.model.grid.log2_table_size
+    even = fit_to_budget(config, 2_000_000, full_bvh_nodes=2_000)
+    assert even.config.cut.target_nodes == 1_999
+
+
+def test_quality_model_prefers_more_of_either():
+    model = QualityModel()
+    assert model.score(15, 1243) > model.score(14, 1243)
+    assert model.score(14, 2485) > model.score(14, 1243)
+    # Past saturation, a doubling of nodes is worth less than below it.
+    below = model.score(14, 10903) - model.score(14, 5451)
+    beyond = model.score(14, 21807) - model.score(14, 10903)
+    assert 0 < beyond < below
 
 
 @pytest.mark.slow
@@ -43,8 +77,10 @@ def test_max_bytes_is_honoured(asset, tmp_path, max_bytes):
     result = compress_asset(asset, tmp_path / "b.nbvh", config)
     size = (tmp_path / "b.nbvh").stat().st_size
     assert size == result.bundle_bytes <= max_bytes
-    assert size > 0.5 * max_bytes or result.config.model.grid.log2_table_size == 8  # the budget is used, not wasted
-    assert read_bundle(tmp_path / "b.nbvh").manifest.quality.max_bytes == max_bytes
+    assert size >= 0.97 * max_bytes  # the budget is spent, not just respected
+    assert result.cut_nodes == result.config.cut.target_nodes  # the cut reached the node count paid for
+    quality = read_bundle(tmp_path / "b.nbvh").manifest.quality
+    assert quality.max_bytes == max_bytes and f"{max_bytes:,} bytes" in quality.budget
 
 
 @pytest.mark.slow

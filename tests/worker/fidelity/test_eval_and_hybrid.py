@@ -46,6 +46,9 @@ def test_eval_writes_exr_png_and_metrics(trained, tmp_path):
     assert saved["sizes"]["original_bytes"] > 0 and saved["sizes"]["draco_bytes"] > 0
     assert saved["decimation"]["runtime_bytes"] <= saved["sizes"]["bundle_bytes"]
     assert saved["held_out"]["nbvh"]["hit_agreement"] > 0.9
+    framing = saved["framing"]
+    assert framing["mode"] == "fill" and framing["fill"] == EvalConfig.fill and framing["resolutions"] == ["64x48"]
+    assert len(framing["coverage"]) == 2 and all(0.3 < c < 0.9 for c in framing["coverage"])  # a filled sphere
 
 
 def test_hybrid_equals_triangles_where_the_neural_asset_is_not_visible(trained, tmp_path):
