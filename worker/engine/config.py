@@ -96,7 +96,10 @@ class TrainConfig:
     mixed_precision: bool = True
     """Use bfloat16 autocast for the MLP on CUDA (ignored on CPU)."""
     threads: int = 0
-    """CPU threads for PyTorch and the oracle (0 = all cores)."""
+    """CPU threads for PyTorch, the sampler and the oracle (0 = all cores)."""
+    native_kernels: bool = True
+    """Use the native CPU kernels (hash encoding, segment sampler) where built; off runs the PyTorch and numpy
+    reference paths (for benchmarks side by side, and tests). The two draw different random rays."""
     held_out_rays: int = 1 << 15
     """Rays from the training distribution kept aside to measure accuracy at the end."""
 

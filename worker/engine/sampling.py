@@ -2,12 +2,13 @@
 truth of the WHOLE asset inside that leaf's chord."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from nbvh.client.query.traversal import CutTree
-from nbvh.worker.engine.first_leaf import first_leaf
+from nbvh.worker.engine.first_leaf import _first_leaf_cpu, first_leaf
 from nbvh.worker.oracle import EmbreeOracle
 
 
@@ -59,19 +60,42 @@ def chord_ground_truth(oracle: EmbreeOracle, entry: np.ndarray, exit_: np.ndarra
 
 
 class SegmentSampler:
-    """Draws batches of leaf segments with per-node survival (importance) sampling."""
+    """Draws batches of leaf segments with per-node survival (importance) sampling.
+
+    With the native kernels (the normal build) ray generation, first-leaf traversal and the survival test run in
+    one multi-threaded pass that returns only the kept segments, from a counter-based random stream (any ray can
+    be regenerated from the seed and its index, whatever the thread count). Without them, the numpy reference
+    draws from the same distribution with numpy's generator (different rays, same statistics)."""
 
     def __init__(self, oracle: EmbreeOracle, bounds: tuple[np.ndarray, np.ndarray], box_scale: float,
-                 depth_epsilon: float, seed: int) -> None:
+                 depth_epsilon: float, seed: int, native: bool = True, threads: int = 0) -> None:
         self.oracle = oracle
         self.lo, self.hi = (np.asarray(b, np.float64) for b in bounds)
         self.box_scale = box_scale
         self.depth_epsilon = depth_epsilon
+        self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
+        self.native = native and _first_leaf_cpu is not None
+        """Use the fused native sampler (switch off to run the numpy reference)."""
+        self.threads = threads or os.cpu_count() or 1
+        self._next_ray = 0
         self._acceptance = 0.25
 
     def sample(self, tree: CutTree, max_lod: int, survival: np.ndarray, batch: int) -> SegmentBatch:
         """``survival[i]`` is the keep probability of a sample landing in compact node i."""
+        if self.native:
+            entry, exit_, nodes, lods, _rays, drawn, self._next_ray, self._acceptance = _first_leaf_cpu.draw_segments(
+                tree.bmin, tree.bmax, tree.child, tree.lod, np.ascontiguousarray(survival, np.float64), self.lo,
+                self.hi, float(self.box_scale), int(max_lod), int(batch), self.seed, self._next_ray,
+                float(self._acceptance), self.threads)
+        else:
+            entry, exit_, nodes, lods, drawn = self._sample_reference(tree, max_lod, survival, batch)
+        vis, depth, normal01, albedo = chord_ground_truth(self.oracle, entry, exit_, self.depth_epsilon)
+        return SegmentBatch(np.asarray(entry, np.float32), np.asarray(exit_, np.float32), vis, depth, normal01,
+                            albedo, nodes, lods, int(drawn))
+
+    def _sample_reference(self, tree: CutTree, max_lod: int, survival: np.ndarray,
+                          batch: int) -> tuple[np.ndarray, ...]:
         parts: list[tuple[np.ndarray, ...]] = []
         have, drawn = 0, 0
         while have < batch:
@@ -91,6 +115,4 @@ class SegmentSampler:
         exit_ = np.concatenate([p[1] for p in parts])[:batch]
         nodes = np.concatenate([p[2] for p in parts])[:batch]
         lods = np.concatenate([p[3] for p in parts])[:batch]
-        vis, depth, normal01, albedo = chord_ground_truth(self.oracle, entry, exit_, self.depth_epsilon)
-        return SegmentBatch(entry.astype(np.float32), exit_.astype(np.float32), vis, depth, normal01, albedo, nodes,
-                            lods, drawn)
+        return entry, exit_, nodes, lods, drawn

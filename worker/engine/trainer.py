@@ -98,7 +98,9 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
     cut = CutState(bvh, config.cut)
     schedule = {event.step: event.splits for event in split_schedule(tc.steps, config.cut)}
-    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, depth_eps, tc.seed + 1)
+    model.grid.use_fused = model.grid.use_fused and tc.native_kernels
+    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, depth_eps, tc.seed + 1,
+                             native=tc.native_kernels, threads=tc.threads)
     use_amp = device.type == "cuda" and tc.mixed_precision
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}

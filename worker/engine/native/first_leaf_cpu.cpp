@@ -44,17 +44,83 @@ inline bool is_leaf(const Tree& tree, int64_t node, int64_t lod) {
   return c == 0 || tree.lod[c] > lod;
 }
 
-py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
-                     Array<f64> origins, Array<f64> directions, Array<int64_t> lods, f64 tmin, int threads) {
-  const int64_t m = child.shape(0), n = origins.shape(0);
+// The first leaf (in near-child-first order) that ray (o, inv) enters at or after tmin, for the ray's LoD; -1 when
+// it misses every leaf. The stacks are the caller's, reused across rays.
+inline int64_t first_leaf_of(const Tree& tree, const f64 o[3], const f64 inv[3], int64_t lod, f64 tmin,
+                             std::vector<int64_t>& stack, std::vector<f64>& stack_t, f64& t0, f64& t1) {
+  size_t sp = 0;
+  auto push = [&](int64_t node, f64 a, f64 b) {
+    if (a <= b && b >= tmin) {
+      if (sp == stack.size()) {
+        stack.resize(2 * sp);
+        stack_t.resize(2 * sp);
+      }
+      stack[sp] = node;
+      stack_t[sp++] = std::max(a, tmin);
+    }
+  };
+  f64 a, b;
+  slab(tree, 0, o, inv, a, b);
+  push(0, a, b);
+  while (sp > 0) {
+    const int64_t node = stack[--sp];
+    if (is_leaf(tree, node, lod)) {
+      slab(tree, node, o, inv, t0, t1);
+      return node;
+    }
+    const int64_t c = tree.child[node];
+    f64 a0, a1, b0, b1;
+    slab(tree, c, o, inv, a0, a1);
+    slab(tree, c + 1, o, inv, b0, b1);
+    if (std::max(a0, tmin) <= std::max(b0, tmin)) {  // left is near: push right (far) first
+      push(c + 1, b0, b1);
+      push(c, a0, a1);
+    } else {
+      push(c, a0, a1);
+      push(c + 1, b0, b1);
+    }
+  }
+  t0 = t1 = std::numeric_limits<f64>::quiet_NaN();
+  return -1;
+}
+
+inline void inverse(const f64 d[3], f64 inv[3]) {
+  for (int a = 0; a < 3; ++a) inv[a] = 1.0 / (std::fabs(d[a]) < 1e-30 ? std::copysign(1e-30, d[a]) : d[a]);
+}
+
+Tree checked_tree(const Array<float>& bmin, const Array<float>& bmax, const Array<int64_t>& child,
+                  const Array<int64_t>& node_lod) {
+  const int64_t m = child.shape(0);
   if (bmin.shape(0) != m || bmax.shape(0) != m || node_lod.shape(0) != m || m < 1)
     throw std::invalid_argument("tree arrays disagree in length");
-  if (directions.shape(0) != n || lods.shape(0) != n) throw std::invalid_argument("ray arrays disagree in length");
   const Tree tree{bmin.data(), bmax.data(), child.data(), node_lod.data(), m};
   for (int64_t i = 0; i < m; ++i) {
     const int64_t c = tree.child[i];
     if (c != 0 && (c <= i || c + 1 >= m)) throw std::invalid_argument("child index out of range");
   }
+  return tree;
+}
+
+template <typename Fn>
+void parallel_ranges(int64_t n, int workers, Fn&& work) {
+  if (workers <= 1) {
+    work(0, n);
+    return;
+  }
+  std::vector<std::thread> pool;
+  const int64_t chunk = (n + workers - 1) / workers;
+  for (int t = 0; t < workers; ++t) {
+    const int64_t begin = t * chunk, end = std::min(n, begin + chunk);
+    if (begin < end) pool.emplace_back(work, begin, end);
+  }
+  for (auto& th : pool) th.join();
+}
+
+py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
+                     Array<f64> origins, Array<f64> directions, Array<int64_t> lods, f64 tmin, int threads) {
+  const int64_t n = origins.shape(0);
+  const Tree tree = checked_tree(bmin, bmax, child, node_lod);
+  if (directions.shape(0) != n || lods.shape(0) != n) throw std::invalid_argument("ray arrays disagree in length");
   py::array_t<int64_t> leaf_arr(n);
   py::array_t<f64> t0_arr(n), t1_arr(n);
   int64_t* leaf = leaf_arr.mutable_data();
@@ -69,69 +135,167 @@ py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child,
       std::vector<int64_t> stack(2 * 128 + 2);
       std::vector<f64> stack_t(stack.size());
       for (int64_t r = begin; r < end; ++r) {
-        f64 o[3], inv[3];
-        for (int a = 0; a < 3; ++a) {
-          o[a] = O[3 * r + a];
-          const f64 d = D[3 * r + a];
-          inv[a] = 1.0 / (std::fabs(d) < 1e-30 ? std::copysign(1e-30, d) : d);
-        }
-        leaf[r] = -1;
-        out0[r] = out1[r] = std::numeric_limits<f64>::quiet_NaN();
-        size_t sp = 0;
-        auto push = [&](int64_t node, f64 a, f64 b) {
-          if (a <= b && b >= tmin) {
-            if (sp == stack.size()) {
-              stack.resize(2 * sp);
-              stack_t.resize(2 * sp);
-            }
-            stack[sp] = node;
-            stack_t[sp++] = std::max(a, tmin);
-          }
-        };
-        f64 a, b;
-        slab(tree, 0, o, inv, a, b);
-        push(0, a, b);
-        while (sp > 0) {
-          const int64_t node = stack[--sp];
-          if (is_leaf(tree, node, L[r])) {
-            leaf[r] = node;
-            slab(tree, node, o, inv, out0[r], out1[r]);
-            break;
-          }
-          const int64_t c = tree.child[node];
-          f64 a0, a1, b0, b1;
-          slab(tree, c, o, inv, a0, a1);
-          slab(tree, c + 1, o, inv, b0, b1);
-          if (std::max(a0, tmin) <= std::max(b0, tmin)) {  // left is near: push right (far) first
-            push(c + 1, b0, b1);
-            push(c, a0, a1);
-          } else {
-            push(c, a0, a1);
-            push(c + 1, b0, b1);
-          }
-        }
+        f64 inv[3];
+        inverse(D + 3 * r, inv);
+        leaf[r] = first_leaf_of(tree, O + 3 * r, inv, L[r], tmin, stack, stack_t, out0[r], out1[r]);
       }
     };
-    const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1)));
-    if (workers == 1) {
-      work(0, n);
-    } else {
-      std::vector<std::thread> pool;
-      const int64_t chunk = (n + workers - 1) / workers;
-      for (int t = 0; t < workers; ++t) {
-        const int64_t begin = t * chunk, end = std::min(n, begin + chunk);
-        if (begin < end) pool.emplace_back(work, begin, end);
-      }
-      for (auto& th : pool) th.join();
-    }
+    parallel_ranges(n, std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1))), work);
   }
   return py::make_tuple(leaf_arr, t0_arr, t1_arr);
+}
+
+// Counter-based random numbers: ray i of a stream draws from splitmix64 seeded by (seed, i), so any ray can be
+// regenerated alone and the result never depends on how rays are split among threads.
+struct RayRng {
+  uint64_t state;
+  RayRng(uint64_t seed, uint64_t index) : state(seed * 0x9E3779B97F4A7C15ull ^ (index + 0x632BE59BD9B4E019ull)) {
+    next();
+  }
+  uint64_t next() {
+    uint64_t z = (state += 0x9E3779B97F4A7C15ull);
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+  }
+  f64 uniform() { return static_cast<f64>(next() >> 11) * 0x1.0p-53; }
+};
+
+constexpr f64 kPi = 3.14159265358979323846;
+
+struct RayBox {
+  f64 centre[3];
+  f64 half[3];
+};
+
+// The training distribution: origin uniform in the scaled asset box, direction uniform on the sphere, LoD
+// uniform in 0..max_lod; then the uniform that decides the ray's survival.
+inline void make_ray(const RayBox& box, uint64_t seed, uint64_t index, int64_t max_lod, f64 o[3], f64 d[3],
+                     int64_t& lod, f64& keep) {
+  RayRng rng(seed, index);
+  for (int a = 0; a < 3; ++a) o[a] = box.centre[a] + (2.0 * rng.uniform() - 1.0) * box.half[a];
+  const f64 z = 2.0 * rng.uniform() - 1.0, phi = 2.0 * kPi * rng.uniform();
+  const f64 r = std::sqrt(std::max(0.0, 1.0 - z * z));
+  d[0] = r * std::cos(phi), d[1] = r * std::sin(phi), d[2] = z;
+  lod = std::min<int64_t>(max_lod, static_cast<int64_t>(rng.uniform() * static_cast<f64>(max_lod + 1)));
+  keep = rng.uniform();
+}
+
+RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale) {
+  if (lo.size() != 3 || hi.size() != 3) throw std::invalid_argument("bounds must be two 3-vectors");
+  RayBox box;
+  for (int a = 0; a < 3; ++a) {
+    box.centre[a] = 0.5 * (lo.data()[a] + hi.data()[a]);
+    box.half[a] = 0.5 * (hi.data()[a] - lo.data()[a]) * box_scale;
+  }
+  return box;
+}
+
+// Rays [start, start + n) of a stream, for tests and the reference path.
+py::tuple training_rays(Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod, uint64_t seed, uint64_t start,
+                        int64_t n) {
+  const RayBox box = ray_box(lo, hi, box_scale);
+  py::array_t<f64> o_arr({n, int64_t{3}}), d_arr({n, int64_t{3}}), keep_arr(n);
+  py::array_t<int64_t> lod_arr(n);
+  for (int64_t i = 0; i < n; ++i)
+    make_ray(box, seed, start + static_cast<uint64_t>(i), max_lod, o_arr.mutable_data() + 3 * i,
+             d_arr.mutable_data() + 3 * i, lod_arr.mutable_data()[i], keep_arr.mutable_data()[i]);
+  return py::make_tuple(o_arr, d_arr, lod_arr, keep_arr);
+}
+
+// Fills a batch of training segments: rays of the stream from `start` on, each the first cut leaf it enters,
+// kept with probability survival[leaf]. Rays are drawn in chunks, chunks in rounds; a round's chunks are used in
+// index order and the unused rest of the last round is skipped, so the batch depends on (seed, start) only.
+py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
+                        Array<f64> survival, Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod,
+                        int64_t batch, uint64_t seed, uint64_t start, f64 acceptance_hint, int threads) {
+  const Tree tree = checked_tree(bmin, bmax, child, node_lod);
+  if (survival.shape(0) != tree.size) throw std::invalid_argument("survival needs one value per cut node");
+  if (batch < 1) throw std::invalid_argument("batch must be positive");
+  const RayBox box = ray_box(lo, hi, box_scale);
+  const f64* S = survival.data();
+  constexpr int64_t kChunk = 2048;
+  struct Kept {
+    float entry[3], exit[3];
+    int64_t leaf, lod;
+    uint64_t ray;
+  };
+  std::vector<Kept> kept;
+  kept.reserve(static_cast<size_t>(batch));
+  uint64_t next = start;
+  int64_t drawn = 0;
+  f64 acceptance = std::min(1.0, std::max(acceptance_hint, 1e-3));
+  {
+    py::gil_scoped_release release;
+    while (static_cast<int64_t>(kept.size()) < batch) {
+      const int64_t needed = batch - static_cast<int64_t>(kept.size());
+      const int64_t chunks = std::min<int64_t>(
+          4096, std::max<int64_t>(4, static_cast<int64_t>(std::ceil(1.1 * needed / acceptance / kChunk))));
+      std::vector<std::vector<Kept>> out(static_cast<size_t>(chunks));
+      auto work = [&](int64_t begin, int64_t end) {
+        std::vector<int64_t> stack(2 * 128 + 2);
+        std::vector<f64> stack_t(stack.size());
+        for (int64_t c = begin; c < end; ++c) {
+          auto& dst = out[static_cast<size_t>(c)];
+          for (int64_t k = 0; k < kChunk; ++k) {
+            f64 o[3], d[3], inv[3], t0, t1, keep;
+            int64_t lod;
+            const uint64_t ray = next + static_cast<uint64_t>(c * kChunk + k);
+            make_ray(box, seed, ray, max_lod, o, d, lod, keep);
+            inverse(d, inv);
+            const int64_t leaf = first_leaf_of(tree, o, inv, lod, 0.0, stack, stack_t, t0, t1);
+            if (leaf < 0 || !(t1 - t0 > 0) || !(keep < S[leaf])) continue;
+            Kept s;
+            for (int a = 0; a < 3; ++a) {
+              s.entry[a] = static_cast<float>(o[a] + t0 * d[a]);
+              s.exit[a] = static_cast<float>(o[a] + t1 * d[a]);
+            }
+            s.leaf = leaf, s.lod = lod, s.ray = ray;
+            dst.push_back(s);
+          }
+        }
+      };
+      parallel_ranges(chunks, std::max(1, std::min<int>(threads, static_cast<int>(chunks))), work);
+      int64_t found = 0;
+      for (const auto& part : out) {
+        found += static_cast<int64_t>(part.size());
+        for (const auto& s : part) {
+          if (static_cast<int64_t>(kept.size()) == batch) break;
+          kept.push_back(s);
+        }
+      }
+      next += static_cast<uint64_t>(chunks * kChunk);
+      drawn += chunks * kChunk;
+      acceptance = std::max(1e-4, static_cast<f64>(found) / static_cast<f64>(chunks * kChunk));
+      if (found == 0 && drawn > 64 * batch + (int64_t{1} << 26))
+        throw std::runtime_error("no training ray enters a leaf of the cut that survives (empty or degenerate cut)");
+    }
+  }
+  py::array_t<float> entry({batch, int64_t{3}}), exit_({batch, int64_t{3}});
+  py::array_t<int64_t> leaf(batch), lods(batch);
+  py::array_t<uint64_t> rays(batch);
+  for (int64_t i = 0; i < batch; ++i) {
+    const Kept& s = kept[static_cast<size_t>(i)];
+    for (int a = 0; a < 3; ++a) {
+      entry.mutable_data()[3 * i + a] = s.entry[a];
+      exit_.mutable_data()[3 * i + a] = s.exit[a];
+    }
+    leaf.mutable_data()[i] = s.leaf;
+    lods.mutable_data()[i] = s.lod;
+    rays.mutable_data()[i] = s.ray;
+  }
+  return py::make_tuple(entry, exit_, leaf, lods, rays, drawn, next, acceptance);
 }
 
 }  // namespace
 
 PYBIND11_MODULE(_first_leaf_cpu, mod) {
-  mod.doc() = "Native first-leaf traversal of a cut BVH (trainer sampling).";
+  mod.doc() = "Native first-leaf traversal of a cut BVH and the trainer's segment sampler.";
   mod.def("first_leaf", &first_leaf, py::arg("bmin"), py::arg("bmax"), py::arg("child"), py::arg("lod"),
           py::arg("origins"), py::arg("directions"), py::arg("lods"), py::arg("tmin"), py::arg("threads"));
+  mod.def("training_rays", &training_rays, py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"),
+          py::arg("seed"), py::arg("start"), py::arg("n"));
+  mod.def("draw_segments", &draw_segments, py::arg("bmin"), py::arg("bmax"), py::arg("child"), py::arg("lod"),
+          py::arg("survival"), py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"),
+          py::arg("batch"), py::arg("seed"), py::arg("start"), py::arg("acceptance_hint"), py::arg("threads"));
 }

@@ -18,8 +18,8 @@ namespace py = pybind11;
 
 namespace {
 
-constexpr uint64_t kPrime1 = 2654435761ull;
-constexpr uint64_t kPrime2 = 805459861ull;
+constexpr uint32_t kPrime1 = 2654435761u;
+constexpr uint32_t kPrime2 = 805459861u;
 
 struct Level {
   int64_t resolution;
@@ -28,35 +28,78 @@ struct Level {
 };
 
 struct Corners {
-  int64_t index[8];
+  uint32_t index[8];  // row in the whole table (level offset included); tables are at most 2^22 x 8 levels
   float weight[8];
 };
 
-inline void corners_of(const float* p, const Level& level, uint64_t mask, Corners& out) {
+// The hash keeps only the low log2_table (<= 22) bits, and those bits of products and XORs depend only on the
+// low bits of the operands, so 32-bit arithmetic gives exactly the 64-bit reference's index.
+inline void corners_of(const float* p, const Level& level, uint32_t mask, Corners& out) {
   const float scale = static_cast<float>(level.resolution - 1);
-  int64_t base[3];
+  const float top = static_cast<float>(level.resolution - 2);
+  uint32_t base[3];
   float frac[3];
   for (int a = 0; a < 3; ++a) {
     const float x = std::min(std::max(p[a], 0.0f), 1.0f) * scale;
-    float cell = std::floor(x);
-    cell = std::max(std::min(cell, static_cast<float>(level.resolution - 2)), 0.0f);
-    base[a] = static_cast<int64_t>(cell);
+    const float cell = std::max(std::min(std::floor(x), top), 0.0f);
+    base[a] = static_cast<uint32_t>(cell);
     frac[a] = x - cell;
   }
-  const int64_t r = level.resolution;
+  uint32_t ix[2], iy[2], iz[2];
+  if (level.dense) {
+    const uint32_t r = static_cast<uint32_t>(level.resolution);
+    ix[0] = base[0], ix[1] = base[0] + 1;
+    iy[0] = base[1] * r, iy[1] = (base[1] + 1) * r;
+    iz[0] = base[2] * r * r, iz[1] = (base[2] + 1) * r * r;
+  } else {
+    ix[0] = base[0], ix[1] = base[0] + 1;
+    iy[0] = base[1] * kPrime1, iy[1] = (base[1] + 1) * kPrime1;
+    iz[0] = base[2] * kPrime2, iz[1] = (base[2] + 1) * kPrime2;
+  }
+  const float wx[2] = {1.0f - frac[0], frac[0]}, wy[2] = {1.0f - frac[1], frac[1]};
+  const float wz[2] = {1.0f - frac[2], frac[2]};
+  const uint32_t offset = static_cast<uint32_t>(level.offset);
   for (int c = 0; c < 8; ++c) {
-    const int64_t cx = base[0] + (c & 1), cy = base[1] + ((c >> 1) & 1), cz = base[2] + ((c >> 2) & 1);
-    int64_t idx;
-    if (level.dense) {
-      idx = cx + cy * r + cz * r * r;
-    } else {
-      const uint64_t h = static_cast<uint64_t>(cx) ^ (static_cast<uint64_t>(cy) * kPrime1) ^
-                         (static_cast<uint64_t>(cz) * kPrime2);
-      idx = static_cast<int64_t>(h & mask);
-    }
-    out.index[c] = idx + level.offset;
-    out.weight[c] = ((c & 1) ? frac[0] : 1.0f - frac[0]) * (((c >> 1) & 1) ? frac[1] : 1.0f - frac[1]) *
-                    (((c >> 2) & 1) ? frac[2] : 1.0f - frac[2]);
+    const int bx = c & 1, by = (c >> 1) & 1, bz = (c >> 2) & 1;
+    const uint32_t idx = level.dense ? ix[bx] + iy[by] + iz[bz] : ((ix[bx] ^ iy[by] ^ iz[bz]) & mask);
+    out.index[c] = idx + offset;
+    out.weight[c] = wx[bx] * wy[by] * wz[bz];
+  }
+}
+
+// One level of one point: out[f] = sum_c w_c table[index_c, f]; F known at compile time for the common widths.
+template <int F>
+inline void gather(const float* T, const Corners& cs, float* o) {
+  float acc[F] = {};
+  for (int c = 0; c < 8; ++c) {
+    const float* row = T + static_cast<int64_t>(cs.index[c]) * F;
+    const float w = cs.weight[c];
+    for (int f = 0; f < F; ++f) acc[f] += w * row[f];
+  }
+  for (int f = 0; f < F; ++f) o[f] = acc[f];
+}
+
+inline void gather_any(const float* T, const Corners& cs, float* o, int64_t F) {
+  for (int64_t f = 0; f < F; ++f) o[f] = 0.0f;
+  for (int c = 0; c < 8; ++c) {
+    const float* row = T + static_cast<int64_t>(cs.index[c]) * F;
+    for (int64_t f = 0; f < F; ++f) o[f] += cs.weight[c] * row[f];
+  }
+}
+
+template <int F>
+inline void scatter(float* G, const Corners& cs, const float* g) {
+  for (int c = 0; c < 8; ++c) {
+    float* row = G + static_cast<int64_t>(cs.index[c]) * F;
+    const float w = cs.weight[c];
+    for (int f = 0; f < F; ++f) row[f] += w * g[f];
+  }
+}
+
+inline void scatter_any(float* G, const Corners& cs, const float* g, int64_t F) {
+  for (int c = 0; c < 8; ++c) {
+    float* row = G + static_cast<int64_t>(cs.index[c]) * F;
+    for (int64_t f = 0; f < F; ++f) row[f] += cs.weight[c] * g[f];
   }
 }
 
@@ -98,20 +141,26 @@ void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast
   const float* P = points.data();
   const float* T = table.data();
   float* out = features.mutable_data();
-  const uint64_t mask = (uint64_t{1} << log2_table) - 1;
+  if (log2_table < 1 || log2_table > 24) throw std::invalid_argument("log2_table must be in 1..24");
+  const uint32_t mask = (uint32_t{1} << log2_table) - 1;
+  if (entries >= (int64_t{1} << 32)) throw std::invalid_argument("table too large for 32-bit rows");
   for (const auto& lv : levels)
     if (lv.offset < 0 || lv.offset >= entries) throw std::invalid_argument("level offset outside the table");
   py::gil_scoped_release release;
-  parallel_for(m, threads, [&](int64_t begin, int64_t end, int) {
+  // Level-major within blocks of points: one level's table slice (256 kB at 2^14 x 4 features) stays in cache
+  // while a block's points read it, instead of every point touching all levels' slices in turn.
+  constexpr int64_t kBlock = 512;
+  parallel_for((m + kBlock - 1) / kBlock, threads, [&](int64_t block_begin, int64_t block_end, int) {
     Corners cs;
-    for (int64_t i = begin; i < end; ++i) {
+    for (int64_t b = block_begin; b < block_end; ++b) {
+      const int64_t begin = b * kBlock, end = std::min(m, begin + kBlock);
       for (int64_t l = 0; l < n_levels; ++l) {
-        corners_of(P + 3 * i, levels[l], mask, cs);
-        float* o = out + i * n_levels * F + l * F;
-        for (int64_t f = 0; f < F; ++f) o[f] = 0.0f;
-        for (int c = 0; c < 8; ++c) {
-          const float* row = T + cs.index[c] * F;
-          for (int64_t f = 0; f < F; ++f) o[f] += cs.weight[c] * row[f];
+        for (int64_t i = begin; i < end; ++i) {
+          corners_of(P + 3 * i, levels[l], mask, cs);
+          float* o = out + i * n_levels * F + l * F;
+          if (F == 4) gather<4>(T, cs, o);
+          else if (F == 2) gather<2>(T, cs, o);
+          else gather_any(T, cs, o, F);
         }
       }
     }
@@ -130,7 +179,8 @@ void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecas
   const float* P = points.data();
   const float* G = grad.data();
   float* out = grad_table.mutable_data();
-  const uint64_t mask = (uint64_t{1} << log2_table) - 1;
+  if (log2_table < 1 || log2_table > 24) throw std::invalid_argument("log2_table must be in 1..24");
+  const uint32_t mask = (uint32_t{1} << log2_table) - 1;
   py::gil_scoped_release release;
   const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n_levels)));
   std::vector<std::thread> pool;
@@ -141,10 +191,9 @@ void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecas
         for (int64_t i = 0; i < m; ++i) {
           corners_of(P + 3 * i, levels[l], mask, cs);
           const float* g = G + i * n_levels * F + l * F;
-          for (int c = 0; c < 8; ++c) {
-            float* row = out + cs.index[c] * F;
-            for (int64_t f = 0; f < F; ++f) row[f] += cs.weight[c] * g[f];
-          }
+          if (F == 4) scatter<4>(out, cs, g);
+          else if (F == 2) scatter<2>(out, cs, g);
+          else scatter_any(out, cs, g, F);
         }
       }
     });

@@ -1,0 +1,150 @@
+"""Training throughput, side by side: samples per second of the trainer's step (sampling, forward, backward,
+optimiser) with the native kernels against the previous and the reference paths, on one asset and one preset.
+
+    python bench/train_throughput.py                                   # armadillo, fast preset
+    python bench/train_throughput.py medium/stanford_dragon_vrip_res2.ply --preset balanced --steps 20
+
+Variants (each in its own process, since OpenMP's wait policy is fixed when torch starts):
+  reference      PyTorch hash encoding, numpy sampler, OpenMP spinning
+  before         fused hash encoding, numpy sampler, OpenMP spinning (the engine before the native sampler)
+  native-spin    fused hash encoding, native sampler, OpenMP spinning
+  native         fused hash encoding, native sampler, OpenMP passive (the default)
+The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
+table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json.
+Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+VARIANTS = {
+    "reference": {"fused_grid": False, "native_sampler": False, "omp": "ACTIVE"},
+    "before": {"fused_grid": True, "native_sampler": False, "omp": "ACTIVE"},
+    "native-spin": {"fused_grid": True, "native_sampler": True, "omp": "ACTIVE"},
+    "native": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE"},
+}
+
+
+def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
+    """Time ``steps`` training steps (after 3 warm-up steps) of the trainer's loop, phase by phase."""
+    import numpy as np
+    import torch
+
+    from nbvh.worker.assets import load_asset
+    from nbvh.worker.bvh import build_bvh
+    from nbvh.worker.engine.config import preset
+    from nbvh.worker.engine.cut import CutState
+    from nbvh.worker.engine.losses import segment_losses
+    from nbvh.worker.engine.model import NeuralBVHModel
+    from nbvh.worker.engine.sampling import SegmentSampler
+    from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box
+    from nbvh.worker.oracle import EmbreeOracle
+
+    config = preset(preset_name)
+    tc = config.train
+    scene = load_asset(asset).scene
+    bvh = build_bvh(scene.positions, scene.triangles)
+    oracle = EmbreeOracle(scene)
+    cut = CutState(bvh, config.cut)
+    step = 0
+    while cut.node_count < config.cut.target_nodes:
+        step += 1
+        if cut.split(max(1, min(256, (config.cut.target_nodes - cut.node_count) // 2)), step) == 0:
+            break
+    norm_min, norm_max, diag = normalization_box(scene)
+    model = NeuralBVHModel(config.model, norm_min, norm_max)
+    model.grid.use_fused = model.grid.use_fused and variant["fused_grid"]
+    optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
+    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, DEPTH_EPSILON * diag, 1,
+                             native=variant["native_sampler"])
+    phases = {"sample": 0.0, "forward": 0.0, "backward": 0.0, "optimizer": 0.0, "cut": 0.0}
+    drawn = 0
+    for i in range(steps + 3):
+        t0 = time.perf_counter()
+        tree, compact_to_full = cut.tree()
+        err = cut.error(compact_to_full, step + i)
+        finite = err[np.isfinite(err)]
+        e_ref = float(np.quantile(finite, tc.survival_quantile)) if len(finite) else 1.0
+        survival = np.where(np.isfinite(err), np.clip(err / (e_ref if e_ref > 0 else 1.0), tc.min_survival, 1), 1.0)
+        t1 = time.perf_counter()
+        batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
+        t2 = time.perf_counter()
+        t = {k: torch.from_numpy(getattr(batch, k)) for k in ("entry", "exit", "visibility", "depth", "normal01",
+                                                               "albedo")}
+        losses = segment_losses(model(t["entry"], t["exit"]), t["visibility"], t["depth"], t["normal01"],
+                                t["albedo"])
+        per_sample = sum(losses.values())
+        t3 = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        per_sample.mean().backward()
+        t4 = time.perf_counter()
+        optimizer.step()
+        t5 = time.perf_counter()
+        cut.record(compact_to_full[batch.nodes], per_sample.detach().numpy())
+        t6 = time.perf_counter()
+        if i >= 3:
+            drawn += batch.rays_drawn
+            for name, a, b in (("cut", t0, t1), ("sample", t1, t2), ("forward", t2, t3), ("backward", t3, t4),
+                               ("optimizer", t4, t5), ("cut", t5, t6)):
+                phases[name] += b - a
+    total = sum(phases.values())
+    return {"ms_per_step": 1000 * total / steps, "samples_per_s": tc.batch_size * steps / total,
+            "phases_ms": {k: 1000 * v / steps for k, v in phases.items()},
+            "rays_per_sample": drawn / (tc.batch_size * steps), "nodes": cut.node_count,
+            "batch_size": tc.batch_size, "threads": torch.get_num_threads()}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("asset", nargs="?", default="medium/armadillo_100k.obj")
+    parser.add_argument("--preset", default="fast")
+    parser.add_argument("--steps", type=int, default=30, help="timed steps per variant and round")
+    parser.add_argument("--rounds", type=int, default=2, help="variants alternate; the best round is kept")
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--out", type=Path, default=RESULTS / "train_throughput.json")
+    args = parser.parse_args()
+    root = Path(os.environ.get("NBVH_BENCH_ASSETS", Path(__file__).resolve().parents[1] / "../shared/assets"))
+    asset = Path(args.asset) if Path(args.asset).exists() else root / args.asset
+    if args.worker:
+        print(json.dumps(measure(asset, args.preset, args.steps, VARIANTS[args.worker])))
+        return 0
+    best: dict[str, dict] = {}
+    for _ in range(args.rounds):
+        for name in args.variants:
+            env = dict(os.environ, OMP_WAIT_POLICY=VARIANTS[name]["omp"])
+            out = subprocess.run([sys.executable, __file__, str(asset), "--preset", args.preset, "--steps",
+                                  str(args.steps), "--worker", name], env=env, check=True, capture_output=True,
+                                 text=True).stdout.strip().splitlines()[-1]
+            row = json.loads(out)
+            if name not in best or row["samples_per_s"] > best[name]["samples_per_s"]:
+                best[name] = row
+            print(f"{name}: {row['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
+    ref = best.get("before")
+    header = ["variant", "ms/step", "sample", "forward", "backward", "optimizer", "cut", "samples/s", "vs before"]
+    lines = [" | ".join(header), " | ".join("---" for _ in header)]
+    for name, r in best.items():
+        p = r["phases_ms"]
+        lines.append(" | ".join([name, f"{r['ms_per_step']:.1f}", *(f"{p[k]:.1f}" for k in
+                                 ("sample", "forward", "backward", "optimizer", "cut")),
+                                 f"{r['samples_per_s']:,.0f}",
+                                 f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-"]))
+    print(f"{asset.name}, preset {args.preset}, {next(iter(best.values()))['nodes']} nodes, "
+          f"batch {next(iter(best.values()))['batch_size']}, {os.cpu_count()} CPUs")
+    print("\n".join(lines))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"asset": str(args.asset), "preset": args.preset, "cpus": os.cpu_count(),
+                                    "variants": best}, indent=2))
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
