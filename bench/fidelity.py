@@ -6,7 +6,8 @@ and beside Draco's on-disk size; with the paper's published points for reference
     python bench/fidelity.py --assets medium/armadillo_100k.obj --grid @1300000:1500 @4000000:1500
 
 Grid entries are LOG2TABLE:NODES:STEPS (explicit sizes) or @BYTES:STEPS (``--max-bytes BYTES``: the budget search
-picks table and nodes). Views are frame-filling 1920x1080 renders (the paper's), 4 per asset by default; the
+picks table and nodes), optionally followed by ablation overrides of the configuration, comma-separated dotted
+paths: ``@1300000:1500,train.lr_decay_start=0.7,train.batch_size=32768``. Views are frame-filling 1920x1080 renders (the paper's), 4 per asset by default; the
 framing and resolution are recorded in the JSON. Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 Prints a table, writes bench/results/fidelity.json and bench/results/fidelity_<asset>.png (FLIP against bytes, with
 the decimation curve and the crossover where the bundle starts to win).
@@ -48,6 +49,22 @@ DECIMATION_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
 """Decimation curve: runtime-byte targets as multiples of the smallest bundle of the grid (and at every bundle)."""
 
 
+def apply_override(config, override: str) -> None:
+    """``train.lr_decay_start=0.7``: set one field of the configuration (value parsed as JSON, else a string)."""
+    path, _, raw = override.partition("=")
+    *parents, name = path.strip().split(".")
+    target = config
+    for part in parents:
+        target = getattr(target, part)
+    if not hasattr(target, name):
+        raise SystemExit(f"unknown configuration field {path!r}")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    setattr(target, name, value)
+
+
 def crossover(rows: list[dict], curve: list[tuple[int, float]]) -> dict:
     """Where the bundle's FLIP-vs-bytes curve crosses decimation's (log-log interpolation of both): the bytes
     from which the bundle wins, or which side it is on across the whole measured range."""
@@ -86,7 +103,13 @@ def plot(asset: str, rows: list[dict], curve: list[tuple[int, float]], path: Pat
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4.2), dpi=120)
-    ax.plot([r["bundle_bytes"] / 1e6 for r in rows], [r["flip"] for r in rows], "o-", label="nbvh (this run)")
+    variants: dict[str, list[dict]] = {}
+    for r in rows:
+        variants.setdefault(r.get("variant", ""), []).append(r)
+    for variant, group in variants.items():
+        group = sorted(group, key=lambda r: r["bundle_bytes"])
+        ax.plot([r["bundle_bytes"] / 1e6 for r in group], [r["flip"] for r in group], "o-",
+                label=f"nbvh {variant}" if variant else "nbvh (this run)")
     for r in rows:
         ax.annotate(f"2^{r['table_log2']}, {r['nodes']} n", (r["bundle_bytes"] / 1e6, r["flip"]), fontsize=7)
     if curve:
@@ -138,11 +161,14 @@ def main() -> int:
         rows = []
         for spec in args.grid:
             config = preset(args.preset)
-            if spec.startswith("@"):
-                budget, steps = (int(x) for x in spec[1:].split(":"))
+            size_spec, *overrides = spec.split(",")
+            for override in overrides:
+                apply_override(config, override)
+            if size_spec.startswith("@"):
+                budget, steps = (int(x) for x in size_spec[1:].split(":"))
                 config.targets.max_bytes, config.train.steps = budget, steps
             else:
-                log2, nodes, steps = (int(x) for x in spec.split(":"))
+                log2, nodes, steps = (int(x) for x in size_spec.split(":"))
                 config.model.grid.log2_table_size, config.cut.target_nodes, config.train.steps = log2, nodes, steps
             with tempfile.TemporaryDirectory() as tmp:
                 bundle = Path(tmp) / "b.nbvh"
@@ -151,7 +177,8 @@ def main() -> int:
                 train_s = time.perf_counter() - t0
                 chosen = result.config or config
                 log2, nodes = chosen.model.grid.log2_table_size, result.cut_nodes
-                report = evaluate_bundle(bundle, path, RESULTS / f"fidelity_{path.stem}_{log2}_{nodes}",
+                tag = "".join(ch if ch.isalnum() else "_" for ch in spec)
+                report = evaluate_bundle(bundle, path, RESULTS / f"fidelity_{path.stem}_{tag}",
                                          eval_config, asset_root=asset_root)
             m, d = report["mean"]["nbvh"], report["mean"]["decimated"]
             row = {"asset": path.name, "triangles": scene.triangle_count, "table_log2": log2, "nodes": result.cut_nodes,
@@ -161,7 +188,7 @@ def main() -> int:
                    "hit_mismatch": m["hit_mismatch"], "decimation_flip": d["flip"], "decimation_normal_err_deg": d["normal_error_deg"],
                    "decimation_bytes": report["decimation"]["runtime_bytes"],
                    "decimation_triangles": report["decimation"]["triangles"], "draco_bytes": draco,
-                   "held_out": report["held_out"]["nbvh"], "spec": spec,
+                   "held_out": report["held_out"]["nbvh"], "spec": spec, "variant": ",".join(overrides),
                    "budget": result.quality.budget if result.quality else "", "framing": report["framing"]}
             rows.append(row)
             print(f"done {rel} {spec}: FLIP {m['flip']:.4f} vs decimation {d['flip']:.4f}", file=sys.stderr,
@@ -184,7 +211,7 @@ def main() -> int:
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for r in table:
         lines.append(" | ".join([
-            f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n)", f"{r['triangles']:,}",
+            f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n{', ' + r['variant'] if r['variant'] else ''})", f"{r['triangles']:,}",
             f"{r['original_bytes'] / 1e6:.2f}", f"{r['bundle_bytes'] / 1e6:.3f}", f"{r['ratio']:.1f}x",
             f"{r['train_s']:.0f}", f"{r['flip']:.4f}", f"{r['depth_err_rel_diag']:.4f}", f"{r['normal_err_deg']:.1f}",
             f"{r['decimation_flip']:.4f}", f"{r['decimation_normal_err_deg']:.1f}", f"{r['draco_bytes'] / 1e6:.3f}"]))

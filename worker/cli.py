@@ -33,6 +33,7 @@ def _add_compress_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lods", type=int, help=cut["lods"])
     p.add_argument("--device", help=train["device"])
     p.add_argument("--seed", type=int, help=train["seed"])
+    p.add_argument("--lr-decay-start", type=float, help=train["lr_decay_start"])
     p.add_argument("--threads", type=int, help=train["threads"])
     p.add_argument("--max-bytes", type=int, help=field_docs(TargetConfig)["max_bytes"])
     p.add_argument("--target-flip", type=float, help=field_docs(TargetConfig)["target_flip"])
@@ -47,6 +48,7 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
         ("cut", "target_nodes"): args.nodes, ("model.grid", "log2_table_size"): args.table_log2,
         ("train", "steps"): args.steps, ("train", "batch_size"): args.batch, ("cut", "lods"): args.lods,
         ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
+        ("train", "lr_decay_start"): args.lr_decay_start,
         ("targets", "max_bytes"): args.max_bytes, ("targets", "target_flip"): args.target_flip,
     }
     for (path, name), value in overrides.items():
@@ -59,6 +61,8 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
         raise ValueError("--lods must be in 1..7")
     if config.cut.target_nodes < 1:
         raise ValueError("--nodes must be >= 1")
+    if not 0.0 <= config.train.lr_decay_start <= 1.0:
+        raise ValueError("--lr-decay-start must be in [0, 1]")
     return config
 
 

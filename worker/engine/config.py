@@ -76,7 +76,13 @@ class TrainConfig:
     batch_size: int = 1 << 18
     """Segments per step."""
     learning_rate: float = 1e-2
-    """Adam learning rate (kept constant)."""
+    """Adam learning rate (constant until ``lr_decay_start``)."""
+    lr_decay_start: float = 1.0
+    """Fraction of the steps after which the learning rate decays exponentially, reaching ``learning_rate *
+    lr_final_factor`` at the last step; 1.0 keeps it constant (the recipe). Decay starts no earlier than the
+    freezing of the cut, so every split is still learnt at the full rate."""
+    lr_final_factor: float = 0.1
+    """Learning rate at the last step, as a fraction of ``learning_rate`` (used when ``lr_decay_start`` < 1)."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam beta1, beta2."""
     adam_eps: float = 1e-8

@@ -83,6 +83,14 @@ def normalization_box(scene: TriangleScene) -> tuple[np.ndarray, np.ndarray, flo
     return lo - pad, hi + pad, diag
 
 
+def learning_rate_at(step: int, steps: int, split_end: int, tc) -> float:
+    """The schedule of :class:`TrainConfig`: constant, then an exponential decay over the last steps."""
+    start = max(split_end, int(round(tc.lr_decay_start * steps)))
+    if tc.lr_decay_start >= 1.0 or step < start or steps - 1 <= start:
+        return tc.learning_rate
+    return tc.learning_rate * tc.lr_final_factor ** ((step - start) / (steps - 1 - start))
+
+
 def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
                progress: Optional[ProgressCallback] = None, progress_every: int = 10,
                checkpoint: Optional[CheckpointCallback] = None, checkpoint_every: int = 250) -> TrainedModel:
@@ -109,6 +117,9 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     for step in range(tc.steps):
         if step in schedule:
             cut.split(schedule[step], step)
+        lr = learning_rate_at(step, tc.steps, split_end, tc)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         tree, compact_to_full = cut.tree()
         err = cut.error(compact_to_full, step)
         finite = err[np.isfinite(err)]
