@@ -89,6 +89,12 @@ class TrainConfig:
     """Adam epsilon."""
     ray_box_scale: float = 1.5
     """Ray origins are uniform in the asset box scaled by this factor about its centre."""
+    outside_rays: float = 0.0
+    """Fraction of the training rays that come from outside like a camera's (origin uniform on a sphere around
+    the asset, aimed at a point uniform in its box) instead of the recipe's distribution; 0 is the recipe.
+    Outside-in rays see the surfaces a camera sees, the recipe's rays also the inside-out chords of bounces."""
+    outside_ray_distance: float = 2.0
+    """Radius of the outside rays' origin sphere, in multiples of the asset's bounding-sphere radius (> 1)."""
     min_survival: float = 0.005
     """Floor of the importance-sampling survival probability max(min_survival, e(node) / e_ref)."""
     survival_quantile: float = 1.0

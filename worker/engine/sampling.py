@@ -34,13 +34,24 @@ class SegmentBatch:
     """Rays generated to fill the batch (acceptance statistics)."""
 
 
-def random_rays(rng: np.random.Generator, n: int, lo: np.ndarray, hi: np.ndarray,
-                box_scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Origins uniform in the box scaled by ``box_scale`` about its centre, directions uniform on the sphere."""
+def random_rays(rng: np.random.Generator, n: int, lo: np.ndarray, hi: np.ndarray, box_scale: float,
+                outside_fraction: float = 0.0, outside_distance: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """Origins uniform in the box scaled by ``box_scale`` about its centre, directions uniform on the sphere; or,
+    for ``outside_fraction`` of the rays, origins uniform on a sphere of ``outside_distance`` bounding-sphere
+    radii aimed at a point uniform in the box (camera-like, outside-in)."""
     centre, half = (lo + hi) / 2, (hi - lo) / 2 * box_scale
     origins = centre + (rng.random((n, 3)) * 2 - 1) * half
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True).clip(1e-12)
+    if outside_fraction > 0:
+        out = rng.random(n) < outside_fraction
+        k = int(out.sum())
+        s = rng.normal(size=(k, 3))
+        s /= np.linalg.norm(s, axis=1, keepdims=True).clip(1e-12)
+        origins[out] = centre + outside_distance * float(np.linalg.norm((hi - lo) / 2)) * s
+        target = centre + (rng.random((k, 3)) * 2 - 1) * (hi - lo) / 2
+        aim = target - origins[out]
+        d[out] = aim / np.linalg.norm(aim, axis=1, keepdims=True).clip(1e-12)
     return origins, d
 
 
@@ -68,7 +79,8 @@ class SegmentSampler:
     draws from the same distribution with numpy's generator (different rays, same statistics)."""
 
     def __init__(self, oracle: EmbreeOracle, bounds: tuple[np.ndarray, np.ndarray], box_scale: float,
-                 depth_epsilon: float, seed: int, native: bool = True, threads: int = 0) -> None:
+                 depth_epsilon: float, seed: int, native: bool = True, threads: int = 0,
+                 outside_fraction: float = 0.0, outside_distance: float = 2.0) -> None:
         self.oracle = oracle
         self.lo, self.hi = (np.asarray(b, np.float64) for b in bounds)
         self.box_scale = box_scale
@@ -78,6 +90,12 @@ class SegmentSampler:
         self.native = native and _first_leaf_cpu is not None
         """Use the fused native sampler (switch off to run the numpy reference)."""
         self.threads = threads or os.cpu_count() or 1
+        self.outside_fraction = float(outside_fraction)
+        self.outside_distance = float(outside_distance)
+        if not 0.0 <= self.outside_fraction <= 1.0:
+            raise ValueError(f"outside_rays must be in [0, 1], got {outside_fraction}")
+        if self.outside_fraction > 0 and not self.outside_distance > 1.0:
+            raise ValueError(f"outside_ray_distance must be > 1, got {outside_distance}")
         self._next_ray = 0
         self._acceptance = 0.25
 
@@ -87,7 +105,7 @@ class SegmentSampler:
             entry, exit_, nodes, lods, _rays, drawn, self._next_ray, self._acceptance = _first_leaf_cpu.draw_segments(
                 tree.bmin, tree.bmax, tree.child, tree.lod, np.ascontiguousarray(survival, np.float64), self.lo,
                 self.hi, float(self.box_scale), int(max_lod), int(batch), self.seed, self._next_ray,
-                float(self._acceptance), self.threads)
+                float(self._acceptance), self.threads, self.outside_fraction, self.outside_distance)
         else:
             entry, exit_, nodes, lods, drawn = self._sample_reference(tree, max_lod, survival, batch)
         vis, depth, normal01, albedo = chord_ground_truth(self.oracle, entry, exit_, self.depth_epsilon)
@@ -100,7 +118,8 @@ class SegmentSampler:
         have, drawn = 0, 0
         while have < batch:
             n = int(min(4 * batch, max(1024, (batch - have) / max(self._acceptance, 0.02) * 1.1)))
-            o, d = random_rays(self.rng, n, self.lo, self.hi, self.box_scale)
+            o, d = random_rays(self.rng, n, self.lo, self.hi, self.box_scale, self.outside_fraction,
+                               self.outside_distance)
             lods = self.rng.integers(0, max_lod + 1, size=n)
             leaf, t0, t1 = first_leaf(tree, o, d, lods)
             ok = leaf >= 0

@@ -108,7 +108,8 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     schedule = {event.step: event.splits for event in split_schedule(tc.steps, config.cut)}
     model.grid.use_fused = model.grid.use_fused and tc.native_kernels
     sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, depth_eps, tc.seed + 1,
-                             native=tc.native_kernels, threads=tc.threads)
+                             native=tc.native_kernels, threads=tc.threads, outside_fraction=tc.outside_rays,
+                             outside_distance=tc.outside_ray_distance)
     use_amp = device.type == "cuda" and tc.mixed_precision
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}

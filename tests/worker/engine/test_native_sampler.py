@@ -24,9 +24,9 @@ def tree(make_scene):
     return cut.tree()[0]
 
 
-def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5):
+def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5, outside=0.0):
     return _first_leaf_cpu.draw_segments(tree.bmin, tree.bmax, tree.child, tree.lod, survival, LO, HI, 1.5, max_lod,
-                                         batch, seed, start, 0.2, threads)
+                                         batch, seed, start, 0.2, threads, outside, 2.0)
 
 
 def test_training_rays_follow_the_distribution():
@@ -78,3 +78,43 @@ def test_survival_shapes_where_samples_land(tree):
     assert not np.isin(leaf, leaves[: len(leaves) // 2]).any()
     with pytest.raises(ValueError, match="one value per cut node"):
         draw(tree, survival[:-1], 10)
+
+
+def test_outside_rays_come_from_the_sphere_and_aim_at_the_box():
+    o, d, _, _ = _first_leaf_cpu.training_rays(LO, HI, 1.5, 0, 3, 0, 100_000, 0.25, 3.0)
+    centre, half = (LO + HI) / 2, (HI - LO) / 2
+    radius = 3.0 * np.linalg.norm(half)
+    outside = np.isclose(np.linalg.norm(o - centre, axis=1), radius)
+    assert abs(outside.mean() - 0.25) < 0.01
+    # Aimed into the box: the ray's closest approach to the centre is within the box's bounding sphere...
+    rel = centre - o[outside]
+    along = np.sum(rel * d[outside], axis=1)
+    assert (along > 0).all()
+    assert (np.linalg.norm(rel - along[:, None] * d[outside], axis=1) <= np.linalg.norm(half) + 1e-9).all()
+    # ...and the others are the recipe's rays, bit for bit the stream without outside rays where no mode is drawn.
+    inside = ~outside
+    assert (np.abs(o[inside] - centre) <= half * 1.5 + 1e-12).all()
+    recipe = _first_leaf_cpu.training_rays(LO, HI, 1.5, 0, 3, 0, 1000)
+    again = _first_leaf_cpu.training_rays(LO, HI, 1.5, 0, 3, 0, 1000, 0.0, 3.0)
+    np.testing.assert_array_equal(recipe[0], again[0])
+    with pytest.raises(ValueError, match="outside_distance"):
+        _first_leaf_cpu.training_rays(LO, HI, 1.5, 0, 3, 0, 10, 0.5, 0.9)
+
+
+def test_outside_rays_hit_the_outer_leaves_more(tree):
+    survival = np.ones(tree.node_count)
+    recipe, outside = draw(tree, survival, 6000), draw(tree, survival, 6000, outside=1.0)
+    # Camera-like rays enter from outside the cut: their chords start on the cut's outer boundary, farther from
+    # the centre on average than the recipe's, whose origins are often inside boxes already.
+    assert np.linalg.norm(outside[0], axis=1).mean() > np.linalg.norm(recipe[0], axis=1).mean()
+
+
+def test_reference_rays_mix_outside_rays_the_same_way():
+    from nbvh.worker.engine.sampling import random_rays
+
+    o, d = random_rays(np.random.default_rng(0), 50_000, LO, HI, 1.5, 0.4, 3.0)
+    centre, half = (LO + HI) / 2, (HI - LO) / 2
+    outside = np.isclose(np.linalg.norm(o - centre, axis=1), 3.0 * np.linalg.norm(half))
+    assert abs(outside.mean() - 0.4) < 0.01
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
+    assert (np.sum((centre - o[outside]) * d[outside], axis=1) > 0).all()

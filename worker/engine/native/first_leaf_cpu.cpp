@@ -165,36 +165,69 @@ constexpr f64 kPi = 3.14159265358979323846;
 
 struct RayBox {
   f64 centre[3];
-  f64 half[3];
+  f64 half[3];        // the scaled box origins are drawn from
+  f64 asset_half[3];  // the asset's own box, aimed at by outside rays
+  f64 outside_fraction;
+  f64 outside_radius;
 };
 
-// The training distribution: origin uniform in the scaled asset box, direction uniform on the sphere, LoD
-// uniform in 0..max_lod; then the uniform that decides the ray's survival.
+inline void unit_sphere(RayRng& rng, f64 v[3]) {
+  const f64 z = 2.0 * rng.uniform() - 1.0, phi = 2.0 * kPi * rng.uniform();
+  const f64 r = std::sqrt(std::max(0.0, 1.0 - z * z));
+  v[0] = r * std::cos(phi), v[1] = r * std::sin(phi), v[2] = z;
+}
+
+// The training distribution. The recipe's rays: origin uniform in the scaled asset box, direction uniform on the
+// sphere. With outside_fraction > 0, that share of rays comes from outside like a camera's: origin uniform on a
+// sphere of outside_radius about the centre, aimed at a point uniform in the asset box. Then the LoD (uniform in
+// 0..max_lod) and the uniform that decides the ray's survival. With outside_fraction == 0 no mode is drawn, so the
+// recipe's stream is unchanged.
 inline void make_ray(const RayBox& box, uint64_t seed, uint64_t index, int64_t max_lod, f64 o[3], f64 d[3],
                      int64_t& lod, f64& keep) {
   RayRng rng(seed, index);
-  for (int a = 0; a < 3; ++a) o[a] = box.centre[a] + (2.0 * rng.uniform() - 1.0) * box.half[a];
-  const f64 z = 2.0 * rng.uniform() - 1.0, phi = 2.0 * kPi * rng.uniform();
-  const f64 r = std::sqrt(std::max(0.0, 1.0 - z * z));
-  d[0] = r * std::cos(phi), d[1] = r * std::sin(phi), d[2] = z;
+  if (box.outside_fraction > 0.0 && rng.uniform() < box.outside_fraction) {
+    f64 s[3], target[3], len = 0.0;
+    unit_sphere(rng, s);
+    for (int a = 0; a < 3; ++a) {
+      o[a] = box.centre[a] + box.outside_radius * s[a];
+      target[a] = box.centre[a] + (2.0 * rng.uniform() - 1.0) * box.asset_half[a];
+      d[a] = target[a] - o[a];
+      len += d[a] * d[a];
+    }
+    len = std::sqrt(len);
+    for (int a = 0; a < 3; ++a) d[a] /= len;
+  } else {
+    for (int a = 0; a < 3; ++a) o[a] = box.centre[a] + (2.0 * rng.uniform() - 1.0) * box.half[a];
+    unit_sphere(rng, d);
+  }
   lod = std::min<int64_t>(max_lod, static_cast<int64_t>(rng.uniform() * static_cast<f64>(max_lod + 1)));
   keep = rng.uniform();
 }
 
-RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale) {
+RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale, f64 outside_fraction,
+               f64 outside_distance) {
   if (lo.size() != 3 || hi.size() != 3) throw std::invalid_argument("bounds must be two 3-vectors");
+  if (!(outside_fraction >= 0.0 && outside_fraction <= 1.0))
+    throw std::invalid_argument("outside_fraction must be in [0, 1]");
+  if (outside_fraction > 0.0 && !(outside_distance > 1.0))
+    throw std::invalid_argument("outside_distance must be > 1 (outside the asset's bounding sphere)");
   RayBox box;
+  f64 radius2 = 0.0;
   for (int a = 0; a < 3; ++a) {
     box.centre[a] = 0.5 * (lo.data()[a] + hi.data()[a]);
-    box.half[a] = 0.5 * (hi.data()[a] - lo.data()[a]) * box_scale;
+    box.asset_half[a] = 0.5 * (hi.data()[a] - lo.data()[a]);
+    box.half[a] = box.asset_half[a] * box_scale;
+    radius2 += box.asset_half[a] * box.asset_half[a];
   }
+  box.outside_fraction = outside_fraction;
+  box.outside_radius = outside_distance * std::sqrt(radius2);
   return box;
 }
 
 // Rays [start, start + n) of a stream, for tests and the reference path.
 py::tuple training_rays(Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod, uint64_t seed, uint64_t start,
-                        int64_t n) {
-  const RayBox box = ray_box(lo, hi, box_scale);
+                        int64_t n, f64 outside_fraction, f64 outside_distance) {
+  const RayBox box = ray_box(lo, hi, box_scale, outside_fraction, outside_distance);
   py::array_t<f64> o_arr({n, int64_t{3}}), d_arr({n, int64_t{3}}), keep_arr(n);
   py::array_t<int64_t> lod_arr(n);
   for (int64_t i = 0; i < n; ++i)
@@ -208,11 +241,12 @@ py::tuple training_rays(Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max
 // index order and the unused rest of the last round is skipped, so the batch depends on (seed, start) only.
 py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
                         Array<f64> survival, Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod,
-                        int64_t batch, uint64_t seed, uint64_t start, f64 acceptance_hint, int threads) {
+                        int64_t batch, uint64_t seed, uint64_t start, f64 acceptance_hint, int threads,
+                        f64 outside_fraction, f64 outside_distance) {
   const Tree tree = checked_tree(bmin, bmax, child, node_lod);
   if (survival.shape(0) != tree.size) throw std::invalid_argument("survival needs one value per cut node");
   if (batch < 1) throw std::invalid_argument("batch must be positive");
-  const RayBox box = ray_box(lo, hi, box_scale);
+  const RayBox box = ray_box(lo, hi, box_scale, outside_fraction, outside_distance);
   const f64* S = survival.data();
   constexpr int64_t kChunk = 2048;
   struct Kept {
@@ -294,8 +328,10 @@ PYBIND11_MODULE(_first_leaf_cpu, mod) {
   mod.def("first_leaf", &first_leaf, py::arg("bmin"), py::arg("bmax"), py::arg("child"), py::arg("lod"),
           py::arg("origins"), py::arg("directions"), py::arg("lods"), py::arg("tmin"), py::arg("threads"));
   mod.def("training_rays", &training_rays, py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"),
-          py::arg("seed"), py::arg("start"), py::arg("n"));
+          py::arg("seed"), py::arg("start"), py::arg("n"), py::arg("outside_fraction") = 0.0,
+          py::arg("outside_distance") = 2.0);
   mod.def("draw_segments", &draw_segments, py::arg("bmin"), py::arg("bmax"), py::arg("child"), py::arg("lod"),
           py::arg("survival"), py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"),
-          py::arg("batch"), py::arg("seed"), py::arg("start"), py::arg("acceptance_hint"), py::arg("threads"));
+          py::arg("batch"), py::arg("seed"), py::arg("start"), py::arg("acceptance_hint"), py::arg("threads"),
+          py::arg("outside_fraction") = 0.0, py::arg("outside_distance") = 2.0);
 }
