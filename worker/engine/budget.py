@@ -17,9 +17,16 @@ from nbvh.worker.engine.config import CompressConfig
 
 MIN_LOG2_TABLE = 8
 MAX_LOG2_TABLE = 22
-OVERHEAD_MARGIN = 8192
-"""Bytes reserved for the header, the MODL and ONNX sections and the fixed part of the manifest (measured: 4-6 kB
-for the paper's model); the variable part of the manifest (source description, configuration) is added."""
+FIXED_SECTIONS = 6144
+"""Bytes reserved for the file header, section table and alignment, MODL and ONNX (measured on a 2^14 bundle:
+363 + 624 + 4,681 B; the ONNX graph grows by about 26 B from 2^8 to 2^22)."""
+MANIFEST_BASE = 3072
+"""Bytes reserved for the manifest without its configuration JSON, source description and budget note (measured:
+2.4 kB with one LoD: heads, accuracy, quality, losses, timestamps)."""
+PER_LOD = 128
+"""Manifest bytes per level of detail (its cut summary and held-out accuracy)."""
+BUDGET_NOTE = 512
+"""Manifest bytes reserved for the budget note (the choice and why)."""
 
 
 @dataclass(frozen=True)
@@ -67,9 +74,10 @@ class BudgetChoice:
 
 
 def overhead_bytes(config: CompressConfig, source_bytes: int = 0) -> int:
-    """Bytes of everything but nodes and weights: the fixed margin, the configuration JSON the manifest carries
-    and ``source_bytes`` of source description (name, warnings...)."""
-    return OVERHEAD_MARGIN + len(config.to_json()) + source_bytes
+    """Upper bound of everything but nodes and weights: the fixed sections, the manifest, the configuration JSON
+    it carries and ``source_bytes`` of source description (name, digest, warnings...)."""
+    return (FIXED_SECTIONS + MANIFEST_BASE + PER_LOD * max(1, config.cut.lods) + BUDGET_NOTE
+            + len(config.to_json()) + source_bytes)
 
 
 def weight_bytes(config: CompressConfig) -> int:
@@ -133,4 +141,4 @@ def fit_to_budget(config: CompressConfig, max_bytes: int, full_bvh_nodes: int | 
         runner = found[1]
         reason += (f" (runner-up 2^{runner.log2_table} x {runner.nodes:,} nodes, predicted FLIP "
                    f"{math.exp(best.score - runner.score) - 1:.1%} higher)")
-    return BudgetChoice(cfg, best.predicted_bytes, reason, found)
+    return BudgetChoice(cfg, best.predicted_bytes, reason[:BUDGET_NOTE], found)
