@@ -10,7 +10,8 @@ Variants (each in its own process, since OpenMP's wait policy is fixed when torc
   native-spin    fused hash encoding, native sampler, OpenMP spinning
   native         fused hash encoding, native sampler, OpenMP passive (the default)
 The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
-table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json.
+table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json and a stacked
+bar chart of the phases, bench/results/train_throughput.png.
 Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 """
 from __future__ import annotations
@@ -101,6 +102,31 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
             "batch_size": tc.batch_size, "threads": torch.get_num_threads()}
 
 
+def plot(best: dict[str, dict], title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(best)
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=120)
+    left = [0.0] * len(names)
+    for phase in ("sample", "forward", "backward", "optimizer", "cut"):
+        widths = [best[n]["phases_ms"][phase] for n in names]
+        ax.barh(names, widths, left=left, label=phase)
+        left = [a + b for a, b in zip(left, widths)]
+    for i, n in enumerate(names):
+        ax.text(left[i] + 2, i, f"{best[n]['samples_per_s']:,.0f} samples/s", va="center", fontsize=8)
+    ax.set_xlabel("ms per training step")
+    ax.set_xlim(0, max(left) * 1.35)
+    ax.invert_yaxis()
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=5, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("asset", nargs="?", default="medium/armadillo_100k.obj")
@@ -136,10 +162,12 @@ def main() -> int:
                                  ("sample", "forward", "backward", "optimizer", "cut")),
                                  f"{r['samples_per_s']:,.0f}",
                                  f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-"]))
-    print(f"{asset.name}, preset {args.preset}, {next(iter(best.values()))['nodes']} nodes, "
-          f"batch {next(iter(best.values()))['batch_size']}, {os.cpu_count()} CPUs")
+    title = (f"{asset.name}, preset {args.preset}, {next(iter(best.values()))['nodes']} nodes, "
+             f"batch {next(iter(best.values()))['batch_size']}, {os.cpu_count()} CPUs")
+    print(title)
     print("\n".join(lines))
     RESULTS.mkdir(parents=True, exist_ok=True)
+    plot(best, title, args.out.with_suffix(".png"))
     args.out.write_text(json.dumps({"asset": str(args.asset), "preset": args.preset, "cpus": os.cpu_count(),
                                     "variants": best}, indent=2))
     print(f"wrote {args.out}", file=sys.stderr)
