@@ -78,7 +78,9 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
     stored.CopyFrom(manifest)  # the caller's message stays as it was
     manifest = stored
     manifest.schema = MANIFEST_SCHEMA
-    manifest.format_major, manifest.format_minor = fmt.FORMAT_MAJOR, fmt.FORMAT_MINOR
+    # The lowest version that describes the file: a bundle without 1.1 features stays readable as 1.0 everywhere.
+    minor = 1 if model.constant_albedo is not None else 0
+    manifest.format_major, manifest.format_minor = fmt.FORMAT_MAJOR, minor
     sections = [
         (fmt.TAG_MANIFEST, manifest_to_json(manifest)),
         (fmt.TAG_MODEL, model.pack()),
@@ -94,7 +96,7 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
         layout.append((offset, data))
         offset = fmt.align(offset + len(data))
     file_size = offset
-    header = bytearray(fmt.HEADER.pack(fmt.MAGIC, fmt.FORMAT_MAJOR, fmt.FORMAT_MINOR, fmt.HEADER.size, file_size,
+    header = bytearray(fmt.HEADER.pack(fmt.MAGIC, fmt.FORMAT_MAJOR, minor, fmt.HEADER.size, file_size,
                                        len(sections), table_offset, fmt.SECTION_ENTRY.size, 0))
     header[36:40] = zlib.crc32(bytes(header)).to_bytes(4, "little")
     blob = bytearray(file_size)

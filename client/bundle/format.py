@@ -13,7 +13,8 @@ import numpy as np
 MAGIC = b"\x89NBVH\r\n\x1a"
 """8 bytes. The high-bit first byte and the CR LF / Ctrl-Z tail catch 7-bit and text-mode transfers (as PNG)."""
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 0
+FORMAT_MINOR = 1
+"""1.1: MODL may declare a constant albedo (MODEL_FLAG_CONSTANT_ALBEDO); 1.0 readers ignore it and use the network's."""
 ALIGNMENT = 64
 
 HEADER = struct.Struct("<8sHHIQIIII24x")
@@ -39,9 +40,13 @@ MAX_SECTIONS = 64
 MODEL_FIXED = struct.Struct("<16I12f")
 """The fixed part of MODL. 16 uint32:
   levels, features_per_level, log2_table_size, base_resolution, points_per_segment, mlp_width,
-  mlp_hidden_layers, output_count, lod_count, node_count, grid_entries, tensor_count, flags, 3 reserved;
+  mlp_hidden_layers, output_count, lod_count, node_count, grid_entries, tensor_count, flags, then 3 words that
+  hold the constant albedo (float32 bits, linear RGB) when flags has MODEL_FLAG_CONSTANT_ALBEDO, zero otherwise;
 then 12 float32:
   per_level_scale, norm_min[3], norm_max[3], depth_epsilon, normal_scale, self_hit_guard, 2 reserved."""
+MODEL_FLAG_CONSTANT_ALBEDO = 1
+"""MODL flag (format 1.1): the asset's albedo is one constant colour (one material, no texture, no vertex colours);
+a runtime reports it for every hit instead of the network's albedo head, which is still trained and exported."""
 LEVEL_ENTRY = struct.Struct("<IIII")
 """Per level (MAX_LEVELS entries, unused ones zero): resolution, entries, entry_offset, dense (1/0)."""
 TENSOR_ENTRY = struct.Struct("<IIII")

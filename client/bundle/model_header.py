@@ -1,7 +1,9 @@
 """The MODL section: everything a runtime needs to evaluate the network, as a fixed binary struct."""
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -41,6 +43,8 @@ class ModelHeader:
     normal_scale: float
     self_hit_guard: float
     tensors: list[TensorEntry] = field(default_factory=list)
+    constant_albedo: Optional[np.ndarray] = None
+    """(3,) float32 linear RGB when the asset's albedo is one constant colour (format 1.1), else None."""
 
     @property
     def grid(self) -> list[fmt.GridLevel]:
@@ -66,10 +70,14 @@ class ModelHeader:
         if len(self.tensors) > fmt.MAX_TENSORS:
             raise ValueError(f"{len(self.tensors)} tensors do not fit the MODL table ({fmt.MAX_TENSORS})")
         grid = self.grid
+        flags, albedo_words = 0, (0, 0, 0)
+        if self.constant_albedo is not None:
+            flags |= fmt.MODEL_FLAG_CONSTANT_ALBEDO
+            albedo_words = struct.unpack("<3I", struct.pack("<3f", *map(float, self.constant_albedo)))
         fixed = fmt.MODEL_FIXED.pack(
             self.levels, self.features_per_level, self.log2_table_size, self.base_resolution,
             self.points_per_segment, self.mlp_width, self.mlp_hidden_layers, self.output_count, self.lod_count,
-            self.node_count, self.grid_entries, len(self.tensors), 0, 0, 0, 0,
+            self.node_count, self.grid_entries, len(self.tensors), flags, *albedo_words,
             self.per_level_scale, *map(float, self.norm_min), *map(float, self.norm_max),
             self.depth_epsilon, self.normal_scale, self.self_hit_guard, 0.0, 0.0)
         levels = b"".join(fmt.LEVEL_ENTRY.pack(g.resolution, g.entries, g.entry_offset, int(g.dense)) for g in grid)
@@ -86,6 +94,13 @@ class ModelHeader:
         v = fmt.MODEL_FIXED.unpack_from(data, 0)
         (levels, features, log2_table, base_res, points, width, hidden, outputs, lods, nodes, grid_entries,
          tensor_count) = v[:12]
+        flags = v[12]
+        constant_albedo = None
+        if flags & fmt.MODEL_FLAG_CONSTANT_ALBEDO:
+            constant_albedo = np.array(struct.unpack("<3f", struct.pack("<3I", *v[13:16])), np.float32)
+            if not (np.isfinite(constant_albedo).all() and (constant_albedo >= 0).all()
+                    and (constant_albedo <= 1).all()):
+                raise BundleError("corrupt", f"MODL: constant albedo {constant_albedo.tolist()} is not in [0, 1]")
         scale = v[16]
         norm_min, norm_max = np.array(v[17:20], np.float32), np.array(v[20:23], np.float32)
         depth_eps, normal_scale, guard = v[23:26]
@@ -118,7 +133,7 @@ class ModelHeader:
                 raise BundleError("unsupported", f"MODL: tensor {i} has dtype code {dtype}; only fp16 (1) is read")
             tensors.append(TensorEntry(t_off, rows, cols))
         header = cls(levels, features, log2_table, base_res, scale, points, width, hidden, outputs, lods, nodes,
-                     norm_min, norm_max, depth_eps, normal_scale, guard, tensors)
+                     norm_min, norm_max, depth_eps, normal_scale, guard, tensors, constant_albedo)
         if header.grid_entries != grid_entries:
             raise BundleError("corrupt", f"MODL: grid has {grid_entries} entries, its configuration implies "
                                          f"{header.grid_entries}")

@@ -132,6 +132,8 @@ class NeuralBVH:
                                    np.zeros((n, 3), np.float32))
             out = self.native.closest_hit(o, d, tmin, tmax, lods)
             hit = out["hit"].astype(bool)
+            if self.model.constant_albedo is not None:  # a 1.0 native library would not apply it
+                out["albedo"] = np.broadcast_to(self.model.constant_albedo, (n, 3))
             return QueryResult(hit, np.where(hit, out["t"], np.inf).astype(np.float32),
                                np.where(hit[:, None], out["normal"], 0).astype(np.float32),
                                np.where(hit[:, None], out["albedo"], 0).astype(np.float32))
@@ -172,7 +174,8 @@ class NeuralBVH:
             best[r] = t_hit[accept]
             hit[r] = True
             result.normal[offset + r] = out["normal"][accept]
-            result.albedo[offset + r] = out["albedo"][accept]
+            result.albedo[offset + r] = (out["albedo"][accept] if self.model.constant_albedo is None
+                                         else self.model.constant_albedo)
             if any_hit:
                 wf.sp[r] = 0
         result.hit[offset:offset + len(o)] = hit

@@ -110,3 +110,17 @@ class TriangleScene:
             total += 8 * v
         total += sum(t.nbytes_decoded for t in self.textures)
         return int(total)
+
+    def constant_albedo(self) -> Optional[np.ndarray]:
+        """The one linear RGB albedo of every triangle when there is one (the materials the triangles use share
+        one base colour, none is textured, no vertex colours), else None. Untextured scans are the common case;
+        the bundle then stores the colour exactly instead of relying on the network's albedo head."""
+        if self.triangle_count == 0 or self.vertex_colors is not None or not self.materials:
+            return None
+        used = [self.materials[i] for i in np.unique(self.material_ids)]
+        if any(m.texture is not None for m in used):
+            return None
+        colors = np.array([np.asarray(m.base_color, np.float32) for m in used])
+        if not np.all(colors == colors[0]) or not np.isfinite(colors[0]).all():
+            return None
+        return np.clip(colors[0], 0.0, 1.0).astype(np.float32)

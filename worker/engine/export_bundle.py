@@ -37,7 +37,7 @@ def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHe
         output_count=OUTPUTS, lod_count=trained.cut.lod_count, node_count=tree.node_count,
         norm_min=trained.norm_min.astype(np.float32), norm_max=trained.norm_max.astype(np.float32),
         depth_epsilon=float(trained.depth_epsilon), normal_scale=NORMAL_SCALE, self_hit_guard=SELF_HIT_GUARD,
-        tensors=entries)
+        tensors=entries, constant_albedo=trained.constant_albedo)
     return header, tensors
 
 

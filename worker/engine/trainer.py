@@ -57,6 +57,8 @@ class TrainedModel:
     steps_done: int = 0
     stopped_by: str = "steps"
     """"steps" (the configured step count) or "checkpoint" (the checkpoint callback asked to stop)."""
+    constant_albedo: Optional[np.ndarray] = None
+    """The asset's one albedo when it has one (see TriangleScene.constant_albedo); the bundle stores it."""
 
 
 def resolve_device(name: str) -> torch.device:
@@ -114,7 +116,8 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}
     split_end = max([0] + list(schedule))
-    result = TrainedModel(model, cut, norm_min, norm_max, depth_eps, str(device), 0.0)
+    result = TrainedModel(model, cut, norm_min, norm_max, depth_eps, str(device), 0.0,
+                          constant_albedo=scene.constant_albedo())
     for step in range(tc.steps):
         if step in schedule:
             cut.split(schedule[step], step)

@@ -115,6 +115,14 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
   m.depth_epsilon = f[7];
   m.normal_scale = f[8];
   m.self_hit_guard = f[9];
+  constexpr std::uint32_t kFlagConstantAlbedo = 1;  // docs/bundle-format.md 6.2; other bits are ignored (1.x)
+  if (u[12] & kFlagConstantAlbedo) {
+    std::memcpy(m.constant_albedo.data(), &u[13], sizeof(float) * 3);
+    for (float a : m.constant_albedo)
+      if (!(std::isfinite(a) && a >= 0.0f && a <= 1.0f))
+        fail(Status::corrupt, "MODL: constant albedo is not in [0, 1]");
+    m.has_constant_albedo = true;
+  }
 
   const double scale = m.per_level_scale;
   bool norm_ok = true;

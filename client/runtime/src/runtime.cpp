@@ -229,6 +229,8 @@ struct Runtime::Impl {
       if (s.sp[i]) s.active[n_active++] = std::uint32_t(i);
 
     const double eps = depth_epsilon, guard = self_hit_guard;
+    const ModelHeader& model = bundle.model();
+    const std::array<float, 3>* constant_albedo = model.has_constant_albedo ? &model.constant_albedo : nullptr;
     while (n_active) {
       // One round: every active ray to its next leaf.
       std::size_t n_seg = 0, kept = 0;
@@ -284,7 +286,7 @@ struct Runtime::Impl {
             nbvh_hit& h = hits[begin + r];
             for (int k = 0; k < 3; ++k) {
               h.normal[k] = out.normal[k][j];
-              h.albedo[k] = out.albedo[k][j];
+              h.albedo[k] = constant_albedo ? (*constant_albedo)[k] : out.albedo[k][j];
             }
           }
           if (any_hit) s.sp[r] = 0;

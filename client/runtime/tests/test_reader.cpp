@@ -159,7 +159,7 @@ TEST(Reader, Magic) {
 TEST(Reader, Versions) {
   auto future = small_bundle();
   poke<std::uint16_t>(future, 8, 2);  // header CRC now wrong too: the version is checked first
-  EXPECT_REFUSED(future, Status::future_version, "2.0 is newer than this reader (1.0)");
+  EXPECT_REFUSED(future, Status::future_version, "2.0 is newer than this reader (1.1)");
   auto zero = small_bundle();
   poke<std::uint16_t>(zero, 8, 0);
   EXPECT_REFUSED(zero, Status::unsupported, "0.0 is not supported");
@@ -306,6 +306,37 @@ TEST(Reader, ModelRanges) {
   // A negative guard is allowed (only finiteness is required).
   const auto guard = edited([&](auto& file) { poke<float>(file, modl(file) + kGuard, -0.5f); });
   EXPECT_EQ(decode_status(guard), Status::ok);
+}
+
+TEST(Reader, ConstantAlbedo) {
+  // Format 1.1: MODL flag bit 0 and the three words after it hold a constant linear RGB albedo.
+  constexpr std::uint64_t kFlags = 48, kAlbedo = 52;
+  const auto plain = edited([](auto&) {});
+  EXPECT_FALSE(Bundle::decode(plain.data(), plain.size()).model().has_constant_albedo);
+  const auto set = edited([&](auto& f) {
+    poke<std::uint32_t>(f, modl(f) + kFlags, 1);
+    poke<float>(f, modl(f) + kAlbedo, 0.8f);
+    poke<float>(f, modl(f) + kAlbedo + 4, 0.25f);
+    poke<float>(f, modl(f) + kAlbedo + 8, 0.5f);
+  });
+  const Bundle b = Bundle::decode(set.data(), set.size());
+  ASSERT_TRUE(b.model().has_constant_albedo);
+  EXPECT_EQ(b.model().constant_albedo[0], 0.8f);
+  EXPECT_EQ(b.model().constant_albedo[1], 0.25f);
+  EXPECT_EQ(b.model().constant_albedo[2], 0.5f);
+  for (float bad : {1.5f, -0.1f, std::numeric_limits<float>::quiet_NaN()}) {
+    const auto f = edited([&](auto& file) {
+      poke<std::uint32_t>(file, modl(file) + kFlags, 1);
+      poke<float>(file, modl(file) + kAlbedo + 4, bad);
+    });
+    EXPECT_REFUSED(f, Status::corrupt, "constant albedo");
+  }
+  // Unknown flag bits are ignored (1.x readers), and without bit 0 the words mean nothing.
+  const auto other = edited([&](auto& f) {
+    poke<std::uint32_t>(f, modl(f) + kFlags, 6);
+    poke<float>(f, modl(f) + kAlbedo, 7.0f);
+  });
+  EXPECT_EQ(decode_status(other), Status::ok);
 }
 
 TEST(Reader, ModelTables) {

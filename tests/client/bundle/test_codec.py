@@ -169,7 +169,7 @@ def test_round_trip_from_file(bundle_path, parts):
     written = BundleManifest()
     written.CopyFrom(parts.manifest)  # and stamps schema and format version into the stored copy
     written.schema = "nbvh.v1.BundleManifest"
-    written.format_major, written.format_minor = fmt.FORMAT_MAJOR, fmt.FORMAT_MINOR
+    written.format_major, written.format_minor = fmt.FORMAT_MAJOR, 0  # no 1.1 feature: written as 1.0
     assert b.manifest.schema == "nbvh.v1.BundleManifest"
     assert b.manifest.bundle_bytes == size  # filled by the reader
     got = BundleManifest()
@@ -392,7 +392,8 @@ def test_future_major_version(bundle_bytes, fix_crc):
     blob = Blob(bundle_bytes).set_header(major=2, minor=0)
     if fix_crc:
         blob.fix()
-    rejects(blob.bytes(), "future_version", r"bundle format 2\.0 is newer than this reader \(1\.0\); upgrade")
+    rejects(blob.bytes(), "future_version", rf"bundle format 2\.0 is newer than this reader \(1\.{fmt.FORMAT_MINOR}\); "
+                                            "upgrade")
 
 
 def test_major_version_zero_is_unsupported(bundle_bytes):
@@ -780,3 +781,33 @@ def test_worked_example_in_the_specification_is_consistent():
     assert blob.header("file_size") == (end + 63) // 64 * 64 == 6016
     modl = _dump(doc, "000001c0: ")
     assert struct.unpack_from("<12I", modl) == (2, 2, 6, 4, 3, 8, 1, 8, 2, 5, 128, 3)
+
+
+# --- format 1.1: a constant albedo in MODL ----------------------------------------------------------------------
+
+def test_constant_albedo_round_trips_at_its_documented_offsets(tmp_path, parts):
+    h = parts.header
+    h.constant_albedo = np.array([0.8, 0.25, 0.5], np.float32)
+    write_bundle(tmp_path / "c.nbvh", parts.manifest, h, parts.nodes, parts.tensors, parts.onnx)
+    data = (tmp_path / "c.nbvh").read_bytes()
+    b = read_bundle(tmp_path / "c.nbvh")
+    np.testing.assert_array_equal(b.model.constant_albedo, h.constant_albedo)
+    assert b.manifest.format_minor == fmt.FORMAT_MINOR == 1 and struct.unpack_from("<H", data, 10)[0] == 1
+    modl = Blob(data).data("MODL")
+    assert struct.unpack_from("<I", modl, 48)[0] == fmt.MODEL_FLAG_CONSTANT_ALBEDO
+    np.testing.assert_array_equal(np.frombuffer(modl, "<f4", 3, 52), h.constant_albedo)
+    plain = tmp_path / "p.nbvh"
+    h.constant_albedo = None
+    write_bundle(plain, parts.manifest, h, parts.nodes, parts.tensors, parts.onnx)
+    assert read_bundle(plain).model.constant_albedo is None
+    assert struct.unpack_from("<H", plain.read_bytes(), 10)[0] == 0  # without 1.1 features: written as 1.0
+
+
+@pytest.mark.parametrize("value", [1.5, -0.1, float("nan")])
+def test_constant_albedo_outside_the_unit_range_is_corrupt(tmp_path, parts, value):
+    h = parts.header
+    h.constant_albedo = np.array([0.5, value, 0.5], np.float32)
+    write_bundle(tmp_path / "c.nbvh", parts.manifest, h, parts.nodes, parts.tensors, parts.onnx)
+    with pytest.raises(BundleError, match="constant albedo") as err:
+        read_bundle(tmp_path / "c.nbvh")
+    assert err.value.code == "corrupt"

@@ -51,6 +51,30 @@ def test_eval_writes_exr_png_and_metrics(trained, tmp_path):
     assert len(framing["coverage"]) == 2 and all(0.3 < c < 0.9 for c in framing["coverage"])  # a filled sphere
 
 
+def test_an_untextured_asset_keeps_its_one_albedo_exactly(trained):
+    from nbvh.client.bundle import read_bundle
+    from nbvh.client.query import NeuralBVH
+    from nbvh.client.query.native import NativeBundle, load_library
+    from nbvh.worker.assets import load_asset
+
+    scene = load_asset(trained / "sphere.ply").scene
+    expected = scene.constant_albedo()
+    assert expected is not None
+    bundle = read_bundle(trained / "sphere.nbvh")
+    np.testing.assert_array_equal(bundle.model.constant_albedo, expected)
+    assert bundle.manifest.format_minor == 1
+    cam = orbit_cameras(scene.bounds(), "Y", views=1, width=48, height=36)[0]
+    o, d = cam.rays()
+    hits = NeuralBVH.open(trained / "sphere.nbvh").closest_hit(o, d)
+    assert hits.hit.mean() > 0.1
+    np.testing.assert_array_equal(hits.albedo[hits.hit], np.broadcast_to(expected, (int(hits.hit.sum()), 3)))
+    if load_library() is not None:  # the C++ reader applies the flag itself (no Python override on this path)
+        raw = NativeBundle(trained / "sphere.nbvh").closest_hit(o, d, np.zeros(len(o)), np.full(len(o), np.inf),
+                                                               np.zeros(len(o)))
+        hit = raw["hit"].astype(bool)
+        np.testing.assert_array_equal(raw["albedo"][hit], np.broadcast_to(expected, (int(hit.sum()), 3)))
+
+
 def test_hybrid_equals_triangles_where_the_neural_asset_is_not_visible(trained, tmp_path):
     scene_file = trained / "scene.json"
     scene_file.write_text(json.dumps({"entries": [

@@ -125,4 +125,4 @@ def test_rgba_texture_uses_rgb(build):
                         materials=[build.Material("m", np.ones(3, np.float32), 0)], uvs=p[:, :2],
                         textures=[build.Texture("rgba", rgba)])
     hits = _shoot_down(EmbreeOracle(scene), [[0.75, 0.75]])
-    assert np.allclose(hits.albedo[0], GREEN)
+    assert np.allclose(hits.albedo[0], GREEN, atol=1e-6)  # Embree barycentrics are float32: ~1e-7 off the texel centre

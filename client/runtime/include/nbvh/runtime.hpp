@@ -79,6 +79,10 @@ struct ModelHeader {
   float per_level_scale = 0;
   std::array<float, 3> norm_min{}, norm_max{};
   float depth_epsilon = 0, normal_scale = 0, self_hit_guard = 0;
+  /// Format 1.1: the asset's albedo is this one linear RGB colour (MODL flag bit 0); closest-hit answers report
+  /// it instead of the network's albedo head. Raw segment evaluation still returns the network's output.
+  bool has_constant_albedo = false;
+  std::array<float, 3> constant_albedo{};
   std::vector<GridLevel> grid;       ///< `levels` entries
   std::vector<TensorEntry> tensors;  ///< `tensor_count` entries: grid table, layer0 .. layer{H}
 
