@@ -166,10 +166,13 @@ class CompressConfig:
 
 def _preset_fast() -> CompressConfig:
     # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes; the paper's smallest table (2^14).
+    # 2,100 steps take the time 1,500 took before the native sampler (1.43x samples/s); the decay and the
+    # camera-like rays each lowered FLIP on the armadillo at 1.3 MB (docs/fidelity.md, "Results").
     return CompressConfig(
         model=ModelConfig(grid=HashGridConfig(log2_table_size=14)),
         cut=CutConfig(target_nodes=1243),
-        train=TrainConfig(steps=1500, batch_size=1 << 14, survival_quantile=0.5),
+        train=TrainConfig(steps=2100, batch_size=1 << 14, survival_quantile=0.5, lr_decay_start=0.6,
+                          outside_rays=0.5),
         preset="fast",
     )
 
@@ -178,7 +181,8 @@ def _preset_balanced() -> CompressConfig:
     return CompressConfig(
         model=ModelConfig(grid=HashGridConfig(log2_table_size=18)),
         cut=CutConfig(target_nodes=10903),
-        train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5),
+        train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5, lr_decay_start=0.6,
+                          outside_rays=0.5),
         preset="balanced",
     )
 
