@@ -7,8 +7,9 @@ and beside Draco's on-disk size; with the paper's published points for reference
 
 Grid entries are LOG2TABLE:NODES:STEPS (explicit sizes) or @BYTES:STEPS (``--max-bytes BYTES``: the budget search
 picks table and nodes), optionally followed by ablation overrides of the configuration, comma-separated dotted
-paths: ``@1300000:1500,train.lr_decay_start=0.7,train.batch_size=32768``. Views are frame-filling 1920x1080 renders (the paper's), 4 per asset by default; the
-framing and resolution are recorded in the JSON. Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
+paths: ``@1300000:1500,train.lr_decay_start=0.7,train.batch_size=32768``. Views are frame-filling 1920x1080
+renders (the paper's), 4 per asset by default; the framing and resolution are recorded in the JSON. Assets come
+from $NBVH_BENCH_ASSETS (default ../shared/assets).
 Prints a table, writes bench/results/fidelity.json and bench/results/fidelity_<asset>.png (FLIP against bytes, with
 the decimation curve and the crossover where the bundle starts to win).
 """
@@ -155,8 +156,7 @@ def main() -> int:
         lo, hi = scene.bounds()
         diagonal = float(np.linalg.norm(hi - lo))
         eval_config = EvalConfig(views=args.views, width=args.width, height=args.height, framing=args.framing)
-        cameras = eval_cameras(eval_config, framing_points(scene.positions, scene.triangles),
-                               imported.report.up_axis)
+        cameras = eval_cameras(eval_config, framing_points(scene.referenced_positions()), imported.report.up_axis)
         draco = draco_bytes(scene)
         rows = []
         for spec in args.grid:
@@ -185,7 +185,8 @@ def main() -> int:
                    "steps": steps, "original_bytes": result.original_bytes, "bundle_bytes": result.bundle_bytes,
                    "ratio": result.ratio, "train_s": result.timings["train"], "job_s": train_s, "flip": m["flip"],
                    "depth_err_rel_diag": m["depth_error_rel_diag"], "normal_err_deg": m["normal_error_deg"],
-                   "hit_mismatch": m["hit_mismatch"], "decimation_flip": d["flip"], "decimation_normal_err_deg": d["normal_error_deg"],
+                   "hit_mismatch": m["hit_mismatch"], "decimation_flip": d["flip"],
+                   "decimation_normal_err_deg": d["normal_error_deg"],
                    "decimation_bytes": report["decimation"]["runtime_bytes"],
                    "decimation_triangles": report["decimation"]["triangles"], "draco_bytes": draco,
                    "held_out": report["held_out"]["nbvh"], "spec": spec, "variant": ",".join(overrides),
@@ -211,7 +212,8 @@ def main() -> int:
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for r in table:
         lines.append(" | ".join([
-            f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n{', ' + r['variant'] if r['variant'] else ''})", f"{r['triangles']:,}",
+            f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n{', ' + r['variant'] if r['variant'] else ''})",
+            f"{r['triangles']:,}",
             f"{r['original_bytes'] / 1e6:.2f}", f"{r['bundle_bytes'] / 1e6:.3f}", f"{r['ratio']:.1f}x",
             f"{r['train_s']:.0f}", f"{r['flip']:.4f}", f"{r['depth_err_rel_diag']:.4f}", f"{r['normal_err_deg']:.1f}",
             f"{r['decimation_flip']:.4f}", f"{r['decimation_normal_err_deg']:.1f}", f"{r['draco_bytes'] / 1e6:.3f}"]))

@@ -45,7 +45,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     from nbvh.worker.engine.losses import segment_losses
     from nbvh.worker.engine.model import NeuralBVHModel
     from nbvh.worker.engine.sampling import SegmentSampler
-    from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box
+    from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box, survival_probabilities
     from nbvh.worker.oracle import EmbreeOracle
 
     config = preset(preset_name)
@@ -71,9 +71,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         t0 = time.perf_counter()
         tree, compact_to_full = cut.tree()
         err = cut.error(compact_to_full, step + i)
-        finite = err[np.isfinite(err)]
-        e_ref = float(np.quantile(finite, tc.survival_quantile)) if len(finite) else 1.0
-        survival = np.where(np.isfinite(err), np.clip(err / (e_ref if e_ref > 0 else 1.0), tc.min_survival, 1), 1.0)
+        survival = survival_probabilities(err, tc)
         t1 = time.perf_counter()
         batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
         t2 = time.perf_counter()

@@ -71,9 +71,13 @@ class TriangleScene:
     def vertex_count(self) -> int:
         return int(self.positions.shape[0])
 
+    def referenced_positions(self) -> np.ndarray:
+        """(U, 3) the positions the triangles use (all of them when there are no triangles)."""
+        return self.positions[np.unique(self.triangles)] if self.triangle_count else self.positions
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds of the referenced vertices, (3,) min and (3,) max, float64."""
-        used = self.positions[np.unique(self.triangles)] if self.triangle_count else self.positions
+        used = self.referenced_positions()
         return used.min(axis=0).astype(np.float64), used.max(axis=0).astype(np.float64)
 
     def validate(self) -> None:

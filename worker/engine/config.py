@@ -127,7 +127,7 @@ class TargetConfig:
     check_every: int = 250
     """Steps between two validation checks of ``target_flip`` (after the cut is frozen)."""
     validation_views: int = 3
-    """Orbit cameras of the validation renders (also the quality report in the manifest)."""
+    """Frame-filling cameras of the validation renders (also the quality report in the manifest)."""
     validation_width: int = 256
     """Width of the validation renders."""
     validation_height: int = 144

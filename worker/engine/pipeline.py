@@ -100,7 +100,8 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
                                source_bytes=len(json.dumps(source)))
         config, budget_note = choice.config, choice.reason
     bounds = scene.bounds()
-    validation = ValidationRenders(oracle, framing_points(scene.positions, scene.triangles), report.up_axis, targets)
+    validation = ValidationRenders(oracle, framing_points(scene.referenced_positions()), report.up_axis,
+                                   targets)
     checks: list[tuple[int, float]] = []
 
     def check(step: int, partial) -> bool:

@@ -11,7 +11,7 @@ import torch
 
 from nbvh.worker.assets.scene import TriangleScene
 from nbvh.worker.bvh import FullBVH
-from nbvh.worker.engine.config import CompressConfig
+from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.cut import CutState, split_schedule
 from nbvh.worker.engine.losses import segment_losses
 from nbvh.worker.engine.model import NeuralBVHModel
@@ -85,7 +85,16 @@ def normalization_box(scene: TriangleScene) -> tuple[np.ndarray, np.ndarray, flo
     return lo - pad, hi + pad, diag
 
 
-def learning_rate_at(step: int, steps: int, split_end: int, tc) -> float:
+def survival_probabilities(err: np.ndarray, tc: TrainConfig) -> np.ndarray:
+    """Keep probability of a sample per cut node: clip(e / e_ref, min_survival, 1), e_ref the configured
+    quantile of the finite errors; never-sampled nodes (infinite error) are always kept."""
+    finite = err[np.isfinite(err)]
+    e_ref = float(np.quantile(finite, tc.survival_quantile)) if len(finite) else 1.0
+    e_ref = e_ref if e_ref > 0 else 1.0
+    return np.where(np.isfinite(err), np.clip(err / e_ref, tc.min_survival, 1.0), 1.0)
+
+
+def learning_rate_at(step: int, steps: int, split_end: int, tc: TrainConfig) -> float:
     """The schedule of :class:`TrainConfig`: constant, then an exponential decay over the last steps."""
     start = max(split_end, int(round(tc.lr_decay_start * steps)))
     if tc.lr_decay_start >= 1.0 or step < start or steps - 1 <= start:
@@ -126,10 +135,7 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
             group["lr"] = lr
         tree, compact_to_full = cut.tree()
         err = cut.error(compact_to_full, step)
-        finite = err[np.isfinite(err)]
-        e_ref = float(np.quantile(finite, tc.survival_quantile)) if len(finite) else 1.0
-        e_ref = e_ref if e_ref > 0 else 1.0
-        survival = np.where(np.isfinite(err), np.clip(err / e_ref, tc.min_survival, 1.0), 1.0)
+        survival = survival_probabilities(err, tc)
         batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
         t = {name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
              for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")}

@@ -84,12 +84,10 @@ def orbit_cameras(bounds: tuple[np.ndarray, np.ndarray], up_axis: str = "Y", vie
     return cams
 
 
-def framing_points(positions: np.ndarray, triangles: np.ndarray | None = None, limit: int = 65536) -> np.ndarray:
-    """Up to ``limit`` of the vertices the triangles use (all of them without ``triangles``), a deterministic
-    stride, for :func:`framed_cameras`."""
+def framing_points(positions: np.ndarray, limit: int = 65536) -> np.ndarray:
+    """Up to ``limit`` of ``positions`` (a deterministic stride, finite ones only), for :func:`framed_cameras`;
+    pass ``TriangleScene.referenced_positions()``."""
     pts = np.asarray(positions, float).reshape(-1, 3)
-    if triangles is not None and len(triangles):
-        pts = pts[np.unique(np.asarray(triangles))]
     pts = pts[np.isfinite(pts).all(axis=1)]
     stride = max(1, int(np.ceil(len(pts) / limit)))
     return pts[::stride]

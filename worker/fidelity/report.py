@@ -44,7 +44,7 @@ class EvalConfig:
     fill: float = 0.95
     """Fraction of the limiting image axis the asset spans under ``framing="fill"``."""
     cameras: Optional[Path] = None
-    """JSON file of cameras (see render.load_cameras) instead of the default orbit."""
+    """JSON file of cameras (see render.load_cameras) instead of the framed ``views``."""
     baseline: bool = True
     """Also decimate the original to the bundle's runtime bytes and score it the same way."""
     held_out_rays: int = 1 << 15
@@ -141,7 +141,7 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
     oracle = EmbreeOracle(scene)
     lo, hi = scene.bounds()
     diagonal = float(np.linalg.norm(hi - lo))
-    cameras = eval_cameras(config, framing_points(scene.positions, scene.triangles), imported.report.up_axis)
+    cameras = eval_cameras(config, framing_points(scene.referenced_positions()), imported.report.up_axis)
     tracers: dict[str, Tracer] = {"reference": TriangleTracer(oracle), "nbvh": NeuralTracer(runtime, config.lod)}
     sizes = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
              "draco_bytes": draco_bytes(scene)}

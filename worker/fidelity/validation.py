@@ -1,5 +1,5 @@
-"""The trainer's own validation renders: a few frame-filling views of the original (Embree) and of the bundle (runtime),
-scored with the paper's metric. Used for ``--target-flip`` and for the quality report in every manifest."""
+"""The trainer's own validation renders: a few frame-filling views of the original (Embree) and of the bundle
+(runtime), scored with the paper's metric. Used for ``--target-flip`` and for the quality report in every manifest."""
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +17,7 @@ class ValidationRenders:
 
     def __init__(self, oracle: EmbreeOracle, points: np.ndarray, up_axis: str, targets: TargetConfig) -> None:
         """``points``: the asset's vertices (or a subset) the views are framed on."""
-        lo, hi = np.min(points, axis=0), np.max(points, axis=0)
-        self.diagonal = float(np.linalg.norm(np.asarray(hi) - np.asarray(lo)))
+        self.diagonal = float(np.linalg.norm(np.ptp(points, axis=0)))
         # Frame-filling like `eval`, but from other directions so validation views are not the reported views.
         self.cameras = framed_cameras(points, up_axis, targets.validation_views, targets.validation_width,
                                       targets.validation_height, elevation_deg=35.0, azimuth0_deg=75.0)

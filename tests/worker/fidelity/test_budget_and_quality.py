@@ -1,4 +1,6 @@
 """--max-bytes is honoured exactly; --target-flip stops training; every manifest carries its quality report."""
+import copy
+
 import numpy as np
 import pytest
 import trimesh
@@ -29,9 +31,15 @@ def test_budget_is_never_exceeded_and_is_spent():
         # The reserve for header, graph and manifest is about 11 kB: below 100 kB it is a visible share.
         assert choice.predicted_bytes >= (0.97 if budget >= 100_000 else 0.85) * budget, choice.reason
         assert chosen.cut.target_nodes % 2 == 1  # a binary cut
-        # No other table size that fits is predicted better.
-        assert all(c.score <= choice.candidates[0].score for c in choice.candidates)
-        assert all(c.predicted_bytes <= budget for c in choice.candidates)
+        # Every table size that fits gets the most nodes its bytes pay for, and the choice is the best of them.
+        model = QualityModel()
+        for c in choice.candidates:
+            assert c.predicted_bytes <= budget
+            probe = copy.deepcopy(config)
+            probe.model.grid.log2_table_size, probe.cut.target_nodes = c.log2_table, 400_001
+            assert c.nodes == 400_001 or predicted_bytes(probe, c.nodes + 2) > budget
+        best = max(choice.candidates, key=lambda c: model.score(c.log2_table, c.nodes))
+        assert (chosen.model.grid.log2_table_size, chosen.cut.target_nodes) == (best.log2_table, best.nodes)
     assert config.model.grid.log2_table_size == 14 and config.cut.target_nodes == 1243  # input not modified
     with pytest.raises(ValueError, match="below the smallest possible bundle"):
         fit_to_budget(config, 1000)

@@ -224,7 +224,7 @@ RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale, f64 ou
   return box;
 }
 
-// Rays [start, start + n) of a stream, for tests and the reference path.
+// Rays [start, start + n) of a stream, so tests can regenerate any ray the sampler drew.
 py::tuple training_rays(Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod, uint64_t seed, uint64_t start,
                         int64_t n, f64 outside_fraction, f64 outside_distance) {
   const RayBox box = ray_box(lo, hi, box_scale, outside_fraction, outside_distance);

@@ -28,11 +28,11 @@ struct Level {
 };
 
 struct Corners {
-  uint32_t index[8];  // row in the whole table (level offset included); tables are at most 2^22 x 8 levels
+  uint32_t index[8];  // row in the whole table (level offset included); the caller checks it fits 32 bits
   float weight[8];
 };
 
-// The hash keeps only the low log2_table (<= 22) bits, and those bits of products and XORs depend only on the
+// The hash keeps only the low log2_table (<= 24) bits, and those bits of products and XORs depend only on the
 // low bits of the operands, so 32-bit arithmetic gives exactly the 64-bit reference's index.
 inline void corners_of(const float* p, const Level& level, uint32_t mask, Corners& out) {
   const float scale = static_cast<float>(level.resolution - 1);
@@ -45,14 +45,14 @@ inline void corners_of(const float* p, const Level& level, uint32_t mask, Corner
     base[a] = static_cast<uint32_t>(cell);
     frac[a] = x - cell;
   }
-  uint32_t ix[2], iy[2], iz[2];
+  // Per-axis terms of the index: dense levels add strides, hashed levels XOR prime multiples.
+  const uint32_t ix[2] = {base[0], base[0] + 1};
+  uint32_t iy[2], iz[2];
   if (level.dense) {
     const uint32_t r = static_cast<uint32_t>(level.resolution);
-    ix[0] = base[0], ix[1] = base[0] + 1;
     iy[0] = base[1] * r, iy[1] = (base[1] + 1) * r;
     iz[0] = base[2] * r * r, iz[1] = (base[2] + 1) * r * r;
   } else {
-    ix[0] = base[0], ix[1] = base[0] + 1;
     iy[0] = base[1] * kPrime1, iy[1] = (base[1] + 1) * kPrime1;
     iz[0] = base[2] * kPrime2, iz[1] = (base[2] + 1) * kPrime2;
   }
