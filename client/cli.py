@@ -14,6 +14,7 @@ from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
 from nbvh.client.bundle import BundleError, read_bundle
+from nbvh.client.bundle import format as fmt
 from nbvh.client.jobs_cli import add_commands as add_job_commands
 
 HIT_DTYPE = np.dtype([("hit", "?"), ("t", "<f4"), ("normal", "<f4", 3), ("albedo", "<f4", 3)])
@@ -37,9 +38,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         table.add_row("compression", f"{src.in_memory_bytes / bundle.file_size:.1f}x "
                                      f"({src.in_memory_bytes:,} B original in memory)")
     table.add_row("hash grid", f"{m.levels} levels x {m.features_per_level} features, table 2^{m.log2_table_size}, "
-                               f"base {m.base_resolution}, scale {m.per_level_scale:g}")
+                               f"base {m.base_resolution}, scale {m.per_level_scale:g}, "
+                               f"{fmt.DTYPE_NAMES[m.grid_dtype]}")
     table.add_row("MLP", f"{m.input_width} -> {m.mlp_hidden_layers} x {m.mlp_width} -> {m.output_count}, "
-                         f"{m.points_per_segment} points per segment")
+                         f"{m.points_per_segment} points per segment, {fmt.DTYPE_NAMES[m.mlp_dtype]}")
     table.add_row("cut", f"{m.node_count:,} nodes, {m.lod_count} LoD(s): " + ", ".join(
         f"LoD {c.lod}: {c.node_count} nodes / {c.leaf_count} leaves" for c in bundle.manifest.lods))
     for tag, size in bundle.sections.items():

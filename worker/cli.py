@@ -13,8 +13,8 @@ from rich.table import Table
 
 from nbvh.client.bundle import BundleError
 from nbvh.worker.assets import AssetError
-from nbvh.worker.engine.config import (PRESETS, CompressConfig, CutConfig, HashGridConfig, TargetConfig, TrainConfig,
-                                      preset)
+from nbvh.worker.engine.config import (PRECISIONS, PRESETS, CompressConfig, CutConfig, HashGridConfig, ModelConfig,
+                                       TargetConfig, TrainConfig, preset)
 from nbvh.worker.engine.config_docs import field_docs
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
@@ -34,6 +34,9 @@ def _add_compress_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help=train["device"])
     p.add_argument("--seed", type=int, help=train["seed"])
     p.add_argument("--lr-decay-start", type=float, help=train["lr_decay_start"])
+    model = field_docs(ModelConfig)
+    p.add_argument("--grid-precision", choices=PRECISIONS, help=model["grid_precision"])
+    p.add_argument("--mlp-precision", choices=PRECISIONS, help=model["mlp_precision"])
     p.add_argument("--threads", type=int, help=train["threads"])
     p.add_argument("--max-bytes", type=int, help=field_docs(TargetConfig)["max_bytes"])
     p.add_argument("--target-flip", type=float, help=field_docs(TargetConfig)["target_flip"])
@@ -49,6 +52,7 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
         ("train", "steps"): args.steps, ("train", "batch_size"): args.batch, ("cut", "lods"): args.lods,
         ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
         ("train", "lr_decay_start"): args.lr_decay_start,
+        ("model", "grid_precision"): args.grid_precision, ("model", "mlp_precision"): args.mlp_precision,
         ("targets", "max_bytes"): args.max_bytes, ("targets", "target_flip"): args.target_flip,
     }
     for (path, name), value in overrides.items():

@@ -40,9 +40,22 @@ class Bundle:
     """Byte size of every section, by tag."""
 
     def tensor(self, index: int) -> np.ndarray:
-        """The fp16 matrix ``index`` (0 = hash grid table, then MLP layers), a view into WGHT."""
+        """Matrix ``index`` of the tensor table as stored (0 = hash grid table, then the MLP layers, then the
+        scales of int8 ones), a view into WGHT."""
         t = self.model.tensors[index]
-        return self.weights[t.offset:t.offset + t.nbytes].view(np.float16).reshape(t.rows, t.cols)
+        return self.weights[t.offset:t.offset + t.nbytes].view(fmt.DTYPES[t.dtype]).reshape(t.rows, t.cols)
+
+    def dequantized(self, index: int) -> np.ndarray:
+        """Network tensor ``index`` (0 = grid table, 1.. layers) as float32 values, scales applied."""
+        stored = self.tensor(index).astype(np.float32)
+        scale_index = self.model.scale_index(index)
+        if scale_index is None:
+            return stored
+        scale = self.tensor(scale_index)
+        if index == 0:
+            rows = np.repeat(np.arange(self.model.levels), [g.entries for g in self.model.grid])
+            return stored * scale[rows]
+        return stored * scale
 
     @property
     def grid_table(self) -> np.ndarray:
@@ -50,7 +63,7 @@ class Bundle:
 
     @property
     def layers(self) -> list[np.ndarray]:
-        return [self.tensor(i) for i in range(1, len(self.model.tensors))]
+        return [self.tensor(i) for i in range(1, self.model.network_tensor_count)]
 
 
 def manifest_to_json(manifest: BundleManifest) -> bytes:
@@ -62,7 +75,8 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
                  tensors: list[np.ndarray], onnx_bytes: bytes) -> int:
     """Write a bundle atomically (temporary file, fsync, rename). Returns the file size.
 
-    ``tensors`` are the fp16 matrices in the order and layout of ``model.tensors``."""
+    ``tensors`` are the matrices in the order, layout and dtype of ``model.tensors`` (fp16 tensors are cast;
+    int8 and fp32 ones must already have their dtype, so nothing is silently rounded)."""
     if nodes.dtype != fmt.NODE_DTYPE:
         raise ValueError("nodes must use format.NODE_DTYPE")
     if len(tensors) != len(model.tensors):
@@ -70,7 +84,10 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
     weights_size = fmt.align(max((t.offset + t.nbytes for t in model.tensors), default=0))
     weights = bytearray(weights_size)
     for entry, array in zip(model.tensors, tensors):
-        array = np.ascontiguousarray(array, dtype=np.float16)
+        dtype = fmt.DTYPES[entry.dtype]
+        if entry.dtype != fmt.DTYPE_FP16 and np.asarray(array).dtype != dtype:
+            raise ValueError(f"a {fmt.DTYPE_NAMES[entry.dtype]} tensor was given as {np.asarray(array).dtype}")
+        array = np.ascontiguousarray(array, dtype=dtype)
         if array.shape != (entry.rows, entry.cols):
             raise ValueError(f"tensor shape {array.shape} != header {(entry.rows, entry.cols)}")
         weights[entry.offset:entry.offset + entry.nbytes] = array.tobytes()
@@ -79,7 +96,7 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
     manifest = stored
     manifest.schema = MANIFEST_SCHEMA
     # The lowest version that describes the file: a bundle without 1.1 features stays readable as 1.0 everywhere.
-    minor = 1 if model.constant_albedo is not None else 0
+    minor = model.minimum_minor
     manifest.format_major, manifest.format_minor = fmt.FORMAT_MAJOR, minor
     sections = [
         (fmt.TAG_MANIFEST, manifest_to_json(manifest)),
@@ -182,6 +199,17 @@ def _validate_nodes(nodes: np.ndarray, model: ModelHeader) -> None:
         raise BundleError("corrupt", "NODE: a box has min > max")
 
 
+def _validate_scales(model: ModelHeader, weights: np.ndarray) -> None:
+    for index in range(model.network_tensor_count):
+        scale_index = model.scale_index(index)
+        if scale_index is None:
+            continue
+        t = model.tensors[scale_index]
+        scale = weights[t.offset:t.offset + t.nbytes].view(fmt.DTYPES[t.dtype])
+        if not (np.isfinite(scale).all() and (scale > 0).all()):
+            raise BundleError("corrupt", f"MODL: the scales of tensor {index} are not all finite and positive")
+
+
 def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Bundle:
     """Open and fully validate a bundle (memory-mapped). Raises :class:`BundleError` saying what is wrong."""
     path = Path(path)
@@ -216,6 +244,7 @@ def decode_bundle(buf: memoryview | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES
         raise BundleError("corrupt", f"NODE section is {len(node_bytes)} bytes, not a multiple of 32")
     nodes = np.frombuffer(node_bytes, dtype=fmt.NODE_DTYPE)
     _validate_nodes(nodes, model)
+    _validate_scales(model, weights)
     manifest = BundleManifest()
     try:
         document = json.loads(bytes(section(fmt.TAG_MANIFEST)).decode("utf-8"))

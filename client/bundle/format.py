@@ -13,8 +13,10 @@ import numpy as np
 MAGIC = b"\x89NBVH\r\n\x1a"
 """8 bytes. The high-bit first byte and the CR LF / Ctrl-Z tail catch 7-bit and text-mode transfers (as PNG)."""
 FORMAT_MAJOR = 1
-FORMAT_MINOR = 1
-"""1.1: MODL may declare a constant albedo (MODEL_FLAG_CONSTANT_ALBEDO); 1.0 readers ignore it and use the network's."""
+FORMAT_MINOR = 2
+"""1.1: MODL may declare a constant albedo (MODEL_FLAG_CONSTANT_ALBEDO); 1.0 readers ignore it and use the network's.
+1.2: the grid table and the MLP layers may be stored as int8 with float32 scales (DTYPE_INT8, see
+:data:`TENSOR_ENTRY`); a 1.0/1.1 reader refuses such a file with "unsupported"."""
 ALIGNMENT = 64
 
 HEADER = struct.Struct("<8sHHIQIIII24x")
@@ -50,9 +52,22 @@ a runtime reports it for every hit instead of the network's albedo head, which i
 LEVEL_ENTRY = struct.Struct("<IIII")
 """Per level (MAX_LEVELS entries, unused ones zero): resolution, entries, entry_offset, dense (1/0)."""
 TENSOR_ENTRY = struct.Struct("<IIII")
-"""Per tensor (MAX_TENSORS entries, unused ones zero): byte offset in WGHT, rows, cols, dtype (1 = fp16)."""
+"""Per tensor (MAX_TENSORS entries, unused ones zero): byte offset in WGHT, rows, cols, dtype code.
+
+The table lists the network's tensors first (grid table, then layer0 .. layer{H}), each fp16 or int8 (1.2; the
+layers all share one dtype). Then, for every int8 tensor in that order, its float32 scales: (levels, features) for
+the grid table (level l's rows dequantize as q * scale[l, j] per feature j), (out, 1) for a layer (row o as
+q * scale[o]). Quantization is symmetric: q in [-127, 127], zero maps to zero."""
 MODEL_SECTION_SIZE = MODEL_FIXED.size + MAX_LEVELS * LEVEL_ENTRY.size + MAX_TENSORS * TENSOR_ENTRY.size
 DTYPE_FP16 = 1
+DTYPE_INT8 = 2
+"""Format 1.2: symmetric int8 with a float32 scale tensor (see :data:`TENSOR_ENTRY`)."""
+DTYPE_FP32 = 3
+"""Format 1.2: only for the scale tensors of int8 tensors."""
+DTYPES = {DTYPE_FP16: np.dtype("<f2"), DTYPE_INT8: np.dtype("i1"), DTYPE_FP32: np.dtype("<f4")}
+"""Element type of every dtype code."""
+DTYPE_NAMES = {DTYPE_FP16: "fp16", DTYPE_INT8: "int8", DTYPE_FP32: "fp32"}
+INT8_MAX = 127
 
 NODE_DTYPE = np.dtype([("bmin", "<f4", 3), ("bmax", "<f4", 3), ("child", "<u4"), ("lod", "u1"),
                        ("flags", "u1"), ("reserved", "<u2")])

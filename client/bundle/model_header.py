@@ -13,15 +13,21 @@ from nbvh.client.bundle.errors import BundleError
 
 @dataclass(frozen=True)
 class TensorEntry:
-    """One fp16 matrix inside WGHT: the grid table (entries x features) or an MLP layer (out x in)."""
+    """One matrix inside WGHT: the grid table (entries x features), an MLP layer (out x in), or the float32
+    scales of an int8 one (format 1.2)."""
 
     offset: int
     rows: int
     cols: int
+    dtype: int = fmt.DTYPE_FP16
 
     @property
     def nbytes(self) -> int:
-        return self.rows * self.cols * 2
+        return self.rows * self.cols * fmt.DTYPES[self.dtype].itemsize
+
+
+TensorSpec = tuple[int, int, int]
+"""(rows, cols, dtype code) of one tensor."""
 
 
 @dataclass
@@ -45,6 +51,10 @@ class ModelHeader:
     tensors: list[TensorEntry] = field(default_factory=list)
     constant_albedo: Optional[np.ndarray] = None
     """(3,) float32 linear RGB when the asset's albedo is one constant colour (format 1.1), else None."""
+    grid_dtype: int = fmt.DTYPE_FP16
+    """Storage of the grid table: DTYPE_FP16, or DTYPE_INT8 with per-level, per-feature scales (format 1.2)."""
+    mlp_dtype: int = fmt.DTYPE_FP16
+    """Storage of every MLP layer: DTYPE_FP16, or DTYPE_INT8 with per-row scales (format 1.2)."""
 
     @property
     def grid(self) -> list[fmt.GridLevel]:
@@ -64,7 +74,42 @@ class ModelHeader:
         return [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
 
     def expected_tensor_shapes(self) -> list[tuple[int, int]]:
+        """(rows, cols) of the network's tensors: grid table, then the layers (scale tensors not included)."""
         return [(self.grid_entries, self.features_per_level)] + self.layer_shapes()
+
+    def expected_tensor_specs(self) -> list[TensorSpec]:
+        """Every tensor of the table in order: the network's in their dtypes, then the scales of the int8 ones."""
+        layers = self.layer_shapes()
+        specs = [(self.grid_entries, self.features_per_level, self.grid_dtype)]
+        specs += [(rows, cols, self.mlp_dtype) for rows, cols in layers]
+        if self.grid_dtype == fmt.DTYPE_INT8:
+            specs.append((self.levels, self.features_per_level, fmt.DTYPE_FP32))
+        if self.mlp_dtype == fmt.DTYPE_INT8:
+            specs += [(rows, 1, fmt.DTYPE_FP32) for rows, _ in layers]
+        return specs
+
+    @property
+    def network_tensor_count(self) -> int:
+        return self.mlp_hidden_layers + 2
+
+    def scale_index(self, tensor: int) -> Optional[int]:
+        """Index of the scale tensor of network tensor ``tensor`` when that one is int8, else None."""
+        int8 = [i for i, (_, _, d) in enumerate(self.expected_tensor_specs()[:self.network_tensor_count])
+                if d == fmt.DTYPE_INT8]
+        return self.network_tensor_count + int8.index(tensor) if tensor in int8 else None
+
+    def tensor_names(self) -> list[str]:
+        """The ONNX graph's initializer name of every tensor, in table order."""
+        network = ["grid_table"] + [f"layer{i}" for i in range(self.network_tensor_count - 1)]
+        return network + [f"{network[i]}_scale" for i in range(self.network_tensor_count)
+                          if self.scale_index(i) is not None]
+
+    @property
+    def minimum_minor(self) -> int:
+        """The lowest format minor version that describes this model."""
+        if fmt.DTYPE_INT8 in (self.grid_dtype, self.mlp_dtype):
+            return 2
+        return 1 if self.constant_albedo is not None else 0
 
     def pack(self) -> bytes:
         if len(self.tensors) > fmt.MAX_TENSORS:
@@ -82,7 +127,7 @@ class ModelHeader:
             self.depth_epsilon, self.normal_scale, self.self_hit_guard, 0.0, 0.0)
         levels = b"".join(fmt.LEVEL_ENTRY.pack(g.resolution, g.entries, g.entry_offset, int(g.dense)) for g in grid)
         levels += bytes(fmt.LEVEL_ENTRY.size * (fmt.MAX_LEVELS - len(grid)))
-        tensors = b"".join(fmt.TENSOR_ENTRY.pack(t.offset, t.rows, t.cols, fmt.DTYPE_FP16) for t in self.tensors)
+        tensors = b"".join(fmt.TENSOR_ENTRY.pack(t.offset, t.rows, t.cols, t.dtype) for t in self.tensors)
         tensors += bytes(fmt.TENSOR_ENTRY.size * (fmt.MAX_TENSORS - len(self.tensors)))
         return fixed + levels + tensors
 
@@ -116,7 +161,8 @@ class ModelHeader:
             (outputs == 8, f"output_count = {outputs} (this version reads 8)"),
             (1 <= lods <= 16, f"lod_count = {lods} (1..16)"),
             (nodes >= 1, f"node_count = {nodes}"),
-            (tensor_count == hidden + 2, f"tensor_count = {tensor_count}, expected {hidden + 2}"),
+            (hidden + 2 <= tensor_count <= fmt.MAX_TENSORS, f"tensor_count = {tensor_count}, expected at least "
+                                                             f"{hidden + 2}"),
             (np.isfinite(norm_min).all() and np.isfinite(norm_max).all() and (norm_max > norm_min).all(),
              "normalisation box is empty or not finite"),
             (np.isfinite([depth_eps, normal_scale, guard]).all() and depth_eps > 0 and normal_scale > 0,
@@ -129,11 +175,22 @@ class ModelHeader:
         tensors = []
         for i in range(tensor_count):
             t_off, rows, cols, dtype = fmt.TENSOR_ENTRY.unpack_from(data, off + i * fmt.TENSOR_ENTRY.size)
-            if dtype != fmt.DTYPE_FP16:
-                raise BundleError("unsupported", f"MODL: tensor {i} has dtype code {dtype}; only fp16 (1) is read")
-            tensors.append(TensorEntry(t_off, rows, cols))
+            if dtype not in fmt.DTYPES:
+                raise BundleError("unsupported", f"MODL: tensor {i} has dtype code {dtype}; this reader knows "
+                                                 f"{', '.join(f'{n} ({c})' for c, n in fmt.DTYPE_NAMES.items())}")
+            tensors.append(TensorEntry(t_off, rows, cols, dtype))
+        network = [t.dtype for t in tensors[:hidden + 2]]
+        if network[0] not in (fmt.DTYPE_FP16, fmt.DTYPE_INT8) or len(set(network[1:])) != 1 \
+                or network[1] not in (fmt.DTYPE_FP16, fmt.DTYPE_INT8):
+            raise BundleError("unsupported", "MODL: the grid table and the layers must each be fp16 or int8, the "
+                                             f"layers all alike (got {[fmt.DTYPE_NAMES[d] for d in network]})")
         header = cls(levels, features, log2_table, base_res, scale, points, width, hidden, outputs, lods, nodes,
-                     norm_min, norm_max, depth_eps, normal_scale, guard, tensors, constant_albedo)
+                     norm_min, norm_max, depth_eps, normal_scale, guard, tensors, constant_albedo,
+                     grid_dtype=network[0], mlp_dtype=network[1])
+        if tensor_count != len(header.expected_tensor_specs()):
+            raise BundleError("corrupt", f"MODL: tensor_count = {tensor_count}, expected "
+                                         f"{len(header.expected_tensor_specs())} for grid "
+                                         f"{fmt.DTYPE_NAMES[network[0]]} and layers {fmt.DTYPE_NAMES[network[1]]}")
         if header.grid_entries != grid_entries:
             raise BundleError("corrupt", f"MODL: grid has {grid_entries} entries, its configuration implies "
                                          f"{header.grid_entries}")
@@ -141,19 +198,24 @@ class ModelHeader:
             stored = fmt.LEVEL_ENTRY.unpack_from(data, fmt.MODEL_FIXED.size + i * fmt.LEVEL_ENTRY.size)
             if stored != (g.resolution, g.entries, g.entry_offset, int(g.dense)):
                 raise BundleError("corrupt", f"MODL: level {i} table {stored} disagrees with the configuration")
-        for i, (t, shape) in enumerate(zip(tensors, header.expected_tensor_shapes())):
-            if (t.rows, t.cols) != shape:
-                raise BundleError("corrupt", f"MODL: tensor {i} is {t.rows}x{t.cols}, expected {shape[0]}x{shape[1]}")
-            if t.offset % 2 or t.offset + t.nbytes > weights_size:
+        for i, (t, spec) in enumerate(zip(tensors, header.expected_tensor_specs())):
+            if (t.rows, t.cols, t.dtype) != spec:
+                raise BundleError("corrupt", f"MODL: tensor {i} is {t.rows}x{t.cols} {fmt.DTYPE_NAMES[t.dtype]}, "
+                                             f"expected {spec[0]}x{spec[1]} {fmt.DTYPE_NAMES[spec[2]]}")
+            if t.offset % fmt.DTYPES[t.dtype].itemsize or t.offset + t.nbytes > weights_size:
                 raise BundleError("corrupt", f"MODL: tensor {i} [{t.offset}, +{t.nbytes}) lies outside WGHT "
                                              f"({weights_size} bytes)")
         return header
 
 
-def weight_layout(shapes: list[tuple[int, int]]) -> tuple[list[TensorEntry], int]:
-    """Place fp16 tensors one after another in WGHT, each 64-byte aligned; returns entries and total size."""
+def weight_layout(specs: list[tuple[int, int]] | list[TensorSpec]) -> tuple[list[TensorEntry], int]:
+    """Place tensors one after another in WGHT, each 64-byte aligned; returns entries and total size.
+    ``specs``: (rows, cols) for fp16 or (rows, cols, dtype code)."""
     entries, offset = [], 0
-    for rows, cols in shapes:
-        entries.append(TensorEntry(offset, rows, cols))
-        offset = fmt.align(offset + rows * cols * 2)
+    for spec in specs:
+        rows, cols = spec[0], spec[1]
+        dtype = spec[2] if len(spec) > 2 else fmt.DTYPE_FP16
+        entry = TensorEntry(offset, rows, cols, dtype)
+        entries.append(entry)
+        offset = fmt.align(offset + entry.nbytes)
     return entries, offset

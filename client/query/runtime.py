@@ -76,7 +76,7 @@ class NeuralBVH:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or os.cpu_count() or 1
         options.inter_op_num_threads = 1
-        names = ["grid_table"] + [f"layer{i}" for i in range(len(self.model.tensors) - 1)]
+        names = self.model.tensor_names()
         values = [ort.OrtValue.ortvalue_from_numpy(np.array(self.bundle.tensor(i))) for i in range(len(names))]
         options.add_external_initializers(names, values)
         return ort.InferenceSession(self.bundle.onnx, options, providers=["CPUExecutionProvider"])

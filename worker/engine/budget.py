@@ -1,7 +1,7 @@
 """Fitting a configuration into a byte budget (``compress --max-bytes``).
 
 A bundle is a fixed overhead (header, section table, manifest, MODL, ONNX graph: a few kB), 32 B per cut node and
-the fp16 weights, whose size the table size sets. The search tries every table size; for each, the node count
+the weights (fp16, or int8 with float32 scales), whose size the table size sets. The search tries every table size; for each, the node count
 takes whatever bytes the table leaves (up to the most nodes the asset's full BVH has), and the pair with the best
 predicted quality wins. So the budget is spent, not just respected: the residual a power-of-two table leaves goes
 to nodes. Levels of detail cost no bytes (every node stores its coarsest LoD), so the LoD count is kept."""
@@ -11,9 +11,11 @@ import copy
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from nbvh.client.bundle import ModelHeader, weight_layout
 from nbvh.client.bundle import format as fmt
-from nbvh.client.bundle import weight_layout
-from nbvh.worker.engine.config import CompressConfig
+from nbvh.worker.engine.config import DTYPE_OF_PRECISION, CompressConfig
 
 MIN_LOG2_TABLE = 8
 MAX_LOG2_TABLE = 22
@@ -81,12 +83,17 @@ def overhead_bytes(config: CompressConfig, source_bytes: int = 0) -> int:
 
 
 def weight_bytes(config: CompressConfig) -> int:
+    """Size of the WGHT section ``config`` gives (tensors in their storage precision, scales, alignment)."""
     g, m = config.model.grid, config.model.mlp
-    levels = fmt.grid_levels(g.levels, g.log2_table_size, g.base_resolution, g.per_level_scale)
-    dims = [config.model.points_per_segment * g.levels * g.features_per_level] + [m.width] * m.hidden_layers + [8]
-    shapes = [(sum(lv.entries for lv in levels), g.features_per_level)] + [
-        (dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
-    _, weights = weight_layout(shapes)
+    shape_only = ModelHeader(
+        levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
+        base_resolution=g.base_resolution, per_level_scale=g.per_level_scale,
+        points_per_segment=config.model.points_per_segment, mlp_width=m.width, mlp_hidden_layers=m.hidden_layers,
+        output_count=8, lod_count=1, node_count=1, norm_min=np.zeros(3, np.float32),
+        norm_max=np.ones(3, np.float32), depth_epsilon=1.0, normal_scale=1.0, self_hit_guard=0.0,
+        grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
+        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision])
+    _, weights = weight_layout(shape_only.expected_tensor_specs())
     return weights
 
 

@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from nbvh.client.bundle import format as fmt
+
 
 @dataclass
 class HashGridConfig:
@@ -44,6 +46,18 @@ class ModelConfig:
     """Network on the concatenated point features."""
     points_per_segment: int = 3
     """Points encoded along each leaf chord (entry ... exit, evenly spaced); their order is the direction cue."""
+    grid_precision: str = "fp16"
+    """How the bundle stores the hash table: "fp16", or "int8" (symmetric, one float32 scale per level and
+    feature; format 1.2). int8 halves the table's bytes, so a byte budget buys twice the entries; trained
+    quantization-aware from ``TrainConfig.quantize_start``."""
+    mlp_precision: str = "fp16"
+    """How the bundle stores the MLP layers: "fp16", or "int8" (symmetric, one float32 scale per output row;
+    format 1.2)."""
+
+
+DTYPE_OF_PRECISION = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}
+"""Bundle dtype code of every storage precision of :attr:`ModelConfig.grid_precision` / ``mlp_precision``."""
+PRECISIONS = tuple(DTYPE_OF_PRECISION)
 
 
 @dataclass
@@ -83,6 +97,10 @@ class TrainConfig:
     freezing of the cut, so every split is still learnt at the full rate."""
     lr_final_factor: float = 0.1
     """Learning rate at the last step, as a fraction of ``learning_rate`` (used when ``lr_decay_start`` < 1)."""
+    quantize_start: float = 0.5
+    """With an int8 grid or MLP: fraction of the steps after which the forward pass sees the weights as the
+    bundle will store them (fake quantization, straight-through gradients), so the optimiser learns around the
+    rounding; never before the cut is frozen. 1.0 quantizes only at export."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam beta1, beta2."""
     adam_eps: float = 1e-8
@@ -153,10 +171,10 @@ class CompressConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "CompressConfig":
-        model = data.get("model", {})
+        model = dict(data.get("model", {}))
+        grid, mlp = HashGridConfig(**model.pop("grid", {})), MLPConfig(**model.pop("mlp", {}))
         return cls(
-            model=ModelConfig(grid=HashGridConfig(**model.get("grid", {})), mlp=MLPConfig(**model.get("mlp", {})),
-                              points_per_segment=model.get("points_per_segment", 3)),
+            model=ModelConfig(grid=grid, mlp=mlp, **model),
             cut=CutConfig(**data.get("cut", {})),
             train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v for k, v in data.get("train", {}).items()}),
             targets=TargetConfig(**data.get("targets", {})),

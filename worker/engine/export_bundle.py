@@ -8,7 +8,7 @@ import numpy as np
 
 from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
 from nbvh.proto.manifest import Accuracy, BundleManifest, LodCut, OutputHead, Quality
-from nbvh.worker.engine.config import CompressConfig
+from nbvh.worker.engine.config import DTYPE_OF_PRECISION, CompressConfig
 from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph
 from nbvh.worker.engine.model import NORMAL_SCALE, OUTPUTS
 from nbvh.worker.engine.trainer import TrainedModel
@@ -26,8 +26,7 @@ HEADS = [
 
 
 def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHeader, list[np.ndarray]]:
-    tensors = trained.model.fp16_tensors()
-    entries, _ = weight_layout([t.shape for t in tensors])
+    tensors = trained.model.stored_tensors()
     tree, _ = trained.cut.tree()
     g, m = config.model.grid, config.model.mlp
     header = ModelHeader(
@@ -37,7 +36,12 @@ def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHe
         output_count=OUTPUTS, lod_count=trained.cut.lod_count, node_count=tree.node_count,
         norm_min=trained.norm_min.astype(np.float32), norm_max=trained.norm_max.astype(np.float32),
         depth_epsilon=float(trained.depth_epsilon), normal_scale=NORMAL_SCALE, self_hit_guard=SELF_HIT_GUARD,
-        tensors=entries, constant_albedo=trained.constant_albedo)
+        constant_albedo=trained.constant_albedo, grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
+        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision])
+    header.tensors, _ = weight_layout(header.expected_tensor_specs())
+    shapes = [(t.rows, t.cols) for t in header.tensors]
+    if [a.shape for a in tensors] != shapes:
+        raise RuntimeError(f"model tensors {[a.shape for a in tensors]} do not match the header's {shapes}")
     return header, tensors
 
 

@@ -16,17 +16,22 @@ INPUTS = ("entry", "exit")
 OUTPUTS = ("visibility", "depth", "normal", "albedo")
 
 
+ONNX_TYPES = {fmt.DTYPE_FP16: TensorProto.FLOAT16, fmt.DTYPE_INT8: TensorProto.INT8, fmt.DTYPE_FP32: TensorProto.FLOAT}
+NUMPY_OF_ONNX = {TensorProto.FLOAT16: np.float16, TensorProto.INT8: np.int8, TensorProto.FLOAT: np.float32}
+
+
 def tensor_names(model: ModelHeader) -> list[str]:
-    return ["grid_table"] + [f"layer{i}" for i in range(len(model.tensors) - 1)]
+    return model.tensor_names()
 
 
-def _external(name: str, rows: int, cols: int, offset: int) -> TensorProto:
+def _external(name: str, rows: int, cols: int, offset: int, dtype: int) -> TensorProto:
     t = TensorProto()
     t.name = name
-    t.data_type = TensorProto.FLOAT16
+    t.data_type = ONNX_TYPES[dtype]
     t.dims.extend([rows, cols])
     t.data_location = TensorProto.EXTERNAL
-    for key, value in (("location", WEIGHTS_LOCATION), ("offset", str(offset)), ("length", str(rows * cols * 2))):
+    length = rows * cols * fmt.DTYPES[dtype].itemsize
+    for key, value in (("location", WEIGHTS_LOCATION), ("offset", str(offset)), ("length", str(length))):
         entry = t.external_data.add()
         entry.key, entry.value = key, value
     return t
@@ -119,14 +124,22 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         n("Cast", ["rows16"], ["rows"], to=TensorProto.FLOAT),
         n("Mul", ["rows", "w"], ["wrows"]),
         n("ReduceSum", ["wrows", "ax2"], ["feat"], keepdims=0),        # (M, L, F)
-        n("Reshape", ["feat", "shape_features"], ["h0_in"]),           # (N, P*L*F)
     ]
+    if model.grid_dtype == fmt.DTYPE_INT8:  # interpolate the integers, then scale per level and feature
+        nodes.append(n("Mul", ["feat", "grid_table_scale"], ["feat_q"]))
+    nodes.append(n("Reshape", ["feat_q" if model.grid_dtype == fmt.DTYPE_INT8 else "feat", "shape_features"],
+                   ["h0_in"]))                                          # (N, P*L*F)
     names = tensor_names(model)
+    layers = names[1:model.network_tensor_count]
     h = "h0_in"
-    for i, layer in enumerate(names[1:]):
-        nodes.append(n("Cast", [layer], [f"{layer}_f"], to=TensorProto.FLOAT))
-        nodes.append(n("Gemm", [h, f"{layer}_f"], [f"{layer}_out"], transB=1))
-        if i < len(names) - 2:
+    for i, layer in enumerate(layers):
+        weight = f"{layer}_f"
+        nodes.append(n("Cast", [layer], [weight], to=TensorProto.FLOAT))
+        if model.mlp_dtype == fmt.DTYPE_INT8:
+            nodes.append(n("Mul", [weight, f"{layer}_scale"], [f"{layer}_dq"]))
+            weight = f"{layer}_dq"
+        nodes.append(n("Gemm", [h, weight], [f"{layer}_out"], transB=1))
+        if i < len(layers) - 1:
             nodes.append(n("Relu", [f"{layer}_out"], [f"{layer}_act"]))
             h = f"{layer}_act"
         else:
@@ -149,7 +162,7 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         n("Max", ["nlen", "tiny"], ["nlen_safe"]),
         n("Div", ["nv", "nlen_safe"], ["normal"]),
     ]
-    weights = [_external(name, t.rows, t.cols, t.offset) for name, t in zip(names, model.tensors)]
+    weights = [_external(name, t.rows, t.cols, t.offset, t.dtype) for name, t in zip(names, model.tensors)]
     f32 = TensorProto.FLOAT
     graph = helper.make_graph(
         nodes, "nbvh_segment_query",
@@ -174,5 +187,5 @@ def check_graph(proto: onnx.ModelProto, tensors: list[np.ndarray]) -> None:
         if init.name in by_name:
             del init.external_data[:]
             init.data_location = TensorProto.DEFAULT
-            init.raw_data = np.ascontiguousarray(by_name[init.name], np.float16).tobytes()
+            init.raw_data = np.ascontiguousarray(by_name[init.name], NUMPY_OF_ONNX[init.data_type]).tobytes()
     onnx.checker.check_model(inlined, full_check=True)

@@ -7,7 +7,8 @@ import torch
 from torch import nn
 
 from nbvh.client.bundle import format as fmt
-from nbvh.worker.engine.config import HashGridConfig, ModelConfig
+from nbvh.worker.engine import quantize as qz
+from nbvh.worker.engine.config import PRECISIONS, HashGridConfig, ModelConfig
 
 OUTPUTS = 8
 VIS, DEPTH, NORMAL, ALBEDO = slice(0, 1), slice(1, 2), slice(2, 5), slice(5, 8)
@@ -67,6 +68,12 @@ class HashGrid(nn.Module):
         self.use_fused = _hashgrid_cpu is not None
         """Use the native kernels when the table lives on the CPU (switch off to run the reference path)."""
         self.threads = torch.get_num_threads()
+        self.entries = [lv.entries for lv in levels]
+        self.fake_quantize = False
+        """Forward through the int8 values the bundle will store (quantization-aware training)."""
+
+    def effective_table(self) -> torch.Tensor:
+        return qz.fake_quantize_grid(self.table, self.entries) if self.fake_quantize else self.table
 
     @property
     def output_width(self) -> int:
@@ -96,10 +103,11 @@ class HashGrid(nn.Module):
         return index, weights.reshape(m, levels, 8)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.use_fused and self.table.device.type == "cpu" and self.table.dtype == torch.float32:
-            return _FusedEncoding.apply(x, self.table, self.level_table, self.config.log2_table_size, self.threads)
+        table = self.effective_table()
+        if self.use_fused and table.device.type == "cpu" and table.dtype == torch.float32:
+            return _FusedEncoding.apply(x, table, self.level_table, self.config.log2_table_size, self.threads)
         index, weights = self.corner_indices(x)
-        rows = self.table[index]                                                 # (M, L, 8, F)
+        rows = table[index]                                                      # (M, L, 8, F)
         features = (rows * weights[..., None].to(rows.dtype)).sum(dim=2)         # (M, L, F)
         return features.reshape(x.shape[0], -1)
 
@@ -109,8 +117,13 @@ class NeuralBVHModel(nn.Module):
 
     def __init__(self, config: ModelConfig, norm_min: np.ndarray, norm_max: np.ndarray) -> None:
         super().__init__()
+        for name in ("grid_precision", "mlp_precision"):
+            if getattr(config, name) not in PRECISIONS:
+                raise ValueError(f"model.{name} must be one of {', '.join(PRECISIONS)}, not {getattr(config, name)!r}")
         self.config = config
         self.grid = HashGrid(config.grid)
+        self.fake_quantize_mlp = False
+        """Forward through the int8 layer weights the bundle will store (quantization-aware training)."""
         self.register_buffer("norm_min", torch.tensor(norm_min, dtype=torch.float32))
         self.register_buffer("norm_extent", torch.tensor(np.asarray(norm_max) - np.asarray(norm_min),
                                                          dtype=torch.float32))
@@ -126,10 +139,20 @@ class NeuralBVHModel(nn.Module):
         x = (points - self.norm_min) / self.norm_extent
         return self.grid(x.reshape(-1, 3)).reshape(entry.shape[0], -1)
 
+    def layer_weight(self, i: int) -> torch.Tensor:
+        w = self.layers[i].weight
+        return qz.fake_quantize_rows(w) if self.fake_quantize_mlp else w
+
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
-        for layer in self.layers[:-1]:
-            h = torch.relu(layer(h))
-        return self.layers[-1](h)
+        last = len(self.layers) - 1
+        for i in range(last):
+            h = torch.relu(torch.nn.functional.linear(h, self.layer_weight(i)))
+        return torch.nn.functional.linear(h, self.layer_weight(last))
+
+    def set_quantization_aware(self, on: bool) -> None:
+        """Switch fake quantization on for the parts the configuration stores as int8."""
+        self.grid.fake_quantize = on and self.config.grid_precision == "int8"
+        self.fake_quantize_mlp = on and self.config.mlp_precision == "int8"
 
     def forward(self, entry: torch.Tensor, exit_: torch.Tensor) -> torch.Tensor:
         return self.mlp(self.encode(entry, exit_))
@@ -145,14 +168,37 @@ class NeuralBVHModel(nn.Module):
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def fp16_tensors(self) -> list[np.ndarray]:
-        """The weights as stored in a bundle: grid table (entries, F), then each layer (out, in), fp16."""
-        return [self.grid.table.detach().cpu().numpy().astype(np.float16)] + [
-            layer.weight.detach().cpu().numpy().astype(np.float16) for layer in self.layers]
+    def stored_tensors(self) -> list[np.ndarray]:
+        """The weights as a bundle stores them, in its tensor-table order: grid table (entries, F), each layer
+        (out, in), each fp16 or int8 per the configuration; then the float32 scales of the int8 ones (grid
+        (levels, F), then each layer's (out, 1))."""
+        table, layers = self.grid.table.detach().cpu(), [layer.weight.detach().cpu() for layer in self.layers]
+        scales: list[np.ndarray] = []
+        if self.config.grid_precision == "int8":
+            grid, grid_scale = qz.int8_grid(table, self.grid.entries)
+            scales.append(grid_scale)
+        else:
+            grid = table.numpy().astype(np.float16)
+        out = [grid]
+        for w in layers:
+            if self.config.mlp_precision == "int8":
+                q, scale = qz.int8_rows(w)
+                out.append(q)
+                scales.append(scale)
+            else:
+                out.append(w.numpy().astype(np.float16))
+        return out + scales
 
-    def load_fp16(self, tensors: list[np.ndarray]) -> None:
-        """Load bundle weights (used for round-trip tests and to evaluate exactly what was exported)."""
+    def load_stored(self, tensors: list[np.ndarray]) -> None:
+        """Load weights in :meth:`stored_tensors`'s layout, dequantized (round-trip tests; evaluating exactly
+        what was exported)."""
+        count = len(self.layers) + 1
+        scales = iter(tensors[count:])
         with torch.no_grad():
-            self.grid.table.copy_(torch.from_numpy(tensors[0].astype(np.float32)))
-            for layer, w in zip(self.layers, tensors[1:]):
-                layer.weight.copy_(torch.from_numpy(w.astype(np.float32)))
+            grid = tensors[0].astype(np.float32)
+            if tensors[0].dtype == np.int8:
+                grid = grid * np.repeat(next(scales), self.grid.entries, axis=0)
+            self.grid.table.copy_(torch.from_numpy(grid))
+            for layer, w in zip(self.layers, tensors[1:count]):
+                value = w.astype(np.float32) * next(scales) if w.dtype == np.int8 else w.astype(np.float32)
+                layer.weight.copy_(torch.from_numpy(value))

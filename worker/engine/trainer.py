@@ -102,6 +102,13 @@ def learning_rate_at(step: int, steps: int, split_end: int, tc: TrainConfig) -> 
     return tc.learning_rate * tc.lr_final_factor ** ((step - start) / (steps - 1 - start))
 
 
+def quantize_start_step(steps: int, split_end: int, tc: TrainConfig) -> int:
+    """First step whose forward pass sees the int8 weights (``steps`` when quantization waits for the export)."""
+    if tc.quantize_start >= 1.0:
+        return steps
+    return max(split_end, int(round(tc.quantize_start * steps)))
+
+
 def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
                progress: Optional[ProgressCallback] = None, progress_every: int = 10,
                checkpoint: Optional[CheckpointCallback] = None, checkpoint_every: int = 250) -> TrainedModel:
@@ -125,11 +132,13 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}
     split_end = max([0] + list(schedule))
+    quantize_from = quantize_start_step(tc.steps, split_end, tc)
     result = TrainedModel(model, cut, norm_min, norm_max, depth_eps, str(device), 0.0,
                           constant_albedo=scene.constant_albedo())
     for step in range(tc.steps):
         if step in schedule:
             cut.split(schedule[step], step)
+        model.set_quantization_aware(step >= quantize_from)
         lr = learning_rate_at(step, tc.steps, split_end, tc)
         for group in optimizer.param_groups:
             group["lr"] = lr

@@ -24,7 +24,14 @@ constexpr std::uint32_t kMaxSections = 64;
 constexpr std::uint64_t kAlignment = 64;
 constexpr std::size_t kModelFixedSize = 112;
 constexpr std::size_t kModelSectionSize = kModelFixedSize + kMaxLevels * 16 + kMaxTensors * 16;  // 624
-constexpr std::uint32_t kDtypeFp16 = 1;
+const char* dtype_name(std::uint32_t code) {
+  switch (code) {
+    case 1: return "fp16";
+    case 2: return "int8";
+    case 3: return "fp32";
+    default: return "unknown";
+  }
+}
 static_assert(kModelSectionSize == 624, "MODL is 624 bytes");
 
 template <class T>
@@ -151,8 +158,9 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
       {m.output_count == kOutputCount, "output_count = " + std::to_string(m.output_count) + " (this version reads 8)"},
       {1 <= m.lod_count && m.lod_count <= 16, "lod_count = " + std::to_string(m.lod_count) + " (1..16)"},
       {m.node_count >= 1, "node_count = " + std::to_string(m.node_count)},
-      {m.tensor_count == std::uint64_t(H) + 2,
-       "tensor_count = " + std::to_string(m.tensor_count) + ", expected " + std::to_string(std::uint64_t(H) + 2)},
+      {std::uint64_t(H) + 2 <= m.tensor_count && m.tensor_count <= kMaxTensors,
+       "tensor_count = " + std::to_string(m.tensor_count) + ", expected at least " +
+           std::to_string(std::uint64_t(H) + 2)},
       {norm_ok, "normalisation box is empty or not finite"},
       {params_ok, "depth epsilon / normal scale invalid"},
   };
@@ -164,10 +172,32 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
   for (std::uint32_t i = 0; i < m.tensor_count; ++i) {
     const std::uint8_t* e = data + tensor_table + 16 * i;
     const auto dtype = load<std::uint32_t>(e + 12);
-    if (dtype != kDtypeFp16)
+    if (dtype < 1 || dtype > 3)
       fail(Status::unsupported, "MODL: tensor " + std::to_string(i) + " has dtype code " + std::to_string(dtype) +
-                                    "; only fp16 (1) is read");
-    m.tensors[i] = TensorEntry{load<std::uint32_t>(e), load<std::uint32_t>(e + 4), load<std::uint32_t>(e + 8)};
+                                    "; this reader knows fp16 (1), int8 (2), fp32 (3)");
+    m.tensors[i] = TensorEntry{load<std::uint32_t>(e), load<std::uint32_t>(e + 4), load<std::uint32_t>(e + 8),
+                               static_cast<Dtype>(dtype)};
+  }
+  {
+    const auto grid = m.tensors[0].dtype, layer = m.tensors[1].dtype;
+    bool alike = true;
+    for (std::uint32_t i = 1; i < H + 2; ++i) alike = alike && m.tensors[i].dtype == layer;
+    auto network = [](Dtype d) { return d == Dtype::fp16 || d == Dtype::int8; };
+    if (!network(grid) || !network(layer) || !alike) {
+      std::string got;
+      for (std::uint32_t i = 0; i < H + 2; ++i)
+        got += std::string(i ? ", " : "") + dtype_name(std::uint32_t(m.tensors[i].dtype));
+      fail(Status::unsupported, "MODL: the grid table and the layers must each be fp16 or int8, the layers all "
+                                "alike (got " + got + ")");
+    }
+    m.grid_dtype = grid;
+    m.mlp_dtype = layer;
+    const std::uint64_t expected =
+        std::uint64_t(H) + 2 + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? std::uint64_t(H) + 1 : 0);
+    if (m.tensor_count != expected)
+      fail(Status::corrupt, "MODL: tensor_count = " + std::to_string(m.tensor_count) + ", expected " +
+                                std::to_string(expected) + " for grid " + dtype_name(std::uint32_t(grid)) +
+                                " and layers " + dtype_name(std::uint32_t(layer)));
   }
 
   const std::vector<Level64> rule = levels64(m.levels, m.log2_table_size, m.base_resolution, m.per_level_scale);
@@ -190,22 +220,30 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
 
   m.grid = grid_levels(m.levels, m.log2_table_size, m.base_resolution, m.per_level_scale);
 
-  // Required shapes: grid (entries x F), layer0 (W x P*L*F), W x W ..., output (8 x W).
-  std::vector<std::pair<std::uint64_t, std::uint64_t>> shapes;
-  shapes.emplace_back(m.grid_entries, m.features_per_level);
+  // Required shapes: grid (entries x F), layer0 (W x P*L*F), W x W ..., output (8 x W); then the scales.
+  struct Spec {
+    std::uint64_t rows, cols;
+    Dtype dtype;
+  };
+  std::vector<Spec> shapes;
+  shapes.push_back({m.grid_entries, m.features_per_level, m.grid_dtype});
   std::uint64_t in = std::uint64_t(m.points_per_segment) * m.levels * m.features_per_level;
   for (std::uint32_t i = 0; i < H; ++i) {
-    shapes.emplace_back(m.mlp_width, in);
+    shapes.push_back({m.mlp_width, in, m.mlp_dtype});
     in = m.mlp_width;
   }
-  shapes.emplace_back(m.output_count, in);
+  shapes.push_back({m.output_count, in, m.mlp_dtype});
+  if (m.grid_dtype == Dtype::int8) shapes.push_back({m.levels, m.features_per_level, Dtype::fp32});
+  if (m.mlp_dtype == Dtype::int8)
+    for (std::uint32_t i = 1; i < H + 2; ++i) shapes.push_back({shapes[i].rows, 1, Dtype::fp32});
   for (std::uint32_t i = 0; i < m.tensor_count; ++i) {
     const TensorEntry& t = m.tensors[i];
-    if (t.rows != shapes[i].first || t.cols != shapes[i].second)
+    if (t.rows != shapes[i].rows || t.cols != shapes[i].cols || t.dtype != shapes[i].dtype)
       fail(Status::corrupt, "MODL: tensor " + std::to_string(i) + " is " + std::to_string(t.rows) + "x" +
-                                std::to_string(t.cols) + ", expected " + std::to_string(shapes[i].first) + "x" +
-                                std::to_string(shapes[i].second));
-    if (t.offset % 2 || std::uint64_t(t.offset) + t.nbytes() > weights_size)
+                                std::to_string(t.cols) + " " + dtype_name(std::uint32_t(t.dtype)) + ", expected " +
+                                std::to_string(shapes[i].rows) + "x" + std::to_string(shapes[i].cols) + " " +
+                                dtype_name(std::uint32_t(shapes[i].dtype)));
+    if (t.offset % dtype_size(t.dtype) || std::uint64_t(t.offset) + t.nbytes() > weights_size)
       fail(Status::corrupt, "MODL: tensor " + std::to_string(i) + " [" + std::to_string(t.offset) + ", +" +
                                 std::to_string(t.nbytes()) + ") lies outside WGHT (" + std::to_string(weights_size) +
                                 " bytes)");
@@ -263,7 +301,13 @@ Bundle::~Bundle() = default;
 
 const std::uint16_t* Bundle::tensor(std::size_t i) const {
   if (i >= model_.tensors.size()) throw Error(Status::invalid_argument, "tensor index out of range");
+  if (model_.tensors[i].dtype != Dtype::fp16) throw Error(Status::invalid_argument, "tensor is not fp16");
   return reinterpret_cast<const std::uint16_t*>(weights_ + model_.tensors[i].offset);
+}
+
+const std::uint8_t* Bundle::tensor_bytes(std::size_t i) const {
+  if (i >= model_.tensors.size()) throw Error(Status::invalid_argument, "tensor index out of range");
+  return weights_ + model_.tensors[i].offset;
 }
 
 Bundle Bundle::open(const std::string& path, std::uint64_t max_bytes) {
@@ -378,6 +422,17 @@ void Bundle::validate(std::uint64_t max_bytes) {
     fail(Status::corrupt, "NODE section is " + std::to_string(node->size) + " bytes, not a multiple of 32");
   nodes_ = reinterpret_cast<const Node*>(buf + node->offset);
   validate_nodes(nodes_, node->size / sizeof(Node), model_);
+  for (std::uint32_t i = 0; i < model_.network_tensor_count(); ++i) {
+    const int si = model_.scale_index(i);
+    if (si < 0) continue;
+    const TensorEntry& t = model_.tensors[std::size_t(si)];
+    const std::uint64_t count = std::uint64_t(t.rows) * t.cols;
+    for (std::uint64_t k = 0; k < count; ++k) {
+      const float v = load<float>(weights_ + t.offset + 4 * k);
+      if (!(std::isfinite(v) && v > 0.0f))
+        fail(Status::corrupt, "MODL: the scales of tensor " + std::to_string(i) + " are not all finite and positive");
+    }
+  }
   major_ = major;
   minor_ = minor;
 }

@@ -65,35 +65,54 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
     m.level[l].entry_offset = g.entry_offset;
     m.level[l].dense = g.dense;
   }
+  // Only the network's tensors (grid, layers) are evaluated; the int8 ones' scales are looked up below.
+  const std::uint32_t network = h.network_tensor_count();
+  const bool grid8 = h.grid_dtype == Dtype::int8;
   std::size_t total = 0;
   max_in_ = 0;
-  for (std::size_t i = 0; i < h.tensors.size(); ++i) {
-    m.rows[i] = int(h.tensors[i].rows);
-    m.cols[i] = int(h.tensors[i].cols);
-    m.w16[i] = bundle.tensor(i);
-    total += std::size_t(h.tensors[i].rows) * h.tensors[i].cols;
-    if (i > 0) max_in_ = std::max<std::size_t>(max_in_, h.tensors[i].cols);
+  m.grid_scale = nullptr;
+  for (std::uint32_t i = 0; i < network; ++i) {
+    const TensorEntry& t = h.tensors[i];
+    m.rows[i] = int(t.rows);
+    m.cols[i] = int(t.cols);
+    m.w16[i] = t.dtype == Dtype::fp16 ? bundle.tensor(i) : nullptr;
+    m.w8[i] = t.dtype == Dtype::int8 ? reinterpret_cast<const std::int8_t*>(bundle.tensor_bytes(i)) : nullptr;
+    const int si = h.scale_index(i);
+    const float* scale = si < 0 ? nullptr : reinterpret_cast<const float*>(bundle.tensor_bytes(std::size_t(si)));
+    if (i == 0)
+      m.grid_scale = scale;
+    else
+      m.row_scale[i] = scale;
+    if (!(i == 0 && grid8)) total += std::size_t(t.rows) * t.cols;
+    if (i > 0) max_in_ = std::max<std::size_t>(max_in_, t.cols);
   }
   if (fp32_mode_) {
     fp32_.resize(total);
     std::size_t at = 0;
-    for (std::size_t i = 0; i < h.tensors.size(); ++i) {
+    for (std::uint32_t i = 0; i < network; ++i) {
+      if (i == 0 && grid8) continue;  // int8 converts exactly on the fly; its scale applies after interpolation
       const std::size_t count = std::size_t(h.tensors[i].rows) * h.tensors[i].cols;
-      halves_to_floats(m.w16[i], fp32_.data() + at, count, portable_kernels);
-      m.w32[i] = fp32_.data() + at;
+      float* dst = fp32_.data() + at;
+      if (m.w16[i]) {
+        halves_to_floats(m.w16[i], dst, count, portable_kernels);
+      } else {  // an int8 layer: float(q) * row scale, the product the graph's Cast and Mul give
+        const std::size_t cols = h.tensors[i].cols;
+        for (std::size_t k = 0; k < count; ++k) dst[k] = float(m.w8[i][k]) * m.row_scale[i][k / cols];
+      }
+      m.w32[i] = dst;
       at += count;
     }
   }
   const bool fast = NBVH_HAVE_X86 && !portable_kernels && cpu_has_avx2_fma_f16c();
 #if NBVH_HAVE_X86
   if (fast) {
-    kernel_ = fp32_mode_ ? &avx2::evaluate_block<false> : &avx2::evaluate_block<true>;
+    kernel_ = avx2::pick_kernel(fp32_mode_, grid8);
     kernel_name_ = "avx2-fma-f16c";
     return;
   }
 #endif
   (void)fast;
-  kernel_ = fp32_mode_ ? &portable::evaluate_block<false> : &portable::evaluate_block<true>;
+  kernel_ = portable::pick_kernel(fp32_mode_, grid8);
   kernel_name_ = "portable";
 }
 

@@ -43,9 +43,13 @@ struct KernelModel {
     std::uint32_t entry_offset;
     bool dense;
   } level[kMaxLevels];
-  // Weights: either fp16 (into the mapping) or fp32 (owned), per tensor: 0 grid, 1.. layers.
+  // Weights per tensor (0 grid, 1.. layers): fp16 or int8 into the mapping (null when the tensor has the other
+  // dtype), or an owned fp32 copy (fp32 mode; an int8 grid stays int8).
   const std::uint16_t* w16[kMaxTensors];
+  const std::int8_t* w8[kMaxTensors];
   const float* w32[kMaxTensors];
+  const float* grid_scale;             ///< int8 grid: (levels x F) scales, else null
+  const float* row_scale[kMaxTensors];  ///< int8 layer: one scale per output row, else null
   int rows[kMaxTensors], cols[kMaxTensors];
 };
 

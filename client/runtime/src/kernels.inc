@@ -23,10 +23,13 @@ static inline v8 vmadd(v8 acc, v8 a, v8 b) {
 #endif
 }
 
-// F features of one grid row as float32.
-template <bool Half>
+// Grid table storage, a template parameter of the encoding: fp32 (owned copy), fp16 or int8 (into the mapping).
+enum GridKind : int { kGridF32 = 0, kGridF16 = 1, kGridI8 = 2 };
+
+// F features of one grid row as float32 (for int8: the integers, scaled after the interpolation as the graph).
+template <int G>
 static inline void load_row(const KernelModel& m, std::size_t row, int F, float* dst) {
-  if constexpr (Half) {
+  if constexpr (G == kGridF16) {
     const std::uint16_t* src = m.w16[0] + row * std::size_t(F);
 #if NBVH_KERNEL_AVX2
     if (F == 4) {
@@ -41,6 +44,9 @@ static inline void load_row(const KernelModel& m, std::size_t row, int F, float*
 #else
     for (int j = 0; j < F; ++j) dst[j] = half_to_float(src[j]);
 #endif
+  } else if constexpr (G == kGridI8) {
+    const std::int8_t* src = m.w8[0] + row * std::size_t(F);
+    for (int j = 0; j < F; ++j) dst[j] = float(src[j]);
   } else {
     const float* src = m.w32[0] + row * std::size_t(F);
     for (int j = 0; j < F; ++j) dst[j] = src[j];
@@ -50,15 +56,24 @@ static inline void load_row(const KernelModel& m, std::size_t row, int F, float*
 typedef float v4 __attribute__((vector_size(16)));
 
 // Row `row` of the grid table as 4 / 8 floats.
-template <bool Half>
+template <int G>
 static inline v4 load_row4(const KernelModel& m, std::size_t row) {
   v4 v;
-  if constexpr (Half) {
+  if constexpr (G == kGridF16) {
     const std::uint16_t* src = m.w16[0] + row * 4;
 #if NBVH_KERNEL_AVX2
     v = _mm_cvtph_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(src)));
 #else
     v = v4{half_to_float(src[0]), half_to_float(src[1]), half_to_float(src[2]), half_to_float(src[3])};
+#endif
+  } else if constexpr (G == kGridI8) {
+    const std::int8_t* src = m.w8[0] + row * 4;
+#if NBVH_KERNEL_AVX2
+    std::int32_t packed;
+    std::memcpy(&packed, src, 4);
+    v = _mm_cvtepi32_ps(_mm_cvtepi8_epi32(_mm_cvtsi32_si128(packed)));
+#else
+    v = v4{float(src[0]), float(src[1]), float(src[2]), float(src[3])};
 #endif
   } else {
     std::memcpy(&v, m.w32[0] + row * 4, sizeof v);
@@ -66,15 +81,22 @@ static inline v4 load_row4(const KernelModel& m, std::size_t row) {
   return v;
 }
 
-template <bool Half>
+template <int G>
 static inline v8 load_row8(const KernelModel& m, std::size_t row) {
   v8 v;
-  if constexpr (Half) {
+  if constexpr (G == kGridF16) {
     const std::uint16_t* src = m.w16[0] + row * 8;
 #if NBVH_KERNEL_AVX2
     v = _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(src)));
 #else
     for (int j = 0; j < 8; ++j) v[j] = half_to_float(src[j]);
+#endif
+  } else if constexpr (G == kGridI8) {
+    const std::int8_t* src = m.w8[0] + row * 8;
+#if NBVH_KERNEL_AVX2
+    v = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(src))));
+#else
+    for (int j = 0; j < 8; ++j) v[j] = float(src[j]);
 #endif
   } else {
     std::memcpy(&v, m.w32[0] + row * 8, sizeof v);
@@ -84,12 +106,14 @@ static inline v8 load_row8(const KernelModel& m, std::size_t row) {
 
 // One level of §7.2 for `lanes` points q (per axis, [lane]) into out[j][lane]. FK is F when it is a compile-time
 // specialisation (1, 2, 4, 8), 0 for any other F. The sum over the corners is, per feature,
-// f = f + row * w with w = (wx * wy) * wz: the graph's Mul then ReduceSum, in float32.
-template <bool Half, int FK>
-static void encode_level(const KernelModel& m, const KernelModel::Level& lv, const float* const q[3], int lanes,
-                         float* out) {
+// f = f + row * w with w = (wx * wy) * wz: the graph's Mul then ReduceSum, in float32; an int8 table's sum is
+// then multiplied by the level's scale per feature (the graph's Mul after ReduceSum).
+template <int G, int FK>
+static void encode_level(const KernelModel& m, int level, const float* const q[3], int lanes, float* out) {
+  const KernelModel::Level& lv = m.level[level];
   const int F = FK ? FK : m.features;
   const std::size_t offset = lv.entry_offset;
+  const float* scale = G == kGridI8 ? m.grid_scale + std::size_t(level) * F : nullptr;
   float row[16];
   for (int b = 0; b < lanes; ++b) {
     std::int64_t cell[3];
@@ -126,28 +150,28 @@ static void encode_level(const KernelModel& m, const KernelModel::Level& lv, con
     }
     if constexpr (FK == 4) {
       v4 f{};
-      for (int c = 0; c < 8; ++c) f = f + load_row4<Half>(m, offset + index[c]) * w[c];
-      for (int j = 0; j < 4; ++j) out[std::size_t(j) * kLanes + b] = f[j];
+      for (int c = 0; c < 8; ++c) f = f + load_row4<G>(m, offset + index[c]) * w[c];
+      for (int j = 0; j < 4; ++j) out[std::size_t(j) * kLanes + b] = G == kGridI8 ? f[j] * scale[j] : f[j];
     } else if constexpr (FK == 8) {
       v8 f{};
-      for (int c = 0; c < 8; ++c) f = f + load_row8<Half>(m, offset + index[c]) * w[c];
-      for (int j = 0; j < 8; ++j) out[std::size_t(j) * kLanes + b] = f[j];
+      for (int c = 0; c < 8; ++c) f = f + load_row8<G>(m, offset + index[c]) * w[c];
+      for (int j = 0; j < 8; ++j) out[std::size_t(j) * kLanes + b] = G == kGridI8 ? f[j] * scale[j] : f[j];
     } else {
       float f[16] = {};
       for (int c = 0; c < 8; ++c) {
-        load_row<Half>(m, offset + index[c], F, row);
+        load_row<G>(m, offset + index[c], F, row);
         for (int j = 0; j < F; ++j) {
           const float t = row[j] * w[c];
           f[j] = f[j] + t;
         }
       }
-      for (int j = 0; j < F; ++j) out[std::size_t(j) * kLanes + b] = f[j];
+      for (int j = 0; j < F; ++j) out[std::size_t(j) * kLanes + b] = G == kGridI8 ? f[j] * scale[j] : f[j];
     }
   }
 }
 
 // §7.1-7.3 input vector of `lanes` chords into act[(k*L + l)*F + j][lane].
-template <bool Half>
+template <int G>
 static void encode(const KernelModel& m, const float* lane_in, int lanes, float* act) {
   const int L = m.levels, F = m.features, P = m.points;
   const float* ex = lane_in;                // entry, [axis][lane]
@@ -169,11 +193,11 @@ static void encode(const KernelModel& m, const float* lane_in, int lanes, float*
     for (int l = 0; l < L; ++l) {
       float* out = act + std::size_t((k * L + l) * F) * kLanes;
       switch (F) {
-        case 1: encode_level<Half, 1>(m, m.level[l], qs, lanes, out); break;
-        case 2: encode_level<Half, 2>(m, m.level[l], qs, lanes, out); break;
-        case 4: encode_level<Half, 4>(m, m.level[l], qs, lanes, out); break;
-        case 8: encode_level<Half, 8>(m, m.level[l], qs, lanes, out); break;
-        default: encode_level<Half, 0>(m, m.level[l], qs, lanes, out); break;
+        case 1: encode_level<G, 1>(m, l, qs, lanes, out); break;
+        case 2: encode_level<G, 2>(m, l, qs, lanes, out); break;
+        case 4: encode_level<G, 4>(m, l, qs, lanes, out); break;
+        case 8: encode_level<G, 8>(m, l, qs, lanes, out); break;
+        default: encode_level<G, 0>(m, l, qs, lanes, out); break;
       }
     }
   }
@@ -213,6 +237,12 @@ static void dense_layer(const KernelModel& m, int tensor, const float* x, float*
   auto row_ptr = [&](int o, int k) -> const float* {
     if constexpr (Half) {
       float* dst = rowbuf + std::size_t(k) * in;
+      if (m.w8[tensor]) {  // int8: Cast then Mul by the row's scale, as the graph
+        const std::int8_t* src = m.w8[tensor] + std::size_t(o) * in;
+        const float s = m.row_scale[tensor][o];
+        for (int i = 0; i < in; ++i) dst[i] = float(src[i]) * s;
+        return dst;
+      }
       const std::uint16_t* src = m.w16[tensor] + std::size_t(o) * in;
 #if NBVH_KERNEL_AVX2
       int i = 0;
@@ -238,7 +268,7 @@ static void dense_layer(const KernelModel& m, int tensor, const float* x, float*
   }
 }
 
-template <bool Half>
+template <bool Half, int G>
 static void evaluate_block(const KernelModel& m, const float* entry, const float* exit, int n, EvalScratch& s) {
   const int groups = (n + kLaneGroup - 1) / kLaneGroup;
   const int lanes = groups * kLaneGroup;
@@ -253,7 +283,7 @@ static void evaluate_block(const KernelModel& m, const float* entry, const float
   }
   float* a = s.act_a.data();
   float* b = s.act_b.data();
-  encode<Half>(m, lane_in, lanes, a);
+  encode<G>(m, lane_in, lanes, a);
   for (int i = 0; i <= m.hidden; ++i) {
     dense_layer<Half>(m, 1 + i, a, b, groups, i < m.hidden, s.rows.data());
     std::swap(a, b);
@@ -280,4 +310,11 @@ static void evaluate_block(const KernelModel& m, const float* entry, const float
       o.albedo[k][l] = sg[5 + k][l];
     }
   }
+}
+
+// The kernel for a weight layout: MLP rows fp16 / int8 converted per block, or the owned fp32 copies; grid fp16,
+// fp32 (fp32 mode) or int8 (either mode: int8 converts exactly).
+static KernelFn pick_kernel(bool fp32_weights, bool int8_grid) {
+  if (int8_grid) return fp32_weights ? &evaluate_block<false, kGridI8> : &evaluate_block<true, kGridI8>;
+  return fp32_weights ? &evaluate_block<false, kGridF32> : &evaluate_block<true, kGridF16>;
 }

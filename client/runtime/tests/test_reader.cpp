@@ -159,7 +159,7 @@ TEST(Reader, Magic) {
 TEST(Reader, Versions) {
   auto future = small_bundle();
   poke<std::uint16_t>(future, 8, 2);  // header CRC now wrong too: the version is checked first
-  EXPECT_REFUSED(future, Status::future_version, "2.0 is newer than this reader (1.1)");
+  EXPECT_REFUSED(future, Status::future_version, "2.0 is newer than this reader (1.2)");
   auto zero = small_bundle();
   poke<std::uint16_t>(zero, 8, 0);
   EXPECT_REFUSED(zero, Status::unsupported, "0.0 is not supported");
@@ -282,7 +282,7 @@ TEST(Reader, ModelRanges) {
       {kHidden, 0, "MLP"},                  {kHidden, 15, "MLP"},
       {kOutputs, 7, "output_count"},        {kLods, 0, "lod_count"},
       {kLods, 17, "lod_count"},             {kNodes, 0, "node_count"},
-      {kTensorCount, 4, "tensor_count"},
+      {kTensorCount, 2, "tensor_count"},        {kTensorCount, 17, "tensor_count"},
   };
   for (const Case& c : u32_cases) {
     const auto f = edited([&](auto& file) { poke<std::uint32_t>(file, modl(file) + c.at, c.value); });
@@ -340,8 +340,21 @@ TEST(Reader, ConstantAlbedo) {
 }
 
 TEST(Reader, ModelTables) {
-  const auto dtype = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 16 + 12, 2); });
-  EXPECT_REFUSED(dtype, Status::unsupported, "tensor 1 has dtype code 2");
+  const auto dtype = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 16 + 12, 5); });
+  EXPECT_REFUSED(dtype, Status::unsupported, "tensor 1 has dtype code 5");
+  // Format 1.2 codes, but one int8 layer among fp16 ones (the layers must be alike) / an fp32 network tensor.
+  const auto mixed = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 16 + 12, 2); });
+  EXPECT_REFUSED(mixed, Status::unsupported, "the layers all alike");
+  const auto fp32 = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 12, 3); });
+  EXPECT_REFUSED(fp32, Status::unsupported, "must each be fp16 or int8");
+  // One more tensor than fp16 weights imply: the count disagrees with the dtypes.
+  const auto count = edited([&](auto& f) {
+    poke<std::uint32_t>(f, modl(f) + kTensorCount, 4);
+    poke<std::uint32_t>(f, modl(f) + kTensorTable + 48 + 4, 1);
+    poke<std::uint32_t>(f, modl(f) + kTensorTable + 48 + 8, 1);
+    poke<std::uint32_t>(f, modl(f) + kTensorTable + 48 + 12, 1);
+  });
+  EXPECT_REFUSED(count, Status::corrupt, "tensor_count = 4, expected 3 for grid fp16 and layers fp16");
   const auto entries = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kGridEntries, 127); });
   EXPECT_REFUSED(entries, Status::corrupt, "grid has 127 entries, its configuration implies 128");
   for (std::uint64_t field = 0; field < 4; ++field) {
@@ -355,7 +368,7 @@ TEST(Reader, ModelTables) {
   const auto scale = edited([&](auto& f) { poke<float>(f, modl(f) + kScale, 2.5f); });
   EXPECT_REFUSED(scale, Status::corrupt, "level 1 table (8, 64, 64, 0) disagrees");
   const auto rows = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 16 + 4, 9); });
-  EXPECT_REFUSED(rows, Status::corrupt, "tensor 1 is 9x12, expected 8x12");
+  EXPECT_REFUSED(rows, Status::corrupt, "tensor 1 is 9x12 fp16, expected 8x12 fp16");
   const auto odd = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 32, 705); });
   EXPECT_REFUSED(odd, Status::corrupt, "tensor 2 [705, +128) lies outside WGHT");
   const auto beyond = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kTensorTable + 32, 706); });

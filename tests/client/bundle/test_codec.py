@@ -556,7 +556,7 @@ def test_section_crc_mismatch(bundle_bytes, tag, where):
     ({"lod_count": 0}, "lod_count = 0"),
     ({"lod_count": 17}, "lod_count = 17"),
     ({"node_count": 0}, "node_count = 0"),
-    ({"tensor_count": 2}, "tensor_count = 2, expected 3"),
+    ({"tensor_count": 2}, "tensor_count = 2, expected at least 3"),
     ({"norm_max": (1.1, -0.1, 1.1)}, "normalisation box is empty or not finite"),
     ({"norm_min": (float("nan"), 0, 0)}, "normalisation box is empty or not finite"),
     ({"norm_max": (float("inf"), 1, 1)}, "normalisation box is empty or not finite"),
@@ -577,10 +577,10 @@ def test_modl_level_table_disagrees(bundle_bytes):
 
 
 @pytest.mark.parametrize("index,shape,match", [
-    (0, (129, 2), "tensor 0 is 129x2, expected 128x2"),
-    (1, (9, 12), "tensor 1 is 9x12, expected 8x12"),
-    (1, (8, 11), "tensor 1 is 8x11, expected 8x12"),
-    (2, (8, 12), "tensor 2 is 8x12, expected 8x8"),
+    (0, (129, 2), "tensor 0 is 129x2 fp16, expected 128x2 fp16"),
+    (1, (9, 12), "tensor 1 is 9x12 fp16, expected 8x12 fp16"),
+    (1, (8, 11), "tensor 1 is 8x11 fp16, expected 8x12 fp16"),
+    (2, (8, 12), "tensor 2 is 8x12 fp16, expected 8x8 fp16"),
 ])
 def test_modl_tensor_shape_mismatch(bundle_bytes, index, shape, match):
     blob = Blob(bundle_bytes).set_tensor(index, rows=shape[0], cols=shape[1])
@@ -599,10 +599,21 @@ def test_modl_tensor_outside_a_shrunken_weights_section(bundle_bytes):
     rejects(blob.fix().bytes(), "corrupt", r"MODL: tensor 2 \[704, \+128\) lies outside WGHT \(704 bytes\)")
 
 
-@pytest.mark.parametrize("dtype", [0, 2, 10])
-def test_modl_non_fp16_tensor(bundle_bytes, dtype):
+def test_modl_tensor_count_must_match_the_dtypes(bundle_bytes):
+    blob = Blob(bundle_bytes).set_modl(tensor_count=4).set_tensor(3, offset=0, rows=1, cols=1, dtype=1)
+    rejects(blob.fix().bytes(), "corrupt", "MODL: tensor_count = 4, expected 3 for grid fp16 and layers fp16")
+
+
+@pytest.mark.parametrize("dtype", [0, 4, 10])
+def test_modl_unknown_dtype(bundle_bytes, dtype):
     rejects(Blob(bundle_bytes).set_tensor(1, dtype=dtype).fix().bytes(), "unsupported",
-            f"MODL: tensor 1 has dtype code {dtype}; only fp16")
+            f"MODL: tensor 1 has dtype code {dtype}; this reader knows fp16 \\(1\\), int8 \\(2\\), fp32 \\(3\\)")
+
+
+@pytest.mark.parametrize("index,dtype", [(1, 2), (2, 2), (1, 3), (0, 3)])
+def test_modl_network_dtypes_must_be_fp16_or_int8_and_layers_alike(bundle_bytes, index, dtype):
+    rejects(Blob(bundle_bytes).set_tensor(index, dtype=dtype).fix().bytes(), "unsupported",
+            "MODL: the grid table and the layers must each be fp16 or int8")
 
 
 def test_modl_wrong_size(bundle_bytes):
@@ -792,7 +803,7 @@ def test_constant_albedo_round_trips_at_its_documented_offsets(tmp_path, parts):
     data = (tmp_path / "c.nbvh").read_bytes()
     b = read_bundle(tmp_path / "c.nbvh")
     np.testing.assert_array_equal(b.model.constant_albedo, h.constant_albedo)
-    assert b.manifest.format_minor == fmt.FORMAT_MINOR == 1 and struct.unpack_from("<H", data, 10)[0] == 1
+    assert b.manifest.format_minor == 1 and struct.unpack_from("<H", data, 10)[0] == 1  # the lowest that fits
     modl = Blob(data).data("MODL")
     assert struct.unpack_from("<I", modl, 48)[0] == fmt.MODEL_FLAG_CONSTANT_ALBEDO
     np.testing.assert_array_equal(np.frombuffer(modl, "<f4", 3, 52), h.constant_albedo)
@@ -811,3 +822,73 @@ def test_constant_albedo_outside_the_unit_range_is_corrupt(tmp_path, parts, valu
     with pytest.raises(BundleError, match="constant albedo") as err:
         read_bundle(tmp_path / "c.nbvh")
     assert err.value.code == "corrupt"
+
+
+# --- format 1.2: int8 weights with float32 scales ---------------------------------------------------------------
+
+def _int8_parts(parts, grid: bool = True, mlp: bool = True):
+    """parts' header with an int8 grid and/or layers, and tensors to match: integers and positive scales."""
+    h = parts.header
+    h.grid_dtype = fmt.DTYPE_INT8 if grid else fmt.DTYPE_FP16
+    h.mlp_dtype = fmt.DTYPE_INT8 if mlp else fmt.DTYPE_FP16
+    h.tensors, _ = weight_layout(h.expected_tensor_specs())
+    rng = np.random.default_rng(3)
+    tensors = [rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8) if t.dtype == fmt.DTYPE_INT8
+               else rng.uniform(0.001, 0.1, (t.rows, t.cols)).astype(np.float32) if t.dtype == fmt.DTYPE_FP32
+               else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in h.tensors]
+    return h, tensors
+
+
+@pytest.mark.parametrize("grid,mlp", [(True, True), (True, False), (False, True)])
+def test_int8_round_trip(tmp_path, parts, grid, mlp):
+    h, tensors = _int8_parts(parts, grid, mlp)
+    write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
+    data = (tmp_path / "q.nbvh").read_bytes()
+    b = read_bundle(tmp_path / "q.nbvh")
+    assert struct.unpack_from("<H", data, 10)[0] == b.manifest.format_minor == 2
+    assert (b.model.grid_dtype, b.model.mlp_dtype) == (h.grid_dtype, h.mlp_dtype)
+    # H = 1: grid + 2 layers, then a (levels x F) grid scale and an (out x 1) scale per int8 layer.
+    expected = 3 + (1 if grid else 0) + (2 if mlp else 0)
+    assert len(b.model.tensors) == expected == struct.unpack_from("<I", Blob(data).data("MODL"), 44)[0]
+    for i, t in enumerate(tensors):
+        assert b.tensor(i).dtype == t.dtype
+        np.testing.assert_array_equal(b.tensor(i), t)
+    levels = np.repeat(np.arange(h.levels), [g.entries for g in h.grid])
+    grid_value = tensors[0].astype(np.float32) * (tensors[3][levels] if grid else 1)
+    np.testing.assert_array_equal(b.dequantized(0), grid_value)
+    first_scale = 3 + (1 if grid else 0)
+    for layer in (1, 2):
+        scale = tensors[first_scale + layer - 1] if mlp else 1
+        np.testing.assert_array_equal(b.dequantized(layer), tensors[layer].astype(np.float32) * scale)
+    names = b.model.tensor_names()
+    assert names[:3] == ["grid_table", "layer0", "layer1"] and names[3:] == (
+        (["grid_table_scale"] if grid else []) + (["layer0_scale", "layer1_scale"] if mlp else []))
+
+
+def test_int8_tensors_must_be_given_as_int8(tmp_path, parts):
+    h, tensors = _int8_parts(parts)
+    tensors[0] = tensors[0].astype(np.float32) + 0.4  # would be truncated silently
+    with pytest.raises(ValueError, match="int8 tensor was given as float32"):
+        write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5, float("nan"), float("inf")])
+def test_int8_scales_must_be_finite_and_positive(tmp_path, parts, value):
+    h, tensors = _int8_parts(parts)
+    tensors[4][3, 0] = value  # layer0's scale of row 3
+    write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
+    with pytest.raises(BundleError, match="the scales of tensor 1 are not all finite and positive") as err:
+        read_bundle(tmp_path / "q.nbvh")
+    assert err.value.code == "corrupt"
+
+
+def test_int8_scale_tensor_with_the_wrong_shape_or_dtype(tmp_path, parts):
+    h, tensors = _int8_parts(parts)
+    write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
+    data = (tmp_path / "q.nbvh").read_bytes()
+    rejects(Blob(data).set_tensor(3, rows=3).fix().bytes(), "corrupt",
+            "MODL: tensor 3 is 3x2 fp32, expected 2x2 fp32")
+    rejects(Blob(data).set_tensor(4, dtype=1).fix().bytes(), "corrupt",
+            "MODL: tensor 4 is 8x1 fp16, expected 8x1 fp32")
+    rejects(Blob(data).set_modl(tensor_count=5).fix().bytes(), "corrupt",
+            "MODL: tensor_count = 5, expected 6 for grid int8 and layers int8")

@@ -33,9 +33,10 @@ def _meshes(folder: Path) -> dict[str, tuple[Path, dict]]:
     shapes = trimesh.util.concatenate([trimesh.creation.icosphere(2),
                                        trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0.0, 0.0))])
     capsule = trimesh.creation.capsule(height=1.5, radius=0.4)
+    torus = trimesh.creation.torus(1.0, 0.35)
     out = {}
     for name, mesh, overrides in (("sphere", sphere, {}), ("shapes", shapes, {"lods": 2}),
-                                  ("capsule", capsule, {"points": 4})):
+                                  ("capsule", capsule, {"points": 4}), ("torus_int8", torus, {"int8": True})):
         path = folder / f"{name}.ply"
         mesh.export(path)
         out[name] = (path, overrides)
@@ -52,6 +53,8 @@ def _train(asset: Path, out: Path, overrides: dict) -> None:
         config.cut.lods = overrides["lods"]
     if "points" in overrides:
         config.model.points_per_segment = overrides["points"]
+    if overrides.get("int8"):  # format 1.2: int8 grid and layers with their scales
+        config.model.grid_precision = config.model.mlp_precision = "int8"
     compress_asset(asset, out, config)
 
 
@@ -167,19 +170,22 @@ def test_parity_tool_rejects_a_bad_index(tmp_path, parity_exe):
 
 # --- reader parity: the status code of every damaged file --------------------------------------------------------
 
-def _small_bundle(path: Path) -> None:
+def _small_bundle(path: Path, precision: str = "fp16") -> None:
+    dtype = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}[precision]
     header = ModelHeader(levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
                          points_per_segment=3, mlp_width=8, mlp_hidden_layers=2, output_count=8, lod_count=2,
                          node_count=5, norm_min=np.full(3, -0.1, np.float32), norm_max=np.full(3, 1.1, np.float32),
-                         depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2)
-    header.tensors, _ = weight_layout(header.expected_tensor_shapes())
+                         depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2, grid_dtype=dtype, mlp_dtype=dtype)
+    header.tensors, _ = weight_layout(header.expected_tensor_specs())
     nodes = np.zeros(5, fmt.NODE_DTYPE)
     for i, (lo, hi) in enumerate([((0, 0, 0), (1, 1, 1)), ((0, 0, 0), (0.5, 1, 1)), ((0.5, 0, 0), (1, 1, 1)),
                                   ((0.5, 0, 0), (1, 0.5, 1)), ((0.5, 0.5, 0), (1, 1, 1))]):
         nodes[i]["bmin"], nodes[i]["bmax"] = lo, hi
     nodes["child"], nodes["lod"] = [1, 0, 3, 0, 0], [0, 0, 0, 1, 1]
     rng = np.random.default_rng(0)
-    tensors = [rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
+    tensors = [rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8) if t.dtype == fmt.DTYPE_INT8
+               else rng.uniform(0.01, 1, (t.rows, t.cols)).astype(np.float32) if t.dtype == fmt.DTYPE_FP32
+               else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
     write_bundle(path, BundleManifest(producer="reader parity"), header, nodes, tensors, b"opaque onnx bytes")
 
 
@@ -241,9 +247,10 @@ def _reference_code(path: Path) -> str:
         return exc.code
 
 
-def test_reader_status_codes_match_the_python_reader(tmp_path, parity_exe):
+@pytest.mark.parametrize("precision", ["fp16", "int8"])
+def test_reader_status_codes_match_the_python_reader(tmp_path, parity_exe, precision):
     base_path = tmp_path / "base.nbvh"
-    _small_bundle(base_path)
+    _small_bundle(base_path, precision)
     base = base_path.read_bytes()
     (tmp_path / "reader").mkdir()
     files, codes = [], {}

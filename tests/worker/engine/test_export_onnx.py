@@ -1,29 +1,36 @@
-"""The exported ONNX graph: valid (onnx checker) and reproduced by onnxruntime within fp16 tolerance."""
+"""The exported ONNX graph: valid (onnx checker) and reproduced by onnxruntime within fp16 tolerance, for fp16
+and int8 (format 1.2) storage."""
 import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
 
 from nbvh.client.bundle import ModelHeader, weight_layout
-from nbvh.worker.engine.config import HashGridConfig, MLPConfig, ModelConfig
+from nbvh.worker.engine.config import DTYPE_OF_PRECISION, HashGridConfig, MLPConfig, ModelConfig
 from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph, tensor_names
 from nbvh.worker.engine.model import NORMAL_SCALE, NeuralBVHModel
 
 
 def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeader:
-    tensors = model.fp16_tensors()
-    entries, _ = weight_layout([t.shape for t in tensors])
     g = config.grid
-    return ModelHeader(g.levels, g.features_per_level, g.log2_table_size, g.base_resolution, g.per_level_scale,
-                       config.points_per_segment, config.mlp.width, config.mlp.hidden_layers, 8, 1, 1,
-                       np.asarray(lo, np.float32), np.asarray(hi, np.float32), 1e-3, NORMAL_SCALE, 0.2, entries)
+    header = ModelHeader(g.levels, g.features_per_level, g.log2_table_size, g.base_resolution, g.per_level_scale,
+                         config.points_per_segment, config.mlp.width, config.mlp.hidden_layers, 8, 1, 1,
+                         np.asarray(lo, np.float32), np.asarray(hi, np.float32), 1e-3, NORMAL_SCALE, 0.2,
+                         grid_dtype=DTYPE_OF_PRECISION[config.grid_precision],
+                         mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision])
+    header.tensors, _ = weight_layout(header.expected_tensor_specs())
+    assert [(t.rows, t.cols) for t in header.tensors] == [t.shape for t in model.stored_tensors()]
+    return header
 
 
 @pytest.fixture(scope="module", params=[
     ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4)),
     ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
                 points_per_segment=4),
-], ids=["small", "paper-like"])
+    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), grid_precision="int8"),
+    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
+                points_per_segment=4, grid_precision="int8", mlp_precision="int8"),
+], ids=["small", "paper-like", "small-int8-grid", "paper-like-int8"])
 def exported(request):
     config = request.param
     torch.manual_seed(0)
@@ -33,7 +40,7 @@ def exported(request):
         model.grid.table.uniform_(-0.5, 0.5)  # far from the tiny init so the encoding matters
     header = header_for(model, config, lo, hi)
     graph = build_graph(header)
-    tensors = model.fp16_tensors()
+    tensors = model.stored_tensors()
     options = ort.SessionOptions()
     options.add_external_initializers(tensor_names(header),
                                       [ort.OrtValue.ortvalue_from_numpy(t) for t in tensors])
@@ -49,7 +56,7 @@ def test_graph_passes_the_onnx_checker(exported):
 
 
 def test_onnxruntime_reproduces_pytorch(exported):
-    model, _, _, tensors, session, lo, hi = exported
+    model, header, _, tensors, session, lo, hi = exported
     rng = np.random.default_rng(1)
     entry = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
     exit_ = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
@@ -58,12 +65,24 @@ def test_onnxruntime_reproduces_pytorch(exported):
     with torch.no_grad():
         fp32 = model.decode(model(torch.from_numpy(entry), torch.from_numpy(exit_)))
         rounded = NeuralBVHModel(model.config, lo, hi)
-        rounded.load_fp16(tensors)
+        rounded.load_stored(tensors)
         fp16 = rounded.decode(rounded(torch.from_numpy(entry), torch.from_numpy(exit_)))
+        model.set_quantization_aware(True)  # what quantization-aware training's forward pass sees
+        seen = model.decode(model(torch.from_numpy(entry), torch.from_numpy(exit_)))
+        model.set_quantization_aware(False)
+    int8 = model.config.grid_precision == "int8" or model.config.mlp_precision == "int8"
     for name in ("visibility", "depth", "albedo"):
-        # Exactly the stored (fp16) weights: float32 rounding only.
+        # Exactly the stored weights: float32 rounding only.
         np.testing.assert_allclose(ort_out[name].reshape(fp16[name].shape), fp16[name].numpy(), atol=2e-5)
-        # Against the fp32 training weights: within fp16 tolerance.
-        np.testing.assert_allclose(ort_out[name].reshape(fp32[name].shape), fp32[name].numpy(), atol=5e-3)
+        # Against the fp32 training weights: within fp16 tolerance, int8's within its (coarser) step.
+        np.testing.assert_allclose(ort_out[name].reshape(fp32[name].shape), fp32[name].numpy(),
+                                   atol=3e-2 if int8 else 5e-3)
+        # The fake-quantized forward pass is the stored network (fp16 layers round the same either way).
+        np.testing.assert_allclose(ort_out[name].reshape(seen[name].shape), seen[name].numpy(),
+                                   atol=2e-5 if model.config.mlp_precision == "int8" else 5e-3)
     cos = (ort_out["normal"] * fp16["normal"].numpy()).sum(1)
     assert cos.min() > 0.9999
+    assert [t.dtype for t in tensors[:header.network_tensor_count]] == (
+        [np.dtype(np.int8) if model.config.grid_precision == "int8" else np.dtype(np.float16)]
+        + [np.dtype(np.int8) if model.config.mlp_precision == "int8" else np.dtype(np.float16)]
+        * (header.network_tensor_count - 1))

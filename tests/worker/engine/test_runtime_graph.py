@@ -190,7 +190,7 @@ def test_graph_interface_and_external_weights(setup):
     dims = {o.name: [d.dim_value or d.dim_param for d in o.type.tensor_type.shape.dim] for o in graph.output}
     assert dims == {"visibility": ["N", 1], "depth": ["N", 1], "normal": ["N", 3], "albedo": ["N", 3]}
     external = [t for t in graph.initializer if t.data_location == TensorProto.EXTERNAL]
-    names = ["grid_table"] + [f"layer{i}" for i in range(len(setup.spec.tensors) - 1)]
+    names = setup.rt.bundle.model.tensor_names()
     assert [t.name for t in external] == names
     for t, (off, rows, cols, _) in zip(external, setup.spec.tensors):
         info = {e.key: e.value for e in t.external_data}

@@ -57,6 +57,6 @@ def test_training_is_reproducible(two_shapes_scene):
     bvh = build_bvh(scene.positions, scene.triangles)
     oracle = EmbreeOracle(scene)
     runs = [train_nbvh(scene, bvh, oracle, tiny_config(25)) for _ in range(2)]
-    for a, b in zip(runs[0].model.fp16_tensors(), runs[1].model.fp16_tensors()):
+    for a, b in zip(runs[0].model.stored_tensors(), runs[1].model.stored_tensors()):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(runs[0].cut.node_records(), runs[1].cut.node_records())

@@ -22,8 +22,15 @@ def asset(tmp_path_factory):
     return path
 
 
-def test_budget_is_never_exceeded_and_is_spent():
+def int8_fast():
     config = preset("fast")
+    config.model.grid_precision = config.model.mlp_precision = "int8"
+    return config
+
+
+@pytest.mark.parametrize("precision", ["fp16", "int8"])
+def test_budget_is_never_exceeded_and_is_spent(precision):
+    config = preset("fast") if precision == "fp16" else int8_fast()
     for budget in [70_000, 110_000, 333_333, 1_250_000, 1_300_000, 4_000_000, 40_000_000]:
         choice = fit_to_budget(config, budget, full_bvh_nodes=400_001)
         chosen = choice.config
@@ -43,6 +50,17 @@ def test_budget_is_never_exceeded_and_is_spent():
     assert config.model.grid.log2_table_size == 14 and config.cut.target_nodes == 1243  # input not modified
     with pytest.raises(ValueError, match="below the smallest possible bundle"):
         fit_to_budget(config, 1000)
+
+
+def test_int8_weights_buy_a_table_twice_as_large():
+    for budget in (124_000, 1_300_000, 8_000_000):
+        fp16 = fit_to_budget(preset("fast"), budget, full_bvh_nodes=400_001).candidates
+        int8 = fit_to_budget(int8_fast(), budget, full_bvh_nodes=400_001).candidates
+        by_table = {c.log2_table: c for c in fp16}
+        for c in int8:  # at every table size the int8 bundle pays for more nodes, or the same table one size up
+            if c.log2_table in by_table:
+                assert c.nodes >= by_table[c.log2_table].nodes
+        assert max(c.log2_table for c in int8) == max(c.log2_table for c in fp16) + 1
 
 
 def test_budget_search_trades_table_for_nodes():
@@ -78,18 +96,22 @@ def test_quality_model_prefers_more_of_either():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("max_bytes", [45_000, 120_000, 700_000, 1_300_000])
-def test_max_bytes_is_honoured(asset, tmp_path, max_bytes):
+@pytest.mark.parametrize("max_bytes,precision", [(45_000, "fp16"), (120_000, "fp16"), (700_000, "fp16"),
+                                                 (1_300_000, "fp16"), (45_000, "int8"), (700_000, "int8")])
+def test_max_bytes_is_honoured(asset, tmp_path, max_bytes, precision):
     config = preset("tiny")
     config.train.steps = 30
+    config.model.grid_precision = config.model.mlp_precision = precision
     config.targets.max_bytes = max_bytes
     result = compress_asset(asset, tmp_path / "b.nbvh", config)
     size = (tmp_path / "b.nbvh").stat().st_size
     assert size == result.bundle_bytes <= max_bytes
     assert size >= (0.97 if max_bytes >= 100_000 else 0.9) * max_bytes  # the budget is spent, not just respected
     assert result.cut_nodes == result.config.cut.target_nodes  # the cut reached the node count paid for
-    quality = read_bundle(tmp_path / "b.nbvh").manifest.quality
+    bundle = read_bundle(tmp_path / "b.nbvh")
+    quality = bundle.manifest.quality
     assert quality.max_bytes == max_bytes and f"{max_bytes:,} bytes" in quality.budget
+    assert bundle.model.grid_dtype == (1 if precision == "fp16" else 2)
 
 
 @pytest.mark.slow

@@ -34,7 +34,7 @@ extern "C" {
 #define NBVH_RUNTIME_VERSION_PATCH 0
 /** Bundle format major/minor this runtime reads (newer majors are refused, any minor of 1 is read). */
 #define NBVH_FORMAT_MAJOR 1
-#define NBVH_FORMAT_MINOR 1
+#define NBVH_FORMAT_MINOR 2
 
 /** Status codes. The names returned by nbvh_status_string() for the bundle errors are the `BundleError.code`
  * strings of the Python reader. */

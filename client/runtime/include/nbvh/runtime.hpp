@@ -63,12 +63,22 @@ struct GridLevel {
   bool dense = false;
 };
 
-/// One fp16 matrix inside WGHT (offset relative to the section).
+/// Storage of a tensor (MODL dtype codes, docs/bundle-format.md §6.3).
+enum class Dtype : std::uint32_t {
+  fp16 = 1,  ///< IEEE half
+  int8 = 2,  ///< format 1.2: symmetric int8, dequantized by the float32 scale tensor that follows the network's
+  fp32 = 3,  ///< format 1.2: the scale tensors only
+};
+/// Bytes per element of a dtype.
+constexpr std::uint32_t dtype_size(Dtype d) { return d == Dtype::fp16 ? 2u : d == Dtype::int8 ? 1u : 4u; }
+
+/// One matrix inside WGHT (offset relative to the section).
 struct TensorEntry {
   std::uint32_t offset = 0;
   std::uint32_t rows = 0;
   std::uint32_t cols = 0;
-  std::uint64_t nbytes() const { return std::uint64_t(rows) * cols * 2; }
+  Dtype dtype = Dtype::fp16;
+  std::uint64_t nbytes() const { return std::uint64_t(rows) * cols * dtype_size(dtype); }
 };
 
 /// The decoded and validated MODL section.
@@ -84,9 +94,21 @@ struct ModelHeader {
   bool has_constant_albedo = false;
   std::array<float, 3> constant_albedo{};
   std::vector<GridLevel> grid;       ///< `levels` entries
-  std::vector<TensorEntry> tensors;  ///< `tensor_count` entries: grid table, layer0 .. layer{H}
+  /// `tensor_count` entries: grid table, layer0 .. layer{H}; then (format 1.2) the float32 scales of the int8
+  /// ones in that order: (levels x F) for the grid table, (out x 1) per layer.
+  std::vector<TensorEntry> tensors;
+  Dtype grid_dtype = Dtype::fp16;  ///< fp16 or int8
+  Dtype mlp_dtype = Dtype::fp16;   ///< fp16 or int8, every layer alike
 
   std::uint32_t input_width() const { return points_per_segment * levels * features_per_level; }
+  std::uint32_t network_tensor_count() const { return mlp_hidden_layers + 2; }
+  /// Index of the scale tensor of network tensor `i` (0 grid, 1.. layers); -1 when that one is fp16.
+  int scale_index(std::uint32_t i) const {
+    const bool grid8 = grid_dtype == Dtype::int8, mlp8 = mlp_dtype == Dtype::int8;
+    const int base = int(network_tensor_count());
+    if (i == 0) return grid8 ? base : -1;
+    return mlp8 ? base + (grid8 ? 1 : 0) + int(i) - 1 : -1;
+  }
 };
 
 /// The level table implied by a grid configuration (docs/bundle-format.md §6.2), from the stored f32 scale.
@@ -133,8 +155,11 @@ class NBVH_API Bundle {
   /// The WGHT section.
   const std::uint8_t* weights() const { return weights_; }
   std::uint64_t weights_size() const { return weights_size_; }
-  /// Tensor `i` of the tensor table as raw fp16 bits (row-major, rows x cols).
+  /// Tensor `i` of the tensor table as raw fp16 bits (row-major, rows x cols); Error(invalid_argument) when
+  /// it is not an fp16 tensor.
   const std::uint16_t* tensor(std::size_t i) const;
+  /// Tensor `i` as stored, any dtype (row-major, rows x cols).
+  const std::uint8_t* tensor_bytes(std::size_t i) const;
 
   struct Section {
     char tag[5];
@@ -160,7 +185,7 @@ class NBVH_API Bundle {
 
 struct OpenOptions {
   unsigned threads = 0;               ///< worker threads (the calling thread is one of them); 0 = hardware threads
-  bool fp32_weights = false;          ///< convert the fp16 weights once into an owned fp32 buffer
+  bool fp32_weights = false;          ///< convert the fp16 / int8 MLP weights once into an owned fp32 buffer
   bool portable_kernels = false;      ///< never use the AVX2/FMA/F16C kernels
   std::uint64_t max_bytes = kDefaultMaxBytes;
 };
