@@ -37,10 +37,12 @@ def _add_config_flags(p: argparse.ArgumentParser, names: Sequence[str] = _FLAGS)
     p.add_argument("--require-auth", action="store_true", default=None, help=docs.get("require_auth", ""))
     p.add_argument("--no-preview", dest="preview", action="store_false", default=None,
                    help="skip the preview image in job reports")
+    p.add_argument("--warm-runner", action=argparse.BooleanOptionalAction, default=None,
+                   help=docs.get("warm_runner", "") + " --no-warm-runner: a fresh interpreter per job.")
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
-    overrides = {name: getattr(args, name, None) for name in (*_FLAGS, "require_auth", "preview")}
+    overrides = {name: getattr(args, name, None) for name in (*_FLAGS, "require_auth", "preview", "warm_runner")}
     return ServerConfig.from_env(**overrides)
 
 

@@ -49,6 +49,10 @@ class ServerConfig:
     """Jobs trained at the same time, each in a process of its own."""
     worker_threads: int = 0
     """CPU threads per job (0: the machine's cores divided by ``workers``)."""
+    warm_runner: bool = True
+    """Fork each job from a process that imported torch and the engine once (a fork server started with the
+    server) instead of starting a fresh ``nbvh-worker run-job`` interpreter per job, which spends 1.5 to 2.5 s
+    importing before it does any work (embedded mode; ``nbvh-worker serve`` has its own ``--warm-runner``)."""
     max_upload_bytes: int = 2 << 30
     """Largest accepted upload (single file or zip)."""
     max_unpacked_bytes: int = 8 << 30

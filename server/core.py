@@ -16,6 +16,7 @@ from typing import AsyncIterator, Optional
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
+from nbvh.server.dispatch import DispatchContext, Dispatcher, make_dispatcher
 from nbvh.server.events import EventHub, record_change
 from nbvh.server.followers import RESOLVE_INTERVAL_S, resolve_followers
 from nbvh.server.metrics import ServiceMetrics
@@ -74,19 +75,13 @@ class ServiceCore:
         self.limits = PackageLimits(max_upload_bytes=config.max_upload_bytes,
                                     max_unpacked_bytes=config.max_unpacked_bytes, max_files=config.max_archive_files)
         if config.broker_url:
-            from nbvh.server.dispatch.celery import CeleryDispatcher
             from nbvh.server.events import RedisEventHub
 
-            self.hub = RedisEventHub(config.broker_url)
-            self.dispatcher = CeleryDispatcher(self.store, self.blobs, self.hub, self.metrics, config, self.limits)
+            self.hub: EventHub = RedisEventHub(config.broker_url)
         else:
-            from nbvh.server.dispatch.local import LocalDispatcher
-
             self.hub = EventHub()
-            self.dispatcher = LocalDispatcher(
-                self.store, self.blobs, self.hub, self.metrics, data / "jobs", slots=config.workers,
-                threads_per_job=config.threads_per_job(), job_timeout_s=config.job_timeout_s,
-                max_attempts=config.max_attempts, preview=config.preview, package_limits=self.limits)
+        self.dispatcher: Dispatcher = make_dispatcher(
+            DispatchContext(self.store, self.blobs, self.hub, self.metrics, config, self.limits))
         # Digests of uploads between "stored" and "job recorded": no delete or sweep may remove them meanwhile.
         self._pending_digests: dict[str, int] = {}
         self._cleanup_task: Optional[asyncio.Task] = None

@@ -1,19 +1,20 @@
 """How a job changes: each function mutates a Job in place and returns the event that announces the change.
 
 Used with ``JobStore.update`` so the record and its event are written together. Both the API (cancel) and the
-dispatcher (everything a worker reports) go through these, which keeps the state machine in one place:
+dispatchers (everything a run reports, through :func:`apply_run_event`) go through these, which keeps the state
+machine in one place:
 
     QUEUED -> RUNNING -> SUCCEEDED | FAILED | CANCELLED;  RUNNING -> QUEUED (retry);  QUEUED -> CANCELLED
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from dataclasses import dataclass
+from typing import Optional
 
+from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server.reports import media_type
 from nbvh.server.store.jobs import TERMINAL_STATES, now_timestamp
-
-STAGES = {"importing": pb.STAGE_IMPORTING, "building_bvh": pb.STAGE_BUILDING_BVH, "training": pb.STAGE_TRAINING,
-          "exporting": pb.STAGE_EXPORTING, "evaluating": pb.STAGE_EVALUATING}
 
 
 class InvalidTransition(Exception):
@@ -52,34 +53,29 @@ def started(job: pb.Job) -> pb.JobEvent:
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
-def stage(job: pb.Job, name: str, message: str = "") -> Optional[pb.JobEvent]:
-    """Stages only move forward within a run: with several server replicas applying a worker's events, a late
-    one must not send the job back (a retry starts over from STAGE_QUEUED)."""
+def stage(job: pb.Job, new: int, message: str = "") -> Optional[pb.JobEvent]:
+    """Enter stage ``new`` (``STAGE_UNSPECIFIED``: a step inside the current one). Stages only move forward within
+    a run: with several server replicas applying a worker's events, a late one must not send the job back (a
+    retry starts over from STAGE_QUEUED)."""
     if job.state != pb.RUNNING:
         return None
-    new = STAGES.get(name, job.stage)
+    new = new or job.stage
     if new < job.stage:
         return None
     job.stage = new
-    job.message = message or name
+    job.message = message or pb.Stage.Name(new).removeprefix("STAGE_").lower()
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
-def progress(job: pb.Job, report: dict[str, Any]) -> Optional[pb.JobEvent]:
+def progress(job: pb.Job, report: pb.TrainingProgress) -> Optional[pb.JobEvent]:
     if job.state != pb.RUNNING or job.stage > pb.STAGE_TRAINING:
         return None  # a late report (another replica applied "exporting" first) changes nothing
-    if int(report.get("step", 0)) < job.progress.step:
+    if report.step < job.progress.step:
         return None
-    p = job.progress
-    p.Clear()
-    p.step, p.total_steps = int(report.get("step", 0)), int(report.get("steps", 0))
-    p.nodes, p.lod = int(report.get("nodes", 0)), int(report.get("lod", 0))
-    p.elapsed_seconds, p.eta_seconds = float(report.get("elapsed_s", 0.0)), float(report.get("eta_s", 0.0))
-    for name, value in (report.get("losses") or {}).items():
-        p.losses[name] = float(value)
+    job.progress.CopyFrom(report)
     job.stage = pb.STAGE_TRAINING
     event = _event(pb.EVENT_PROGRESS, job)
-    event.progress.CopyFrom(p)
+    event.progress.CopyFrom(report)
     return event
 
 
@@ -125,3 +121,63 @@ def retry(job: pb.Job, reason: str, count_attempt: bool = True) -> pb.JobEvent:
     job.ClearField("progress")
     job.message = f"retrying: {reason}"
     return _event(pb.EVENT_RETRY, job, job.message)
+
+
+def lose_run(job: pb.Job, code: str, reason: str, max_attempts: int, log_tail: str = "") -> pb.JobEvent:
+    """The running job's run ended without an outcome (its process crashed, its worker or server vanished): run it
+    again, or fail it with ``code`` once ``max_attempts`` runs started."""
+    if job.attempts < max_attempts:
+        return retry(job, reason)
+    message = f"{reason} ({job.attempts} times, no attempts left)"
+    return failed(job, code, f"{message}; last log lines:\n{log_tail}" if log_tail else message)
+
+
+@dataclass(frozen=True)
+class RunRules:
+    """The server settings that decide what a run's outcome does to its job."""
+
+    max_attempts: int
+    """Runs a job may start: a crashed or lost run is retried until this many started, then the job fails."""
+    job_timeout_s: float
+    """The limit a run that was stopped for running too long went past (named in its TIMEOUT failure)."""
+
+
+def apply_run_event(job: pb.Job, event: wire.RunEvent, rules: RunRules) -> Optional[pb.JobEvent]:
+    """What ``event`` (worker.proto) does to ``job``, for both dispatchers; None when it changes nothing.
+
+    Only the job's current run counts: events of an earlier run (a retried job, a worker that was given up on)
+    and events after the job ended change nothing, so a job never records two outcomes. ``done`` must describe
+    results already stored as blobs (each file's sha256 checked), since the job then points at them. The caller
+    records an event that is not ``started`` only once the run is RUNNING (see ``dispatch.runs``)."""
+    if job.run_id != event.run_id or job.done:
+        return None
+    kind = wire.kind(event)
+    if kind == "started":
+        return started(job) if job.state == pb.QUEUED else None
+    if job.state != pb.RUNNING:
+        return None
+    if kind == "stage":
+        return stage(job, event.stage.stage, event.stage.message)
+    if kind == "progress":
+        return progress(job, event.progress)
+    if kind == "done":
+        reports = [pb.ReportFile(name=f.name, media_type=media_type(f.name), sha256=f.sha256, size=f.size)
+                   for f in event.done.files if f.name != wire.BUNDLE_NAME]
+        return succeeded(job, event.done.bundle, report_files=reports)
+    if kind == "failed":
+        return failed(job, event.failed.code or "JOB_FAILED", event.failed.message)
+    if kind == "stopped":
+        return _stopped(job, event.stopped, rules)
+    if kind == "crashed":
+        return lose_run(job, "WORKER_CRASHED", event.crashed.reason, rules.max_attempts, event.crashed.log_tail)
+    return None  # an event kind this server does not know (a newer worker): nothing to record
+
+
+def _stopped(job: pb.Job, stop: wire.RunStopped, rules: RunRules) -> Optional[pb.JobEvent]:
+    if stop.reason == wire.STOP_CANCEL:
+        return cancelled(job, stop.message or "cancelled by the client")
+    if stop.reason == wire.STOP_TIMEOUT:
+        return failed(job, "TIMEOUT", f"the job ran longer than the server's limit of {rules.job_timeout_s:.0f} s")
+    if stop.reason == wire.STOP_SHUTDOWN:
+        return retry(job, "the server shut down; the job runs again when it is back", count_attempt=False)
+    return None  # superseded: the job is on another run already

@@ -1,15 +1,17 @@
 """The distributed dispatcher: jobs go to ``nbvh-worker serve`` processes through Celery on Redis.
 
 Every server replica runs this same code and keeps no state of its own: the job store (PostgreSQL) is the
-truth, Redis carries the queue, run ids, worker claims and the event stream.
+truth, Redis carries the queue, run ids, worker claims and the event stream (the worker contract: worker.proto,
+with its keys and encodings in ``nbvh.proto.worker``).
 
-* **Dispatch**: a job gets a fresh run id (in its record and in ``nbvh:run:<job>``), then a task message with
+* **Dispatch**: a job gets a fresh run id (in its record and in ``nbvh:run:<job>``), then a ``RunTask`` with
   presigned URLs for its asset and results goes to the queue of the hardware its spec asks for. A run id is
   created only in the transaction that decides the job needs one (first dispatch, or the retry of a lost run),
   so replicas that reach the same verdict at once create one run, not one each. Run ids carry a generation,
   and ``nbvh:run:<job>`` only ever moves to a later one, so a late or repeated send can never point it back.
-* **Events**: workers append to the ``nbvh:events`` stream; replicas read it as one consumer group, so each event
-  is applied once, in a transaction with its job change, by whichever replica got it. Events of a run that is no
+* **Events**: workers append their ``RunEvent``s to the ``nbvh:events`` stream; replicas read it as one consumer
+  group, so each event is applied once (``transitions.apply_run_event``, as the embedded dispatcher applies its
+  own runs'), in a transaction with its job change, by whichever replica got it. Events of a run that is no
   longer the job's current run are ignored, so a retried job never records two outcomes or two bundles.
 * **Results**: on "done" the replica downloads each staged result, checks it against the digest the worker
   reported, and adopts it as a blob; only then does the job become SUCCEEDED.
@@ -20,31 +22,24 @@ truth, Redis carries the queue, run ids, worker claims and the event stream.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
-import json
 import logging
 import os
 import secrets
 import socket
 import time
-from typing import Optional
+from typing import Mapping
 
 import redis.asyncio as aioredis
-from google.protobuf import json_format
 
+from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
-from nbvh.server.dispatch.local import bundle_info
-from nbvh.server.events import record_change
-from nbvh.server.metrics import ServiceMetrics
-from nbvh.server.reports import media_type
-from nbvh.server.store.blobs import BlobStore
-from nbvh.server.store.jobs import JobStore, NotFound
-from nbvh.worker.assets.package import PackageLimits
-from nbvh.worker.jobs.celery_app import TASK_NAME, make_app
-from nbvh.worker.jobs.remote import EVENTS_STREAM, RemoteJob, cancel_key, claim_key, message_of, run_key
-from nbvh.worker.jobs.runner import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
+from nbvh.server.dispatch.protocol import DispatchContext
+from nbvh.server.dispatch.runs import RunRecorder, next_run_id, run_generation
+from nbvh.server.store.jobs import NotFound
+from nbvh.worker.jobs.celery_app import make_app
+from nbvh.worker.jobs.limits import limits_message
 
 log = logging.getLogger("nbvh.server.dispatch.celery")
 GROUP = "nbvh-servers"
@@ -86,16 +81,6 @@ return 1
 """
 
 
-def run_generation(run_id: str) -> int:
-    """Run ids are ``<generation>-<random>``; the generation counts the job's runs (0: none, or an older id)."""
-    head, sep, _ = run_id.partition("-")
-    return int(head) if sep and head.isdigit() else 0
-
-
-def next_run_id(current: str) -> str:
-    return f"{run_generation(current) + 1}-{secrets.token_hex(8)}"
-
-
 def sent_key(run_id: str) -> str:
     """Set once the run's task message is in its queue: "<unix time sent> <queue>"."""
     return f"nbvh:sent:{run_id}"
@@ -132,10 +117,12 @@ def check_presign_expiry(config: ServerConfig) -> None:
 
 
 class CeleryDispatcher:
-    def __init__(self, store: JobStore, blobs: BlobStore, hub, metrics: ServiceMetrics, config: ServerConfig,
-                 limits: PackageLimits):
-        self.store, self.blobs, self.hub, self.metrics, self.config, self.limits = \
-            store, blobs, hub, metrics, config, limits
+    def __init__(self, context: DispatchContext):
+        self.context = context
+        self.store, self.blobs, self.metrics = context.store, context.blobs, context.metrics
+        self.config = context.config
+        self.runs = RunRecorder(context)
+        config = self.config
         check_presign_expiry(config)
         self.redis = aioredis.Redis.from_url(config.broker_url, socket_timeout=10, socket_connect_timeout=5)
         self.celery = make_app(config.broker_url)
@@ -155,7 +142,7 @@ class CeleryDispatcher:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         try:
-            await self.redis.xgroup_create(EVENTS_STREAM, GROUP, id="0", mkstream=True)
+            await self.redis.xgroup_create(wire.EVENTS_STREAM, GROUP, id="0", mkstream=True)
         except aioredis.ResponseError as exc:
             if "BUSYGROUP" not in str(exc):
                 raise
@@ -169,9 +156,6 @@ class CeleryDispatcher:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         await self._release_lease()  # a replica stopping on purpose hands the watchdog over at once
         await self.redis.aclose()
-
-    def _update(self, job_id: str, mutate) -> tuple[pb.Job, Optional[pb.JobEvent]]:
-        return record_change(self.store, self.hub, self.metrics, job_id, mutate)
 
     # -- dispatch ----------------------------------------------------------------------------------------------------
     def submit(self, job_id: str) -> None:
@@ -214,13 +198,14 @@ class CeleryDispatcher:
             job = await asyncio.to_thread(self.store.get, job_id)
             if job.state != pb.QUEUED or job.run_id != run_id:
                 return
-            message = await asyncio.to_thread(self._message, job)
-            moved = await self.redis.eval(_MOVE_RUN, 1, run_key(job_id), run_id, run_generation(run_id), SENT_TTL_S)
+            task = await asyncio.to_thread(self._task, job)
+            moved = await self.redis.eval(_MOVE_RUN, 1, wire.run_key(job_id), run_id, run_generation(run_id),
+                                          SENT_TTL_S)
             if not moved:
                 log.warning("job %s: run %s is no longer the broker's run for it; not sent", job_id, run_id)
                 return
             queue = self._queue(job.spec)
-            await asyncio.to_thread(self.celery.send_task, TASK_NAME, args=[message_of(message)], queue=queue)
+            await asyncio.to_thread(self.celery.send_task, wire.TASK_NAME, args=[wire.task_message(task)], queue=queue)
             await self.redis.set(sent_key(run_id), f"{time.time():.3f} {queue}", ex=SENT_TTL_S)
             self.metrics.queue_depth.set(await self.redis.llen(queue))
         except NotFound:
@@ -235,16 +220,15 @@ class CeleryDispatcher:
             return "cpu"
         return self.config.default_queue
 
-    def _message(self, job: pb.Job) -> RemoteJob:
+    def _task(self, job: pb.Job) -> wire.RunTask:
         row = self.store.get_row(job.id)
         expiry = self.config.presign_expiry_s
         results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry)
-                   for name in (BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME)}
-        return RemoteJob(job_id=job.id, run_id=job.run_id, spec_json=json_format.MessageToJson(job.spec),
-                         filename=job.asset_filename, asset_url=self.blobs.asset_url(job.asset_sha256, expiry),
-                         asset_sha256=job.asset_sha256, result_urls=results, root_file=row.root_file,
-                         limits=dataclasses.asdict(self.limits), preview=self.config.preview,
-                         timeout_s=self.config.job_timeout_s)
+                   for name in wire.RESULT_NAMES}
+        return wire.RunTask(job_id=job.id, run_id=job.run_id, spec=job.spec, filename=job.asset_filename,
+                            asset_url=self.blobs.asset_url(job.asset_sha256, expiry), asset_sha256=job.asset_sha256,
+                            result_urls=results, root_file=row.root_file, limits=limits_message(self.context.limits),
+                            preview=self.config.preview, timeout_s=self.config.job_timeout_s)
 
     # -- cancel ------------------------------------------------------------------------------------------------------
     def cancel(self, job_id: str, message: str) -> bool:
@@ -260,7 +244,7 @@ class CeleryDispatcher:
 
     async def _request_stop(self, run_id: str) -> None:
         try:
-            await self.redis.set(cancel_key(run_id), "1", ex=SENT_TTL_S)
+            await self.redis.set(wire.cancel_key(run_id), "1", ex=SENT_TTL_S)
         except Exception:
             log.warning("could not post the cancel request of run %s", run_id, exc_info=True)
 
@@ -275,16 +259,17 @@ class CeleryDispatcher:
         backlog = True  # first this consumer's own unacknowledged entries (a crash mid-apply), then new ones
         while True:
             try:
-                reply = await self.redis.xreadgroup(GROUP, self.consumer, {EVENTS_STREAM: "0" if backlog else ">"},
-                                                    count=100, block=1000)
+                reply = await self.redis.xreadgroup(GROUP, self.consumer,
+                                                    {wire.EVENTS_STREAM: "0" if backlog else ">"}, count=100,
+                                                    block=1000)
                 self._redis_ok = True
                 entries = reply[0][1] if reply else []
                 if backlog and not entries:
                     backlog = False
                     continue
                 for entry_id, fields in entries:
-                    await asyncio.to_thread(self._apply, fields)
-                    await self.redis.xack(EVENTS_STREAM, GROUP, entry_id)
+                    await asyncio.to_thread(self._apply_entry, entry_id, fields)
+                    await self.redis.xack(wire.EVENTS_STREAM, GROUP, entry_id)
                 await self._claim_abandoned()
             except asyncio.CancelledError:
                 raise
@@ -297,95 +282,82 @@ class CeleryDispatcher:
 
     async def _claim_abandoned(self) -> None:
         """Entries a dead replica read but never acknowledged go to this one after 30 s."""
-        reply = await self.redis.xautoclaim(EVENTS_STREAM, GROUP, self.consumer, min_idle_time=30_000, count=100)
+        reply = await self.redis.xautoclaim(wire.EVENTS_STREAM, GROUP, self.consumer, min_idle_time=30_000,
+                                            count=100)
         for entry_id, fields in reply[1]:
             if fields:
-                await asyncio.to_thread(self._apply, fields)
-            await self.redis.xack(EVENTS_STREAM, GROUP, entry_id)
+                await asyncio.to_thread(self._apply_entry, entry_id, fields)
+            await self.redis.xack(wire.EVENTS_STREAM, GROUP, entry_id)
 
-    def _apply(self, fields: dict) -> None:
-        job_id, run_id = fields[b"job_id"].decode(), fields[b"run_id"].decode()
-        event = json.loads(fields[b"event"])
-        kind = event.get("type")
-
-        def current(job: pb.Job) -> bool:
-            return job.run_id == run_id and not job.done
-
+    def _apply_entry(self, entry_id: bytes, fields: Mapping[bytes, bytes]) -> None:
         try:
-            if kind != "started":
-                # Replicas apply a worker's events in parallel: this one may overtake "started". The run began
-                # regardless, so record that first (exactly once: started() needs QUEUED).
-                self._update(job_id, lambda j: transitions.started(j) if current(j) and j.state == pb.QUEUED
-                             else None)
-            if kind == "started":
-                job, applied = self._update(job_id, lambda j: transitions.started(j)
-                                            if current(j) and j.state == pb.QUEUED else None)
-                if applied is not None:
-                    self.metrics.submit_to_start.observe(time.time() - job.create_time.ToNanoseconds() / 1e9)
-            elif kind == "stage":
-                self._update(job_id, lambda j: transitions.stage(j, event.get("stage", ""), event.get("message", ""))
-                             if current(j) else None)
-            elif kind == "progress":
-                self._update(job_id, lambda j: transitions.progress(j, event) if current(j) else None)
-            elif kind == "done":
-                self._done(job_id, run_id, event)
-            elif kind == "failed":
-                self._update(job_id, lambda j: transitions.failed(j, event.get("code", "JOB_FAILED"),
-                                                                  event.get("message", "")) if current(j) else None)
-            elif kind == "stopped" and event.get("reason") == "timeout":
-                self._update(job_id, lambda j: transitions.failed(
-                    j, "TIMEOUT", f"the job ran longer than the server's limit of {self.config.job_timeout_s:.0f} s")
-                    if current(j) else None)
-            elif kind == "crashed":
-                self._lost(job_id, run_id, "WORKER_CRASHED", event.get("message", "the worker crashed"))
-        except NotFound:
-            self.forget(job_id)  # deleted meanwhile
-        except transitions.InvalidTransition:
-            pass
+            event = wire.event_from_entry(fields)
+        except Exception:  # not a RunEvent (a worker of another version?): applying it again would not help
+            log.error("stream entry %s holds no RunEvent; dropped (are all workers on this server's version?)",
+                      entry_id.decode(errors="replace"))
+            return
+        self._apply(event)
 
-    def _done(self, job_id: str, run_id: str, event: dict) -> None:
+    def _apply(self, event: wire.RunEvent) -> None:
+        """Apply one worker event; ``done`` only once its results are verified and adopted, ``crashed`` with a
+        new run id for the retry in the same transaction."""
+        try:
+            kind = wire.kind(event)
+            if kind == "done":
+                self._done(event)
+            elif kind == "crashed":
+                self._retry_or_fail(event)
+            else:
+                self.runs.apply(event)
+        except NotFound:
+            self.forget(event.job_id)  # deleted meanwhile
+
+    def _done(self, event: wire.RunEvent) -> None:
+        job_id, run_id = event.job_id, event.run_id
         job = self.store.get(job_id)
         if job.run_id != run_id or job.done:
             self.blobs.delete_staging(f"{job_id}/{run_id}")  # a superseded run's results: never visible
             return
-        files = event.get("files", {})
-        report_files = []
+        stored = wire.RunEvent()
+        stored.CopyFrom(event)
         try:
-            bundle = files[BUNDLE_NAME]
-            size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{BUNDLE_NAME}", bundle["sha256"])
-            for name, entry in files.items():
-                if name != BUNDLE_NAME:
-                    report_size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{name}", entry["sha256"])
-                    report_files.append(pb.ReportFile(name=name, media_type=media_type(name),
-                                                      sha256=entry["sha256"], size=report_size))
+            if not event.done.files or event.done.files[0].name != wire.BUNDLE_NAME:
+                raise ValueError(f"the worker's done event lists no {wire.BUNDLE_NAME}")
+            for result in stored.done.files:
+                result.size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{result.name}", result.sha256)
         except Exception as exc:
             log.warning("job %s: results of run %s failed verification", job_id, run_id, exc_info=True)
             self._lost(job_id, run_id, "RESULT_CORRUPT", f"the worker's results failed verification: {exc}")
             return
-        info = bundle_info(bundle["sha256"], size, event.get("summary") or {})
-        self._update(job_id, lambda j: transitions.succeeded(j, info, report_files=report_files)
-                     if j.run_id == run_id and not j.done else None)
+        stored.done.bundle.size = stored.done.files[0].size
+        self.runs.apply(stored)
         self.blobs.delete_staging(f"{job_id}/{run_id}")
 
+    def _retry_or_fail(self, event: wire.RunEvent) -> None:
+        """A crashed run: ``apply_run_event`` retries it or fails the job, and a retry gets its new run id in the
+        same transaction, then its task."""
+        new_run = next_run_id(event.run_id)
+        job, change = self.runs.apply(event, retry_run=new_run)
+        if change is not None and change.type == pb.EVENT_RETRY:
+            asyncio.run_coroutine_threadsafe(self._send(job.id, new_run), self._loop)
+
     def _lost(self, job_id: str, run_id: str, code: str, reason: str) -> None:
-        """Run ``run_id`` ended without a result: run the job again or fail it when out of attempts. The retry and
-        its new run id are one transaction, so a second replica judging the same run lost finds the job on
-        another run and does nothing."""
+        """Run ``run_id`` ended without a result the service can use (its worker vanished, its results failed
+        verification): run the job again or fail it when out of attempts. The retry and its new run id are one
+        transaction, so a second replica judging the same run lost finds the job on another run and does
+        nothing."""
         new_run = next_run_id(run_id)
-        retried = {"yes": False}
 
         def decide(job: pb.Job):
             if job.run_id != run_id or job.done or job.state != pb.RUNNING:
                 return None
-            if job.attempts < self.config.max_attempts:
-                retried["yes"] = True
-                event = transitions.retry(job, reason)
+            change = transitions.lose_run(job, code, reason, self.config.max_attempts)
+            if change.type == pb.EVENT_RETRY:
                 job.run_id = new_run
-                return event
-            return transitions.failed(job, code, f"{reason} (after {job.attempts} attempts)")
+            return change
 
-        self._update(job_id, decide)
-        if retried["yes"]:
+        _, change = self.runs.change(job_id, decide)
+        if change is not None and change.type == pb.EVENT_RETRY:
             asyncio.run_coroutine_threadsafe(self._send(job_id, new_run), self._loop)
 
     # -- watchdog: lost workers, lost sends, timeouts ------------------------------------------------------------------
@@ -425,10 +397,10 @@ class CeleryDispatcher:
         while (an event that could not be published before the worker exited)."""
         now = time.monotonic()
         jobs = [j for j in await asyncio.to_thread(self.store.jobs_in_states, [pb.RUNNING]) if j.run_id]
-        claims = await self.redis.mget([claim_key(j.run_id) for j in jobs]) if jobs else []
+        claims = await self.redis.mget([wire.claim_key(j.run_id) for j in jobs]) if jobs else []
         seen: set[str] = set()
         for job, claim in zip(jobs, claims):
-            if claim is not None and claim != b"done":
+            if claim is not None and claim != wire.CLAIM_DONE.encode():
                 continue
             seen.add(job.run_id)
             first = self._missing_since.setdefault(job.run_id, now)
@@ -449,7 +421,7 @@ class CeleryDispatcher:
         jobs = await asyncio.to_thread(self.store.jobs_in_states, [pb.QUEUED], time.time() - RESEND_AFTER_S)
         unassigned = [j for j in jobs if not j.run_id and not j.follows]
         assigned = [j for j in jobs if j.run_id]
-        keys = [sent_key(j.run_id) for j in assigned] + [claim_key(j.run_id) for j in assigned]
+        keys = [sent_key(j.run_id) for j in assigned] + [wire.claim_key(j.run_id) for j in assigned]
         replies = await self.redis.mget(keys) if assigned else []
         sent, claims = replies[:len(assigned)], replies[len(assigned):]
         for job in unassigned:

@@ -12,17 +12,18 @@ import pytest
 import redis
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.worker import RunCrashed, RunEvent, RunStarted, claim_key, run_key
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
+from nbvh.server.dispatch import DispatchContext
 from nbvh.server.dispatch.celery import (_HOLD_LEASE, _MOVE_RUN, WATCHDOG_LEASE_KEY, CeleryDispatcher,
-                                         check_presign_expiry, next_run_id, refresh_after_s, run_generation,
-                                         sent_key)
+                                         check_presign_expiry, refresh_after_s, sent_key)
+from nbvh.server.dispatch.runs import next_run_id, run_generation
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore, new_job_id, now_timestamp
 from nbvh.worker.assets.package import PackageLimits
-from nbvh.worker.jobs.remote import claim_key, run_key
 
 from infra_services import RedisServer
 
@@ -39,8 +40,9 @@ def broker(tmp_path_factory):
 def replicas(root: Path, broker_url: str, count: int = 2) -> list[CeleryDispatcher]:
     """Dispatchers with stores of their own over the same database and blob folder, as server replicas have."""
     config = ServerConfig(data_dir=root, broker_url=broker_url, max_attempts=2)
-    return [CeleryDispatcher(JobStore(f"sqlite:///{root / 'jobs.sqlite'}"), LocalBlobStore(root / "blobs"),
-                             EventHub(), ServiceMetrics(), config, PackageLimits()) for _ in range(count)]
+    return [CeleryDispatcher(DispatchContext(JobStore(f"sqlite:///{root / 'jobs.sqlite'}"),
+                                             LocalBlobStore(root / "blobs"), EventHub(), ServiceMetrics(), config,
+                                             PackageLimits())) for _ in range(count)]
 
 
 def queued_job(replica: CeleryDispatcher, age_s: float = 0.0) -> str:
@@ -84,7 +86,7 @@ def test_two_replicas_give_a_lost_run_one_successor(broker, tmp_path):
         await asyncio.gather(a._first_run(job_id), b._first_run(job_id))
         first = a.store.get(job_id).run_id
         assert sent_runs(r) == [first] and r.get(run_key(job_id)).decode() == first
-        a._apply({b"job_id": job_id.encode(), b"run_id": first.encode(), b"event": b'{"type": "started"}'})
+        a._apply(RunEvent(job_id=job_id, run_id=first, started=RunStarted()))
         assert b.store.get(job_id).state == pb.RUNNING
 
         # The worker vanished; both watchdogs judge the run lost in the same instant.
@@ -103,7 +105,7 @@ def test_two_replicas_give_a_lost_run_one_successor(broker, tmp_path):
         assert len(retries) == 1
 
         # The old run's late "started" or "crashed" events change nothing now.
-        b._apply({b"job_id": job_id.encode(), b"run_id": first.encode(), b"event": b'{"type": "crashed"}'})
+        b._apply(RunEvent(job_id=job_id, run_id=first, crashed=RunCrashed()))
         assert a.store.get(job_id).run_id == job.run_id and a.store.get(job_id).state == pb.QUEUED
         # A resend of the superseded run is refused by the store check, and the broker's key never goes back.
         await a._send(job_id, first)
@@ -131,8 +133,7 @@ def test_watchdog_waits_for_the_outcome_of_a_run_the_worker_ended(broker, tmp_pa
         for job_id in (ended, vanished):
             await replica._first_run(job_id)
             runs[job_id] = replica.store.get(job_id).run_id
-            replica._apply({b"job_id": job_id.encode(), b"run_id": runs[job_id].encode(),
-                            b"event": b'{"type": "started"}'})
+            replica._apply(RunEvent(job_id=job_id, run_id=runs[job_id], started=RunStarted()))
         r.set(claim_key(runs[ended]), "done")
         for _ in range(3):
             await replica._check_running()

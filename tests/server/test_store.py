@@ -29,7 +29,8 @@ def test_job_and_its_events_are_written_together(store):
     store.create(job, "", "key", first_event=transitions.queued(job))
     job, event = store.update(job.id, transitions.started)
     assert (job.state, job.attempts, event.sequence, event.state) == (pb.RUNNING, 1, 2, pb.RUNNING)
-    store.update(job.id, lambda j: transitions.progress(j, {"step": 5, "steps": 10, "losses": {"depth": 0.5}}))
+    store.update(job.id, lambda j: transitions.progress(j, pb.TrainingProgress(step=5, total_steps=10,
+                                                                                losses={"depth": 0.5})))
     with pytest.raises(RuntimeError):  # a failing mutation writes neither the job nor an event
         store.update(job.id, lambda j: (setattr(j, "message", "lost"), (_ for _ in ()).throw(RuntimeError()))[1])
     assert store.get(job.id).message != "lost"
@@ -118,15 +119,16 @@ def test_late_worker_events_never_move_a_job_backwards():
     job = make_job()
     transitions.queued(job)
     transitions.started(job)
-    assert transitions.stage(job, "training") is not None
-    assert transitions.progress(job, {"step": 30, "steps": 40}) is not None
-    assert transitions.progress(job, {"step": 20, "steps": 40}) is None and job.progress.step == 30
-    assert transitions.stage(job, "exporting") is not None
-    assert transitions.progress(job, {"step": 40, "steps": 40}) is None and job.stage == pb.STAGE_EXPORTING
-    assert transitions.stage(job, "importing") is None and job.stage == pb.STAGE_EXPORTING
+    assert transitions.stage(job, pb.STAGE_TRAINING) is not None
+    assert transitions.progress(job, pb.TrainingProgress(step=30, total_steps=40)) is not None
+    assert transitions.progress(job, pb.TrainingProgress(step=20, total_steps=40)) is None and job.progress.step == 30
+    assert transitions.stage(job, pb.STAGE_EXPORTING) is not None
+    assert transitions.progress(job, pb.TrainingProgress(step=40, total_steps=40)) is None \
+        and job.stage == pb.STAGE_EXPORTING
+    assert transitions.stage(job, pb.STAGE_IMPORTING) is None and job.stage == pb.STAGE_EXPORTING
     transitions.retry(job, "worker lost")
     transitions.started(job)
-    assert job.stage == pb.STAGE_IMPORTING and transitions.stage(job, "building_bvh") is not None
+    assert job.stage == pb.STAGE_IMPORTING and transitions.stage(job, pb.STAGE_BUILDING_BVH) is not None
 
 
 def test_request_ids_are_unique_per_tenant(store):

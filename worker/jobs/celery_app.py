@@ -1,5 +1,6 @@
 """The Celery application shared by the dispatcher (which sends ``nbvh.run_job``) and ``nbvh-worker serve``.
 
+The task's name, queues and argument (a ``RunTask``) are the worker contract's (``nbvh.proto.worker``).
 Delivery guarantees come from the broker settings and from the run/claim protocol in ``remote``: late
 acknowledgement (a message is acked only after its job ended), one message prefetched per worker, requeue when
 the worker process is lost, and a visibility timeout above the longest job so Redis never redelivers a message
@@ -9,8 +10,8 @@ from __future__ import annotations
 
 from celery import Celery
 
-TASK_NAME = "nbvh.run_job"
-QUEUES = ("gpu", "cpu")
+from nbvh.proto.worker import QUEUES, TASK_NAME
+
 VISIBILITY_TIMEOUT_S = 8 * 3600
 """Above the service's default job timeout (6 h)."""
 
@@ -36,9 +37,10 @@ def make_app(broker_url: str) -> Celery:
 
     @app.task(name=TASK_NAME)
     def run_job(message: dict) -> str:
-        from nbvh.worker.jobs.remote import RemoteJob, execute
+        from nbvh.proto.worker import task_from_message
+        from nbvh.worker.jobs.remote import execute
 
-        return execute(RemoteJob(**message), _settings)
+        return execute(task_from_message(message), _settings)
 
     return app
 
@@ -54,9 +56,9 @@ def serve(settings) -> None:
         logging.getLogger(noisy).setLevel(logging.WARNING)
     settings.scratch_dir.mkdir(parents=True, exist_ok=True)
     if settings.warm_runner:
-        from nbvh.worker.jobs.remote import warm_runner
+        from nbvh.worker.jobs.warm import shared_runner
 
-        warm_runner()  # the fork server imports torch and the engine now, not during the first job
+        shared_runner()  # the fork server imports torch and the engine now, not during the first job
     app = make_app(settings.broker_url)
     queues = [q.strip() for q in settings.queues.split(",") if q.strip()]
     unknown = set(queues) - set(QUEUES)

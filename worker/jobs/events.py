@@ -1,7 +1,9 @@
-"""The runner -> dispatcher channel: one JSON object per line on a file descriptor of its own.
+"""The job process -> parent channel: one JSON object per line on a file descriptor of its own.
 
-stdout/stderr stay free for libraries that print; the dispatcher reads only this descriptor, so nothing a
-dependency writes can be mistaken for an event. Line kinds (``"type"``):
+stdout/stderr stay free for libraries that print; the parent reads only this descriptor, so nothing a
+dependency writes can be mistaken for an event. The channel is private to ``runner`` (which writes it) and
+``process`` (which reads it and speaks the typed ``RunEvent`` of worker.proto from there on). Line kinds
+(``"type"``):
 
 * ``stage``    ``{"stage": "importing" | "building_bvh" | "training" | "exporting" | "evaluating", "message"}``
 * ``progress`` ``{"step", "steps", "losses", "nodes", "lod", "elapsed_s", "eta_s"}``
@@ -16,7 +18,13 @@ import threading
 import time
 from typing import Any
 
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.worker import StageEntered
+
 STAGE, PROGRESS, DONE, FAILED = "stage", "progress", "done", "failed"
+STAGES = {"importing": pb.STAGE_IMPORTING, "building_bvh": pb.STAGE_BUILDING_BVH, "training": pb.STAGE_TRAINING,
+          "exporting": pb.STAGE_EXPORTING, "evaluating": pb.STAGE_EVALUATING}
+"""The pipeline's stage names -> the API's stages. Any other name is a step inside the current stage."""
 
 
 class EventWriter:
@@ -50,3 +58,20 @@ def parse_event_line(line: str) -> dict[str, Any] | None:
     except ValueError:
         return None
     return event if isinstance(event, dict) and isinstance(event.get("type"), str) else None
+
+
+def stage_of(line: dict[str, Any]) -> StageEntered:
+    """A ``stage`` line as the contract's event."""
+    name = str(line.get("stage", ""))
+    return StageEntered(stage=STAGES.get(name, pb.STAGE_UNSPECIFIED), message=str(line.get("message") or name))
+
+
+def progress_of(line: dict[str, Any]) -> pb.TrainingProgress:
+    """A ``progress`` line as the contract's event."""
+    report = pb.TrainingProgress(step=int(line.get("step", 0)), total_steps=int(line.get("steps", 0)),
+                                 nodes=int(line.get("nodes", 0)), lod=int(line.get("lod", 0)),
+                                 elapsed_seconds=float(line.get("elapsed_s", 0.0)),
+                                 eta_seconds=float(line.get("eta_s", 0.0)))
+    for name, value in (line.get("losses") or {}).items():
+        report.losses[name] = float(value)
+    return report

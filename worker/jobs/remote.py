@@ -1,79 +1,48 @@
-"""One job on a distributed worker (``nbvh-worker serve``): the Celery task body.
+"""One run of a job on a distributed worker (``nbvh-worker serve``): the Celery task body.
 
-The task message (:class:`RemoteJob`) carries everything the worker needs: presigned URLs for the asset and for
+The task (``RunTask`` in worker.proto) carries everything the worker needs: presigned URLs for the asset and for
 each result file, and the spec. The worker never touches the job database. It talks to the service only through
-Redis:
+Redis, with the keys and encodings of ``nbvh.proto.worker``:
 
-* ``nbvh:run:<job>`` holds the job's current run id (set by the dispatcher). A message for any other run is a
+* ``nbvh:run:<job>`` holds the job's current run id (set by the dispatcher). A task for any other run is a
   stale redelivery and is dropped, so a retried job never runs twice.
 * ``nbvh:claim:<run>`` is this worker's claim, refreshed every heartbeat; when it expires the service considers
-  the worker lost and runs the job elsewhere. After the run it stays (as "done") so a duplicate message for the
+  the worker lost and runs the job elsewhere. After the run it stays (as "done") so a duplicate task for the
   same run is dropped too.
-* ``nbvh:cancel:<run>`` asks the worker to stop (cancel, timeout, superseded).
-* events go to the ``nbvh:events`` stream, which the server replicas consume.
+* ``nbvh:cancel:<run>`` asks the worker to stop the run.
+* the run's ``RunEvent``s go to the ``nbvh:events`` stream, which the server replicas consume.
 
-The compression itself runs in ``nbvh-worker run-job`` in a process of its own, exactly as in the embedded mode.
+The compression itself runs in a job process of its own (``process.JobProcess``, forked warm by default),
+exactly as in the embedded server.
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import queue
 import shutil
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Optional
+from typing import Any, Optional
 
 import redis
+from google.protobuf import json_format
 
-from nbvh.client.digest import file_sha256
+from nbvh.proto.worker import (CLAIM_DONE, EVENTS_STREAM, STOP_CANCEL, STOP_SUPERSEDED, ResultFile, RunCrashed,
+                               RunEvent, RunFailed, RunStarted, RunSucceeded, RunTask, cancel_key, claim_key,
+                               event_entry, kind, run_key)
 from nbvh.worker.jobs import transport
-from nbvh.worker.jobs.events import DONE, FAILED, parse_event_line
-from nbvh.worker.jobs.runner import BUNDLE_NAME, EXIT_JOB_FAILED, PARENT_PID_VARIABLE, JobFiles, log_tail
-
-if TYPE_CHECKING:
-    from nbvh.worker.jobs.warm import WarmRunner
+from nbvh.worker.jobs.limits import limits_fields
+from nbvh.worker.jobs.process import JobProcess, RunIdentity, launcher
+from nbvh.worker.jobs.runner import JobFiles
 
 log = logging.getLogger("nbvh.worker.remote")
-EVENTS_STREAM = "nbvh:events"
 EVENTS_MAXLEN = 1_000_000
-
-
-def run_key(job_id: str) -> str:
-    return f"nbvh:run:{job_id}"
-
-
-def claim_key(run_id: str) -> str:
-    return f"nbvh:claim:{run_id}"
-
-
-def cancel_key(run_id: str) -> str:
-    return f"nbvh:cancel:{run_id}"
-
-
-@dataclass
-class RemoteJob:
-    """The Celery task's argument (JSON)."""
-
-    job_id: str
-    run_id: str
-    spec_json: str
-    filename: str
-    asset_url: str
-    asset_sha256: str
-    result_urls: dict[str, str]
-    """Result file name (bundle.nbvh, metrics.json, preview.png) -> URL to PUT it to."""
-    root_file: str = ""
-    limits: dict = field(default_factory=dict)
-    preview: bool = True
-    timeout_s: float = 6 * 3600.0
+CLAIM_DONE_TTL_S = 7 * 24 * 3600
+"""How long a claim says "done" after its run: a duplicate delivery within that time is dropped."""
 
 
 @dataclass
@@ -137,19 +106,18 @@ def _redis_retry(action, what: str, give_up_s: float = 600.0):
 class EventPublisher:
     """Sends this run's events to the stream in order, from a thread that rides out Redis outages."""
 
-    def __init__(self, client: redis.Redis, job: RemoteJob, worker: str):
-        self.client, self.job, self.worker = client, job, worker
-        self._queue: "queue.Queue[Optional[dict]]" = queue.Queue()
+    def __init__(self, client: redis.Redis):
+        self.client = client
+        self._queue: "queue.Queue[Optional[RunEvent]]" = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="nbvh-events", daemon=True)
         self._thread.start()
 
-    def emit(self, kind: str, **fields: Any) -> None:
-        self._queue.put({"type": kind, "time": time.time(), **fields})
+    def emit(self, event: RunEvent) -> None:
+        self._queue.put(event)
 
     def _run(self) -> None:
         while (event := self._queue.get()) is not None:
-            entry = {"job_id": self.job.job_id, "run_id": self.job.run_id, "worker": self.worker,
-                     "event": json.dumps(event, separators=(",", ":"), default=str)}
+            entry = event_entry(event)
             _redis_retry(lambda: self.client.xadd(EVENTS_STREAM, entry, maxlen=EVENTS_MAXLEN, approximate=True),
                          "publishing an event")
 
@@ -159,162 +127,102 @@ class EventPublisher:
 
 
 class Heartbeat:
-    """Refreshes the claim and watches for a cancel request; ``stop_reason`` says why the runner was killed."""
+    """Refreshes the claim and watches for a cancel request or a newer run, stopping the job process for either.
+    (The run's time limit is the job process's own deadline.)"""
 
-    def __init__(self, client: redis.Redis, job: RemoteJob, settings: WorkerSettings):
-        self.client, self.job, self.settings = client, job, settings
-        self.process: Optional[subprocess.Popen] = None
-        self.stop_reason: Optional[str] = None
+    def __init__(self, client: redis.Redis, task: RunTask, settings: WorkerSettings):
+        self.client, self.task, self.settings = client, task, settings
+        self.process: Optional[JobProcess] = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="nbvh-heartbeat", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        started = time.monotonic()
         while not self._stop.wait(self.settings.heartbeat_s):
             try:
                 pipe = self.client.pipeline()
-                pipe.set(claim_key(self.job.run_id), self.settings.name, ex=int(self.settings.claim_ttl_s))
-                pipe.exists(cancel_key(self.job.run_id))
-                pipe.get(run_key(self.job.job_id))
+                pipe.set(claim_key(self.task.run_id), self.settings.name, ex=int(self.settings.claim_ttl_s))
+                pipe.exists(cancel_key(self.task.run_id))
+                pipe.get(run_key(self.task.job_id))
                 _, cancelled, current = pipe.execute()
             except (redis.ConnectionError, redis.TimeoutError):
                 continue  # the claim outlives a short outage; keep training
+            process = self.process
+            if process is None:
+                continue  # still downloading: the next beat sees the process
             if cancelled:
-                self._kill("cancel")
-            elif current is not None and current.decode() != self.job.run_id:
-                self._kill("superseded")  # the service gave up on this run and started another
-            elif time.monotonic() - started > self.job.timeout_s:
-                self._kill("timeout")
-
-    def _kill(self, reason: str) -> None:
-        if self.process is not None and self.process.poll() is None and self.stop_reason is None:
-            self.stop_reason = reason
-            try:
-                os.killpg(self.process.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+                process.stop(STOP_CANCEL)
+            elif current is not None and current.decode() != self.task.run_id:
+                process.stop(STOP_SUPERSEDED)  # the service gave up on this run and started another
 
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(10)
 
 
-def execute(job: RemoteJob, settings: WorkerSettings) -> str:
-    """Run one job; returns what happened ("done", "failed", "cancelled", "crashed", "stale", "claimed")."""
+def execute(task: RunTask, settings: WorkerSettings) -> str:
+    """Run one task; returns what became of it: an outcome kind ("done", "failed", "stopped", "crashed"), or
+    "stale" / "claimed" for a task this worker dropped."""
     client = redis.Redis.from_url(settings.broker_url, socket_timeout=10, socket_connect_timeout=5)
-    current = _redis_retry(lambda: client.get(run_key(job.job_id)), "checking the run")
-    if current is None or current.decode() != job.run_id:
-        log.info("job %s run %s: stale message (current run %s), dropped", job.job_id, job.run_id, current)
+    current = _redis_retry(lambda: client.get(run_key(task.job_id)), "checking the run")
+    if current is None or current.decode() != task.run_id:
+        log.info("job %s run %s: stale task (current run %s), dropped", task.job_id, task.run_id, current)
         return "stale"
-    claimed = _redis_retry(lambda: client.set(claim_key(job.run_id), settings.name, nx=True,
+    claimed = _redis_retry(lambda: client.set(claim_key(task.run_id), settings.name, nx=True,
                                               ex=int(settings.claim_ttl_s)), "claiming the run")
     if not claimed:
         return "claimed"
-    events = EventPublisher(client, job, settings.name)
-    heartbeat = Heartbeat(client, job, settings)
-    job_dir = settings.scratch_dir / f"{job.job_id}-{job.run_id}"
-    outcome = "crashed"
+    deadline = time.monotonic() + task.timeout_s  # the limit counts from the claim: downloads included
+    run = RunIdentity(task.job_id, task.run_id, settings.name)
+    events = EventPublisher(client)
+    heartbeat = Heartbeat(client, task, settings)
+    job_dir = settings.scratch_dir / f"{task.job_id}-{task.run_id}"
+    outcome: RunEvent = run.event(crashed=RunCrashed(reason="the worker failed before the job process ran"))
     try:
-        events.emit("started", worker=settings.name)
-        outcome = _run(job, settings, job_dir, events, heartbeat)
+        events.emit(run.event(started=RunStarted()))
+        outcome = _run(task, settings, run, job_dir, events, heartbeat, deadline)
     except transport.TransferError as exc:
-        events.emit("failed", code="TRANSFER_FAILED", message=str(exc))
-        outcome = "failed"
+        outcome = run.event(failed=RunFailed(code="TRANSFER_FAILED", message=str(exc)))
     except Exception as exc:  # a bug or an environment failure here: the service decides whether to retry
-        log.exception("job %s run %s", job.job_id, job.run_id)
-        events.emit("crashed", message=f"{type(exc).__name__}: {exc}")
+        log.exception("job %s run %s", task.job_id, task.run_id)
+        outcome = run.event(crashed=RunCrashed(reason=f"the worker failed: {type(exc).__name__}: {exc}"))
     finally:
+        events.emit(outcome)
         heartbeat.stop()
         events.close()
-        # "done" stays a while: a duplicate delivery of this run must not train it again.
-        _redis_retry(lambda: client.set(claim_key(job.run_id), "done", ex=7 * 24 * 3600), "releasing the claim")
+        _redis_retry(lambda: client.set(claim_key(task.run_id), CLAIM_DONE, ex=CLAIM_DONE_TTL_S),
+                     "releasing the claim")
         shutil.rmtree(job_dir, ignore_errors=True)
         client.close()
-    return outcome
+    return kind(outcome)
 
 
-def _run(job: RemoteJob, settings: WorkerSettings, job_dir: Path, events: EventPublisher,
-         heartbeat: Heartbeat) -> str:
+def _run(task: RunTask, settings: WorkerSettings, run: RunIdentity, job_dir: Path, events: EventPublisher,
+         heartbeat: Heartbeat, deadline: float) -> RunEvent:
     shutil.rmtree(job_dir, ignore_errors=True)
     job_dir.mkdir(parents=True)
     upload = job_dir / "upload"
-    transport.fetch(job.asset_url, upload, job.asset_sha256)
-    JobFiles(job_id=job.job_id, upload=str(upload), filename=job.filename, spec_json=job.spec_json,
-             root_file=job.root_file, threads=settings.threads, preview=job.preview, limits=job.limits).save(job_dir)
-    process, read_fd = _start_job_process(job_dir, settings)
+    transport.fetch(task.asset_url, upload, task.asset_sha256)
+    JobFiles(job_id=task.job_id, upload=str(upload), filename=task.filename,
+             spec_json=json_format.MessageToJson(task.spec), root_file=task.root_file, threads=settings.threads,
+             preview=task.preview, limits=limits_fields(task.limits)).save(job_dir)
+    process = JobProcess(launcher(settings.warm_runner), job_dir, run, events.emit, deadline)
     heartbeat.process = process
-    final: dict = {}
-    with os.fdopen(read_fd, "r", encoding="utf-8", errors="replace") as lines:
-        for line in lines:
-            event = parse_event_line(line)
-            if event is None:
-                continue
-            if event["type"] in (DONE, FAILED):
-                final = event
-            else:
-                events.emit(event.pop("type"), **event)
-    rc = process.wait()
-    if heartbeat.stop_reason is not None:
-        events.emit("stopped", reason=heartbeat.stop_reason)
-        return "cancelled"
-    if rc == 0 and final.get("type") == DONE:
-        return _upload_results(job, job_dir, final, events)
-    if final.get("type") == FAILED or rc == EXIT_JOB_FAILED:
-        events.emit("failed", code=final.get("code", "JOB_FAILED"),
-                    message=final.get("message") or log_tail(job_dir))
-        return "failed"
-    how = f"killed by signal {signal.Signals(-rc).name}" if rc < 0 else f"exited with status {rc}"
-    events.emit("crashed", message=f"the job process {how}; last log lines:\n{log_tail(job_dir)}")
-    return "crashed"
+    outcome = process.wait()
+    if kind(outcome) == "done":
+        return _upload_results(task, run, outcome.done)
+    return outcome
 
 
-_warm: Optional["WarmRunner"] = None
-
-
-def warm_runner() -> "WarmRunner":
-    """The worker's fork server (started, with its imports, on first use; ``serve`` starts it up front)."""
-    global _warm
-    if _warm is None:
-        from nbvh.worker.jobs.warm import WarmRunner
-
-        _warm = WarmRunner()
-        _warm.warm_up()
-    return _warm
-
-
-def _start_job_process(job_dir: Path, settings: WorkerSettings):
-    """The job's process (forked warm, or a fresh ``run-job`` interpreter) and the read end of its events."""
-    if settings.warm_runner:
-        job = warm_runner().start(job_dir, job_dir / "worker.log")
-        return job, job.events_fd
-    read_fd, write_fd = os.pipe()
-    with open(job_dir / "worker.log", "ab") as log_file:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd", str(write_fd)],
-            stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
-            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
-    os.close(write_fd)
-    return process, read_fd
-
-
-def _upload_results(job: RemoteJob, job_dir: Path, final: dict, events: EventPublisher) -> str:
-    out = job_dir / "out"
-    files = {BUNDLE_NAME: Path(final["bundle"]), Path(final["report"]).name: Path(final["report"]),
-             **{Path(p).name: Path(p) for p in final.get("images", [])}}
-    uploaded = {}
-    for name, path in files.items():
-        url = job.result_urls.get(name)
-        if url is None or not path.is_file():
+def _upload_results(task: RunTask, run: RunIdentity, done: RunSucceeded) -> RunEvent:
+    """PUT every result file the task has a URL for; the published event lists them without local paths."""
+    uploaded = []
+    for result in done.files:
+        url = task.result_urls.get(result.name)
+        if url is None:
             continue
-        transport.put(path, url)
-        uploaded[name] = {"sha256": file_sha256(path), "size": path.stat().st_size}
-    if BUNDLE_NAME not in uploaded:
-        raise RuntimeError(f"the job produced no {BUNDLE_NAME} in {out}")
-    events.emit("done", files=uploaded, summary=final.get("summary") or {})
-    return "done"
-
-
-
-def message_of(job: RemoteJob) -> dict:
-    return asdict(job)
+        transport.put(Path(result.path), url)
+        uploaded.append(ResultFile(name=result.name, sha256=result.sha256, size=result.size))
+    if not uploaded or uploaded[0].name != done.files[0].name:
+        raise RuntimeError(f"the task has no URL for {done.files[0].name}")
+    return run.event(done=RunSucceeded(bundle=done.bundle, files=uploaded))

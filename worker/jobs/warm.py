@@ -1,16 +1,17 @@
-"""Job processes forked from a warm parent, for long-lived workers (``nbvh-worker serve``).
+"""Job processes forked from a warm parent, for long-lived job runners: the embedded server's slots and
+``nbvh-worker serve`` (both through ``process.JobProcess``).
 
 A fresh ``nbvh-worker run-job`` interpreter spends 1.5 to 2.5 s importing torch and the engine before it does any
-work: a third of a tiny job (``bench/service.py --distributed``). Here a ``multiprocessing`` fork server imports
-them once, when the worker starts, and every job is forked from it. Each job still runs in a process of its own,
-with the same guarantees as the subprocess path:
+work: a third of a tiny job (``bench/service.py``). Here a ``multiprocessing`` fork server imports them once, when
+the server or worker starts, and every job is forked from it. Each job still runs in a process of its own, with
+the same guarantees as the subprocess path:
 
 * its own session, so the worker kills the job and anything it started as one process group;
 * JSON-line events on a pipe of its own (the same ``runner.main`` as ``run-job``), stdout and stderr to the job's
   log file;
-* it dies with the worker: its parent is the fork server, so besides the parent-death signal (which covers the
-  fork server) it watches the worker's pid through a pidfd and kills its own group the moment the worker is gone.
-  A SIGKILLed worker therefore leaves no job training on.
+* it dies with the process that started it (the server or the worker): its parent is the fork server, so besides
+  the parent-death signal (which covers the fork server) it watches its starter's pid through a pidfd and kills its
+  own group the moment that process is gone. A SIGKILLed server or worker therefore leaves no job training on.
 
 The fork server never touches CUDA (importing torch does not initialise it), so each job initialises its GPU
 context itself after the fork.
@@ -58,7 +59,8 @@ class WarmJob:
 
 
 class WarmRunner:
-    """Starts the fork server (importing ``preload``) and forks job processes from it."""
+    """Starts the fork server (importing ``preload``) and forks job processes from it. A process has one fork
+    server (``multiprocessing`` keeps it per process), so use :func:`shared_runner` rather than several of these."""
 
     def __init__(self, preload: tuple[str, ...] = PRELOAD):
         self._context = multiprocessing.get_context("forkserver")
@@ -82,6 +84,20 @@ class WarmRunner:
             events.close()  # the child has its own copy; EOF on read_fd then means the job process ended
         _wait_for_own_session(process)
         return WarmJob(process, read_fd)
+
+
+_shared: Optional[WarmRunner] = None
+_shared_lock = threading.Lock()
+
+
+def shared_runner() -> WarmRunner:
+    """This process's warm runner, its fork server started (and importing ``PRELOAD``) on first use."""
+    global _shared
+    with _shared_lock:
+        if _shared is None:
+            _shared = WarmRunner()
+            _shared.warm_up()
+        return _shared
 
 
 def _wait_for_own_session(process: multiprocessing.Process, timeout_s: float = 30.0) -> None:
