@@ -2,6 +2,7 @@
 
     python bench/service.py                                   # 20 clients, 1 worker slot, 20 MB uploads, 40 steps
     python bench/service.py --clients 8 --workers 2 --upload-mb 50
+    python bench/service.py --upload-mb 0 --clients 10 --runners fresh,warm   # tiny-job throughput, both runners
 
 Phase 1, upload throughput: every client uploads an asset of its own (``--upload-mb``, a random-vertex mesh as GLB,
 so the bytes are incompressible and distinct) at the same moment, over gRPC (``Client.submit``: the client hashes
@@ -18,12 +19,20 @@ queue; besides the submit-to-start distribution this reports the dispatch gap (a
 its acknowledgement and the most recent job end before it: the time a free slot and a waiting job spend apart)
 and the worker boot (the dispatcher's start event to the worker process's first event: interpreter + imports).
 
+``--runners`` (default ``warm``) says how the server starts each job's process: ``warm``, forked from the fork server
+that imported torch and the engine when the server started (the default of ``nbvh-server``), or ``fresh``, a new
+``nbvh-worker run-job`` interpreter per job (``--no-warm-runner``). With several, phase 2 runs once per entry, in
+that order, each on a server of its own with the same assets, and a last line gives the jobs/minute ratios to the
+first; the results JSON then holds one ``phase2`` entry per run.
+
 Each client is a process of its own: gRPC channels in one process share one HTTP/2 connection (the global
 subchannel pool), which is not what N machines do. All times are wall-clock seconds on this one machine, so the
 server's timestamps and the clients' compare directly.
 
-With the defaults this takes about 4 minutes on 2 cores, nearly all of it the 20 tiny jobs queued on one slot
-(about 9 s each, a third of that the worker process starting); ``--clients 5`` is a one-minute check.
+With the defaults this takes about 2 minutes on 2 shared cores, most of it the 20 tiny jobs queued on one slot
+(about 3.3 s each with the warm runner; 6.9 s with ``--runners fresh``, 2.8 s of that the interpreter starting and
+importing); ``--clients 5`` is a one-minute check. ``--upload-mb 0 --clients 10 --runners fresh,warm`` measured
+8.7 and 18.1 jobs/minute (2.1x) on 2 cores shared with another benchmark.
 
 Prints tables, writes bench/results/service.json and bench/results/service_timeline.png (queued / booting /
 running bar per job). Exits 1 when any job did not succeed, was served from the cache, or a bundle's sha256
@@ -122,8 +131,12 @@ def file_sha256(path: Path) -> str:
 
 
 # -- the server ---------------------------------------------------------------------------------------------------
+RUNNER_FLAGS = {"warm": "--warm-runner", "fresh": "--no-warm-runner"}
+"""``--runners`` entries -> the ``nbvh-server serve`` flag that picks how job processes start."""
+
+
 class ServerProcess:
-    def __init__(self, folder: Path, workers: int):
+    def __init__(self, folder: Path, workers: int, runner: str = "warm"):
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.log = folder / "server.log"
@@ -131,7 +144,7 @@ class ServerProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "nbvh.server.cli", "serve", "--data-dir", str(folder / "data"), "--grpc-port", "0",
              "--http-port", "0", "--ports-file", str(ports), "--workers", str(workers), "--worker-threads", "1",
-             "--max-active-jobs-per-tenant", "100000"],
+             "--max-active-jobs-per-tenant", "100000", RUNNER_FLAGS[runner]],
             stdout=open(self.log, "wb"), stderr=subprocess.STDOUT, cwd=REPO)
         deadline = time.monotonic() + 120
         while not ports.exists():
@@ -529,18 +542,21 @@ def read_stream(redis_url: str, job_ids: set[str]) -> dict[str, list[dict]]:
     """The workers' own events for these jobs from the ``nbvh:events`` stream, in stream order, worker clock."""
     import redis
 
+    from nbvh.proto import worker as wire
+
     client = redis.Redis.from_url(redis_url)
     out: dict[str, list[dict]] = {j: [] for j in job_ids}
     try:
-        for entry_id, fields in client.xrange("nbvh:events"):
-            job_id = fields[b"job_id"].decode()
-            if job_id not in out:
+        for entry_id, fields in client.xrange(wire.EVENTS_STREAM):
+            if fields.get(b"job_id", b"").decode() not in out:
                 continue
-            event = json.loads(fields[b"event"])
-            out[job_id].append({"id": entry_id.decode(), "run_id": fields[b"run_id"].decode(),
-                                "worker": fields[b"worker"].decode(), "type": event.get("type"),
-                                "time": float(event.get("time", 0.0)), "message": event.get("message", ""),
-                                "step": event.get("step")})
+            event = wire.event_from_entry(fields)
+            kind = wire.kind(event)
+            out[event.job_id].append({
+                "id": entry_id.decode(), "run_id": event.run_id, "worker": event.worker, "type": kind,
+                "time": event.time.ToNanoseconds() / 1e9,
+                "message": event.stage.message if kind == "stage" else "",
+                "step": event.progress.step if kind == "progress" else None})
     finally:
         client.close()
     return out
@@ -891,6 +907,9 @@ def main() -> int:
     parser.add_argument("--no-rest", action="store_true", help="phase 1 over gRPC only")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds a phase may take before it fails")
     parser.add_argument("--keep", type=Path, help="keep assets, bundles and the server's data in this folder")
+    parser.add_argument("--runners", default="warm",
+                        help="comma-separated phase-2 runs by how the server starts job processes: warm (forked "
+                             "from its fork server) or fresh (a run-job interpreter each); e.g. fresh,warm")
     parser.add_argument("--out", type=Path, help="results JSON (default bench/results/service.json, "
                                                  "service_distributed.json with --distributed)")
     g = parser.add_argument_group("distributed mode (issue 6)")
@@ -909,6 +928,10 @@ def main() -> int:
     if args.distributed:
         return main_distributed(args)
     args.out = args.out or RESULTS / "service.json"
+    runners = [r.strip() for r in args.runners.split(",") if r.strip()]
+    unknown = sorted(set(runners) - set(RUNNER_FLAGS))
+    if unknown or not runners:
+        parser.error(f"--runners: {', '.join(unknown) or 'none given'}; use {', '.join(RUNNER_FLAGS)}")
     if args.keep:
         shutil.rmtree(args.keep, ignore_errors=True)
         args.keep.mkdir(parents=True)
@@ -954,38 +977,63 @@ def main() -> int:
                         flush=True)
 
             server.stop()
-        server = ServerProcess(folder / "job-server", args.workers)
-        print(f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s)", file=sys.stderr,
-              flush=True)
-        before = server.metrics()
-        (released,), rows = run_clients("job", [dict(target=server.target, asset=str(p), steps=args.steps,
-                                                     out_dir=str(folder / "bundles")) for p in small], args.timeout)
-        after = server.metrics()
-        jobs = job_summary(released, rows, args.workers)
-        hist = histogram_delta(before, after, "nbvh_submit_to_start_seconds")
-        png = args.out.with_name(args.out.stem + "_timeline.png")
-        plot_timeline(rows, released, png, args.workers)
-
-        header = (f"{args.clients} clients (one process each), server with {args.workers} worker slot(s) x 1 thread, "
-                  f"{os.cpu_count()} CPUs, loopback; phase-2 jobs: preset tiny, {args.steps} steps; 1-minute load "
-                  f"average {load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after (other processes included)")
-        print_tables(uploads, jobs, hist, header)
-        args.out.write_text(json.dumps({
+        phase2, problems = [], []
+        for n, runner in enumerate(runners):
+            server = ServerProcess(folder / f"job-server-{n}-{runner}", args.workers, runner)
+            print(f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s), {runner} "
+                  "runner", file=sys.stderr, flush=True)
+            before = server.metrics()
+            load_run = os.getloadavg()
+            out_dir = folder / "bundles" / f"{n}-{runner}"
+            out_dir.mkdir(parents=True)
+            (released,), rows = run_clients("job", [dict(target=server.target, asset=str(p), steps=args.steps,
+                                                         out_dir=str(out_dir)) for p in small], args.timeout)
+            after = server.metrics()
+            server.stop()
+            server = None
+            jobs = job_summary(released, rows, args.workers)
+            hist = histogram_delta(before, after, "nbvh_submit_to_start_seconds")
+            suffix = "_timeline.png" if len(runners) == 1 else f"_timeline_{n}_{runner}.png"
+            png = args.out.with_name(args.out.stem + suffix)
+            plot_timeline(rows, released, png, args.workers)
+            header = (f"{args.clients} clients (one process each), server with {args.workers} worker slot(s) x 1 "
+                      f"thread, {runner} runner, {os.cpu_count()} CPUs, loopback; phase-2 jobs: preset tiny, "
+                      f"{args.steps} steps; 1-minute load average {load_run[0]:.1f} before, {os.getloadavg()[0]:.1f} "
+                      "after (other processes included)")
+            print_tables(uploads if n == 0 else [], jobs, hist, header)
+            phase2.append({"runner": runner, "load_average_before": load_run, "load_average_after": os.getloadavg(),
+                           "jobs": jobs, "server_submit_to_start_histogram": hist, "server_metrics_after": after,
+                           "timeline_png": str(png)})
+            label = f"{runner} runner (run {n + 1}): " if len(runners) > 1 else ""
+            if jobs["states"].get("SUCCEEDED", 0) != args.clients:
+                problems.append(f"{label}job states {jobs['states']}: " + "; ".join(
+                    f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
+            if jobs["sha256_ok"] != args.clients:
+                problems.append(f"{label}only {jobs['sha256_ok']}/{args.clients} downloaded bundles match their "
+                                "sha256")
+            if jobs["cached"]:
+                problems.append(f"{label}{jobs['cached']} phase-2 jobs were served from the cache (assets not "
+                                "distinct?)")
+        if len(phase2) > 1:
+            first = phase2[0]
+            print("jobs/minute: " + "; ".join(
+                f"{r['runner']} {r['jobs']['jobs_per_minute']:.2f}" for r in phase2) + "; ratios to the first: " +
+                "; ".join(f"{r['runner']} / {first['runner']} "
+                          f"{r['jobs']['jobs_per_minute'] / first['jobs']['jobs_per_minute']:.2f}x"
+                          for r in phase2[1:]))
+        result = {
             "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
             "load_average_before": load_before, "load_average_after": os.getloadavg(), "source": source_state(),
             "config": {"clients": args.clients, "workers": args.workers, "worker_threads": 1,
-                       "upload_mb": args.upload_mb, "steps": args.steps, "preset": "tiny"},
-            "uploads": uploads, "jobs": jobs, "server_submit_to_start_histogram": hist,
-            "server_metrics_after": after, "timeline_png": str(png)}, indent=2))
-        print(f"wrote {args.out} and {png}", file=sys.stderr)
-        problems = []
-        if jobs["states"].get("SUCCEEDED", 0) != args.clients:
-            problems.append(f"job states {jobs['states']}: " + "; ".join(
-                f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
-        if jobs["sha256_ok"] != args.clients:
-            problems.append(f"only {jobs['sha256_ok']}/{args.clients} downloaded bundles match their sha256")
-        if jobs["cached"]:
-            problems.append(f"{jobs['cached']} phase-2 jobs were served from the cache (assets not distinct?)")
+                       "upload_mb": args.upload_mb, "steps": args.steps, "preset": "tiny", "runners": runners},
+            "uploads": uploads}
+        if len(phase2) == 1:  # the layout of a one-runner run, as before --runners existed
+            result.update({k: v for k, v in phase2[0].items() if k not in ("load_average_before",
+                                                                            "load_average_after")})
+        else:
+            result["phase2"] = phase2
+        args.out.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.out} and " + ", ".join(r["timeline_png"] for r in phase2), file=sys.stderr)
         for u in uploads:
             if not u["digests_ok"]:
                 problems.append(f"{u['surface']}: the server's asset sha256 differs from the uploaded file's")
