@@ -63,7 +63,8 @@ class RunRecorder:
         began regardless, and a late ``started`` then finds the job RUNNING and changes nothing."""
         if wire.kind(event) == "started":
             return self._start(event)
-        self._start(_started(event))
+        if self._not_started(event):
+            self._start(_started(event))
 
         def mutate(job: pb.Job) -> Optional[pb.JobEvent]:
             change = transitions.apply_run_event(job, event, self.rules)
@@ -72,6 +73,13 @@ class RunRecorder:
             return change
 
         return self.change(event.job_id, mutate)
+
+    def _not_started(self, event: wire.RunEvent) -> bool:
+        """Whether the event's run is its job's current run and still waits for its start. A read, not a write:
+        almost always the job is RUNNING already, and a write transaction per event would double the fsyncs
+        (``_start`` checks again under the row lock)."""
+        job = self.context.store.get(event.job_id)
+        return job.state == pb.QUEUED and job.run_id == event.run_id
 
     def _start(self, event: wire.RunEvent) -> tuple[pb.Job, Optional[pb.JobEvent]]:
         return self._observe_start(*self.change(event.job_id,
