@@ -55,7 +55,7 @@ class Bundle:
         if index == 0:
             rows = np.repeat(np.arange(self.model.levels), [g.entries for g in self.model.grid])
             return stored * scale[rows]
-        return stored * scale
+        return stored * scale[self.model.scale_rows(index)]
 
     @property
     def grid_table(self) -> np.ndarray:
@@ -200,14 +200,12 @@ def _validate_nodes(nodes: np.ndarray, model: ModelHeader) -> None:
 
 
 def _validate_scales(model: ModelHeader, weights: np.ndarray) -> None:
-    for index in range(model.network_tensor_count):
-        scale_index = model.scale_index(index)
-        if scale_index is None:
-            continue
-        t = model.tensors[scale_index]
+    for index in range(model.network_tensor_count, len(model.tensors)):
+        t = model.tensors[index]
         scale = weights[t.offset:t.offset + t.nbytes].view(fmt.DTYPES[t.dtype])
         if not (np.isfinite(scale).all() and (scale > 0).all()):
-            raise BundleError("corrupt", f"MODL: the scales of tensor {index} are not all finite and positive")
+            raise BundleError("corrupt", f"MODL: scale tensor {index} holds a value that is not finite and "
+                                         "positive")
 
 
 def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Bundle:

@@ -55,9 +55,10 @@ TENSOR_ENTRY = struct.Struct("<IIII")
 """Per tensor (MAX_TENSORS entries, unused ones zero): byte offset in WGHT, rows, cols, dtype code.
 
 The table lists the network's tensors first (grid table, then layer0 .. layer{H}), each fp16 or int8 (1.2; the
-layers all share one dtype). Then, for every int8 tensor in that order, its float32 scales: (levels, features) for
-the grid table (level l's rows dequantize as q * scale[l, j] per feature j), (out, 1) for a layer (row o as
-q * scale[o]). Quantization is symmetric: q in [-127, 127], zero maps to zero."""
+layers all share one dtype). Then the float32 scales of the int8 ones: (levels, features) for an int8 grid table
+(level l's rows dequantize as q * scale[l, j] per feature j), then, for int8 layers, one (sum of their rows, 1)
+column holding every layer's row scales in layer order (row o of a layer as q * scale[o]). Quantization is
+symmetric: q in [-127, 127], zero maps to zero."""
 MODEL_SECTION_SIZE = MODEL_FIXED.size + MAX_LEVELS * LEVEL_ENTRY.size + MAX_TENSORS * TENSOR_ENTRY.size
 DTYPE_FP16 = 1
 DTYPE_INT8 = 2

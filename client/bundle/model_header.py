@@ -78,14 +78,15 @@ class ModelHeader:
         return [(self.grid_entries, self.features_per_level)] + self.layer_shapes()
 
     def expected_tensor_specs(self) -> list[TensorSpec]:
-        """Every tensor of the table in order: the network's in their dtypes, then the scales of the int8 ones."""
+        """Every tensor of the table in order: the network's in their dtypes, then the scales of the int8 ones
+        (the grid's (levels, F); one (sum of the layers' rows, 1) column for all int8 layers)."""
         layers = self.layer_shapes()
         specs = [(self.grid_entries, self.features_per_level, self.grid_dtype)]
         specs += [(rows, cols, self.mlp_dtype) for rows, cols in layers]
         if self.grid_dtype == fmt.DTYPE_INT8:
             specs.append((self.levels, self.features_per_level, fmt.DTYPE_FP32))
         if self.mlp_dtype == fmt.DTYPE_INT8:
-            specs += [(rows, 1, fmt.DTYPE_FP32) for rows, _ in layers]
+            specs.append((sum(rows for rows, _ in layers), 1, fmt.DTYPE_FP32))
         return specs
 
     @property
@@ -93,16 +94,26 @@ class ModelHeader:
         return self.mlp_hidden_layers + 2
 
     def scale_index(self, tensor: int) -> Optional[int]:
-        """Index of the scale tensor of network tensor ``tensor`` when that one is int8, else None."""
-        int8 = [i for i, (_, _, d) in enumerate(self.expected_tensor_specs()[:self.network_tensor_count])
-                if d == fmt.DTYPE_INT8]
-        return self.network_tensor_count + int8.index(tensor) if tensor in int8 else None
+        """Index of the scale tensor of network tensor ``tensor`` (0 grid, 1.. layers) when that one is int8."""
+        grid8 = self.grid_dtype == fmt.DTYPE_INT8
+        if tensor == 0:
+            return self.network_tensor_count if grid8 else None
+        return self.network_tensor_count + int(grid8) if self.mlp_dtype == fmt.DTYPE_INT8 else None
+
+    def scale_rows(self, tensor: int) -> slice:
+        """Rows of layer ``tensor``'s scales within the layers' scale column."""
+        rows = [r for r, _ in self.layer_shapes()]
+        start = sum(rows[:tensor - 1])
+        return slice(start, start + rows[tensor - 1])
 
     def tensor_names(self) -> list[str]:
         """The ONNX graph's initializer name of every tensor, in table order."""
-        network = ["grid_table"] + [f"layer{i}" for i in range(self.network_tensor_count - 1)]
-        return network + [f"{network[i]}_scale" for i in range(self.network_tensor_count)
-                          if self.scale_index(i) is not None]
+        names = ["grid_table"] + [f"layer{i}" for i in range(self.network_tensor_count - 1)]
+        if self.grid_dtype == fmt.DTYPE_INT8:
+            names.append("grid_table_scale")
+        if self.mlp_dtype == fmt.DTYPE_INT8:
+            names.append("layer_scales")
+        return names
 
     @property
     def minimum_minor(self) -> int:

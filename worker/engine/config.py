@@ -185,9 +185,10 @@ class CompressConfig:
 def _preset_fast() -> CompressConfig:
     # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes; the paper's smallest table (2^14).
     # 2,100 steps take the time 1,500 took before the native sampler (1.43x samples/s); the decay and the
-    # camera-like rays each lowered FLIP on the armadillo at 1.3 MB (docs/fidelity.md, "Results").
+    # camera-like rays each lowered FLIP on the armadillo at 1.3 MB, and int8 weights at equal bytes lowered it
+    # from 0.0189 to 0.0153 at 1.3 MB and from 0.0325 to 0.0287 at 124 kB (docs/fidelity.md, "Results").
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=14)),
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=14), grid_precision="int8", mlp_precision="int8"),
         cut=CutConfig(target_nodes=1243),
         train=TrainConfig(steps=2100, batch_size=1 << 14, survival_quantile=0.5, lr_decay_start=0.6,
                           outside_rays=0.5),
@@ -197,7 +198,7 @@ def _preset_fast() -> CompressConfig:
 
 def _preset_balanced() -> CompressConfig:
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=18)),
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=18), grid_precision="int8", mlp_precision="int8"),
         cut=CutConfig(target_nodes=10903),
         train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5, lr_decay_start=0.6,
                           outside_rays=0.5),

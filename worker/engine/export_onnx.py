@@ -64,6 +64,8 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
     const("corner_sel", corners.astype(bool).reshape(1, 1, 8, 3))
     const("primes", np.array(fmt.HASH_PRIMES, np.int64).reshape(1, 1, 1, 3))
     const("mask", np.int64((1 << model.log2_table_size) - 1))
+    if model.mlp_dtype == fmt.DTYPE_INT8:
+        const("ax0", np.array([0], np.int64))
     const("ax1", np.array([1], np.int64))
     const("ax2", np.array([2], np.int64))
     const("ax_last", np.array([-1], np.int64))
@@ -135,7 +137,12 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
     for i, layer in enumerate(layers):
         weight = f"{layer}_f"
         nodes.append(n("Cast", [layer], [weight], to=TensorProto.FLOAT))
-        if model.mlp_dtype == fmt.DTYPE_INT8:
+        if model.mlp_dtype == fmt.DTYPE_INT8:  # this layer's rows of the scale column
+            rows = model.scale_rows(i + 1)
+            const(f"rows_from_{layer}", np.array([rows.start], np.int64))
+            const(f"rows_to_{layer}", np.array([rows.stop], np.int64))
+            nodes.append(n("Slice", ["layer_scales", f"rows_from_{layer}", f"rows_to_{layer}", "ax0"],
+                           [f"{layer}_scale"]))
             nodes.append(n("Mul", [weight, f"{layer}_scale"], [f"{layer}_dq"]))
             weight = f"{layer}_dq"
         nodes.append(n("Gemm", [h, weight], [f"{layer}_out"], transB=1))

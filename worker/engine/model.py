@@ -180,13 +180,16 @@ class NeuralBVHModel(nn.Module):
         else:
             grid = table.numpy().astype(np.float16)
         out = [grid]
+        row_scales = []
         for w in layers:
             if self.config.mlp_precision == "int8":
                 q, scale = qz.int8_rows(w)
                 out.append(q)
-                scales.append(scale)
+                row_scales.append(scale)
             else:
                 out.append(w.numpy().astype(np.float16))
+        if row_scales:  # one column for every layer's rows
+            scales.append(np.concatenate(row_scales, axis=0))
         return out + scales
 
     def load_stored(self, tensors: list[np.ndarray]) -> None:
@@ -199,6 +202,11 @@ class NeuralBVHModel(nn.Module):
             if tensors[0].dtype == np.int8:
                 grid = grid * np.repeat(next(scales), self.grid.entries, axis=0)
             self.grid.table.copy_(torch.from_numpy(grid))
+            row_scales = next(scales) if tensors[1].dtype == np.int8 else None
+            start = 0
             for layer, w in zip(self.layers, tensors[1:count]):
-                value = w.astype(np.float32) * next(scales) if w.dtype == np.int8 else w.astype(np.float32)
+                value = w.astype(np.float32)
+                if row_scales is not None:
+                    value = value * row_scales[start:start + len(w)]
+                    start += len(w)
                 layer.weight.copy_(torch.from_numpy(value))

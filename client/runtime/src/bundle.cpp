@@ -192,8 +192,7 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
     }
     m.grid_dtype = grid;
     m.mlp_dtype = layer;
-    const std::uint64_t expected =
-        std::uint64_t(H) + 2 + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? std::uint64_t(H) + 1 : 0);
+    const std::uint64_t expected = std::uint64_t(H) + 2 + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? 1 : 0);
     if (m.tensor_count != expected)
       fail(Status::corrupt, "MODL: tensor_count = " + std::to_string(m.tensor_count) + ", expected " +
                                 std::to_string(expected) + " for grid " + dtype_name(std::uint32_t(grid)) +
@@ -234,8 +233,11 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
   }
   shapes.push_back({m.output_count, in, m.mlp_dtype});
   if (m.grid_dtype == Dtype::int8) shapes.push_back({m.levels, m.features_per_level, Dtype::fp32});
-  if (m.mlp_dtype == Dtype::int8)
-    for (std::uint32_t i = 1; i < H + 2; ++i) shapes.push_back({shapes[i].rows, 1, Dtype::fp32});
+  if (m.mlp_dtype == Dtype::int8) {
+    std::uint64_t rows = 0;
+    for (std::uint32_t i = 1; i < H + 2; ++i) rows += shapes[i].rows;
+    shapes.push_back({rows, 1, Dtype::fp32});
+  }
   for (std::uint32_t i = 0; i < m.tensor_count; ++i) {
     const TensorEntry& t = m.tensors[i];
     if (t.rows != shapes[i].rows || t.cols != shapes[i].cols || t.dtype != shapes[i].dtype)
@@ -422,15 +424,14 @@ void Bundle::validate(std::uint64_t max_bytes) {
     fail(Status::corrupt, "NODE section is " + std::to_string(node->size) + " bytes, not a multiple of 32");
   nodes_ = reinterpret_cast<const Node*>(buf + node->offset);
   validate_nodes(nodes_, node->size / sizeof(Node), model_);
-  for (std::uint32_t i = 0; i < model_.network_tensor_count(); ++i) {
-    const int si = model_.scale_index(i);
-    if (si < 0) continue;
-    const TensorEntry& t = model_.tensors[std::size_t(si)];
+  for (std::uint32_t i = model_.network_tensor_count(); i < model_.tensor_count; ++i) {
+    const TensorEntry& t = model_.tensors[i];
     const std::uint64_t count = std::uint64_t(t.rows) * t.cols;
     for (std::uint64_t k = 0; k < count; ++k) {
       const float v = load<float>(weights_ + t.offset + 4 * k);
       if (!(std::isfinite(v) && v > 0.0f))
-        fail(Status::corrupt, "MODL: the scales of tensor " + std::to_string(i) + " are not all finite and positive");
+        fail(Status::corrupt, "MODL: scale tensor " + std::to_string(i) + " holds a value that is not finite and "
+                              "positive");
     }
   }
   major_ = major;

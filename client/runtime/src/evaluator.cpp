@@ -82,7 +82,7 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
     if (i == 0)
       m.grid_scale = scale;
     else
-      m.row_scale[i] = scale;
+      m.row_scale[i] = scale ? scale + h.scale_row(i) : nullptr;
     if (!(i == 0 && grid8)) total += std::size_t(t.rows) * t.cols;
     if (i > 0) max_in_ = std::max<std::size_t>(max_in_, t.cols);
   }

@@ -847,8 +847,8 @@ def test_int8_round_trip(tmp_path, parts, grid, mlp):
     b = read_bundle(tmp_path / "q.nbvh")
     assert struct.unpack_from("<H", data, 10)[0] == b.manifest.format_minor == 2
     assert (b.model.grid_dtype, b.model.mlp_dtype) == (h.grid_dtype, h.mlp_dtype)
-    # H = 1: grid + 2 layers, then a (levels x F) grid scale and an (out x 1) scale per int8 layer.
-    expected = 3 + (1 if grid else 0) + (2 if mlp else 0)
+    # H = 1: grid + 2 layers, then a (levels x F) grid scale and one (8 + 8) x 1 scale column for int8 layers.
+    expected = 3 + (1 if grid else 0) + (1 if mlp else 0)
     assert len(b.model.tensors) == expected == struct.unpack_from("<I", Blob(data).data("MODL"), 44)[0]
     for i, t in enumerate(tensors):
         assert b.tensor(i).dtype == t.dtype
@@ -856,13 +856,13 @@ def test_int8_round_trip(tmp_path, parts, grid, mlp):
     levels = np.repeat(np.arange(h.levels), [g.entries for g in h.grid])
     grid_value = tensors[0].astype(np.float32) * (tensors[3][levels] if grid else 1)
     np.testing.assert_array_equal(b.dequantized(0), grid_value)
-    first_scale = 3 + (1 if grid else 0)
-    for layer in (1, 2):
-        scale = tensors[first_scale + layer - 1] if mlp else 1
-        np.testing.assert_array_equal(b.dequantized(layer), tensors[layer].astype(np.float32) * scale)
+    column = tensors[-1] if mlp else np.ones((16, 1), np.float32)
+    assert column.shape == (16, 1)
+    for layer, rows in ((1, slice(0, 8)), (2, slice(8, 16))):
+        np.testing.assert_array_equal(b.dequantized(layer), tensors[layer].astype(np.float32) * column[rows])
     names = b.model.tensor_names()
     assert names[:3] == ["grid_table", "layer0", "layer1"] and names[3:] == (
-        (["grid_table_scale"] if grid else []) + (["layer0_scale", "layer1_scale"] if mlp else []))
+        (["grid_table_scale"] if grid else []) + (["layer_scales"] if mlp else []))
 
 
 def test_int8_tensors_must_be_given_as_int8(tmp_path, parts):
@@ -875,9 +875,9 @@ def test_int8_tensors_must_be_given_as_int8(tmp_path, parts):
 @pytest.mark.parametrize("value", [0.0, -0.5, float("nan"), float("inf")])
 def test_int8_scales_must_be_finite_and_positive(tmp_path, parts, value):
     h, tensors = _int8_parts(parts)
-    tensors[4][3, 0] = value  # layer0's scale of row 3
+    tensors[4][11, 0] = value  # layer1's scale of row 3
     write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
-    with pytest.raises(BundleError, match="the scales of tensor 1 are not all finite and positive") as err:
+    with pytest.raises(BundleError, match="scale tensor 4 holds a value that is not finite and positive") as err:
         read_bundle(tmp_path / "q.nbvh")
     assert err.value.code == "corrupt"
 
@@ -889,6 +889,6 @@ def test_int8_scale_tensor_with_the_wrong_shape_or_dtype(tmp_path, parts):
     rejects(Blob(data).set_tensor(3, rows=3).fix().bytes(), "corrupt",
             "MODL: tensor 3 is 3x2 fp32, expected 2x2 fp32")
     rejects(Blob(data).set_tensor(4, dtype=1).fix().bytes(), "corrupt",
-            "MODL: tensor 4 is 8x1 fp16, expected 8x1 fp32")
-    rejects(Blob(data).set_modl(tensor_count=5).fix().bytes(), "corrupt",
-            "MODL: tensor_count = 5, expected 6 for grid int8 and layers int8")
+            "MODL: tensor 4 is 16x1 fp16, expected 16x1 fp32")
+    rejects(Blob(data).set_modl(tensor_count=4).fix().bytes(), "corrupt",
+            "MODL: tensor_count = 4, expected 5 for grid int8 and layers int8")

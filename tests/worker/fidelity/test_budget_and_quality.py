@@ -22,15 +22,15 @@ def asset(tmp_path_factory):
     return path
 
 
-def int8_fast():
-    config = preset("fast")
-    config.model.grid_precision = config.model.mlp_precision = "int8"
+def with_precision(name: str, precision: str):
+    config = preset(name)
+    config.model.grid_precision = config.model.mlp_precision = precision
     return config
 
 
 @pytest.mark.parametrize("precision", ["fp16", "int8"])
 def test_budget_is_never_exceeded_and_is_spent(precision):
-    config = preset("fast") if precision == "fp16" else int8_fast()
+    config = with_precision("fast", precision)
     for budget in [70_000, 110_000, 333_333, 1_250_000, 1_300_000, 4_000_000, 40_000_000]:
         choice = fit_to_budget(config, budget, full_bvh_nodes=400_001)
         chosen = choice.config
@@ -54,8 +54,8 @@ def test_budget_is_never_exceeded_and_is_spent(precision):
 
 def test_int8_weights_buy_a_table_twice_as_large():
     for budget in (124_000, 1_300_000, 8_000_000):
-        fp16 = fit_to_budget(preset("fast"), budget, full_bvh_nodes=400_001).candidates
-        int8 = fit_to_budget(int8_fast(), budget, full_bvh_nodes=400_001).candidates
+        fp16 = fit_to_budget(with_precision("fast", "fp16"), budget, full_bvh_nodes=400_001).candidates
+        int8 = fit_to_budget(with_precision("fast", "int8"), budget, full_bvh_nodes=400_001).candidates
         by_table = {c.log2_table: c for c in fp16}
         for c in int8:  # at every table size the int8 bundle pays for more nodes, or the same table one size up
             if c.log2_table in by_table:

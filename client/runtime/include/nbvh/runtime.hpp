@@ -95,19 +95,25 @@ struct ModelHeader {
   std::array<float, 3> constant_albedo{};
   std::vector<GridLevel> grid;       ///< `levels` entries
   /// `tensor_count` entries: grid table, layer0 .. layer{H}; then (format 1.2) the float32 scales of the int8
-  /// ones in that order: (levels x F) for the grid table, (out x 1) per layer.
+  /// ones: (levels x F) for an int8 grid table, then one (sum of the layers' rows x 1) column for int8 layers.
   std::vector<TensorEntry> tensors;
   Dtype grid_dtype = Dtype::fp16;  ///< fp16 or int8
   Dtype mlp_dtype = Dtype::fp16;   ///< fp16 or int8, every layer alike
 
   std::uint32_t input_width() const { return points_per_segment * levels * features_per_level; }
   std::uint32_t network_tensor_count() const { return mlp_hidden_layers + 2; }
-  /// Index of the scale tensor of network tensor `i` (0 grid, 1.. layers); -1 when that one is fp16.
+  /// Index of the scale tensor of network tensor `i` (0 grid, 1.. layers); -1 when that one is fp16. Layer i's
+  /// scales start at row `scale_row(i)` of its (shared) scale column.
   int scale_index(std::uint32_t i) const {
     const bool grid8 = grid_dtype == Dtype::int8, mlp8 = mlp_dtype == Dtype::int8;
     const int base = int(network_tensor_count());
     if (i == 0) return grid8 ? base : -1;
-    return mlp8 ? base + (grid8 ? 1 : 0) + int(i) - 1 : -1;
+    return mlp8 ? base + (grid8 ? 1 : 0) : -1;
+  }
+  std::uint32_t scale_row(std::uint32_t i) const {
+    std::uint32_t row = 0;
+    for (std::uint32_t k = 1; k < i; ++k) row += tensors[k].rows;
+    return row;
   }
 };
 
