@@ -42,6 +42,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
                                f"{fmt.DTYPE_NAMES[m.grid_dtype]}")
     table.add_row("MLP", f"{m.input_width} -> {m.mlp_hidden_layers} x {m.mlp_width} -> {m.output_count}, "
                          f"{m.points_per_segment} points per segment, {fmt.DTYPE_NAMES[m.mlp_dtype]}")
+    table.add_row("normals", f"point MLP {m.levels * m.features_per_level} -> {m.point_normal_layers} x "
+                             f"{m.point_normal_width} -> 3 at the hit point" if m.point_normals
+                  else "the chord network's normal head")
     table.add_row("cut", f"{m.node_count:,} nodes, {m.lod_count} LoD(s): " + ", ".join(
         f"LoD {c.lod}: {c.node_count} nodes / {c.leaf_count} leaves" for c in bundle.manifest.lods))
     for tag, size in bundle.sections.items():

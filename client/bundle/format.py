@@ -39,23 +39,31 @@ MAX_LEVELS = 16
 MAX_TENSORS = 16
 MAX_SECTIONS = 64
 
-MODEL_FIXED = struct.Struct("<16I12f")
+MODEL_FIXED = struct.Struct("<16I10f2I")
 """The fixed part of MODL. 16 uint32:
   levels, features_per_level, log2_table_size, base_resolution, points_per_segment, mlp_width,
   mlp_hidden_layers, output_count, lod_count, node_count, grid_entries, tensor_count, flags, then 3 words that
   hold the constant albedo (float32 bits, linear RGB) when flags has MODEL_FLAG_CONSTANT_ALBEDO, zero otherwise;
-then 12 float32:
-  per_level_scale, norm_min[3], norm_max[3], depth_epsilon, normal_scale, self_hit_guard, 2 reserved."""
+then 10 float32:
+  per_level_scale, norm_min[3], norm_max[3], depth_epsilon, normal_scale, self_hit_guard;
+then 2 uint32 at offsets 104 and 108 (reserved zero before 1.2; meaningful only when flags has
+MODEL_FLAG_POINT_NORMALS): point_normal_width, point_normal_layers."""
 MODEL_FLAG_CONSTANT_ALBEDO = 1
 """MODL flag (format 1.1): the asset's albedo is one constant colour (one material, no texture, no vertex colours);
 a runtime reports it for every hit instead of the network's albedo head, which is still trained and exported."""
+MODEL_FLAG_POINT_NORMALS = 2
+"""MODL flag (format 1.2): the normal is answered by a second MLP from the grid features at the predicted hit point
+(continuous across leaf boxes), not by the chord network's normal head (docs/bundle-format.md §7.5). Its layers
+follow the chord network's in the tensor table, so a 1.0/1.1 reader, which requires exactly H + 2 tensors, refuses
+the file instead of reading the chord network's normal head (not trained in such bundles)."""
 LEVEL_ENTRY = struct.Struct("<IIII")
 """Per level (MAX_LEVELS entries, unused ones zero): resolution, entries, entry_offset, dense (1/0)."""
 TENSOR_ENTRY = struct.Struct("<IIII")
 """Per tensor (MAX_TENSORS entries, unused ones zero): byte offset in WGHT, rows, cols, dtype code.
 
-The table lists the network's tensors first (grid table, then layer0 .. layer{H}), each fp16 or int8 (1.2; the
-layers all share one dtype). Then the float32 scales of the int8 ones: (levels, features) for an int8 grid table
+The table lists the network's tensors first (grid table, then layer0 .. layer{H}, then with
+MODEL_FLAG_POINT_NORMALS normal_layer0 .. normal_layer{K}), each fp16 or int8 (1.2; the layers all share one
+dtype). Then the float32 scales of the int8 ones: (levels, features) for an int8 grid table
 (level l's rows dequantize as q * scale[l, j] per feature j), then, for int8 layers, one (sum of their rows, 1)
 column holding every layer's row scales in layer order (row o of a layer as q * scale[o]). Quantization is
 symmetric: q in [-127, 127], zero maps to zero."""

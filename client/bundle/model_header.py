@@ -55,6 +55,14 @@ class ModelHeader:
     """Storage of the grid table: DTYPE_FP16, or DTYPE_INT8 with per-level, per-feature scales (format 1.2)."""
     mlp_dtype: int = fmt.DTYPE_FP16
     """Storage of every MLP layer: DTYPE_FP16, or DTYPE_INT8 with per-row scales (format 1.2)."""
+    point_normal_width: int = 0
+    """Neurons per hidden layer of the point-normal MLP (format 1.2, MODEL_FLAG_POINT_NORMALS); 0 without one."""
+    point_normal_layers: int = 0
+    """Hidden layers of the point-normal MLP; 0 when the normal comes from the chord network."""
+
+    @property
+    def point_normals(self) -> bool:
+        return self.point_normal_layers > 0
 
     @property
     def grid(self) -> list[fmt.GridLevel]:
@@ -69,18 +77,29 @@ class ModelHeader:
         return self.points_per_segment * self.levels * self.features_per_level
 
     def layer_shapes(self) -> list[tuple[int, int]]:
-        """(out, in) of every MLP layer, input layer first."""
+        """(out, in) of every layer of the chord network, input layer first."""
         dims = [self.input_width] + [self.mlp_width] * self.mlp_hidden_layers + [self.output_count]
         return [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
 
+    def normal_layer_shapes(self) -> list[tuple[int, int]]:
+        """(out, in) of every layer of the point-normal MLP (grid features of one point -> 3 logits)."""
+        if not self.point_normals:
+            return []
+        dims = [self.levels * self.features_per_level] + [self.point_normal_width] * self.point_normal_layers + [3]
+        return [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
+
+    def all_layer_shapes(self) -> list[tuple[int, int]]:
+        """The layers in tensor-table order: the chord network's, then the point-normal MLP's."""
+        return self.layer_shapes() + self.normal_layer_shapes()
+
     def expected_tensor_shapes(self) -> list[tuple[int, int]]:
         """(rows, cols) of the network's tensors: grid table, then the layers (scale tensors not included)."""
-        return [(self.grid_entries, self.features_per_level)] + self.layer_shapes()
+        return [(self.grid_entries, self.features_per_level)] + self.all_layer_shapes()
 
     def expected_tensor_specs(self) -> list[TensorSpec]:
         """Every tensor of the table in order: the network's in their dtypes, then the scales of the int8 ones
         (the grid's (levels, F); one (sum of the layers' rows, 1) column for all int8 layers)."""
-        layers = self.layer_shapes()
+        layers = self.all_layer_shapes()
         specs = [(self.grid_entries, self.features_per_level, self.grid_dtype)]
         specs += [(rows, cols, self.mlp_dtype) for rows, cols in layers]
         if self.grid_dtype == fmt.DTYPE_INT8:
@@ -91,7 +110,7 @@ class ModelHeader:
 
     @property
     def network_tensor_count(self) -> int:
-        return self.mlp_hidden_layers + 2
+        return 1 + len(self.all_layer_shapes())
 
     def scale_index(self, tensor: int) -> Optional[int]:
         """Index of the scale tensor of network tensor ``tensor`` (0 grid, 1.. layers) when that one is int8."""
@@ -102,13 +121,14 @@ class ModelHeader:
 
     def scale_rows(self, tensor: int) -> slice:
         """Rows of layer ``tensor``'s scales within the layers' scale column."""
-        rows = [r for r, _ in self.layer_shapes()]
+        rows = [r for r, _ in self.all_layer_shapes()]
         start = sum(rows[:tensor - 1])
         return slice(start, start + rows[tensor - 1])
 
     def tensor_names(self) -> list[str]:
         """The ONNX graph's initializer name of every tensor, in table order."""
-        names = ["grid_table"] + [f"layer{i}" for i in range(self.network_tensor_count - 1)]
+        names = ["grid_table"] + [f"layer{i}" for i in range(self.mlp_hidden_layers + 1)]
+        names += [f"normal_layer{i}" for i in range(len(self.normal_layer_shapes()))]
         if self.grid_dtype == fmt.DTYPE_INT8:
             names.append("grid_table_scale")
         if self.mlp_dtype == fmt.DTYPE_INT8:
@@ -118,7 +138,7 @@ class ModelHeader:
     @property
     def minimum_minor(self) -> int:
         """The lowest format minor version that describes this model."""
-        if fmt.DTYPE_INT8 in (self.grid_dtype, self.mlp_dtype):
+        if fmt.DTYPE_INT8 in (self.grid_dtype, self.mlp_dtype) or self.point_normals:
             return 2
         return 1 if self.constant_albedo is not None else 0
 
@@ -130,12 +150,15 @@ class ModelHeader:
         if self.constant_albedo is not None:
             flags |= fmt.MODEL_FLAG_CONSTANT_ALBEDO
             albedo_words = struct.unpack("<3I", struct.pack("<3f", *map(float, self.constant_albedo)))
+        if self.point_normals:
+            flags |= fmt.MODEL_FLAG_POINT_NORMALS
         fixed = fmt.MODEL_FIXED.pack(
             self.levels, self.features_per_level, self.log2_table_size, self.base_resolution,
             self.points_per_segment, self.mlp_width, self.mlp_hidden_layers, self.output_count, self.lod_count,
             self.node_count, self.grid_entries, len(self.tensors), flags, *albedo_words,
             self.per_level_scale, *map(float, self.norm_min), *map(float, self.norm_max),
-            self.depth_epsilon, self.normal_scale, self.self_hit_guard, 0.0, 0.0)
+            self.depth_epsilon, self.normal_scale, self.self_hit_guard,
+            self.point_normal_width if self.point_normals else 0, self.point_normal_layers)
         levels = b"".join(fmt.LEVEL_ENTRY.pack(g.resolution, g.entries, g.entry_offset, int(g.dense)) for g in grid)
         levels += bytes(fmt.LEVEL_ENTRY.size * (fmt.MAX_LEVELS - len(grid)))
         tensors = b"".join(fmt.TENSOR_ENTRY.pack(t.offset, t.rows, t.cols, t.dtype) for t in self.tensors)
@@ -160,6 +183,8 @@ class ModelHeader:
         scale = v[16]
         norm_min, norm_max = np.array(v[17:20], np.float32), np.array(v[20:23], np.float32)
         depth_eps, normal_scale, guard = v[23:26]
+        point_width, point_layers = (v[26], v[27]) if flags & fmt.MODEL_FLAG_POINT_NORMALS else (0, 0)
+        network_count = hidden + 2 + (point_layers + 1 if point_layers else 0)
         checks = [
             (1 <= levels <= fmt.MAX_LEVELS, f"levels = {levels} (1..{fmt.MAX_LEVELS})"),
             (1 <= features <= 16, f"features_per_level = {features} (1..16)"),
@@ -172,8 +197,10 @@ class ModelHeader:
             (outputs == 8, f"output_count = {outputs} (this version reads 8)"),
             (1 <= lods <= 16, f"lod_count = {lods} (1..16)"),
             (nodes >= 1, f"node_count = {nodes}"),
-            (hidden + 2 <= tensor_count <= fmt.MAX_TENSORS, f"tensor_count = {tensor_count}, expected at least "
-                                                             f"{hidden + 2}"),
+            (not flags & fmt.MODEL_FLAG_POINT_NORMALS or (1 <= point_width <= 1024 and 1 <= point_layers <= 13),
+             f"point-normal MLP {point_layers} x {point_width}"),
+            (network_count <= tensor_count <= fmt.MAX_TENSORS, f"tensor_count = {tensor_count}, expected at least "
+                                                               f"{network_count}"),
             (np.isfinite(norm_min).all() and np.isfinite(norm_max).all() and (norm_max > norm_min).all(),
              "normalisation box is empty or not finite"),
             (np.isfinite([depth_eps, normal_scale, guard]).all() and depth_eps > 0 and normal_scale > 0,
@@ -190,14 +217,15 @@ class ModelHeader:
                 raise BundleError("unsupported", f"MODL: tensor {i} has dtype code {dtype}; this reader knows "
                                                  f"{', '.join(f'{n} ({c})' for c, n in fmt.DTYPE_NAMES.items())}")
             tensors.append(TensorEntry(t_off, rows, cols, dtype))
-        network = [t.dtype for t in tensors[:hidden + 2]]
+        network = [t.dtype for t in tensors[:network_count]]
         if network[0] not in (fmt.DTYPE_FP16, fmt.DTYPE_INT8) or len(set(network[1:])) != 1 \
                 or network[1] not in (fmt.DTYPE_FP16, fmt.DTYPE_INT8):
             raise BundleError("unsupported", "MODL: the grid table and the layers must each be fp16 or int8, the "
                                              f"layers all alike (got {[fmt.DTYPE_NAMES[d] for d in network]})")
         header = cls(levels, features, log2_table, base_res, scale, points, width, hidden, outputs, lods, nodes,
                      norm_min, norm_max, depth_eps, normal_scale, guard, tensors, constant_albedo,
-                     grid_dtype=network[0], mlp_dtype=network[1])
+                     grid_dtype=network[0], mlp_dtype=network[1], point_normal_width=point_width,
+                     point_normal_layers=point_layers)
         if tensor_count != len(header.expected_tensor_specs()):
             raise BundleError("corrupt", f"MODL: tensor_count = {tensor_count}, expected "
                                          f"{len(header.expected_tensor_specs())} for grid "

@@ -92,7 +92,9 @@ def weight_bytes(config: CompressConfig) -> int:
         output_count=8, lod_count=1, node_count=1, norm_min=np.zeros(3, np.float32),
         norm_max=np.ones(3, np.float32), depth_epsilon=1.0, normal_scale=1.0, self_hit_guard=0.0,
         grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
-        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision])
+        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision],
+        point_normal_width=config.model.point_normal_width if config.model.point_normals else 0,
+        point_normal_layers=config.model.point_normal_layers if config.model.point_normals else 0)
     _, weights = weight_layout(shape_only.expected_tensor_specs())
     return weights
 

@@ -53,6 +53,14 @@ class ModelConfig:
     mlp_precision: str = "fp16"
     """How the bundle stores the MLP layers: "fp16", or "int8" (symmetric, one float32 scale per output row;
     format 1.2)."""
+    point_normals: bool = False
+    """Answer the normal with a second small MLP from the grid features at the hit point alone (format 1.2):
+    continuous across leaf boxes, where the chord network's normal head jumps at box faces. At inference the
+    point is the one the predicted depth gives; in training, the true hit point."""
+    point_normal_width: int = 32
+    """Neurons per hidden layer of the point-normal MLP (``point_normals``)."""
+    point_normal_layers: int = 2
+    """Hidden layers of the point-normal MLP (``point_normals``)."""
 
 
 DTYPE_OF_PRECISION = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}
@@ -186,9 +194,11 @@ def _preset_fast() -> CompressConfig:
     # Sized for 2 CPU cores: a 100k-triangle asset trains in a few minutes; the paper's smallest table (2^14).
     # 2,100 steps take the time 1,500 took before the native sampler (1.43x samples/s); the decay and the
     # camera-like rays each lowered FLIP on the armadillo at 1.3 MB, and int8 weights at equal bytes lowered it
-    # from 0.0189 to 0.0153 at 1.3 MB and from 0.0325 to 0.0287 at 124 kB (docs/fidelity.md, "Results").
+    # from 0.0189 to 0.0153 at 1.3 MB and from 0.0325 to 0.0287 at 124 kB; point normals then to 0.0240 at 124 kB
+    # (docs/fidelity.md, "Results").
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=14), grid_precision="int8", mlp_precision="int8"),
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=14), grid_precision="int8", mlp_precision="int8",
+                          point_normals=True),
         cut=CutConfig(target_nodes=1243),
         train=TrainConfig(steps=2100, batch_size=1 << 14, survival_quantile=0.5, lr_decay_start=0.6,
                           outside_rays=0.5),
@@ -198,7 +208,8 @@ def _preset_fast() -> CompressConfig:
 
 def _preset_balanced() -> CompressConfig:
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=18), grid_precision="int8", mlp_precision="int8"),
+        model=ModelConfig(grid=HashGridConfig(log2_table_size=18), grid_precision="int8", mlp_precision="int8",
+                          point_normals=True),
         cut=CutConfig(target_nodes=10903),
         train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5, lr_decay_start=0.6,
                           outside_rays=0.5),

@@ -37,7 +37,9 @@ def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHe
         norm_min=trained.norm_min.astype(np.float32), norm_max=trained.norm_max.astype(np.float32),
         depth_epsilon=float(trained.depth_epsilon), normal_scale=NORMAL_SCALE, self_hit_guard=SELF_HIT_GUARD,
         constant_albedo=trained.constant_albedo, grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
-        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision])
+        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision],
+        point_normal_width=config.model.point_normal_width if config.model.point_normals else 0,
+        point_normal_layers=config.model.point_normal_layers if config.model.point_normals else 0)
     header.tensors, _ = weight_layout(header.expected_tensor_specs())
     shapes = [(t.rows, t.cols) for t in header.tensors]
     if [a.shape for a in tensors] != shapes:

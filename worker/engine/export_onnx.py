@@ -77,7 +77,10 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
     const("normal_scale", np.float32(model.normal_scale))
     const("two", np.float32(2.0))
     const("tiny", np.float32(1e-12))
-    for name, (a, b) in {"s_vis": (0, 1), "s_depth": (1, 2), "s_normal": (2, 5), "s_albedo": (5, 8)}.items():
+    heads = {"s_vis": (0, 1), "s_depth": (1, 2), "s_albedo": (5, 8)}
+    if not model.point_normals:  # the chord network's normal head is used
+        heads["s_normal"] = (2, 5)
+    for name, (a, b) in heads.items():
         const(name + "_a", np.array([a], np.int64))
         const(name + "_b", np.array([b], np.int64))
 
@@ -92,83 +95,130 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         n("Div", ["p_shift", "norm_extent"], ["x_raw"]),
         n("Clip", ["x_raw", "zero", "one"], ["x_clip"]),
         n("Reshape", ["x_clip", "shape_points"], ["x"]),               # (M, 1, 3)
-        n("Mul", ["x", "res_m1"], ["pos"]),                            # (M, L, 3)
-        n("Floor", ["pos"], ["pos_floor"]),
-        n("Min", ["pos_floor", "res_m2"], ["cell_hi"]),
-        n("Max", ["cell_hi", "zero"], ["cell"]),
-        n("Sub", ["pos", "cell"], ["frac"]),
-        n("Cast", ["cell"], ["base"], to=TensorProto.INT64),
-        n("Unsqueeze", ["base", "ax2"], ["base4"]),                     # (M, L, 1, 3)
-        n("Add", ["base4", "corners"], ["c"]),                          # (M, L, 8, 3)
-        n("Gather", ["c", "idx0"], ["cx"], axis=3),
-        n("Gather", ["c", "idx1"], ["cy"], axis=3),
-        n("Gather", ["c", "idx2"], ["cz"], axis=3),                     # (M, L, 8, 1)
-        n("Mul", ["cy", "res_i"], ["cy_r"]),
-        n("Mul", ["cz", "res_sq"], ["cz_r"]),
-        n("Add", ["cx", "cy_r"], ["d0"]),
-        n("Add", ["d0", "cz_r"], ["dense_idx"]),
-        n("Mul", ["c", "primes"], ["cp"]),
-        n("Gather", ["cp", "idx0"], ["hx"], axis=3),
-        n("Gather", ["cp", "idx1"], ["hy"], axis=3),
-        n("Gather", ["cp", "idx2"], ["hz"], axis=3),
-        n("BitwiseXor", ["hx", "hy"], ["h0"]),
-        n("BitwiseXor", ["h0", "hz"], ["h1"]),
-        n("BitwiseAnd", ["h1", "mask"], ["hash_idx"]),
-        n("Squeeze", ["dense_idx", "ax_last"], ["dense3"]),
-        n("Squeeze", ["hash_idx", "ax_last"], ["hash3"]),              # (M, L, 8)
-        n("Where", ["is_dense", "dense3", "hash3"], ["local_idx"]),
-        n("Add", ["local_idx", "offset"], ["index"]),
-        n("Unsqueeze", ["frac", "ax2"], ["frac4"]),                     # (M, L, 1, 3)
-        n("Sub", ["one", "frac4"], ["frac4_inv"]),
-        n("Where", ["corner_sel", "frac4", "frac4_inv"], ["w_axes"]),  # (M, L, 8, 3)
-        n("ReduceProd", ["w_axes", "ax_last"], ["w"], keepdims=1),     # (M, L, 8, 1)
-        n("Gather", ["grid_table", "index"], ["rows16"], axis=0),      # (M, L, 8, F)
-        n("Cast", ["rows16"], ["rows"], to=TensorProto.FLOAT),
-        n("Mul", ["rows", "w"], ["wrows"]),
-        n("ReduceSum", ["wrows", "ax2"], ["feat"], keepdims=0),        # (M, L, F)
     ]
-    if model.grid_dtype == fmt.DTYPE_INT8:  # interpolate the integers, then scale per level and feature
-        nodes.append(n("Mul", ["feat", "grid_table_scale"], ["feat_q"]))
-    nodes.append(n("Reshape", ["feat_q" if model.grid_dtype == fmt.DTYPE_INT8 else "feat", "shape_features"],
-                   ["h0_in"]))                                          # (N, P*L*F)
+
+    def grid_features(p: str, x: str) -> str:
+        """Nodes of §7.2 for points ``x`` (M, 1, 3); returns the name of their features (M, L, F)."""
+        nodes.extend([
+            n("Mul", [x, "res_m1"], [p + "pos"]),                          # (M, L, 3)
+            n("Floor", [p + "pos"], [p + "pos_floor"]),
+            n("Min", [p + "pos_floor", "res_m2"], [p + "cell_hi"]),
+            n("Max", [p + "cell_hi", "zero"], [p + "cell"]),
+            n("Sub", [p + "pos", p + "cell"], [p + "frac"]),
+            n("Cast", [p + "cell"], [p + "base"], to=TensorProto.INT64),
+            n("Unsqueeze", [p + "base", "ax2"], [p + "base4"]),             # (M, L, 1, 3)
+            n("Add", [p + "base4", "corners"], [p + "c"]),                  # (M, L, 8, 3)
+            n("Gather", [p + "c", "idx0"], [p + "cx"], axis=3),
+            n("Gather", [p + "c", "idx1"], [p + "cy"], axis=3),
+            n("Gather", [p + "c", "idx2"], [p + "cz"], axis=3),             # (M, L, 8, 1)
+            n("Mul", [p + "cy", "res_i"], [p + "cy_r"]),
+            n("Mul", [p + "cz", "res_sq"], [p + "cz_r"]),
+            n("Add", [p + "cx", p + "cy_r"], [p + "d0"]),
+            n("Add", [p + "d0", p + "cz_r"], [p + "dense_idx"]),
+            n("Mul", [p + "c", "primes"], [p + "cp"]),
+            n("Gather", [p + "cp", "idx0"], [p + "hx"], axis=3),
+            n("Gather", [p + "cp", "idx1"], [p + "hy"], axis=3),
+            n("Gather", [p + "cp", "idx2"], [p + "hz"], axis=3),
+            n("BitwiseXor", [p + "hx", p + "hy"], [p + "h0"]),
+            n("BitwiseXor", [p + "h0", p + "hz"], [p + "h1"]),
+            n("BitwiseAnd", [p + "h1", "mask"], [p + "hash_idx"]),
+            n("Squeeze", [p + "dense_idx", "ax_last"], [p + "dense3"]),
+            n("Squeeze", [p + "hash_idx", "ax_last"], [p + "hash3"]),      # (M, L, 8)
+            n("Where", ["is_dense", p + "dense3", p + "hash3"], [p + "local_idx"]),
+            n("Add", [p + "local_idx", "offset"], [p + "index"]),
+            n("Unsqueeze", [p + "frac", "ax2"], [p + "frac4"]),             # (M, L, 1, 3)
+            n("Sub", ["one", p + "frac4"], [p + "frac4_inv"]),
+            n("Where", ["corner_sel", p + "frac4", p + "frac4_inv"], [p + "w_axes"]),  # (M, L, 8, 3)
+            n("ReduceProd", [p + "w_axes", "ax_last"], [p + "w"], keepdims=1),     # (M, L, 8, 1)
+            n("Gather", ["grid_table", p + "index"], [p + "rows16"], axis=0),      # (M, L, 8, F)
+            n("Cast", [p + "rows16"], [p + "rows"], to=TensorProto.FLOAT),
+            n("Mul", [p + "rows", p + "w"], [p + "wrows"]),
+            n("ReduceSum", [p + "wrows", "ax2"], [p + "feat"], keepdims=0),        # (M, L, F)
+        ])
+        if model.grid_dtype != fmt.DTYPE_INT8:
+            return p + "feat"
+        # int8: interpolate the integers, then scale per level and feature
+        nodes.append(n("Mul", [p + "feat", "grid_table_scale"], [p + "feat_q"]))
+        return p + "feat_q"
+
     names = tensor_names(model)
-    layers = names[1:model.network_tensor_count]
-    h = "h0_in"
-    for i, layer in enumerate(layers):
-        weight = f"{layer}_f"
-        nodes.append(n("Cast", [layer], [weight], to=TensorProto.FLOAT))
-        if model.mlp_dtype == fmt.DTYPE_INT8:  # this layer's rows of the scale column
-            rows = model.scale_rows(i + 1)
-            const(f"rows_from_{layer}", np.array([rows.start], np.int64))
-            const(f"rows_to_{layer}", np.array([rows.stop], np.int64))
-            nodes.append(n("Slice", ["layer_scales", f"rows_from_{layer}", f"rows_to_{layer}", "ax0"],
-                           [f"{layer}_scale"]))
-            nodes.append(n("Mul", [weight, f"{layer}_scale"], [f"{layer}_dq"]))
-            weight = f"{layer}_dq"
-        nodes.append(n("Gemm", [h, weight], [f"{layer}_out"], transB=1))
-        if i < len(layers) - 1:
-            nodes.append(n("Relu", [f"{layer}_out"], [f"{layer}_act"]))
-            h = f"{layer}_act"
-        else:
-            h = f"{layer}_out"
+
+    def mlp(h: str, first: int, count: int) -> str:
+        """Bias-free ReLU layers ``first .. first + count - 1`` of the tensor table on ``h``; the last is linear."""
+        for k in range(count):
+            i = first + k
+            layer = names[i]
+            weight = f"{layer}_f"
+            nodes.append(n("Cast", [layer], [weight], to=TensorProto.FLOAT))
+            if model.mlp_dtype == fmt.DTYPE_INT8:  # this layer's rows of the scale column
+                rows = model.scale_rows(i)
+                const(f"rows_from_{layer}", np.array([rows.start], np.int64))
+                const(f"rows_to_{layer}", np.array([rows.stop], np.int64))
+                nodes.append(n("Slice", ["layer_scales", f"rows_from_{layer}", f"rows_to_{layer}", "ax0"],
+                               [f"{layer}_scale"]))
+                nodes.append(n("Mul", [weight, f"{layer}_scale"], [f"{layer}_dq"]))
+                weight = f"{layer}_dq"
+            nodes.append(n("Gemm", [h, weight], [f"{layer}_out"], transB=1))
+            if k < count - 1:
+                nodes.append(n("Relu", [f"{layer}_out"], [f"{layer}_act"]))
+                h = f"{layer}_act"
+            else:
+                h = f"{layer}_out"
+        return h
+
+    def decode_normal(p: str, ns: str, out: str) -> None:
+        """§7.4: the linearised sigmoid ``ns`` (N, 3) -> unit normal ``out``."""
+        nodes.extend([
+            n("Sub", [ns, "half"], [p + "nc"]),
+            n("Mul", [p + "nc", "normal_scale"], [p + "nl"]),
+            n("Add", [p + "nl", "half"], [p + "n01_raw"]),
+            n("Clip", [p + "n01_raw", "zero", "one"], [p + "n01"]),
+            n("Mul", [p + "n01", "two"], [p + "n2"]),
+            n("Sub", [p + "n2", "one"], [p + "nv"]),
+            n("Mul", [p + "nv", p + "nv"], [p + "nsq"]),
+            n("ReduceSum", [p + "nsq", "ax1"], [p + "nsum"], keepdims=1),
+            n("Sqrt", [p + "nsum"], [p + "nlen"]),
+            n("Max", [p + "nlen", "tiny"], [p + "nlen_safe"]),
+            n("Div", [p + "nv", p + "nlen_safe"], [out]),
+        ])
+
+    feat = grid_features("", "x")
+    nodes.append(n("Reshape", [feat, "shape_features"], ["h0_in"]))      # (N, P*L*F)
+    chord_layers = model.mlp_hidden_layers + 1
+    h = mlp("h0_in", 1, chord_layers)
     nodes += [
         n("Sigmoid", [h], ["s"]),
         n("Slice", ["s", "s_vis_a", "s_vis_b", "ax1"], ["visibility"]),
         n("Slice", ["s", "s_depth_a", "s_depth_b", "ax1"], ["depth"]),
         n("Slice", ["s", "s_albedo_a", "s_albedo_b", "ax1"], ["albedo"]),
-        n("Slice", ["s", "s_normal_a", "s_normal_b", "ax1"], ["ns"]),
-        n("Sub", ["ns", "half"], ["nc"]),
-        n("Mul", ["nc", "normal_scale"], ["nl"]),
-        n("Add", ["nl", "half"], ["n01_raw"]),
-        n("Clip", ["n01_raw", "zero", "one"], ["n01"]),
-        n("Mul", ["n01", "two"], ["n2"]),
-        n("Sub", ["n2", "one"], ["nv"]),
-        n("Mul", ["nv", "nv"], ["nsq"]),
-        n("ReduceSum", ["nsq", "ax1"], ["nsum"], keepdims=1),
-        n("Sqrt", ["nsum"], ["nlen"]),
-        n("Max", ["nlen", "tiny"], ["nlen_safe"]),
-        n("Div", ["nv", "nlen_safe"], ["normal"]),
     ]
+    if not model.point_normals:
+        nodes.append(n("Slice", ["s", "s_normal_a", "s_normal_b", "ax1"], ["ns"]))
+        decode_normal("", "ns", "normal")
+    else:  # §7.5: the point-normal MLP at the predicted hit point
+        const("depth_epsilon", np.float32(model.depth_epsilon))
+        const("shape_point", np.array([-1, 1, 3], np.int64))
+        nodes += [
+            n("Mul", ["seg", "seg"], ["seg_sq"]),
+            n("ReduceSum", ["seg_sq", "ax1"], ["seg_len_sq"], keepdims=1),
+            n("Sqrt", ["seg_len_sq"], ["seg_len"]),                        # (N, 1)
+            n("Max", ["seg_len", "tiny"], ["seg_len_safe"]),
+            n("Add", ["seg_len", "depth_epsilon"], ["seg_len_eps"]),
+            n("Mul", ["depth", "seg_len_eps"], ["hit_dist"]),
+            n("Div", ["hit_dist", "seg_len_safe"], ["hit_frac"]),
+            n("Mul", ["seg", "hit_frac"], ["hit_offs"]),
+            n("Add", ["entry", "hit_offs"], ["hit"]),                      # (N, 3) world space
+            n("Sub", ["hit", "norm_min"], ["hit_shift"]),
+            n("Div", ["hit_shift", "norm_extent"], ["hit_raw"]),
+            n("Clip", ["hit_raw", "zero", "one"], ["hit_clip"]),
+            n("Reshape", ["hit_clip", "shape_point"], ["hit_x"]),          # (N, 1, 3)
+        ]
+        point_feat = grid_features("pn_", "hit_x")
+        const("shape_point_features", np.array([-1, L * F], np.int64))
+        nodes.append(n("Reshape", [point_feat, "shape_point_features"], ["pn_in"]))   # (N, L*F)
+        z = mlp("pn_in", 1 + chord_layers, len(model.normal_layer_shapes()))
+        nodes.append(n("Sigmoid", [z], ["pn_s"]))
+        decode_normal("pn_", "pn_s", "normal")
     weights = [_external(name, t.rows, t.cols, t.offset, t.dtype) for name, t in zip(names, model.tensors)]
     f32 = TensorProto.FLOAT
     graph = helper.make_graph(

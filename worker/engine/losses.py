@@ -25,3 +25,10 @@ def segment_losses(logits: torch.Tensor, vis: torch.Tensor, depth: torch.Tensor,
     a = s[:, ALBEDO]
     l_albedo = ((a - albedo) ** 2 / (a.detach() ** 2 + 0.01)).mean(dim=1) * mask
     return {"visibility": l_vis, "depth": l_depth, "normal": l_normal, "albedo": l_albedo}
+
+
+def point_normal_loss(normal_logits: torch.Tensor, normal01: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
+    """Per-sample L1 of the point-normal head on the linearised sigmoid, masked where the chord misses: the
+    chord head's normal loss, on the head that sees only the hit point."""
+    n_pred = (torch.sigmoid(normal_logits.float()) - 0.5) * NORMAL_SCALE + 0.5
+    return (n_pred - normal01).abs().mean(dim=1) * vis

@@ -133,14 +133,24 @@ class NeuralBVHModel(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(dims[i], dims[i + 1], bias=False) for i in range(len(dims) - 1))
         for layer in self.layers:
             nn.init.kaiming_uniform_(layer.weight, nonlinearity="relu")
+        self.normal_layers = nn.ModuleList()
+        if config.point_normals:
+            nd = [self.grid.output_width] + [config.point_normal_width] * config.point_normal_layers + [3]
+            self.normal_layers.extend(nn.Linear(nd[i], nd[i + 1], bias=False) for i in range(len(nd) - 1))
+            for layer in self.normal_layers:
+                nn.init.kaiming_uniform_(layer.weight, nonlinearity="relu")
 
     def encode(self, entry: torch.Tensor, exit_: torch.Tensor) -> torch.Tensor:
         points = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]   # (B, P, 3)
         x = (points - self.norm_min) / self.norm_extent
         return self.grid(x.reshape(-1, 3)).reshape(entry.shape[0], -1)
 
-    def layer_weight(self, i: int) -> torch.Tensor:
-        w = self.layers[i].weight
+    def all_layers(self) -> list[nn.Linear]:
+        """The layers in bundle order: the chord network's, then the point-normal MLP's."""
+        return list(self.layers) + list(self.normal_layers)
+
+    def layer_weight(self, i: int, layers: nn.ModuleList | None = None) -> torch.Tensor:
+        w = (self.layers if layers is None else layers)[i].weight
         return qz.fake_quantize_rows(w) if self.fake_quantize_mlp else w
 
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
@@ -148,6 +158,14 @@ class NeuralBVHModel(nn.Module):
         for i in range(last):
             h = torch.relu(torch.nn.functional.linear(h, self.layer_weight(i)))
         return torch.nn.functional.linear(h, self.layer_weight(last))
+
+    def point_normal_logits(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, 3) normal logits of the point-normal MLP at world-space points (``ModelConfig.point_normals``)."""
+        h = self.grid(((points - self.norm_min) / self.norm_extent).clamp(0.0, 1.0))
+        last = len(self.normal_layers) - 1
+        for i in range(last):
+            h = torch.relu(torch.nn.functional.linear(h, self.layer_weight(i, self.normal_layers)))
+        return torch.nn.functional.linear(h, self.layer_weight(last, self.normal_layers))
 
     def set_quantization_aware(self, on: bool) -> None:
         """Switch fake quantization on for the parts the configuration stores as int8."""
@@ -172,7 +190,8 @@ class NeuralBVHModel(nn.Module):
         """The weights as a bundle stores them, in its tensor-table order: grid table (entries, F), each layer
         (out, in), each fp16 or int8 per the configuration; then the float32 scales of the int8 ones (grid
         (levels, F), then each layer's (out, 1))."""
-        table, layers = self.grid.table.detach().cpu(), [layer.weight.detach().cpu() for layer in self.layers]
+        table = self.grid.table.detach().cpu()
+        layers = [layer.weight.detach().cpu() for layer in self.all_layers()]
         scales: list[np.ndarray] = []
         if self.config.grid_precision == "int8":
             grid, grid_scale = qz.int8_grid(table, self.grid.entries)
@@ -195,7 +214,7 @@ class NeuralBVHModel(nn.Module):
     def load_stored(self, tensors: list[np.ndarray]) -> None:
         """Load weights in :meth:`stored_tensors`'s layout, dequantized (round-trip tests; evaluating exactly
         what was exported)."""
-        count = len(self.layers) + 1
+        count = len(self.all_layers()) + 1
         scales = iter(tensors[count:])
         with torch.no_grad():
             grid = tensors[0].astype(np.float32)
@@ -204,7 +223,7 @@ class NeuralBVHModel(nn.Module):
             self.grid.table.copy_(torch.from_numpy(grid))
             row_scales = next(scales) if tensors[1].dtype == np.int8 else None
             start = 0
-            for layer, w in zip(self.layers, tensors[1:count]):
+            for layer, w in zip(self.all_layers(), tensors[1:count]):
                 value = w.astype(np.float32)
                 if row_scales is not None:
                     value = value * row_scales[start:start + len(w)]

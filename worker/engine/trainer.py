@@ -13,7 +13,7 @@ from nbvh.worker.assets.scene import TriangleScene
 from nbvh.worker.bvh import FullBVH
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.cut import CutState, split_schedule
-from nbvh.worker.engine.losses import segment_losses
+from nbvh.worker.engine.losses import point_normal_loss, segment_losses
 from nbvh.worker.engine.model import NeuralBVHModel
 from nbvh.worker.engine.sampling import SegmentSampler
 from nbvh.worker.oracle import EmbreeOracle
@@ -151,6 +151,12 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
         with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
             logits = model(t["entry"], t["exit"])
         losses = segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
+        if config.model.point_normals:  # the true hit point: (t_hit - t_enter) = depth * (length + eps)
+            chord = t["exit"] - t["entry"]
+            length = chord.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            hit = t["entry"] + chord * (t["depth"][:, None] * (length + depth_eps) / length)
+            # The chord's normal head is not used then; its loss would only take capacity from the others.
+            losses["normal"] = point_normal_loss(model.point_normal_logits(hit), t["normal01"], t["visibility"])
         per_sample = sum(losses.values())
         total = per_sample.mean()
         optimizer.zero_grad(set_to_none=True)

@@ -130,6 +130,13 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
         fail(Status::corrupt, "MODL: constant albedo is not in [0, 1]");
     m.has_constant_albedo = true;
   }
+  constexpr std::uint32_t kFlagPointNormals = 2;  // 1.2: offsets 104 and 108 then hold the point MLP's shape
+  if (u[12] & kFlagPointNormals) {
+    m.has_point_normals = true;
+    m.point_normal_width = load<std::uint32_t>(data + 104);
+    m.point_normal_layers = load<std::uint32_t>(data + 108);
+  }
+  const std::uint64_t point_tensors = m.has_point_normals ? std::uint64_t(m.point_normal_layers) + 1 : 0;
 
   const double scale = m.per_level_scale;
   bool norm_ok = true;
@@ -158,9 +165,12 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
       {m.output_count == kOutputCount, "output_count = " + std::to_string(m.output_count) + " (this version reads 8)"},
       {1 <= m.lod_count && m.lod_count <= 16, "lod_count = " + std::to_string(m.lod_count) + " (1..16)"},
       {m.node_count >= 1, "node_count = " + std::to_string(m.node_count)},
-      {std::uint64_t(H) + 2 <= m.tensor_count && m.tensor_count <= kMaxTensors,
+      {!m.has_point_normals || (1 <= m.point_normal_width && m.point_normal_width <= 1024 &&
+                                1 <= m.point_normal_layers && m.point_normal_layers <= 13),
+       "point-normal MLP " + std::to_string(m.point_normal_layers) + " x " + std::to_string(m.point_normal_width)},
+      {std::uint64_t(H) + 2 + point_tensors <= m.tensor_count && m.tensor_count <= kMaxTensors,
        "tensor_count = " + std::to_string(m.tensor_count) + ", expected at least " +
-           std::to_string(std::uint64_t(H) + 2)},
+           std::to_string(std::uint64_t(H) + 2 + point_tensors)},
       {norm_ok, "normalisation box is empty or not finite"},
       {params_ok, "depth epsilon / normal scale invalid"},
   };
@@ -178,21 +188,22 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
     m.tensors[i] = TensorEntry{load<std::uint32_t>(e), load<std::uint32_t>(e + 4), load<std::uint32_t>(e + 8),
                                static_cast<Dtype>(dtype)};
   }
+  const std::uint32_t network = std::uint32_t(H + 2 + point_tensors);
   {
     const auto grid = m.tensors[0].dtype, layer = m.tensors[1].dtype;
     bool alike = true;
-    for (std::uint32_t i = 1; i < H + 2; ++i) alike = alike && m.tensors[i].dtype == layer;
-    auto network = [](Dtype d) { return d == Dtype::fp16 || d == Dtype::int8; };
-    if (!network(grid) || !network(layer) || !alike) {
+    for (std::uint32_t i = 1; i < network; ++i) alike = alike && m.tensors[i].dtype == layer;
+    auto storable = [](Dtype d) { return d == Dtype::fp16 || d == Dtype::int8; };
+    if (!storable(grid) || !storable(layer) || !alike) {
       std::string got;
-      for (std::uint32_t i = 0; i < H + 2; ++i)
+      for (std::uint32_t i = 0; i < network; ++i)
         got += std::string(i ? ", " : "") + dtype_name(std::uint32_t(m.tensors[i].dtype));
       fail(Status::unsupported, "MODL: the grid table and the layers must each be fp16 or int8, the layers all "
                                 "alike (got " + got + ")");
     }
     m.grid_dtype = grid;
     m.mlp_dtype = layer;
-    const std::uint64_t expected = std::uint64_t(H) + 2 + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? 1 : 0);
+    const std::uint64_t expected = std::uint64_t(network) + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? 1 : 0);
     if (m.tensor_count != expected)
       fail(Status::corrupt, "MODL: tensor_count = " + std::to_string(m.tensor_count) + ", expected " +
                                 std::to_string(expected) + " for grid " + dtype_name(std::uint32_t(grid)) +
@@ -232,10 +243,18 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
     in = m.mlp_width;
   }
   shapes.push_back({m.output_count, in, m.mlp_dtype});
+  if (m.has_point_normals) {  // grid features of one point -> W_n x K -> 3
+    std::uint64_t pin = std::uint64_t(m.levels) * m.features_per_level;
+    for (std::uint32_t i = 0; i < m.point_normal_layers; ++i) {
+      shapes.push_back({m.point_normal_width, pin, m.mlp_dtype});
+      pin = m.point_normal_width;
+    }
+    shapes.push_back({3, pin, m.mlp_dtype});
+  }
   if (m.grid_dtype == Dtype::int8) shapes.push_back({m.levels, m.features_per_level, Dtype::fp32});
   if (m.mlp_dtype == Dtype::int8) {
     std::uint64_t rows = 0;
-    for (std::uint32_t i = 1; i < H + 2; ++i) rows += shapes[i].rows;
+    for (std::uint32_t i = 1; i < network; ++i) rows += shapes[i].rows;
     shapes.push_back({rows, 1, Dtype::fp32});
   }
   for (std::uint32_t i = 0; i < m.tensor_count; ++i) {

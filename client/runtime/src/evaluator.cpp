@@ -56,6 +56,11 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
     m.norm_extent[k] = h.norm_max[k] - h.norm_min[k];  // float32 subtraction, as the graph's constant
   }
   m.normal_scale = h.normal_scale;
+  m.depth_epsilon = h.depth_epsilon;
+  m.point_normals = h.has_point_normals;
+  m.normal_first = int(h.mlp_hidden_layers) + 2;
+  m.normal_count = h.has_point_normals ? int(h.point_normal_layers) + 1 : 0;
+  m.normal_width = h.has_point_normals ? int(h.point_normal_width) : 0;
   m.hash_mask = (1u << h.log2_table_size) - 1u;
   for (int l = 0; l < m.levels; ++l) {
     const GridLevel& g = h.grid[l];
@@ -118,7 +123,7 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
 
 void Evaluator::init_scratch(EvalScratch& s) const {
   const std::size_t widest = std::max<std::size_t>({std::size_t(model_.input_width), std::size_t(model_.width),
-                                                    std::size_t(kOutputCount)});
+                                                    std::size_t(model_.normal_width), std::size_t(kOutputCount)});
   s.act_a.resize(widest * kLanes);
   s.act_b.resize(widest * kLanes);
   s.rows.resize(fp32_mode_ ? 1 : 4 * max_in_);

@@ -36,6 +36,10 @@ struct KernelModel {
   float along[64];  ///< float32(k / (P - 1)), as np.linspace(0, 1, P, dtype=float32)
   float norm_min[3], norm_extent[3];
   float normal_scale;
+  float depth_epsilon;
+  bool point_normals;        ///< §7.5: the normal comes from the point MLP at the decoded hit point
+  int normal_first, normal_count;  ///< its tensors (first index, layer count)
+  int normal_width;
   std::uint32_t hash_mask;
   struct Level {
     std::int64_t resolution;

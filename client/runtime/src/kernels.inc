@@ -170,6 +170,22 @@ static void encode_level(const KernelModel& m, int level, const float* const q[3
   }
 }
 
+// Every level's features of one point per lane (q: [axis][lane], in [0, 1]) into act[l*F + j][lane].
+template <int G>
+static void encode_point(const KernelModel& m, const float* const q[3], int lanes, float* act) {
+  const int L = m.levels, F = m.features;
+  for (int l = 0; l < L; ++l) {
+    float* out = act + std::size_t(l * F) * kLanes;
+    switch (F) {
+      case 1: encode_level<G, 1>(m, l, q, lanes, out); break;
+      case 2: encode_level<G, 2>(m, l, q, lanes, out); break;
+      case 4: encode_level<G, 4>(m, l, q, lanes, out); break;
+      case 8: encode_level<G, 8>(m, l, q, lanes, out); break;
+      default: encode_level<G, 0>(m, l, q, lanes, out); break;
+    }
+  }
+}
+
 // §7.1-7.3 input vector of `lanes` chords into act[(k*L + l)*F + j][lane].
 template <int G>
 static void encode(const KernelModel& m, const float* lane_in, int lanes, float* act) {
@@ -190,16 +206,7 @@ static void encode(const KernelModel& m, const float* lane_in, int lanes, float*
         q[axis][b] = v >= 0.0f ? v : 0.0f;
       }
     }
-    for (int l = 0; l < L; ++l) {
-      float* out = act + std::size_t((k * L + l) * F) * kLanes;
-      switch (F) {
-        case 1: encode_level<G, 1>(m, l, qs, lanes, out); break;
-        case 2: encode_level<G, 2>(m, l, qs, lanes, out); break;
-        case 4: encode_level<G, 4>(m, l, qs, lanes, out); break;
-        case 8: encode_level<G, 8>(m, l, qs, lanes, out); break;
-        default: encode_level<G, 0>(m, l, qs, lanes, out); break;
-      }
-    }
+    encode_point<G>(m, qs, lanes, act + std::size_t(k * L * F) * kLanes);
   }
 }
 
@@ -294,22 +301,56 @@ static void evaluate_block(const KernelModel& m, const float* entry, const float
     for (int l = 0; l < lanes; ++l) sg[c][l] = 1.0f / (1.0f + std::exp(-a[c * kLanes + l]));
   BlockOutput& o = s.out;
   const float scale = m.normal_scale;
+  // §7.4's normal decoding of three sigmoid outputs (rows k of `s3`, [row][lane]) into o.normal.
+  auto decode_normal = [&](const float* s3) {
+    for (int l = 0; l < lanes; ++l) {
+      float v[3];
+      for (int k = 0; k < 3; ++k) {
+        float t = (s3[k * kLanes + l] - 0.5f) * scale + 0.5f;
+        t = t < 0.0f ? 0.0f : (t > 1.0f ? 1.0f : t);
+        v[k] = t * 2.0f - 1.0f;
+      }
+      const float len = std::sqrt((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]);
+      const float d = len > 1e-12f ? len : 1e-12f;
+      for (int k = 0; k < 3; ++k) o.normal[k][l] = v[k] / d;
+    }
+  };
   for (int l = 0; l < lanes; ++l) {
     o.visibility[l] = sg[0][l];
     o.depth[l] = sg[1][l];
-    float v[3];
-    for (int k = 0; k < 3; ++k) {
-      float t = (sg[2 + k][l] - 0.5f) * scale + 0.5f;
-      t = t < 0.0f ? 0.0f : (t > 1.0f ? 1.0f : t);
-      v[k] = t * 2.0f - 1.0f;
-    }
-    const float len = std::sqrt((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]);
-    const float d = len > 1e-12f ? len : 1e-12f;
-    for (int k = 0; k < 3; ++k) {
-      o.normal[k][l] = v[k] / d;
-      o.albedo[k][l] = sg[5 + k][l];
+    for (int k = 0; k < 3; ++k) o.albedo[k][l] = sg[5 + k][l];
+  }
+  if (!m.point_normals) {
+    decode_normal(&sg[2][0]);
+    return;
+  }
+  // §7.5: the point MLP at the hit point the decoded depth gives, operation by operation as the graph:
+  // hit = entry + seg * ((depth * (|seg| + eps)) / max(|seg|, 1e-12)), then clip((hit - min) / extent, 0, 1).
+  alignas(64) float q[3][kLanes];
+  const float* const qs[3] = {q[0], q[1], q[2]};
+  for (int l = 0; l < lanes; ++l) {
+    const float sx = lane_in[3 * kLanes + l], sy = lane_in[4 * kLanes + l], sz = lane_in[5 * kLanes + l];
+    const float len = std::sqrt((sx * sx + sy * sy) + sz * sz);
+    const float safe = len > 1e-12f ? len : 1e-12f;
+    const float frac = (sg[1][l] * (len + m.depth_epsilon)) / safe;
+    const float seg[3] = {sx, sy, sz};
+    for (int axis = 0; axis < 3; ++axis) {
+      const float p = lane_in[axis * kLanes + l] + seg[axis] * frac;
+      float v = (p - m.norm_min[axis]) / m.norm_extent[axis];
+      v = v < 0.0f ? 0.0f : v;
+      v = v > 1.0f ? 1.0f : v;
+      q[axis][l] = v >= 0.0f ? v : 0.0f;
     }
   }
+  encode_point<G>(m, qs, lanes, a);
+  for (int i = 0; i < m.normal_count; ++i) {
+    dense_layer<Half>(m, m.normal_first + i, a, b, groups, i < m.normal_count - 1, s.rows.data());
+    std::swap(a, b);
+  }
+  float s3[3 * kLanes];
+  for (int k = 0; k < 3; ++k)
+    for (int l = 0; l < lanes; ++l) s3[k * kLanes + l] = 1.0f / (1.0f + std::exp(-a[k * kLanes + l]));
+  decode_normal(s3);
 }
 
 // The kernel for a weight layout: MLP rows fp16 / int8 converted per block, or the owned fp32 copies; grid fp16,

@@ -333,10 +333,31 @@ TEST(Reader, ConstantAlbedo) {
   }
   // Unknown flag bits are ignored (1.x readers), and without bit 0 the words mean nothing.
   const auto other = edited([&](auto& f) {
-    poke<std::uint32_t>(f, modl(f) + kFlags, 6);
+    poke<std::uint32_t>(f, modl(f) + kFlags, 12);
     poke<float>(f, modl(f) + kAlbedo, 7.0f);
   });
   EXPECT_EQ(decode_status(other), Status::ok);
+}
+
+TEST(Reader, PointNormalFlag) {
+  // Format 1.2: flag bit 1 declares a point-normal MLP whose shape is at offsets 104 / 108 and whose layers
+  // follow the chord network's: without them the tensor count is short.
+  constexpr std::uint64_t kFlags = 48, kWidth = 104, kLayers = 108;
+  const auto bad_shape = edited([&](auto& f) {
+    poke<std::uint32_t>(f, modl(f) + kFlags, 2);
+    poke<std::uint32_t>(f, modl(f) + kWidth, 0);
+    poke<std::uint32_t>(f, modl(f) + kLayers, 2);
+  });
+  EXPECT_REFUSED(bad_shape, Status::corrupt, "point-normal MLP 2 x 0");
+  const auto missing = edited([&](auto& f) {
+    poke<std::uint32_t>(f, modl(f) + kFlags, 2);
+    poke<std::uint32_t>(f, modl(f) + kWidth, 4);
+    poke<std::uint32_t>(f, modl(f) + kLayers, 1);
+  });
+  EXPECT_REFUSED(missing, Status::corrupt, "tensor_count = 3, expected at least 5");
+  // Without the flag the two words are reserved and ignored.
+  const auto reserved = edited([&](auto& f) { poke<std::uint32_t>(f, modl(f) + kWidth, 7); });
+  EXPECT_EQ(decode_status(reserved), Status::ok);
 }
 
 TEST(Reader, ModelTables) {

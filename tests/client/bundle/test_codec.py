@@ -892,3 +892,47 @@ def test_int8_scale_tensor_with_the_wrong_shape_or_dtype(tmp_path, parts):
             "MODL: tensor 4 is 16x1 fp16, expected 16x1 fp32")
     rejects(Blob(data).set_modl(tensor_count=4).fix().bytes(), "corrupt",
             "MODL: tensor_count = 4, expected 5 for grid int8 and layers int8")
+
+
+# --- format 1.2: the point-normal MLP ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("int8", [False, True])
+def test_point_normal_mlp_round_trips_at_its_documented_offsets(tmp_path, parts, int8):
+    h = parts.header
+    h.point_normal_width, h.point_normal_layers = 6, 2
+    h, tensors = _int8_parts(parts, grid=int8, mlp=int8) if int8 else (h, None)
+    if tensors is None:
+        h.tensors, _ = weight_layout(h.expected_tensor_specs())
+        rng = np.random.default_rng(5)
+        tensors = [rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in h.tensors]
+    # grid, layer0 (8 x 12), layer1 (8 x 8); then normal layers 6 x 4 (L*F = 4), 6 x 6, 3 x 6; then scales.
+    assert [(t.rows, t.cols) for t in h.tensors[:6]] == [(128, 2), (8, 12), (8, 8), (6, 4), (6, 6), (3, 6)]
+    write_bundle(tmp_path / "p.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
+    data = (tmp_path / "p.nbvh").read_bytes()
+    b = read_bundle(tmp_path / "p.nbvh")
+    assert b.manifest.format_minor == 2 and b.model.point_normals
+    assert (b.model.point_normal_width, b.model.point_normal_layers) == (6, 2)
+    modl = Blob(data).data("MODL")
+    assert struct.unpack_from("<I", modl, 48)[0] & fmt.MODEL_FLAG_POINT_NORMALS
+    assert struct.unpack_from("<II", modl, 104) == (6, 2)
+    names = b.model.tensor_names()
+    assert names[3:6] == ["normal_layer0", "normal_layer1", "normal_layer2"]
+    if int8:  # one scale column for all five layers: 8 + 8 + 6 + 6 + 3 rows
+        assert names[6:] == ["grid_table_scale", "layer_scales"] and b.tensor(7).shape == (31, 1)
+        np.testing.assert_array_equal(b.dequantized(5), tensors[5].astype(np.float32) * tensors[7][28:31])
+    for i, t in enumerate(tensors):
+        np.testing.assert_array_equal(b.tensor(i), t)
+
+
+@pytest.mark.parametrize("width,layers,match", [(0, 2, "point-normal MLP 2 x 0"), (8, 0, "point-normal MLP 0 x 8"),
+                                                (2000, 1, "point-normal MLP 1 x 2000")])
+def test_point_normal_mlp_shape_out_of_range(bundle_bytes, width, layers, match):
+    blob = Blob(bundle_bytes).set_modl(flags=fmt.MODEL_FLAG_POINT_NORMALS)
+    struct.pack_into("<II", blob.b, blob.entry("MODL", "offset") + 104, width, layers)
+    rejects(blob.fix().bytes(), "corrupt", "MODL: invalid " + match)
+
+
+def test_point_normal_flag_without_its_tensors(bundle_bytes):
+    blob = Blob(bundle_bytes).set_modl(flags=fmt.MODEL_FLAG_POINT_NORMALS)
+    struct.pack_into("<II", blob.b, blob.entry("MODL", "offset") + 104, 4, 1)
+    rejects(blob.fix().bytes(), "corrupt", "MODL: invalid tensor_count = 3, expected at least 5")

@@ -36,7 +36,8 @@ def _meshes(folder: Path) -> dict[str, tuple[Path, dict]]:
     torus = trimesh.creation.torus(1.0, 0.35)
     out = {}
     for name, mesh, overrides in (("sphere", sphere, {}), ("shapes", shapes, {"lods": 2}),
-                                  ("capsule", capsule, {"points": 4}), ("torus_int8", torus, {"int8": True})):
+                                  ("capsule", capsule, {"points": 4, "point_normals": True}),
+                                  ("torus_int8", torus, {"int8": True, "point_normals": True})):
         path = folder / f"{name}.ply"
         mesh.export(path)
         out[name] = (path, overrides)
@@ -53,8 +54,10 @@ def _train(asset: Path, out: Path, overrides: dict) -> None:
         config.cut.lods = overrides["lods"]
     if "points" in overrides:
         config.model.points_per_segment = overrides["points"]
-    if overrides.get("int8"):  # format 1.2: int8 grid and layers with their scales
-        config.model.grid_precision = config.model.mlp_precision = "int8"
+    # Format 1.2, explicitly (the tiny preset is fp16 with chord normals): int8 grid and layers with their scales,
+    # and the normal from the point MLP at the hit point.
+    config.model.grid_precision = config.model.mlp_precision = "int8" if overrides.get("int8") else "fp16"
+    config.model.point_normals = bool(overrides.get("point_normals"))
     compress_asset(asset, out, config)
 
 

@@ -17,7 +17,9 @@ def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeade
                          config.points_per_segment, config.mlp.width, config.mlp.hidden_layers, 8, 1, 1,
                          np.asarray(lo, np.float32), np.asarray(hi, np.float32), 1e-3, NORMAL_SCALE, 0.2,
                          grid_dtype=DTYPE_OF_PRECISION[config.grid_precision],
-                         mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision])
+                         mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision],
+                         point_normal_width=config.point_normal_width if config.point_normals else 0,
+                         point_normal_layers=config.point_normal_layers if config.point_normals else 0)
     header.tensors, _ = weight_layout(header.expected_tensor_specs())
     assert [(t.rows, t.cols) for t in header.tensors] == [t.shape for t in model.stored_tensors()]
     return header
@@ -30,7 +32,10 @@ def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeade
     ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), grid_precision="int8"),
     ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
                 points_per_segment=4, grid_precision="int8", mlp_precision="int8"),
-], ids=["small", "paper-like", "small-int8-grid", "paper-like-int8"])
+    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), point_normals=True),
+    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
+                grid_precision="int8", mlp_precision="int8", point_normals=True, point_normal_layers=1),
+], ids=["small", "paper-like", "small-int8-grid", "paper-like-int8", "small-point-normals", "int8-point-normals"])
 def exported(request):
     config = request.param
     torch.manual_seed(0)
@@ -80,6 +85,15 @@ def test_onnxruntime_reproduces_pytorch(exported):
         # The fake-quantized forward pass is the stored network (fp16 layers round the same either way).
         np.testing.assert_allclose(ort_out[name].reshape(seen[name].shape), seen[name].numpy(),
                                    atol=2e-5 if model.config.mlp_precision == "int8" else 5e-3)
+    if model.config.point_normals:  # §7.5: the point MLP at the hit point the graph's own depth gives
+        with torch.no_grad():
+            seg = torch.from_numpy(exit_ - entry)
+            length = seg.norm(dim=1, keepdim=True)
+            depth = torch.from_numpy(ort_out["depth"])
+            hit = torch.from_numpy(entry) + seg * (depth * (length + header.depth_epsilon) / length.clamp_min(1e-12))
+            logits = torch.zeros(len(entry), 8)
+            logits[:, 2:5] = rounded.point_normal_logits(hit)
+            fp16["normal"] = rounded.decode(logits)["normal"]
     cos = (ort_out["normal"] * fp16["normal"].numpy()).sum(1)
     assert cos.min() > 0.9999
     assert [t.dtype for t in tensors[:header.network_tensor_count]] == (

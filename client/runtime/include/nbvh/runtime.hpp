@@ -93,15 +93,22 @@ struct ModelHeader {
   /// it instead of the network's albedo head. Raw segment evaluation still returns the network's output.
   bool has_constant_albedo = false;
   std::array<float, 3> constant_albedo{};
+  /// Format 1.2: the normal comes from a second MLP at the predicted hit point (MODL flag bit 1, §7.5) with
+  /// `point_normal_layers` hidden layers of `point_normal_width`; its layers follow the chord network's.
+  bool has_point_normals = false;
+  std::uint32_t point_normal_width = 0, point_normal_layers = 0;
   std::vector<GridLevel> grid;       ///< `levels` entries
-  /// `tensor_count` entries: grid table, layer0 .. layer{H}; then (format 1.2) the float32 scales of the int8
+  /// `tensor_count` entries: grid table, layer0 .. layer{H}, (1.2, point normals) normal_layer0 .. normal_layer{K};
+  /// then (format 1.2) the float32 scales of the int8
   /// ones: (levels x F) for an int8 grid table, then one (sum of the layers' rows x 1) column for int8 layers.
   std::vector<TensorEntry> tensors;
   Dtype grid_dtype = Dtype::fp16;  ///< fp16 or int8
   Dtype mlp_dtype = Dtype::fp16;   ///< fp16 or int8, every layer alike
 
   std::uint32_t input_width() const { return points_per_segment * levels * features_per_level; }
-  std::uint32_t network_tensor_count() const { return mlp_hidden_layers + 2; }
+  std::uint32_t network_tensor_count() const {
+    return mlp_hidden_layers + 2 + (has_point_normals ? point_normal_layers + 1 : 0);
+  }
   /// Index of the scale tensor of network tensor `i` (0 grid, 1.. layers); -1 when that one is fp16. Layer i's
   /// scales start at row `scale_row(i)` of its (shared) scale column.
   int scale_index(std::uint32_t i) const {
