@@ -8,7 +8,11 @@ Variants (each in its own process, since OpenMP's wait policy is fixed when torc
   reference      PyTorch hash encoding, numpy sampler, OpenMP spinning
   before         fused hash encoding, numpy sampler, OpenMP spinning (the engine before the native sampler)
   native-spin    fused hash encoding, native sampler, OpenMP spinning
-  native         fused hash encoding, native sampler, OpenMP passive (the default)
+  native         fused hash encoding, native sampler, OpenMP passive (the default kernels)
+  int8-qat       native, with int8 weights in their quantization-aware phase (fake quantization each step)
+  int8-qat-points  int8-qat with the point-normal MLP (the fast preset's model in its last steps)
+The first four train fp16 weights with the chord network's normals (the model before format 1.2), so their
+figures compare with earlier runs.
 The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
 table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json and a stacked
 bar chart of the phases, bench/results/train_throughput.png.
@@ -25,11 +29,16 @@ import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+FP16_CHORD = {"grid_precision": "fp16", "mlp_precision": "fp16", "point_normals": False}
+INT8 = {"grid_precision": "int8", "mlp_precision": "int8", "point_normals": False}
 VARIANTS = {
-    "reference": {"fused_grid": False, "native_sampler": False, "omp": "ACTIVE"},
-    "before": {"fused_grid": True, "native_sampler": False, "omp": "ACTIVE"},
-    "native-spin": {"fused_grid": True, "native_sampler": True, "omp": "ACTIVE"},
-    "native": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE"},
+    "reference": {"fused_grid": False, "native_sampler": False, "omp": "ACTIVE", "model": FP16_CHORD},
+    "before": {"fused_grid": True, "native_sampler": False, "omp": "ACTIVE", "model": FP16_CHORD},
+    "native-spin": {"fused_grid": True, "native_sampler": True, "omp": "ACTIVE", "model": FP16_CHORD},
+    "native": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE", "model": FP16_CHORD},
+    "int8-qat": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE", "model": INT8, "qat": True},
+    "int8-qat-points": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE",
+                        "model": {**INT8, "point_normals": True}, "qat": True},
 }
 
 
@@ -42,13 +51,14 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     from nbvh.worker.bvh import build_bvh
     from nbvh.worker.engine.config import preset
     from nbvh.worker.engine.cut import CutState
-    from nbvh.worker.engine.losses import segment_losses
     from nbvh.worker.engine.model import NeuralBVHModel
     from nbvh.worker.engine.sampling import SegmentSampler
-    from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box, survival_probabilities
+    from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box, step_losses, survival_probabilities
     from nbvh.worker.oracle import EmbreeOracle
 
     config = preset(preset_name)
+    for name, value in variant["model"].items():
+        setattr(config.model, name, value)
     tc = config.train
     scene = load_asset(asset).scene
     bvh = build_bvh(scene.positions, scene.triangles)
@@ -62,6 +72,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     norm_min, norm_max, diag = normalization_box(scene)
     model = NeuralBVHModel(config.model, norm_min, norm_max)
     model.grid.use_fused = model.grid.use_fused and variant["fused_grid"]
+    model.set_quantization_aware(variant.get("qat", False))
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
     sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, DEPTH_EPSILON * diag, 1,
                              native=variant["native_sampler"])
@@ -77,8 +88,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         t2 = time.perf_counter()
         t = {k: torch.from_numpy(getattr(batch, k)) for k in ("entry", "exit", "visibility", "depth", "normal01",
                                                                "albedo")}
-        losses = segment_losses(model(t["entry"], t["exit"]), t["visibility"], t["depth"], t["normal01"],
-                                t["albedo"])
+        losses = step_losses(model, t, config, DEPTH_EPSILON * diag)
         per_sample = sum(losses.values())
         t3 = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)

@@ -109,6 +109,22 @@ def quantize_start_step(steps: int, split_end: int, tc: TrainConfig) -> int:
     return max(split_end, int(round(tc.quantize_start * steps)))
 
 
+def step_losses(model: NeuralBVHModel, t: dict[str, torch.Tensor], config: CompressConfig, depth_eps: float,
+                use_amp: bool = False) -> dict[str, torch.Tensor]:
+    """Per-sample losses (B,) of one batch: the recipe's four, the normal's from the point MLP at the true hit
+    point when ``config.model.point_normals`` (the chord head's normal is then not trained: it is not used)."""
+    device_type = t["entry"].device.type
+    with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
+        logits = model(t["entry"], t["exit"])
+    losses = segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
+    if config.model.point_normals:  # the true hit point: (t_hit - t_enter) = depth * (length + eps)
+        chord = t["exit"] - t["entry"]
+        length = chord.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        hit = t["entry"] + chord * (t["depth"][:, None] * (length + depth_eps) / length)
+        losses["normal"] = point_normal_loss(model.point_normal_logits(hit), t["normal01"], t["visibility"])
+    return losses
+
+
 def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
                progress: Optional[ProgressCallback] = None, progress_every: int = 10,
                checkpoint: Optional[CheckpointCallback] = None, checkpoint_every: int = 250) -> TrainedModel:
@@ -148,15 +164,7 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
         batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
         t = {name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
              for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")}
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-            logits = model(t["entry"], t["exit"])
-        losses = segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
-        if config.model.point_normals:  # the true hit point: (t_hit - t_enter) = depth * (length + eps)
-            chord = t["exit"] - t["entry"]
-            length = chord.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            hit = t["entry"] + chord * (t["depth"][:, None] * (length + depth_eps) / length)
-            # The chord's normal head is not used then; its loss would only take capacity from the others.
-            losses["normal"] = point_normal_loss(model.point_normal_logits(hit), t["normal01"], t["visibility"])
+        losses = step_losses(model, t, config, depth_eps, use_amp)
         per_sample = sum(losses.values())
         total = per_sample.mean()
         optimizer.zero_grad(set_to_none=True)
