@@ -8,6 +8,9 @@ to nodes. Levels of detail cost no bytes (every node stores its coarsest LoD), s
 from __future__ import annotations
 
 import copy
+import dataclasses
+import functools
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -19,9 +22,10 @@ from nbvh.worker.engine.config import DTYPE_OF_PRECISION, CompressConfig
 
 MIN_LOG2_TABLE = 8
 MAX_LOG2_TABLE = 22
-FIXED_SECTIONS = 6144
-"""Bytes reserved for the file header, section table and alignment, MODL and ONNX (measured on a 2^14 bundle:
-363 + 624 + 4,681 B; the ONNX graph grows by about 26 B from 2^8 to 2^22)."""
+HEADER_AND_TABLE = 256
+"""The file header and the five-entry section table, aligned (docs/bundle-format.md §2)."""
+SECTION_PADDING = 4 * 63
+"""At most 63 bytes of alignment after each of the four sections that precede the last one."""
 MANIFEST_BASE = 3072
 """Bytes reserved for the manifest without its configuration JSON, source description and budget note (measured:
 2.4 kB with one LoD: heads, accuracy, quality, losses, timestamps)."""
@@ -76,14 +80,25 @@ class BudgetChoice:
 
 
 def overhead_bytes(config: CompressConfig, source_bytes: int = 0) -> int:
-    """Upper bound of everything but nodes and weights: the fixed sections, the manifest, the configuration JSON
-    it carries and ``source_bytes`` of source description (name, digest, warnings...)."""
-    return (FIXED_SECTIONS + MANIFEST_BASE + PER_LOD * max(1, config.cut.lods) + BUDGET_NOTE
-            + len(config.to_json()) + source_bytes)
+    """Upper bound of everything but nodes and weights: header and section table, MODL, the ONNX graph (built
+    and measured: its size depends on the configuration, the point-normal MLP doubles the grid's subgraph), the
+    manifest, the configuration JSON it carries and ``source_bytes`` of source description."""
+    onnx_bytes = _graph_bytes(json.dumps(dataclasses.asdict(config.model), sort_keys=True))
+    return (HEADER_AND_TABLE + SECTION_PADDING + fmt.MODEL_SECTION_SIZE + onnx_bytes + MANIFEST_BASE
+            + PER_LOD * max(1, config.cut.lods) + BUDGET_NOTE + len(config.to_json()) + source_bytes)
 
 
-def weight_bytes(config: CompressConfig) -> int:
-    """Size of the WGHT section ``config`` gives (tensors in their storage precision, scales, alignment)."""
+@functools.lru_cache(maxsize=256)
+def _graph_bytes(model_json: str) -> int:
+    """Serialized size of the ONNX graph of a model configuration (the search asks for each table size often)."""
+    from nbvh.worker.engine.export_onnx import build_graph
+
+    config = CompressConfig.from_dict({"model": json.loads(model_json)})
+    return len(build_graph(shape_header(config)).SerializeToString())
+
+
+def shape_header(config: CompressConfig) -> ModelHeader:
+    """The MODL of ``config`` (shapes, dtypes, point normals); node count and constants are placeholders."""
     g, m = config.model.grid, config.model.mlp
     shape_only = ModelHeader(
         levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
@@ -95,7 +110,13 @@ def weight_bytes(config: CompressConfig) -> int:
         mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision],
         point_normal_width=config.model.point_normal_width if config.model.point_normals else 0,
         point_normal_layers=config.model.point_normal_layers if config.model.point_normals else 0)
-    _, weights = weight_layout(shape_only.expected_tensor_specs())
+    shape_only.tensors, _ = weight_layout(shape_only.expected_tensor_specs())  # the graph names their offsets
+    return shape_only
+
+
+def weight_bytes(config: CompressConfig) -> int:
+    """Size of the WGHT section ``config`` gives (tensors in their storage precision, scales, alignment)."""
+    _, weights = weight_layout(shape_header(config).expected_tensor_specs())
     return weights
 
 

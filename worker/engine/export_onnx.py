@@ -229,10 +229,41 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
          helper.make_tensor_value_info("normal", f32, ["N", 3]),
          helper.make_tensor_value_info("albedo", f32, ["N", 3])],
         initializer=weights + consts)
+    _compact_names(graph, keep=set(INPUTS) | set(OUTPUTS) | set(names))
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="nbvh")
     proto.doc_string = ("N-BVH per-segment query. Initializers with external location 'nbvh:WGHT' live in the "
                         "bundle's WGHT section at the given byte offsets.")
     return proto
+
+
+def _short(i: int) -> str:
+    digits = "0123456789abcdefghijklmnopqrstuvwxyz"
+    out = ""
+    while True:
+        i, r = divmod(i, 36)
+        out = digits[r] + out
+        if i == 0:
+            return "_" + out
+
+
+def _compact_names(graph: onnx.GraphProto, keep: set[str]) -> None:
+    """Rename every intermediate value and inline constant to a short id: the graph is part of the bundle's bytes
+    (names were a third of its 9.3 kB with point normals). Inputs, outputs and the weight initializers, which the
+    format names, keep their names."""
+    mapping: dict[str, str] = {}
+
+    def rename(name: str) -> str:
+        if not name or name in keep:
+            return name
+        if name not in mapping:
+            mapping[name] = _short(len(mapping))
+        return mapping[name]
+
+    for init in graph.initializer:
+        init.name = rename(init.name)
+    for node in graph.node:
+        node.input[:] = [rename(x) for x in node.input]
+        node.output[:] = [rename(x) for x in node.output]
 
 
 def check_graph(proto: onnx.ModelProto, tensors: list[np.ndarray]) -> None:

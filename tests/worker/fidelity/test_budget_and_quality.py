@@ -23,8 +23,11 @@ def asset(tmp_path_factory):
 
 
 def with_precision(name: str, precision: str):
+    """The preset with fp16 weights and chord normals (the model of format 1.0) or int8 weights and point
+    normals (1.2)."""
     config = preset(name)
     config.model.grid_precision = config.model.mlp_precision = precision
+    config.model.point_normals = precision == "int8"
     return config
 
 
@@ -97,11 +100,15 @@ def test_quality_model_prefers_more_of_either():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("max_bytes,precision", [(45_000, "fp16"), (120_000, "fp16"), (700_000, "fp16"),
-                                                 (1_300_000, "fp16"), (45_000, "int8"), (700_000, "int8")])
+                                                 (1_300_000, "fp16"), (45_000, "int8"), (700_000, "int8"),
+                                                 (60_000, "int8-points"), (124_000, "int8-points")])
 def test_max_bytes_is_honoured(asset, tmp_path, max_bytes, precision):
+    """Every bundle configuration the presets use, the point-normal MLP's second grid subgraph included (its ONNX
+    graph once made a 124 kB budget come out 2,976 B over)."""
     config = preset("tiny")
     config.train.steps = 30
-    config.model.grid_precision = config.model.mlp_precision = precision
+    config.model.grid_precision = config.model.mlp_precision = precision.split("-")[0]
+    config.model.point_normals = precision.endswith("points")
     config.targets.max_bytes = max_bytes
     result = compress_asset(asset, tmp_path / "b.nbvh", config)
     size = (tmp_path / "b.nbvh").stat().st_size
@@ -112,6 +119,7 @@ def test_max_bytes_is_honoured(asset, tmp_path, max_bytes, precision):
     quality = bundle.manifest.quality
     assert quality.max_bytes == max_bytes and f"{max_bytes:,} bytes" in quality.budget
     assert bundle.model.grid_dtype == (1 if precision == "fp16" else 2)
+    assert bundle.model.point_normals == precision.endswith("points")
 
 
 @pytest.mark.slow
