@@ -101,7 +101,8 @@ def _write(folder: Path, name: str, arrays: dict[str, np.ndarray]) -> dict:
 
 def write_vectors(folder: Path, bundle_path: Path, name: str, seed: int) -> dict:
     bundle = read_bundle(bundle_path)
-    runtime = NeuralBVH(bundle, threads=2)
+    # The reference is the onnxruntime path: "auto" would pick the native library under test when it is built.
+    runtime = NeuralBVH(bundle, threads=2, backend="onnxruntime")
     rng = np.random.default_rng(seed)
     root = bundle.nodes[0]
     lo, hi = np.asarray(root["bmin"], np.float64), np.asarray(root["bmax"], np.float64)
