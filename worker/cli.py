@@ -37,6 +37,8 @@ def _add_compress_options(p: argparse.ArgumentParser) -> None:
     model = field_docs(ModelConfig)
     p.add_argument("--grid-precision", choices=PRECISIONS, help=model["grid_precision"])
     p.add_argument("--mlp-precision", choices=PRECISIONS, help=model["mlp_precision"])
+    p.add_argument("--point-normals", action=argparse.BooleanOptionalAction, default=None,
+                   help=model["point_normals"])
     p.add_argument("--threads", type=int, help=train["threads"])
     p.add_argument("--max-bytes", type=int, help=field_docs(TargetConfig)["max_bytes"])
     p.add_argument("--target-flip", type=float, help=field_docs(TargetConfig)["target_flip"])
@@ -53,6 +55,7 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
         ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
         ("train", "lr_decay_start"): args.lr_decay_start,
         ("model", "grid_precision"): args.grid_precision, ("model", "mlp_precision"): args.mlp_precision,
+        ("model", "point_normals"): args.point_normals,
         ("targets", "max_bytes"): args.max_bytes, ("targets", "target_flip"): args.target_flip,
     }
     for (path, name), value in overrides.items():
