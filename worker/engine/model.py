@@ -188,8 +188,8 @@ class NeuralBVHModel(nn.Module):
 
     def stored_tensors(self) -> list[np.ndarray]:
         """The weights as a bundle stores them, in its tensor-table order: grid table (entries, F), each layer
-        (out, in), each fp16 or int8 per the configuration; then the float32 scales of the int8 ones (grid
-        (levels, F), then each layer's (out, 1))."""
+        (out, in), the chord network's then the point-normal MLP's, each fp16 or int8 per the configuration; then
+        the float32 scales of the int8 ones (grid (levels, F), then one (sum of the layers' rows, 1) column)."""
         table = self.grid.table.detach().cpu()
         layers = [layer.weight.detach().cpu() for layer in self.all_layers()]
         scales: list[np.ndarray] = []
