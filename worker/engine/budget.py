@@ -14,11 +14,10 @@ import json
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
 
-from nbvh.client.bundle import ModelHeader, weight_layout
+from nbvh.client.bundle import weight_layout
 from nbvh.client.bundle import format as fmt
-from nbvh.worker.engine.config import DTYPE_OF_PRECISION, CompressConfig
+from nbvh.worker.engine.config import CompressConfig, bundle_model_header
 
 MIN_LOG2_TABLE = 8
 MAX_LOG2_TABLE = 22
@@ -94,29 +93,12 @@ def _graph_bytes(model_json: str) -> int:
     from nbvh.worker.engine.export_onnx import build_graph
 
     config = CompressConfig.from_dict({"model": json.loads(model_json)})
-    return len(build_graph(shape_header(config)).SerializeToString())
-
-
-def shape_header(config: CompressConfig) -> ModelHeader:
-    """The MODL of ``config`` (shapes, dtypes, point normals); node count and constants are placeholders."""
-    g, m = config.model.grid, config.model.mlp
-    shape_only = ModelHeader(
-        levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
-        base_resolution=g.base_resolution, per_level_scale=g.per_level_scale,
-        points_per_segment=config.model.points_per_segment, mlp_width=m.width, mlp_hidden_layers=m.hidden_layers,
-        output_count=8, lod_count=1, node_count=1, norm_min=np.zeros(3, np.float32),
-        norm_max=np.ones(3, np.float32), depth_epsilon=1.0, normal_scale=1.0, self_hit_guard=0.0,
-        grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
-        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision],
-        point_normal_width=config.model.point_normal_width if config.model.point_normals else 0,
-        point_normal_layers=config.model.point_normal_layers if config.model.point_normals else 0)
-    shape_only.tensors, _ = weight_layout(shape_only.expected_tensor_specs())  # the graph names their offsets
-    return shape_only
+    return len(build_graph(bundle_model_header(config.model)).SerializeToString())
 
 
 def weight_bytes(config: CompressConfig) -> int:
     """Size of the WGHT section ``config`` gives (tensors in their storage precision, scales, alignment)."""
-    _, weights = weight_layout(shape_header(config).expected_tensor_specs())
+    _, weights = weight_layout(bundle_model_header(config.model).expected_tensor_specs())
     return weights
 
 

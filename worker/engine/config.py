@@ -7,6 +7,9 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
+from nbvh.client.bundle import ModelHeader, weight_layout
 from nbvh.client.bundle import format as fmt
 
 
@@ -66,6 +69,26 @@ class ModelConfig:
 DTYPE_OF_PRECISION = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}
 """Bundle dtype code of every storage precision of :attr:`ModelConfig.grid_precision` / ``mlp_precision``."""
 PRECISIONS = tuple(DTYPE_OF_PRECISION)
+
+
+def bundle_model_header(model: ModelConfig, **constants: Any) -> ModelHeader:
+    """The MODL section ``model`` implies (shapes, dtypes, point normals) with its tensor table laid out;
+    ``constants`` give the trained values (lod_count, node_count, norm_min/max, depth_epsilon, normal_scale,
+    self_hit_guard, constant_albedo), placeholders otherwise (enough for sizes: the budget's use)."""
+    g, m = model.grid, model.mlp
+    fields: dict[str, Any] = dict(
+        output_count=8, lod_count=1, node_count=1, norm_min=np.zeros(3, np.float32),
+        norm_max=np.ones(3, np.float32), depth_epsilon=1.0, normal_scale=1.0, self_hit_guard=0.0)
+    fields.update(constants)
+    header = ModelHeader(
+        levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
+        base_resolution=g.base_resolution, per_level_scale=g.per_level_scale,
+        points_per_segment=model.points_per_segment, mlp_width=m.width, mlp_hidden_layers=m.hidden_layers,
+        grid_dtype=DTYPE_OF_PRECISION[model.grid_precision], mlp_dtype=DTYPE_OF_PRECISION[model.mlp_precision],
+        point_normal_width=model.point_normal_width if model.point_normals else 0,
+        point_normal_layers=model.point_normal_layers if model.point_normals else 0, **fields)
+    header.tensors, _ = weight_layout(header.expected_tensor_specs())
+    return header
 
 
 @dataclass

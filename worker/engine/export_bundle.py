@@ -6,9 +6,9 @@ import os
 
 import numpy as np
 
-from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
+from nbvh.client.bundle import ModelHeader, write_bundle
 from nbvh.proto.manifest import Accuracy, BundleManifest, LodCut, OutputHead, Quality
-from nbvh.worker.engine.config import DTYPE_OF_PRECISION, CompressConfig
+from nbvh.worker.engine.config import CompressConfig, bundle_model_header
 from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph
 from nbvh.worker.engine.model import NORMAL_SCALE, OUTPUTS
 from nbvh.worker.engine.trainer import TrainedModel
@@ -28,19 +28,11 @@ HEADS = [
 def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHeader, list[np.ndarray]]:
     tensors = trained.model.stored_tensors()
     tree, _ = trained.cut.tree()
-    g, m = config.model.grid, config.model.mlp
-    header = ModelHeader(
-        levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
-        base_resolution=g.base_resolution, per_level_scale=g.per_level_scale,
-        points_per_segment=config.model.points_per_segment, mlp_width=m.width, mlp_hidden_layers=m.hidden_layers,
-        output_count=OUTPUTS, lod_count=trained.cut.lod_count, node_count=tree.node_count,
+    header = bundle_model_header(
+        config.model, output_count=OUTPUTS, lod_count=trained.cut.lod_count, node_count=tree.node_count,
         norm_min=trained.norm_min.astype(np.float32), norm_max=trained.norm_max.astype(np.float32),
         depth_epsilon=float(trained.depth_epsilon), normal_scale=NORMAL_SCALE, self_hit_guard=SELF_HIT_GUARD,
-        constant_albedo=trained.constant_albedo, grid_dtype=DTYPE_OF_PRECISION[config.model.grid_precision],
-        mlp_dtype=DTYPE_OF_PRECISION[config.model.mlp_precision],
-        point_normal_width=config.model.point_normal_width if config.model.point_normals else 0,
-        point_normal_layers=config.model.point_normal_layers if config.model.point_normals else 0)
-    header.tensors, _ = weight_layout(header.expected_tensor_specs())
+        constant_albedo=trained.constant_albedo)
     shapes = [(t.rows, t.cols) for t in header.tensors]
     if [a.shape for a in tensors] != shapes:
         raise RuntimeError(f"model tensors {[a.shape for a in tensors]} do not match the header's {shapes}")

@@ -161,7 +161,23 @@ class NeuralBVHModel(nn.Module):
 
     def point_normal_logits(self, points: torch.Tensor) -> torch.Tensor:
         """(B, 3) normal logits of the point-normal MLP at world-space points (``ModelConfig.point_normals``)."""
-        h = self.grid(((points - self.norm_min) / self.norm_extent).clamp(0.0, 1.0))
+        return self.normal_mlp(self.grid(self._normalised_points(points)))
+
+    def forward_with_point_normals(self, entry: torch.Tensor, exit_: torch.Tensor,
+                                   points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward(entry, exit_)`` and ``point_normal_logits(points)`` through one grid evaluation: one pass
+        over the table (and its fake quantization) and one gradient scatter per step instead of two."""
+        b, p = entry.shape[0], self.config.points_per_segment
+        chord = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]   # (B, P, 3)
+        x = torch.cat([((chord - self.norm_min) / self.norm_extent).reshape(-1, 3), self._normalised_points(points)])
+        features = self.grid(x)
+        return self.mlp(features[:b * p].reshape(b, -1)), self.normal_mlp(features[b * p:])
+
+    def _normalised_points(self, points: torch.Tensor) -> torch.Tensor:
+        return ((points - self.norm_min) / self.norm_extent).clamp(0.0, 1.0)
+
+    def normal_mlp(self, h: torch.Tensor) -> torch.Tensor:
+        """The point-normal MLP on grid features (B, L*F) -> 3 logits."""
         last = len(self.normal_layers) - 1
         for i in range(last):
             h = torch.relu(torch.nn.functional.linear(h, self.layer_weight(i, self.normal_layers)))

@@ -114,14 +114,18 @@ def step_losses(model: NeuralBVHModel, t: dict[str, torch.Tensor], config: Compr
     """Per-sample losses (B,) of one batch: the recipe's four, the normal's from the point MLP at the true hit
     point when ``config.model.point_normals`` (the chord head's normal is then not trained: it is not used)."""
     device_type = t["entry"].device.type
+    if not config.model.point_normals:
+        with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
+            logits = model(t["entry"], t["exit"])
+        return segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
+    # The true hit point: (t_hit - t_enter) = depth * (length + eps).
+    chord = t["exit"] - t["entry"]
+    length = chord.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    hit = t["entry"] + chord * (t["depth"][:, None] * (length + depth_eps) / length)
     with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
-        logits = model(t["entry"], t["exit"])
+        logits, normal_logits = model.forward_with_point_normals(t["entry"], t["exit"], hit)
     losses = segment_losses(logits, t["visibility"], t["depth"], t["normal01"], t["albedo"])
-    if config.model.point_normals:  # the true hit point: (t_hit - t_enter) = depth * (length + eps)
-        chord = t["exit"] - t["entry"]
-        length = chord.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        hit = t["entry"] + chord * (t["depth"][:, None] * (length + depth_eps) / length)
-        losses["normal"] = point_normal_loss(model.point_normal_logits(hit), t["normal01"], t["visibility"])
+    losses["normal"] = point_normal_loss(normal_logits, t["normal01"], t["visibility"])
     return losses
 
 
