@@ -22,7 +22,7 @@ import numpy as np
 
 from nbvh.client.query import NeuralBVH
 from nbvh.worker.assets import load_asset
-from nbvh.worker.cli import config_from_args, _add_compress_options
+from nbvh.worker.cli import config_from_args, add_compress_options
 from nbvh.worker.engine.pipeline import compress_asset
 from nbvh.worker.fidelity.preview import render_comparison
 from nbvh.worker.oracle import EmbreeOracle
@@ -53,7 +53,7 @@ def main() -> int:
     parser.add_argument("assets", nargs="*", help="asset paths (relative ones are looked up in the assets folder)")
     parser.add_argument("--synthetic-triangles", type=int, help="benchmark a generated mesh of this size instead")
     parser.add_argument("--out", type=Path, default=RESULTS / "engine.json")
-    _add_compress_options(parser)
+    add_compress_options(parser)
     args = parser.parse_args()
     root = Path(os.environ.get("NBVH_BENCH_ASSETS", Path(__file__).resolve().parents[1] / "../shared/assets"))
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -19,6 +19,7 @@ from rich.progress import (BarColumn, DownloadColumn, Progress, TextColumn, Time
 from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
+from nbvh.client.spec_flags import add_knob_flags, knob_values
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
@@ -117,12 +118,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         size = args.asset.stat().st_size if args.asset.is_file() else None
         with _transfer_bar(args.quiet) as bar:
             task = bar.add_task("upload", total=size)
-            job = client.submit(args.asset, root_file=args.root_file or "", preset=args.preset or "",
-                                max_bytes=args.max_bytes or 0, target_flip=args.target_flip or 0.0,
-                                lods=args.lods or 0, nodes=args.nodes or 0, table_log2=args.table_log2 or 0,
-                                steps=args.steps or 0, seed=args.seed or 0, name=args.name or "",
-                                labels=_labels(args.label), device=args.device or "",
-                                request_id=args.request_id,
+            job = client.submit(args.asset, root_file=args.root_file or "", name=args.name or "",
+                                labels=_labels(args.label), request_id=args.request_id, **knob_values(args),
                                 on_upload=lambda sent, total: bar.update(task, completed=sent, total=total))
         if args.json and not (args.wait or args.output):
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
@@ -227,15 +224,7 @@ def add_commands(sub) -> None:
                                                      "create a compression job")
     p.add_argument("asset", type=Path)
     p.add_argument("--root-file", help="for a folder or .zip: the asset file inside it")
-    p.add_argument("--preset", help="tiny | fast | balanced | paper (server default: fast)")
-    p.add_argument("--max-bytes", type=int, help="bundle size limit in bytes")
-    p.add_argument("--target-flip", type=float, help="stop training at this validation FLIP")
-    p.add_argument("--lods", type=int)
-    p.add_argument("--nodes", type=int)
-    p.add_argument("--table-log2", type=int)
-    p.add_argument("--steps", type=int)
-    p.add_argument("--seed", type=int)
-    p.add_argument("--device", choices=["auto", "cpu", "gpu"])
+    add_knob_flags(p, check_ranges=False)  # the server checks ranges: it may accept more than this client knows
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
     p.add_argument("--request-id", metavar="ID",

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -12,38 +11,19 @@ from typing import Optional, Sequence
 from rich.console import Console
 from rich.table import Table
 
-from nbvh.server.config import ServerConfig
+from nbvh.server.config import ENV_PREFIX, ServerConfig
+from nbvh.worker import settings
 
 console = Console()
-_FLAGS = ("data_dir", "host", "grpc_port", "http_port", "database_url", "blob_url", "s3_endpoint_url",
-          "s3_public_endpoint_url", "s3_region", "broker_url", "default_queue", "heartbeat_timeout_s",
-          "presign_expiry_s", "workers", "worker_threads",
-          "max_upload_bytes", "max_active_jobs_per_tenant", "job_timeout_s", "max_attempts", "retention_s",
-          "cleanup_interval_s", "tls_cert", "tls_key")
 
 
-def _field_docs() -> dict[str, str]:
-    from nbvh.worker.engine.config_docs import field_docs
-
-    return field_docs(ServerConfig)
-
-
-def _add_config_flags(p: argparse.ArgumentParser, names: Sequence[str] = _FLAGS) -> None:
-    docs = _field_docs()
-    types = {f.name: f.type for f in dataclasses.fields(ServerConfig)}
-    for name in names:
-        kind = {"int": int, "float": float, "Path": Path}.get(str(types[name]), str)
-        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None, help=docs.get(name, ""))
-    p.add_argument("--require-auth", action="store_true", default=None, help=docs.get("require_auth", ""))
-    p.add_argument("--no-preview", dest="preview", action="store_false", default=None,
-                   help="skip the preview image in job reports")
-    p.add_argument("--warm-runner", action=argparse.BooleanOptionalAction, default=None,
-                   help=docs.get("warm_runner", "") + " --no-warm-runner: a fresh interpreter per job.")
+def _add_config_flags(p: argparse.ArgumentParser, names: Optional[Sequence[str]] = None) -> None:
+    """Flags for the ServerConfig fields ``names`` (default: all), each with its field's documentation."""
+    settings.add_flags(p, ServerConfig, ENV_PREFIX, names)
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
-    overrides = {name: getattr(args, name, None) for name in (*_FLAGS, "require_auth", "preview", "warm_runner")}
-    return ServerConfig.from_env(**overrides)
+    return ServerConfig.from_env(**settings.flag_values(args, ServerConfig))
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

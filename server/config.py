@@ -1,11 +1,14 @@
 """Every setting of ``nbvh-server``; each field is also a ``serve`` flag and an ``NBVH_SERVER_<NAME>`` variable."""
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from nbvh.worker import settings
+
+ENV_PREFIX = "NBVH_SERVER_"
 
 
 @dataclass
@@ -96,26 +99,6 @@ class ServerConfig:
     @classmethod
     def from_env(cls, **overrides: Any) -> "ServerConfig":
         """Defaults, then ``NBVH_SERVER_*`` environment variables, then ``overrides`` (the CLI's flags)."""
-        config = cls()
-        for f in dataclasses.fields(cls):
-            raw = os.environ.get(f"NBVH_SERVER_{f.name.upper()}")
-            if raw is not None and f.name != "extra":
-                setattr(config, f.name, _parse(f.type, raw))
-        for name, value in overrides.items():
-            if value is not None:
-                setattr(config, name, value)
+        config = settings.from_env(cls, ENV_PREFIX, overrides)
         config.data_dir = Path(config.data_dir)
         return config
-
-
-def _parse(type_name: Any, raw: str) -> Any:
-    kind = str(type_name)
-    if kind == "bool":
-        return raw.strip().lower() in ("1", "true", "yes", "on")
-    if kind == "int":
-        return int(raw)
-    if kind == "float":
-        return float(raw)
-    if kind == "Path":
-        return Path(raw)
-    return raw

@@ -25,7 +25,8 @@ from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import ACTIVE_STATES, DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
 from nbvh.worker.assets import AssetError
 from nbvh.worker.assets.package import PackageLimits, inspect_upload
-from nbvh.worker.jobs.spec import SpecError, spec_key, validate_spec
+from nbvh.proto import job_spec
+from nbvh.proto.job_spec import SpecError, spec_key
 
 TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
 WATCH_POLL_S = 2.0
@@ -201,7 +202,7 @@ class ServiceCore:
             raise ServiceError("FAILED_PRECONDITION", "spec.device is GPU but this server has no GPU worker",
                                "NO_GPU_WORKER", [("spec.device", "no GPU worker")])
         try:
-            validate_spec(header.spec)
+            job_spec.validate(header.spec)
         except SpecError as exc:
             raise invalid(str(exc), "INVALID_SPEC", f"spec.{exc.field}") from None
 

@@ -11,65 +11,40 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
+from nbvh.client.spec_flags import add_knob_flags, knob_values
 from nbvh.worker.assets import AssetError
-from nbvh.worker.engine.config import (PRECISIONS, PRESETS, CompressConfig, CutConfig, HashGridConfig, ModelConfig,
-                                       TargetConfig, TrainConfig, preset)
-from nbvh.worker.engine.config_docs import field_docs
+from nbvh.worker.engine.config import CompressConfig, TrainConfig
+from nbvh.worker import settings
+from nbvh.worker.jobs.worker_settings import ENV_PREFIX as WORKER_ENV_PREFIX
+from nbvh.worker.jobs.worker_settings import WorkerSettings
+from nbvh.worker.settings import field_docs
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
+from nbvh.worker.jobs.spec import spec_to_config
 
 console = Console(stderr=True)
 
 
-def _add_compress_options(p: argparse.ArgumentParser) -> None:
-    grid, cut, train = field_docs(HashGridConfig), field_docs(CutConfig), field_docs(TrainConfig)
-    p.add_argument("--preset", default="fast", choices=sorted(PRESETS),
-                   help="starting configuration: tiny (tests), fast (CPU minutes), balanced, paper (GPU)")
-    p.add_argument("--nodes", type=int, help=cut["target_nodes"])
-    p.add_argument("--table-log2", type=int, help=grid["log2_table_size"])
-    p.add_argument("--steps", type=int, help=train["steps"])
-    p.add_argument("--batch", type=int, help=train["batch_size"])
-    p.add_argument("--lods", type=int, help=cut["lods"])
-    p.add_argument("--device", help=train["device"])
-    p.add_argument("--seed", type=int, help=train["seed"])
-    p.add_argument("--lr-decay-start", type=float, help=train["lr_decay_start"])
-    model = field_docs(ModelConfig)
-    p.add_argument("--grid-precision", choices=PRECISIONS, help=model["grid_precision"])
-    p.add_argument("--mlp-precision", choices=PRECISIONS, help=model["mlp_precision"])
-    p.add_argument("--point-normals", action=argparse.BooleanOptionalAction, default=None,
-                   help=model["point_normals"])
+def add_compress_options(p: argparse.ArgumentParser) -> None:
+    # The job knobs, as `nbvh submit` takes them (declared once, in service.proto); ranges are checked here as
+    # the service checks them. --device is the engine's own: an exact torch device ("cuda:1"), where a job's
+    # spec says only cpu or gpu.
+    add_knob_flags(p, check_ranges=True, skip=("device",))
+    train = field_docs(TrainConfig)
+    p.add_argument("--device", dest="torch_device", help=train["device"])
     p.add_argument("--threads", type=int, help=train["threads"])
-    p.add_argument("--max-bytes", type=int, help=field_docs(TargetConfig)["max_bytes"])
-    p.add_argument("--target-flip", type=float, help=field_docs(TargetConfig)["target_flip"])
     p.add_argument("--json", type=Path, help="also write the summary as JSON to this file")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside "
                                                    "(default: the entry file's folder)")
 
 
 def config_from_args(args: argparse.Namespace) -> CompressConfig:
-    config = preset(args.preset)
-    overrides = {
-        ("cut", "target_nodes"): args.nodes, ("model.grid", "log2_table_size"): args.table_log2,
-        ("train", "steps"): args.steps, ("train", "batch_size"): args.batch, ("cut", "lods"): args.lods,
-        ("train", "device"): args.device, ("train", "seed"): args.seed, ("train", "threads"): args.threads,
-        ("train", "lr_decay_start"): args.lr_decay_start,
-        ("model", "grid_precision"): args.grid_precision, ("model", "mlp_precision"): args.mlp_precision,
-        ("model", "point_normals"): args.point_normals,
-        ("targets", "max_bytes"): args.max_bytes, ("targets", "target_flip"): args.target_flip,
-    }
-    for (path, name), value in overrides.items():
-        if value is not None:
-            target = config
-            for part in path.split("."):
-                target = getattr(target, part)
-            setattr(target, name, value)
-    if not 1 <= config.cut.lods <= 7:
-        raise ValueError("--lods must be in 1..7")
-    if config.cut.target_nodes < 1:
-        raise ValueError("--nodes must be >= 1")
-    if not 0.0 <= config.train.lr_decay_start <= 1.0:
-        raise ValueError("--lr-decay-start must be in [0, 1]")
+    """The preset, then the knobs given, exactly as a service job with the same spec would train."""
+    config = spec_to_config(make_spec(**knob_values(args)), threads=args.threads or 0)
+    if args.torch_device:
+        config.train.device = args.torch_device
     return config
 
 
@@ -206,10 +181,8 @@ def cmd_run_job(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from nbvh.worker.jobs.celery_app import serve
-    from nbvh.worker.jobs.remote import WorkerSettings
 
-    serve(WorkerSettings.from_env(broker_url=args.broker_url, queues=args.queues, threads=args.threads,
-                                  scratch_dir=args.scratch_dir, name=args.name, warm_runner=args.warm_runner))
+    serve(WorkerSettings.from_env(**settings.flag_values(args, WorkerSettings)))
     return 0
 
 
@@ -225,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
-    _add_compress_options(p)
+    add_compress_options(p)
     p.set_defaults(func=cmd_compress)
     p = sub.add_parser("eval", parents=[quiet],
                        help="render a bundle and its original from the same cameras and score it")
@@ -252,21 +225,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", parents=[quiet], help="main job: sample asset -> bundle -> queries -> summary")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--usd", action="store_true", help="compress the USD version of the sample instead of the GLB")
-    _add_compress_options(p)
+    add_compress_options(p)
     p.set_defaults(func=cmd_demo)
     p = sub.add_parser("run-job", help="run one service job (started by the server's dispatcher, one per process)")
     p.add_argument("job_dir", type=Path, help="folder holding job.json; results go to its out/")
     p.add_argument("--events-fd", type=int, required=True, help="file descriptor for JSON-line job events")
     p.set_defaults(func=cmd_run_job)
     p = sub.add_parser("serve", help="distributed worker: consume jobs from the service's queues (Celery/Redis)")
-    p.add_argument("--broker-url", help="Redis URL (env NBVH_WORKER_BROKER_URL; default redis://localhost:6379/0)")
-    p.add_argument("--queues", help="comma-separated: gpu, cpu (env NBVH_WORKER_QUEUES; default cpu)")
-    p.add_argument("--threads", type=int, help="CPU threads per job (env NBVH_WORKER_THREADS; 0 = all)")
-    p.add_argument("--scratch-dir", type=Path, help="job scratch folder (env NBVH_WORKER_SCRATCH_DIR)")
-    p.add_argument("--name", help="worker name (default host-pid)")
-    p.add_argument("--warm-runner", action=argparse.BooleanOptionalAction, default=None,
-                   help="fork jobs from a process with torch imported (default; env NBVH_WORKER_WARM_RUNNER), or "
-                        "start a fresh interpreter per job (--no-warm-runner)")
+    settings.add_flags(p, WorkerSettings, WORKER_ENV_PREFIX)
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -67,8 +67,7 @@ class Client:
                on_upload: Optional[UploadProgress] = None, request_id: Optional[str] = None,
                retries: int = SUBMIT_RETRIES, **spec_fields) -> pb.Job:
         """Upload ``asset`` (a file, or a folder with ``root_file`` naming the asset in it) and create a job.
-        ``spec_fields``: preset, max_bytes, target_flip, lods, nodes, table_log2, steps, seed, name, labels,
-        device.
+        ``spec_fields``: the JobSpec knobs by field name, ``name`` and ``labels`` (see :func:`make_spec`).
 
         The submission carries ``request_id`` (a new UUID when not given). When the connection fails (UNAVAILABLE)
         the upload is sent again, up to ``retries`` times, with the same id, so a lost answer never makes a second

@@ -9,35 +9,29 @@ import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional
 
 from nbvh.client.digest import file_sha256
+from nbvh.proto.job_spec import set_fields
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 CHUNK_BYTES = 1 << 20
 UploadProgress = Callable[[int, int], None]
 """Called with (bytes sent, total bytes)."""
 
-_DEVICES = {"": pb.DEVICE_UNSPECIFIED, "auto": pb.DEVICE_UNSPECIFIED, "cpu": pb.DEVICE_CPU, "gpu": pb.DEVICE_GPU,
-            "cuda": pb.DEVICE_GPU}
-
-
-def make_spec(spec: Optional[pb.JobSpec] = None, *, preset: str = "", max_bytes: int = 0, target_flip: float = 0.0,
-              lods: int = 0, nodes: int = 0, table_log2: int = 0, steps: int = 0, seed: int = 0, name: str = "",
-              labels: Optional[dict[str, str]] = None, device: str = "") -> pb.JobSpec:
+def make_spec(spec: Optional[pb.JobSpec] = None, *, name: str = "", labels: Optional[dict[str, str]] = None,
+              **knobs: Any) -> pb.JobSpec:
+    """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
+    target_flip, lods, nodes, table_log2, steps, seed, device, batch_size, lr_decay_start, grid_precision,
+    mlp_precision, point_normals: see service.proto). Enum knobs take their words ("gpu", "int8"); None, and zero
+    on a field without presence, leave the field as it is. ``name`` is the display name."""
     out = pb.JobSpec()
     if spec is not None:
         out.CopyFrom(spec)
-    for field, value in (("preset", preset), ("max_bytes", max_bytes), ("target_flip", target_flip),
-                         ("lods", lods), ("nodes", nodes), ("table_log2", table_log2), ("steps", steps),
-                         ("seed", seed), ("display_name", name)):
-        if value:
-            setattr(out, field, value)
+    set_fields(out, knobs)
+    if name:
+        out.display_name = name
     out.labels.update(labels or {})
-    if device.lower() not in _DEVICES:
-        raise ValueError(f"device must be one of auto, cpu, gpu; got {device!r}")
-    if device:
-        out.device = _DEVICES[device.lower()]
     return out
 
 

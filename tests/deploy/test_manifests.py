@@ -241,7 +241,7 @@ def _allowed_env() -> tuple[set[str], set[str]]:
     server = {f"NBVH_SERVER_{f.name.upper()}" for f in dataclasses.fields(ServerConfig) if f.name != "extra"}
     worker = set(CONTRACT_WORKER_ENV)
     try:
-        from nbvh.worker.jobs.remote import WorkerSettings
+        from nbvh.worker.jobs.worker_settings import WorkerSettings
         worker |= {f"NBVH_WORKER_{f.name.upper()}" for f in dataclasses.fields(WorkerSettings)}
     except ImportError:      # the distributed worker not installed: the contract's names only
         pass

@@ -10,7 +10,8 @@ from nbvh.server import transitions
 from nbvh.server.core import ServiceError, parse_filter
 from nbvh.server.store.blobs import BlobNotFound, LocalBlobStore
 from nbvh.server.store.jobs import DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
-from nbvh.worker.jobs.spec import SpecError, spec_key, spec_to_config
+from nbvh.proto.job_spec import SpecError, spec_key
+from nbvh.worker.jobs.spec import spec_to_config
 
 
 def make_job(tenant: str = "t", labels: dict | None = None) -> pb.Job:

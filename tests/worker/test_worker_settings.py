@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nbvh.worker.jobs.remote import WorkerSettings
+from nbvh.worker.jobs.worker_settings import WorkerSettings
 
 
 def test_environment_then_flags(monkeypatch):

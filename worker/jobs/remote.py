@@ -18,15 +18,12 @@ exactly as in the embedded server.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import shutil
-import socket
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import redis
 from google.protobuf import json_format
@@ -38,55 +35,12 @@ from nbvh.worker.jobs import transport
 from nbvh.worker.jobs.limits import limits_fields
 from nbvh.worker.jobs.process import JobProcess, RunIdentity, launcher
 from nbvh.worker.jobs.runner import JobFiles
+from nbvh.worker.jobs.worker_settings import WorkerSettings
 
 log = logging.getLogger("nbvh.worker.remote")
 EVENTS_MAXLEN = 1_000_000
 CLAIM_DONE_TTL_S = 7 * 24 * 3600
 """How long a claim says "done" after its run: a duplicate delivery within that time is dropped."""
-
-
-@dataclass
-class WorkerSettings:
-    """How ``nbvh-worker serve`` runs; every field is also an ``NBVH_WORKER_<NAME>`` variable."""
-
-    broker_url: str = "redis://localhost:6379/0"
-    """Redis URL of the Celery broker and the event stream."""
-    queues: str = "cpu"
-    """Comma-separated queues to consume ("gpu", "cpu"): the hardware class of this worker."""
-    threads: int = 0
-    """CPU threads per job (0: all cores)."""
-    scratch_dir: Path = Path("/tmp/nbvh-worker")
-    """Where a job's asset is unpacked and its results written (deleted after each job)."""
-    heartbeat_s: float = 3.0
-    """Seconds between claim refreshes (and cancel checks)."""
-    claim_ttl_s: float = 15.0
-    """A claim not refreshed for this long expires: the service then treats this worker as lost."""
-    name: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}")
-    """Worker name in claims and events."""
-    warm_runner: bool = True
-    """Fork each job from a process that imported torch and the engine once (``warm.py``) instead of starting a
-    fresh ``nbvh-worker run-job`` interpreter (1.5 to 2.5 s of imports per job)."""
-
-    @classmethod
-    def from_env(cls, **overrides: Any) -> "WorkerSettings":
-        settings = cls()
-        for f in ("broker_url", "queues", "threads", "scratch_dir", "heartbeat_s", "claim_ttl_s", "name",
-                  "warm_runner"):
-            raw = os.environ.get(f"NBVH_WORKER_{f.upper()}")
-            if raw is not None:
-                current = getattr(settings, f)
-                if isinstance(current, bool):
-                    value: Any = raw.strip().lower() in ("1", "true", "yes", "on")
-                elif isinstance(current, Path):
-                    value = Path(raw)
-                else:
-                    value = type(current)(raw)
-                setattr(settings, f, value)
-        for key, value in overrides.items():
-            if value is not None:
-                setattr(settings, key, value)
-        settings.scratch_dir = Path(settings.scratch_dir)
-        return settings
 
 
 def _redis_retry(action, what: str, give_up_s: float = 600.0):

@@ -22,7 +22,8 @@ from google.protobuf import json_format
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
-from nbvh.worker.jobs.spec import SpecError, spec_to_config
+from nbvh.proto.job_spec import SpecError
+from nbvh.worker.jobs.spec import spec_to_config
 
 EXIT_DONE, EXIT_JOB_FAILED, EXIT_ORPHANED = 0, 2, 3
 

@@ -1,0 +1,45 @@
+"""Command-line flags of the JobSpec knobs, derived from their declaration in the contract
+(``service.proto``, read by :mod:`nbvh.proto.job_spec`); ``nbvh submit`` and ``nbvh-worker compress`` both use
+them, so the two command lines take the same flags with the same help."""
+from __future__ import annotations
+
+import argparse
+from typing import Any, Callable, Collection
+
+from nbvh.proto.job_spec import KNOBS, Knob, SpecError
+
+
+def _checked(knob: Knob) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        value = knob.kind(text)  # a ValueError here reads "invalid int value" in argparse's message
+        try:
+            knob.check(value)
+        except SpecError as exc:
+            raise argparse.ArgumentTypeError(exc.description) from None
+        return value
+
+    parse.__name__ = knob.kind.__name__
+    return parse
+
+
+def add_knob_flags(parser: argparse.ArgumentParser, *, check_ranges: bool,
+                   skip: Collection[str] = ()) -> None:
+    """One flag per knob (not those in ``skip``), each defaulting to None ("the preset's"), stored under the
+    JobSpec field name. ``check_ranges`` refuses out-of-range numbers at parse time (the engine's own command
+    line); a service client leaves that to the server, which may accept more than this client knows."""
+    for knob in KNOBS:
+        if knob.field in skip:
+            continue
+        options: dict[str, Any] = {"dest": knob.field, "default": None, "help": knob.doc}
+        if knob.kind is bool:
+            options["action"] = argparse.BooleanOptionalAction
+        elif knob.choices:
+            options["choices"] = knob.choices
+        else:
+            options["type"] = _checked(knob) if check_ranges else knob.kind
+        parser.add_argument(f"--{knob.flag}", **options)
+
+
+def knob_values(args: argparse.Namespace) -> dict[str, Any]:
+    """{JobSpec field: value} of the knob flags ``args`` holds (None where not given)."""
+    return {k.field: getattr(args, k.field) for k in KNOBS if hasattr(args, k.field)}

@@ -1,0 +1,37 @@
+"""The knob flags both command lines take (nbvh submit, nbvh-worker compress) come from one declaration."""
+import argparse
+
+import pytest
+
+from nbvh.client.spec_flags import add_knob_flags, knob_values
+from nbvh.proto.job_spec import KNOBS
+
+
+def _parser(check_ranges: bool) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="t", exit_on_error=True)
+    add_knob_flags(p, check_ranges=check_ranges)
+    return p
+
+
+def test_flags_carry_the_declared_help_and_choices():
+    actions = {a.dest: a for a in _parser(True)._actions}
+    for knob in KNOBS:
+        action = actions[knob.field]
+        assert action.help == knob.doc and action.option_strings[0] == f"--{knob.flag}"
+        assert action.default is None
+        if knob.choices:
+            assert tuple(action.choices) == knob.choices
+
+
+def test_ranges_checked_only_where_asked(capsys):
+    with pytest.raises(SystemExit):
+        _parser(True).parse_args(["--lods", "9"])
+    assert "argument --lods: must be in 1..7, got 9" in capsys.readouterr().err
+    assert _parser(False).parse_args(["--lods", "9"]).lods == 9  # a client leaves ranges to the server
+
+
+def test_values_by_field_name():
+    args = _parser(False).parse_args(["--batch", "512", "--no-point-normals", "--device", "gpu"])
+    values = knob_values(args)
+    assert (values["batch_size"], values["point_normals"], values["device"], values["nodes"]) == \
+        (512, False, "gpu", None)
