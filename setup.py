@@ -70,8 +70,13 @@ NATIVE = {
     "nbvh.worker.engine._hashgrid_cpu": "worker/engine/native/hashgrid_cpu.cpp",
     "nbvh.worker.engine._first_leaf_cpu": "worker/engine/native/first_leaf_cpu.cpp",
 }
+# Native code shared with the C++ runtime (client/native/common/parallel_for.hpp: the one way of fanning out over
+# threads). `depends` rebuilds the extensions when it changes and puts it into the sdist.
+NATIVE_INCLUDE = "client/native"
+NATIVE_DEPENDS = ["client/native/common/parallel_for.hpp"]
 ext_modules = [
-    Pybind11Extension(name, sources=[source], cxx_std=17, extra_compile_args=["-O3"])
+    Pybind11Extension(name, sources=[source], include_dirs=[NATIVE_INCLUDE], depends=NATIVE_DEPENDS, cxx_std=17,
+                      extra_compile_args=["-O3"])
     for name, source in NATIVE.items() if (ROOT / source).exists()
 ]
 

@@ -19,6 +19,13 @@ find_package(Threads REQUIRED)
 include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
 
+# Native code shared with the Python extension modules (client/native/common: the one parallel_for of docs/runtime.md,
+# "Threading"). Header-only and private: compiled into the libraries and tools, never installed.
+set(NBVH_NATIVE_COMMON_DIR ${CMAKE_CURRENT_SOURCE_DIR}/../native)
+if(NOT EXISTS ${NBVH_NATIVE_COMMON_DIR}/common/parallel_for.hpp)
+  message(FATAL_ERROR "client/runtime needs the repository's client/native/common (not found at ${NBVH_NATIVE_COMMON_DIR})")
+endif()
+
 set(NBVH_WARNINGS -Wall -Wextra)
 set(NBVH_OPT $<$<OR:$<CONFIG:Release>,$<CONFIG:RelWithDebInfo>>:-O3>)
 set(NBVH_SAN_FLAGS -fsanitize=address,undefined -fno-omit-frame-pointer)
@@ -37,7 +44,6 @@ set(NBVH_SOURCES
   src/mapped_file.cpp
   src/bundle.cpp
   src/evaluator.cpp
-  src/thread_pool.cpp
   src/runtime.cpp
   src/c_api.cpp
 )
@@ -46,7 +52,7 @@ set(NBVH_SOURCES
 add_library(nbvh_runtime_objects OBJECT ${NBVH_SOURCES})
 target_include_directories(nbvh_runtime_objects
   PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include>
-  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src ${NBVH_NATIVE_COMMON_DIR})
 target_compile_definitions(nbvh_runtime_objects PRIVATE NBVH_BUILDING_LIBRARY)
 set_target_properties(nbvh_runtime_objects PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
 target_link_libraries(nbvh_runtime_objects PUBLIC Threads::Threads)
@@ -136,8 +142,9 @@ if(NBVH_BUILD_TESTS)
       tests/test_evaluator.cpp
       tests/test_traversal.cpp
       tests/test_c_api.cpp
-      tests/test_bundle_builder.cpp)
-    target_include_directories(nbvh_runtime_tests PRIVATE src tests)
+      tests/test_bundle_builder.cpp
+      tests/test_parallel_for.cpp)
+    target_include_directories(nbvh_runtime_tests PRIVATE src tests ${NBVH_NATIVE_COMMON_DIR})
     target_link_libraries(nbvh_runtime_tests PRIVATE nbvh_runtime GTest::gtest_main)
     nbvh_apply_flags(nbvh_runtime_tests)
     gtest_discover_tests(nbvh_runtime_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
@@ -188,7 +195,7 @@ if(NBVH_WITH_EMBREE)
   find_path(NBVH_STB_INCLUDE_DIR stb/stb_image_write.h)
   if(nlohmann_json_FOUND AND tinyobjloader_FOUND AND OpenEXR_FOUND AND NBVH_STB_INCLUDE_DIR)
     add_executable(nbvh-trace examples/nbvh_trace/main.cpp)
-    target_include_directories(nbvh-trace PRIVATE ${NBVH_STB_INCLUDE_DIR})
+    target_include_directories(nbvh-trace PRIVATE ${NBVH_STB_INCLUDE_DIR} ${NBVH_NATIVE_COMMON_DIR})
     target_link_libraries(nbvh-trace PRIVATE nbvh_embree nlohmann_json::nlohmann_json tinyobjloader::tinyobjloader
       OpenEXR::OpenEXR)
     nbvh_apply_flags(nbvh-trace)

@@ -14,9 +14,9 @@
 #include <vector>
 
 #include "aligned_buffer.hpp"
+#include "common/parallel_for.hpp"
 #include "evaluator.hpp"
 #include "nbvh/runtime.hpp"
-#include "thread_pool.hpp"
 
 namespace nbvh {
 namespace {
@@ -73,7 +73,7 @@ inline double max_d(double a, double b) { return a < b ? b : a; }
 struct Runtime::Impl {
   Bundle bundle;
   detail::Evaluator evaluator;
-  detail::ThreadPool pool;
+  ThreadPool pool;
   std::vector<ThreadScratch> scratch;
   std::mutex query_mutex;
   const Node* nodes;
@@ -85,7 +85,7 @@ struct Runtime::Impl {
   Impl(Bundle b, const OpenOptions& options)
       : bundle(std::move(b)),
         evaluator(bundle, options.fp32_weights, options.portable_kernels),
-        pool(options.threads ? options.threads : std::max(1u, std::thread::hardware_concurrency())),
+        pool(options.threads),  // 0: hardware threads
         scratch(pool.size()),
         nodes(bundle.nodes()) {
     const ModelHeader& m = bundle.model();
@@ -316,13 +316,13 @@ struct Runtime::Impl {
     // Enough tasks for every thread to get several (dynamic balance), none larger than the scratch.
     const std::size_t per_thread = (rays.count + 4 * pool.size() - 1) / (4 * pool.size());
     const std::size_t size = std::clamp<std::size_t>((per_thread + 15) / 16 * 16, 64, chunk);
-    const std::size_t tasks = (rays.count + size - 1) / size;
     for (ThreadScratch& s : scratch) s.segments = 0;
-    auto task = [&](std::size_t t, unsigned worker) {
-      const std::size_t begin = t * size;
-      trace_chunk(scratch[worker], rays, begin, std::min(size, rays.count - begin), any_hit, hits, occluded);
-    };
-    pool.for_each(tasks, task);
+    pool.parallel_for(
+        rays.count,
+        [&](std::size_t begin, std::size_t end, unsigned worker) {
+          trace_chunk(scratch[worker], rays, begin, end - begin, any_hit, hits, occluded);
+        },
+        size);
     QueryStats stats;
     for (const ThreadScratch& s : scratch) stats.segments_evaluated += s.segments;
     return stats;
@@ -332,11 +332,9 @@ struct Runtime::Impl {
     if (n == 0) return;
     if (!entry || !exit) throw Error(Status::invalid_argument, "entry and exit must not be null");
     std::lock_guard<std::mutex> lock(query_mutex);
-    const std::size_t tasks = (n + kSegmentsPerTask - 1) / kSegmentsPerTask;
-    auto task = [&](std::size_t t, unsigned worker) {
+    auto task = [&](std::size_t begin, std::size_t end, unsigned worker) {
       ThreadScratch& s = scratch[worker];
-      const std::size_t end = std::min(n, (t + 1) * kSegmentsPerTask);
-      for (std::size_t b0 = t * kSegmentsPerTask; b0 < end; b0 += kLanes) {
+      for (std::size_t b0 = begin; b0 < end; b0 += kLanes) {
         const int nb = int(std::min<std::size_t>(kLanes, end - b0));
         evaluator.evaluate(entry + 3 * b0, exit + 3 * b0, nb, s.eval);
         const detail::BlockOutput& o = s.eval.out;
@@ -351,7 +349,7 @@ struct Runtime::Impl {
         }
       }
     };
-    pool.for_each(tasks, task);
+    pool.parallel_for(n, task, kSegmentsPerTask);
   }
 };
 

@@ -35,9 +35,10 @@
 #include <mutex>
 #include <stdexcept>
 #include <string>
-#include <thread>
 #include <utility>
 #include <vector>
+
+#include "common/parallel_for.hpp"
 
 namespace py = pybind11;
 
@@ -447,46 +448,20 @@ void copySubtree(const Chunk* c, Output& o) {
     }
 }
 
-// Runs fn(i) for i in [0, n) on `threads` threads (the caller included), in contiguous blocks.
-template <class Fn>
-void parallelFor(int64_t n, int threads, Fn fn) {
-    threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, n)));
-    if (threads <= 1) {
-        for (int64_t i = 0; i < n; ++i) fn(i);
-        return;
-    }
-    std::vector<std::thread> pool;
-    std::vector<std::exception_ptr> errors(static_cast<size_t>(threads));
-    auto block = [&](int t) {
-        try {
-            const int64_t b = n * t / threads, e = n * (t + 1) / threads;
-            for (int64_t i = b; i < e; ++i) fn(i);
-        } catch (...) {
-            errors[size_t(t)] = std::current_exception();
-        }
-    };
-    for (int t = 1; t < threads; ++t) pool.emplace_back(block, t);
-    block(0);
-    for (auto& th : pool) th.join();
-    for (auto& e : errors)
-        if (e) std::rethrow_exception(e);
-}
-
 Output build(const float* pos, int64_t V, const int32_t* tris, int64_t T, int maxLeaf, int bins, int threads) {
     if (T <= 0) throw std::invalid_argument("no triangles");
     if (T > (int64_t(1) << 30)) throw std::invalid_argument("too many triangles (at most 2^30)");
     if (maxLeaf < 1) throw std::invalid_argument("max_leaf_triangles must be >= 1");
     if (bins < 2 || bins > 1024) throw std::invalid_argument("bins must be in [2, 1024]");
-    if (threads <= 0) threads = int(std::max(1u, std::thread::hardware_concurrency()));
+    if (threads <= 0) threads = int(nbvh::hardware_threads());
     threads = std::min(threads, 1024);
 
     // 1. Primitive references (parallel; index range checked here too).
     std::vector<PrimRef> refs(static_cast<size_t>(T));
     std::atomic<int64_t> badTri{-1};
     const int blocks = int(std::min<int64_t>(threads, std::max<int64_t>(1, T / 65536)));
-    parallelFor(blocks, blocks, [&](int64_t blk) {
-        const int64_t b = T * blk / blocks, e = T * (blk + 1) / blocks;
-        for (int64_t t = b; t < e; ++t) {
+    nbvh::parallel_for(size_t(T), blocks, [&](int64_t begin, int64_t end) {
+        for (int64_t t = begin; t < end; ++t) {
             PrimRef& pr = refs[size_t(t)];
             pr.idx = int32_t(t);
             for (int a = 0; a < 3; ++a) { pr.bmin[a] = kInf; pr.bmax[a] = -kInf; }
@@ -513,12 +488,8 @@ Output build(const float* pos, int64_t V, const int32_t* tris, int64_t T, int ma
     Builder b{refs.data(), Params{maxLeaf, bins}, threads <= 1 ? T + 1 : std::max<int64_t>(kMinChunk, T / (int64_t(threads) * 16)), {}};
     Chunk root;
     b.pool.push([&b, &root, T] { b.run(&root, 0, int32_t(T), 0); });
-    {
-        std::vector<std::thread> workers;
-        for (int t = 1; t < threads; ++t) workers.emplace_back([&b] { b.pool.work(); });
-        b.pool.work();
-        for (auto& w : workers) w.join();
-    }
+    // Every thread works the task pool until all tasks (and the tasks they push) are done.
+    nbvh::parallel_for(size_t(threads), threads, [&b](size_t, size_t) { b.pool.work(); });
     b.pool.rethrow();
 
     // 4. Assembly in depth-first pre-order.
@@ -536,10 +507,11 @@ Output build(const float* pos, int64_t V, const int32_t* tris, int64_t T, int ma
     std::vector<Chunk*> leaves;
     placeChunks(&root, 0, o, leaves);
     o.parent[0] = -1;
-    parallelFor(int64_t(leaves.size()), threads, [&](int64_t i) { copySubtree(leaves[size_t(i)], o); });
-    parallelFor(threads, threads, [&](int64_t blk) {
-        const int64_t s = T * blk / threads, e = T * (blk + 1) / threads;
-        for (int64_t t = s; t < e; ++t) o.triOrder[size_t(t)] = refs[size_t(t)].idx;
+    nbvh::parallel_for(leaves.size(), threads, [&](size_t begin, size_t end) {
+        for (size_t i = begin; i < end; ++i) copySubtree(leaves[i], o);
+    });
+    nbvh::parallel_for(size_t(T), threads, [&](size_t begin, size_t end) {
+        for (size_t t = begin; t < end; ++t) o.triOrder[t] = refs[t].idx;
     });
     return o;
 }
@@ -591,6 +563,6 @@ PYBIND11_MODULE(_sah, m) {
           py::arg("bins") = 32, py::arg("threads") = 0,
           "Build a binary SAH BVH. Returns a dict of numpy arrays (depth-first pre-order, root 0). "
           "Releases the GIL while building.");
-    m.def("hardware_threads", [] { return int(std::max(1u, std::thread::hardware_concurrency())); },
+    m.def("hardware_threads", [] { return int(nbvh::hardware_threads()); },
           "std::thread::hardware_concurrency(), at least 1.");
 }

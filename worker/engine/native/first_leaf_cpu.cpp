@@ -9,8 +9,9 @@
 #include <cstdint>
 #include <limits>
 #include <stdexcept>
-#include <thread>
 #include <vector>
+
+#include "common/parallel_for.hpp"
 
 namespace py = pybind11;
 
@@ -101,21 +102,6 @@ Tree checked_tree(const Array<float>& bmin, const Array<float>& bmax, const Arra
   return tree;
 }
 
-template <typename Fn>
-void parallel_ranges(int64_t n, int workers, Fn&& work) {
-  if (workers <= 1) {
-    work(0, n);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const int64_t chunk = (n + workers - 1) / workers;
-  for (int t = 0; t < workers; ++t) {
-    const int64_t begin = t * chunk, end = std::min(n, begin + chunk);
-    if (begin < end) pool.emplace_back(work, begin, end);
-  }
-  for (auto& th : pool) th.join();
-}
-
 py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
                      Array<f64> origins, Array<f64> directions, Array<int64_t> lods, f64 tmin, int threads) {
   const int64_t n = origins.shape(0);
@@ -140,7 +126,8 @@ py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child,
         leaf[r] = first_leaf_of(tree, O + 3 * r, inv, L[r], tmin, stack, stack_t, out0[r], out1[r]);
       }
     };
-    parallel_ranges(n, std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1))), work);
+    nbvh::parallel_for(static_cast<size_t>(n), std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1))),
+                       work);
   }
   return py::make_tuple(leaf_arr, t0_arr, t1_arr);
 }
@@ -289,7 +276,8 @@ py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> chi
           }
         }
       };
-      parallel_ranges(chunks, std::max(1, std::min<int>(threads, static_cast<int>(chunks))), work);
+      nbvh::parallel_for(static_cast<size_t>(chunks), std::max(1, std::min<int>(threads, static_cast<int>(chunks))),
+                         work);
       int64_t found = 0;
       for (const auto& part : out) {
         found += static_cast<int64_t>(part.size());

@@ -11,8 +11,9 @@
 #include <cmath>
 #include <cstdint>
 #include <stdexcept>
-#include <thread>
 #include <vector>
+
+#include "common/parallel_for.hpp"
 
 namespace py = pybind11;
 
@@ -111,23 +112,6 @@ std::vector<Level> read_levels(const py::array_t<int64_t, py::array::c_style>& l
   return out;
 }
 
-template <typename Fn>
-void parallel_for(int64_t n, int threads, Fn&& fn) {
-  threads = std::max(1, std::min<int>(threads, static_cast<int>(n)));
-  if (threads == 1) {
-    fn(0, n, 0);
-    return;
-  }
-  std::vector<std::thread> pool;
-  const int64_t chunk = (n + threads - 1) / threads;
-  for (int t = 0; t < threads; ++t) {
-    const int64_t begin = t * chunk, end = std::min(n, begin + chunk);
-    if (begin >= end) break;
-    pool.emplace_back([&fn, begin, end, t] { fn(begin, end, t); });
-  }
-  for (auto& th : pool) th.join();
-}
-
 // features[m, l*F + f] = sum_c w_c * table[index_c, f]
 void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast> points,
                     py::array_t<float, py::array::c_style> table,
@@ -150,7 +134,9 @@ void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast
   // Level-major within blocks of points: one level's table slice (256 kB at 2^14 x 4 features) stays in cache
   // while a block's points read it, instead of every point touching all levels' slices in turn.
   constexpr int64_t kBlock = 512;
-  parallel_for((m + kBlock - 1) / kBlock, threads, [&](int64_t block_begin, int64_t block_end, int) {
+  const int64_t blocks = (m + kBlock - 1) / kBlock;
+  const int workers = std::max(1, std::min<int>(threads, static_cast<int>(blocks)));
+  nbvh::parallel_for(static_cast<size_t>(blocks), workers, [&](int64_t block_begin, int64_t block_end) {
     Corners cs;
     for (int64_t b = block_begin; b < block_end; ++b) {
       const int64_t begin = b * kBlock, end = std::min(m, begin + kBlock);
@@ -183,22 +169,22 @@ void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecas
   const uint32_t mask = (uint32_t{1} << log2_table) - 1;
   py::gil_scoped_release release;
   const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n_levels)));
-  std::vector<std::thread> pool;
-  for (int t = 0; t < workers; ++t) {
-    pool.emplace_back([&, t] {
-      Corners cs;
-      for (int64_t l = t; l < n_levels; l += workers) {
-        for (int64_t i = 0; i < m; ++i) {
-          corners_of(P + 3 * i, levels[l], mask, cs);
-          const float* g = G + i * n_levels * F + l * F;
-          if (F == 4) scatter<4>(out, cs, g);
-          else if (F == 2) scatter<2>(out, cs, g);
-          else scatter_any(out, cs, g, F);
+  // One level at a time, handed out dynamically: each level is accumulated by one thread, in point order.
+  nbvh::parallel_for(
+      static_cast<size_t>(n_levels), workers,
+      [&](int64_t level_begin, int64_t level_end) {
+        Corners cs;
+        for (int64_t l = level_begin; l < level_end; ++l) {
+          for (int64_t i = 0; i < m; ++i) {
+            corners_of(P + 3 * i, levels[l], mask, cs);
+            const float* g = G + i * n_levels * F + l * F;
+            if (F == 4) scatter<4>(out, cs, g);
+            else if (F == 2) scatter<2>(out, cs, g);
+            else scatter_any(out, cs, g, F);
+          }
         }
-      }
-    });
-  }
-  for (auto& th : pool) th.join();
+      },
+      /*chunk=*/1);
 }
 
 }  // namespace

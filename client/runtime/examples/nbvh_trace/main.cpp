@@ -34,9 +34,9 @@
 #include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
-#include <thread>
 #include <vector>
 
+#include "common/parallel_for.hpp"
 #include "nbvh/embree_adapter.hpp"
 
 namespace {
@@ -300,7 +300,7 @@ int run(int argc, char** argv) {
   }
   if (cfg.width <= 0 || cfg.height <= 0 || cfg.spp <= 0 || cfg.bounces < 0 || !(cfg.neural_tnear >= 0))
     throw std::runtime_error("bad image settings");
-  const unsigned threads = cfg.threads > 0 ? unsigned(cfg.threads) : std::max(1u, std::thread::hardware_concurrency());
+  const unsigned threads = nbvh::resolve_threads(cfg.threads);  // 0 (or less): hardware threads
 
   Scene s;
   s.device = rtcNewDevice(("threads=" + std::to_string(threads)).c_str());
@@ -353,12 +353,12 @@ int run(int argc, char** argv) {
   const float eps = doc.value("ray_epsilon", 1e-4f) * radius;
 
   std::vector<float> image(std::size_t(cfg.width) * cfg.height * 3, 0.f);
-  std::atomic<int> next_row{0};
   std::atomic<std::uint64_t> total_rays{0};
   const auto t0 = std::chrono::steady_clock::now();
-  auto worker = [&] {
+  // One row at a time, handed out dynamically.
+  auto render_rows = [&](std::size_t row_begin, std::size_t row_end) {
     std::uint64_t rays = 0;
-    for (int y; (y = next_row.fetch_add(1)) < cfg.height;) {
+    for (int y = int(row_begin); y < int(row_end); ++y) {
       for (int x = 0; x < cfg.width; ++x) {
         const std::uint64_t pixel = std::uint64_t(y) * cfg.width + x;
         Vec sum{0, 0, 0};
@@ -375,10 +375,7 @@ int run(int argc, char** argv) {
     }
     total_rays += rays;
   };
-  std::vector<std::thread> pool;
-  for (unsigned i = 1; i < threads; ++i) pool.emplace_back(worker);
-  worker();
-  for (auto& t : pool) t.join();
+  nbvh::parallel_for(std::size_t(cfg.height), threads, render_rows, /*chunk=*/1);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 
   std::vector<std::uint8_t> ldr(image.size());
