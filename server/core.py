@@ -23,8 +23,8 @@ from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import ACTIVE_STATES, DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
-from nbvh.worker.assets import AssetError
-from nbvh.worker.assets.package import PackageLimits, inspect_upload
+from nbvh.worker.intake import AssetError
+from nbvh.worker.intake import PackageLimits, inspect_upload
 from nbvh.proto import job_spec
 from nbvh.proto.job_spec import SpecError, spec_key
 

@@ -11,7 +11,7 @@ from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import BlobStore
 from nbvh.server.store.jobs import JobStore
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 
 
 @dataclass(frozen=True)

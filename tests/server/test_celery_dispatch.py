@@ -23,7 +23,7 @@ from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore, new_job_id, now_timestamp
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 
 from infra_services import RedisServer
 

@@ -13,7 +13,7 @@ from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 
 MEMBERS = [name for name in vars(Dispatcher) if not name.startswith("_")]
 

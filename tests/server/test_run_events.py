@@ -14,7 +14,7 @@ from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore, new_job_id
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 
 RULES = transitions.RunRules(max_attempts=2, job_timeout_s=60.0)
 RUN = "1-abc"

@@ -8,7 +8,7 @@ import pytest
 
 from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 from nbvh.worker.jobs.limits import limits_fields, limits_message
 
 

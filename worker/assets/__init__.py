@@ -7,17 +7,16 @@
 Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``usd_import`` (format readers,
 with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and ``usd_materials`` for USD), ``triangulate``, ``normals``, ``mesh_part``
 (intermediate form, welding), ``materials`` / ``textures`` (tables, image decoding), ``paths`` (asset-root
-confinement), ``finalize`` (validation, instancing expansion), ``report``, ``limits``, ``errors``; ``package`` turns an
-upload (one asset file, or a .zip and its root file) into a folder to import from, rejecting unsafe archives.
+confinement), ``finalize`` (validation, instancing expansion), ``report``, ``limits``. Raises :class:`AssetError` (its reason codes live with the upload intake,
+:mod:`nbvh.worker.intake`, which sits below this package and turns an upload into a folder to import from).
 """
-from .errors import AssetError
+from nbvh.worker.intake.errors import AssetError
+from nbvh.worker.intake.formats import FORMATS
+
 from .limits import ImportLimits
-from .loader import FORMATS, ImportedAsset, detect_format, load_asset
-from .package import (PackageError, PackageLimits, UnpackedAsset, inspect_upload, sniff_asset,
-                      unpack_upload)
+from .loader import ImportedAsset, detect_format, load_asset
 from .report import ImportReport
 from .scene import Material, Texture, TriangleScene
 
-__all__ = ["AssetError", "FORMATS", "ImportLimits", "ImportReport", "ImportedAsset", "Material", "PackageError",
-           "PackageLimits", "Texture", "TriangleScene", "UnpackedAsset", "detect_format", "inspect_upload",
-           "load_asset", "sniff_asset", "unpack_upload"]
+__all__ = ["AssetError", "FORMATS", "ImportLimits", "ImportReport", "ImportedAsset", "Material", "Texture",
+           "TriangleScene", "detect_format", "load_asset"]

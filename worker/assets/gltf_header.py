@@ -12,8 +12,8 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 
 _GLB_MAGIC = b"glTF"
 _CHUNK_JSON = 0x4E4F534A

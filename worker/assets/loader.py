@@ -6,8 +6,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
+from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS
 from .finalize import assemble
 from .limits import ImportLimits
 from .materials import MaterialTable
@@ -17,9 +18,6 @@ from .scene import TriangleScene
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-TRIMESH_FORMATS = ("gltf", "glb", "obj", "ply", "stl")
-USD_FORMATS = ("usda", "usdc", "usd", "usdz")
-FORMATS = TRIMESH_FORMATS + USD_FORMATS
 
 
 @dataclass

@@ -5,8 +5,8 @@ from typing import Callable, Hashable, Optional
 
 import numpy as np
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .report import WarningLog
 from .scene import Material, Texture

@@ -11,8 +11,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 
 
 @dataclass

@@ -10,8 +10,8 @@ import os
 from pathlib import Path
 from typing import Union
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 
 PathLike = Union[str, "os.PathLike[str]"]

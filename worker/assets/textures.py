@@ -8,8 +8,8 @@ from typing import Union
 import numpy as np
 from PIL import Image
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 
 ImageSource = Union[bytes, Image.Image]

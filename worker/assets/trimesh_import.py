@@ -19,8 +19,10 @@ from trimesh.visual.color import ColorVisuals
 from trimesh.visual.material import PBRMaterial, SimpleMaterial
 from trimesh.visual.texture import TextureVisuals
 
-from . import errors, gltf_header
-from .errors import AssetError
+from nbvh.worker.intake import errors
+
+from . import gltf_header
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .materials import FALLBACK_GREY, MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart, check_finite_positions, weld

@@ -13,8 +13,8 @@ from typing import Optional
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .materials import MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart

@@ -9,8 +9,8 @@ from typing import Any, Optional
 import numpy as np
 from pxr import Ar, Sdf, Usd, UsdShade
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .materials import FALLBACK_GREY, MaterialTable
 from .paths import AssetRoot, package_file
 from .report import WarningLog

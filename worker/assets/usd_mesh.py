@@ -12,8 +12,8 @@ from typing import Optional, Sequence
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .mesh_part import MeshPart, check_finite_positions, weld
 from .normals import area_weighted_vertex_normals, normalize
 from .report import WarningLog

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from pxr import Sdf, Tf, Usd
 
-from . import errors
-from .errors import AssetError
+from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .paths import ENTRY, AssetRoot, check_file_size, package_file
 from .report import WarningLog

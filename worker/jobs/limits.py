@@ -5,7 +5,7 @@ import dataclasses
 from typing import Any
 
 from nbvh.proto.worker import UnpackLimits
-from nbvh.worker.assets.package import PackageLimits
+from nbvh.worker.intake import PackageLimits
 
 
 def limits_message(limits: PackageLimits) -> UnpackLimits:

@@ -91,8 +91,8 @@ def die_with_parent() -> None:
 
 
 def run_job(job_dir: Path, events: EventWriter) -> int:
-    from nbvh.worker.assets import AssetError
-    from nbvh.worker.assets.package import PackageLimits, sniff_asset, unpack_upload
+    from nbvh.worker.intake import AssetError
+    from nbvh.worker.intake import PackageLimits, sniff_asset, unpack_upload
 
     job = JobFiles.load(job_dir)
     out = job_dir / "out"

@@ -17,10 +17,9 @@ from typing import Optional, Union
 
 import pytest
 
-from nbvh.worker.assets import AssetError, load_asset
-from nbvh.worker.assets import errors
-from nbvh.worker.assets.package import (PackageError, PackageLimits, UnpackedAsset, inspect_upload,
-                                        sanitise_filename, sniff_asset, unpack_upload)
+from nbvh.worker.assets import load_asset
+from nbvh.worker.intake import (AssetError, PackageError, PackageLimits, UnpackedAsset, errors, inspect_upload,
+                                sanitise_filename, sniff_asset, unpack_upload)
 from asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, write_gltf
 
 # Imported at collection so that its half second is not charged to whichever test first calls load_asset.

@@ -1,4 +1,5 @@
-"""The one exception type an asset import raises, with a machine-readable reason code."""
+"""The exception type of a refused upload or asset import, with a machine-readable reason code: shared by the
+upload intake (this package) and the importer (:mod:`nbvh.worker.assets`), which sits above it."""
 from __future__ import annotations
 
 from typing import Final, Optional
@@ -26,7 +27,7 @@ TOO_LARGE: Final = "too_large"
 """The asset exceeds one of the :class:`~nbvh.worker.assets.limits.ImportLimits`, or an upload exceeds
 ``PackageLimits.max_upload_bytes`` / declares more than ``max_unpacked_bytes`` uncompressed."""
 
-# Upload intake (nbvh.worker.assets.package): what can be wrong with an uploaded file or .zip before any import.
+# Upload intake (nbvh.worker.intake): what can be wrong with an uploaded file or .zip before any import.
 NOT_AN_ASSET: Final = "not_an_asset"
 """The content is recognisably something else (an image, a document, an archive) or the chosen root file is not
 an asset type, or a .zip holds no asset file at all."""
@@ -79,3 +80,8 @@ class AssetError(ValueError):
 
     def to_dict(self) -> dict[str, Optional[str]]:
         return {"code": self.code, "message": self.message, "source": self.source, "where": self.where}
+
+
+class PackageError(AssetError):
+    """An upload was rejected before import. ``code`` is one of the constants above; ``source`` is the uploaded
+    file's name and ``where`` the archive member at fault, when there is one."""
