@@ -1,34 +1,30 @@
 """A corpus of malformed uploads for the service tests, every file generated here (no fixtures on disk).
 
 Zips are built with :mod:`zipfile` (crafted ``ZipInfo`` entries for links) and patched byte by byte with
-:mod:`struct` where zipfile refuses to write the lie; GLBs come from trimesh and are cut short; the glTF and USDA
-files referencing things outside their folder are written as text. The small zip helpers are the same ones
-``tests/worker/assets/test_package.py`` uses (copied: that folder is not importable from here).
+:mod:`struct` where zipfile refuses to write the lie (the builders of ``tests.support.archives``); GLBs come from
+trimesh and are cut short; the glTF and USDA files referencing things outside their folder are written as text.
 
 Each :class:`Case` says what the server must answer, so the test module only has to submit and compare.
 """
 from __future__ import annotations
 
 import gzip
-import io
 import json
-import re
 import stat
 import struct
-import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass
-from typing import Callable, Optional, Union
+from typing import Callable
 
 import trimesh
+
+from tests.support.archives import Member, member, patch_member, with_uncompressed_size, zip_bytes
 
 # Limits of the server the corpus is sent to (see test_malformed_uploads.corpus_config).
 MAX_UPLOAD = 512 << 10
 MAX_UNPACKED = 64 << 20
 MAX_FILES = 64
-
-Member = tuple[Union[str, zipfile.ZipInfo], bytes]
 
 
 # --- builders ---------------------------------------------------------------------------------------------------
@@ -67,47 +63,6 @@ def usda_referencing(asset_path: str, own_mesh: bool = True) -> bytes:
     at ``asset_path``."""
     return ('#usda 1.0\n(\n    defaultPrim = "Root"\n)\n\ndef Xform "Root"\n{\n' + (QUAD if own_mesh else "") +
             f'    def "Other" (\n        references = @{asset_path}@\n    )\n    {{\n    }}\n}}\n').encode()
-
-
-def zip_bytes(members: list[Member], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression) as zf, warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for name, data in members:
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
-def member(name: str, mode: int, data: bytes = b"") -> Member:
-    """A member whose Unix mode (``external_attr``) is ``mode``: a symlink, a FIFO, ..."""
-    info = zipfile.ZipInfo(name)
-    info.create_system = 3
-    info.external_attr = mode << 16
-    return info, data
-
-
-def central_headers(data: bytes) -> list[int]:
-    return [m.start() for m in re.finditer(b"PK\x01\x02", data)]
-
-
-def patch(data: bytes, at: int, fmt: str, value: int) -> bytes:
-    return data[:at] + struct.pack(fmt, value) + data[at + struct.calcsize(fmt):]
-
-
-def patch_member(data: bytes, index: int, *, local: Optional[tuple[int, str]] = None,
-                 central: Optional[tuple[int, str]] = None, value: int) -> bytes:
-    """Overwrite one field of member ``index`` in its local header and/or its central-directory record."""
-    info = zipfile.ZipFile(io.BytesIO(data)).infolist()[index]
-    if local:
-        data = patch(data, info.header_offset + local[0], local[1], value)
-    if central:
-        data = patch(data, central_headers(data)[index] + central[0], central[1], value)
-    return data
-
-
-def with_uncompressed_size(data: bytes, index: int, size: int) -> bytes:
-    """Member ``index``'s declared uncompressed size, in both headers, set to ``size`` (the data unchanged)."""
-    return patch_member(data, index, local=(22, "<I"), central=(24, "<I"), value=size)
 
 
 # --- the corpus -------------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from nbvh.server.app import BackgroundServer, ConfigurationError, check_bind
 from nbvh.server.auth import Authenticator, create_token, hash_token
 from nbvh.server.store.jobs import JobStore
 
-from service_fixtures import TINY_SPEC, fast_config
+from tests.support.service import TINY_SPEC, fast_config
 
 pytestmark = pytest.mark.slow
 

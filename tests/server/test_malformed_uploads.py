@@ -34,7 +34,8 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 from nbvh.server.app import BackgroundServer
 
-from service_fixtures import fast_config, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import fast_config
 from malformed_corpus import CASES, GOOD_BYTES_CASE_ID, MAX_FILES, MAX_UNPACKED, MAX_UPLOAD, Case, glb_bytes
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]

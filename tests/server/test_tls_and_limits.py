@@ -14,7 +14,8 @@ from nbvh.server.app import BackgroundServer
 from nbvh.server.auth import create_token
 from nbvh.server.store.jobs import JobStore
 
-from service_fixtures import fast_config, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import fast_config
 
 pytestmark = pytest.mark.slow
 

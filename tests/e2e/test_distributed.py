@@ -12,57 +12,53 @@ import pytest
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-from infra_postgres import postgres_url  # noqa: F401
-from infra_services import MinioServer, RedisServer, WorkerProcess
-from service_fixtures import ServerProcess, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.backends import MinioServer, RedisServer
+from tests.support.service import ONE_SLOT, ServerProcess, WorkerProcess
+from tests.support.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 JOBS = int(os.environ.get("NBVH_DISTRIBUTED_JOBS", "50"))
 SPEC = dict(preset="tiny", steps=20)
 WAIT_S = 300.0  # a job that takes longer than this is stuck: fail, saying which, rather than hang the suite
+FAST_WORKER = {"NBVH_WORKER_HEARTBEAT_S": "1", "NBVH_WORKER_CLAIM_TTL_S": "4"}  # a killed worker is noticed soon
 
 
 class Cluster:
-    def __init__(self, root: Path, database_url: str):
+    def __init__(self, root: Path, database_url: str, redis_binary: str, minio_binary: str):
         self.root = root
-        self.redis = RedisServer(root / "redis").start()
-        self.minio = MinioServer(root / "minio" / "data").start()
+        # fsync always: stopping the broker and starting it again (a test below) loses nothing
+        self.redis = RedisServer(root / "redis", redis_binary, appendfsync="always")
+        self.minio = MinioServer(root / "minio", minio_binary)
         env = {**self.minio.env, "NBVH_SERVER_HEARTBEAT_TIMEOUT_S": "6"}
-        args = ["--database-url", database_url, "--blob-url", f"s3://{MinioServer.BUCKET}/cluster",
+        args = ["--database-url", database_url, "--blob-url", f"s3://{self.minio.bucket}/cluster",
                 "--s3-endpoint-url", self.minio.endpoint, "--broker-url", self.redis.url, "--no-preview",
                 "--max-active-jobs-per-tenant", "500"]
-        self.servers = [ServerProcess(root / f"server{i}", *args, env=env).start() for i in range(2)]
-        self.workers = [WorkerProcess(root / f"worker{i}", self.redis.url, f"w{i}").start() for i in range(2)]
+        self.servers = [ServerProcess(root / f"server{i}", *ONE_SLOT, *args, env=env) for i in range(2)]
+        self.workers = [WorkerProcess(root / f"worker{i}", self.redis.url, f"w{i}", env=FAST_WORKER) for i in range(2)]
+        try:
+            for part in (self.redis, self.minio, *self.servers, *self.workers):
+                part.start()
+        except BaseException:  # what did start is stopped
+            self.close()
+            raise
 
     def client(self, i: int) -> Client:
         return Client(self.servers[i].target, timeout_s=60)
 
     def close(self) -> None:
-        for part in (*self.workers, *self.servers):
+        for part in (*self.workers, *self.servers, self.minio, self.redis):
             part.stop()
-        self.minio.stop()
-        self.redis.stop()
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory, postgres_url):  # noqa: F811
-    from infra_postgres import create_database
-
-    c = Cluster(tmp_path_factory.mktemp("cluster"), create_database(postgres_url, "nbvh_cluster"))
+def cluster(tmp_path_factory, postgres, redis_binary, minio_binary):
+    c = Cluster(tmp_path_factory.mktemp("cluster"), postgres.create_database("nbvh_cluster"), redis_binary,
+                minio_binary)
     try:
         yield c
     finally:
         c.close()
-
-
-def wait_until(predicate, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
 def test_jobs_submitted_across_both_servers_all_finish(cluster, tmp_path):

@@ -8,7 +8,7 @@ import pytest
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-from service_fixtures import write_test_glb
+from tests.support.assets import write_test_glb
 
 pytestmark = pytest.mark.slow
 

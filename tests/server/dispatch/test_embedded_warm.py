@@ -14,7 +14,8 @@ from nbvh.server.app import BackgroundServer
 from nbvh.server.cli import build_parser, config_from_args
 from nbvh.server.config import ServerConfig
 
-from service_fixtures import TINY_SPEC, fast_config, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import TINY_SPEC, fast_config
 
 pytestmark = pytest.mark.slow
 

@@ -15,7 +15,8 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.worker.assets import load_asset
 from nbvh.worker.oracle import EmbreeOracle
 
-from service_fixtures import TINY_SPEC, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import TINY_SPEC
 
 pytestmark = pytest.mark.slow
 
@@ -240,7 +241,7 @@ def test_submit_retries_until_the_server_answers(tmp_path):
 
     from nbvh.server.app import BackgroundServer
 
-    from service_fixtures import fast_config
+    from tests.support.service import fast_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

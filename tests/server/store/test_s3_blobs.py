@@ -12,14 +12,14 @@ from nbvh.client.digest import file_sha256
 from nbvh.server.store.blobs import BlobNotFound, ChecksumMismatch
 from nbvh.server.store.s3_blobs import MULTIPART_THRESHOLD, S3BlobStore, parse_s3_url
 
-from infra_services import MinioServer
+from tests.support.backends import MinioServer
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def minio(tmp_path_factory):
-    server = MinioServer(tmp_path_factory.mktemp("minio") / "data").start()
+def minio(tmp_path_factory, minio_binary):
+    server = MinioServer(tmp_path_factory.mktemp("minio"), minio_binary).start()
     try:
         yield server
     finally:
@@ -30,7 +30,7 @@ def minio(tmp_path_factory):
 def store(minio, monkeypatch, request) -> S3BlobStore:
     for key, value in minio.env.items():
         monkeypatch.setenv(key, value)
-    return S3BlobStore(f"s3://{MinioServer.BUCKET}/{request.node.name}", minio.endpoint)
+    return S3BlobStore(f"s3://{minio.bucket}/{request.node.name}", minio.endpoint)
 
 
 def test_multipart_put_ranges_and_delete(store, tmp_path):

@@ -13,7 +13,6 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
-from infra_postgres import create_database, drop_database, postgres_url  # noqa: F401
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.store import migrate
@@ -27,12 +26,12 @@ UPDATES_PER_WRITER = 200
 
 
 @pytest.fixture
-def pg_database(postgres_url) -> Iterator[str]:  # noqa: F811
+def pg_database(postgres) -> Iterator[str]:
     """A fresh, empty database per test: the store tests count jobs and expect only their own."""
     name = f"t_{secrets.token_hex(6)}"
-    url = create_database(postgres_url, name)
+    url = postgres.create_database(name)
     yield url
-    drop_database(postgres_url, name)
+    postgres.drop_database(name)
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -7,7 +7,8 @@ import json
 import httpx
 import pytest
 
-from service_fixtures import TINY_SPEC, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import TINY_SPEC
 
 pytestmark = pytest.mark.slow
 SPEC = json.dumps(TINY_SPEC)

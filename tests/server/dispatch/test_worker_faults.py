@@ -11,19 +11,15 @@ from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.app import BackgroundServer
 
-from service_fixtures import TINY_SPEC, fast_config, write_test_glb
+from tests.support.assets import write_test_glb
+from tests.support.service import TINY_SPEC, fast_config
+from tests.support.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
 
 def wait_for(predicate, timeout: float = 120.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
+    return wait_until(predicate, timeout, what, interval=0.05)
 
 
 def test_a_crashing_worker_is_retried_then_failed_and_its_neighbour_finishes(tmp_path):

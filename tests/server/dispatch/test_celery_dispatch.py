@@ -25,12 +25,12 @@ from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore, new_job_id, now_timestamp
 from nbvh.worker.intake import PackageLimits
 
-from infra_services import RedisServer
+from tests.support.backends import RedisServer
 
 
 @pytest.fixture(scope="module")
-def broker(tmp_path_factory):
-    server = RedisServer(tmp_path_factory.mktemp("redis")).start()
+def broker(tmp_path_factory, redis_binary):
+    server = RedisServer(tmp_path_factory.mktemp("redis"), redis_binary, appendfsync="always").start()
     try:
         yield server
     finally:
