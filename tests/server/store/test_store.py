@@ -1,15 +1,17 @@
-"""Job store, blob store, state transitions and filters: fast, on real SQLite files and a real folder."""
+"""Job store, blob store, state transitions and filters: fast, on real SQLite files and PostgreSQL databases
+(``database_url``: every ``store`` test runs on both) and a real folder."""
 from __future__ import annotations
 
 import time
 
 import pytest
+import sqlalchemy as sa
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.core import ServiceError, parse_filter
 from nbvh.server.store.blobs import BlobNotFound, LocalBlobStore
-from nbvh.server.store.jobs import DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
+from nbvh.server.store.jobs import DuplicateRequest, NotFound, new_job_id, now_timestamp
 from nbvh.proto.job_spec import SpecError, spec_key
 from nbvh.worker.jobs.spec import spec_to_config
 
@@ -18,11 +20,6 @@ def make_job(tenant: str = "t", labels: dict | None = None) -> pb.Job:
     job = pb.Job(id=new_job_id(), tenant=tenant, asset_sha256="a" * 64, spec=pb.JobSpec(labels=labels or {}))
     job.create_time.CopyFrom(now_timestamp())
     return job
-
-
-@pytest.fixture
-def store(tmp_path) -> JobStore:
-    return JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite'}")
 
 
 def test_job_and_its_events_are_written_together(store):
@@ -67,6 +64,32 @@ def test_list_filters_pages_and_tenants(store):
     assert {j.id for j in store.list("a", 10, labels={"shot": "s1"})[0]} == set(ids[1::2])
     assert store.count_active("a") == 7 and store.count_active("b") == 1
     assert store.ids_in_states([pb.QUEUED])[:2] == ids[1:3]  # oldest first
+
+
+def test_tokens_labels_retention_and_delete(store):
+    job = make_job("a", {"shot": "s1"})
+    job.asset_sha256 = "d" * 64
+    store.create(job, "scene/root.usda", "key-1", first_event=transitions.queued(job))
+    row = store.get_row(job.id)
+    assert (row.root_file, row.cache_key, row.job.spec.labels["shot"]) == ("scene/root.usda", "key-1", "s1")
+    store.update(job.id, transitions.started)
+    done, _ = store.update(job.id, lambda j: transitions.succeeded(j, pb.BundleInfo(sha256="e" * 64, size=9)))
+    assert store.find_succeeded("a", "key-1").id == job.id and store.find_succeeded("b", "key-1") is None
+    assert store.referenced_blobs() == {"d" * 64, "e" * 64}
+    end = done.end_time.ToNanoseconds() / 1e9
+    assert store.ended_before(end + 1) == [job.id] and store.ended_before(end - 1) == []
+    store.delete(job.id)  # takes its labels and events with it
+    assert store.events_after(job.id, 0) == [] and store.list("a", 10, labels={"shot": "s1"})[0] == []
+    assert not store.blob_in_use("d" * 64)
+
+    assert not store.has_tokens()
+    store.add_token("tok1", "studio", "h" * 64, "ci")
+    assert store.has_tokens() and store.token_tenant("h" * 64) == "studio"
+    with pytest.raises(sa.exc.IntegrityError):  # a digest names one token
+        store.add_token("tok2", "other", "h" * 64, "")
+    assert store.revoke_token("tok1") and not store.revoke_token("tok1")
+    assert store.token_tenant("h" * 64) is None and not store.has_tokens()
+    assert [(t.id, t.tenant, t.revoked is not None) for t in store.tokens()] == [("tok1", "studio", True)]
 
 
 def test_filter_parsing():
