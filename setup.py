@@ -65,6 +65,10 @@ class BuildPyWithProtos(build_py):
 
 
 packages, package_dir = _packages()
+PACKAGE_DATA = {
+    "nbvh.proto": ["nbvh/v1/*.proto", "nbvh/v1/*.pyi"],  # the contracts and the generated modules' type stubs
+    "nbvh.server.store": ["migrations/script.py.mako"],   # Alembic's template for new revisions
+}
 NATIVE = {
     "nbvh.worker.bvh._sah": "worker/bvh/native/sah_builder.cpp",
     "nbvh.worker.engine._hashgrid_cpu": "worker/engine/native/hashgrid_cpu.cpp",
@@ -84,5 +88,8 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "protos":
         generate_protos()
     else:
+        # Data files are listed, not discovered: discovery would take the native source folders (C++ sources
+        # beside the extensions, built, not shipped as package data) for packages setuptools was not told of,
+        # and warn about each on every install.
         setup(packages=packages, package_dir=package_dir, ext_modules=ext_modules,
-              cmdclass={"build_py": BuildPyWithProtos})
+              include_package_data=False, package_data=PACKAGE_DATA, cmdclass={"build_py": BuildPyWithProtos})

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
+from nbvh.client.command_line import CommandLine
 from nbvh.client.bundle import BundleError, read_bundle
 from nbvh.client.bundle import format as fmt
 from nbvh.client.jobs_cli import add_commands as add_job_commands
@@ -98,7 +99,7 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nbvh", description="nbvh SDK: inspect and query N-BVH bundles; "
+    parser = CommandLine(prog="nbvh", description="nbvh SDK: inspect and query N-BVH bundles; "
                                                                 "submit assets to the compression service")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("inspect", help="validate a bundle and print its manifest, sections and quality")

@@ -218,7 +218,6 @@ def add_commands(sub) -> None:
     conn.add_argument("--token", help="API token (env NBVH_TOKEN)")
     conn.add_argument("--profile", help="config-file profile (env NBVH_PROFILE; default 'default')")
     conn.add_argument("--ca-file", help="CA certificate (PEM) for a TLS server")
-    conn.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
     p = sub.add_parser("submit", parents=[conn], help="upload an asset (file, or folder with --root-file) and "
                                                      "create a compression job")

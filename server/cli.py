@@ -11,6 +11,7 @@ from typing import Optional, Sequence
 from rich.console import Console
 from rich.table import Table
 
+from nbvh.client.command_line import CommandLine
 from nbvh.server.config import ENV_PREFIX, ServerConfig
 from nbvh.worker import settings
 
@@ -90,7 +91,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nbvh-server", description="nbvh compression service")
+    parser = CommandLine(prog="nbvh-server", description="nbvh compression service")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("serve", help="serve gRPC and REST until SIGINT/SIGTERM")
     _add_config_flags(p)
@@ -102,7 +103,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = token.add_parser("create", help="create a token for a tenant and print it (once)")
     p.add_argument("--tenant", required=True)
     p.add_argument("--description", default="")
-    p.add_argument("-q", "--quiet", action="store_true", help="print only the token")
     _add_config_flags(p, ("data_dir", "database_url"))
     p.set_defaults(func=cmd_token_create)
     p = token.add_parser("list", help="list tokens (never their secrets)")
@@ -120,7 +120,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="main job: embedded server, submit the sample asset, watch, download, query")
     p.add_argument("--out", default="out/demo", help="output folder (server data, bundle, preview)")
     p.add_argument("--preset", default="fast")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -13,6 +13,7 @@ from rich.table import Table
 
 from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
+from nbvh.client.command_line import CommandLine
 from nbvh.client.spec_flags import add_knob_flags, knob_values
 from nbvh.worker.assets import AssetError
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
@@ -187,20 +188,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    # -q is accepted after the command too (scripts pass their arguments after it); SUPPRESS keeps the value
-    # given before the command when it is not repeated.
-    quiet = argparse.ArgumentParser(add_help=False)
-    quiet.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bar")
+    parser = CommandLine(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("compress", parents=[quiet],
+    p = sub.add_parser("compress",
                        help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     add_compress_options(p)
     p.set_defaults(func=cmd_compress)
-    p = sub.add_parser("eval", parents=[quiet],
+    p = sub.add_parser("eval",
                        help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
     p.add_argument("asset", type=Path, nargs="?")
@@ -219,10 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
     p.set_defaults(func=cmd_eval)
-    p = sub.add_parser("sample-asset", parents=[quiet], help="write the project's sample scene (GLB + USD + texture)")
+    p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_sample_asset)
-    p = sub.add_parser("demo", parents=[quiet], help="main job: sample asset -> bundle -> queries -> summary")
+    p = sub.add_parser("demo", help="main job: sample asset -> bundle -> queries -> summary")
     p.add_argument("--out", default="out/demo", help="output folder")
     p.add_argument("--usd", action="store_true", help="compress the USD version of the sample instead of the GLB")
     add_compress_options(p)
