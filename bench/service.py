@@ -79,7 +79,6 @@ import multiprocessing as mp
 import os
 import platform
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -92,6 +91,12 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
 MB = 1e6
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))  # for tests.support, the harnesses the tests use too
+
+from tests.support.assets import write_test_glb  # noqa: E402
+from tests.support.processes import MissingBinary  # noqa: E402
+from tests.support.service import ServerProcess  # noqa: E402
 
 
 # -- assets -----------------------------------------------------------------------------------------------------------
@@ -109,19 +114,6 @@ def write_noise_glb(path: Path, size_bytes: int, seed: int) -> int:
     return path.stat().st_size
 
 
-def write_small_glb(path: Path, seed: int) -> int:
-    """A sphere and a box (about 1.3k triangles) that a tiny job trains in seconds; the seed moves both parts."""
-    import trimesh
-
-    rng = np.random.default_rng(seed)
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.6)
-    sphere.apply_translation(rng.uniform(-0.2, 0.2, 3))
-    box = trimesh.creation.box(extents=(0.8, 0.5, 0.7))
-    box.apply_translation(np.array([1.0, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, 3))
-    trimesh.Scene([sphere, box]).export(path)
-    return path.stat().st_size
-
-
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -135,54 +127,11 @@ RUNNER_FLAGS = {"warm": "--warm-runner", "fresh": "--no-warm-runner"}
 """``--runners`` entries -> the ``nbvh-server serve`` flag that picks how job processes start."""
 
 
-class ServerProcess:
-    def __init__(self, folder: Path, workers: int, runner: str = "warm"):
-        folder.mkdir(parents=True, exist_ok=True)
-        self.folder = folder
-        self.log = folder / "server.log"
-        ports = folder / "ports.json"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "nbvh.server.cli", "serve", "--data-dir", str(folder / "data"), "--grpc-port", "0",
-             "--http-port", "0", "--ports-file", str(ports), "--workers", str(workers), "--worker-threads", "1",
-             "--max-active-jobs-per-tenant", "100000", RUNNER_FLAGS[runner]],
-            stdout=open(self.log, "wb"), stderr=subprocess.STDOUT, cwd=REPO)
-        deadline = time.monotonic() + 120
-        while not ports.exists():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise RuntimeError(f"nbvh-server did not start:\n{self.log_tail()}")
-            time.sleep(0.05)
-        bound = json.loads(ports.read_text())
-        self.target = f"127.0.0.1:{bound['grpc']}"
-        self.url = f"http://127.0.0.1:{bound['http']}"
-
-    def log_tail(self, chars: int = 3000) -> str:
-        try:
-            return self.log.read_text(errors="replace")[-chars:]
-        except OSError:
-            return "(no log)"
-
-    def metrics(self) -> dict[str, float]:
-        """The server's Prometheus samples, "name{label=value,...}" -> value."""
-        import httpx
-        from prometheus_client.parser import text_string_to_metric_families
-
-        text = httpx.get(f"{self.url}/metrics", timeout=10).text
-        out = {}
-        for family in text_string_to_metric_families(text):
-            for s in family.samples:
-                labels = ",".join(f"{k}={v}" for k, v in sorted(s.labels.items()))
-                out[f"{s.name}{{{labels}}}" if labels else s.name] = s.value
-        return out
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+def server_process(folder: Path, workers: int, runner: str = "warm") -> ServerProcess:
+    """``nbvh-server serve`` on a data folder in ``folder`` (not started): ``workers`` slots of one thread each, no
+    limit on a tenant's active jobs, job processes started by ``runner``."""
+    return ServerProcess(folder / "data", "--workers", str(workers), "--worker-threads", "1",
+                         "--max-active-jobs-per-tenant", "100000", RUNNER_FLAGS[runner])
 
 
 # -- client processes (module level: they are spawned) ---------------------------------------------------------------
@@ -748,7 +697,7 @@ def phase2(targets: list[str], assets: list[Path], steps: int, out_dir: Path, ti
 
 def main_distributed(args: argparse.Namespace) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from cluster import Cluster, MissingBinary, ServerReplica, exit_on_sigterm
+    from cluster import Cluster, exit_on_sigterm
 
     exit_on_sigterm()  # SIGTERM / SIGHUP unwind like Ctrl-C: every process and folder below is cleaned up
     workers_list = [int(x) for x in args.workers_list.split(",") if x.strip()]
@@ -763,7 +712,7 @@ def main_distributed(args: argparse.Namespace) -> int:
     preview = [] if args.preview else ["--no-preview"]
     load_before, t_begin = os.getloadavg(), time.time()
     runs: list[dict] = []
-    embedded: Optional[ServerReplica] = None
+    embedded: Optional[ServerProcess] = None
     startup: dict[str, float] = {}
 
     def measured(name: str, mode: str, workers: int, released: float, rows: list[dict], hist: dict,
@@ -790,16 +739,15 @@ def main_distributed(args: argparse.Namespace) -> int:
         for i in range(args.clients):  # the same assets in every configuration (each has a store of its own)
             p = folder / "assets" / f"parts{i:02d}.glb"
             p.parent.mkdir(parents=True, exist_ok=True)
-            write_small_glb(p, seed=i)
+            write_test_glb(p, seed=i)
             assets.append(p)
         print(f"assets generated in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
         def run_embedded() -> None:
             nonlocal embedded
             load = os.getloadavg()
-            embedded = ServerReplica(folder / "embedded", "embedded server",
-                                     ["--workers", "1", "--worker-threads", "1", "--max-active-jobs-per-tenant",
-                                      "100000", *preview], {})
-            embedded.start()
+            embedded = ServerProcess(folder / "embedded", "--workers", "1", "--worker-threads", "1",
+                                     "--max-active-jobs-per-tenant", "100000", *preview, label="embedded server")
+            embedded.start(timeout=120, ready=True)
             print(f"embedded server up ({embedded.target}), 1 worker slot", file=sys.stderr, flush=True)
             server_pid = embedded.proc.pid
             released, rows, cpu = phase2([embedded.target], assets, args.steps, folder / "bundles" / "embedded",
@@ -955,14 +903,14 @@ def main() -> int:
         small = []
         for i in range(args.clients):
             p = folder / "assets" / f"parts{i:02d}.glb"
-            write_small_glb(p, seed=i)
+            write_test_glb(p, seed=i)
             small.append(p)
         print(f"assets generated in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
         uploads = []
         if big:
             # phase 1 gets a server without worker slots: nothing is dispatched, so no worker process is spawned
             # (and killed) next to the uploads being measured; phase 2 gets a fresh one
-            server = ServerProcess(folder / "upload-server", workers=0)
+            server = server_process(folder / "upload-server", workers=0).start(timeout=120)
             plan = ["grpc", "rest"] * args.rounds if not args.no_rest else ["grpc"] * args.rounds
             _, rows = run_clients("upload", [dict(target=server.target, url=server.url, asset=str(p),
                                                   steps=args.steps, plan=plan) for p in big],
@@ -979,7 +927,7 @@ def main() -> int:
             server.stop()
         phase2, problems = [], []
         for n, runner in enumerate(runners):
-            server = ServerProcess(folder / f"job-server-{n}-{runner}", args.workers, runner)
+            server = server_process(folder / f"job-server-{n}-{runner}", args.workers, runner).start(timeout=120)
             print(f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s), {runner} "
                   "runner", file=sys.stderr, flush=True)
             before = server.metrics()
