@@ -25,7 +25,7 @@ class _Subcommand(argparse.ArgumentParser):
         super().__init__(**kwargs)
         self.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help=QUIET_HELP)
 
-    def add_subparsers(self, **kwargs: Any):  # type: ignore[override]
+    def add_subparsers(self, **kwargs: Any):
         kwargs.setdefault("parser_class", _Subcommand)
         return super().add_subparsers(**kwargs)
 
@@ -39,6 +39,6 @@ class CommandLine(argparse.ArgumentParser):
         self.add_argument("-q", "--quiet", action="store_true", help=QUIET_HELP)
         self.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
 
-    def add_subparsers(self, **kwargs: Any):  # type: ignore[override]
+    def add_subparsers(self, **kwargs: Any):
         kwargs.setdefault("parser_class", _Subcommand)
         return super().add_subparsers(**kwargs)

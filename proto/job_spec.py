@@ -15,7 +15,6 @@ from typing import Any, Optional
 
 from google.protobuf import json_format
 from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
-from google.protobuf.message import Message
 
 from nbvh.proto.nbvh.v1 import options_pb2
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -129,7 +128,7 @@ class Knob:
             spec.ClearField(self.field)
             return
         if self.enum is not None:
-            words = {}
+            words: dict[str, int] = {}
             for number, (choice, config_value) in self._enum_values().items():
                 words.setdefault(config_value, number)
                 words[choice] = number
@@ -226,7 +225,7 @@ def apply(spec: pb.JobSpec, config: Any) -> None:
             setattr(target, name, knob.config_value(spec))
 
 
-def set_fields(spec: Message, values: dict[str, Any]) -> None:
+def set_fields(spec: pb.JobSpec, values: dict[str, Any]) -> None:
     """Set knobs on ``spec`` by field name. ``None``, and zero / "" / False on a field without presence (the
     wire's "the preset's"), leave a knob as it is: the builders' "not given"."""
     for name, value in values.items():
@@ -236,4 +235,4 @@ def set_fields(spec: Message, values: dict[str, Any]) -> None:
             raise TypeError(f"JobSpec has no knob {name!r}; knobs: {', '.join(BY_FIELD)}")
         knob = BY_FIELD[name]
         if knob.has_presence or value:
-            knob.set(spec, value)  # type: ignore[arg-type]
+            knob.set(spec, value)

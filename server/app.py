@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -9,7 +10,7 @@ import socket
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import grpc
 import uvicorn
@@ -21,6 +22,16 @@ from nbvh.server.grpc_api import build_grpc_server
 from nbvh.server.rest_api import build_rest_app
 
 log = logging.getLogger("nbvh.server")
+
+
+class _RestServer(uvicorn.Server):
+    """uvicorn without signal handling of its own: signals belong to :func:`serve_forever`, which stops gRPC and
+    REST together. (uvicorn >= 0.29 captures SIGINT/SIGTERM for the whole of ``serve``; the override this
+    replaced, of ``install_signal_handlers``, had silently stopped applying when that method went away.)"""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        yield
 
 
 class ConfigurationError(RuntimeError):
@@ -87,8 +98,7 @@ class Server:
             uv = uvicorn.Config(build_rest_app(self.core, self.auth), log_level="warning", lifespan="off",
                                 ssl_certfile=config.tls_cert or None, ssl_keyfile=config.tls_key or None,
                                 timeout_graceful_shutdown=5)
-            self._http = uvicorn.Server(uv)
-            self._http.install_signal_handlers = lambda: None  # signals belong to serve_forever below
+            self._http = _RestServer(uv)
             self._http_task = asyncio.create_task(self._http.serve(sockets=[sock]))
             while not self._http.started and not self._http_task.done():
                 await asyncio.sleep(0.01)

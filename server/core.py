@@ -21,7 +21,7 @@ from nbvh.server.events import EventHub, record_change
 from nbvh.server.followers import RESOLVE_INTERVAL_S, resolve_followers
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
-from nbvh.server.store.blobs import LocalBlobStore
+from nbvh.server.store.blobs import BlobStore, LocalBlobStore
 from nbvh.server.store.jobs import ACTIVE_STATES, DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
 from nbvh.worker.intake import AssetError
 from nbvh.worker.intake import PackageLimits, inspect_upload
@@ -64,7 +64,7 @@ class ServiceCore:
         if config.blob_url:
             from nbvh.server.store.s3_blobs import S3BlobStore
 
-            self.blobs = S3BlobStore(config.blob_url, config.s3_endpoint_url, config.s3_region,
+            self.blobs: BlobStore = S3BlobStore(config.blob_url, config.s3_endpoint_url, config.s3_region,
                                      config.s3_public_endpoint_url)
         else:
             self.blobs = LocalBlobStore(data / "blobs")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Any, AsyncIterator, Optional
+from typing import Any, AsyncIterator, Optional, Sequence
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
@@ -34,7 +34,7 @@ def to_json(message: Message) -> dict[str, Any]:
     return json_format.MessageToDict(message, preserving_proto_field_name=True)
 
 
-def problem(status: int, title: str, detail: str, code: str, fields: list[tuple[str, str]] = (),
+def problem(status: int, title: str, detail: str, code: str, fields: Sequence[tuple[str, str]] = (),
             headers: Optional[dict[str, str]] = None) -> JSONResponse:
     body: dict[str, Any] = {"type": PROBLEM_TYPE + code.lower(), "title": title, "status": status, "detail": detail,
                             "code": code}

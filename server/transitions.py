@@ -21,7 +21,7 @@ class InvalidTransition(Exception):
     pass
 
 
-def _event(kind: int, job: pb.Job, message: str = "") -> pb.JobEvent:
+def _event(kind: pb.EventType, job: pb.Job, message: str = "") -> pb.JobEvent:
     event = pb.JobEvent(type=kind, stage=job.stage, message=message)
     event.time.CopyFrom(now_timestamp())
     return event
@@ -53,7 +53,7 @@ def started(job: pb.Job) -> pb.JobEvent:
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
-def stage(job: pb.Job, new: int, message: str = "") -> Optional[pb.JobEvent]:
+def stage(job: pb.Job, new: pb.Stage, message: str = "") -> Optional[pb.JobEvent]:
     """Enter stage ``new`` (``STAGE_UNSPECIFIED``: a step inside the current one). Stages only move forward within
     a run: with several server replicas applying a worker's events, a late one must not send the job back (a
     retry starts over from STAGE_QUEUED)."""

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from typing import cast
+
 import numpy as np
 import trimesh
 from PIL import Image
@@ -61,7 +63,8 @@ def write_sample_glb(path: Path, texture: Image.Image) -> None:
         if colour is None:
             material = trimesh.visual.material.PBRMaterial(name=f"{name}_mat", baseColorTexture=texture,
                                                            baseColorFactor=[255, 255, 255, 255])
-            mesh.visual = trimesh.visual.TextureVisuals(uv=mesh.visual.uv, material=material)
+            uv = cast(trimesh.visual.TextureVisuals, mesh.visual).uv  # the textured meshes carry UVs
+            mesh.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
         else:
             srgb = [int(round(255 * (c ** (1 / 2.2)))) for c in colour] + [255]
             mesh.visual = trimesh.visual.TextureVisuals(
@@ -93,7 +96,7 @@ def write_sample_usd(path: Path, texture_name: str) -> None:
         if colour is None:
             st = UsdGeom.PrimvarsAPI(prim).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
                                                          UsdGeom.Tokens.vertex)
-            st.Set([Gf.Vec2f(*map(float, uv)) for uv in mesh.visual.uv])
+            st.Set([Gf.Vec2f(*map(float, uv)) for uv in cast(trimesh.visual.TextureVisuals, mesh.visual).uv])
             reader = UsdShade.Shader.Define(stage, f"/Sample/Materials/{name}_mat/StReader")
             reader.CreateIdAttr("UsdPrimvarReader_float2")
             reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")

@@ -67,7 +67,7 @@ def from_env(cls: type[T], prefix: str, overrides: Optional[dict[str, Any]] = No
     not None (a command line's given flags)."""
     environ = os.environ if environ is None else environ
     values: dict[str, Any] = {}
-    for name, kind in scalar_fields(cls).items():
+    for name, kind in scalar_fields(cls).items():  # type: ignore[arg-type]  # a class is hashable
         raw = environ.get(env_name(prefix, name))
         if raw is not None:
             values[name] = parse_value(kind, raw, env_name(prefix, name))

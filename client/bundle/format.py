@@ -73,7 +73,7 @@ DTYPE_INT8 = 2
 """Format 1.2: symmetric int8 with a float32 scale tensor (see :data:`TENSOR_ENTRY`)."""
 DTYPE_FP32 = 3
 """Format 1.2: only for the scale tensors of int8 tensors."""
-DTYPES = {DTYPE_FP16: np.dtype("<f2"), DTYPE_INT8: np.dtype("i1"), DTYPE_FP32: np.dtype("<f4")}
+DTYPES: dict[int, np.dtype] = {DTYPE_FP16: np.dtype("<f2"), DTYPE_INT8: np.dtype("i1"), DTYPE_FP32: np.dtype("<f4")}
 """Element type of every dtype code."""
 DTYPE_NAMES = {DTYPE_FP16: "fp16", DTYPE_INT8: "int8", DTYPE_FP32: "fp32"}
 INT8_MAX = 127

@@ -101,7 +101,7 @@ class NativeBundle:
         if status != 0:
             message = (lib.nbvh_last_error_message() or b"").decode("utf-8", "replace")
             raise BundleError(_STATUS_CODES.get(status, "unreadable"), message or f"nbvh_open failed ({status})")
-        self._handle = handle
+        self._handle: Optional[ctypes.c_void_p] = handle  # None once closed
 
     def close(self) -> None:
         if getattr(self, "_handle", None):

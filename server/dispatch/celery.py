@@ -27,7 +27,7 @@ import os
 import secrets
 import socket
 import time
-from typing import Mapping
+from typing import Any, Mapping
 
 import redis.asyncio as aioredis
 
@@ -259,7 +259,7 @@ class CeleryDispatcher:
         backlog = True  # first this consumer's own unacknowledged entries (a crash mid-apply), then new ones
         while True:
             try:
-                reply = await self.redis.xreadgroup(GROUP, self.consumer,
+                reply: Any = await self.redis.xreadgroup(GROUP, self.consumer,
                                                     {wire.EVENTS_STREAM: "0" if backlog else ">"}, count=100,
                                                     block=1000)
                 self._redis_ok = True
@@ -422,7 +422,7 @@ class CeleryDispatcher:
         unassigned = [j for j in jobs if not j.run_id and not j.follows]
         assigned = [j for j in jobs if j.run_id]
         keys = [sent_key(j.run_id) for j in assigned] + [wire.claim_key(j.run_id) for j in assigned]
-        replies = await self.redis.mget(keys) if assigned else []
+        replies: list[Any] = await self.redis.mget(keys) if assigned else []
         sent, claims = replies[:len(assigned)], replies[len(assigned):]
         for job in unassigned:
             await self._first_run(job.id)

@@ -12,6 +12,7 @@ from several threads, processes or replicas queue up instead of overwriting each
 from __future__ import annotations
 
 import base64
+import builtins
 import json
 import secrets
 import threading
@@ -246,14 +247,14 @@ class JobStore:
         token = _encode_page(rows[-1].create_time, rows[-1].id) if more and rows else ""
         return [pb.Job.FromString(r.data) for r in rows], token
 
-    def ids_in_states(self, states: Iterable[int]) -> list[str]:
+    def ids_in_states(self, states: Iterable[int]) -> builtins.list[str]:
         """Oldest first: the order queued jobs are run in."""
         with self.engine.connect() as db:
             rows = db.execute(sa.select(jobs_table.c.id).where(jobs_table.c.state.in_(list(states)))
                               .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
         return [r.id for r in rows]
 
-    def jobs_in_states(self, states: Iterable[int], created_before: Optional[float] = None) -> list[pb.Job]:
+    def jobs_in_states(self, states: Iterable[int], created_before: Optional[float] = None) -> builtins.list[pb.Job]:
         """The jobs themselves, oldest first, in one query (the distributed watchdog's scan)."""
         q = sa.select(jobs_table.c.data).where(jobs_table.c.state.in_(list(states)))
         if created_before is not None:
@@ -271,7 +272,7 @@ class JobStore:
                 .order_by(jobs_table.c.create_time, jobs_table.c.id).limit(1)).first()
         return pb.Job.FromString(row.data) if row else None
 
-    def queued_followers(self) -> list[pb.Job]:
+    def queued_followers(self) -> builtins.list[pb.Job]:
         """Queued jobs waiting for an identical job, oldest first (an indexed query: cheap to poll)."""
         with self.engine.connect() as db:
             rows = db.execute(sa.select(jobs_table.c.data).where(jobs_table.c.follows.is_not(None),
@@ -292,7 +293,7 @@ class JobStore:
                 .order_by(jobs_table.c.create_time.desc()).limit(1)).first()
         return pb.Job.FromString(row.data) if row else None
 
-    def events_after(self, job_id: str, after: int, limit: int = 1000) -> list[pb.JobEvent]:
+    def events_after(self, job_id: str, after: int, limit: int = 1000) -> builtins.list[pb.JobEvent]:
         with self.engine.connect() as db:
             rows = db.execute(sa.select(events_table.c.data).where(
                 events_table.c.job_id == job_id, events_table.c.seq > after)
@@ -305,7 +306,7 @@ class JobStore:
                 db.execute(table.delete().where(table.c.job_id == job_id))
             db.execute(jobs_table.delete().where(jobs_table.c.id == job_id))
 
-    def ended_before(self, cutoff: float) -> list[str]:
+    def ended_before(self, cutoff: float) -> builtins.list[str]:
         with self.engine.connect() as db:
             rows = db.execute(sa.select(jobs_table.c.id).where(
                 jobs_table.c.state.in_(list(TERMINAL_STATES)), jobs_table.c.end_time < cutoff)).all()
@@ -342,7 +343,7 @@ class JobStore:
             return db.execute(sa.select(tokens_table.c.id).where(tokens_table.c.revoked.is_(None)).limit(1)).first() \
                 is not None
 
-    def tokens(self) -> list[TokenRow]:
+    def tokens(self) -> builtins.list[TokenRow]:
         with self.engine.connect() as db:
             rows = db.execute(sa.select(tokens_table).order_by(tokens_table.c.created)).all()
         return [TokenRow(r.id, r.tenant, r.description, r.created, r.revoked) for r in rows]

@@ -11,7 +11,7 @@ import os
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Iterator, Optional, cast
 
 import numpy as np
 import trimesh
@@ -125,7 +125,7 @@ def import_trimesh(path: Path, fmt: str, root: AssetRoot, table: MaterialTable, 
             kind = type(geom).__name__
             skipped[kind] = skipped.get(kind, 0) + 1
             continue
-        part, material_id = converter.part(geom_name, geom)
+        part, material_id = converter.part(str(geom_name), geom)
         # trimesh matrices are column-vector (p' = M @ p); MeshInstance uses row vectors (p' = p @ M.T).
         m = np.asarray(matrix, np.float64).T
         instances.append(MeshInstance(part=part, matrices=m[None], slot_materials=np.array([material_id], np.int32),
@@ -234,7 +234,7 @@ class _Converter:
             if uvs is not None:
                 per_corner.append(uvs[corner_points])
             point_ids, attrs, inverse = weld(corner_points, per_corner)
-            positions, normals, colors = positions[point_ids], attrs[0], attrs[1]
+            positions, normals, colors = positions[point_ids], cast(np.ndarray, attrs[0]), attrs[1]
             uvs = attrs[2] if uvs is not None else None
             faces = inverse.reshape(-1, 3)
 

@@ -7,7 +7,7 @@ faceVarying, indexed or not). Per-corner or per-face data splits vertices exactl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Optional, Sequence, cast
 
 import numpy as np
 from pxr import Usd, UsdGeom
@@ -142,7 +142,7 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
         per_corner[0] = computed[pid] if per_corner[0] is None else per_corner[0]
         vertex_pid, welded, inverse = weld(pid, per_corner)
         positions = points[vertex_pid]
-        normals = normalize(welded[0], fallback=computed[vertex_pid])
+        normals = normalize(cast(np.ndarray, welded[0]), fallback=computed[vertex_pid])  # given for every corner
         uvs, colors = welded[1], welded[2]
         triangles = inverse.reshape(-1, 3)
     else:

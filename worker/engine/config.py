@@ -207,7 +207,8 @@ class CompressConfig:
         return cls(
             model=ModelConfig(grid=grid, mlp=mlp, **model),
             cut=CutConfig(**data.get("cut", {})),
-            train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v for k, v in data.get("train", {}).items()}),
+            train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v
+                                 for k, v in data.get("train", {}).items()}),  # type: ignore[arg-type]
             targets=TargetConfig(**data.get("targets", {})),
             preset=data.get("preset", "custom"),
         )

@@ -164,6 +164,7 @@ class CutState:
             self._tree = CutTree(bmin, bmax, child.astype(np.int64),
                                  self.node_lod[full_ids].astype(np.int64))
             self._compact_to_full = full_ids
+        assert self._compact_to_full is not None  # set together with _tree
         return self._tree, self._compact_to_full
 
     def node_records(self) -> np.ndarray:

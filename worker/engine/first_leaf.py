@@ -9,7 +9,7 @@ from nbvh.client.query.traversal import CutTree
 from nbvh.client.query.traversal import first_leaf as first_leaf_reference
 
 try:
-    from nbvh.worker.engine import _first_leaf_cpu
+    from nbvh.worker.engine import _first_leaf_cpu  # type: ignore[attr-defined]  # native, untyped
 except ImportError:  # pragma: no cover - only on a tree whose native part was not built
     _first_leaf_cpu = None
 

@@ -2,6 +2,8 @@
 concatenated in chord order, a bias-free ReLU MLP and four sigmoid heads (visibility, depth, normal, albedo)."""
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 from torch import nn
@@ -17,7 +19,7 @@ NORMAL_SCALE = 10.0
 
 
 try:  # fused CPU kernels (built by `pip install -e .`); the pure PyTorch path serves CUDA and is the reference
-    from nbvh.worker.engine import _hashgrid_cpu
+    from nbvh.worker.engine import _hashgrid_cpu  # type: ignore[attr-defined]  # native, untyped
 except ImportError:  # pragma: no cover - only on a tree whose native part was not built
     _hashgrid_cpu = None
 
@@ -49,6 +51,13 @@ class _FusedEncoding(torch.autograd.Function):
 class HashGrid(nn.Module):
     """Trilinearly interpolated multiresolution grid; coarse levels that fit the table are dense, the others use
     the spatial hash of :data:`format.HASH_PRIMES`. Input: points in [0, 1]^3."""
+
+    # Buffers (register_buffer), declared for the type checker: per level resolution, first table row, dense or
+    # hashed; the hash primes.
+    res: torch.Tensor
+    offset: torch.Tensor
+    dense: torch.Tensor
+    primes: torch.Tensor
 
     def __init__(self, config: HashGridConfig) -> None:
         super().__init__()
@@ -115,6 +124,10 @@ class HashGrid(nn.Module):
 class NeuralBVHModel(nn.Module):
     """Maps a leaf chord (world-space entry and exit points) to the eight raw outputs (logits)."""
 
+    norm_min: torch.Tensor     # buffers: the asset box the points are normalised by, and the chord's sample
+    norm_extent: torch.Tensor  # positions in [0, 1]
+    along: torch.Tensor
+
     def __init__(self, config: ModelConfig, norm_min: np.ndarray, norm_max: np.ndarray) -> None:
         super().__init__()
         for name in ("grid_precision", "mlp_precision"):
@@ -131,14 +144,18 @@ class NeuralBVHModel(nn.Module):
         self.register_buffer("along", torch.linspace(0.0, 1.0, p))
         dims = [p * self.grid.output_width] + [config.mlp.width] * config.mlp.hidden_layers + [OUTPUTS]
         self.layers = nn.ModuleList(nn.Linear(dims[i], dims[i + 1], bias=False) for i in range(len(dims) - 1))
-        for layer in self.layers:
-            nn.init.kaiming_uniform_(layer.weight, nonlinearity="relu")
+        # Each group is initialised right after it is built: the order of random draws is the bundles' seed contract.
+        self._init_layers(self.layers)
         self.normal_layers = nn.ModuleList()
         if config.point_normals:
             nd = [self.grid.output_width] + [config.point_normal_width] * config.point_normal_layers + [3]
             self.normal_layers.extend(nn.Linear(nd[i], nd[i + 1], bias=False) for i in range(len(nd) - 1))
-            for layer in self.normal_layers:
-                nn.init.kaiming_uniform_(layer.weight, nonlinearity="relu")
+            self._init_layers(self.normal_layers)
+
+    @staticmethod
+    def _init_layers(layers: nn.ModuleList) -> None:
+        for layer in layers:
+            nn.init.kaiming_uniform_(cast(nn.Linear, layer).weight, nonlinearity="relu")
 
     def encode(self, entry: torch.Tensor, exit_: torch.Tensor) -> torch.Tensor:
         points = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]   # (B, P, 3)
@@ -147,10 +164,10 @@ class NeuralBVHModel(nn.Module):
 
     def all_layers(self) -> list[nn.Linear]:
         """The layers in bundle order: the chord network's, then the point-normal MLP's."""
-        return list(self.layers) + list(self.normal_layers)
+        return cast(list[nn.Linear], list(self.layers) + list(self.normal_layers))
 
     def layer_weight(self, i: int, layers: nn.ModuleList | None = None) -> torch.Tensor:
-        w = (self.layers if layers is None else layers)[i].weight
+        w = cast(nn.Linear, (self.layers if layers is None else layers)[i]).weight
         return qz.fake_quantize_rows(w) if self.fake_quantize_mlp else w
 
     def mlp(self, h: torch.Tensor) -> torch.Tensor:

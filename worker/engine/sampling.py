@@ -113,7 +113,7 @@ class SegmentSampler:
                             albedo, nodes, lods, int(drawn))
 
     def _sample_reference(self, tree: CutTree, max_lod: int, survival: np.ndarray,
-                          batch: int) -> tuple[np.ndarray, ...]:
+                          batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         parts: list[tuple[np.ndarray, ...]] = []
         have, drawn = 0, 0
         while have < batch:

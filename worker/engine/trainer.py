@@ -1,6 +1,8 @@
 """Training of one N-BVH: sampling, the four losses, Adam, and the error-driven tree-cut schedule."""
 from __future__ import annotations
 
+import functools
+import operator
 import random
 import time
 from dataclasses import dataclass, field
@@ -169,7 +171,7 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
         t = {name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
              for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")}
         losses = step_losses(model, t, config, depth_eps, use_amp)
-        per_sample = sum(losses.values())
+        per_sample = functools.reduce(operator.add, losses.values())
         total = per_sample.mean()
         optimizer.zero_grad(set_to_none=True)
         total.backward()

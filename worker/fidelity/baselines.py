@@ -244,7 +244,7 @@ class _Prepared:
         its iteration limit and flip test can leave a part far above a small target (a UV sphere's 288-valent
         pole fans stop it at 6-9 % of its triangles), so the part is held there and the ratio is solved over the
         others."""
-        self.stall_piece: dict[int, tuple] = {}
+        self.stall_piece: dict[int, Optional[tuple]] = {}
         """The stalled result of each part in :attr:`part_stall`, reused for a target of exactly that count."""
 
     def targets(self, count: int) -> tuple[np.ndarray, int]:
@@ -305,6 +305,8 @@ class _Prepared:
         (where all plain candidates are in the group, both trees give the same ones).
         """
         k = min(_CANDIDATES, self.kept.size)
+        groups: Optional[np.ndarray]
+        labels: Optional[np.ndarray]
         if charts is not None:
             groups, labels = charts, self.chart
         elif parts is not None and self.part_count > 1:
@@ -312,7 +314,7 @@ class _Prepared:
         else:
             groups = labels = None
         idx = self.tree.query(points, k=k)[1].reshape(points.shape[0], k)
-        if groups is not None:
+        if groups is not None and labels is not None:
             redo = np.flatnonzero(np.any(labels[idx] != groups[:, None], axis=1))
             if redo.size:
                 tree = self._group_tree(charts is not None)
@@ -322,7 +324,7 @@ class _Prepared:
         rep = np.repeat(points, k, axis=0)
         d2, w = _closest_on_triangles(rep, self.corners[0][flat], self.corners[1][flat], self.corners[2][flat])
         d2 = d2.reshape(-1, k)
-        if groups is not None:
+        if groups is not None and labels is not None:
             d2 = np.where(labels[idx] == groups[:, None], d2, np.inf)
         best = np.argmin(d2, axis=1)
         rows = np.arange(points.shape[0])

@@ -13,6 +13,7 @@ each distinct bundle or asset once (instancing shares it)."""
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -62,7 +63,7 @@ class HybridScene:
     _scenes: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def load(cls, path: str | Path) -> "HybridScene":
+    def load(cls, path: str | os.PathLike) -> "HybridScene":
         path = Path(path)
         data = json.loads(path.read_text())
         items = data.get("entries") if isinstance(data, dict) else None
@@ -88,13 +89,13 @@ class HybridScene:
 
     @cached_property
     def _runtimes(self) -> dict[Path, NeuralBVH]:
-        return {e.bundle: NeuralBVH.open(e.bundle) for e in self.entries if e.neural}
+        return {e.bundle: NeuralBVH.open(e.bundle) for e in self.entries if e.bundle is not None}
 
     def tracer(self, neural: bool = True) -> ClosestOf:
         """Neural entries through their bundles (``neural=True``) or everything as triangles (the reference)."""
         parts = []
         for e in self.entries:
-            inner = NeuralTracer(self._runtimes[e.bundle]) if (neural and e.neural) else TriangleTracer(
+            inner = NeuralTracer(self._runtimes[e.bundle]) if (neural and e.bundle is not None) else TriangleTracer(
                 self._oracles[e.asset])
             parts.append(Placed(inner, e.transform))
         return ClosestOf(parts)
@@ -116,7 +117,7 @@ class HybridScene:
     def memory(self) -> dict[str, int]:
         """Bytes of the neural part (bundles), the classical part (triangles + BVH) and the whole; plus what the
         scene would take with every entry as triangles."""
-        neural = sum(b.stat().st_size for b in {e.bundle for e in self.entries if e.neural})
+        neural = sum(b.stat().st_size for b in {e.bundle for e in self.entries if e.bundle is not None})
         classical = sum(runtime_bytes(self.scene_of(a)) for a in {e.asset for e in self.entries if not e.neural})
         all_triangles = sum(runtime_bytes(self.scene_of(a)) for a in {e.asset for e in self.entries})
         return {"neural_bytes": neural, "classical_bytes": classical, "total_bytes": neural + classical,

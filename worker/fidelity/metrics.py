@@ -72,7 +72,7 @@ class Channels:
     @property
     def shape(self) -> tuple[int, int]:
         """``(H, W)``."""
-        return self.hit.shape  # type: ignore[return-value]
+        return self.hit.shape
 
 
 @dataclass

@@ -143,7 +143,7 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
     diagonal = float(np.linalg.norm(hi - lo))
     cameras = eval_cameras(config, framing_points(scene.referenced_positions()), imported.report.up_axis)
     tracers: dict[str, Tracer] = {"reference": TriangleTracer(oracle), "nbvh": NeuralTracer(runtime, config.lod)}
-    sizes = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
+    sizes: dict[str, float] = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
              "draco_bytes": draco_bytes(scene)}
     sizes["ratio"] = sizes["original_bytes"] / sizes["bundle_bytes"]
     report: dict = {"bundle": str(bundle_path), "asset": str(asset_path), "triangles": scene.triangle_count,

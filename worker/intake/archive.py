@@ -14,7 +14,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Iterator, Optional
+from typing import BinaryIO, Generator, Iterator, Optional
 
 from . import errors
 from .culprit import Culprit, listing
@@ -76,7 +76,8 @@ def scan_members(zf: zipfile.ZipFile, archive_size: int, limits: PackageLimits, 
     if len(infos) > limits.max_files:
         raise who.error(errors.TOO_MANY_FILES, f"the archive has {len(infos)} members, over the limit of "
                         f"{limits.max_files}")
-    members, seen = Members(), {}
+    members = Members()
+    seen: dict[tuple[str, ...], str] = {}
     for info in infos:
         if _is_top_folder_entry(info.orig_filename):
             continue
@@ -294,7 +295,7 @@ def _extract_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path, li
     return written
 
 
-def member_chunks(zf: zipfile.ZipFile, info: zipfile.ZipInfo, who: Culprit) -> Iterator[bytes]:
+def member_chunks(zf: zipfile.ZipFile, info: zipfile.ZipInfo, who: Culprit) -> Generator[bytes, None, None]:
     # zipfile stops reading at the declared size and then reports a CRC mismatch, so a header that understates the
     # size would look like mere corruption. Reading through a copy that allows some slack lets the caller *see*
     # the extra bytes and count them, which also holds should a zipfile version ever stop enforcing the size.

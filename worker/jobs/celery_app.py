@@ -40,6 +40,7 @@ def make_app(broker_url: str) -> Celery:
         from nbvh.proto.worker import task_from_message
         from nbvh.worker.jobs.remote import execute
 
+        assert _settings is not None, "serve() sets the settings before the worker takes a task"
         return execute(task_from_message(message), _settings)
 
     return app

@@ -23,7 +23,7 @@ import shutil
 import threading
 import time
 from pathlib import Path
-from typing import Optional
+from typing import Optional, cast
 
 import redis
 from google.protobuf import json_format
@@ -72,7 +72,8 @@ class EventPublisher:
     def _run(self) -> None:
         while (event := self._queue.get()) is not None:
             entry = event_entry(event)
-            _redis_retry(lambda: self.client.xadd(EVENTS_STREAM, entry, maxlen=EVENTS_MAXLEN, approximate=True),
+            _redis_retry(lambda: self.client.xadd(EVENTS_STREAM, cast(dict, entry), maxlen=EVENTS_MAXLEN,
+                                                  approximate=True),
                          "publishing an event")
 
     def close(self, timeout_s: float = 600.0) -> None:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import multiprocessing.forkserver
+from multiprocessing.process import BaseProcess
 import os
 import select
 import signal
@@ -38,7 +39,7 @@ PRELOAD = ("torch", "nbvh.worker.jobs.runner", "nbvh.worker.engine.pipeline", "n
 class WarmJob:
     """A running job process; the subset of ``subprocess.Popen`` the worker uses."""
 
-    def __init__(self, process: multiprocessing.Process, events_fd: int):
+    def __init__(self, process: BaseProcess, events_fd: int):
         self._process = process
         self.events_fd = events_fd
         """Read end of the job's event pipe (the caller owns it)."""
@@ -100,7 +101,7 @@ def shared_runner() -> WarmRunner:
         return _shared
 
 
-def _wait_for_own_session(process: multiprocessing.Process, timeout_s: float = 30.0) -> None:
+def _wait_for_own_session(process: BaseProcess, timeout_s: float = 30.0) -> None:
     """Return once the child leads a session of its own (its first act), so that killing its process group works
     from the moment ``start`` returns, as it does for a subprocess started with ``start_new_session``."""
     assert process.pid is not None
