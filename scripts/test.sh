@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
-# Install whatever is missing, build the native runtime, then run every test (pytest arguments pass through,
-# e.g. -m "not slow"). With CI=true the C++ tests also run under AddressSanitizer + UBSan.
+# Install whatever is missing, run scripts/check.sh (lint, formatting, types, the fast tests), build the native
+# runtime, then run every test (pytest arguments pass through, e.g. -m "not slow"). With CI=true the C++ tests also
+# run under AddressSanitizer + UBSan. For the inner loop, scripts/check.sh alone.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # Where the time goes, in every log (CI's limit is on the whole run).
 phase() { echo "== test.sh: $* (at ${SECONDS}s)" >&2; }
 phase "bootstrap"
 scripts/bootstrap.sh
+phase "check (lint, formatting, types, fast tests)"
+scripts/check.sh  # fails in a minute or two on what would otherwise fail after the whole run
 phase "services"
 scripts/install_services.sh  # PostgreSQL, Redis, MinIO: started on loopback by the distributed-mode tests
 export NBVH_TEST_ASSETS=${NBVH_TEST_ASSETS:-../shared/assets}

@@ -5,7 +5,8 @@ own, on a free port.
 Binaries: ``redis-server`` from PATH (Debian's redis-server); ``minio`` from $NBVH_MINIO, PATH or build/tools/bin
 (built from its Go module); PostgreSQL's ``initdb``/``postgres`` from /usr/lib/postgresql/*/bin or PATH
 (scripts/install_services.sh, which .ci/run runs, provides all three). Without one, its server's constructor raises
-``MissingBinary``. PostgreSQL refuses to run as root: as root the server runs as the ``postgres`` user (Debian's
+``MissingBinary``, as it does for all three when ``NBVH_TEST_SERVICES=off`` (scripts/check.sh: the fast inner
+loop runs without them). PostgreSQL refuses to run as root: as root the server runs as the ``postgres`` user (Debian's
 package creates it) or a system user made for it.
 """
 from __future__ import annotations
@@ -25,8 +26,14 @@ from typing import Any, Optional
 from tests.support.processes import REPO, Child, MissingBinary, free_port
 
 
+def _refuse_when_switched_off(name: str) -> None:
+    if os.environ.get("NBVH_TEST_SERVICES", "").lower() == "off":
+        raise MissingBinary(f"{name}: NBVH_TEST_SERVICES=off (the fast checks run without backing services)")
+
+
 # -- Redis -----------------------------------------------------------------------------------------------------------
 def redis_server_binary() -> str:
+    _refuse_when_switched_off("redis-server")
     binary = shutil.which("redis-server")
     if binary is None:
         raise MissingBinary("redis-server is not installed (.ci/run installs Debian's redis-server)")
@@ -56,6 +63,7 @@ class RedisServer(Child):
 
 # -- MinIO -----------------------------------------------------------------------------------------------------------
 def minio_binary() -> str:
+    _refuse_when_switched_off("minio")
     candidates = [os.environ.get("NBVH_MINIO"), shutil.which("minio"), str(REPO / "build/tools/bin/minio")]
     binary = next((c for c in candidates if c and Path(c).is_file()), None)
     if binary is None:
@@ -119,6 +127,7 @@ class MinioServer(Child):
 # -- PostgreSQL ------------------------------------------------------------------------------------------------------
 def postgres_bindir() -> Path:
     """Where initdb and postgres are: Debian keeps them in a versioned folder, off PATH; newest version first."""
+    _refuse_when_switched_off("PostgreSQL")
     def version(path: str) -> tuple[int, ...]:
         return tuple(int(p) for p in Path(path).parent.name.split(".") if p.isdigit())
 

@@ -51,6 +51,7 @@ def test_compress_inspect_query(sample, tmp_path):
     assert not hits["hit"][25:].any()
 
 
+@pytest.mark.slow  # four command-line processes, each importing the engine
 def test_errors_are_reported_not_raised(sample, tmp_path):
     bad = tmp_path / "broken.glb"
     bad.write_bytes(b"glTF" + os.urandom(64))
@@ -64,6 +65,7 @@ def test_errors_are_reported_not_raised(sample, tmp_path):
     assert proc.returncode == 2 and "--lods" in proc.stderr
 
 
+@pytest.mark.slow  # writes and imports the 250k-triangle sample scene twice
 def test_sample_asset_glb_and_usd_agree(sample):
     from nbvh.worker.assets import load_asset
 

@@ -5,28 +5,22 @@ zipfile refuses to write the lie, GLBs cut short. Nothing is read from disk fixt
 """
 from __future__ import annotations
 
-import io
 import os
-import re
 import stat
 import struct
-import warnings
 import zipfile
 from pathlib import Path
-from typing import Optional, Union
 
 import pytest
 
 from nbvh.worker.assets import load_asset
 from nbvh.worker.intake import (AssetError, PackageError, PackageLimits, UnpackedAsset, errors, inspect_upload,
                                 sanitise_filename, sniff_asset, unpack_upload)
-from asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, write_gltf
+from tests.support.archives import Member, member, patch, patch_member, zip_bytes
+from tests.worker.assets.asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, write_gltf
 
 # Imported at collection so that its half second is not charged to whichever test first calls load_asset.
 trimesh = pytest.importorskip("trimesh")
-
-Member = tuple[Union[str, zipfile.ZipInfo], bytes]
-
 
 # --- builders ---------------------------------------------------------------------------------------------------
 
@@ -38,43 +32,6 @@ def usda_bytes() -> bytes:
     return b'#usda 1.0\n(\n    defaultPrim = "Q"\n)\n\ndef Mesh "Q"\n{\n    int[] faceVertexCounts = [4]\n' \
            b'    int[] faceVertexIndices = [0, 1, 2, 3]\n    point3f[] points = [(0, 0, 0), (1, 0, 0), (1, 1, 0), ' \
            b'(0, 1, 0)]\n    uniform token subdivisionScheme = "none"\n}\n'
-
-
-def zip_bytes(members: list[Member], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression) as zf, warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # zipfile warns about the duplicate names some tests write on purpose
-        for name, data in members:
-            zf.writestr(name, data)
-    return buf.getvalue()
-
-
-def member(name: str, mode: int, data: bytes = b"") -> Member:
-    info = zipfile.ZipInfo(name)
-    info.create_system = 3  # Unix, so external_attr carries a mode
-    info.external_attr = mode << 16
-    return info, data
-
-
-def central_headers(data: bytes) -> list[int]:
-    """Offsets of the central-directory records, in member order (test data never contains the signature)."""
-    return [m.start() for m in re.finditer(b"PK\x01\x02", data)]
-
-
-def patch(data: bytes, at: int, fmt: str, value: int) -> bytes:
-    return data[:at] + struct.pack(fmt, value) + data[at + struct.calcsize(fmt):]
-
-
-def patch_member(data: bytes, index: int, *, local: Optional[tuple[int, str]] = None,
-                 central: Optional[tuple[int, str]] = None, value: int) -> bytes:
-    """Overwrite one field of member ``index`` in its local header (offset from 'PK\\3\\4') and/or its central
-    record (offset from 'PK\\1\\2')."""
-    info = zipfile.ZipFile(io.BytesIO(data)).infolist()[index]
-    if local:
-        data = patch(data, info.header_offset + local[0], local[1], value)
-    if central:
-        data = patch(data, central_headers(data)[index] + central[0], central[1], value)
-    return data
 
 
 def upload(tmp_path: Path, data: bytes, name: str = "upload.bin") -> Path:
