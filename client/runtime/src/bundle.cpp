@@ -47,10 +47,8 @@ std::string tag_name(const std::uint8_t* tag) {
   // As Python's tag.decode("ascii", "replace"): non-ASCII bytes become U+FFFD.
   std::string s;
   for (int i = 0; i < 4; ++i) {
-    if (tag[i] < 0x80)
-      s += char(tag[i]);
-    else
-      s += "\xEF\xBF\xBD";
+    if (tag[i] < 0x80) s += char(tag[i]);
+    else s += "\xEF\xBF\xBD";
   }
   return s;
 }
@@ -77,12 +75,9 @@ std::vector<Level64> levels64(std::uint32_t levels, std::uint32_t log2_table_siz
   for (std::uint32_t l = 0; l < levels; ++l) {
     const double r = std::floor(double(base_resolution) * std::pow(scale, double(l)) + 1e-9);
     std::uint64_t res;
-    if (!(r >= 2.0))
-      res = 2;
-    else if (r >= 1.8e19)
-      res = std::numeric_limits<std::uint64_t>::max();
-    else
-      res = static_cast<std::uint64_t>(r);
+    if (!(r >= 2.0)) res = 2;
+    else if (r >= 1.8e19) res = std::numeric_limits<std::uint64_t>::max();
+    else res = static_cast<std::uint64_t>(r);
     const bool dense = res < (1u << 21) && res * res * res <= table;
     const std::uint64_t entries = dense ? res * res * res : table;
     out.push_back({res, entries, offset, dense});
@@ -198,12 +193,13 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
       std::string got;
       for (std::uint32_t i = 0; i < network; ++i)
         got += std::string(i ? ", " : "") + dtype_name(std::uint32_t(m.tensors[i].dtype));
-      fail(Status::unsupported, "MODL: the grid table and the layers must each be fp16 or int8, the layers all "
-                                "alike (got " + got + ")");
+      fail(Status::unsupported,
+           "MODL: the grid table and the layers must each be fp16 or int8, the layers all alike (got " + got + ")");
     }
     m.grid_dtype = grid;
     m.mlp_dtype = layer;
-    const std::uint64_t expected = std::uint64_t(network) + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? 1 : 0);
+    const std::uint64_t expected =
+        std::uint64_t(network) + (grid == Dtype::int8 ? 1 : 0) + (layer == Dtype::int8 ? 1 : 0);
     if (m.tensor_count != expected)
       fail(Status::corrupt, "MODL: tensor_count = " + std::to_string(m.tensor_count) + ", expected " +
                                 std::to_string(expected) + " for grid " + dtype_name(std::uint32_t(grid)) +
@@ -214,8 +210,8 @@ ModelHeader unpack_model(const std::uint8_t* data, std::uint64_t size, std::uint
   std::uint64_t implied = 0;
   for (const auto& g : rule) implied += g.entries;
   if (implied != m.grid_entries)
-    fail(Status::corrupt, "MODL: grid has " + std::to_string(m.grid_entries) +
-                              " entries, its configuration implies " + std::to_string(implied));
+    fail(Status::corrupt, "MODL: grid has " + std::to_string(m.grid_entries) + " entries, its configuration implies " +
+                              std::to_string(implied));
   for (std::uint32_t l = 0; l < m.levels; ++l) {
     const std::uint8_t* e = data + kModelFixedSize + 16 * l;
     const std::uint32_t stored[4] = {load<std::uint32_t>(e), load<std::uint32_t>(e + 4), load<std::uint32_t>(e + 8),
@@ -282,8 +278,7 @@ void validate_nodes(const Node* nodes, std::uint64_t count, const ModelHeader& m
   }
   for (std::uint64_t i = 0; i < count; ++i) {
     const std::uint64_t c = nodes[i].child;
-    if (c != 0 && c <= i)
-      fail(Status::corrupt, "NODE: a child precedes its parent (the tree must be stored top-down)");
+    if (c != 0 && c <= i) fail(Status::corrupt, "NODE: a child precedes its parent (the tree must be stored top-down)");
   }
   for (std::uint64_t i = 0; i < count; ++i)
     if (nodes[i].lod >= m.lod_count)
@@ -383,7 +378,8 @@ void Bundle::validate(std::uint64_t max_bytes) {
   if (file_size != size)
     fail(size < file_size ? Status::truncated : Status::corrupt,
          "file is " + std::to_string(size) + " bytes but its header records " + std::to_string(file_size));
-  if (count < 1 || count > kMaxSections) fail(Status::corrupt, "section count " + std::to_string(count) + " out of range");
+  if (count < 1 || count > kMaxSections)
+    fail(Status::corrupt, "section count " + std::to_string(count) + " out of range");
   const std::uint64_t table_end = std::uint64_t(table_offset) + std::uint64_t(count) * entry_size;
   if (table_offset < kHeaderSize || table_end > size) fail(Status::corrupt, "section table lies outside the file");
 
@@ -401,9 +397,8 @@ void Bundle::validate(std::uint64_t max_bytes) {
     for (const auto& s : sections_)
       if (std::memcmp(s.tag, e, 4) == 0) fail(Status::corrupt, "section " + name + " appears twice");
     if (off % kAlignment || off < table_end || length > size || off > size - length)
-      fail(Status::corrupt,
-           "section " + name + " [" + std::to_string(off) + ", +" + std::to_string(length) +
-               ") is misaligned or outside the file");
+      fail(Status::corrupt, "section " + name + " [" + std::to_string(off) + ", +" + std::to_string(length) +
+                                ") is misaligned or outside the file");
     if (detail::crc32(buf + off, static_cast<std::size_t>(length)) != crc)
       fail(Status::corrupt, "section " + name + " checksum mismatch");
     Section s{};
@@ -415,9 +410,8 @@ void Bundle::validate(std::uint64_t max_bytes) {
     spans.push_back({off, off + length, name});
   }
   // Overlap: zero-length sections overlap nothing (§5).
-  std::sort(spans.begin(), spans.end(), [](const Span& a, const Span& b) {
-    return a.begin != b.begin ? a.begin < b.begin : a.end < b.end;
-  });
+  std::sort(spans.begin(), spans.end(),
+            [](const Span& a, const Span& b) { return a.begin != b.begin ? a.begin < b.begin : a.end < b.end; });
   const Span* previous = nullptr;
   for (const Span& s : spans) {
     if (s.begin == s.end) continue;
@@ -449,8 +443,8 @@ void Bundle::validate(std::uint64_t max_bytes) {
     for (std::uint64_t k = 0; k < count; ++k) {
       const float v = load<float>(weights_ + t.offset + 4 * k);
       if (!(std::isfinite(v) && v > 0.0f))
-        fail(Status::corrupt, "MODL: scale tensor " + std::to_string(i) + " holds a value that is not finite and "
-                              "positive");
+        fail(Status::corrupt,
+             "MODL: scale tensor " + std::to_string(i) + " holds a value that is not finite and positive");
     }
   }
   major_ = major;

@@ -124,8 +124,8 @@ nbvh_status nbvh_occluded(nbvh_bundle* bundle, const float* origins, const float
   return guarded([&] { bundle->runtime->occluded(make_rays(origins, directions, tmin, tmax, lods, n), out); });
 }
 
-nbvh_status nbvh_segment_query(nbvh_bundle* bundle, const float* entry, const float* exit, size_t n,
-                               float* visibility, float* depth, float* normal, float* albedo) {
+nbvh_status nbvh_segment_query(nbvh_bundle* bundle, const float* entry, const float* exit, size_t n, float* visibility,
+                               float* depth, float* normal, float* albedo) {
   if (!bundle) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_segment_query: bundle must not be NULL");
   return guarded([&] {
     nbvh::SegmentOutputs o;

@@ -84,10 +84,8 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
     m.w8[i] = t.dtype == Dtype::int8 ? reinterpret_cast<const std::int8_t*>(bundle.tensor_bytes(i)) : nullptr;
     const int si = h.scale_index(i);
     const float* scale = si < 0 ? nullptr : reinterpret_cast<const float*>(bundle.tensor_bytes(std::size_t(si)));
-    if (i == 0)
-      m.grid_scale = scale;
-    else
-      m.row_scale[i] = scale ? scale + h.scale_row(i) : nullptr;
+    if (i == 0) m.grid_scale = scale;
+    else m.row_scale[i] = scale ? scale + h.scale_row(i) : nullptr;
     if (!(i == 0 && grid8)) total += std::size_t(t.rows) * t.cols;
     if (i > 0) max_in_ = std::max<std::size_t>(max_in_, t.cols);
   }

@@ -37,7 +37,7 @@ struct KernelModel {
   float norm_min[3], norm_extent[3];
   float normal_scale;
   float depth_epsilon;
-  bool point_normals;        ///< §7.5: the normal comes from the point MLP at the decoded hit point
+  bool point_normals;              ///< §7.5: the normal comes from the point MLP at the decoded hit point
   int normal_first, normal_count;  ///< its tensors (first index, layer count)
   int normal_width;
   std::uint32_t hash_mask;
@@ -52,7 +52,7 @@ struct KernelModel {
   const std::uint16_t* w16[kMaxTensors];
   const std::int8_t* w8[kMaxTensors];
   const float* w32[kMaxTensors];
-  const float* grid_scale;             ///< int8 grid: (levels x F) scales, else null
+  const float* grid_scale;              ///< int8 grid: (levels x F) scales, else null
   const float* row_scale[kMaxTensors];  ///< int8 layer: one scale per output row, else null
   int rows[kMaxTensors], cols[kMaxTensors];
 };
@@ -67,7 +67,9 @@ class Evaluator {
 
   /// Evaluate chords entry[i] -> exit[i] (xyz each), 1 <= n <= 64; results in s.out (lanes 0..n-1).
   /// A lane's result does not depend on the other lanes.
-  void evaluate(const float* entry, const float* exit, int n, EvalScratch& s) const { kernel_(model_, entry, exit, n, s); }
+  void evaluate(const float* entry, const float* exit, int n, EvalScratch& s) const {
+    kernel_(model_, entry, exit, n, s);
+  }
   void init_scratch(EvalScratch& s) const;
   std::size_t owned_bytes() const { return fp32_.bytes(); }
   bool fp32() const { return fp32_mode_; }

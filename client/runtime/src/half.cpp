@@ -15,8 +15,8 @@ bool cpu_has_f16c() noexcept {
 
 bool cpu_has_avx2_fma_f16c() noexcept {
 #if defined(__x86_64__) || defined(__i386__)
-  static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
-                          __builtin_cpu_supports("f16c");
+  static const bool has =
+      __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("f16c");
   return has;
 #else
   return false;
@@ -29,7 +29,7 @@ void halves_to_floats_portable(const std::uint16_t* src, float* dst, std::size_t
 
 #if defined(__x86_64__) || defined(__i386__)
 __attribute__((target("avx,f16c"))) static void halves_to_floats_f16c(const std::uint16_t* src, float* dst,
-                                                                       std::size_t n) noexcept {
+                                                                      std::size_t n) noexcept {
   std::size_t i = 0;
   for (; i + 8 <= n; i += 8) {
     __m128i h = _mm_loadu_si128(reinterpret_cast<const __m128i*>(src + i));

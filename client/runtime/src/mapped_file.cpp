@@ -19,9 +19,7 @@ struct FileDescriptor {
   }
 };
 
-std::string os_error(const std::string& path, int err) {
-  return "cannot read " + path + ": " + std::strerror(err);
-}
+std::string os_error(const std::string& path, int err) { return "cannot read " + path + ": " + std::strerror(err); }
 
 }  // namespace
 

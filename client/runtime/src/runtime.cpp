@@ -25,18 +25,18 @@ using detail::AlignedBuffer;
 using detail::kLanes;
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
-constexpr std::size_t kMaxChunk = 512;                 // rays per task
+constexpr std::size_t kMaxChunk = 512;                      // rays per task
 constexpr std::size_t kStackBudget = std::size_t(4) << 20;  // bytes of traversal stack per thread, at most
 constexpr std::size_t kSegmentsPerTask = 4 * kLanes;
 
 struct ThreadScratch {
   detail::EvalScratch eval;
-  AlignedBuffer<double> o, d, inv;            // 3 per ray
-  AlignedBuffer<double> tmin, tmax, best;     // 1 per ray
+  AlignedBuffer<double> o, d, inv;         // 3 per ray
+  AlignedBuffer<double> tmin, tmax, best;  // 1 per ray
   AlignedBuffer<std::int32_t> lod;
   AlignedBuffer<std::uint8_t> hit;
   AlignedBuffer<std::uint32_t> sp;
-  AlignedBuffer<std::uint32_t> stack_node;    // capacity per ray
+  AlignedBuffer<std::uint32_t> stack_node;  // capacity per ray
   AlignedBuffer<double> stack_t;
   AlignedBuffer<std::uint32_t> active;
   AlignedBuffer<std::uint32_t> seg_ray, seg_node;
@@ -317,12 +317,10 @@ struct Runtime::Impl {
     const std::size_t per_thread = (rays.count + 4 * pool.size() - 1) / (4 * pool.size());
     const std::size_t size = std::clamp<std::size_t>((per_thread + 15) / 16 * 16, 64, chunk);
     for (ThreadScratch& s : scratch) s.segments = 0;
-    pool.parallel_for(
-        rays.count,
-        [&](std::size_t begin, std::size_t end, unsigned worker) {
-          trace_chunk(scratch[worker], rays, begin, end - begin, any_hit, hits, occluded);
-        },
-        size);
+    auto task = [&](std::size_t begin, std::size_t end, unsigned worker) {
+      trace_chunk(scratch[worker], rays, begin, end - begin, any_hit, hits, occluded);
+    };
+    pool.parallel_for(rays.count, task, size);
     QueryStats stats;
     for (const ThreadScratch& s : scratch) stats.segments_evaluated += s.segments;
     return stats;

@@ -27,14 +27,14 @@ using Value = nlohmann::json;
 std::string quote(const std::string& s) { return nlohmann::json(s).dump(); }
 
 struct Tolerances {
-  double hit_agreement = 0.999;    // fraction of rays whose hit/miss agrees
-  double t_agreement = 0.999;      // fraction of rays hit by both whose t agrees within t_rel
-  double t_rel = 1e-3;             // |dt| <= t_rel * (1 + |t|)
-  double normal = 2e-2;            // max |dn| per component where t agrees (fp16 weights, normal_scale 10)
-  double albedo = 2e-3;            // max |da| where t agrees
-  double segment = 1e-3;           // max |d| of visibility, depth, albedo of segment queries
-  double segment_normal = 2e-2;    // max |dn| of segment normals whose raw length is not tiny
-  double fp32 = 1e-3;              // fp16-in-mmap vs fp32-copy evaluation
+  double hit_agreement = 0.999;  // fraction of rays whose hit/miss agrees
+  double t_agreement = 0.999;    // fraction of rays hit by both whose t agrees within t_rel
+  double t_rel = 1e-3;           // |dt| <= t_rel * (1 + |t|)
+  double normal = 2e-2;          // max |dn| per component where t agrees (fp16 weights, normal_scale 10)
+  double albedo = 2e-3;          // max |da| where t agrees
+  double segment = 1e-3;         // max |d| of visibility, depth, albedo of segment queries
+  double segment_normal = 2e-2;  // max |dn| of segment normals whose raw length is not tiny
+  double fp32 = 1e-3;            // fp16-in-mmap vs fp32-copy evaluation
 };
 
 std::string read_text(const std::string& path) {
@@ -48,14 +48,16 @@ std::string read_text(const std::string& path) {
 template <class T>
 std::vector<T> read_array(const std::string& folder, const Value& spec, const char* dtype, std::size_t count) {
   if (spec.at("dtype").get<std::string>() != dtype)
-    throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has dtype " + spec.at("dtype").get<std::string>() + ", expected " + dtype);
+    throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has dtype " +
+                             spec.at("dtype").get<std::string>() + ", expected " + dtype);
   std::size_t elements = 1;
   for (const Value& d : spec.at("shape")) elements *= d.get<std::size_t>();
   if (elements != count)
-    throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has " + std::to_string(elements) + " elements, expected " +
-                             std::to_string(count));
+    throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has " + std::to_string(elements) +
+                             " elements, expected " + std::to_string(count));
   const std::string bytes = read_text(folder + "/" + spec.at("file").get<std::string>());
-  if (bytes.size() != count * sizeof(T)) throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has the wrong size");
+  if (bytes.size() != count * sizeof(T))
+    throw std::runtime_error("array " + spec.at("file").get<std::string>() + " has the wrong size");
   std::vector<T> out(count);
   if (count) std::memcpy(out.data(), bytes.data(), bytes.size());
   return out;
@@ -67,10 +69,8 @@ struct Metrics {
   bool first = true;
   void add(const std::string& key, double v) {
     json << (first ? "" : ", ") << quote(key) << ": ";
-    if (std::isfinite(v))
-      json << v;
-    else
-      json << "null";
+    if (std::isfinite(v)) json << v;
+    else json << "null";
     first = false;
   }
   void add_raw(const std::string& key, const std::string& raw) {
@@ -109,8 +109,9 @@ std::string run_reader_case(const std::string& folder, const Value& c, bool& pas
     if (got == want) {
       ++agree;
     } else if (listed++ < 20) {
-      mismatches << (listed > 1 ? ", " : "") << "{\"file\": " << quote(f.at("file").get<std::string>()) << ", \"reference\": "
-                 << quote(want) << ", \"runtime\": " << quote(got) << ", \"message\": " << quote(message) << "}";
+      mismatches << (listed > 1 ? ", " : "") << "{\"file\": " << quote(f.at("file").get<std::string>())
+                 << ", \"reference\": " << quote(want) << ", \"runtime\": " << quote(got)
+                 << ", \"message\": " << quote(message) << "}";
     }
   }
   m.add("files", double(total));
@@ -231,8 +232,7 @@ std::string run_case(const std::string& folder, const Value& c, const Tolerances
   double fp32_t = 0;
   for (std::size_t i = 0; i < n; ++i) {
     if (h1[i].hit != h32[i].hit) ++fp32_hit_diff;
-    else if (h1[i].hit)
-      fp32_t = std::max(fp32_t, double(std::fabs(h1[i].t - h32[i].t)));
+    else if (h1[i].hit) fp32_t = std::max(fp32_t, double(std::fabs(h1[i].t - h32[i].t)));
   }
   m.add("fp32_hit_differences", double(fp32_hit_diff));
   m.add("fp32_t_max_difference", fp32_t);

@@ -42,10 +42,8 @@ inline RefOutput reference_network(const Bundle& b, const float* e, const float*
         const int bx = c & 1, by = (c >> 1) & 1, bz = (c >> 2) & 1;
         const std::uint64_t vx = cell[0] + bx, vy = cell[1] + by, vz = cell[2] + bz;
         std::uint64_t index;
-        if (g.dense)
-          index = vx + vy * g.resolution + vz * std::uint64_t(g.resolution) * g.resolution;
-        else
-          index = (vx * 1u ^ vy * 2654435761ull ^ vz * 805459861ull) & ((1ull << m.log2_table_size) - 1);
+        if (g.dense) index = vx + vy * g.resolution + vz * std::uint64_t(g.resolution) * g.resolution;
+        else index = (vx * 1u ^ vy * 2654435761ull ^ vz * 805459861ull) & ((1ull << m.log2_table_size) - 1);
         const double w = (bx ? frac[0] : 1 - frac[0]) * (by ? frac[1] : 1 - frac[1]) * (bz ? frac[2] : 1 - frac[2]);
         for (int j = 0; j < F; ++j)
           h[std::size_t((k * L + l) * F + j)] += w * detail::half_to_float(G[(g.entry_offset + index) * F + j]);

@@ -19,7 +19,8 @@ std::uint16_t float_to_half(float f) {
   const std::uint32_t abs = x & 0x7FFFFFFFu;
   if (abs >= 0x7F800000u) return std::uint16_t(sign | 0x7C00u | (abs > 0x7F800000u ? 0x200u : 0u));
   if (abs >= 0x477FF000u) return std::uint16_t(sign | 0x7C00u);  // rounds to >= 65520: inf
-  if (abs < 0x38800000u) {  // below the smallest normal half: subnormal or zero
+  // Below the smallest normal half: subnormal or zero.
+  if (abs < 0x38800000u) {
     const float v = std::fabs(f) * 16777216.0f;  // in units of 2^-24
     const float r = std::nearbyint(v);           // ties to even (default rounding mode)
     return std::uint16_t(sign | std::uint32_t(r));
@@ -33,8 +34,11 @@ std::uint16_t float_to_half(float f) {
 }
 
 std::vector<Node> small_nodes() {
-  const float boxes[5][6] = {{0, 0, 0, 1, 1, 1}, {0, 0, 0, 0.5f, 1, 1}, {0.5f, 0, 0, 1, 1, 1},
-                             {0.5f, 0, 0, 1, 0.5f, 1}, {0.5f, 0.5f, 0, 1, 1, 1}};
+  const float boxes[5][6] = {{0, 0, 0, 1, 1, 1},
+                             {0, 0, 0, 0.5f, 1, 1},
+                             {0.5f, 0, 0, 1, 1, 1},
+                             {0.5f, 0, 0, 1, 0.5f, 1},
+                             {0.5f, 0.5f, 0, 1, 1, 1}};
   const std::uint32_t child[5] = {1, 0, 3, 0, 0};
   const std::uint8_t lod[5] = {0, 0, 0, 1, 1};
   std::vector<Node> nodes(5);

@@ -39,7 +39,7 @@ TEST(Half, KnownValues) {
   EXPECT_EQ(half_to_float(0x3C00), 1.0f);
   EXPECT_EQ(half_to_float(0xC000), -2.0f);
   EXPECT_EQ(half_to_float(0x7BFF), 65504.0f);
-  EXPECT_EQ(half_to_float(0x0400), 6.103515625e-05f);   // smallest normal
+  EXPECT_EQ(half_to_float(0x0400), 6.103515625e-05f);         // smallest normal
   EXPECT_EQ(half_to_float(0x0001), 5.9604644775390625e-08f);  // smallest subnormal
   EXPECT_EQ(half_to_float(0x03FF), 6.097555160522461e-05f);   // largest subnormal
   EXPECT_TRUE(std::isinf(half_to_float(0x7C00)));

@@ -1,10 +1,10 @@
 // nbvh-trace end to end: renders a trained bundle on a triangle ground quad and reads both outputs back (the EXR
 // through OpenEXR, the PNG through stb_image).
-#include <gtest/gtest.h>
 #include <OpenEXR/ImfChannelList.h>
 #include <OpenEXR/ImfFrameBuffer.h>
 #include <OpenEXR/ImfHeader.h>
 #include <OpenEXR/ImfInputFile.h>
+#include <gtest/gtest.h>
 #define STB_IMAGE_IMPLEMENTATION
 #include <stb/stb_image.h>
 
@@ -72,7 +72,8 @@ class NbvhTrace : public ::testing::Test {
   void SetUp() override {
     const char* env = std::getenv("NBVH_TEST_BUNDLE");
     bundle = env ? env : NBVH_SAMPLE_BUNDLE;
-    if (!std::ifstream(bundle).good()) GTEST_SKIP() << "no trained bundle at " << bundle << " (scripts/test.sh writes one)";
+    if (!std::ifstream(bundle).good())
+      GTEST_SKIP() << "no trained bundle at " << bundle << " (scripts/test.sh writes one)";
     if (bundle[0] != '/') {  // the scene file lives elsewhere, and nbvh-trace resolves paths against it
       std::unique_ptr<char, void (*)(void*)> cwd(getcwd(nullptr, 0), std::free);
       bundle = std::string(cwd.get()) + "/" + bundle;
@@ -139,7 +140,7 @@ TEST_F(NbvhTrace, WritesAFiniteExrAndTheMatchingPng) {
 
   int w = 0, h = 0, comp = 0;
   std::unique_ptr<unsigned char, void (*)(void*)> png(stbi_load((out + ".png").c_str(), &w, &h, &comp, 3),
-                                                       stbi_image_free);
+                                                      stbi_image_free);
   ASSERT_NE(png, nullptr);
   ASSERT_EQ(w, exr.width);
   ASSERT_EQ(h, exr.height);

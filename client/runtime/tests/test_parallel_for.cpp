@@ -63,10 +63,11 @@ TEST(ParallelFor, CoversEveryIndexOnceInChunks) {
 TEST(ParallelFor, OneThreadRunsOnTheCallerInOrder) {
   const std::thread::id caller = std::this_thread::get_id();
   std::vector<std::size_t> begins;
-  parallel_for(10, 1, [&](std::size_t b, std::size_t) {
+  auto record = [&](std::size_t b, std::size_t) {
     EXPECT_EQ(std::this_thread::get_id(), caller);
     begins.push_back(b);
-  }, 3);
+  };
+  parallel_for(10, 1, record, 3);
   EXPECT_EQ(begins, (std::vector<std::size_t>{0, 3, 6, 9}));
   parallel_for(0, 4, [&](std::size_t, std::size_t) { ADD_FAILURE() << "called for n = 0"; });
 }
@@ -76,7 +77,7 @@ TEST(ParallelFor, UsesSeveralThreads) {
   std::mutex mutex;
   std::set<std::thread::id> ids;
   std::atomic<int> arrived{0};
-  parallel_for(2, 2, [&](std::size_t, std::size_t) {
+  auto meet = [&](std::size_t, std::size_t) {
     {
       std::lock_guard<std::mutex> lock(mutex);
       ids.insert(std::this_thread::get_id());
@@ -84,22 +85,25 @@ TEST(ParallelFor, UsesSeveralThreads) {
     arrived++;
     const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(10);
     while (arrived.load() < 2 && std::chrono::steady_clock::now() < deadline) std::this_thread::yield();
-  }, 1);
+  };
+  parallel_for(2, 2, meet, 1);
   EXPECT_EQ(ids.size(), 2u);
 }
 
 TEST(ParallelFor, PropagatesTheFirstExceptionAndStops) {
   std::atomic<int> calls{0};
-  EXPECT_THROW(parallel_for(1000, 4, [&](std::size_t b, std::size_t) {
+  auto first_fails = [&](std::size_t b, std::size_t) {
     calls++;
     if (b == 0) throw std::runtime_error("range 0");
     std::this_thread::sleep_for(std::chrono::milliseconds(1));
-  }, 1), std::runtime_error);
+  };
+  EXPECT_THROW(parallel_for(1000, 4, first_fails, 1), std::runtime_error);
   EXPECT_LT(calls.load(), 500);  // the hand-out stopped (range 0 is the first one handed out)
+  auto fifth_fails = [](std::size_t b, std::size_t) {
+    if (b == 4) throw std::invalid_argument("four");
+  };
   try {
-    parallel_for(8, 1, [](std::size_t b, std::size_t) {
-      if (b == 4) throw std::invalid_argument("four");
-    }, 1);
+    parallel_for(8, 1, fifth_fails, 1);
     FAIL();
   } catch (const std::invalid_argument& e) {
     EXPECT_STREQ(e.what(), "four");
@@ -122,13 +126,15 @@ TEST(ThreadPool, SameContractAsParallelFor) {
 
 TEST(ThreadPool, PropagatesExceptionsAndStaysUsable) {
   ThreadPool pool(2);
-  EXPECT_THROW(pool.parallel_for(100, [](std::size_t b, std::size_t) {
+  auto fails = [](std::size_t b, std::size_t) {
     if (b == 50) throw std::runtime_error("fifty");
-  }, 1), std::runtime_error);
+  };
+  EXPECT_THROW(pool.parallel_for(100, fails, 1), std::runtime_error);
   std::atomic<std::size_t> sum{0};
-  pool.parallel_for(100, [&](std::size_t b, std::size_t e) {
+  auto add = [&](std::size_t b, std::size_t e) {
     for (std::size_t i = b; i < e; ++i) sum += i;
-  }, 7);
+  };
+  pool.parallel_for(100, add, 7);
   EXPECT_EQ(sum.load(), 4950u);
 }
 

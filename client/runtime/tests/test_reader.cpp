@@ -19,11 +19,11 @@ std::string message_of(const std::vector<std::uint8_t>& file) {
   return m;
 }
 
-#define EXPECT_REFUSED(file, status, text)                                   \
-  do {                                                                       \
-    std::string msg_;                                                        \
-    EXPECT_EQ(decode_status(file, &msg_), status) << msg_;                   \
-    EXPECT_NE(msg_.find(text), std::string::npos) << "message: " << msg_;    \
+#define EXPECT_REFUSED(file, status, text)                                \
+  do {                                                                    \
+    std::string msg_;                                                     \
+    EXPECT_EQ(decode_status(file, &msg_), status) << msg_;                \
+    EXPECT_NE(msg_.find(text), std::string::npos) << "message: " << msg_; \
   } while (0)
 
 // Offsets inside MODL (relative to the section).
@@ -273,16 +273,26 @@ TEST(Reader, ModelRanges) {
     const char* text;
   };
   const Case u32_cases[] = {
-      {kLevels, 0, "levels = 0"},          {kLevels, 17, "levels = 17"},
-      {kFeatures, 0, "features_per_level"}, {kFeatures, 17, "features_per_level"},
-      {kLog2, 3, "log2_table_size"},        {kLog2, 27, "log2_table_size"},
-      {kBase, 1, "base_resolution"},        {kBase, 65537, "base_resolution"},
-      {kPoints, 1, "points_per_segment"},   {kPoints, 65, "points_per_segment"},
-      {kWidth, 0, "MLP"},                   {kWidth, 1025, "MLP"},
-      {kHidden, 0, "MLP"},                  {kHidden, 15, "MLP"},
-      {kOutputs, 7, "output_count"},        {kLods, 0, "lod_count"},
-      {kLods, 17, "lod_count"},             {kNodes, 0, "node_count"},
-      {kTensorCount, 2, "tensor_count"},        {kTensorCount, 17, "tensor_count"},
+      {kLevels, 0, "levels = 0"},
+      {kLevels, 17, "levels = 17"},
+      {kFeatures, 0, "features_per_level"},
+      {kFeatures, 17, "features_per_level"},
+      {kLog2, 3, "log2_table_size"},
+      {kLog2, 27, "log2_table_size"},
+      {kBase, 1, "base_resolution"},
+      {kBase, 65537, "base_resolution"},
+      {kPoints, 1, "points_per_segment"},
+      {kPoints, 65, "points_per_segment"},
+      {kWidth, 0, "MLP"},
+      {kWidth, 1025, "MLP"},
+      {kHidden, 0, "MLP"},
+      {kHidden, 15, "MLP"},
+      {kOutputs, 7, "output_count"},
+      {kLods, 0, "lod_count"},
+      {kLods, 17, "lod_count"},
+      {kNodes, 0, "node_count"},
+      {kTensorCount, 2, "tensor_count"},
+      {kTensorCount, 17, "tensor_count"},
   };
   for (const Case& c : u32_cases) {
     const auto f = edited([&](auto& file) { poke<std::uint32_t>(file, modl(file) + c.at, c.value); });
@@ -294,10 +304,16 @@ TEST(Reader, ModelRanges) {
     float value;
     const char* text;
   } f32_cases[] = {
-      {kScale, 0.99f, "per_level_scale"}, {kScale, 4.01f, "per_level_scale"}, {kScale, nan, "per_level_scale"},
-      {kNormMin, nan, "normalisation box"}, {kNormMax + 4, -0.1f, "normalisation box"},
-      {kNormMax + 8, inf, "normalisation box"}, {kEps, 0.0f, "depth epsilon"}, {kEps, nan, "depth epsilon"},
-      {kNormalScale, -1.0f, "depth epsilon"}, {kGuard, inf, "depth epsilon"},
+      {kScale, 0.99f, "per_level_scale"},
+      {kScale, 4.01f, "per_level_scale"},
+      {kScale, nan, "per_level_scale"},
+      {kNormMin, nan, "normalisation box"},
+      {kNormMax + 4, -0.1f, "normalisation box"},
+      {kNormMax + 8, inf, "normalisation box"},
+      {kEps, 0.0f, "depth epsilon"},
+      {kEps, nan, "depth epsilon"},
+      {kNormalScale, -1.0f, "depth epsilon"},
+      {kGuard, inf, "depth epsilon"},
   };
   for (const auto& c : f32_cases) {
     const auto f = edited([&](auto& file) { poke<float>(file, modl(file) + c.at, c.value); });
@@ -518,8 +534,7 @@ TEST(Reader, RandomDamageNeverCrashes) {
     std::string msg;
     const Status st = decode_status(file, &msg);
     if (st == Status::ok) ++accepted;
-    else
-      EXPECT_FALSE(msg.empty());
+    else EXPECT_FALSE(msg.empty());
   }
   EXPECT_GT(accepted, 0);
 }
@@ -538,8 +553,9 @@ TEST(Reader, RandomFieldValuesWithValidChecksums) {
       const std::uint64_t base_off = in_model ? m.offset : n.offset;
       const std::uint64_t words = (in_model ? m.size : n.size) / 4;
       const std::uint64_t at = base_off + 4 * (rng() % words);
-      const std::uint32_t choices[] = {0u, 1u, 2u, 3u, 5u, 7u, 8u, 16u, 64u, 0xFFFFFFFFu, 0x7FC00000u, 0x3F800000u,
-                                       0xBF800000u, std::uint32_t(rng())};
+      const std::uint32_t choices[] = {
+          0u,  1u,  2u,          3u,          5u,          7u,          8u,
+          16u, 64u, 0xFFFFFFFFu, 0x7FC00000u, 0x3F800000u, 0xBF800000u, std::uint32_t(rng())};
       poke<std::uint32_t>(file, at, choices[rng() % (sizeof choices / sizeof choices[0])]);
     }
     fix_crcs(file);

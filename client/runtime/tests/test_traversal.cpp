@@ -29,7 +29,7 @@ std::vector<std::vector<std::uint16_t>> constant_network(const ModelSpec& m, flo
   for (auto& v : t[0]) v = float_to_half(1.0f);
   const std::uint32_t in = shapes[1].second;
   for (std::uint32_t i = 0; i < in; ++i) t[1][i] = float_to_half(1.0f / float(in));  // h[0] = ~1
-  for (std::size_t l = 2; l + 1 < t.size(); ++l) t[l][0] = float_to_half(1.0f);    // pass h[0] on
+  for (std::size_t l = 2; l + 1 < t.size(); ++l) t[l][0] = float_to_half(1.0f);      // pass h[0] on
   const float logits[8] = {vis_logit, depth_logit, 0.3f, 0.0f, -0.2f, 0.5f, 0.1f, -0.4f};
   const std::uint32_t w = shapes.back().second;
   for (int c = 0; c < 8; ++c) t.back()[std::size_t(c) * w] = float_to_half(logits[c]);
@@ -78,12 +78,12 @@ TEST(Traversal, ClosedFormWithAConstantNetwork) {
   ASSERT_NEAR(depth, 0.25f, 2e-3);
   const double eps = 0.01, guard = 0.2;
   Batch b;
-  b.add({0.5f, 0.5f, -1}, {0, 0, 2});          // forward, |d| = 2: chord [0.5, 1]
-  b.add({0.5f, 0.5f, 0.5f}, {0, 0, 1});        // inside: reversed chord, accepted by the guard
-  b.add({0.5f, 0.5f, 0.5f}, {0, 0, 1}, 0.1f);  // inside with tmin = 0.1: t_hit - tmin < guard * len
-  b.add({0.5f, 0.5f, -1}, {0, 0, 1}, 0, 1.2f); // t_hit = 1.2525 beyond tmax
-  b.add({2, 2, 2}, {1, 0, 0});                 // misses the box
-  b.add({0.5f, 0.5f, -1}, {0, 0, -1});         // box behind the origin
+  b.add({0.5f, 0.5f, -1}, {0, 0, 2});           // forward, |d| = 2: chord [0.5, 1]
+  b.add({0.5f, 0.5f, 0.5f}, {0, 0, 1});         // inside: reversed chord, accepted by the guard
+  b.add({0.5f, 0.5f, 0.5f}, {0, 0, 1}, 0.1f);   // inside with tmin = 0.1: t_hit - tmin < guard * len
+  b.add({0.5f, 0.5f, -1}, {0, 0, 1}, 0, 1.2f);  // t_hit = 1.2525 beyond tmax
+  b.add({2, 2, 2}, {1, 0, 0});                  // misses the box
+  b.add({0.5f, 0.5f, -1}, {0, 0, -1});          // box behind the origin
   const auto hits = closest(*rt, b);
   const double t0 = 0.5 + double(depth) * (0.5 + eps / 2);
   EXPECT_EQ(hits[0].hit, 1u);
@@ -125,11 +125,11 @@ TEST(Traversal, NearestOfTwoBoxesAndLevelsOfDetail) {
   const float e[3] = {0, 0, 0};
   rt->segment_query(e, e, 1, {nullptr, &depth, nullptr, nullptr});
   Batch b;
-  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 1);   // hits A first
-  b.add({4, 0.5f, 0.5f}, {-1, 0, 0}, 0, kInf, 1);   // from the other side: B first
-  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 0);   // LoD 0: the root is the leaf
-  b.add({1.5f, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 1); // between the boxes: B
-  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 1.9f, kInf, 1); // tmin inside A: its reversed-chord hit lies before tmin
+  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 1);     // hits A first
+  b.add({4, 0.5f, 0.5f}, {-1, 0, 0}, 0, kInf, 1);     // from the other side: B first
+  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 0);     // LoD 0: the root is the leaf
+  b.add({1.5f, 0.5f, 0.5f}, {1, 0, 0}, 0, kInf, 1);   // between the boxes: B
+  b.add({-1, 0.5f, 0.5f}, {1, 0, 0}, 1.9f, kInf, 1);  // tmin inside A: its reversed-chord hit lies before tmin
   const auto h = closest(*rt, b);
   const double eps = 0.01;
   EXPECT_FLOAT_EQ(h[0].t, float(1.0 + depth * (1.0 + eps)));
@@ -295,14 +295,14 @@ TEST(Traversal, InvalidRaysMissAndDefaultsApply) {
   auto rt = runtime(file, 2);
   const float nan = std::numeric_limits<float>::quiet_NaN();
   Batch b;
-  b.add({-3, 0, 0}, {1, 0.01f, 0.02f});     // a valid ray that hits
+  b.add({-3, 0, 0}, {1, 0.01f, 0.02f});  // a valid ray that hits
   b.add({nan, 0, 0}, {1, 0, 0});
   b.add({-3, 0, 0}, {kInf, 0, 0});
   b.add({-3, 0, 0}, {0, 0, 0});
   b.add({-3, 0, 0}, {1, 0.01f, 0.02f}, nan);
   b.add({-3, 0, 0}, {1, 0.01f, 0.02f}, 0, nan);
   b.add({-3, 0, 0}, {1, 0.01f, 0.02f}, 5, 1);  // empty interval
-  b.add({-3, 0, 0}, {1e-35f, 0, 0});          // tiny but nonzero direction: valid
+  b.add({-3, 0, 0}, {1e-35f, 0, 0});           // tiny but nonzero direction: valid
   b.lod.assign(b.lod.size(), 1);
   const auto h = closest(*rt, b);
   EXPECT_EQ(h[0].hit, 1u);

@@ -126,8 +126,8 @@ py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child,
         leaf[r] = first_leaf_of(tree, O + 3 * r, inv, L[r], tmin, stack, stack_t, out0[r], out1[r]);
       }
     };
-    nbvh::parallel_for(static_cast<size_t>(n), std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1))),
-                       work);
+    const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1)));
+    nbvh::parallel_for(static_cast<size_t>(n), workers, work);
   }
   return py::make_tuple(leaf_arr, t0_arr, t1_arr);
 }
@@ -191,8 +191,7 @@ inline void make_ray(const RayBox& box, uint64_t seed, uint64_t index, int64_t m
   keep = rng.uniform();
 }
 
-RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale, f64 outside_fraction,
-               f64 outside_distance) {
+RayBox ray_box(const Array<f64>& lo, const Array<f64>& hi, f64 box_scale, f64 outside_fraction, f64 outside_distance) {
   if (lo.size() != 3 || hi.size() != 3) throw std::invalid_argument("bounds must be two 3-vectors");
   if (!(outside_fraction >= 0.0 && outside_fraction <= 1.0))
     throw std::invalid_argument("outside_fraction must be in [0, 1]");
@@ -276,8 +275,8 @@ py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> chi
           }
         }
       };
-      nbvh::parallel_for(static_cast<size_t>(chunks), std::max(1, std::min<int>(threads, static_cast<int>(chunks))),
-                         work);
+      const int workers = std::max(1, std::min<int>(threads, static_cast<int>(chunks)));
+      nbvh::parallel_for(static_cast<size_t>(chunks), workers, work);
       int64_t found = 0;
       for (const auto& part : out) {
         found += static_cast<int64_t>(part.size());
@@ -319,7 +318,7 @@ PYBIND11_MODULE(_first_leaf_cpu, mod) {
           py::arg("seed"), py::arg("start"), py::arg("n"), py::arg("outside_fraction") = 0.0,
           py::arg("outside_distance") = 2.0);
   mod.def("draw_segments", &draw_segments, py::arg("bmin"), py::arg("bmax"), py::arg("child"), py::arg("lod"),
-          py::arg("survival"), py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"),
-          py::arg("batch"), py::arg("seed"), py::arg("start"), py::arg("acceptance_hint"), py::arg("threads"),
+          py::arg("survival"), py::arg("lo"), py::arg("hi"), py::arg("box_scale"), py::arg("max_lod"), py::arg("batch"),
+          py::arg("seed"), py::arg("start"), py::arg("acceptance_hint"), py::arg("threads"),
           py::arg("outside_fraction") = 0.0, py::arg("outside_distance") = 2.0);
 }

@@ -114,9 +114,8 @@ std::vector<Level> read_levels(const py::array_t<int64_t, py::array::c_style>& l
 
 // features[m, l*F + f] = sum_c w_c * table[index_c, f]
 void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast> points,
-                    py::array_t<float, py::array::c_style> table,
-                    py::array_t<int64_t, py::array::c_style> levels_arr, int log2_table, int threads,
-                    py::array_t<float, py::array::c_style> features) {
+                    py::array_t<float, py::array::c_style> table, py::array_t<int64_t, py::array::c_style> levels_arr,
+                    int log2_table, int threads, py::array_t<float, py::array::c_style> features) {
   const auto levels = read_levels(levels_arr);
   const int64_t m = points.shape(0), n_levels = static_cast<int64_t>(levels.size()), F = table.shape(1);
   const int64_t entries = table.shape(0);
@@ -170,21 +169,19 @@ void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecas
   py::gil_scoped_release release;
   const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n_levels)));
   // One level at a time, handed out dynamically: each level is accumulated by one thread, in point order.
-  nbvh::parallel_for(
-      static_cast<size_t>(n_levels), workers,
-      [&](int64_t level_begin, int64_t level_end) {
-        Corners cs;
-        for (int64_t l = level_begin; l < level_end; ++l) {
-          for (int64_t i = 0; i < m; ++i) {
-            corners_of(P + 3 * i, levels[l], mask, cs);
-            const float* g = G + i * n_levels * F + l * F;
-            if (F == 4) scatter<4>(out, cs, g);
-            else if (F == 2) scatter<2>(out, cs, g);
-            else scatter_any(out, cs, g, F);
-          }
-        }
-      },
-      /*chunk=*/1);
+  auto accumulate_levels = [&](int64_t level_begin, int64_t level_end) {
+    Corners cs;
+    for (int64_t l = level_begin; l < level_end; ++l) {
+      for (int64_t i = 0; i < m; ++i) {
+        corners_of(P + 3 * i, levels[l], mask, cs);
+        const float* g = G + i * n_levels * F + l * F;
+        if (F == 4) scatter<4>(out, cs, g);
+        else if (F == 2) scatter<2>(out, cs, g);
+        else scatter_any(out, cs, g, F);
+      }
+    }
+  };
+  nbvh::parallel_for(static_cast<size_t>(n_levels), workers, accumulate_levels, /*chunk=*/1);
 }
 
 }  // namespace

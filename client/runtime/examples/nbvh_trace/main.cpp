@@ -96,9 +96,9 @@ struct Scene {
   RTCDevice device = nullptr;
   RTCScene scene = nullptr;
   std::vector<std::unique_ptr<nbvh::embree::NeuralGeometry>> neural;
-  std::vector<Vec> albedo;        // by geomID (triangle meshes)
-  std::vector<bool> is_neural;    // by geomID
-  std::vector<float> self_hit;    // by geomID: tnear of rays leaving that surface (world units)
+  std::vector<Vec> albedo;      // by geomID (triangle meshes)
+  std::vector<bool> is_neural;  // by geomID
+  std::vector<float> self_hit;  // by geomID: tnear of rays leaving that surface (world units)
   Vec environment{1, 1, 1};
   ~Scene() {
     neural.clear();
@@ -133,7 +133,8 @@ void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
       rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), nv));
   for (std::size_t i = 0; i < nv; ++i) {
     const float* p = &attrib.vertices[3 * i];
-    for (int r = 0; r < 3; ++r) v[3 * i + r] = m[4 * r] * p[0] + m[4 * r + 1] * p[1] + m[4 * r + 2] * p[2] + m[4 * r + 3];
+    for (int r = 0; r < 3; ++r)
+      v[3 * i + r] = m[4 * r] * p[0] + m[4 * r + 1] * p[1] + m[4 * r + 2] * p[2] + m[4 * r + 3];
   }
   auto* idx = static_cast<unsigned*>(
       rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), nt));
@@ -325,7 +326,8 @@ int run(int argc, char** argv) {
       std::printf("  bundle %s: %u nodes, %u LoDs, kernels %s, held-out depth error %.4g (bounce tnear %.4g)\n",
                   p.c_str(), rt->info().node_count, rt->lod_count(), rt->kernels(), error, cfg.neural_tnear * error);
     } else if (o.contains("obj")) {
-      add_obj(s, resolve(scene_path, o["obj"].get<std::string>()), m, vec3(o.value("albedo", json()), {0.7f, 0.7f, 0.7f}));
+      add_obj(s, resolve(scene_path, o["obj"].get<std::string>()), m,
+              vec3(o.value("albedo", json()), {0.7f, 0.7f, 0.7f}));
     } else {
       throw std::runtime_error("object needs \"bundle\" or \"obj\": " + o.dump());
     }
@@ -341,7 +343,8 @@ int run(int argc, char** argv) {
   const json cj = doc.value("camera", json::object());
   const float fov = cj.value("fov_deg", 40.f);
   const Vec look = vec3(cj.value("look_at", json()), center);
-  const Vec pos = vec3(cj.value("position", json()), add(center, {0.f, 0.35f * radius, radius / std::tan(fov * 0.00872665f) * 1.1f}));
+  const Vec pos = vec3(cj.value("position", json()),
+                       add(center, {0.f, 0.35f * radius, radius / std::tan(fov * 0.00872665f) * 1.1f}));
   const Vec upv = vec3(cj.value("up", json()), {0, 1, 0});
   Camera cam;
   cam.position = pos;

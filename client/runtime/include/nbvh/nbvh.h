@@ -40,16 +40,16 @@ extern "C" {
  * strings of the Python reader. */
 typedef enum nbvh_status {
   NBVH_OK = 0,
-  NBVH_ERROR_NOT_A_BUNDLE = 1,   /* "not_a_bundle": bad magic */
-  NBVH_ERROR_FUTURE_VERSION = 2, /* "future_version": format major newer than this runtime */
-  NBVH_ERROR_UNSUPPORTED = 3,    /* "unsupported": major 0, unknown tensor dtype */
-  NBVH_ERROR_CORRUPT = 4,        /* "corrupt": checksum, structure or value check failed */
-  NBVH_ERROR_TRUNCATED = 5,      /* "truncated": empty or shorter than recorded */
-  NBVH_ERROR_TOO_LARGE = 6,      /* "too_large": over the caller's size limit */
-  NBVH_ERROR_UNREADABLE = 7,     /* "unreadable": cannot open, stat or map the file */
+  NBVH_ERROR_NOT_A_BUNDLE = 1,     /* "not_a_bundle": bad magic */
+  NBVH_ERROR_FUTURE_VERSION = 2,   /* "future_version": format major newer than this runtime */
+  NBVH_ERROR_UNSUPPORTED = 3,      /* "unsupported": major 0, unknown tensor dtype */
+  NBVH_ERROR_CORRUPT = 4,          /* "corrupt": checksum, structure or value check failed */
+  NBVH_ERROR_TRUNCATED = 5,        /* "truncated": empty or shorter than recorded */
+  NBVH_ERROR_TOO_LARGE = 6,        /* "too_large": over the caller's size limit */
+  NBVH_ERROR_UNREADABLE = 7,       /* "unreadable": cannot open, stat or map the file */
   NBVH_ERROR_INVALID_ARGUMENT = 8, /* "invalid_argument": null pointer, LoD out of range, ... */
-  NBVH_ERROR_OUT_OF_MEMORY = 9,  /* "out_of_memory" */
-  NBVH_ERROR_INTERNAL = 10       /* "internal": a bug; please report */
+  NBVH_ERROR_OUT_OF_MEMORY = 9,    /* "out_of_memory" */
+  NBVH_ERROR_INTERNAL = 10         /* "internal": a bug; please report */
 } nbvh_status;
 
 /** Stable lower-case name of a status ("ok", "corrupt", ...); "unknown" for values outside the enum. */
@@ -88,17 +88,17 @@ NBVH_API void nbvh_close(nbvh_bundle* bundle);
 typedef struct nbvh_bundle_info {
   uint16_t format_major, format_minor;
   uint32_t node_count;
-  uint32_t lod_count;          /* valid LoDs are 0 .. lod_count-1 (0 coarsest) */
+  uint32_t lod_count; /* valid LoDs are 0 .. lod_count-1 (0 coarsest) */
   uint32_t levels, features_per_level, log2_table_size, base_resolution;
   uint32_t points_per_segment, mlp_width, mlp_hidden_layers;
-  uint32_t threads;            /* worker threads the handle uses */
-  uint32_t fp32_weights;       /* 1 when the weights were converted to fp32 at open */
+  uint32_t threads;                   /* worker threads the handle uses */
+  uint32_t fp32_weights;              /* 1 when the weights were converted to fp32 at open */
   float bounds_min[3], bounds_max[3]; /* root box of the cut BVH, world units */
   float norm_min[3], norm_max[3];     /* normalisation box of the network */
   float depth_epsilon, normal_scale, self_hit_guard;
-  uint64_t file_bytes;         /* size of the mapped bundle */
-  uint64_t weight_bytes;       /* size of the WGHT section */
-  uint64_t owned_bytes;        /* heap owned by the handle: fp32 weights (if any) + per-thread scratch */
+  uint64_t file_bytes;   /* size of the mapped bundle */
+  uint64_t weight_bytes; /* size of the WGHT section */
+  uint64_t owned_bytes;  /* heap owned by the handle: fp32 weights (if any) + per-thread scratch */
 } nbvh_bundle_info;
 
 NBVH_API nbvh_status nbvh_info(const nbvh_bundle* bundle, nbvh_bundle_info* out);
@@ -122,8 +122,7 @@ NBVH_API nbvh_status nbvh_closest_hit(nbvh_bundle* bundle, const float* origins,
 
 /** Any-hit query: out[i] = 1 when ray i hits within [tmin, tmax] (the same answer as nbvh_closest_hit's hit). */
 NBVH_API nbvh_status nbvh_occluded(nbvh_bundle* bundle, const float* origins, const float* directions,
-                                   const float* tmin, const float* tmax, const int32_t* lods, size_t n,
-                                   uint8_t* out);
+                                   const float* tmin, const float* tmax, const int32_t* lods, size_t n, uint8_t* out);
 
 /** Raw network answers for n chords entry -> exit (world space, n*3 floats each): visibility probability
  *  (n), depth fraction (n), unit normal (n*3), albedo (n*3). Any output pointer may be NULL. */

@@ -97,7 +97,7 @@ struct ModelHeader {
   /// `point_normal_layers` hidden layers of `point_normal_width`; its layers follow the chord network's.
   bool has_point_normals = false;
   std::uint32_t point_normal_width = 0, point_normal_layers = 0;
-  std::vector<GridLevel> grid;       ///< `levels` entries
+  std::vector<GridLevel> grid;  ///< `levels` entries
   /// `tensor_count` entries: grid table, layer0 .. layer{H}, (1.2, point normals) normal_layer0 .. normal_layer{K};
   /// then (format 1.2) the float32 scales of the int8
   /// ones: (levels x F) for an int8 grid table, then one (sum of the layers' rows x 1) column for int8 layers.
@@ -197,9 +197,9 @@ class NBVH_API Bundle {
 };
 
 struct OpenOptions {
-  unsigned threads = 0;               ///< worker threads (the calling thread is one of them); 0 = hardware threads
-  bool fp32_weights = false;          ///< convert the fp16 / int8 MLP weights once into an owned fp32 buffer
-  bool portable_kernels = false;      ///< never use the AVX2/FMA/F16C kernels
+  unsigned threads = 0;           ///< worker threads (the calling thread is one of them); 0 = hardware threads
+  bool fp32_weights = false;      ///< convert the fp16 / int8 MLP weights once into an owned fp32 buffer
+  bool portable_kernels = false;  ///< never use the AVX2/FMA/F16C kernels
   std::uint64_t max_bytes = kDefaultMaxBytes;
 };
 

@@ -22,10 +22,11 @@
 // Albedo side channel: Embree's hit record has no room for a colour, so the callbacks write it into the
 // caller's HitAttributes, reached through an IntersectContext (an RTCIntersectContext the callbacks recognise by
 // its address among the calling thread's live IntersectContexts). Slot i belongs to lane i of the query:
-// rtcIntersect1 uses slot 0, rtcIntersect4/8/16 use slots 0..N-1. A slot is written only when the neural hit becomes the ray's closest so far, so after the query it is
-// valid exactly when rayhit.hit.geomID is a NeuralGeometry's id (it holds the last, i.e. closest, neural hit).
-// Stream queries (rtcIntersect1M/NM/NP) pass rays to callbacks in an order this adapter cannot map back to
-// stream indices: use them without an IntersectContext (albedo not reported) or use rtcIntersect1/4/8/16.
+// rtcIntersect1 uses slot 0, rtcIntersect4/8/16 use slots 0..N-1. A slot is written only when the neural hit becomes
+// the ray's closest so far, so after the query it is valid exactly when rayhit.hit.geomID is a NeuralGeometry's id (it
+// holds the last, i.e. closest, neural hit). Stream queries (rtcIntersect1M/NM/NP) pass rays to callbacks in an order
+// this adapter cannot map back to stream indices: use them without an IntersectContext (albedo not reported) or use
+// rtcIntersect1/4/8/16.
 //
 // Threading: callbacks may run concurrently; Runtime serialises its queries (open it with threads = 1 when the
 // renderer itself is multi-threaded). Exceptions never cross Embree: a failing query counts as a miss and is
