@@ -4,10 +4,10 @@
 * Protobuf modules are generated from ``proto/**/*.proto`` at build time (never edited, never committed).
 * The native SAH BVH builder is compiled as a pybind11 extension.
 """
+
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -34,8 +34,8 @@ def _packages() -> tuple[list[str], dict[str, str]]:
 
 def generate_protos() -> None:
     """Compile every .proto under proto/ into *_pb2.py beside it, importable as nbvh.proto.*."""
-    from grpc_tools import protoc  # build-time dependency (pyproject build-system.requires)
     import grpc_tools
+    from grpc_tools import protoc  # build-time dependency (pyproject build-system.requires)
 
     protos = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "proto").rglob("*.proto"))
     if not protos:
@@ -44,8 +44,15 @@ def generate_protos() -> None:
     out = ROOT / "build" / "protogen"
     out.mkdir(parents=True, exist_ok=True)
     # The virtual path "nbvh/proto=proto" makes generated imports read "from nbvh.proto.nbvh.v1 import ...".
-    args = ["protoc", f"-I{include}", "-Inbvh/proto=proto", f"--python_out={out}", f"--pyi_out={out}",
-            f"--grpc_python_out={out}", *protos]
+    args = [
+        "protoc",
+        f"-I{include}",
+        "-Inbvh/proto=proto",
+        f"--python_out={out}",
+        f"--pyi_out={out}",
+        f"--grpc_python_out={out}",
+        *protos,
+    ]
     cwd = os.getcwd()
     os.chdir(ROOT)
     try:
@@ -67,7 +74,7 @@ class BuildPyWithProtos(build_py):
 packages, package_dir = _packages()
 PACKAGE_DATA = {
     "nbvh.proto": ["nbvh/v1/*.proto", "nbvh/v1/*.pyi"],  # the contracts and the generated modules' type stubs
-    "nbvh.server.store": ["migrations/script.py.mako"],   # Alembic's template for new revisions
+    "nbvh.server.store": ["migrations/script.py.mako"],  # Alembic's template for new revisions
 }
 NATIVE = {
     "nbvh.worker.bvh._sah": "worker/bvh/native/sah_builder.cpp",
@@ -79,9 +86,16 @@ NATIVE = {
 NATIVE_INCLUDE = "client/native"
 NATIVE_DEPENDS = ["client/native/common/parallel_for.hpp"]
 ext_modules = [
-    Pybind11Extension(name, sources=[source], include_dirs=[NATIVE_INCLUDE], depends=NATIVE_DEPENDS, cxx_std=17,
-                      extra_compile_args=["-O3"])
-    for name, source in NATIVE.items() if (ROOT / source).exists()
+    Pybind11Extension(
+        name,
+        sources=[source],
+        include_dirs=[NATIVE_INCLUDE],
+        depends=NATIVE_DEPENDS,
+        cxx_std=17,
+        extra_compile_args=["-O3"],
+    )
+    for name, source in NATIVE.items()
+    if (ROOT / source).exists()
 ]
 
 if __name__ == "__main__":
@@ -91,5 +105,11 @@ if __name__ == "__main__":
         # Data files are listed, not discovered: discovery would take the native source folders (C++ sources
         # beside the extensions, built, not shipped as package data) for packages setuptools was not told of,
         # and warn about each on every install.
-        setup(packages=packages, package_dir=package_dir, ext_modules=ext_modules,
-              include_package_data=False, package_data=PACKAGE_DATA, cmdclass={"build_py": BuildPyWithProtos})
+        setup(
+            packages=packages,
+            package_dir=package_dir,
+            ext_modules=ext_modules,
+            include_package_data=False,
+            package_data=PACKAGE_DATA,
+            cmdclass={"build_py": BuildPyWithProtos},
+        )

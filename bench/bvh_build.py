@@ -7,6 +7,7 @@
 Times are wall-clock seconds of the whole ``build_bvh`` call (input validation + native build + wrapping),
 the best of ``--repeat`` runs (the median is in the JSON). Results go to bench/results/bvh_build.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,21 +68,43 @@ def run_case(name: str, pos: np.ndarray, tri: np.ndarray, threads: list[int], re
         if ref is None:
             ref = bvh
         identical = all(getattr(ref, f).tobytes() == getattr(bvh, f).tobytes() for f in FIELDS)
-        rows.append({
-            "mesh": name, "triangles": int(len(tri)), "threads": th if th else hardware_threads(),
-            "seconds": min(times), "seconds_median": statistics.median(times), "repeat": repeat,
-            "mtris_per_s": len(tri) / min(times) / 1e6, "nodes": bvh.node_count, "leaves": bvh.leaf_count,
-            "max_depth": bvh.max_depth, "sah_cost": bvh.sah_cost(), "identical_to_first_thread_count": identical,
-        })
+        rows.append(
+            {
+                "mesh": name,
+                "triangles": len(tri),
+                "threads": th if th else hardware_threads(),
+                "seconds": min(times),
+                "seconds_median": statistics.median(times),
+                "repeat": repeat,
+                "mtris_per_s": len(tri) / min(times) / 1e6,
+                "nodes": bvh.node_count,
+                "leaves": bvh.leaf_count,
+                "max_depth": bvh.max_depth,
+                "sah_cost": bvh.sah_cost(),
+                "identical_to_first_thread_count": identical,
+            }
+        )
         print(f"  {name}: {len(tri):,} tris, {rows[-1]['threads']} threads: {min(times):.3f}s", file=sys.stderr)
     return rows
 
 
 def print_table(rows: list[dict]) -> None:
     headers = ["mesh", "triangles", "threads", "seconds", "Mtri/s", "nodes", "leaves", "depth", "SAH cost", "same"]
-    cells = [[r["mesh"], f"{r['triangles']:,}", str(r["threads"]), f"{r['seconds']:.3f}", f"{r['mtris_per_s']:.2f}",
-              f"{r['nodes']:,}", f"{r['leaves']:,}", str(r["max_depth"]), f"{r['sah_cost']:.2f}",
-              "yes" if r["identical_to_first_thread_count"] else "NO"] for r in rows]
+    cells = [
+        [
+            r["mesh"],
+            f"{r['triangles']:,}",
+            str(r["threads"]),
+            f"{r['seconds']:.3f}",
+            f"{r['mtris_per_s']:.2f}",
+            f"{r['nodes']:,}",
+            f"{r['leaves']:,}",
+            str(r["max_depth"]),
+            f"{r['sah_cost']:.2f}",
+            "yes" if r["identical_to_first_thread_count"] else "NO",
+        ]
+        for r in rows
+    ]
     try:
         from rich.console import Console
         from rich.table import Table
@@ -97,6 +120,7 @@ def print_table(rows: list[dict]) -> None:
     for c in cells:
         table.add_row(*c)
     import shutil
+
     Console(width=max(130, shutil.get_terminal_size().columns)).print(table)
 
 
@@ -105,8 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts (0 = all cores)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per case (best is reported)")
     ap.add_argument("--large", action="store_true", help="also 2M-triangle scene and the 1.31M single sphere")
-    ap.add_argument("--asset", type=Path, action="append", default=None,
-                    help="real asset(s) to time (trimesh.load(force='mesh')); default: the Stanford dragon if present")
+    ap.add_argument(
+        "--asset",
+        type=Path,
+        action="append",
+        default=None,
+        help="real asset(s) to time (trimesh.load(force='mesh')); default: the Stanford dragon if present",
+    )
     ap.add_argument("--no-procedural", action="store_true", help="only time the assets")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "bvh_build.json")
     args = ap.parse_args(argv)
@@ -131,10 +160,16 @@ def main(argv: list[str] | None = None) -> int:
     print_table(rows)
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"python": sys.version.split()[0], "platform": platform.platform(), "cpu_count": os.cpu_count(),
-            "hardware_threads": hardware_threads(), "processor": platform.processor(),
-            "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
-            "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])])}
+    meta = {
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "hardware_threads": hardware_threads(),
+        "processor": platform.processor(),
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+        "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
+    }
     args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     print(f"wrote {args.out}")
     return 0 if all(r["identical_to_first_thread_count"] for r in rows) else 1

@@ -16,6 +16,7 @@ running either.
 The parts are the tests' harnesses (``tests.support``: ``backends`` for Redis, MinIO and PostgreSQL, ``service``
 for the nbvh processes), which say where each binary is looked for; one that is missing raises ``MissingBinary``.
 """
+
 from __future__ import annotations
 
 import os
@@ -24,7 +25,6 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -39,6 +39,7 @@ BUCKET = "nbvh-bench"
 
 def exit_on_sigterm() -> None:
     """SIGTERM / SIGHUP raise SystemExit in the main thread, so ``finally`` blocks and ``with`` exits run."""
+
     def handler(signum, _frame):
         raise SystemExit(128 + signum)
 
@@ -61,7 +62,7 @@ def _processes() -> dict[int, tuple[int, float]]:
                 stat = f.read()
         except OSError:
             continue
-        fields = stat[stat.rfind(")") + 2:].split()  # after "pid (comm) ": state ppid ... utime stime cutime cstime
+        fields = stat[stat.rfind(")") + 2 :].split()  # after "pid (comm) ": state ppid ... utime stime cutime cstime
         table[int(name)] = (int(fields[1]), sum(int(x) for x in fields[11:15]) / CLOCK_TICKS)
     return table
 
@@ -108,24 +109,29 @@ def cpu_delta(before: dict[str, float], after: dict[str, float]) -> dict[str, fl
 
 
 class Cluster:
-    def __init__(self, folder: Path, heartbeat_timeout_s: Optional[float] = None, preview: bool = True):
+    def __init__(self, folder: Path, heartbeat_timeout_s: float | None = None, preview: bool = True):
         self.folder = folder
         self.heartbeat_timeout_s, self.preview = heartbeat_timeout_s, preview
-        self.redis: Optional[RedisServer] = None
-        self.minio: Optional[MinioServer] = None
-        self.postgres: Optional[PostgresServer] = None
+        self.redis: RedisServer | None = None
+        self.minio: MinioServer | None = None
+        self.postgres: PostgresServer | None = None
         self.servers: list[ServerProcess] = []
         self.workers: list[WorkerProcess] = []
         self.startup_s: dict[str, float] = {}
 
-    def __enter__(self) -> "Cluster":
+    def __enter__(self) -> Cluster:
         try:
             # The bench's Redis fsyncs every second, as deploy/compose.yaml's does; its PostgreSQL is durable.
-            for name, make in (("redis", lambda: RedisServer(self.folder / "redis")),
-                               ("minio", lambda: MinioServer(self.folder / "minio", bucket=BUCKET)),
-                               ("postgres", lambda: PostgresServer(durable=True, database=PG_DATABASE,
-                                                                   prefix="nbvh-bench-pg-",
-                                                                   fallback_user="nbvhbench"))):
+            for name, make in (
+                ("redis", lambda: RedisServer(self.folder / "redis")),
+                ("minio", lambda: MinioServer(self.folder / "minio", bucket=BUCKET)),
+                (
+                    "postgres",
+                    lambda: PostgresServer(
+                        durable=True, database=PG_DATABASE, prefix="nbvh-bench-pg-", fallback_user="nbvhbench"
+                    ),
+                ),
+            ):
                 t = time.perf_counter()
                 part = make()
                 setattr(self, name, part)  # before start: a half-started part is stopped too
@@ -139,13 +145,22 @@ class Cluster:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def start_servers(self, n: int, database_url: Optional[str] = None, prefix: str = "bench") -> list[ServerProcess]:
+    def start_servers(self, n: int, database_url: str | None = None, prefix: str = "bench") -> list[ServerProcess]:
         """``n`` replicas on ``database_url`` (default: the server's first database) and ``s3://BUCKET/prefix``."""
         assert self.redis and self.minio and self.postgres
         self.stop_servers()
-        args = ["--database-url", database_url or self.postgres.url(), "--blob-url", f"s3://{BUCKET}/{prefix}",
-                "--s3-endpoint-url", self.minio.endpoint, "--broker-url", self.redis.url,
-                "--max-active-jobs-per-tenant", "100000"]
+        args = [
+            "--database-url",
+            database_url or self.postgres.url(),
+            "--blob-url",
+            f"s3://{BUCKET}/{prefix}",
+            "--s3-endpoint-url",
+            self.minio.endpoint,
+            "--broker-url",
+            self.redis.url,
+            "--max-active-jobs-per-tenant",
+            "100000",
+        ]
         if not self.preview:
             args.append("--no-preview")
         env = dict(self.minio.env)
@@ -164,8 +179,10 @@ class Cluster:
         """``n`` fresh worker processes (names w0, w1, ...); returns each one's spawn-to-ready seconds."""
         assert self.redis
         self.stop_workers()
-        self.workers = [WorkerProcess(self.folder / f"worker{i}-{secrets.token_hex(2)}", self.redis.url, f"w{i}",
-                                      threads=threads) for i in range(n)]
+        self.workers = [
+            WorkerProcess(self.folder / f"worker{i}-{secrets.token_hex(2)}", self.redis.url, f"w{i}", threads=threads)
+            for i in range(n)
+        ]
         for w in self.workers:
             w.start()
         return [w.wait_ready() for w in self.workers]
@@ -182,11 +199,17 @@ class Cluster:
 
     def cpu_parts(self) -> dict[str, list[int]]:
         """Pids of each kind of child, for ``cpu_snapshot``."""
+
         def pids(*parts) -> list[int]:
             return [p.proc.pid for p in parts if p is not None and p.proc is not None]
 
-        return {"server replicas": pids(*self.servers), "workers (incl. job processes)": pids(*self.workers),
-                "postgres": pids(self.postgres), "redis": pids(self.redis), "minio": pids(self.minio)}
+        return {
+            "server replicas": pids(*self.servers),
+            "workers (incl. job processes)": pids(*self.workers),
+            "postgres": pids(self.postgres),
+            "redis": pids(self.redis),
+            "minio": pids(self.minio),
+        }
 
     def check_alive(self) -> None:
         for part in (self.redis, self.minio, self.postgres, *self.servers, *self.workers):

@@ -7,6 +7,7 @@
 Prints a table, writes bench/results/engine.json and a reference | neural | error preview PNG per asset.
 Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,7 +23,7 @@ import numpy as np
 
 from nbvh.client.query import NeuralBVH
 from nbvh.worker.assets import load_asset
-from nbvh.worker.cli import config_from_args, add_compress_options
+from nbvh.worker.cli import add_compress_options, config_from_args
 from nbvh.worker.engine.pipeline import compress_asset
 from nbvh.worker.fidelity.preview import render_comparison
 from nbvh.worker.oracle import EmbreeOracle
@@ -60,7 +61,9 @@ def main() -> int:
     if args.synthetic_triangles:
         paths = [synthetic_asset(args.synthetic_triangles, RESULTS)]
     else:
-        paths = [Path(a) if Path(a).is_absolute() or Path(a).exists() else root / a for a in (args.assets or DEFAULT_ASSETS)]
+        paths = [
+            Path(a) if Path(a).is_absolute() or Path(a).exists() else root / a for a in (args.assets or DEFAULT_ASSETS)
+        ]
     rows = []
     for path in paths:
         config = config_from_args(args)
@@ -70,31 +73,75 @@ def main() -> int:
         wall = time.perf_counter() - t0
         scene = load_asset(path, asset_root=args.asset_root).scene
         preview = RESULTS / (path.stem + "_preview.png")
-        pixels = render_comparison(NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), preview,
-                                   up_axis=result.import_report.up_axis)
+        pixels = render_comparison(
+            NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), preview, up_axis=result.import_report.up_axis
+        )
         acc = result.accuracy[-1]
-        rows.append({
-            "asset": path.name, "triangles": result.triangles, "preset": config.preset, "steps": config.train.steps,
-            "nodes": result.cut_nodes, "table_log2": config.model.grid.log2_table_size,
-            "import_s": result.timings["import"], "bvh_s": result.timings["bvh"], "train_s": result.timings["train"],
-            "wall_s": wall, "bundle_bytes": result.bundle_bytes, "original_bytes": result.original_bytes,
-            "ratio": result.ratio, "hit_agreement": acc.hit_agreement, "depth_err_rel_diag": acc.depth_error_rel_diag,
-            "normal_err_deg": acc.normal_error_deg, "albedo_mae": acc.albedo_mae,
-            "peak_rss_mb": peak_rss_mb(), "preview": str(preview), **pixels,
-        })
+        rows.append(
+            {
+                "asset": path.name,
+                "triangles": result.triangles,
+                "preset": config.preset,
+                "steps": config.train.steps,
+                "nodes": result.cut_nodes,
+                "table_log2": config.model.grid.log2_table_size,
+                "import_s": result.timings["import"],
+                "bvh_s": result.timings["bvh"],
+                "train_s": result.timings["train"],
+                "wall_s": wall,
+                "bundle_bytes": result.bundle_bytes,
+                "original_bytes": result.original_bytes,
+                "ratio": result.ratio,
+                "hit_agreement": acc.hit_agreement,
+                "depth_err_rel_diag": acc.depth_error_rel_diag,
+                "normal_err_deg": acc.normal_error_deg,
+                "albedo_mae": acc.albedo_mae,
+                "peak_rss_mb": peak_rss_mb(),
+                "preview": str(preview),
+                **pixels,
+            }
+        )
         print(f"done {path.name}: {rows[-1]}", file=sys.stderr, flush=True)
-    header = ["asset", "tris", "import s", "BVH s", "train s", "bundle MB", "original MB", "ratio", "hit agr.",
-              "depth err/diag", "normal err deg", "peak RSS MB"]
+    header = [
+        "asset",
+        "tris",
+        "import s",
+        "BVH s",
+        "train s",
+        "bundle MB",
+        "original MB",
+        "ratio",
+        "hit agr.",
+        "depth err/diag",
+        "normal err deg",
+        "peak RSS MB",
+    ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for r in rows:
-        lines.append(" | ".join([
-            r["asset"], f"{r['triangles']:,}", f"{r['import_s']:.2f}", f"{r['bvh_s']:.2f}", f"{r['train_s']:.1f}",
-            f"{r['bundle_bytes'] / 1e6:.3f}", f"{r['original_bytes'] / 1e6:.2f}", f"{r['ratio']:.1f}x",
-            f"{r['hit_agreement']:.2%}", f"{r['depth_err_rel_diag']:.4f}", f"{r['normal_err_deg']:.1f}",
-            f"{r['peak_rss_mb']:.0f}"]))
+        lines.append(
+            " | ".join(
+                [
+                    r["asset"],
+                    f"{r['triangles']:,}",
+                    f"{r['import_s']:.2f}",
+                    f"{r['bvh_s']:.2f}",
+                    f"{r['train_s']:.1f}",
+                    f"{r['bundle_bytes'] / 1e6:.3f}",
+                    f"{r['original_bytes'] / 1e6:.2f}",
+                    f"{r['ratio']:.1f}x",
+                    f"{r['hit_agreement']:.2%}",
+                    f"{r['depth_err_rel_diag']:.4f}",
+                    f"{r['normal_err_deg']:.1f}",
+                    f"{r['peak_rss_mb']:.0f}",
+                ]
+            )
+        )
     print("\n".join(lines))
-    args.out.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                                    "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "rows": rows}, indent=2
+        )
+    )
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

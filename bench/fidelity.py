@@ -13,9 +13,11 @@ from $NBVH_BENCH_ASSETS (default ../shared/assets).
 Prints a table, writes bench/results/fidelity.json and bench/results/fidelity_<asset>.png (FLIP against bytes, with
 the decimation curve and the crossover where the bundle starts to win).
 """
+
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -43,8 +45,11 @@ SUITE = [
     ("usd/USD_Mini_Car_Kit/assets/vehicles/vehicleVariants.usda", "usd/USD_Mini_Car_Kit"),
 ]
 GRID = ["14:1243:1500", "14:10903:1500"]
-PAPER_STATUETTE = [(1.21e6, 0.0122, "2^14, 10,903 nodes"), (11.17e6, 0.0065, "2^18, 10,903"),
-                   (37.04e6, 0.0046, "2^20, 32,940")]
+PAPER_STATUETTE = [
+    (1.21e6, 0.0122, "2^14, 10,903 nodes"),
+    (11.17e6, 0.0065, "2^18, 10,903"),
+    (37.04e6, 0.0046, "2^20, 32,940"),
+]
 """The recipe's published XYZ statuette points (bytes, mean LDR FLIP)."""
 DECIMATION_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
 """Decimation curve: runtime-byte targets as multiples of the smallest bundle of the grid (and at every bundle)."""
@@ -80,12 +85,15 @@ def crossover(rows: list[dict], curve: list[tuple[int, float]]) -> dict:
         return {"verdict": "bundle wins everywhere measured", "from_bytes": pts[0][0], "margin_log": margin}
     if not any(wins):
         return {"verdict": "decimation wins everywhere measured", "from_bytes": None, "margin_log": margin}
-    for (b0, m0), (b1, m1) in zip(margin, margin[1:]):
+    for (b0, m0), (b1, m1) in itertools.pairwise(margin):
         if (m0 > 0) != (m1 > 0):
             x = np.log(b0) + (np.log(b1) - np.log(b0)) * m0 / (m0 - m1)
             side = "above" if m1 > 0 else "below"
-            return {"verdict": f"bundle wins {side} the crossover", "crossover_bytes": float(np.exp(x)),
-                    "margin_log": margin}
+            return {
+                "verdict": f"bundle wins {side} the crossover",
+                "crossover_bytes": float(np.exp(x)),
+                "margin_log": margin,
+            }
     return {"verdict": "mixed", "margin_log": margin}
 
 
@@ -109,15 +117,24 @@ def plot(asset: str, rows: list[dict], curve: list[tuple[int, float]], path: Pat
         variants.setdefault(r.get("variant", ""), []).append(r)
     for variant, group in variants.items():
         group = sorted(group, key=lambda r: r["bundle_bytes"])
-        ax.plot([r["bundle_bytes"] / 1e6 for r in group], [r["flip"] for r in group], "o-",
-                label=f"nbvh {variant}" if variant else "nbvh (this run)")
+        ax.plot(
+            [r["bundle_bytes"] / 1e6 for r in group],
+            [r["flip"] for r in group],
+            "o-",
+            label=f"nbvh {variant}" if variant else "nbvh (this run)",
+        )
     for r in rows:
         ax.annotate(f"2^{r['table_log2']}, {r['nodes']} n", (r["bundle_bytes"] / 1e6, r["flip"]), fontsize=7)
     if curve:
         xs, ys = zip(*sorted(curve))
         ax.plot(np.array(xs) / 1e6, ys, "s--", label="quadric decimation")
-    ax.plot([p[0] / 1e6 for p in PAPER_STATUETTE], [p[1] for p in PAPER_STATUETTE], "^:", color="gray",
-            label="paper: XYZ statuette (GPU)")
+    ax.plot(
+        [p[0] / 1e6 for p in PAPER_STATUETTE],
+        [p[1] for p in PAPER_STATUETTE],
+        "^:",
+        color="gray",
+        label="paper: XYZ statuette (GPU)",
+    )
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("runtime memory (MB)")
@@ -134,8 +151,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--assets", nargs="*", help="asset paths relative to the assets folder (default: suite)")
     parser.add_argument("--asset-root", help="asset root for --assets (relative to the assets folder)")
-    parser.add_argument("--grid", nargs="*", default=GRID,
-                        help="LOG2TABLE:NODES:STEPS or @BYTES:STEPS configurations")
+    parser.add_argument("--grid", nargs="*", default=GRID, help="LOG2TABLE:NODES:STEPS or @BYTES:STEPS configurations")
     parser.add_argument("--views", type=int, default=4)
     parser.add_argument("--width", type=int, default=1920)
     parser.add_argument("--height", type=int, default=1080)
@@ -178,48 +194,100 @@ def main() -> int:
                 chosen = result.config or config
                 log2, nodes = chosen.model.grid.log2_table_size, result.cut_nodes
                 tag = "".join(ch if ch.isalnum() else "_" for ch in spec)
-                report = evaluate_bundle(bundle, path, RESULTS / f"fidelity_{path.stem}_{tag}",
-                                         eval_config, asset_root=asset_root)
+                report = evaluate_bundle(
+                    bundle, path, RESULTS / f"fidelity_{path.stem}_{tag}", eval_config, asset_root=asset_root
+                )
             m, d = report["mean"]["nbvh"], report["mean"]["decimated"]
-            row = {"asset": path.name, "triangles": scene.triangle_count, "table_log2": log2, "nodes": result.cut_nodes,
-                   "steps": steps, "original_bytes": result.original_bytes, "bundle_bytes": result.bundle_bytes,
-                   "ratio": result.ratio, "train_s": result.timings["train"], "job_s": train_s, "flip": m["flip"],
-                   "depth_err_rel_diag": m["depth_error_rel_diag"], "normal_err_deg": m["normal_error_deg"],
-                   "hit_mismatch": m["hit_mismatch"], "decimation_flip": d["flip"],
-                   "decimation_normal_err_deg": d["normal_error_deg"],
-                   "decimation_bytes": report["decimation"]["runtime_bytes"],
-                   "decimation_triangles": report["decimation"]["triangles"], "draco_bytes": draco,
-                   "held_out": report["held_out"]["nbvh"], "spec": spec, "variant": ",".join(overrides),
-                   "budget": result.quality.budget if result.quality else "", "framing": report["framing"]}
+            row = {
+                "asset": path.name,
+                "triangles": scene.triangle_count,
+                "table_log2": log2,
+                "nodes": result.cut_nodes,
+                "steps": steps,
+                "original_bytes": result.original_bytes,
+                "bundle_bytes": result.bundle_bytes,
+                "ratio": result.ratio,
+                "train_s": result.timings["train"],
+                "job_s": train_s,
+                "flip": m["flip"],
+                "depth_err_rel_diag": m["depth_error_rel_diag"],
+                "normal_err_deg": m["normal_error_deg"],
+                "hit_mismatch": m["hit_mismatch"],
+                "decimation_flip": d["flip"],
+                "decimation_normal_err_deg": d["normal_error_deg"],
+                "decimation_bytes": report["decimation"]["runtime_bytes"],
+                "decimation_triangles": report["decimation"]["triangles"],
+                "draco_bytes": draco,
+                "held_out": report["held_out"]["nbvh"],
+                "spec": spec,
+                "variant": ",".join(overrides),
+                "budget": result.quality.budget if result.quality else "",
+                "framing": report["framing"],
+            }
             rows.append(row)
-            print(f"done {rel} {spec}: FLIP {m['flip']:.4f} vs decimation {d['flip']:.4f}", file=sys.stderr,
-                  flush=True)
+            print(f"done {rel} {spec}: FLIP {m['flip']:.4f} vs decimation {d['flip']:.4f}", file=sys.stderr, flush=True)
         curve = [(r["decimation_bytes"], r["decimation_flip"]) for r in rows]
         if not args.no_curve:
             smallest = min(r["bundle_bytes"] for r in rows)
             curve += [decimation_flip(scene, oracle, cameras, int(smallest * f), diagonal) for f in DECIMATION_FACTORS]
         curve = sorted(set(curve))
         cross = crossover(rows, curve)
-        print(f"{rel}: {cross['verdict']}" + (f" at {cross['crossover_bytes'] / 1e6:.2f} MB"
-                                              if "crossover_bytes" in cross else ""), file=sys.stderr)
+        print(
+            f"{rel}: {cross['verdict']}"
+            + (f" at {cross['crossover_bytes'] / 1e6:.2f} MB" if "crossover_bytes" in cross else ""),
+            file=sys.stderr,
+        )
         plot(path.name, rows, curve, RESULTS / f"fidelity_{path.stem}.png")
-        results.append({"asset": rel, "rows": rows, "decimation_curve": curve, "crossover": cross,
-                        "views": {"width": args.width, "height": args.height, "count": args.views,
-                                  "framing": args.framing}})
+        results.append(
+            {
+                "asset": rel,
+                "rows": rows,
+                "decimation_curve": curve,
+                "crossover": cross,
+                "views": {"width": args.width, "height": args.height, "count": args.views, "framing": args.framing},
+            }
+        )
         table += rows
-    header = ["asset", "tris", "original MB", "bundle MB", "ratio", "train s", "FLIP", "depth err", "normal err",
-              "decim. FLIP (equal bytes)", "decim. normal err", "Draco MB"]
+    header = [
+        "asset",
+        "tris",
+        "original MB",
+        "bundle MB",
+        "ratio",
+        "train s",
+        "FLIP",
+        "depth err",
+        "normal err",
+        "decim. FLIP (equal bytes)",
+        "decim. normal err",
+        "Draco MB",
+    ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for r in table:
-        lines.append(" | ".join([
-            f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n{', ' + r['variant'] if r['variant'] else ''})",
-            f"{r['triangles']:,}",
-            f"{r['original_bytes'] / 1e6:.2f}", f"{r['bundle_bytes'] / 1e6:.3f}", f"{r['ratio']:.1f}x",
-            f"{r['train_s']:.0f}", f"{r['flip']:.4f}", f"{r['depth_err_rel_diag']:.4f}", f"{r['normal_err_deg']:.1f}",
-            f"{r['decimation_flip']:.4f}", f"{r['decimation_normal_err_deg']:.1f}", f"{r['draco_bytes'] / 1e6:.3f}"]))
+        lines.append(
+            " | ".join(
+                [
+                    f"{r['asset']} (2^{r['table_log2']}, {r['nodes']} n{', ' + r['variant'] if r['variant'] else ''})",
+                    f"{r['triangles']:,}",
+                    f"{r['original_bytes'] / 1e6:.2f}",
+                    f"{r['bundle_bytes'] / 1e6:.3f}",
+                    f"{r['ratio']:.1f}x",
+                    f"{r['train_s']:.0f}",
+                    f"{r['flip']:.4f}",
+                    f"{r['depth_err_rel_diag']:.4f}",
+                    f"{r['normal_err_deg']:.1f}",
+                    f"{r['decimation_flip']:.4f}",
+                    f"{r['decimation_normal_err_deg']:.1f}",
+                    f"{r['draco_bytes'] / 1e6:.3f}",
+                ]
+            )
+        )
     print("\n".join(lines))
-    args.out.write_text(json.dumps({"cpus": os.cpu_count(), "paper_statuette": PAPER_STATUETTE, "assets": results},
-                                   indent=2, default=float))
+    args.out.write_text(
+        json.dumps(
+            {"cpus": os.cpu_count(), "paper_statuette": PAPER_STATUETTE, "assets": results}, indent=2, default=float
+        )
+    )
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -7,9 +7,11 @@ GFLOP/s of the native path against this machine's FMA peak.
 Prints a table and writes the JSON file. Exits 1 when the native runtime's hits disagree with the reference on more
 than 0.1 % of the rays (so the short run in scripts/test.sh is a check, not only a timing).
 """
+
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -84,33 +86,59 @@ def main() -> int:
         native = NeuralBVH.open(args.bundle, backend="native", threads=threads)
         hits = native.closest_hit(origins, dirs)
         agree = float(np.mean(hits.hit == ref_hits.hit))
-        t = timed(lambda: native.closest_hit(origins, dirs), args.repeat)
+        t = timed(functools.partial(native.closest_hit, origins, dirs), args.repeat)
         peak, how = cpu_peak_gflops(threads)
-        rows.append({"path": "native C++", "threads": threads, "seconds": t, "hit_agreement_vs_reference": agree,
-                     "mlp_gflops": mlp_flops / t / 1e9, "fma_peak_gflops": peak, "peak_formula": how})
+        rows.append(
+            {
+                "path": "native C++",
+                "threads": threads,
+                "seconds": t,
+                "hit_agreement_vs_reference": agree,
+                "mlp_gflops": mlp_flops / t / 1e9,
+                "fma_peak_gflops": peak,
+                "peak_formula": how,
+            }
+        )
     for threads in (1, 2):
         oracle = EmbreeOracle(scene, threads=threads)
         o32, d32 = origins.astype(np.float32), dirs.astype(np.float32)
-        t = timed(lambda: oracle.closest_hit(o32, d32), args.repeat)
+        t = timed(functools.partial(oracle.closest_hit, o32, d32), args.repeat)
         rows.append({"path": "Embree on the original triangles", "threads": threads, "seconds": t})
     for r in rows:
         r["rays_per_s"] = len(origins) / r["seconds"]
     native_1 = next(r for r in rows if r["path"] == "native C++" and r["threads"] == 1)
     onnx = rows[0]
     embree_1 = next(r for r in rows if r["path"].startswith("Embree") and r["threads"] == 1)
-    print(f"{len(origins)} camera rays, {segments} leaf segments evaluated ({segments / len(origins):.2f} per ray), "
-          f"{scene.triangle_count:,} triangles in the original")
+    print(
+        f"{len(origins)} camera rays, {segments} leaf segments evaluated ({segments / len(origins):.2f} per ray), "
+        f"{scene.triangle_count:,} triangles in the original"
+    )
     print("path | threads | rays/s | MLP GFLOP/s (of FMA peak)")
     print("--- | --- | --- | ---")
     for r in rows:
-        extra = (f"{r['mlp_gflops']:.1f} ({r['mlp_gflops'] / r['fma_peak_gflops']:.1%} of {r['fma_peak_gflops']:.0f})"
-                 if "mlp_gflops" in r else "")
+        extra = (
+            f"{r['mlp_gflops']:.1f} ({r['mlp_gflops'] / r['fma_peak_gflops']:.1%} of {r['fma_peak_gflops']:.0f})"
+            if "mlp_gflops" in r
+            else ""
+        )
         print(f"{r['path']} | {r['threads']} | {r['rays_per_s']:,.0f} | {extra}")
-    print(f"native / onnxruntime: {native_1['rays_per_s'] / onnx['rays_per_s']:.1f}x; "
-          f"Embree / native (1 thread): {embree_1['rays_per_s'] / native_1['rays_per_s']:.1f}x")
+    print(
+        f"native / onnxruntime: {native_1['rays_per_s'] / onnx['rays_per_s']:.1f}x; "
+        f"Embree / native (1 thread): {embree_1['rays_per_s'] / native_1['rays_per_s']:.1f}x"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"bundle": str(args.bundle), "asset": str(args.asset), "rays": len(origins),
-                                    "segments": segments, "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {
+                "bundle": str(args.bundle),
+                "asset": str(args.asset),
+                "rays": len(origins),
+                "segments": segments,
+                "rows": rows,
+            },
+            indent=2,
+        )
+    )
     worst = min(r["hit_agreement_vs_reference"] for r in rows if "hit_agreement_vs_reference" in r)
     if worst < MIN_AGREEMENT:
         print(f"native vs reference hit agreement {worst:.4%} < {MIN_AGREEMENT:.1%}", file=sys.stderr)

@@ -70,10 +70,12 @@ succeed, was served from the cache, ran more than once or a bundle's sha256 does
 or a binary is missing (redis-server, minio, PostgreSQL: see bench/cluster.py). Every process and folder it starts
 is stopped and removed at the end, also on Ctrl-C, SIGTERM or SIGHUP.
 """
+
 from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -84,7 +86,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -108,8 +110,11 @@ def write_noise_glb(path: Path, size_bytes: int, seed: int) -> int:
     rng = np.random.default_rng(seed)
     faces = max(2, int(size_bytes / 18))
     verts = max(3, faces // 2)
-    mesh = trimesh.Trimesh(rng.standard_normal((verts, 3)).astype(np.float32),
-                           rng.integers(0, verts, (faces, 3)).astype(np.uint32), process=False)
+    mesh = trimesh.Trimesh(
+        rng.standard_normal((verts, 3)).astype(np.float32),
+        rng.integers(0, verts, (faces, 3)).astype(np.uint32),
+        process=False,
+    )
     mesh.export(path)
     return path.stat().st_size
 
@@ -130,8 +135,16 @@ RUNNER_FLAGS = {"warm": "--warm-runner", "fresh": "--no-warm-runner"}
 def server_process(folder: Path, workers: int, runner: str = "warm") -> ServerProcess:
     """``nbvh-server serve`` on a data folder in ``folder`` (not started): ``workers`` slots of one thread each, no
     limit on a tenant's active jobs, job processes started by ``runner``."""
-    return ServerProcess(folder / "data", "--workers", str(workers), "--worker-threads", "1",
-                         "--max-active-jobs-per-tenant", "100000", RUNNER_FLAGS[runner])
+    return ServerProcess(
+        folder / "data",
+        "--workers",
+        str(workers),
+        "--worker-threads",
+        "1",
+        "--max-active-jobs-per-tenant",
+        "100000",
+        RUNNER_FLAGS[runner],
+    )
 
 
 # -- client processes (module level: they are spawned) ---------------------------------------------------------------
@@ -165,8 +178,12 @@ def _uploads(index: int, barrier, target: str, url: str, asset: str, steps: int,
             if surface == "grpc":
                 sent: list[tuple[float, int]] = []
                 t0 = time.time()
-                job = client.submit(asset, preset="tiny", steps=steps,
-                                    on_upload=lambda n, _total: sent.append((time.time(), n)))
+                job = client.submit(
+                    asset,
+                    preset="tiny",
+                    steps=steps,
+                    on_upload=lambda n, _total, sent=sent: sent.append((time.time(), n)),
+                )
                 t1 = time.time()
                 attempts = job.attempts
                 try:
@@ -174,15 +191,23 @@ def _uploads(index: int, barrier, target: str, url: str, asset: str, steps: int,
                 except ApiError:
                     pass
                 client.delete(job.id)
-                row = {"job": job.id, "bytes": job.asset_size, "asset_sha256": job.asset_sha256,
-                       "t_first_chunk_sent": sent[0][0] if sent else t0,
-                       "t_last_chunk_sent": sent[-1][0] if sent else t1}
+                row = {
+                    "job": job.id,
+                    "bytes": job.asset_size,
+                    "asset_sha256": job.asset_sha256,
+                    "t_first_chunk_sent": sent[0][0] if sent else t0,
+                    "t_last_chunk_sent": sent[-1][0] if sent else t1,
+                }
             else:
                 t0 = time.time()
                 digest = file_sha256(Path(asset))  # what the gRPC client does too, so both do the same work
                 with open(asset, "rb") as f:
-                    response = http.post("/v1/jobs", content=f, headers={"content-type": "application/octet-stream"},
-                                         params={"filename": Path(asset).name, "spec": spec, "sha256": digest})
+                    response = http.post(
+                        "/v1/jobs",
+                        content=f,
+                        headers={"content-type": "application/octet-stream"},
+                        params={"filename": Path(asset).name, "spec": spec, "sha256": digest},
+                    )
                 t1 = time.time()
                 response.raise_for_status()
                 job = response.json()
@@ -190,8 +215,17 @@ def _uploads(index: int, barrier, target: str, url: str, asset: str, steps: int,
                 attempts = int(cancel.json().get("attempts", 0)) if cancel.status_code == 200 else 0
                 http.delete(f"/v1/jobs/{job['id']}").raise_for_status()
                 row = {"job": job["id"], "bytes": int(job["asset_size"]), "asset_sha256": job["asset_sha256"]}
-            rounds.append({"index": index, "step": step, "surface": surface, "t_call": t0, "t_ack": t1,
-                           "worker_started": attempts > 0, **row})
+            rounds.append(
+                {
+                    "index": index,
+                    "step": step,
+                    "surface": surface,
+                    "t_call": t0,
+                    "t_ack": t1,
+                    "worker_started": attempts > 0,
+                    **row,
+                }
+            )
     return {"index": index, "rounds": rounds}
 
 
@@ -208,9 +242,17 @@ def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str)
         t1 = time.time()
         events = []
         for e in client.watch(job.id):
-            events.append({"seq": e.sequence, "type": pb.EventType.Name(e.type), "stage": pb.Stage.Name(e.stage),
-                           "time": seconds(e.time), "arrived": time.time(), "message": e.message[:200],
-                           "step": e.progress.step})
+            events.append(
+                {
+                    "seq": e.sequence,
+                    "type": pb.EventType.Name(e.type),
+                    "stage": pb.Stage.Name(e.stage),
+                    "time": seconds(e.time),
+                    "arrived": time.time(),
+                    "message": e.message[:200],
+                    "step": e.progress.step,
+                }
+            )
         t_end_seen = time.time()
         final = client.get(job.id)
         out = Path(out_dir) / f"client{index:02d}.nbvh"
@@ -222,25 +264,44 @@ def _job(index: int, barrier, target: str, asset: str, steps: int, out_dir: str)
             except Exception as exc:
                 error = f"download: {exc}"
         t_downloaded = time.time()
-    return {"index": index, "job": job.id, "target": target, "run_id": final.run_id,
-            "asset_bytes": final.asset_size, "state": pb.JobState.Name(final.state),
-            "cached": final.cached, "attempts": final.attempts, "error": error or final.error.message,
-            "bundle_bytes": final.bundle.size, "bundle_sha256": final.bundle.sha256, "sha256_ok": sha_ok,
-            "t_call": t0, "t_ack": t1, "t_end_seen": t_end_seen, "t_downloaded": t_downloaded,
-            "create_time": seconds(final.create_time), "start_time": seconds(final.start_time),
-            "end_time": seconds(final.end_time), "watch_started": t1, "events": events}
+    return {
+        "index": index,
+        "job": job.id,
+        "target": target,
+        "run_id": final.run_id,
+        "asset_bytes": final.asset_size,
+        "state": pb.JobState.Name(final.state),
+        "cached": final.cached,
+        "attempts": final.attempts,
+        "error": error or final.error.message,
+        "bundle_bytes": final.bundle.size,
+        "bundle_sha256": final.bundle.sha256,
+        "sha256_ok": sha_ok,
+        "t_call": t0,
+        "t_ack": t1,
+        "t_end_seen": t_end_seen,
+        "t_downloaded": t_downloaded,
+        "create_time": seconds(final.create_time),
+        "start_time": seconds(final.start_time),
+        "end_time": seconds(final.end_time),
+        "watch_started": t1,
+        "events": events,
+    }
 
 
-def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int = 1,
-                on_release=None) -> tuple[list[float], list[dict]]:
+def run_clients(
+    kind: str, per_client: list[dict], timeout: float, releases: int = 1, on_release=None
+) -> tuple[list[float], list[dict]]:
     """Spawn one process per client, release them together ``releases`` times (each client waits on the barrier
     that often: a release happens once every client finished its previous step), return (release times, results
     by index). ``on_release()`` is called right after each release."""
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(len(per_client) + 1)
     results = ctx.Queue()
-    procs = [ctx.Process(target=_client_main, args=(kind, i, a, barrier, results), daemon=True)
-             for i, a in enumerate(per_client)]
+    procs = [
+        ctx.Process(target=_client_main, args=(kind, i, a, barrier, results), daemon=True)
+        for i, a in enumerate(per_client)
+    ]
     for p in procs:
         p.start()
     try:
@@ -256,7 +317,9 @@ def run_clients(kind: str, per_client: list[dict], timeout: float, releases: int
             try:
                 out.append(results.get(timeout=max(0.1, deadline - time.monotonic())))
             except Exception:
-                raise TimeoutError(f"{kind}: {len(procs) - len(out)} clients did not finish in {timeout:.0f} s")
+                raise TimeoutError(
+                    f"{kind}: {len(procs) - len(out)} clients did not finish in {timeout:.0f} s"
+                ) from None
     except BaseException:  # Ctrl-C and SIGTERM (SystemExit) too: no client outlives the bench
         for p in procs:
             if p.is_alive():
@@ -284,8 +347,14 @@ def dist(values) -> dict[str, float]:
     v = np.asarray([x for x in values if x is not None], dtype=float)
     if v.size == 0:
         return {"n": 0}
-    return {"n": int(v.size), "min": float(v.min()), "p50": float(np.percentile(v, 50)),
-            "p90": float(np.percentile(v, 90)), "max": float(v.max()), "mean": float(v.mean())}
+    return {
+        "n": int(v.size),
+        "min": float(v.min()),
+        "p50": float(np.percentile(v, 50)),
+        "p90": float(np.percentile(v, 90)),
+        "max": float(v.max()),
+        "mean": float(v.mean()),
+    }
 
 
 def upload_summary(surface: str, rounds: list[list[dict]], expected: dict[int, str]) -> dict:
@@ -311,13 +380,20 @@ def upload_round(surface: str, rows: list[dict], expected: dict[int, str]) -> di
             r["before_first_chunk_s"] = r["t_first_chunk_sent"] - r["t_call"]  # the client's sha256 pass, header
             r["after_last_chunk_s"] = r["t_ack"] - r["t_last_chunk_sent"]  # drain, server fsync + sniff + register
         r["digest_ok"] = r["asset_sha256"] == expected[r["index"]]
-    return {"surface": surface, "clients": len(rows), "total_mb": total / MB, "wall_s": last - first,
-            "aggregate_mb_per_s": total / MB / (last - first), "per_client_mb_per_s": dist(r["mb_per_s"] for r in rows),
-            "per_client_s": dist(r["seconds"] for r in rows),
-            "before_first_chunk_s": dist(r.get("before_first_chunk_s") for r in rows),
-            "after_last_chunk_s": dist(r.get("after_last_chunk_s") for r in rows),
-            "workers_started": sum(r["worker_started"] for r in rows),
-            "digests_ok": all(r["digest_ok"] for r in rows), "clients_detail": rows}
+    return {
+        "surface": surface,
+        "clients": len(rows),
+        "total_mb": total / MB,
+        "wall_s": last - first,
+        "aggregate_mb_per_s": total / MB / (last - first),
+        "per_client_mb_per_s": dist(r["mb_per_s"] for r in rows),
+        "per_client_s": dist(r["seconds"] for r in rows),
+        "before_first_chunk_s": dist(r.get("before_first_chunk_s") for r in rows),
+        "after_last_chunk_s": dist(r.get("after_last_chunk_s") for r in rows),
+        "workers_started": sum(r["worker_started"] for r in rows),
+        "digests_ok": all(r["digest_ok"] for r in rows),
+        "clients_detail": rows,
+    }
 
 
 def job_summary(released: float, rows: list[dict], workers: int) -> dict:
@@ -334,7 +410,7 @@ def job_summary(released: float, rows: list[dict], workers: int) -> dict:
         r["run_s"] = r["end_time"] - r["start_time"] if r["start_time"] > 0 and r["end_time"] > 0 else None
         marks = stages + [e for e in r["events"] if e["type"] in ("EVENT_DONE", "EVENT_FAILED", "EVENT_CANCELLED")]
         r["stage_s"] = {}
-        for i, (a, b) in enumerate(zip(marks, marks[1:])):  # a stage lasts until the next stage (or the end) event
+        for i, (a, b) in enumerate(itertools.pairwise(marks)):  # a stage lasts until the next stage (or the end) event
             name = "worker boot" if i == 0 else (a["message"].split() or ["?"])[0]
             r["stage_s"][name] = r["stage_s"].get(name, 0.0) + b["time"] - a["time"]
         r["end_to_end_s"] = r["t_end_seen"] - r["t_call"]
@@ -353,21 +429,27 @@ def job_summary(released: float, rows: list[dict], workers: int) -> dict:
     makespan = max(r["t_end_seen"] for r in rows) - first_call
     runs = [r["run_s"] for r in rows if r["run_s"] is not None]
     return {
-        "clients": len(rows), "workers": workers,
+        "clients": len(rows),
+        "workers": workers,
         "states": {s: sum(r["state"] == s for r in rows) for s in sorted({r["state"] for r in rows})},
-        "cached": sum(r["cached"] for r in rows), "sha256_ok": sum(r["sha256_ok"] for r in rows),
+        "cached": sum(r["cached"] for r in rows),
+        "sha256_ok": sum(r["sha256_ok"] for r in rows),
         "retries": sum(max(0, r["attempts"] - 1) for r in rows),
-        "makespan_s": makespan, "jobs_per_minute": len(rows) / makespan * 60,
+        "makespan_s": makespan,
+        "jobs_per_minute": len(rows) / makespan * 60,
         "ideal_makespan_s": sum(runs) / workers if runs else None,
         "slot_utilisation": (sum(runs) / workers / makespan) if runs else None,
         "submit_s": dist(r["submit_s"] for r in rows),
         "submit_to_start_s": dist(r["submit_to_start_s"] for r in rows),
         "first_stage_seen_s": dist(r["first_stage_seen_s"] for r in rows),
-        "dispatch_gap_s": dist(gaps), "dispatch_gap_all_s": dist(r.get("dispatch_gap_s") for r in rows),
+        "dispatch_gap_s": dist(gaps),
+        "dispatch_gap_all_s": dist(r.get("dispatch_gap_s") for r in rows),
         "worker_boot_s": dist(r["worker_boot_s"] for r in rows),
         "run_s": dist(runs),
-        "stage_mean_s": {name: float(np.mean([r["stage_s"].get(name, 0.0) for r in rows]))
-                         for name in dict.fromkeys(n for r in rows for n in r["stage_s"])},
+        "stage_mean_s": {
+            name: float(np.mean([r["stage_s"].get(name, 0.0) for r in rows]))
+            for name in dict.fromkeys(n for r in rows for n in r["stage_s"])
+        },
         "end_to_end_s": dist(r["end_to_end_s"] for r in rows),
         "end_to_end_with_download_s": dist(r["end_to_end_with_download_s"] for r in rows),
         "event_delivery_s": dist(d for r in rows for d in r["delivery_s"]),
@@ -382,14 +464,23 @@ def histogram_delta(before: dict, after: dict, name: str) -> dict:
         if key.startswith(name):
             out[key] = value - before.get(key, 0.0)
     count = out.get(f"{name}_count", 0.0)
-    return {"count": count, "sum": out.get(f"{name}_sum", 0.0),
-            "mean": out.get(f"{name}_sum", 0.0) / count if count else None,
-            "buckets": {k.split("le=")[1].rstrip("}"): v for k, v in out.items() if "_bucket" in k}}
+    return {
+        "count": count,
+        "sum": out.get(f"{name}_sum", 0.0),
+        "mean": out.get(f"{name}_sum", 0.0) / count if count else None,
+        "buckets": {k.split("le=")[1].rstrip("}"): v for k, v in out.items() if "_bucket" in k},
+    }
 
 
 # -- output ------------------------------------------------------------------------------------------------------------
-def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int, title: Optional[str] = None,
-                  label=lambda r: f"client {r['index']}") -> None:
+def plot_timeline(
+    jobs: list[dict],
+    released: float,
+    path: Path,
+    workers: int,
+    title: str | None = None,
+    label=lambda r: f"client {r['index']}",
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -398,8 +489,12 @@ def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int, t
     order = sorted(jobs, key=lambda r: (r["create_time"], r["index"]))
     fig, ax = plt.subplots(figsize=(10, 0.32 * len(order) + 1.6))
     for y, r in enumerate(order):
-        c, s, w, e = (r["create_time"] - released, r["start_time"] - released,
-                      r["first_worker_event_time"] - released, r["end_time"] - released)
+        c, s, w, e = (
+            r["create_time"] - released,
+            r["start_time"] - released,
+            r["first_worker_event_time"] - released,
+            r["end_time"] - released,
+        )
         ax.barh(y, r["t_ack"] - r["t_call"], left=r["t_call"] - released, color="#d62728", height=0.6)
         ax.barh(y, s - c, left=c, color="#c7c7c7", height=0.6)
         ax.barh(y, w - s, left=s, color="#ff7f0e", height=0.6)
@@ -412,12 +507,27 @@ def plot_timeline(jobs: list[dict], released: float, path: Path, workers: int, t
     ax.invert_yaxis()
     ax.set_xlim(left=0)
     ax.set_xlabel("seconds since the clients were released")
-    ax.set_title(title or f"{len(order)} concurrent clients, {workers} worker slot{'s' if workers > 1 else ''}, "
-                 "jobs in submission order", fontsize=10, pad=24)
-    ax.legend(handles=[Patch(color="#d62728", label="submit call"), Patch(color="#c7c7c7", label="queued"),
-                       Patch(color="#ff7f0e", label="worker boot"), Patch(color="#1f77b4", label="running"),
-                       Line2D([], [], color="k", marker="|", linestyle="", label="DONE seen by the watcher")],
-              loc="lower center", bbox_to_anchor=(0.5, 1.06), ncol=5, fontsize=8, frameon=False)
+    ax.set_title(
+        title
+        or f"{len(order)} concurrent clients, {workers} worker slot{'s' if workers > 1 else ''}, "
+        "jobs in submission order",
+        fontsize=10,
+        pad=24,
+    )
+    ax.legend(
+        handles=[
+            Patch(color="#d62728", label="submit call"),
+            Patch(color="#c7c7c7", label="queued"),
+            Patch(color="#ff7f0e", label="worker boot"),
+            Patch(color="#1f77b4", label="running"),
+            Line2D([], [], color="k", marker="|", linestyle="", label="DONE seen by the watcher"),
+        ],
+        loc="lower center",
+        bbox_to_anchor=(0.5, 1.06),
+        ncol=5,
+        fontsize=8,
+        frameon=False,
+    )
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -431,59 +541,95 @@ def print_tables(uploads: list[dict], jobs: dict, hist: dict, header: str) -> No
 
     console = Console(width=170)
     console.print(header)
-    t = Table("surface", "clients", "MB each", "aggregate MB/s", "per-client MB/s p50 (min-max)",
-              "call s p50 / max", "pre-send s p50", "tail s p50", "wall s", box=box.MARKDOWN,
-              title="Phase 1: concurrent uploads over loopback, median round (pre-send: call to first chunk "
-                    "taken, the client's sha256 pass; tail: last chunk taken to acknowledgement)")
+    t = Table(
+        "surface",
+        "clients",
+        "MB each",
+        "aggregate MB/s",
+        "per-client MB/s p50 (min-max)",
+        "call s p50 / max",
+        "pre-send s p50",
+        "tail s p50",
+        "wall s",
+        box=box.MARKDOWN,
+        title="Phase 1: concurrent uploads over loopback, median round (pre-send: call to first chunk "
+        "taken, the client's sha256 pass; tail: last chunk taken to acknowledgement)",
+    )
     for u in uploads:
         pc, ps, a, b = u["per_client_mb_per_s"], u["per_client_s"], u["before_first_chunk_s"], u["after_last_chunk_s"]
-        t.add_row(u["surface"].split()[0], str(u["clients"]), f"{u['total_mb'] / u['clients']:.1f}",
-                  f"{u['aggregate_mb_per_s']:.1f}", f"{pc['p50']:.1f} ({pc['min']:.1f}-{pc['max']:.1f})",
-                  f"{ps['p50']:.2f} / {ps['max']:.2f}", f"{a['p50']:.2f}" if a.get("n") else "-",
-                  f"{b['p50']:.2f}" if b.get("n") else "-", f"{u['wall_s']:.2f}")
+        t.add_row(
+            u["surface"].split()[0],
+            str(u["clients"]),
+            f"{u['total_mb'] / u['clients']:.1f}",
+            f"{u['aggregate_mb_per_s']:.1f}",
+            f"{pc['p50']:.1f} ({pc['min']:.1f}-{pc['max']:.1f})",
+            f"{ps['p50']:.2f} / {ps['max']:.2f}",
+            f"{a['p50']:.2f}" if a.get("n") else "-",
+            f"{b['p50']:.2f}" if b.get("n") else "-",
+            f"{u['wall_s']:.2f}",
+        )
     t.caption = "aggregate MB/s of every round: " + "; ".join(
         f"{u['surface'].split()[0]} " + ", ".join(f"{x:.0f}" for x in u["aggregate_mb_per_s_each_round"])
-        for u in uploads)
+        for u in uploads
+    )
     if uploads:
         console.print(t)
-    t = Table("measure", "p50", "p90", "max", "mean", box=box.MARKDOWN,
-              title=f"Phase 2: {jobs['clients']} jobs (tiny), {jobs['workers']} worker slot(s)")
-    rows = [("submit call (upload + ack)", "submit_s", 1e3, "ms"),
-            ("submit-to-start (server: start - create)", "submit_to_start_s", 1, "s"),
-            ("submit-to-start (watcher: first STAGE seen - ack)", "first_stage_seen_s", 1, "s"),
-            ("dispatch gap, queued jobs (start - previous end)", "dispatch_gap_s", 1e3, "ms"),
-            ("worker boot (start event - worker's first event)", "worker_boot_s", 1, "s"),
-            ("run (start - end)", "run_s", 1, "s"),
-            ("end to end (submit call - DONE seen)", "end_to_end_s", 1, "s"),
-            ("end to end + download", "end_to_end_with_download_s", 1, "s"),
-            ("event delivery (event time - arrival at watcher)", "event_delivery_s", 1e3, "ms")]
+    t = Table(
+        "measure",
+        "p50",
+        "p90",
+        "max",
+        "mean",
+        box=box.MARKDOWN,
+        title=f"Phase 2: {jobs['clients']} jobs (tiny), {jobs['workers']} worker slot(s)",
+    )
+    rows = [
+        ("submit call (upload + ack)", "submit_s", 1e3, "ms"),
+        ("submit-to-start (server: start - create)", "submit_to_start_s", 1, "s"),
+        ("submit-to-start (watcher: first STAGE seen - ack)", "first_stage_seen_s", 1, "s"),
+        ("dispatch gap, queued jobs (start - previous end)", "dispatch_gap_s", 1e3, "ms"),
+        ("worker boot (start event - worker's first event)", "worker_boot_s", 1, "s"),
+        ("run (start - end)", "run_s", 1, "s"),
+        ("end to end (submit call - DONE seen)", "end_to_end_s", 1, "s"),
+        ("end to end + download", "end_to_end_with_download_s", 1, "s"),
+        ("event delivery (event time - arrival at watcher)", "event_delivery_s", 1e3, "ms"),
+    ]
     for label, key, scale, unit in rows:
         d = jobs[key]
         if not d.get("n"):
             t.add_row(label, "-", "-", "-", "-")
             continue
-        fmt = (lambda x: f"{x * scale:.1f} {unit}") if unit == "ms" else (lambda x: f"{x:.2f} {unit}")
-        t.add_row(f"{label} [n={d['n']}]", fmt(d["p50"]), fmt(d["p90"]), fmt(d["max"]), fmt(d["mean"]))
+        digits = 1 if unit == "ms" else 2
+        cells = [f"{d[k] * scale:.{digits}f} {unit}" for k in ("p50", "p90", "max", "mean")]
+        t.add_row(f"{label} [n={d['n']}]", *cells)
     console.print(t)
-    console.print("mean seconds per stage of a run: " + ", ".join(
-        f"{name} {sec:.2f}" for name, sec in jobs["stage_mean_s"].items()))
+    console.print(
+        "mean seconds per stage of a run: "
+        + ", ".join(f"{name} {sec:.2f}" for name, sec in jobs["stage_mean_s"].items())
+    )
     mean = f"{hist['mean']:.3f} s" if hist.get("mean") is not None else "-"
-    console.print(f"jobs/minute {jobs['jobs_per_minute']:.2f} (makespan {jobs['makespan_s']:.1f} s; sum of runs / "
-                  f"slots {jobs['ideal_makespan_s']:.1f} s, slot utilisation {jobs['slot_utilisation']:.0%}); "
-                  f"states {jobs['states']}, cached {jobs['cached']}, retries {jobs['retries']}, "
-                  f"bundles sha256 ok {jobs['sha256_ok']}/{jobs['clients']}; "
-                  f"server nbvh_submit_to_start_seconds: count {hist['count']:.0f}, mean {mean}")
+    console.print(
+        f"jobs/minute {jobs['jobs_per_minute']:.2f} (makespan {jobs['makespan_s']:.1f} s; sum of runs / "
+        f"slots {jobs['ideal_makespan_s']:.1f} s, slot utilisation {jobs['slot_utilisation']:.0%}); "
+        f"states {jobs['states']}, cached {jobs['cached']}, retries {jobs['retries']}, "
+        f"bundles sha256 ok {jobs['sha256_ok']}/{jobs['clients']}; "
+        f"server nbvh_submit_to_start_seconds: count {hist['count']:.0f}, mean {mean}"
+    )
 
 
 def source_state() -> dict[str, Any]:
     """The commit measured, and the service files that differ from it (a bench run on a tree being edited)."""
+
     def git(*cmd: str) -> str:
         try:
-            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=30).stdout.rstrip("\n")
+            return subprocess.run(["git", *cmd], cwd=REPO, capture_output=True, text=True, timeout=30).stdout.rstrip(
+                "\n"
+            )
         except (OSError, subprocess.SubprocessError):
             return ""
+
     dirty = git("status", "--porcelain", "--", "server", "client/api", "proto", "worker/jobs")
-    return {"commit": git("rev-parse", "HEAD"), "uncommitted_service_files": [l[3:] for l in dirty.splitlines()]}
+    return {"commit": git("rev-parse", "HEAD"), "uncommitted_service_files": [line[3:] for line in dirty.splitlines()]}
 
 
 # -- distributed mode ------------------------------------------------------------------------------------------------
@@ -501,19 +647,29 @@ def read_stream(redis_url: str, job_ids: set[str]) -> dict[str, list[dict]]:
                 continue
             event = wire.event_from_entry(fields)
             kind = wire.kind(event)
-            out[event.job_id].append({
-                "id": entry_id.decode(), "run_id": event.run_id, "worker": event.worker, "type": kind,
-                "time": event.time.ToNanoseconds() / 1e9,
-                "message": event.stage.message if kind == "stage" else "",
-                "step": event.progress.step if kind == "progress" else None})
+            out[event.job_id].append(
+                {
+                    "id": entry_id.decode(),
+                    "run_id": event.run_id,
+                    "worker": event.worker,
+                    "type": kind,
+                    "time": event.time.ToNanoseconds() / 1e9,
+                    "message": event.stage.message if kind == "stage" else "",
+                    "step": event.progress.step if kind == "progress" else None,
+                }
+            )
     finally:
         client.close()
     return out
 
 
 def _worker_key(e: dict):
-    return {"started": ("started",), "stage": ("stage", e["message"]), "progress": ("progress", e["step"]),
-            "done": ("done",)}.get(e["type"])
+    return {
+        "started": ("started",),
+        "stage": ("stage", e["message"]),
+        "progress": ("progress", e["step"]),
+        "done": ("done",),
+    }.get(e["type"])
 
 
 def _watcher_key(e: dict):
@@ -547,9 +703,10 @@ def worker_side(rows: list[dict], stream: dict[str, list[dict]]) -> None:
                 matched.append((pending[k].pop(0), c))
         r["worker_events"] = sum(_worker_key(e) is not None for e in mine)
         r["worker_events_not_seen"] = sum(len(v) for v in pending.values())
-        r["worker_events_reordered"] = sum(b < a for (a, _), (b, _) in zip(matched, matched[1:]))
-        r["worker_to_watcher_s"] = [c["arrived"] - mine[i]["time"] for i, c in matched
-                                    if mine[i]["time"] >= r["watch_started"]]
+        r["worker_events_reordered"] = sum(b < a for (a, _), (b, _) in itertools.pairwise(matched))
+        r["worker_to_watcher_s"] = [
+            c["arrived"] - mine[i]["time"] for i, c in matched if mine[i]["time"] >= r["watch_started"]
+        ]
         r["worker_to_apply_s"] = [c["time"] - mine[i]["time"] for i, c in matched]
 
 
@@ -563,12 +720,19 @@ def slot_gaps(rows: list[dict], start: str, end: str) -> list[float]:
     gaps = []
     for jobs in by_worker.values():
         jobs.sort(key=lambda r: r[start])
-        gaps += [b[start] - a[end] for a, b in zip(jobs, jobs[1:]) if b["create_time"] < a[end]]
+        gaps += [b[start] - a[end] for a, b in itertools.pairwise(jobs) if b["create_time"] < a[end]]
     return gaps
 
 
-def run_summary(mode: str, workers: int, released: float, rows: list[dict], hist: dict,
-                stream: Optional[dict] = None, ready_s: Optional[list[float]] = None) -> dict:
+def run_summary(
+    mode: str,
+    workers: int,
+    released: float,
+    rows: list[dict],
+    hist: dict,
+    stream: dict | None = None,
+    ready_s: list[float] | None = None,
+) -> dict:
     s = job_summary(released, rows, workers)
     if stream is None:  # embedded, one slot: every job on it
         assert workers == 1
@@ -576,9 +740,13 @@ def run_summary(mode: str, workers: int, released: float, rows: list[dict], hist
             r["worker"] = "slot"
     else:
         worker_side(rows, stream)
-    s.update(mode=mode, released=released, server_submit_to_start_histogram=hist,
-             dispatch_gap_slot_s=dist(slot_gaps(rows, "start_time", "end_time")),
-             jobs_per_replica={t: sum(r["target"] == t for r in rows) for t in sorted({r["target"] for r in rows})})
+    s.update(
+        mode=mode,
+        released=released,
+        server_submit_to_start_histogram=hist,
+        dispatch_gap_slot_s=dist(slot_gaps(rows, "start_time", "end_time")),
+        jobs_per_replica={t: sum(r["target"] == t for r in rows) for t in sorted({r["target"] for r in rows})},
+    )
     if stream is not None:
         s.update(
             dispatch_gap_worker_clock_s=dist(slot_gaps(rows, "w_started", "w_done")),
@@ -590,7 +758,8 @@ def run_summary(mode: str, workers: int, released: float, rows: list[dict], hist
             worker_events=sum(r["worker_events"] for r in rows),
             worker_events_not_seen=sum(r["worker_events_not_seen"] for r in rows),
             worker_events_reordered=sum(r["worker_events_reordered"] for r in rows),
-            worker_process_ready_s=ready_s)
+            worker_process_ready_s=ready_s,
+        )
     # The table's row, start minus the previous end on the same worker: the embedded dispatcher stamps both in the
     # server; a distributed worker stamps its own "done" and next "started" (the records' end_time is later: a
     # replica stamps it after adopting the results from S3, by when the worker may well have started the next job).
@@ -606,8 +775,10 @@ def run_problems(run: dict) -> list[str]:
     rows, n, name = run["jobs"], run["clients"], run["name"]
     out = []
     if run["states"].get("SUCCEEDED", 0) != n:
-        out.append(f"{name}: job states {run['states']}: " + "; ".join(
-            f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
+        out.append(
+            f"{name}: job states {run['states']}: "
+            + "; ".join(f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED")
+        )
     if run["sha256_ok"] != n:
         out.append(f"{name}: only {run['sha256_ok']}/{n} downloaded bundles match their sha256")
     if run["cached"]:
@@ -624,8 +795,12 @@ def print_comparison(runs: list[dict], header: str) -> None:
 
     console = Console(width=200)
     console.print(header)
-    t = Table("measure (p50 / p90 / max)", *[r["name"] for r in runs], box=box.MARKDOWN,
-              title=f"Phase 2, {runs[0]['clients']} tiny jobs from concurrent clients: embedded server vs distributed")
+    t = Table(
+        "measure (p50 / p90 / max)",
+        *[r["name"] for r in runs],
+        box=box.MARKDOWN,
+        title=f"Phase 2, {runs[0]['clients']} tiny jobs from concurrent clients: embedded server vs distributed",
+    )
 
     def d3(key: str, ms: bool = False):
         def cell(run: dict) -> str:
@@ -634,6 +809,7 @@ def print_comparison(runs: list[dict], header: str) -> None:
                 return "-"
             f = (lambda x: f"{x * 1e3:.0f}") if ms else (lambda x: f"{x:.2f}")
             return f"{f(d['p50'])} / {f(d['p90'])} / {f(d['max'])}" + (" ms" if ms else " s") + f" [n={d['n']}]"
+
         return cell
 
     base = runs[0]["jobs_per_minute"]
@@ -654,31 +830,70 @@ def print_comparison(runs: list[dict], header: str) -> None:
         ("event delivery (server event time - watcher arrival)", d3("event_delivery_s", ms=True)),
         ("  worker -> watcher (worker clock - arrival)", d3("event_delivery_from_worker_s", ms=True)),
         ("  worker -> applied by a replica", d3("event_apply_lag_s", ms=True)),
-        ("worker process start (spawn - Celery ready)", lambda r: ", ".join(
-            f"{x:.1f}" for x in r["worker_process_ready_s"]) + " s" if r.get("worker_process_ready_s") else "-"),
-        ("jobs per worker", lambda r: ", ".join(f"{k} {v}" for k, v in r["jobs_per_worker"].items())
-         if r.get("jobs_per_worker") else "-"),
-        ("states / sha256 ok / retries", lambda r: f"{r['states']} / {r['sha256_ok']}/{r['clients']} / "
-                                                   f"{r['retries']}"),
-        ("worker events not seen by the watcher / reordered", lambda r: f"{r['worker_events_not_seen']} / "
-         f"{r['worker_events_reordered']} of {r['worker_events']}" if "worker_events" in r else "-"),
+        (
+            "worker process start (spawn - Celery ready)",
+            lambda r: (
+                ", ".join(f"{x:.1f}" for x in r["worker_process_ready_s"]) + " s"
+                if r.get("worker_process_ready_s")
+                else "-"
+            ),
+        ),
+        (
+            "jobs per worker",
+            lambda r: (
+                ", ".join(f"{k} {v}" for k, v in r["jobs_per_worker"].items()) if r.get("jobs_per_worker") else "-"
+            ),
+        ),
+        ("states / sha256 ok / retries", lambda r: f"{r['states']} / {r['sha256_ok']}/{r['clients']} / {r['retries']}"),
+        (
+            "worker events not seen by the watcher / reordered",
+            lambda r: (
+                f"{r['worker_events_not_seen']} / {r['worker_events_reordered']} of {r['worker_events']}"
+                if "worker_events" in r
+                else "-"
+            ),
+        ),
         ("load average (1 min) before -> after", lambda r: f"{r['load_before'][0]:.1f} -> {r['load_after'][0]:.1f}"),
         ("CPU s per job: all of this bench", lambda r: f"{r['cpu_s_per_job']['bench']:.2f}"),
-        ("  nbvh-server (embedded: incl. job processes)", lambda r: f"{r['cpu_s_per_job'].get('server (incl. job processes)', r['cpu_s_per_job'].get('server replicas', 0)):.2f}"),
-        ("  workers incl. job processes", lambda r: f"{r['cpu_s_per_job']['workers (incl. job processes)']:.2f}"
-         if "workers (incl. job processes)" in r["cpu_s_per_job"] else "-"),
-        ("  postgres + redis + minio", lambda r: "{:.2f}".format(sum(r["cpu_s_per_job"].get(k, 0.0) for k in (
-            "postgres", "redis", "minio"))) if "postgres" in r["cpu_s_per_job"] else "-"),
-        (f"  clients ({runs[0]['clients']} processes) + bench", lambda r: f"{r['cpu_s_per_job']['clients and bench']:.2f}"),
-        (f"other sessions' share of the {os.cpu_count()} CPUs during the run",
-         lambda r: f"{r['other_processes_cpu_share']:.0%}"),
+        (
+            "  nbvh-server (embedded: incl. job processes)",
+            lambda r: "{:.2f}".format(
+                r["cpu_s_per_job"].get("server (incl. job processes)", r["cpu_s_per_job"].get("server replicas", 0))
+            ),
+        ),
+        (
+            "  workers incl. job processes",
+            lambda r: (
+                f"{r['cpu_s_per_job']['workers (incl. job processes)']:.2f}"
+                if "workers (incl. job processes)" in r["cpu_s_per_job"]
+                else "-"
+            ),
+        ),
+        (
+            "  postgres + redis + minio",
+            lambda r: (
+                "{:.2f}".format(sum(r["cpu_s_per_job"].get(k, 0.0) for k in ("postgres", "redis", "minio")))
+                if "postgres" in r["cpu_s_per_job"]
+                else "-"
+            ),
+        ),
+        (
+            f"  clients ({runs[0]['clients']} processes) + bench",
+            lambda r: f"{r['cpu_s_per_job']['clients and bench']:.2f}",
+        ),
+        (
+            f"other sessions' share of the {os.cpu_count()} CPUs during the run",
+            lambda r: f"{r['other_processes_cpu_share']:.0%}",
+        ),
     ]
     for label, cell in rows:
         t.add_row(label, *[cell(r) for r in runs])
     console.print(t)
     for r in runs:
-        console.print(f"{r['name']}: mean seconds per stage: " + ", ".join(
-            f"{name} {sec:.2f}" for name, sec in r["stage_mean_s"].items()))
+        console.print(
+            f"{r['name']}: mean seconds per stage: "
+            + ", ".join(f"{name} {sec:.2f}" for name, sec in r["stage_mean_s"].items())
+        )
 
 
 def phase2(targets: list[str], assets: list[Path], steps: int, out_dir: Path, timeout: float, cpu_parts):
@@ -689,9 +904,15 @@ def phase2(targets: list[str], assets: list[Path], steps: int, out_dir: Path, ti
 
     out_dir.mkdir(parents=True, exist_ok=True)
     before: dict[str, float] = {}
-    (released,), rows = run_clients("job", [dict(target=targets[i % len(targets)], asset=str(p), steps=steps,
-                                                 out_dir=str(out_dir)) for i, p in enumerate(assets)], timeout,
-                                    on_release=lambda: before.update(cpu_snapshot(cpu_parts())))
+    (released,), rows = run_clients(
+        "job",
+        [
+            dict(target=targets[i % len(targets)], asset=str(p), steps=steps, out_dir=str(out_dir))
+            for i, p in enumerate(assets)
+        ],
+        timeout,
+        on_release=lambda: before.update(cpu_snapshot(cpu_parts())),
+    )
     return released, rows, cpu_delta(before, cpu_snapshot(cpu_parts()))
 
 
@@ -712,26 +933,54 @@ def main_distributed(args: argparse.Namespace) -> int:
     preview = [] if args.preview else ["--no-preview"]
     load_before, t_begin = os.getloadavg(), time.time()
     runs: list[dict] = []
-    embedded: Optional[ServerProcess] = None
+    embedded: ServerProcess | None = None
     startup: dict[str, float] = {}
 
-    def measured(name: str, mode: str, workers: int, released: float, rows: list[dict], hist: dict,
-                 load: tuple, cpu: dict, **extra) -> None:
+    def measured(
+        name: str,
+        mode: str,
+        workers: int,
+        released: float,
+        rows: list[dict],
+        hist: dict,
+        load: tuple,
+        cpu: dict,
+        **extra,
+    ) -> None:
         run = run_summary(mode, workers, released, rows, hist, **extra)
         window = max(r["t_downloaded"] for r in rows) - released
-        run.update(name=name, replicas=len({r["target"] for r in rows}), load_before=load,
-                   load_after=os.getloadavg(), cpu_s=cpu, cpu_window_s=window,
-                   cpu_s_per_job={k: v / len(rows) for k, v in cpu.items()},
-                   other_processes_cpu_share=cpu["other processes"] / ((os.cpu_count() or 1) * window))
+        run.update(
+            name=name,
+            replicas=len({r["target"] for r in rows}),
+            load_before=load,
+            load_after=os.getloadavg(),
+            cpu_s=cpu,
+            cpu_window_s=window,
+            cpu_s_per_job={k: v / len(rows) for k, v in cpu.items()},
+            other_processes_cpu_share=cpu["other processes"] / ((os.cpu_count() or 1) * window),
+        )
         png = out.with_name(f"{out.stem}_timeline_{name.replace(' ', '_').replace(',', '')}.png")
-        worker = (lambda r: f"client {r['index']} · {r['worker']}") if mode == "distributed" else \
-            (lambda r: f"client {r['index']}")
-        plot_timeline(rows, released, png, workers, label=worker, title=(
-            f"{name}: {len(rows)} tiny jobs from concurrent clients, in submission order"))
+        worker = (
+            (lambda r: f"client {r['index']} · {r['worker']}")
+            if mode == "distributed"
+            else (lambda r: f"client {r['index']}")
+        )
+        plot_timeline(
+            rows,
+            released,
+            png,
+            workers,
+            label=worker,
+            title=(f"{name}: {len(rows)} tiny jobs from concurrent clients, in submission order"),
+        )
         run["timeline_png"] = str(png)
         runs.append(run)
-        print(f"{name}: {run['jobs_per_minute']:.2f} jobs/minute, makespan {run['makespan_s']:.1f} s, states "
-              f"{run['states']}", file=sys.stderr, flush=True)
+        print(
+            f"{name}: {run['jobs_per_minute']:.2f} jobs/minute, makespan {run['makespan_s']:.1f} s, states "
+            f"{run['states']}",
+            file=sys.stderr,
+            flush=True,
+        )
 
     try:
         t = time.perf_counter()
@@ -742,16 +991,32 @@ def main_distributed(args: argparse.Namespace) -> int:
             write_test_glb(p, seed=i)
             assets.append(p)
         print(f"assets generated in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+
         def run_embedded() -> None:
             nonlocal embedded
             load = os.getloadavg()
-            embedded = ServerProcess(folder / "embedded", "--workers", "1", "--worker-threads", "1",
-                                     "--max-active-jobs-per-tenant", "100000", *preview, label="embedded server")
+            embedded = ServerProcess(
+                folder / "embedded",
+                "--workers",
+                "1",
+                "--worker-threads",
+                "1",
+                "--max-active-jobs-per-tenant",
+                "100000",
+                *preview,
+                label="embedded server",
+            )
             embedded.start(timeout=120, ready=True)
             print(f"embedded server up ({embedded.target}), 1 worker slot", file=sys.stderr, flush=True)
             server_pid = embedded.proc.pid
-            released, rows, cpu = phase2([embedded.target], assets, args.steps, folder / "bundles" / "embedded",
-                                         args.timeout, lambda: {"server (incl. job processes)": [server_pid]})
+            released, rows, cpu = phase2(
+                [embedded.target],
+                assets,
+                args.steps,
+                folder / "bundles" / "embedded",
+                args.timeout,
+                lambda: {"server (incl. job processes)": [server_pid]},
+            )
             hist = histogram_delta({}, embedded.metrics(), "nbvh_submit_to_start_seconds")
             embedded.stop()
             embedded = None
@@ -760,8 +1025,7 @@ def main_distributed(args: argparse.Namespace) -> int:
         if not args.no_embedded and not args.embedded_last:
             run_embedded()
         t = time.perf_counter()
-        with Cluster(folder / "cluster", heartbeat_timeout_s=args.heartbeat_timeout,
-                     preview=args.preview) as cluster:
+        with Cluster(folder / "cluster", heartbeat_timeout_s=args.heartbeat_timeout, preview=args.preview) as cluster:
             try:
                 print(f"Redis, MinIO, PostgreSQL up in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
                 for n in workers_list:
@@ -771,10 +1035,20 @@ def main_distributed(args: argparse.Namespace) -> int:
                     servers = cluster.start_servers(args.replicas, database, prefix=f"run-{n}w")
                     ready = cluster.start_workers(n)
                     startup[f"{n}w servers"] = cluster.startup_s["servers"]
-                    print(f"{args.replicas} server replica(s) ({', '.join(s.target for s in servers)}) and {n} "
-                          f"worker(s) up", file=sys.stderr, flush=True)
-                    released, rows, cpu = phase2([s.target for s in servers], assets, args.steps,
-                                                 folder / "bundles" / f"{n}w", args.timeout, cluster.cpu_parts)
+                    print(
+                        f"{args.replicas} server replica(s) ({', '.join(s.target for s in servers)}) and {n} "
+                        f"worker(s) up",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    released, rows, cpu = phase2(
+                        [s.target for s in servers],
+                        assets,
+                        args.steps,
+                        folder / "bundles" / f"{n}w",
+                        args.timeout,
+                        cluster.cpu_parts,
+                    )
                     cluster.check_alive()
                     stream = read_stream(cluster.redis.url, {r["job"] for r in rows})
                     total: dict[str, float] = {}
@@ -784,8 +1058,18 @@ def main_distributed(args: argparse.Namespace) -> int:
                     hist = histogram_delta({}, total, "nbvh_submit_to_start_seconds")
                     cluster.stop_workers()
                     cluster.stop_servers()
-                    measured(f"distributed, {n} worker{'s' if n > 1 else ''}", "distributed", n, released, rows, hist,
-                             load, cpu, stream=stream, ready_s=ready)
+                    measured(
+                        f"distributed, {n} worker{'s' if n > 1 else ''}",
+                        "distributed",
+                        n,
+                        released,
+                        rows,
+                        hist,
+                        load,
+                        cpu,
+                        stream=stream,
+                        ready_s=ready,
+                    )
                 startup.update({k: v for k, v in cluster.startup_s.items() if k != "servers"})
             except Exception:
                 print(f"cluster logs:\n{cluster.logs()}", file=sys.stderr)
@@ -814,29 +1098,49 @@ def main_distributed(args: argparse.Namespace) -> int:
             shutil.rmtree(folder, ignore_errors=True)
 
     load_after = os.getloadavg()
-    header = (f"{args.clients} clients (one process each) per configuration, tiny preset, {args.steps} steps, preview "
-              f"{'on' if args.preview else 'off'}; embedded: nbvh-server --workers 1 --worker-threads 1 (SQLite, "
-              f"local blobs); distributed: {args.replicas} nbvh-server replica(s) (submissions alternate) + PostgreSQL"
-              f" + MinIO + Redis, N x nbvh-worker serve --threads 1; {os.cpu_count()} CPUs shared with other "
-              f"sessions, loopback; 1-minute load average {load_before[0]:.1f} before, {load_after[0]:.1f} after; "
-              f"wall {time.time() - t_begin:.0f} s")
+    header = (
+        f"{args.clients} clients (one process each) per configuration, tiny preset, {args.steps} steps, preview "
+        f"{'on' if args.preview else 'off'}; embedded: nbvh-server --workers 1 --worker-threads 1 (SQLite, "
+        f"local blobs); distributed: {args.replicas} nbvh-server replica(s) (submissions alternate) + PostgreSQL"
+        f" + MinIO + Redis, N x nbvh-worker serve --threads 1; {os.cpu_count()} CPUs shared with other "
+        f"sessions, loopback; 1-minute load average {load_before[0]:.1f} before, {load_after[0]:.1f} after; "
+        f"wall {time.time() - t_begin:.0f} s"
+    )
     print_comparison(runs, header)
     by_name = {r["name"]: r for r in runs}
-    ratios = {f"{r['name']} / {runs[0]['name']}": r["jobs_per_minute"] / runs[0]["jobs_per_minute"]
-              for r in runs[1:]}
+    ratios = {f"{r['name']} / {runs[0]['name']}": r["jobs_per_minute"] / runs[0]["jobs_per_minute"] for r in runs[1:]}
     dist_runs = [r for r in runs if r["mode"] == "distributed"]
-    for a, b in zip(dist_runs, dist_runs[1:]):
+    for a, b in itertools.pairwise(dist_runs):
         ratios[f"{b['name']} / {a['name']}"] = b["jobs_per_minute"] / a["jobs_per_minute"]
     print("jobs/minute ratios: " + "; ".join(f"{k} {v:.2f}x" for k, v in ratios.items()))
-    out.write_text(json.dumps({
-        "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-        "load_average_before": load_before, "load_average_after": load_after, "wall_s": time.time() - t_begin,
-        "source": source_state(),
-        "config": {"clients": args.clients, "steps": args.steps, "preset": "tiny", "preview": args.preview,
-                   "replicas": args.replicas, "workers_list": workers_list, "worker_threads": 1,
-                   "embedded": not args.no_embedded, "embedded_last": args.embedded_last,
-                   "heartbeat_timeout_s": args.heartbeat_timeout},
-        "startup_s": startup, "jobs_per_minute_ratios": ratios, "runs": list(by_name.values())}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "machine": platform.processor() or platform.machine(),
+                "cpus": os.cpu_count(),
+                "load_average_before": load_before,
+                "load_average_after": load_after,
+                "wall_s": time.time() - t_begin,
+                "source": source_state(),
+                "config": {
+                    "clients": args.clients,
+                    "steps": args.steps,
+                    "preset": "tiny",
+                    "preview": args.preview,
+                    "replicas": args.replicas,
+                    "workers_list": workers_list,
+                    "worker_threads": 1,
+                    "embedded": not args.no_embedded,
+                    "embedded_last": args.embedded_last,
+                    "heartbeat_timeout_s": args.heartbeat_timeout,
+                },
+                "startup_s": startup,
+                "jobs_per_minute_ratios": ratios,
+                "runs": list(by_name.values()),
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out} and " + ", ".join(r["timeline_png"] for r in runs), file=sys.stderr)
     problems = [p for r in runs for p in run_problems(r)]
     for p in problems:
@@ -850,28 +1154,48 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=1, help="server worker slots (jobs trained at once)")
     parser.add_argument("--upload-mb", type=float, default=20.0, help="phase-1 asset size per client, MB (0: skip)")
     parser.add_argument("--steps", type=int, default=40, help="training steps of the phase-2 jobs (preset tiny)")
-    parser.add_argument("--rounds", type=int, default=3,
-                        help="phase-1 rounds per surface, gRPC and REST alternating; the median round is reported")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="phase-1 rounds per surface, gRPC and REST alternating; the median round is reported",
+    )
     parser.add_argument("--no-rest", action="store_true", help="phase 1 over gRPC only")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds a phase may take before it fails")
     parser.add_argument("--keep", type=Path, help="keep assets, bundles and the server's data in this folder")
-    parser.add_argument("--runners", default="warm",
-                        help="comma-separated phase-2 runs by how the server starts job processes: warm (forked "
-                             "from its fork server) or fresh (a run-job interpreter each); e.g. fresh,warm")
-    parser.add_argument("--out", type=Path, help="results JSON (default bench/results/service.json, "
-                                                 "service_distributed.json with --distributed)")
+    parser.add_argument(
+        "--runners",
+        default="warm",
+        help="comma-separated phase-2 runs by how the server starts job processes: warm (forked "
+        "from its fork server) or fresh (a run-job interpreter each); e.g. fresh,warm",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="results JSON (default bench/results/service.json, service_distributed.json with --distributed)",
+    )
     g = parser.add_argument_group("distributed mode (issue 6)")
-    g.add_argument("--distributed", action="store_true",
-                   help="phase 2 only, on an embedded 1-slot server and on a distributed cluster per --workers-list")
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="phase 2 only, on an embedded 1-slot server and on a distributed cluster per --workers-list",
+    )
     g.add_argument("--workers-list", default="1,2", help="worker processes of each distributed run")
     g.add_argument("--replicas", type=int, default=2, help="nbvh-server replicas; submissions alternate")
     g.add_argument("--no-embedded", action="store_true", help="skip the embedded 1-slot comparison run")
-    g.add_argument("--embedded-last", action="store_true",
-                   help="run the embedded comparison after the distributed runs (default: first), to see order effects")
-    g.add_argument("--no-preview", dest="preview", action="store_false",
-                   help="jobs render no preview image (all configurations)")
-    g.add_argument("--heartbeat-timeout", type=float,
-                   help="NBVH_SERVER_HEARTBEAT_TIMEOUT_S of the replicas (default: the server's)")
+    g.add_argument(
+        "--embedded-last",
+        action="store_true",
+        help="run the embedded comparison after the distributed runs (default: first), to see order effects",
+    )
+    g.add_argument(
+        "--no-preview", dest="preview", action="store_false", help="jobs render no preview image (all configurations)"
+    )
+    g.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        help="NBVH_SERVER_HEARTBEAT_TIMEOUT_S of the replicas (default: the server's)",
+    )
     args = parser.parse_args()
     if args.distributed:
         return main_distributed(args)
@@ -889,7 +1213,7 @@ def main() -> int:
     (folder / "assets").mkdir(exist_ok=True)
     (folder / "bundles").mkdir(exist_ok=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    server: Optional[ServerProcess] = None
+    server: ServerProcess | None = None
     load_before = os.getloadavg()
     try:
         t = time.perf_counter()
@@ -912,30 +1236,42 @@ def main() -> int:
             # (and killed) next to the uploads being measured; phase 2 gets a fresh one
             server = server_process(folder / "upload-server", workers=0).start(timeout=120)
             plan = ["grpc", "rest"] * args.rounds if not args.no_rest else ["grpc"] * args.rounds
-            _, rows = run_clients("upload", [dict(target=server.target, url=server.url, asset=str(p),
-                                                  steps=args.steps, plan=plan) for p in big],
-                                  args.timeout, releases=len(plan))
+            _, rows = run_clients(
+                "upload",
+                [dict(target=server.target, url=server.url, asset=str(p), steps=args.steps, plan=plan) for p in big],
+                args.timeout,
+                releases=len(plan),
+            )
             steps = [r for client in rows for r in client["rounds"]]
             for surface, label in (("grpc", "gRPC (CreateJob stream)"), ("rest", "REST (raw-body POST)")):
                 per_round = [[r for r in steps if r["step"] == i] for i, name in enumerate(plan) if name == surface]
                 if per_round:
                     uploads.append(upload_summary(label, per_round, big_sha))
-                    print(f"{label}: aggregate MB/s per round " + ", ".join(
-                        f"{x:.1f}" for x in uploads[-1]["aggregate_mb_per_s_each_round"]), file=sys.stderr,
-                        flush=True)
+                    print(
+                        f"{label}: aggregate MB/s per round "
+                        + ", ".join(f"{x:.1f}" for x in uploads[-1]["aggregate_mb_per_s_each_round"]),
+                        file=sys.stderr,
+                        flush=True,
+                    )
 
             server.stop()
         phase2, problems = [], []
         for n, runner in enumerate(runners):
             server = server_process(folder / f"job-server-{n}-{runner}", args.workers, runner).start(timeout=120)
-            print(f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s), {runner} "
-                  "runner", file=sys.stderr, flush=True)
+            print(
+                f"server up: gRPC {server.target}, REST {server.url}, {args.workers} worker slot(s), {runner} runner",
+                file=sys.stderr,
+                flush=True,
+            )
             before = server.metrics()
             load_run = os.getloadavg()
             out_dir = folder / "bundles" / f"{n}-{runner}"
             out_dir.mkdir(parents=True)
-            (released,), rows = run_clients("job", [dict(target=server.target, asset=str(p), steps=args.steps,
-                                                         out_dir=str(out_dir)) for p in small], args.timeout)
+            (released,), rows = run_clients(
+                "job",
+                [dict(target=server.target, asset=str(p), steps=args.steps, out_dir=str(out_dir)) for p in small],
+                args.timeout,
+            )
             after = server.metrics()
             server.stop()
             server = None
@@ -944,40 +1280,71 @@ def main() -> int:
             suffix = "_timeline.png" if len(runners) == 1 else f"_timeline_{n}_{runner}.png"
             png = args.out.with_name(args.out.stem + suffix)
             plot_timeline(rows, released, png, args.workers)
-            header = (f"{args.clients} clients (one process each), server with {args.workers} worker slot(s) x 1 "
-                      f"thread, {runner} runner, {os.cpu_count()} CPUs, loopback; phase-2 jobs: preset tiny, "
-                      f"{args.steps} steps; 1-minute load average {load_run[0]:.1f} before, {os.getloadavg()[0]:.1f} "
-                      "after (other processes included)")
+            header = (
+                f"{args.clients} clients (one process each), server with {args.workers} worker slot(s) x 1 "
+                f"thread, {runner} runner, {os.cpu_count()} CPUs, loopback; phase-2 jobs: preset tiny, "
+                f"{args.steps} steps; 1-minute load average {load_run[0]:.1f} before, {os.getloadavg()[0]:.1f} "
+                "after (other processes included)"
+            )
             print_tables(uploads if n == 0 else [], jobs, hist, header)
-            phase2.append({"runner": runner, "load_average_before": load_run, "load_average_after": os.getloadavg(),
-                           "jobs": jobs, "server_submit_to_start_histogram": hist, "server_metrics_after": after,
-                           "timeline_png": str(png)})
+            phase2.append(
+                {
+                    "runner": runner,
+                    "load_average_before": load_run,
+                    "load_average_after": os.getloadavg(),
+                    "jobs": jobs,
+                    "server_submit_to_start_histogram": hist,
+                    "server_metrics_after": after,
+                    "timeline_png": str(png),
+                }
+            )
             label = f"{runner} runner (run {n + 1}): " if len(runners) > 1 else ""
             if jobs["states"].get("SUCCEEDED", 0) != args.clients:
-                problems.append(f"{label}job states {jobs['states']}: " + "; ".join(
-                    f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"))
+                problems.append(
+                    f"{label}job states {jobs['states']}: "
+                    + "; ".join(
+                        f"client {r['index']}: {r['state']} {r['error']}" for r in rows if r["state"] != "SUCCEEDED"
+                    )
+                )
             if jobs["sha256_ok"] != args.clients:
-                problems.append(f"{label}only {jobs['sha256_ok']}/{args.clients} downloaded bundles match their "
-                                "sha256")
+                problems.append(f"{label}only {jobs['sha256_ok']}/{args.clients} downloaded bundles match their sha256")
             if jobs["cached"]:
-                problems.append(f"{label}{jobs['cached']} phase-2 jobs were served from the cache (assets not "
-                                "distinct?)")
+                problems.append(
+                    f"{label}{jobs['cached']} phase-2 jobs were served from the cache (assets not distinct?)"
+                )
         if len(phase2) > 1:
             first = phase2[0]
-            print("jobs/minute: " + "; ".join(
-                f"{r['runner']} {r['jobs']['jobs_per_minute']:.2f}" for r in phase2) + "; ratios to the first: " +
-                "; ".join(f"{r['runner']} / {first['runner']} "
-                          f"{r['jobs']['jobs_per_minute'] / first['jobs']['jobs_per_minute']:.2f}x"
-                          for r in phase2[1:]))
+            print(
+                "jobs/minute: "
+                + "; ".join(f"{r['runner']} {r['jobs']['jobs_per_minute']:.2f}" for r in phase2)
+                + "; ratios to the first: "
+                + "; ".join(
+                    f"{r['runner']} / {first['runner']} "
+                    f"{r['jobs']['jobs_per_minute'] / first['jobs']['jobs_per_minute']:.2f}x"
+                    for r in phase2[1:]
+                )
+            )
         result = {
-            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-            "load_average_before": load_before, "load_average_after": os.getloadavg(), "source": source_state(),
-            "config": {"clients": args.clients, "workers": args.workers, "worker_threads": 1,
-                       "upload_mb": args.upload_mb, "steps": args.steps, "preset": "tiny", "runners": runners},
-            "uploads": uploads}
+            "machine": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_average_before": load_before,
+            "load_average_after": os.getloadavg(),
+            "source": source_state(),
+            "config": {
+                "clients": args.clients,
+                "workers": args.workers,
+                "worker_threads": 1,
+                "upload_mb": args.upload_mb,
+                "steps": args.steps,
+                "preset": "tiny",
+                "runners": runners,
+            },
+            "uploads": uploads,
+        }
         if len(phase2) == 1:  # the layout of a one-runner run, as before --runners existed
-            result.update({k: v for k, v in phase2[0].items() if k not in ("load_average_before",
-                                                                            "load_average_after")})
+            result.update(
+                {k: v for k, v in phase2[0].items() if k not in ("load_average_before", "load_average_after")}
+            )
         else:
             result["phase2"] = phase2
         args.out.write_text(json.dumps(result, indent=2))

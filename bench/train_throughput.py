@@ -18,6 +18,7 @@ table (ms per phase, samples/s, speed-up over "before"), writes bench/results/tr
 bar chart of the phases, bench/results/train_throughput.png.
 Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,14 +38,18 @@ VARIANTS = {
     "native-spin": {"fused_grid": True, "native_sampler": True, "omp": "ACTIVE", "model": FP16_CHORD},
     "native": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE", "model": FP16_CHORD},
     "int8-qat": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE", "model": INT8, "qat": True},
-    "int8-qat-points": {"fused_grid": True, "native_sampler": True, "omp": "PASSIVE",
-                        "model": {**INT8, "point_normals": True}, "qat": True},
+    "int8-qat-points": {
+        "fused_grid": True,
+        "native_sampler": True,
+        "omp": "PASSIVE",
+        "model": {**INT8, "point_normals": True},
+        "qat": True,
+    },
 }
 
 
 def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     """Time ``steps`` training steps (after 3 warm-up steps) of the trainer's loop, phase by phase."""
-    import numpy as np
     import torch
 
     from nbvh.worker.assets import load_asset
@@ -74,8 +79,9 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     model.grid.use_fused = model.grid.use_fused and variant["fused_grid"]
     model.set_quantization_aware(variant.get("qat", False))
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
-    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, DEPTH_EPSILON * diag, 1,
-                             native=variant["native_sampler"])
+    sampler = SegmentSampler(
+        oracle, scene.bounds(), tc.ray_box_scale, DEPTH_EPSILON * diag, 1, native=variant["native_sampler"]
+    )
     phases = {"sample": 0.0, "forward": 0.0, "backward": 0.0, "optimizer": 0.0, "cut": 0.0}
     drawn = 0
     for i in range(steps + 3):
@@ -86,8 +92,10 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         t1 = time.perf_counter()
         batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
         t2 = time.perf_counter()
-        t = {k: torch.from_numpy(getattr(batch, k)) for k in ("entry", "exit", "visibility", "depth", "normal01",
-                                                               "albedo")}
+        t = {
+            k: torch.from_numpy(getattr(batch, k))
+            for k in ("entry", "exit", "visibility", "depth", "normal01", "albedo")
+        }
         losses = step_losses(model, t, config, DEPTH_EPSILON * diag)
         per_sample = sum(losses.values())
         t3 = time.perf_counter()
@@ -100,14 +108,25 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         t6 = time.perf_counter()
         if i >= 3:
             drawn += batch.rays_drawn
-            for name, a, b in (("cut", t0, t1), ("sample", t1, t2), ("forward", t2, t3), ("backward", t3, t4),
-                               ("optimizer", t4, t5), ("cut", t5, t6)):
+            for name, a, b in (
+                ("cut", t0, t1),
+                ("sample", t1, t2),
+                ("forward", t2, t3),
+                ("backward", t3, t4),
+                ("optimizer", t4, t5),
+                ("cut", t5, t6),
+            ):
                 phases[name] += b - a
     total = sum(phases.values())
-    return {"ms_per_step": 1000 * total / steps, "samples_per_s": tc.batch_size * steps / total,
-            "phases_ms": {k: 1000 * v / steps for k, v in phases.items()},
-            "rays_per_sample": drawn / (tc.batch_size * steps), "nodes": cut.node_count,
-            "batch_size": tc.batch_size, "threads": torch.get_num_threads()}
+    return {
+        "ms_per_step": 1000 * total / steps,
+        "samples_per_s": tc.batch_size * steps / total,
+        "phases_ms": {k: 1000 * v / steps for k, v in phases.items()},
+        "rays_per_sample": drawn / (tc.batch_size * steps),
+        "nodes": cut.node_count,
+        "batch_size": tc.batch_size,
+        "threads": torch.get_num_threads(),
+    }
 
 
 def plot(best: dict[str, dict], title: str, path: Path) -> None:
@@ -154,9 +173,27 @@ def main() -> int:
     for _ in range(args.rounds):
         for name in args.variants:
             env = dict(os.environ, OMP_WAIT_POLICY=VARIANTS[name]["omp"])
-            out = subprocess.run([sys.executable, __file__, str(asset), "--preset", args.preset, "--steps",
-                                  str(args.steps), "--worker", name], env=env, check=True, capture_output=True,
-                                 text=True).stdout.strip().splitlines()[-1]
+            out = (
+                subprocess.run(
+                    [
+                        sys.executable,
+                        __file__,
+                        str(asset),
+                        "--preset",
+                        args.preset,
+                        "--steps",
+                        str(args.steps),
+                        "--worker",
+                        name,
+                    ],
+                    env=env,
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                )
+                .stdout.strip()
+                .splitlines()[-1]
+            )
             row = json.loads(out)
             if name not in best or row["samples_per_s"] > best[name]["samples_per_s"]:
                 best[name] = row
@@ -166,18 +203,30 @@ def main() -> int:
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for name, r in best.items():
         p = r["phases_ms"]
-        lines.append(" | ".join([name, f"{r['ms_per_step']:.1f}", *(f"{p[k]:.1f}" for k in
-                                 ("sample", "forward", "backward", "optimizer", "cut")),
-                                 f"{r['samples_per_s']:,.0f}",
-                                 f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-"]))
-    title = (f"{asset.name}, preset {args.preset}, {next(iter(best.values()))['nodes']} nodes, "
-             f"batch {next(iter(best.values()))['batch_size']}, {os.cpu_count()} CPUs")
+        lines.append(
+            " | ".join(
+                [
+                    name,
+                    f"{r['ms_per_step']:.1f}",
+                    *(f"{p[k]:.1f}" for k in ("sample", "forward", "backward", "optimizer", "cut")),
+                    f"{r['samples_per_s']:,.0f}",
+                    f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-",
+                ]
+            )
+        )
+    title = (
+        f"{asset.name}, preset {args.preset}, {next(iter(best.values()))['nodes']} nodes, "
+        f"batch {next(iter(best.values()))['batch_size']}, {os.cpu_count()} CPUs"
+    )
     print(title)
     print("\n".join(lines))
     RESULTS.mkdir(parents=True, exist_ok=True)
     plot(best, title, args.out.with_suffix(".png"))
-    args.out.write_text(json.dumps({"asset": str(args.asset), "preset": args.preset, "cpus": os.cpu_count(),
-                                    "variants": best}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {"asset": str(args.asset), "preset": args.preset, "cpus": os.cpu_count(), "variants": best}, indent=2
+        )
+    )
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

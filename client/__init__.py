@@ -6,6 +6,7 @@ shared by it and the engine's extensions.
 ``Client`` / ``AsyncClient`` (from ``nbvh.client.api``) are imported on first use, so reading bundles does not
 pull in gRPC.
 """
+
 from typing import Any
 
 __all__ = ["ApiError", "AsyncClient", "Client", "ClientSettings"]

@@ -1,6 +1,7 @@
 """The global flags of the three command lines (``nbvh``, ``nbvh-worker``, ``nbvh-server``): the same flags, with
 the same meaning, accepted before or after any subcommand name (``nbvh -q submit ...`` and
 ``nbvh submit -q ...`` alike), at any depth (``nbvh jobs list -q``)."""
+
 from __future__ import annotations
 
 import argparse

@@ -1,4 +1,5 @@
 """SHA-256 of a file, streamed: the one checksum every layer uses (uploads, blobs, bundles, downloads)."""
+
 from __future__ import annotations
 
 import hashlib

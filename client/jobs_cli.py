@@ -4,18 +4,25 @@ Server and token come from ``--server`` / ``--token``, else ``NBVH_SERVER`` / ``
 file's profile (see nbvh.client.api.settings). Exit status: 0 success, 1 the job failed or was cancelled,
 2 a usage or API error, 3 ``--wait`` was interrupted (the job keeps running on the server).
 """
+
 from __future__ import annotations
 
 import argparse
 import datetime
 import json
 from pathlib import Path
-from typing import Optional
 
 from google.protobuf import json_format
 from rich.console import Console
-from rich.progress import (BarColumn, DownloadColumn, Progress, TextColumn, TimeElapsedColumn,
-                           TimeRemainingColumn, TransferSpeedColumn)
+from rich.progress import (
+    BarColumn,
+    DownloadColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+    TransferSpeedColumn,
+)
 from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
@@ -54,18 +61,33 @@ def _labels(pairs: list[str]) -> dict[str, str]:
 
 
 def _transfer_bar(quiet: bool) -> Progress:
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), DownloadColumn(), TransferSpeedColumn(),
-                    TimeRemainingColumn(), console=console, disable=quiet, transient=False)
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        DownloadColumn(),
+        TransferSpeedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+        transient=False,
+    )
 
 
 def _training_bar(quiet: bool) -> Progress:
-    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(), console=console,
-                    disable=quiet, transient=False)
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+        transient=False,
+    )
 
 
-def watch_with_progress(client, job_id: str, quiet: bool, after: int = 0,
-                        timeout_s: Optional[float] = None) -> pb.Job:
+def watch_with_progress(client, job_id: str, quiet: bool, after: int = 0, timeout_s: float | None = None) -> pb.Job:
     """Follow the job's events with a progress bar (training steps, losses, nodes, ETA) until it ends (or
     ``timeout_s`` passes: ApiError DEADLINE_EXCEEDED)."""
     with _training_bar(quiet) as bar:
@@ -74,8 +96,13 @@ def watch_with_progress(client, job_id: str, quiet: bool, after: int = 0,
             if event.type == pb.EVENT_PROGRESS:
                 p = event.progress
                 losses = "  ".join(f"{k} {v:.4f}" for k, v in sorted(p.losses.items()))
-                bar.update(task, description="training", total=p.total_steps, completed=p.step,
-                           info=f"nodes {p.nodes}  lod {p.lod}  {losses}")
+                bar.update(
+                    task,
+                    description="training",
+                    total=p.total_steps,
+                    completed=p.step,
+                    info=f"nodes {p.nodes}  lod {p.lod}  {losses}",
+                )
             else:
                 name = pb.Stage.Name(event.stage).removeprefix("STAGE_").lower().replace("_", " ")
                 bar.update(task, description=name, info=event.message[:80])
@@ -89,8 +116,10 @@ def _finish(client, job: pb.Job, output: Path | None, quiet: bool) -> int:
         console.print(f"[red]job {job.id} {_state(job)}[/red]: {job.error.code}: {job.error.message}")
         return EXIT_JOB_FAILED
     b = job.bundle
-    console.print(f"job {job.id} SUCCEEDED{' (cached)' if job.cached else ''}: {b.size:,} bytes, {b.ratio:.1f}x, "
-                  f"{b.cut_nodes:,} cut nodes, held-out hit agreement {b.hit_agreement:.2%}")
+    console.print(
+        f"job {job.id} SUCCEEDED{' (cached)' if job.cached else ''}: {b.size:,} bytes, {b.ratio:.1f}x, "
+        f"{b.cut_nodes:,} cut nodes, held-out hit agreement {b.hit_agreement:.2%}"
+    )
     if output is not None:
         _download(client, job.id, output, quiet)
     return 0
@@ -101,15 +130,18 @@ def _download(client, job_id: str, output: Path, quiet: bool) -> Path:
         output = output / f"{job_id}.nbvh"
     with _transfer_bar(quiet) as bar:
         task = bar.add_task("download", total=None)
-        path = client.download(job_id, output, on_progress=lambda done, total: bar.update(task, completed=done,
-                                                                                           total=total))
+        path = client.download(
+            job_id, output, on_progress=lambda done, total: bar.update(task, completed=done, total=total)
+        )
     console.print(f"bundle written to {path} (sha256 verified)")
     return path
 
 
 def _timed_out(job_id: str, timeout_s: float) -> int:
-    console.print(f"[yellow]gave up watching after {timeout_s:g} s[/yellow]; job {job_id} keeps running "
-                  f"(nbvh jobs watch {job_id})")
+    console.print(
+        f"[yellow]gave up watching after {timeout_s:g} s[/yellow]; job {job_id} keeps running "
+        f"(nbvh jobs watch {job_id})"
+    )
     return EXIT_TIMEOUT
 
 
@@ -118,9 +150,15 @@ def cmd_submit(args: argparse.Namespace) -> int:
         size = args.asset.stat().st_size if args.asset.is_file() else None
         with _transfer_bar(args.quiet) as bar:
             task = bar.add_task("upload", total=size)
-            job = client.submit(args.asset, root_file=args.root_file or "", name=args.name or "",
-                                labels=_labels(args.label), request_id=args.request_id, **knob_values(args),
-                                on_upload=lambda sent, total: bar.update(task, completed=sent, total=total))
+            job = client.submit(
+                args.asset,
+                root_file=args.root_file or "",
+                name=args.name or "",
+                labels=_labels(args.label),
+                request_id=args.request_id,
+                **knob_values(args),
+                on_upload=lambda sent, total: bar.update(task, completed=sent, total=total),
+            )
         if args.json and not (args.wait or args.output):
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
             return 0
@@ -154,9 +192,15 @@ def cmd_list(args: argparse.Namespace) -> int:
         p = job.progress
         progress = f"{p.step}/{p.total_steps}" if p.total_steps else ""
         bundle = f"{job.bundle.size:,} B, {job.bundle.ratio:.1f}x" if job.state == pb.SUCCEEDED else job.error.code
-        table.add_row(job.id, job.spec.display_name, _state(job),
-                      pb.Stage.Name(job.stage).removeprefix("STAGE_").lower(), progress, _when(job.create_time),
-                      bundle)
+        table.add_row(
+            job.id,
+            job.spec.display_name,
+            _state(job),
+            pb.Stage.Name(job.stage).removeprefix("STAGE_").lower(),
+            progress,
+            _when(job.create_time),
+            bundle,
+        )
     out.print(table)
     return 0
 
@@ -219,25 +263,34 @@ def add_commands(sub) -> None:
     conn.add_argument("--profile", help="config-file profile (env NBVH_PROFILE; default 'default')")
     conn.add_argument("--ca-file", help="CA certificate (PEM) for a TLS server")
 
-    p = sub.add_parser("submit", parents=[conn], help="upload an asset (file, or folder with --root-file) and "
-                                                     "create a compression job")
+    p = sub.add_parser(
+        "submit", parents=[conn], help="upload an asset (file, or folder with --root-file) and create a compression job"
+    )
     p.add_argument("asset", type=Path)
     p.add_argument("--root-file", help="for a folder or .zip: the asset file inside it")
     add_knob_flags(p, check_ranges=False)  # the server checks ranges: it may accept more than this client knows
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
-    p.add_argument("--request-id", metavar="ID",
-                   help="this submission's id (default: a new UUID): running the command again with the same id "
-                        "and asset returns the job the first run created instead of a second one")
+    p.add_argument(
+        "--request-id",
+        metavar="ID",
+        help="this submission's id (default: a new UUID): running the command again with the same id "
+        "and asset returns the job the first run created instead of a second one",
+    )
     p.add_argument("--wait", action="store_true", help="follow the job with a progress bar until it ends")
     p.add_argument("-o", "--output", type=Path, help="download the bundle here when done (implies --wait)")
-    p.add_argument("--timeout", type=float, metavar="SECONDS",
-                   help="with --wait: stop watching after this long, exit status 4 (the job keeps running)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        metavar="SECONDS",
+        help="with --wait: stop watching after this long, exit status 4 (the job keeps running)",
+    )
     p.add_argument("--json", action="store_true", help="print the job as JSON")
     p.set_defaults(func=cmd_submit)
 
     jobs = sub.add_parser("jobs", help="list, show, watch, cancel, delete, download jobs").add_subparsers(
-        dest="jobs_command", required=True)
+        dest="jobs_command", required=True
+    )
     p = jobs.add_parser("list", parents=[conn], help="jobs, newest first")
     p.add_argument("--filter", help='e.g. "state=RUNNING label.shot=sq010"')
     p.add_argument("--limit", type=int, default=100)
@@ -249,8 +302,12 @@ def add_commands(sub) -> None:
     p = jobs.add_parser("watch", parents=[conn], help="follow a job's progress until it ends")
     p.add_argument("id")
     p.add_argument("--after", type=int, default=0, help="replay only events after this sequence number")
-    p.add_argument("--timeout", type=float, metavar="SECONDS",
-                   help="stop watching after this long, exit status 4 (the job keeps running)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        metavar="SECONDS",
+        help="stop watching after this long, exit status 4 (the job keeps running)",
+    )
     p.add_argument("-o", "--output", type=Path, help="download the bundle when done")
     p.set_defaults(func=cmd_watch)
     p = jobs.add_parser("cancel", parents=[conn])

@@ -1,10 +1,12 @@
 """Command-line flags of the JobSpec knobs, derived from their declaration in the contract
 (``service.proto``, read by :mod:`nbvh.proto.job_spec`); ``nbvh submit`` and ``nbvh-worker compress`` both use
 them, so the two command lines take the same flags with the same help."""
+
 from __future__ import annotations
 
 import argparse
-from typing import Any, Callable, Collection
+from collections.abc import Callable, Collection
+from typing import Any
 
 from nbvh.proto.job_spec import KNOBS, Knob, SpecError
 
@@ -22,8 +24,7 @@ def _checked(knob: Knob) -> Callable[[str], Any]:
     return parse
 
 
-def add_knob_flags(parser: argparse.ArgumentParser, *, check_ranges: bool,
-                   skip: Collection[str] = ()) -> None:
+def add_knob_flags(parser: argparse.ArgumentParser, *, check_ranges: bool, skip: Collection[str] = ()) -> None:
     """One flag per knob (not those in ``skip``), each defaulting to None ("the preset's"), stored under the
     JobSpec field name. ``check_ranges`` refuses out-of-range numbers at parse time (the engine's own command
     line); a service client leaves that to the server, which may accept more than this client knows."""

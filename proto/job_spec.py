@@ -7,11 +7,12 @@ message names its field, for google.rpc.BadRequest and problem+json); the engine
 configuration with :func:`apply`; the client's builder sets fields from Python values or command-line words with
 :func:`set_fields`; both command lines derive their flags (name, type, choices, help) from :data:`KNOBS`.
 """
+
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 from google.protobuf import json_format
 from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
@@ -19,9 +20,14 @@ from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
 from nbvh.proto.nbvh.v1 import options_pb2
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-_NUMERIC = {FieldDescriptor.CPPTYPE_INT32: int, FieldDescriptor.CPPTYPE_INT64: int,
-            FieldDescriptor.CPPTYPE_UINT32: int, FieldDescriptor.CPPTYPE_UINT64: int,
-            FieldDescriptor.CPPTYPE_FLOAT: float, FieldDescriptor.CPPTYPE_DOUBLE: float}
+_NUMERIC = {
+    FieldDescriptor.CPPTYPE_INT32: int,
+    FieldDescriptor.CPPTYPE_INT64: int,
+    FieldDescriptor.CPPTYPE_UINT32: int,
+    FieldDescriptor.CPPTYPE_UINT64: int,
+    FieldDescriptor.CPPTYPE_FLOAT: float,
+    FieldDescriptor.CPPTYPE_DOUBLE: float,
+}
 
 
 DEFAULT_PRESET = "fast"
@@ -59,8 +65,8 @@ class Knob:
     """Help text."""
     kind: type
     """Python type of a value: int, float, str or bool (an enum knob's values are its choice words, str)."""
-    minimum: Optional[float]
-    maximum: Optional[float]
+    minimum: float | None
+    maximum: float | None
     max_exclusive: bool
     unit: str
     min_reason: str
@@ -68,7 +74,7 @@ class Knob:
     """Accepted words: an enum's choices, or a string field's declared values; empty: any value of ``kind``."""
     has_presence: bool
     """The field is ``optional``: set or not, whatever its value (zero is then a value like any other)."""
-    enum: Optional[EnumDescriptor]
+    enum: EnumDescriptor | None
 
     # --- values --------------------------------------------------------------------------------------------
     def is_set(self, spec: pb.JobSpec) -> bool:
@@ -81,14 +87,17 @@ class Knob:
         """Raise :class:`SpecError` unless ``value`` (a Python value, or an enum's choice word) is accepted."""
         if self.choices:
             if value not in self.choices:
-                raise SpecError(self.field, f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of "
-                                            f"{', '.join(self.choices)}")
+                raise SpecError(
+                    self.field,
+                    f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of {', '.join(self.choices)}",
+                )
             return
         if self.kind not in (int, float):
             return
         low, high = self.minimum, self.maximum
-        if (low is None or value >= low) and (high is None or value < high or (value == high and not
-                                                                                 self.max_exclusive)):
+        if (low is None or value >= low) and (
+            high is None or value < high or (value == high and not self.max_exclusive)
+        ):
             return
         unit = f" {self.unit}" if self.unit else ""
         if low is not None and high is not None:
@@ -134,8 +143,10 @@ class Knob:
                 words[choice] = number
             key = str(value).lower()
             if key not in words:
-                raise SpecError(self.field, f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of "
-                                            f"{', '.join(self.choices)}")
+                raise SpecError(
+                    self.field,
+                    f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of {', '.join(self.choices)}",
+                )
             setattr(spec, self.field, words[key])
             return
         setattr(spec, self.field, self.kind(value))
@@ -155,7 +166,7 @@ def _enum_words(enum: EnumDescriptor) -> dict[int, tuple[str, str]]:
     return out
 
 
-def _read(field: FieldDescriptor) -> Optional[Knob]:
+def _read(field: FieldDescriptor) -> Knob | None:
     options = field.GetOptions()
     if not options.HasExtension(options_pb2.knob):
         return None
@@ -170,12 +181,21 @@ def _read(field: FieldDescriptor) -> Optional[Knob]:
         kind, choices = str, tuple(note.choices)
     else:
         kind, choices = _NUMERIC[field.cpp_type], ()
-    return Knob(field=field.name, flag=note.flag or field.name.replace("_", "-"), config=note.config,
-                doc=note.doc, kind=kind,
-                minimum=note.min if note.HasField("min") else None,
-                maximum=note.max if note.HasField("max") else None,
-                max_exclusive=note.max_exclusive, unit=note.unit, min_reason=note.min_reason, choices=choices,
-                has_presence=field.has_presence, enum=enum)
+    return Knob(
+        field=field.name,
+        flag=note.flag or field.name.replace("_", "-"),
+        config=note.config,
+        doc=note.doc,
+        kind=kind,
+        minimum=note.min if note.HasField("min") else None,
+        maximum=note.max if note.HasField("max") else None,
+        max_exclusive=note.max_exclusive,
+        unit=note.unit,
+        min_reason=note.min_reason,
+        choices=choices,
+        has_presence=field.has_presence,
+        enum=enum,
+    )
 
 
 KNOBS: tuple[Knob, ...] = tuple(k for k in map(_read, pb.JobSpec.DESCRIPTOR.fields) if k is not None)
@@ -193,8 +213,11 @@ def validate(spec: pb.JobSpec) -> None:
         raise SpecError("labels", f"at most {MAX_LABELS} labels, got {len(spec.labels)}")
     for key, value in spec.labels.items():
         if not key or len(key) > MAX_LABEL_CHARS or len(value) > MAX_LABEL_CHARS or any(c in key for c in " =\t\n"):
-            raise SpecError("labels", f"label {key!r}: keys are 1..{MAX_LABEL_CHARS} characters without spaces "
-                                      f"or '=', values at most {MAX_LABEL_CHARS}")
+            raise SpecError(
+                "labels",
+                f"label {key!r}: keys are 1..{MAX_LABEL_CHARS} characters without spaces "
+                f"or '=', values at most {MAX_LABEL_CHARS}",
+            )
     if len(spec.display_name) > MAX_DISPLAY_NAME_CHARS:
         raise SpecError("display_name", f"at most {MAX_DISPLAY_NAME_CHARS} characters")
 

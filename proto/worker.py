@@ -13,16 +13,32 @@ Both ends import this module, so the names and encodings below exist once:
   ``event``, and its ``job_id``, ``run_id`` and ``worker`` as plain fields for tools that scan the stream without
   decoding it (``bench/service.py``, ``redis-cli XRANGE``). Readers trust only the message.
 """
+
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from google.protobuf import json_format
 
 try:
     from nbvh.proto.nbvh.v1.worker_pb2 import (  # noqa: F401
-        STOP_CANCEL, STOP_REASON_UNSPECIFIED, STOP_SHUTDOWN, STOP_SUPERSEDED, STOP_TIMEOUT, ResultFile, RunCrashed,
-        RunEvent, RunFailed, RunStarted, RunStopped, RunSucceeded, RunTask, StageEntered, StopReason, UnpackLimits,
+        STOP_CANCEL,
+        STOP_REASON_UNSPECIFIED,
+        STOP_SHUTDOWN,
+        STOP_SUPERSEDED,
+        STOP_TIMEOUT,
+        ResultFile,
+        RunCrashed,
+        RunEvent,
+        RunFailed,
+        RunStarted,
+        RunStopped,
+        RunSucceeded,
+        RunTask,
+        StageEntered,
+        StopReason,
+        UnpackLimits,
     )
 except ImportError as exc:  # pragma: no cover - only on a tree that was never built
     raise ImportError("nbvh.proto was not generated: run `pip install -e .` or `python setup.py protos`") from exc
@@ -67,8 +83,12 @@ def task_from_message(message: Mapping[str, Any]) -> RunTask:
 
 def event_entry(event: RunEvent) -> dict[str, bytes]:
     """The stream entry of ``event``."""
-    return {"event": event.SerializeToString(), "job_id": event.job_id.encode(), "run_id": event.run_id.encode(),
-            "worker": event.worker.encode()}
+    return {
+        "event": event.SerializeToString(),
+        "job_id": event.job_id.encode(),
+        "run_id": event.run_id.encode(),
+        "worker": event.worker.encode(),
+    }
 
 
 def event_from_entry(fields: Mapping[bytes, bytes]) -> RunEvent:

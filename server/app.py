@@ -1,4 +1,5 @@
 """One server process: the service core, its gRPC face and its REST face on one asyncio loop."""
+
 from __future__ import annotations
 
 import asyncio
@@ -8,9 +9,9 @@ import logging
 import signal
 import socket
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional
 
 import grpc
 import uvicorn
@@ -43,7 +44,8 @@ def check_bind(config: ServerConfig, auth: Authenticator) -> None:
     if auth.open_mode() and not is_loopback(config.host):
         raise ConfigurationError(
             f"refusing to serve on {config.host} without API tokens: create one with "
-            "`nbvh-server token create --tenant NAME` (or bind 127.0.0.1)")
+            "`nbvh-server token create --tenant NAME` (or bind 127.0.0.1)"
+        )
     if bool(config.tls_cert) != bool(config.tls_key):
         raise ConfigurationError("TLS needs both --tls-cert and --tls-key")
 
@@ -72,10 +74,10 @@ class Server:
         self.config = config
         self.core = ServiceCore(config)
         self.auth = Authenticator(self.core.store, config.require_auth)
-        self._grpc: Optional[grpc.aio.Server] = None
-        self._http: Optional[uvicorn.Server] = None
-        self._http_task: Optional[asyncio.Task] = None
-        self.endpoints: Optional[Endpoints] = None
+        self._grpc: grpc.aio.Server | None = None
+        self._http: uvicorn.Server | None = None
+        self._http_task: asyncio.Task | None = None
+        self.endpoints: Endpoints | None = None
 
     async def start(self) -> Endpoints:
         config = self.config
@@ -83,10 +85,12 @@ class Server:
         credentials = None
         if config.tls:
             credentials = grpc.ssl_server_credentials(
-                [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())])
+                [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())]
+            )
         await self.core.start()
         self._grpc, grpc_port, self._health = await build_grpc_server(
-            self.core, self.auth, config.host, config.grpc_port, credentials, config.grpc_max_message_bytes)
+            self.core, self.auth, config.host, config.grpc_port, credentials, config.grpc_max_message_bytes
+        )
         await self._grpc.start()
         self._health_task = asyncio.create_task(self._follow_readiness(), name="nbvh-health")
         http_port = -1
@@ -95,15 +99,21 @@ class Server:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.bind((config.host, config.http_port))
             http_port = sock.getsockname()[1]
-            uv = uvicorn.Config(build_rest_app(self.core, self.auth), log_level="warning", lifespan="off",
-                                ssl_certfile=config.tls_cert or None, ssl_keyfile=config.tls_key or None,
-                                timeout_graceful_shutdown=5)
+            uv = uvicorn.Config(
+                build_rest_app(self.core, self.auth),
+                log_level="warning",
+                lifespan="off",
+                ssl_certfile=config.tls_cert or None,
+                ssl_keyfile=config.tls_key or None,
+                timeout_graceful_shutdown=5,
+            )
             self._http = _RestServer(uv)
             self._http_task = asyncio.create_task(self._http.serve(sockets=[sock]))
             while not self._http.started and not self._http_task.done():
                 await asyncio.sleep(0.01)
-        self.endpoints = Endpoints(grpc_port, http_port, "127.0.0.1" if config.host in ("0.0.0.0", "") else
-                                   config.host, config.tls)
+        self.endpoints = Endpoints(
+            grpc_port, http_port, "127.0.0.1" if config.host in ("0.0.0.0", "") else config.host, config.tls
+        )
         return self.endpoints
 
     async def _follow_readiness(self, interval_s: float = 5.0) -> None:
@@ -119,8 +129,7 @@ class Server:
             ready = await asyncio.to_thread(self.core.ready)
             if ready != serving:
                 serving = ready
-                status = health_pb2.HealthCheckResponse.SERVING if ready else \
-                    health_pb2.HealthCheckResponse.NOT_SERVING
+                status = health_pb2.HealthCheckResponse.SERVING if ready else health_pb2.HealthCheckResponse.NOT_SERVING
                 for name in ("", SERVICE_NAME):
                     await self._health.set(name, status)
                 log.warning("readiness changed: %s", "ready" if ready else "not ready")
@@ -137,7 +146,7 @@ class Server:
         await self.core.stop()
 
 
-async def serve_forever(config: ServerConfig, ports_file: Optional[Path] = None) -> None:
+async def serve_forever(config: ServerConfig, ports_file: Path | None = None) -> None:
     server = Server(config)
     endpoints = await server.start()
     if ports_file is not None:
@@ -145,8 +154,11 @@ async def serve_forever(config: ServerConfig, ports_file: Optional[Path] = None)
         tmp.write_text(json.dumps({"grpc": endpoints.grpc_port, "http": endpoints.http_port}))
         tmp.replace(ports_file)
     mode = "open (no tokens, loopback only)" if server.auth.open_mode() else "bearer tokens"
-    print(f"nbvh-server: gRPC on {config.host}:{endpoints.grpc_port}, REST on {config.host}:{endpoints.http_port}"
-          f", data in {config.data_dir}, auth: {mode}", flush=True)
+    print(
+        f"nbvh-server: gRPC on {config.host}:{endpoints.grpc_port}, REST on {config.host}:{endpoints.http_port}"
+        f", data in {config.data_dir}, auth: {mode}",
+        flush=True,
+    )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -163,7 +175,7 @@ class BackgroundServer:
         self.config = config
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="nbvh-server", daemon=True)
-        self.server: Optional[Server] = None
+        self.server: Server | None = None
 
     def __enter__(self) -> Endpoints:
         self._thread.start()

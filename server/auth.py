@@ -4,13 +4,13 @@ Tokens are 256 random bits, so a fast digest is enough (a slow password hash def
 A server with no active token and ``require_auth`` off treats every caller as the ``default`` tenant; the
 server refuses to bind anything but loopback in that state (see ``app.check_bind``).
 """
+
 from __future__ import annotations
 
 import hashlib
 import ipaddress
 import secrets
 from dataclasses import dataclass
-from typing import Optional
 
 from nbvh.server.store.jobs import JobStore
 
@@ -51,7 +51,7 @@ class Authenticator:
         """True when callers need no token (no active token exists and auth is not required)."""
         return not self.require_auth and not self.store.has_tokens()
 
-    def tenant_for(self, authorization: Optional[str]) -> str:
+    def tenant_for(self, authorization: str | None) -> str:
         """The tenant of an ``Authorization`` header value ("Bearer <token>"); raises Unauthenticated."""
         if not authorization:
             if self.open_mode():

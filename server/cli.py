@@ -1,12 +1,13 @@
 """``nbvh-server``: run the service, manage API tokens, sweep expired jobs, run the end-to-end demo."""
+
 from __future__ import annotations
 
 import argparse
 import asyncio
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 from rich.console import Console
 from rich.table import Table
@@ -18,7 +19,7 @@ from nbvh.worker import settings
 console = Console()
 
 
-def _add_config_flags(p: argparse.ArgumentParser, names: Optional[Sequence[str]] = None) -> None:
+def _add_config_flags(p: argparse.ArgumentParser, names: Sequence[str] | None = None) -> None:
     """Flags for the ServerConfig fields ``names`` (default: all), each with its field's documentation."""
     settings.add_flags(p, ServerConfig, ENV_PREFIX, names)
 
@@ -50,8 +51,10 @@ def cmd_token_create(args: argparse.Namespace) -> int:
     if args.quiet:
         print(token.secret)
     else:
-        console.print(f"token [bold]{token.id}[/bold] for tenant [bold]{token.tenant}[/bold] "
-                      "(shown once; only its hash is stored):")
+        console.print(
+            f"token [bold]{token.id}[/bold] for tenant [bold]{token.tenant}[/bold] "
+            "(shown once; only its hash is stored):"
+        )
         print(token.secret)
     return 0
 
@@ -98,8 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ports-file", type=Path, help="write the bound ports as JSON here once serving")
     p.set_defaults(func=cmd_serve)
 
-    token = sub.add_parser("token", help="create, list and revoke API tokens").add_subparsers(dest="token_command",
-                                                                                               required=True)
+    token = sub.add_parser("token", help="create, list and revoke API tokens").add_subparsers(
+        dest="token_command", required=True
+    )
     p = token.add_parser("create", help="create a token for a tenant and print it (once)")
     p.add_argument("--tenant", required=True)
     p.add_argument("--description", default="")
@@ -124,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -1,4 +1,5 @@
 """Every setting of ``nbvh-server``; each field is also a ``serve`` flag and an ``NBVH_SERVER_<NAME>`` variable."""
+
 from __future__ import annotations
 
 import os
@@ -97,7 +98,7 @@ class ServerConfig:
         return self.worker_threads or max(1, (os.cpu_count() or 1) // max(1, self.workers))
 
     @classmethod
-    def from_env(cls, **overrides: Any) -> "ServerConfig":
+    def from_env(cls, **overrides: Any) -> ServerConfig:
         """Defaults, then ``NBVH_SERVER_*`` environment variables, then ``overrides`` (the CLI's flags)."""
         config = settings.from_env(cls, ENV_PREFIX, overrides)
         config.data_dir = Path(config.data_dir)

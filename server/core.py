@@ -1,5 +1,6 @@
 """The service itself, independent of the wire: gRPC (``grpc_api``) and REST (``rest_api``) are thin faces over
 one :class:`ServiceCore`, so both behave identically and are tested against the same rules."""
+
 from __future__ import annotations
 
 import asyncio
@@ -9,10 +10,12 @@ import os
 import re
 import tempfile
 import time
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Optional
 
+from nbvh.proto import job_spec
+from nbvh.proto.job_spec import SpecError, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
@@ -23,10 +26,7 @@ from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.reports import StoredReport, load_report, report_image
 from nbvh.server.store.blobs import BlobStore, LocalBlobStore
 from nbvh.server.store.jobs import ACTIVE_STATES, DuplicateRequest, JobStore, NotFound, new_job_id, now_timestamp
-from nbvh.worker.intake import AssetError
-from nbvh.worker.intake import PackageLimits, inspect_upload
-from nbvh.proto import job_spec
-from nbvh.proto.job_spec import SpecError, spec_key
+from nbvh.worker.intake import AssetError, PackageLimits, inspect_upload
 
 TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
 WATCH_POLL_S = 2.0
@@ -64,8 +64,9 @@ class ServiceCore:
         if config.blob_url:
             from nbvh.server.store.s3_blobs import S3BlobStore
 
-            self.blobs: BlobStore = S3BlobStore(config.blob_url, config.s3_endpoint_url, config.s3_region,
-                                     config.s3_public_endpoint_url)
+            self.blobs: BlobStore = S3BlobStore(
+                config.blob_url, config.s3_endpoint_url, config.s3_region, config.s3_public_endpoint_url
+            )
         else:
             self.blobs = LocalBlobStore(data / "blobs")
         self.incoming = data / "incoming"
@@ -73,8 +74,11 @@ class ServiceCore:
         for stale in self.incoming.iterdir():  # uploads cut off by a crash; never acknowledged
             stale.unlink(missing_ok=True)
         self.metrics = ServiceMetrics()
-        self.limits = PackageLimits(max_upload_bytes=config.max_upload_bytes,
-                                    max_unpacked_bytes=config.max_unpacked_bytes, max_files=config.max_archive_files)
+        self.limits = PackageLimits(
+            max_upload_bytes=config.max_upload_bytes,
+            max_unpacked_bytes=config.max_unpacked_bytes,
+            max_files=config.max_archive_files,
+        )
         if config.broker_url:
             from nbvh.server.events import RedisEventHub
 
@@ -82,11 +86,12 @@ class ServiceCore:
         else:
             self.hub = EventHub()
         self.dispatcher: Dispatcher = make_dispatcher(
-            DispatchContext(self.store, self.blobs, self.hub, self.metrics, config, self.limits))
+            DispatchContext(self.store, self.blobs, self.hub, self.metrics, config, self.limits)
+        )
         # Digests of uploads between "stored" and "job recorded": no delete or sweep may remove them meanwhile.
         self._pending_digests: dict[str, int] = {}
-        self._cleanup_task: Optional[asyncio.Task] = None
-        self._follow_task: Optional[asyncio.Task] = None
+        self._cleanup_task: asyncio.Task | None = None
+        self._follow_task: asyncio.Task | None = None
 
     async def start(self) -> None:
         await self.hub.start()
@@ -131,9 +136,13 @@ class ServiceCore:
             spool.unlink(missing_ok=True)
             return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
         if await asyncio.to_thread(self.store.count_active, tenant) >= self.config.max_active_jobs_per_tenant:
-            raise ServiceError("RESOURCE_EXHAUSTED", f"tenant {tenant!r} already has "
-                               f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
-                               "finish or cancel them", "TOO_MANY_ACTIVE_JOBS")
+            raise ServiceError(
+                "RESOURCE_EXHAUSTED",
+                f"tenant {tenant!r} already has "
+                f"{self.config.max_active_jobs_per_tenant} queued or running jobs; wait for some to "
+                "finish or cancel them",
+                "TOO_MANY_ACTIVE_JOBS",
+            )
         spool, digest, size = await self._receive(header, chunks)
         try:
             try:
@@ -150,8 +159,11 @@ class ServiceCore:
                 except DuplicateRequest:  # the same request_id, sent twice at once: the other one got there first
                     earlier = await asyncio.to_thread(self.store.find_by_request, tenant, header.request_id)
                     if earlier is None:  # and was deleted in between
-                        raise ServiceError("UNAVAILABLE", "a concurrent submission with this request_id was just "
-                                           "deleted; send it again", "REQUEST_ID_RACE") from None
+                        raise ServiceError(
+                            "UNAVAILABLE",
+                            "a concurrent submission with this request_id was just deleted; send it again",
+                            "REQUEST_ID_RACE",
+                        ) from None
                     return await asyncio.to_thread(self._repeated_request, earlier, header, digest)
                 if job.state == pb.QUEUED and not job.follows:
                     self.dispatcher.submit(job.id)
@@ -166,16 +178,25 @@ class ServiceCore:
     def _repeated_request(self, earlier: pb.Job, header: pb.UploadHeader, digest: str) -> pb.Job:
         """The job an earlier submission with this request_id created, if this one asks for the same thing."""
         spec = self._effective_spec(header)
-        differences = [what for what, same in (("asset bytes", earlier.asset_sha256 == digest),
-                                               ("file name", earlier.asset_filename == header.filename),
-                                               ("root file", self.store.get_row(earlier.id).root_file
-                                                == header.root_file),
-                                               ("spec", earlier.spec == spec)) if not same]
+        differences = [
+            what
+            for what, same in (
+                ("asset bytes", earlier.asset_sha256 == digest),
+                ("file name", earlier.asset_filename == header.filename),
+                ("root file", self.store.get_row(earlier.id).root_file == header.root_file),
+                ("spec", earlier.spec == spec),
+            )
+            if not same
+        ]
         if differences:
-            raise ServiceError("ALREADY_EXISTS", f"request_id {header.request_id!r} was already used by job "
-                               f"{earlier.id} for a different submission ({', '.join(differences)} differ); use a "
-                               "new request_id for a new submission", "REQUEST_ID_REUSED",
-                               [("header.request_id", "already used for a different submission")])
+            raise ServiceError(
+                "ALREADY_EXISTS",
+                f"request_id {header.request_id!r} was already used by job "
+                f"{earlier.id} for a different submission ({', '.join(differences)} differ); use a "
+                "new request_id for a new submission",
+                "REQUEST_ID_REUSED",
+                [("header.request_id", "already used for a different submission")],
+            )
         return earlier
 
     @staticmethod
@@ -188,19 +209,30 @@ class ServiceCore:
 
     def _check_header(self, header: pb.UploadHeader) -> None:
         if not header.filename or "/" in header.filename or "\\" in header.filename or header.filename in (".", ".."):
-            raise invalid("header.filename must be a plain file name such as 'chair.glb'", "BAD_FILENAME",
-                          "header.filename")
+            raise invalid(
+                "header.filename must be a plain file name such as 'chair.glb'", "BAD_FILENAME", "header.filename"
+            )
         if header.size > self.config.max_upload_bytes:
-            raise invalid(f"upload of {header.size} bytes exceeds this server's limit of "
-                          f"{self.config.max_upload_bytes} bytes", "UPLOAD_TOO_LARGE", "header.size")
+            raise invalid(
+                f"upload of {header.size} bytes exceeds this server's limit of {self.config.max_upload_bytes} bytes",
+                "UPLOAD_TOO_LARGE",
+                "header.size",
+            )
         if header.sha256 and (len(header.sha256) != 64 or any(c not in "0123456789abcdef" for c in header.sha256)):
             raise invalid("header.sha256 must be 64 lowercase hex digits", "BAD_CHECKSUM", "header.sha256")
         if header.request_id and not REQUEST_ID.fullmatch(header.request_id):
-            raise invalid("header.request_id must be 1 to 128 of A-Z a-z 0-9 . _ : - (a UUID, say)",
-                          "BAD_REQUEST_ID", "header.request_id")
+            raise invalid(
+                "header.request_id must be 1 to 128 of A-Z a-z 0-9 . _ : - (a UUID, say)",
+                "BAD_REQUEST_ID",
+                "header.request_id",
+            )
         if header.spec.device == pb.DEVICE_GPU and not self.dispatcher.has_gpu:
-            raise ServiceError("FAILED_PRECONDITION", "spec.device is GPU but this server has no GPU worker",
-                               "NO_GPU_WORKER", [("spec.device", "no GPU worker")])
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                "spec.device is GPU but this server has no GPU worker",
+                "NO_GPU_WORKER",
+                [("spec.device", "no GPU worker")],
+            )
         try:
             job_spec.validate(header.spec)
         except SpecError as exc:
@@ -218,21 +250,31 @@ class ServiceCore:
                 async for chunk in chunks:
                     size += len(chunk)
                     if size > limit:
-                        raise invalid(f"upload exceeds this server's limit of {limit} bytes", "UPLOAD_TOO_LARGE",
-                                      "asset")
+                        raise invalid(
+                            f"upload exceeds this server's limit of {limit} bytes", "UPLOAD_TOO_LARGE", "asset"
+                        )
                     if header.size and size > header.size:
-                        raise invalid(f"upload is larger than the {header.size} bytes its header announced",
-                                      "SIZE_MISMATCH", "header.size")
+                        raise invalid(
+                            f"upload is larger than the {header.size} bytes its header announced",
+                            "SIZE_MISMATCH",
+                            "header.size",
+                        )
                     f.write(chunk)
                     digest.update(chunk)
                 if size == 0:
                     raise invalid(f"{header.filename}: the upload is empty (0 bytes)", "ASSET_EMPTY", "asset")
                 if header.size and size != header.size:
-                    raise invalid(f"upload ended after {size} of the {header.size} bytes its header announced "
-                                  "(interrupted?)", "SIZE_MISMATCH", "header.size")
+                    raise invalid(
+                        f"upload ended after {size} of the {header.size} bytes its header announced (interrupted?)",
+                        "SIZE_MISMATCH",
+                        "header.size",
+                    )
                 if header.sha256 and digest.hexdigest() != header.sha256:
-                    raise invalid(f"upload sha256 is {digest.hexdigest()}, not the {header.sha256} its header "
-                                  "announced", "CHECKSUM_MISMATCH", "header.sha256")
+                    raise invalid(
+                        f"upload sha256 is {digest.hexdigest()}, not the {header.sha256} its header announced",
+                        "CHECKSUM_MISMATCH",
+                        "header.sha256",
+                    )
                 f.flush()
                 await asyncio.to_thread(os.fsync, f.fileno())
         except BaseException:
@@ -243,8 +285,15 @@ class ServiceCore:
 
     def _register(self, tenant: str, header: pb.UploadHeader, digest: str, size: int) -> pb.Job:
         spec = self._effective_spec(header)
-        job = pb.Job(id=new_job_id(), spec=spec, tenant=tenant, asset_filename=header.filename, asset_sha256=digest,
-                     asset_size=size, request_id=header.request_id)
+        job = pb.Job(
+            id=new_job_id(),
+            spec=spec,
+            tenant=tenant,
+            asset_filename=header.filename,
+            asset_sha256=digest,
+            asset_size=size,
+            request_id=header.request_id,
+        )
         job.name = f"jobs/{job.id}"
         job.create_time.CopyFrom(now_timestamp())
         cache_key = f"{digest}:{header.root_file}:{spec_key(spec)}"
@@ -274,8 +323,9 @@ class ServiceCore:
             raise ServiceError("NOT_FOUND", f"no job {job_id!r}", "JOB_NOT_FOUND")
         return job
 
-    def list_jobs(self, tenant: str, page_size: int = 0, page_token: str = "", filter_text: str = "") \
-            -> tuple[list[pb.Job], str]:
+    def list_jobs(
+        self, tenant: str, page_size: int = 0, page_token: str = "", filter_text: str = ""
+    ) -> tuple[list[pb.Job], str]:
         states, labels = parse_filter(filter_text)
         size = min(page_size or 50, MAX_PAGE_SIZE)
         try:
@@ -307,8 +357,11 @@ class ServiceCore:
     async def cancel(self, tenant: str, job_id: str, reason: str = "cancelled by the client") -> pb.Job:
         job = self.get_job(tenant, job_id)
         if job.done:
-            raise ServiceError("FAILED_PRECONDITION", f"job {job_id} already ended "
-                               f"({pb.JobState.Name(job.state)}); nothing to cancel", "JOB_ENDED")
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                f"job {job_id} already ended ({pb.JobState.Name(job.state)}); nothing to cancel",
+                "JOB_ENDED",
+            )
         if self.dispatcher.cancel(job_id, reason):
             # The process is killed; the dispatcher records CANCELLED once it has reaped it (milliseconds).
             deadline = time.monotonic() + 30.0
@@ -317,8 +370,9 @@ class ServiceCore:
                 job = self.store.get(job_id)
             return job
         # Queued (or between dequeue and spawn: the dispatcher checks for this after spawning).
-        job, _ = record_change(self.store, self.hub, self.metrics, job_id,
-                               lambda j: None if j.done else transitions.cancelled(j, reason))
+        job, _ = record_change(
+            self.store, self.hub, self.metrics, job_id, lambda j: None if j.done else transitions.cancelled(j, reason)
+        )
         return job
 
     async def delete(self, tenant: str, job_id: str) -> None:
@@ -347,17 +401,20 @@ class ServiceCore:
     def bundle_info(self, tenant: str, job_id: str) -> pb.BundleInfo:
         job = self.get_job(tenant, job_id)
         if job.state != pb.SUCCEEDED:
-            raise ServiceError("FAILED_PRECONDITION", f"job {job_id} is {pb.JobState.Name(job.state)}; the bundle "
-                               "exists once it SUCCEEDED", "BUNDLE_NOT_READY")
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                f"job {job_id} is {pb.JobState.Name(job.state)}; the bundle exists once it SUCCEEDED",
+                "BUNDLE_NOT_READY",
+            )
         return job.bundle
 
-    async def read_bundle(self, tenant: str, job_id: str, offset: int = 0, end: Optional[int] = None,
-                          chunk: int = DOWNLOAD_CHUNK) -> AsyncIterator[bytes]:
+    async def read_bundle(
+        self, tenant: str, job_id: str, offset: int = 0, end: int | None = None, chunk: int = DOWNLOAD_CHUNK
+    ) -> AsyncIterator[bytes]:
         info = self.bundle_info(tenant, job_id)
         stop = info.size if end is None else min(end, info.size)
         if offset > info.size:
-            raise ServiceError("OUT_OF_RANGE", f"offset {offset} is past the bundle's {info.size} bytes",
-                               "BAD_OFFSET")
+            raise ServiceError("OUT_OF_RANGE", f"offset {offset} is past the bundle's {info.size} bytes", "BAD_OFFSET")
         pieces = self.blobs.iter_range(info.sha256, offset, stop, chunk)
         while True:
             data = await asyncio.to_thread(next, pieces, None)  # S3 reads block; keep the loop serving others
@@ -366,19 +423,20 @@ class ServiceCore:
             self.metrics.download_bytes.inc(len(data))
             yield data
 
-    def download_url(self, tenant: str, job_id: str) -> Optional[str]:
+    def download_url(self, tenant: str, job_id: str) -> str | None:
         """A presigned URL of the bundle when the blob store can make one (S3), for clients that fetch directly."""
         info = self.bundle_info(tenant, job_id)
         return self.blobs.download_url(info.sha256, f"{job_id}.nbvh", self.config.presign_expiry_s)
 
-    def report_image(self, tenant: str, job_id: str, name: str) -> Optional[tuple[str, bytes]]:
+    def report_image(self, tenant: str, job_id: str, name: str) -> tuple[str, bytes] | None:
         return report_image(self.blobs, self.get_job(tenant, job_id), name)
 
     def report(self, tenant: str, job_id: str, with_images: bool = True) -> StoredReport:
         report = load_report(self.blobs, self.get_job(tenant, job_id), with_images)
         if report is None:
-            raise ServiceError("NOT_FOUND", f"job {job_id} has no report (reports exist for succeeded jobs)",
-                               "REPORT_NOT_FOUND")
+            raise ServiceError(
+                "NOT_FOUND", f"job {job_id} has no report (reports exist for succeeded jobs)", "REPORT_NOT_FOUND"
+            )
         return report
 
     # -- followers ---------------------------------------------------------------------------------------------------
@@ -393,7 +451,7 @@ class ServiceCore:
             except Exception:  # the database may be briefly away: try again next round
                 log.warning("settling jobs that wait for identical ones failed", exc_info=True)
 
-    def _change(self, job_id: str, mutate) -> Optional[pb.JobEvent]:
+    def _change(self, job_id: str, mutate) -> pb.JobEvent | None:
         return record_change(self.store, self.hub, self.metrics, job_id, mutate)[1]
 
     # -- retention ---------------------------------------------------------------------------------------------------
@@ -402,7 +460,7 @@ class ServiceCore:
             await asyncio.sleep(self.config.cleanup_interval_s)
             await asyncio.to_thread(self.cleanup)
 
-    def cleanup(self, now: Optional[float] = None) -> int:
+    def cleanup(self, now: float | None = None) -> int:
         """Delete jobs that ended more than ``retention_s`` ago, then every blob nothing references (and that is
         older than ``blob_grace_s``, so an upload about to be registered by any replica is safe)."""
         now = time.time() if now is None else now
@@ -418,7 +476,7 @@ class ServiceCore:
 
 
 def parse_filter(text: str) -> tuple[list[int], dict[str, str]]:
-    """"state=RUNNING,QUEUED label.shot=sq010" -> ([RUNNING, QUEUED], {"shot": "sq010"})."""
+    """ "state=RUNNING,QUEUED label.shot=sq010" -> ([RUNNING, QUEUED], {"shot": "sq010"})."""
     states: list[int] = []
     labels: dict[str, str] = {}
     for term in text.split():
@@ -430,8 +488,11 @@ def parse_filter(text: str) -> tuple[list[int], dict[str, str]]:
                 try:
                     states.append(pb.JobState.Value(name.upper()))
                 except ValueError:
-                    raise invalid(f"unknown state {name!r} in filter; use QUEUED, RUNNING, SUCCEEDED, FAILED or "
-                                  "CANCELLED", "BAD_FILTER", "filter") from None
+                    raise invalid(
+                        f"unknown state {name!r} in filter; use QUEUED, RUNNING, SUCCEEDED, FAILED or CANCELLED",
+                        "BAD_FILTER",
+                        "filter",
+                    ) from None
         elif key.startswith("label.") and len(key) > 6:
             labels[key[6:]] = value
         else:

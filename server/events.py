@@ -1,10 +1,11 @@
 """Wakes watchers when a job gets a new event. The event log itself is in the job store; this only says
 "look again", so a missed wake-up costs at most one poll interval and never an event."""
+
 from __future__ import annotations
 
 import asyncio
 from collections import defaultdict
-from typing import Callable, Optional
+from collections.abc import Callable
 
 
 def record_change(store, hub, metrics, job_id: str, mutate: Callable) -> tuple:
@@ -105,7 +106,7 @@ class RedisEventHub(EventHub):
                 async for message in pubsub.listen():
                     if message.get("type") == "pmessage":
                         channel = message["channel"].decode()
-                        self.wake_local(channel[len(self.CHANNEL_PREFIX):])
+                        self.wake_local(channel[len(self.CHANNEL_PREFIX) :])
             except asyncio.CancelledError:
                 raise
             except Exception:

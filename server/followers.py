@@ -11,11 +11,12 @@ never handed to a dispatcher. :func:`resolve_followers` settles the followers of
 Every change is a row-locked transaction conditioned on the follower still being QUEUED behind the same leader,
 so server replicas that resolve at the same moment reach one outcome and dispatch a job once.
 """
+
 from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from typing import Callable, Optional
+from collections.abc import Callable
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
@@ -25,7 +26,7 @@ from nbvh.server.store.jobs import JobStore, NotFound
 log = logging.getLogger("nbvh.server.followers")
 RESOLVE_INTERVAL_S = 1.0
 
-Update = Callable[[str, Callable[[pb.Job], Optional[pb.JobEvent]]], Optional[pb.JobEvent]]
+Update = Callable[[str, Callable[[pb.Job], pb.JobEvent | None]], pb.JobEvent | None]
 
 
 def resolve_followers(store: JobStore, blobs: BlobStore, update: Update) -> list[str]:
@@ -36,7 +37,7 @@ def resolve_followers(store: JobStore, blobs: BlobStore, update: Update) -> list
     dispatch = []
     for leader_id, followers in waiting.items():
         try:
-            leader: Optional[pb.Job] = store.get(leader_id)
+            leader: pb.Job | None = store.get(leader_id)
         except NotFound:
             leader = None  # deleted
         if leader is not None and not leader.done:
@@ -55,8 +56,9 @@ def resolve_followers(store: JobStore, blobs: BlobStore, update: Update) -> list
         if update(first.id, _follow(leader_id, "", f"job {leader_id} {how}; this job trains itself")) is not None:
             dispatch.append(first.id)
         for follower in rest:
-            update(follower.id, _follow(leader_id, first.id,
-                                        f"job {leader_id} {how}; waiting for job {first.id} instead"))
+            update(
+                follower.id, _follow(leader_id, first.id, f"job {leader_id} {how}; waiting for job {first.id} instead")
+            )
     return dispatch
 
 
@@ -64,8 +66,8 @@ def _still_behind(job: pb.Job, leader_id: str) -> bool:
     return job.state == pb.QUEUED and not job.done and job.follows == leader_id
 
 
-def _take_bundle(leader: pb.Job) -> Callable[[pb.Job], Optional[pb.JobEvent]]:
-    def mutate(job: pb.Job) -> Optional[pb.JobEvent]:
+def _take_bundle(leader: pb.Job) -> Callable[[pb.Job], pb.JobEvent | None]:
+    def mutate(job: pb.Job) -> pb.JobEvent | None:
         if not _still_behind(job, leader.id):
             return None
         job.progress.CopyFrom(leader.progress)
@@ -73,12 +75,14 @@ def _take_bundle(leader: pb.Job) -> Callable[[pb.Job], Optional[pb.JobEvent]]:
         job.message = f"done (bundle from job {leader.id}, which compressed the same asset with the same spec)"
         event.message = job.message
         return event
+
     return mutate
 
 
-def _follow(leader_id: str, new_leader: str, message: str) -> Callable[[pb.Job], Optional[pb.JobEvent]]:
-    def mutate(job: pb.Job) -> Optional[pb.JobEvent]:
+def _follow(leader_id: str, new_leader: str, message: str) -> Callable[[pb.Job], pb.JobEvent | None]:
+    def mutate(job: pb.Job) -> pb.JobEvent | None:
         if not _still_behind(job, leader_id):
             return None
         return transitions.follow(job, new_leader, message)
+
     return mutate

@@ -3,11 +3,12 @@
 Errors carry google.rpc.Status details: ErrorInfo (the stable reason code) and, for INVALID_ARGUMENT,
 BadRequest field violations, so a client can tell exactly which part of its request is wrong.
 """
+
 from __future__ import annotations
 
 import functools
 import logging
-from typing import AsyncIterator, Optional
+from collections.abc import AsyncIterator
 
 import grpc
 from google.protobuf import any_pb2
@@ -32,16 +33,23 @@ def error_status(exc: ServiceError) -> grpc.Status:
     details = [info]
     if exc.field_violations:
         bad = any_pb2.Any()
-        bad.Pack(error_details_pb2.BadRequest(field_violations=[
-            error_details_pb2.BadRequest.FieldViolation(field=f, description=d) for f, d in exc.field_violations]))
+        bad.Pack(
+            error_details_pb2.BadRequest(
+                field_violations=[
+                    error_details_pb2.BadRequest.FieldViolation(field=f, description=d) for f, d in exc.field_violations
+                ]
+            )
+        )
         details.append(bad)
-    return rpc_status.to_status(status_pb2.Status(code=code_pb2.Code.Value(exc.status), message=exc.message,
-                                                  details=details))
+    return rpc_status.to_status(
+        status_pb2.Status(code=code_pb2.Code.Value(exc.status), message=exc.message, details=details)
+    )
 
 
 def _handles_errors(method):
     """Turn ServiceError / Unauthenticated / bugs into the matching gRPC status, for unary and server-streaming
     methods alike."""
+
     async def fail(self, name: str, exc: Exception, context) -> None:
         if isinstance(exc, ServiceError):
             self._count(name, exc.status)
@@ -55,6 +63,7 @@ def _handles_errors(method):
             await context.abort(grpc.StatusCode.INTERNAL, f"internal error in {name}; the server log has the details")
 
     if getattr(method, "_streams", False):
+
         @functools.wraps(method)
         async def streaming(self, request, context):
             try:
@@ -66,6 +75,7 @@ def _handles_errors(method):
                 await fail(self, method.__name__, exc, context)
             else:
                 self._count(method.__name__, "OK")
+
         return streaming
 
     @functools.wraps(method)
@@ -78,6 +88,7 @@ def _handles_errors(method):
             await fail(self, method.__name__, exc, context)
         self._count(method.__name__, "OK")
         return result
+
     return unary
 
 
@@ -105,17 +116,29 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
         try:
             first = await stream.__anext__()
         except StopAsyncIteration:
-            raise ServiceError("INVALID_ARGUMENT", "empty request stream: send an UploadHeader first",
-                               "MISSING_HEADER", [("header", "missing")]) from None
+            raise ServiceError(
+                "INVALID_ARGUMENT",
+                "empty request stream: send an UploadHeader first",
+                "MISSING_HEADER",
+                [("header", "missing")],
+            ) from None
         if first.WhichOneof("payload") != "header":
-            raise ServiceError("INVALID_ARGUMENT", "the first CreateJobRequest must carry the UploadHeader",
-                               "MISSING_HEADER", [("header", "missing")])
+            raise ServiceError(
+                "INVALID_ARGUMENT",
+                "the first CreateJobRequest must carry the UploadHeader",
+                "MISSING_HEADER",
+                [("header", "missing")],
+            )
 
         async def chunks() -> AsyncIterator[bytes]:
             async for message in stream:
                 if message.WhichOneof("payload") != "chunk":
-                    raise ServiceError("INVALID_ARGUMENT", "only the first CreateJobRequest may carry a header",
-                                       "DUPLICATE_HEADER", [("header", "sent twice")])
+                    raise ServiceError(
+                        "INVALID_ARGUMENT",
+                        "only the first CreateJobRequest may carry a header",
+                        "DUPLICATE_HEADER",
+                        [("header", "sent twice")],
+                    )
                 yield message.chunk
 
         return await self.core.create_job(tenant, first.header, chunks())
@@ -126,8 +149,7 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
 
     @_handles_errors
     async def ListJobs(self, request: pb.ListJobsRequest, context) -> pb.ListJobsResponse:
-        jobs, token = self.core.list_jobs(self._tenant(context), request.page_size, request.page_token,
-                                          request.filter)
+        jobs, token = self.core.list_jobs(self._tenant(context), request.page_size, request.page_token, request.filter)
         return pb.ListJobsResponse(jobs=jobs, next_page_token=token)
 
     @_handles_errors
@@ -158,16 +180,28 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
     @_handles_errors
     async def GetReport(self, request: pb.GetReportRequest, context) -> pb.Report:
         report = self.core.report(self._tenant(context), request.id)
-        return pb.Report(job_id=request.id, metrics_json=report.metrics_json,
-                         images=[pb.ReportImage(name=n, media_type=t, data=d) for n, t, d in report.images])
+        return pb.Report(
+            job_id=request.id,
+            metrics_json=report.metrics_json,
+            images=[pb.ReportImage(name=n, media_type=t, data=d) for n, t, d in report.images],
+        )
 
 
-async def build_grpc_server(core: ServiceCore, auth: Authenticator, host: str, port: int,
-                            credentials: Optional[grpc.ServerCredentials] = None,
-                            max_message_bytes: int = 8 << 20) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
+async def build_grpc_server(
+    core: ServiceCore,
+    auth: Authenticator,
+    host: str,
+    port: int,
+    credentials: grpc.ServerCredentials | None = None,
+    max_message_bytes: int = 8 << 20,
+) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
     """The server with every service registered (not started yet), the port it bound and its health servicer."""
-    server = grpc.aio.server(options=[("grpc.max_receive_message_length", max_message_bytes),
-                                      ("grpc.max_send_message_length", max_message_bytes)])
+    server = grpc.aio.server(
+        options=[
+            ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes),
+        ]
+    )
     pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)

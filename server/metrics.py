@@ -1,4 +1,5 @@
 """Prometheus metrics of one server (its own registry, so several servers can live in one test process)."""
+
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -10,19 +11,25 @@ class ServiceMetrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
-        self.submitted = Counter("nbvh_jobs_submitted", "Jobs accepted, by whether the bundle came from the cache "
-                                 "(true), will come from an identical job in flight (following) or is trained (false)",
-                                 ["cached"], registry=r)
+        self.submitted = Counter(
+            "nbvh_jobs_submitted",
+            "Jobs accepted, by whether the bundle came from the cache "
+            "(true), will come from an identical job in flight (following) or is trained (false)",
+            ["cached"],
+            registry=r,
+        )
         self.rejected = Counter("nbvh_uploads_rejected", "Uploads refused, by reason code", ["code"], registry=r)
         self.finished = Counter("nbvh_jobs_finished", "Jobs that reached a terminal state", ["state"], registry=r)
         self.running = Gauge("nbvh_jobs_running", "Jobs whose worker process is running", registry=r)
         self.queue_depth = Gauge("nbvh_queue_depth", "Jobs waiting for a worker slot", registry=r)
         self.upload_bytes = Counter("nbvh_upload_bytes", "Asset bytes received", registry=r)
         self.download_bytes = Counter("nbvh_download_bytes", "Bundle bytes sent", registry=r)
-        self.submit_to_start = Histogram("nbvh_submit_to_start_seconds", "From acknowledgement to worker start",
-                                         buckets=LATENCY_BUCKETS, registry=r)
-        self.requests = Counter("nbvh_requests", "API calls, by surface, method and outcome",
-                                ["surface", "method", "code"], registry=r)
+        self.submit_to_start = Histogram(
+            "nbvh_submit_to_start_seconds", "From acknowledgement to worker start", buckets=LATENCY_BUCKETS, registry=r
+        )
+        self.requests = Counter(
+            "nbvh_requests", "API calls, by surface, method and outcome", ["surface", "method", "code"], registry=r
+        )
 
     def observe_event(self, event) -> None:
         """Count a job's terminal event (every path that ends a job writes exactly one)."""

@@ -1,5 +1,6 @@
 """Per-job reports: the compression summary (metrics.json) and preview images, stored as blobs and listed in the
 job record (``Job.report_files``), so any server replica can serve them and retention finds them."""
+
 from __future__ import annotations
 
 import mimetypes
@@ -28,8 +29,9 @@ def store_report_files(blobs, files: list[Path]) -> list[pb.ReportFile]:
     for path in files:
         if path.is_file():
             digest = blobs.put_file(path)
-            out.append(pb.ReportFile(name=path.name, media_type=media_type(path.name), sha256=digest,
-                                     size=path.stat().st_size))
+            out.append(
+                pb.ReportFile(name=path.name, media_type=media_type(path.name), sha256=digest, size=path.stat().st_size)
+            )
     return out
 
 
@@ -38,8 +40,11 @@ def load_report(blobs, job: pb.Job, with_images: bool = True) -> StoredReport | 
     if METRICS_NAME not in files:
         return None
     metrics = blobs.read_all(files[METRICS_NAME].sha256).decode()
-    images = [(f.name, f.media_type, blobs.read_all(f.sha256) if with_images else b"")
-              for f in job.report_files if f.name != METRICS_NAME]
+    images = [
+        (f.name, f.media_type, blobs.read_all(f.sha256) if with_images else b"")
+        for f in job.report_files
+        if f.name != METRICS_NAME
+    ]
     return StoredReport(metrics, images)
 
 

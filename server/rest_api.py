@@ -4,11 +4,13 @@ JSON bodies are the proto3 JSON mapping of the nbvh.v1 messages with their proto
 camelCase is accepted on input too. Errors are RFC 9457 problem+json with the stable ``code`` and, for bad
 requests, the offending fields in ``invalid_params``.
 """
+
 from __future__ import annotations
 
 import asyncio
 import json
-from typing import Any, AsyncIterator, Optional, Sequence
+from collections.abc import AsyncIterator, Sequence
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
@@ -21,9 +23,18 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError, invalid
 
-HTTP_STATUS = {"INVALID_ARGUMENT": 400, "OUT_OF_RANGE": 416, "UNAUTHENTICATED": 401, "PERMISSION_DENIED": 403,
-               "NOT_FOUND": 404, "ALREADY_EXISTS": 409, "FAILED_PRECONDITION": 409, "RESOURCE_EXHAUSTED": 429,
-               "INTERNAL": 500, "UNAVAILABLE": 503}
+HTTP_STATUS = {
+    "INVALID_ARGUMENT": 400,
+    "OUT_OF_RANGE": 416,
+    "UNAUTHENTICATED": 401,
+    "PERMISSION_DENIED": 403,
+    "NOT_FOUND": 404,
+    "ALREADY_EXISTS": 409,
+    "FAILED_PRECONDITION": 409,
+    "RESOURCE_EXHAUSTED": 429,
+    "INTERNAL": 500,
+    "UNAVAILABLE": 503,
+}
 PROBLEM_TYPE = "https://nbvh.dev/problems/"
 UPLOAD_READ = 1 << 20
 MULTIPART_SLACK = 64 << 10
@@ -34,16 +45,27 @@ def to_json(message: Message) -> dict[str, Any]:
     return json_format.MessageToDict(message, preserving_proto_field_name=True)
 
 
-def problem(status: int, title: str, detail: str, code: str, fields: Sequence[tuple[str, str]] = (),
-            headers: Optional[dict[str, str]] = None) -> JSONResponse:
-    body: dict[str, Any] = {"type": PROBLEM_TYPE + code.lower(), "title": title, "status": status, "detail": detail,
-                            "code": code}
+def problem(
+    status: int,
+    title: str,
+    detail: str,
+    code: str,
+    fields: Sequence[tuple[str, str]] = (),
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": PROBLEM_TYPE + code.lower(),
+        "title": title,
+        "status": status,
+        "detail": detail,
+        "code": code,
+    }
     if fields:
         body["invalid_params"] = [{"name": f, "reason": r} for f, r in fields]
     return JSONResponse(body, status_code=status, media_type="application/problem+json", headers=headers)
 
 
-def _parse_spec(raw: Optional[str]) -> pb.JobSpec:
+def _parse_spec(raw: str | None) -> pb.JobSpec:
     spec = pb.JobSpec()
     if raw:
         try:
@@ -54,40 +76,55 @@ def _parse_spec(raw: Optional[str]) -> pb.JobSpec:
 
 
 def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
-    app = FastAPI(title="nbvh compression service", version="v1",
-                  description="Submit a 3D asset, follow the training, download the N-BVH bundle. "
-                              "The same service is served over gRPC (nbvh.v1.CompressionService).")
+    app = FastAPI(
+        title="nbvh compression service",
+        version="v1",
+        description="Submit a 3D asset, follow the training, download the N-BVH bundle. "
+        "The same service is served over gRPC (nbvh.v1.CompressionService).",
+    )
 
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
         status = HTTP_STATUS.get(exc.status, 500)
-        return problem(status, exc.status.replace("_", " ").capitalize(), exc.message, exc.reason or exc.status,
-                       exc.field_violations)
+        return problem(
+            status,
+            exc.status.replace("_", " ").capitalize(),
+            exc.message,
+            exc.reason or exc.status,
+            exc.field_violations,
+        )
 
     @app.exception_handler(Unauthenticated)
     async def unauthenticated(_request: Request, exc: Unauthenticated) -> JSONResponse:
-        return problem(401, "Unauthenticated", str(exc), "UNAUTHENTICATED",
-                       headers={"WWW-Authenticate": 'Bearer realm="nbvh"'})
+        return problem(
+            401, "Unauthenticated", str(exc), "UNAUTHENTICATED", headers={"WWW-Authenticate": 'Bearer realm="nbvh"'}
+        )
 
     @app.middleware("http")
     async def count_requests(request: Request, call_next):
         response = await call_next(request)
         route = getattr(request.scope.get("route"), "path", "unmatched")
-        core.metrics.requests.labels(surface="rest", method=f"{request.method} {route}",
-                                     code=str(response.status_code)).inc()
+        core.metrics.requests.labels(
+            surface="rest", method=f"{request.method} {route}", code=str(response.status_code)
+        ).inc()
         return response
 
     def tenant(request: Request) -> str:
         return auth.tenant_for(request.headers.get("authorization"))
 
-    @app.post("/v1/jobs", status_code=201, summary="Create a job by uploading an asset",
-              description="Either multipart/form-data with a `file` part (plus optional `spec` JSON and "
-                          "`root_file` fields), or the raw asset bytes as the body with `filename` (and optional "
-                          "`root_file`, `spec` JSON, `sha256`) as query parameters. The bytes are streamed to disk. "
-                          "An `Idempotency-Key` header (up to 128 of A-Z a-z 0-9 . _ : -) makes a retry safe: the "
-                          "same key with the same bytes and spec answers the job the first request created.")
-    async def create_job(request: Request, filename: str = "", root_file: str = "", spec: str = "",
-                         sha256: str = "") -> JSONResponse:
+    @app.post(
+        "/v1/jobs",
+        status_code=201,
+        summary="Create a job by uploading an asset",
+        description="Either multipart/form-data with a `file` part (plus optional `spec` JSON and "
+        "`root_file` fields), or the raw asset bytes as the body with `filename` (and optional "
+        "`root_file`, `spec` JSON, `sha256`) as query parameters. The bytes are streamed to disk. "
+        "An `Idempotency-Key` header (up to 128 of A-Z a-z 0-9 . _ : -) makes a retry safe: the "
+        "same key with the same bytes and spec answers the job the first request created.",
+    )
+    async def create_job(
+        request: Request, filename: str = "", root_file: str = "", spec: str = "", sha256: str = ""
+    ) -> JSONResponse:
         who = tenant(request)
         content_type = request.headers.get("content-type", "")
         length = request.headers.get("content-length")
@@ -95,29 +132,48 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         # otherwise spool the whole body to a temporary file first).
         if length and length.isdigit() and int(length) > core.config.max_upload_bytes + MULTIPART_SLACK:
             core.metrics.rejected.labels(code="UPLOAD_TOO_LARGE").inc()
-            raise invalid(f"upload of {length} bytes exceeds this server's limit of {core.config.max_upload_bytes} "
-                          "bytes", "UPLOAD_TOO_LARGE", "asset")
+            raise invalid(
+                f"upload of {length} bytes exceeds this server's limit of {core.config.max_upload_bytes} bytes",
+                "UPLOAD_TOO_LARGE",
+                "asset",
+            )
         try:
             return await _create(request, who, content_type, length, filename, root_file, spec, sha256)
         except ClientDisconnect:  # not a refusal: nobody is left to read the answer
-            return problem(400, "Bad request", "the client closed the connection before the upload ended",
-                           "CLIENT_DISCONNECTED")
+            return problem(
+                400, "Bad request", "the client closed the connection before the upload ended", "CLIENT_DISCONNECTED"
+            )
 
-    async def _create(request: Request, who: str, content_type: str, length: Optional[str], filename: str,
-                      root_file: str, spec: str, sha256: str) -> JSONResponse:
+    async def _create(
+        request: Request,
+        who: str,
+        content_type: str,
+        length: str | None,
+        filename: str,
+        root_file: str,
+        spec: str,
+        sha256: str,
+    ) -> JSONResponse:
         if content_type.startswith("multipart/form-data"):
             form = await request.form(max_files=1, max_fields=8)
             upload = form.get("file")
             if not isinstance(upload, UploadFile):
                 raise invalid("multipart upload needs a 'file' part", "MISSING_FILE", "file")
-            header = pb.UploadHeader(spec=_parse_spec(str(form.get("spec") or spec)),
-                                     filename=filename or upload.filename or "",
-                                     root_file=str(form.get("root_file") or root_file),
-                                     sha256=str(form.get("sha256") or sha256))
+            header = pb.UploadHeader(
+                spec=_parse_spec(str(form.get("spec") or spec)),
+                filename=filename or upload.filename or "",
+                root_file=str(form.get("root_file") or root_file),
+                sha256=str(form.get("sha256") or sha256),
+            )
             chunks = _read_upload(upload)
         else:
-            header = pb.UploadHeader(spec=_parse_spec(spec), filename=filename, root_file=root_file, sha256=sha256,
-                                     size=int(length) if length and length.isdigit() else 0)
+            header = pb.UploadHeader(
+                spec=_parse_spec(spec),
+                filename=filename,
+                root_file=root_file,
+                sha256=sha256,
+                size=int(length) if length and length.isdigit() else 0,
+            )
             chunks = request.stream()
         # The Idempotency-Key header (IETF httpapi draft) is the REST spelling of UploadHeader.request_id.
         header.request_id = request.headers.get("idempotency-key", "")
@@ -133,9 +189,12 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
     async def get_job(request: Request, job_id: str) -> dict:
         return to_json(core.get_job(tenant(request), job_id))
 
-    @app.get("/v1/jobs/{job_id}/events", summary="Job events as server-sent events",
-             description="Replays the job's events (after `after`, or the Last-Event-ID header) and streams new "
-                         "ones until the job ends. Each event's `id` is its sequence number.")
+    @app.get(
+        "/v1/jobs/{job_id}/events",
+        summary="Job events as server-sent events",
+        description="Replays the job's events (after `after`, or the Last-Event-ID header) and streams new "
+        "ones until the job ends. Each event's `id` is its sequence number.",
+    )
     async def events(request: Request, job_id: str, after: int = 0) -> StreamingResponse:
         who = tenant(request)
         last = request.headers.get("last-event-id")
@@ -148,8 +207,9 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
                 data = json.dumps(to_json(event), separators=(",", ":"))
                 yield f"id: {event.sequence}\nevent: {name}\ndata: {data}\n\n".encode()
 
-        return StreamingResponse(stream(), media_type="text/event-stream",
-                                 headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+        return StreamingResponse(
+            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+        )
 
     @app.post("/v1/jobs/{job_id}:cancel", summary="Cancel a queued or running job")
     async def cancel(request: Request, job_id: str) -> dict:
@@ -164,38 +224,52 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
     async def bundle(request: Request, job_id: str) -> Response:
         who = tenant(request)
         info = core.bundle_info(who, job_id)
-        headers = {"Accept-Ranges": "bytes", "ETag": f'"{info.sha256}"', "X-Nbvh-Sha256": info.sha256,
-                   "Content-Disposition": f'attachment; filename="{job_id}.nbvh"'}
+        headers = {
+            "Accept-Ranges": "bytes",
+            "ETag": f'"{info.sha256}"',
+            "X-Nbvh-Sha256": info.sha256,
+            "Content-Disposition": f'attachment; filename="{job_id}.nbvh"',
+        }
         span = _parse_range(request.headers.get("range"), info.size)
         if span is None:
             headers["Content-Length"] = str(info.size)
-            return StreamingResponse(core.read_bundle(who, job_id), media_type="application/x-nbvh",
-                                     headers=headers)
+            return StreamingResponse(core.read_bundle(who, job_id), media_type="application/x-nbvh", headers=headers)
         start, end = span
         headers["Content-Range"] = f"bytes {start}-{end - 1}/{info.size}"
         headers["Content-Length"] = str(end - start)
-        return StreamingResponse(core.read_bundle(who, job_id, start, end), status_code=206,
-                                 media_type="application/x-nbvh", headers=headers)
+        return StreamingResponse(
+            core.read_bundle(who, job_id, start, end), status_code=206, media_type="application/x-nbvh", headers=headers
+        )
 
-    @app.get("/v1/jobs/{job_id}/bundle:url", summary="A presigned URL to fetch the bundle from object storage",
-             description="With an S3 blob store: a time-limited URL that downloads the bundle straight from the "
-                         "store (no traffic through this server). Without one: 409 PRESIGN_UNAVAILABLE; use "
-                         "/bundle.")
+    @app.get(
+        "/v1/jobs/{job_id}/bundle:url",
+        summary="A presigned URL to fetch the bundle from object storage",
+        description="With an S3 blob store: a time-limited URL that downloads the bundle straight from the "
+        "store (no traffic through this server). Without one: 409 PRESIGN_UNAVAILABLE; use "
+        "/bundle.",
+    )
     async def bundle_url(request: Request, job_id: str) -> dict:
         who = tenant(request)
         info = core.bundle_info(who, job_id)
         url = await asyncio.to_thread(core.download_url, who, job_id)
         if url is None:
-            raise ServiceError("FAILED_PRECONDITION", "this server keeps bundles on local disk; download them from "
-                               f"/v1/jobs/{job_id}/bundle", "PRESIGN_UNAVAILABLE")
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                f"this server keeps bundles on local disk; download them from /v1/jobs/{job_id}/bundle",
+                "PRESIGN_UNAVAILABLE",
+            )
         return {"url": url, "expires_in": core.config.presign_expiry_s, "sha256": info.sha256, "size": info.size}
 
     @app.get("/v1/jobs/{job_id}/report", summary="Metrics of a finished job, with links to its images")
     async def report(request: Request, job_id: str) -> dict:
         stored = core.report(tenant(request), job_id, with_images=True)
-        return {"job_id": job_id, "metrics": json.loads(stored.metrics_json),
-                "images": [{"name": n, "media_type": t, "url": f"/v1/jobs/{job_id}/report/{n}"}
-                           for n, t, _ in stored.images]}
+        return {
+            "job_id": job_id,
+            "metrics": json.loads(stored.metrics_json),
+            "images": [
+                {"name": n, "media_type": t, "url": f"/v1/jobs/{job_id}/report/{n}"} for n, t, _ in stored.images
+            ],
+        }
 
     @app.get("/v1/jobs/{job_id}/report/{name}", summary="One image of a job's report")
     async def report_image(request: Request, job_id: str, name: str) -> Response:
@@ -225,7 +299,7 @@ async def _read_upload(upload: UploadFile) -> AsyncIterator[bytes]:
         yield data
 
 
-def _parse_range(header: Optional[str], size: int) -> Optional[tuple[int, int]]:
+def _parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     """One "bytes=a-b" / "bytes=a-" / "bytes=-n" range as [start, end); None for no (or an ignorable) header."""
     if not header:
         return None

@@ -6,10 +6,10 @@ machine in one place:
 
     QUEUED -> RUNNING -> SUCCEEDED | FAILED | CANCELLED;  RUNNING -> QUEUED (retry);  QUEUED -> CANCELLED
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -29,12 +29,15 @@ def _event(kind: pb.EventType, job: pb.Job, message: str = "") -> pb.JobEvent:
 
 def queued(job: pb.Job) -> pb.JobEvent:
     job.state, job.stage = pb.QUEUED, pb.STAGE_QUEUED
-    job.message = (f"queued: waiting for job {job.follows}, which compresses the same asset with the same spec"
-                   if job.follows else "queued")
+    job.message = (
+        f"queued: waiting for job {job.follows}, which compresses the same asset with the same spec"
+        if job.follows
+        else "queued"
+    )
     return _event(pb.EVENT_QUEUED, job, job.message)
 
 
-def follow(job: pb.Job, leader_id: str, message: str) -> Optional[pb.JobEvent]:
+def follow(job: pb.Job, leader_id: str, message: str) -> pb.JobEvent | None:
     """A follower whose job ended without a bundle: wait for ``leader_id`` instead, or ("") train itself."""
     if job.state != pb.QUEUED or job.done:
         return None
@@ -53,7 +56,7 @@ def started(job: pb.Job) -> pb.JobEvent:
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
-def stage(job: pb.Job, new: pb.Stage, message: str = "") -> Optional[pb.JobEvent]:
+def stage(job: pb.Job, new: pb.Stage, message: str = "") -> pb.JobEvent | None:
     """Enter stage ``new`` (``STAGE_UNSPECIFIED``: a step inside the current one). Stages only move forward within
     a run: with several server replicas applying a worker's events, a late one must not send the job back (a
     retry starts over from STAGE_QUEUED)."""
@@ -67,7 +70,7 @@ def stage(job: pb.Job, new: pb.Stage, message: str = "") -> Optional[pb.JobEvent
     return _event(pb.EVENT_STAGE, job, job.message)
 
 
-def progress(job: pb.Job, report: pb.TrainingProgress) -> Optional[pb.JobEvent]:
+def progress(job: pb.Job, report: pb.TrainingProgress) -> pb.JobEvent | None:
     if job.state != pb.RUNNING or job.stage > pb.STAGE_TRAINING:
         return None  # a late report (another replica applied "exporting" first) changes nothing
     if report.step < job.progress.step:
@@ -79,8 +82,9 @@ def progress(job: pb.Job, report: pb.TrainingProgress) -> Optional[pb.JobEvent]:
     return event
 
 
-def succeeded(job: pb.Job, bundle: pb.BundleInfo, cached: bool = False,
-              report_files: list[pb.ReportFile] | tuple = ()) -> pb.JobEvent:
+def succeeded(
+    job: pb.Job, bundle: pb.BundleInfo, cached: bool = False, report_files: list[pb.ReportFile] | tuple = ()
+) -> pb.JobEvent:
     job.state, job.stage, job.done = pb.SUCCEEDED, pb.STAGE_DONE, True
     job.bundle.CopyFrom(bundle)
     del job.report_files[:]
@@ -142,7 +146,7 @@ class RunRules:
     """The limit a run that was stopped for running too long went past (named in its TIMEOUT failure)."""
 
 
-def apply_run_event(job: pb.Job, event: wire.RunEvent, rules: RunRules) -> Optional[pb.JobEvent]:
+def apply_run_event(job: pb.Job, event: wire.RunEvent, rules: RunRules) -> pb.JobEvent | None:
     """What ``event`` (worker.proto) does to ``job``, for both dispatchers; None when it changes nothing.
 
     Only the job's current run counts: events of an earlier run (a retried job, a worker that was given up on)
@@ -161,8 +165,11 @@ def apply_run_event(job: pb.Job, event: wire.RunEvent, rules: RunRules) -> Optio
     if kind == "progress":
         return progress(job, event.progress)
     if kind == "done":
-        reports = [pb.ReportFile(name=f.name, media_type=media_type(f.name), sha256=f.sha256, size=f.size)
-                   for f in event.done.files if f.name != wire.BUNDLE_NAME]
+        reports = [
+            pb.ReportFile(name=f.name, media_type=media_type(f.name), sha256=f.sha256, size=f.size)
+            for f in event.done.files
+            if f.name != wire.BUNDLE_NAME
+        ]
         return succeeded(job, event.done.bundle, report_files=reports)
     if kind == "failed":
         return failed(job, event.failed.code or "JOB_FAILED", event.failed.message)
@@ -173,7 +180,7 @@ def apply_run_event(job: pb.Job, event: wire.RunEvent, rules: RunRules) -> Optio
     return None  # an event kind this server does not know (a newer worker): nothing to record
 
 
-def _stopped(job: pb.Job, stop: wire.RunStopped, rules: RunRules) -> Optional[pb.JobEvent]:
+def _stopped(job: pb.Job, stop: wire.RunStopped, rules: RunRules) -> pb.JobEvent | None:
     if stop.reason == wire.STOP_CANCEL:
         return cancelled(job, stop.message or "cancelled by the client")
     if stop.reason == wire.STOP_TIMEOUT:

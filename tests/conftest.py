@@ -1,15 +1,18 @@
 """Fixtures shared by the whole test tree."""
+
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 from nbvh.client.query.traversal import CutTree
 from tests.support.assets import write_test_glb
-from tests.support.backends import PostgresServer, minio_binary as find_minio, postgres_bindir, redis_server_binary
+from tests.support.backends import PostgresServer, postgres_bindir, redis_server_binary
+from tests.support.backends import minio_binary as find_minio
 from tests.support.processes import MissingBinary
 from tests.support.service import ONE_SLOT, ServerProcess, fast_config
 

@@ -1,4 +1,5 @@
 """The three command lines take the same global flags, before or after any subcommand name, at any depth."""
+
 import pytest
 
 from nbvh.client.cli import build_parser as nbvh_parser

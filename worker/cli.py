@@ -1,11 +1,12 @@
 """``nbvh-worker``: the engine's command line (compress an asset, write the sample asset, run the demo)."""
+
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -15,15 +16,15 @@ from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
 from nbvh.client.command_line import CommandLine
 from nbvh.client.spec_flags import add_knob_flags, knob_values
+from nbvh.worker import settings
 from nbvh.worker.assets import AssetError
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
-from nbvh.worker import settings
-from nbvh.worker.jobs.worker_settings import ENV_PREFIX as WORKER_ENV_PREFIX
-from nbvh.worker.jobs.worker_settings import WorkerSettings
-from nbvh.worker.settings import field_docs
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
 from nbvh.worker.jobs.spec import spec_to_config
+from nbvh.worker.jobs.worker_settings import ENV_PREFIX as WORKER_ENV_PREFIX
+from nbvh.worker.jobs.worker_settings import WorkerSettings
+from nbvh.worker.settings import field_docs
 
 console = Console(stderr=True)
 
@@ -37,8 +38,11 @@ def add_compress_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", dest="torch_device", help=train["device"])
     p.add_argument("--threads", type=int, help=train["threads"])
     p.add_argument("--json", type=Path, help="also write the summary as JSON to this file")
-    p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside "
-                                                   "(default: the entry file's folder)")
+    p.add_argument(
+        "--asset-root",
+        type=Path,
+        help="folder the asset's references must stay inside (default: the entry file's folder)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> CompressConfig:
@@ -49,10 +53,17 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
     return config
 
 
-def run_compress(asset: Path, out: Path, config: CompressConfig, quiet: bool = False,
-                 asset_root: Optional[Path] = None) -> CompressResult:
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-               TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+def run_compress(
+    asset: Path, out: Path, config: CompressConfig, quiet: bool = False, asset_root: Path | None = None
+) -> CompressResult:
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
     with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
         task = bar.add_task("import", total=config.train.steps, info="")
 
@@ -79,13 +90,23 @@ def print_summary(result: CompressResult) -> None:
     rows += [(f"time {k}", f"{v:.1f} s") for k, v in result.timings.items()]
     if result.quality is not None:
         q = result.quality
-        rows.append(("validation renders", f"FLIP {q.flip:.4f}, hit mismatch {q.hit_mismatch:.2%}, normal err "
-                                           f"{q.normal_error_deg:.1f} deg ({q.views} views {q.width}x{q.height}); "
-                                           f"stopped by {q.stopped_by}" + (f"; {q.budget}" if q.budget else "")))
+        rows.append(
+            (
+                "validation renders",
+                f"FLIP {q.flip:.4f}, hit mismatch {q.hit_mismatch:.2%}, normal err "
+                f"{q.normal_error_deg:.1f} deg ({q.views} views {q.width}x{q.height}); "
+                f"stopped by {q.stopped_by}" + (f"; {q.budget}" if q.budget else ""),
+            )
+        )
     for a in result.accuracy:
-        rows.append((f"held-out LoD {a.lod}", f"hit agreement {a.hit_agreement:.2%}, depth err "
-                     f"{a.depth_error_rel_diag:.4f} diag, normal err {a.normal_error_deg:.1f} deg, "
-                     f"albedo MAE {a.albedo_mae:.3f} ({a.rays} rays)"))
+        rows.append(
+            (
+                f"held-out LoD {a.lod}",
+                f"hit agreement {a.hit_agreement:.2%}, depth err "
+                f"{a.depth_error_rel_diag:.4f} diag, normal err {a.normal_error_deg:.1f} deg, "
+                f"albedo MAE {a.albedo_mae:.3f} ({a.rays} rays)",
+            )
+        )
     for w in result.import_report.warnings:
         rows.append(("import warning", w))
     for k, v in rows:
@@ -128,11 +149,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # Query the bundle as a renderer would: camera rays through the Python runtime, next to Embree's answer.
     scene = load_asset(asset).scene
     png = out / "sample_scene_preview.png"
-    pixels = render_comparison(NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png,
-                               up_axis=result.import_report.up_axis)
-    Console().print(f"camera rays: {pixels['pixel_hit_agreement']:.2%} of pixels agree with Embree on hit/miss, "
-                    f"mean shading error {pixels['pixel_mean_abs_error']:.4f}; "
-                    f"reference | neural | error written to {png}")
+    pixels = render_comparison(
+        NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png, up_axis=result.import_report.up_axis
+    )
+    Console().print(
+        f"camera rays: {pixels['pixel_hit_agreement']:.2%} of pixels agree with Embree on hit/miss, "
+        f"mean shading error {pixels['pixel_mean_abs_error']:.4f}; "
+        f"reference | neural | error written to {png}"
+    )
     return 0
 
 
@@ -140,9 +164,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """Renders and metrics of a bundle against its original (or of a hybrid scene against all-triangles)."""
     from nbvh.worker.fidelity.report import EvalConfig, evaluate_bundle, evaluate_scene
 
-    config = EvalConfig(views=args.views, width=args.width, height=args.height, framing=args.framing,
-                        fill=args.fill, cameras=args.cameras,
-                        baseline=not args.no_baseline, lod=args.lod)
+    config = EvalConfig(
+        views=args.views,
+        width=args.width,
+        height=args.height,
+        framing=args.framing,
+        fill=args.fill,
+        cameras=args.cameras,
+        baseline=not args.no_baseline,
+        lod=args.lod,
+    )
     log = (lambda m: None) if args.quiet else (lambda m: console.print(m))
     if args.scene:
         if args.bundle or args.asset:
@@ -165,8 +196,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for metric in ("flip", "hit_mismatch", "depth_error_rel_diag", "normal_error_deg", "albedo_psnr_db"):
             table.add_row(metric, *[f"{report['mean'][n][metric]:.4f}" for n in columns])
         sizes = report["sizes"]
-        table.add_row("runtime MB", f"{sizes['bundle_bytes'] / 1e6:.3f}",
-                      *([f"{report['decimation']['runtime_bytes'] / 1e6:.3f}"] if "decimation" in report else []))
+        table.add_row(
+            "runtime MB",
+            f"{sizes['bundle_bytes'] / 1e6:.3f}",
+            *([f"{report['decimation']['runtime_bytes'] / 1e6:.3f}"] if "decimation" in report else []),
+        )
         table.add_row("original MB / ratio", f"{sizes['original_bytes'] / 1e6:.3f} / {sizes['ratio']:.1f}x")
         table.add_row("Draco on disk MB", f"{sizes['draco_bytes'] / 1e6:.3f}")
     Console().print(table)
@@ -190,14 +224,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = CommandLine(prog="nbvh-worker", description="nbvh engine: compress assets into N-BVH bundles")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("compress",
-                       help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
+    p = sub.add_parser("compress", help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     add_compress_options(p)
     p.set_defaults(func=cmd_compress)
-    p = sub.add_parser("eval",
-                       help="render a bundle and its original from the same cameras and score it")
+    p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
     p.add_argument("asset", type=Path, nargs="?")
     p.add_argument("--scene", type=Path, help="hybrid scene JSON (bundles + triangle assets) instead")
@@ -233,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -4,18 +4,21 @@ from an environment variable and offered as a command-line flag. Used by the eng
 
 Standard library only: the server's command line imports it without the engine.
 """
+
 from __future__ import annotations
 
 import argparse
 import ast
 import dataclasses
 import inspect
+import itertools
 import os
 import textwrap
 import typing
-from functools import lru_cache
+from collections.abc import Collection
+from functools import cache
 from pathlib import Path
-from typing import Any, Collection, Optional, TypeVar
+from typing import Any, TypeVar
 
 T = TypeVar("T")
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
@@ -23,21 +26,25 @@ SCALARS = (bool, int, float, str, Path)
 """The field types that have an environment variable and a flag."""
 
 
-@lru_cache(maxsize=None)
+@cache
 def field_docs(cls: type) -> dict[str, str]:
     """{field name: the string literal that follows its declaration}, white space folded."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
-    for node, following in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant)
-                and isinstance(following.value.value, str)):
+    for node, following in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+            and isinstance(following.value.value, str)
+        ):
             docs[node.target.id] = " ".join(following.value.value.split())
     return docs
 
 
-@lru_cache(maxsize=None)
+@cache
 def scalar_fields(cls: type) -> dict[str, type]:
     """{field name: type} of the fields of ``cls`` whose type is one of :data:`SCALARS`, in declaration order."""
     hints = typing.get_type_hints(cls)
@@ -61,8 +68,9 @@ def env_name(prefix: str, field: str) -> str:
     return f"{prefix}{field.upper()}"
 
 
-def from_env(cls: type[T], prefix: str, overrides: Optional[dict[str, Any]] = None,
-             environ: Optional[typing.Mapping[str, str]] = None) -> T:
+def from_env(
+    cls: type[T], prefix: str, overrides: dict[str, Any] | None = None, environ: typing.Mapping[str, str] | None = None
+) -> T:
     """``cls``'s defaults, then every ``<prefix><FIELD>`` environment variable, then the ``overrides`` that are
     not None (a command line's given flags)."""
     environ = os.environ if environ is None else environ
@@ -75,8 +83,13 @@ def from_env(cls: type[T], prefix: str, overrides: Optional[dict[str, Any]] = No
     return cls(**values)
 
 
-def add_flags(parser: argparse.ArgumentParser, cls: type, prefix: str, names: Optional[Collection[str]] = None,
-              help_overrides: Optional[dict[str, str]] = None) -> None:
+def add_flags(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    prefix: str,
+    names: Collection[str] | None = None,
+    help_overrides: dict[str, str] | None = None,
+) -> None:
     """A ``--field-name`` flag for each scalar field of ``cls`` (or those in ``names``), stored under the field
     name with default None (so :func:`from_env` keeps the environment's value); bools get ``--no-...`` too. The
     help is the field's docstring and names the environment variable."""
@@ -84,8 +97,11 @@ def add_flags(parser: argparse.ArgumentParser, cls: type, prefix: str, names: Op
     for name in names if names is not None else fields:
         kind = fields[name]
         text = (help_overrides or {}).get(name, docs.get(name, ""))
-        options: dict[str, Any] = {"dest": name, "default": None,
-                                   "help": f"{text} (env {env_name(prefix, name)})".replace("%", "%%")}
+        options: dict[str, Any] = {
+            "dest": name,
+            "default": None,
+            "help": f"{text} (env {env_name(prefix, name)})".replace("%", "%%"),
+        }
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
         else:

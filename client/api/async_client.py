@@ -1,37 +1,47 @@
 """The asyncio client (grpc.aio), for tools that already run an event loop. Same methods as :class:`Client`."""
+
 from __future__ import annotations
 
 import asyncio
-import time
 import os
+import time
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from typing import AsyncIterator, Callable, Optional
 
 import grpc
 
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
 from nbvh.client.api.sync_client import SUBMIT_RETRIES, TERMINAL_EVENTS, channel_options, credentials_for
-from nbvh.client.digest import file_sha256
 from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
+from nbvh.client.digest import file_sha256
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 
 
 class AsyncClient:
-    def __init__(self, server: Optional[str] = None, token: Optional[str] = None, *, profile: Optional[str] = None,
-                 ca_file: Optional[str] = None):
+    def __init__(
+        self,
+        server: str | None = None,
+        token: str | None = None,
+        *,
+        profile: str | None = None,
+        ca_file: str | None = None,
+    ):
         self.settings = ClientSettings.resolve(server, token, profile, ca_file)
         creds = credentials_for(self.settings)
-        self._channel = grpc.aio.secure_channel(self.settings.target, creds, channel_options()) if creds else \
-            grpc.aio.insecure_channel(self.settings.target, channel_options())
+        self._channel = (
+            grpc.aio.secure_channel(self.settings.target, creds, channel_options())
+            if creds
+            else grpc.aio.insecure_channel(self.settings.target, channel_options())
+        )
         self._stub = pb_grpc.CompressionServiceStub(self._channel)
         self._metadata = (("authorization", f"Bearer {self.settings.token}"),) if self.settings.token else ()
 
     async def close(self) -> None:
         await self._channel.close()
 
-    async def __aenter__(self) -> "AsyncClient":
+    async def __aenter__(self) -> AsyncClient:
         return self
 
     async def __aexit__(self, *_exc) -> None:
@@ -43,22 +53,30 @@ class AsyncClient:
         except grpc.RpcError as exc:
             raise from_rpc_error(exc) from None
 
-    async def submit(self, asset: str | os.PathLike, spec: Optional[pb.JobSpec] = None, *, root_file: str = "",
-                     on_upload: Optional[UploadProgress] = None, request_id: Optional[str] = None,
-                     retries: int = SUBMIT_RETRIES, **spec_fields) -> pb.Job:
+    async def submit(
+        self,
+        asset: str | os.PathLike,
+        spec: pb.JobSpec | None = None,
+        *,
+        root_file: str = "",
+        on_upload: UploadProgress | None = None,
+        request_id: str | None = None,
+        retries: int = SUBMIT_RETRIES,
+        **spec_fields,
+    ) -> pb.Job:
         """As :meth:`Client.submit` (retried on UNAVAILABLE with the same request id)."""
         full_spec = make_spec(spec, **spec_fields)
         request_id = request_id or new_request_id()
         with prepare_upload(asset, root_file) as upload:
             for attempt in range(retries + 1):
                 try:
-                    return await self._stub.CreateJob(request_stream(upload, full_spec, on_upload,
-                                                                     request_id=request_id),
-                                                      metadata=self._metadata)
+                    return await self._stub.CreateJob(
+                        request_stream(upload, full_spec, on_upload, request_id=request_id), metadata=self._metadata
+                    )
                 except grpc.RpcError as exc:
                     if exc.code() != grpc.StatusCode.UNAVAILABLE or attempt == retries:
                         raise from_rpc_error(exc) from None
-                await asyncio.sleep(min(5.0, 0.5 * 2 ** attempt))
+                await asyncio.sleep(min(5.0, 0.5 * 2**attempt))
         raise AssertionError("unreachable")
 
     async def get(self, job_id: str) -> pb.Job:
@@ -67,24 +85,27 @@ class AsyncClient:
     async def list(self, filter: str = "", page_size: int = 50) -> AsyncIterator[pb.Job]:
         token = ""
         while True:
-            page = await self._call(self._stub.ListJobs, pb.ListJobsRequest(page_size=page_size, page_token=token,
-                                                                            filter=filter))
+            page = await self._call(
+                self._stub.ListJobs, pb.ListJobsRequest(page_size=page_size, page_token=token, filter=filter)
+            )
             for job in page.jobs:
                 yield job
             token = page.next_page_token
             if not token:
                 return
 
-    async def watch(self, job_id: str, after_sequence: int = 0,
-                    timeout_s: Optional[float] = None) -> AsyncIterator[pb.JobEvent]:
+    async def watch(
+        self, job_id: str, after_sequence: int = 0, timeout_s: float | None = None
+    ) -> AsyncIterator[pb.JobEvent]:
         """As :meth:`Client.watch`."""
         last, retries = after_sequence, 0
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             try:
                 remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
-                async for event in self._stub.WatchJob(pb.WatchJobRequest(id=job_id, after_sequence=last),
-                                                       metadata=self._metadata, timeout=remaining):
+                async for event in self._stub.WatchJob(
+                    pb.WatchJobRequest(id=job_id, after_sequence=last), metadata=self._metadata, timeout=remaining
+                ):
                     last, retries = event.sequence, 0
                     yield event
                     if event.type in TERMINAL_EVENTS:
@@ -96,8 +117,9 @@ class AsyncClient:
                 retries += 1
                 await asyncio.sleep(min(2.0, 0.2 * retries))
 
-    async def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None,
-                   timeout_s: Optional[float] = None) -> pb.Job:
+    async def wait(
+        self, job_id: str, on_event: Callable[[pb.JobEvent], None] | None = None, timeout_s: float | None = None
+    ) -> pb.Job:
         """As :meth:`Client.wait`."""
         async for event in self.watch(job_id, timeout_s=timeout_s):
             if on_event:
@@ -123,8 +145,9 @@ class AsyncClient:
         expected = ""
         try:
             with open(part, "ab") as f:
-                async for chunk in self._stub.DownloadBundle(pb.DownloadBundleRequest(id=job_id, offset=offset),
-                                                             metadata=self._metadata):
+                async for chunk in self._stub.DownloadBundle(
+                    pb.DownloadBundleRequest(id=job_id, offset=offset), metadata=self._metadata
+                ):
                     if chunk.offset != offset:
                         raise ApiError("DATA_LOSS", f"chunk at offset {chunk.offset}, expected {offset}")
                     f.write(chunk.data)
@@ -139,7 +162,8 @@ class AsyncClient:
         expected = expected or (await self.get(job_id)).bundle.sha256
         if file_sha256(part) != expected:
             part.unlink(missing_ok=True)
-            raise ApiError("DATA_LOSS", "downloaded bundle does not match its sha256; the partial file was removed, "
-                                        "download again")
+            raise ApiError(
+                "DATA_LOSS", "downloaded bundle does not match its sha256; the partial file was removed, download again"
+            )
         os.replace(part, out)
         return out

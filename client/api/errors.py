@@ -1,4 +1,5 @@
 """Errors from the service, with the details the server attaches (reason code, offending fields)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -19,8 +20,9 @@ class ApiError(Exception):
 
     def __str__(self) -> str:
         where = "; ".join(f"{f}: {d}" for f, d in self.field_violations if d != self.message)
-        return f"{self.status}{f' ({self.reason})' if self.reason else ''}: {self.message}" + \
-            (f" [{where}]" if where else "")
+        return f"{self.status}{f' ({self.reason})' if self.reason else ''}: {self.message}" + (
+            f" [{where}]" if where else ""
+        )
 
 
 def from_rpc_error(exc: grpc.RpcError) -> ApiError:

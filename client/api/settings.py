@@ -10,13 +10,13 @@
     server = "grpcs://nbvh.staging.example:443"
     token_file = "~/.secrets/nbvh-staging"
 """
+
 from __future__ import annotations
 
 import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,7 +39,7 @@ class ClientSettings:
     def target(self) -> str:
         for scheme in ("grpcs://", "grpc://"):
             if self.server.startswith(scheme):
-                return self.server[len(scheme):].rstrip("/")
+                return self.server[len(scheme) :].rstrip("/")
         return self.server
 
     @property
@@ -47,14 +47,17 @@ class ClientSettings:
         return self.server.startswith("grpcs://") or bool(self.ca_file)
 
     @classmethod
-    def resolve(cls, server: Optional[str] = None, token: Optional[str] = None, profile: Optional[str] = None,
-                ca_file: Optional[str] = None) -> "ClientSettings":
+    def resolve(
+        cls, server: str | None = None, token: str | None = None, profile: str | None = None, ca_file: str | None = None
+    ) -> ClientSettings:
         file_values = _profile(profile or os.environ.get("NBVH_PROFILE") or "default")
         token_file = file_values.get("token_file")
         file_token = Path(token_file).expanduser().read_text().strip() if token_file else file_values.get("token", "")
-        return cls(server=server or os.environ.get("NBVH_SERVER") or file_values.get("server") or DEFAULT_SERVER,
-                   token=token or os.environ.get("NBVH_TOKEN") or file_token or "",
-                   ca_file=ca_file or os.environ.get("NBVH_CA_FILE") or file_values.get("ca_file", ""))
+        return cls(
+            server=server or os.environ.get("NBVH_SERVER") or file_values.get("server") or DEFAULT_SERVER,
+            token=token or os.environ.get("NBVH_TOKEN") or file_token or "",
+            ca_file=ca_file or os.environ.get("NBVH_CA_FILE") or file_values.get("ca_file", ""),
+        )
 
 
 def config_path() -> Path:

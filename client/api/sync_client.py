@@ -1,17 +1,18 @@
 """The blocking client, for DCC tool scripts and the CLI."""
+
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator, Optional
 
 import grpc
 
 from nbvh.client.api.errors import ApiError, from_rpc_error
 from nbvh.client.api.settings import ClientSettings
-from nbvh.client.digest import file_sha256
 from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
+from nbvh.client.digest import file_sha256
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 
@@ -26,7 +27,7 @@ def channel_options() -> list[tuple[str, int]]:
     return [("grpc.max_receive_message_length", MAX_MESSAGE), ("grpc.max_send_message_length", MAX_MESSAGE)]
 
 
-def credentials_for(settings: ClientSettings) -> Optional[grpc.ChannelCredentials]:
+def credentials_for(settings: ClientSettings) -> grpc.ChannelCredentials | None:
     if not settings.tls:
         return None
     roots = Path(settings.ca_file).read_bytes() if settings.ca_file else None
@@ -37,12 +38,22 @@ class Client:
     """All calls raise :class:`ApiError` (with the server's reason code and offending fields) on failure.
     Arguments left out come from ``NBVH_SERVER`` / ``NBVH_TOKEN`` and the config file (ClientSettings)."""
 
-    def __init__(self, server: Optional[str] = None, token: Optional[str] = None, *, profile: Optional[str] = None,
-                 ca_file: Optional[str] = None, timeout_s: Optional[float] = None):
+    def __init__(
+        self,
+        server: str | None = None,
+        token: str | None = None,
+        *,
+        profile: str | None = None,
+        ca_file: str | None = None,
+        timeout_s: float | None = None,
+    ):
         self.settings = ClientSettings.resolve(server, token, profile, ca_file)
         creds = credentials_for(self.settings)
-        self._channel = grpc.secure_channel(self.settings.target, creds, channel_options()) if creds else \
-            grpc.insecure_channel(self.settings.target, channel_options())
+        self._channel = (
+            grpc.secure_channel(self.settings.target, creds, channel_options())
+            if creds
+            else grpc.insecure_channel(self.settings.target, channel_options())
+        )
         self._stub = pb_grpc.CompressionServiceStub(self._channel)
         self._metadata = (("authorization", f"Bearer {self.settings.token}"),) if self.settings.token else ()
         self.timeout_s = timeout_s
@@ -50,22 +61,30 @@ class Client:
     def close(self) -> None:
         self._channel.close()
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *_exc) -> None:
         self.close()
 
-    def _call(self, method, request, timeout: Optional[float] = None):
+    def _call(self, method, request, timeout: float | None = None):
         try:
             return method(request, metadata=self._metadata, timeout=timeout or self.timeout_s)
         except grpc.RpcError as exc:
             raise from_rpc_error(exc) from None
 
     # -- jobs ------------------------------------------------------------------------------------------------------
-    def submit(self, asset: str | os.PathLike, spec: Optional[pb.JobSpec] = None, *, root_file: str = "",
-               on_upload: Optional[UploadProgress] = None, request_id: Optional[str] = None,
-               retries: int = SUBMIT_RETRIES, **spec_fields) -> pb.Job:
+    def submit(
+        self,
+        asset: str | os.PathLike,
+        spec: pb.JobSpec | None = None,
+        *,
+        root_file: str = "",
+        on_upload: UploadProgress | None = None,
+        request_id: str | None = None,
+        retries: int = SUBMIT_RETRIES,
+        **spec_fields,
+    ) -> pb.Job:
         """Upload ``asset`` (a file, or a folder with ``root_file`` naming the asset in it) and create a job.
         ``spec_fields``: the JobSpec knobs by field name, ``name`` and ``labels`` (see :func:`make_spec`).
 
@@ -77,23 +96,25 @@ class Client:
         with prepare_upload(asset, root_file) as upload:
             for attempt in range(retries + 1):
                 try:
-                    return self._call(self._stub.CreateJob,
-                                      request_stream(upload, full_spec, on_upload, request_id=request_id))
+                    return self._call(
+                        self._stub.CreateJob, request_stream(upload, full_spec, on_upload, request_id=request_id)
+                    )
                 except ApiError as exc:
                     if exc.status != "UNAVAILABLE" or attempt == retries:
                         raise
-                    time.sleep(min(5.0, 0.5 * 2 ** attempt))
+                    time.sleep(min(5.0, 0.5 * 2**attempt))
         raise AssertionError("unreachable")
 
     def get(self, job_id: str) -> pb.Job:
         return self._call(self._stub.GetJob, pb.GetJobRequest(id=job_id))
 
-    def list(self, filter: str = "", page_size: int = 50, limit: Optional[int] = None) -> Iterator[pb.Job]:
+    def list(self, filter: str = "", page_size: int = 50, limit: int | None = None) -> Iterator[pb.Job]:
         """Every job matching ``filter`` ("state=RUNNING label.shot=sq010"), newest first, page by page."""
         token, seen = "", 0
         while True:
-            page = self._call(self._stub.ListJobs, pb.ListJobsRequest(page_size=page_size, page_token=token,
-                                                                      filter=filter))
+            page = self._call(
+                self._stub.ListJobs, pb.ListJobsRequest(page_size=page_size, page_token=token, filter=filter)
+            )
             for job in page.jobs:
                 yield job
                 seen += 1
@@ -103,7 +124,7 @@ class Client:
             if not token:
                 return
 
-    def watch(self, job_id: str, after_sequence: int = 0, timeout_s: Optional[float] = None) -> Iterator[pb.JobEvent]:
+    def watch(self, job_id: str, after_sequence: int = 0, timeout_s: float | None = None) -> Iterator[pb.JobEvent]:
         """Events of the job (after ``after_sequence``) until it ends. Reconnects when the stream breaks, resuming
         after the last event received, so a server restart or a dropped connection loses no event. With
         ``timeout_s``, gives up after that many seconds in all with ``ApiError`` status DEADLINE_EXCEEDED."""
@@ -113,8 +134,9 @@ class Client:
         while True:
             try:
                 remaining = None if deadline is None else max(0.001, deadline - time.monotonic())
-                stream = self._stub.WatchJob(pb.WatchJobRequest(id=job_id, after_sequence=last),
-                                             metadata=self._metadata, timeout=remaining)
+                stream = self._stub.WatchJob(
+                    pb.WatchJobRequest(id=job_id, after_sequence=last), metadata=self._metadata, timeout=remaining
+                )
                 for event in stream:
                     last, retries = event.sequence, 0
                     yield event
@@ -127,8 +149,9 @@ class Client:
                 retries += 1
                 time.sleep(min(2.0, 0.2 * retries))
 
-    def wait(self, job_id: str, on_event: Optional[Callable[[pb.JobEvent], None]] = None,
-             timeout_s: Optional[float] = None) -> pb.Job:
+    def wait(
+        self, job_id: str, on_event: Callable[[pb.JobEvent], None] | None = None, timeout_s: float | None = None
+    ) -> pb.Job:
         """Block until the job ends (or ``timeout_s`` passes: ``ApiError`` DEADLINE_EXCEEDED); returns the final
         job."""
         for event in self.watch(job_id, timeout_s=timeout_s):
@@ -145,8 +168,9 @@ class Client:
     def report(self, job_id: str) -> pb.Report:
         return self._call(self._stub.GetReport, pb.GetReportRequest(id=job_id))
 
-    def download(self, job_id: str, out: str | os.PathLike, on_progress: Optional[DownloadProgress] = None,
-                 resume: bool = True) -> Path:
+    def download(
+        self, job_id: str, out: str | os.PathLike, on_progress: DownloadProgress | None = None, resume: bool = True
+    ) -> Path:
         """Write the bundle to ``out``. Bytes go to ``out.part`` first; an interrupted download resumes from it,
         and the whole file's sha256 is checked before ``out`` appears."""
         out = Path(out)
@@ -158,8 +182,9 @@ class Client:
         total = 0
         try:
             with open(part, "ab") as f:
-                for chunk in self._stub.DownloadBundle(pb.DownloadBundleRequest(id=job_id, offset=offset),
-                                                       metadata=self._metadata):
+                for chunk in self._stub.DownloadBundle(
+                    pb.DownloadBundleRequest(id=job_id, offset=offset), metadata=self._metadata
+                ):
                     if chunk.offset != offset:
                         raise ApiError("DATA_LOSS", f"chunk at offset {chunk.offset}, expected {offset}")
                     f.write(chunk.data)
@@ -180,8 +205,9 @@ class Client:
         digest = file_sha256(part)
         if digest != expected:
             part.unlink(missing_ok=True)
-            raise ApiError("DATA_LOSS", f"downloaded bundle sha256 {digest} != {expected}; the partial file was "
-                                        "removed, download again")
+            raise ApiError(
+                "DATA_LOSS",
+                f"downloaded bundle sha256 {digest} != {expected}; the partial file was removed, download again",
+            )
         os.replace(part, out)
         return out
-

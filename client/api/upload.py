@@ -1,15 +1,17 @@
 """What both clients send: the JobSpec from keyword arguments, and the asset (a file, or a folder zipped on the
 fly) as an UploadHeader followed by chunks."""
+
 from __future__ import annotations
 
 import os
 import tempfile
 import uuid
 import zipfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any
 
 from nbvh.client.digest import file_sha256
 from nbvh.proto.job_spec import set_fields
@@ -19,8 +21,10 @@ CHUNK_BYTES = 1 << 20
 UploadProgress = Callable[[int, int], None]
 """Called with (bytes sent, total bytes)."""
 
-def make_spec(spec: Optional[pb.JobSpec] = None, *, name: str = "", labels: Optional[dict[str, str]] = None,
-              **knobs: Any) -> pb.JobSpec:
+
+def make_spec(
+    spec: pb.JobSpec | None = None, *, name: str = "", labels: dict[str, str] | None = None, **knobs: Any
+) -> pb.JobSpec:
     """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
     target_flip, lods, nodes, table_log2, steps, seed, device, batch_size, lr_decay_start, grid_precision,
     mlp_precision, point_normals: see service.proto). Enum knobs take their words ("gpu", "int8"); None, and zero
@@ -71,10 +75,23 @@ def new_request_id() -> str:
     return uuid.uuid4().hex
 
 
-def request_stream(upload: PreparedUpload, spec: pb.JobSpec, on_progress: Optional[UploadProgress] = None,
-                   chunk_bytes: int = CHUNK_BYTES, request_id: str = "") -> Iterator[pb.CreateJobRequest]:
-    yield pb.CreateJobRequest(header=pb.UploadHeader(spec=spec, filename=upload.filename, root_file=upload.root_file,
-                                                     size=upload.size, sha256=upload.sha256, request_id=request_id))
+def request_stream(
+    upload: PreparedUpload,
+    spec: pb.JobSpec,
+    on_progress: UploadProgress | None = None,
+    chunk_bytes: int = CHUNK_BYTES,
+    request_id: str = "",
+) -> Iterator[pb.CreateJobRequest]:
+    yield pb.CreateJobRequest(
+        header=pb.UploadHeader(
+            spec=spec,
+            filename=upload.filename,
+            root_file=upload.root_file,
+            size=upload.size,
+            sha256=upload.sha256,
+            request_id=request_id,
+        )
+    )
     sent = 0
     with open(upload.path, "rb") as f:
         while block := f.read(chunk_bytes):

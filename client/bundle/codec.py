@@ -1,13 +1,14 @@
 """Write and read .nbvh bundles (layout: docs/bundle-format.md)."""
+
 from __future__ import annotations
 
+import itertools
 import json
 import mmap
 import os
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from google.protobuf import json_format
@@ -34,7 +35,7 @@ class Bundle:
     """The WGHT section as raw bytes (uint8)."""
     onnx: bytes
     """The ONNX graph; its initializers are external and point into WGHT (see :meth:`tensor`)."""
-    path: Optional[Path] = None
+    path: Path | None = None
     file_size: int = 0
     sections: dict[str, int] = field(default_factory=dict)
     """Byte size of every section, by tag."""
@@ -43,7 +44,7 @@ class Bundle:
         """Matrix ``index`` of the tensor table as stored (0 = hash grid table, then the MLP layers, then the
         scales of int8 ones), a view into WGHT."""
         t = self.model.tensors[index]
-        return self.weights[t.offset:t.offset + t.nbytes].view(fmt.DTYPES[t.dtype]).reshape(t.rows, t.cols)
+        return self.weights[t.offset : t.offset + t.nbytes].view(fmt.DTYPES[t.dtype]).reshape(t.rows, t.cols)
 
     def dequantized(self, index: int) -> np.ndarray:
         """Network tensor ``index`` (0 = grid table, 1.. layers) as float32 values, scales applied."""
@@ -67,12 +68,17 @@ class Bundle:
 
 
 def manifest_to_json(manifest: BundleManifest) -> bytes:
-    return json_format.MessageToJson(manifest, preserving_proto_field_name=True, indent=1,
-                                     sort_keys=True).encode()
+    return json_format.MessageToJson(manifest, preserving_proto_field_name=True, indent=1, sort_keys=True).encode()
 
 
-def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: ModelHeader, nodes: np.ndarray,
-                 tensors: list[np.ndarray], onnx_bytes: bytes) -> int:
+def write_bundle(
+    path: str | os.PathLike,
+    manifest: BundleManifest,
+    model: ModelHeader,
+    nodes: np.ndarray,
+    tensors: list[np.ndarray],
+    onnx_bytes: bytes,
+) -> int:
     """Write a bundle atomically (temporary file, fsync, rename). Returns the file size.
 
     ``tensors`` are the matrices in the order, layout and dtype of ``model.tensors`` (fp16 tensors are cast;
@@ -90,7 +96,7 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
         array = np.ascontiguousarray(array, dtype=dtype)
         if array.shape != (entry.rows, entry.cols):
             raise ValueError(f"tensor shape {array.shape} != header {(entry.rows, entry.cols)}")
-        weights[entry.offset:entry.offset + entry.nbytes] = array.tobytes()
+        weights[entry.offset : entry.offset + entry.nbytes] = array.tobytes()
     stored = BundleManifest()
     stored.CopyFrom(manifest)  # the caller's message stays as it was
     manifest = stored
@@ -113,14 +119,25 @@ def write_bundle(path: str | os.PathLike, manifest: BundleManifest, model: Model
         layout.append((offset, data))
         offset = fmt.align(offset + len(data))
     file_size = offset
-    header = bytearray(fmt.HEADER.pack(fmt.MAGIC, fmt.FORMAT_MAJOR, minor, fmt.HEADER.size, file_size,
-                                       len(sections), table_offset, fmt.SECTION_ENTRY.size, 0))
+    header = bytearray(
+        fmt.HEADER.pack(
+            fmt.MAGIC,
+            fmt.FORMAT_MAJOR,
+            minor,
+            fmt.HEADER.size,
+            file_size,
+            len(sections),
+            table_offset,
+            fmt.SECTION_ENTRY.size,
+            0,
+        )
+    )
     header[36:40] = zlib.crc32(bytes(header)).to_bytes(4, "little")
     blob = bytearray(file_size)
     blob[:64] = header
-    blob[table_offset:table_offset + len(entries) * fmt.SECTION_ENTRY.size] = b"".join(entries)
+    blob[table_offset : table_offset + len(entries) * fmt.SECTION_ENTRY.size] = b"".join(entries)
     for off, data in layout:
-        blob[off:off + len(data)] = data
+        blob[off : off + len(data)] = data
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
@@ -141,8 +158,11 @@ def _parse_sections(buf: memoryview, max_bytes: int) -> dict[bytes, tuple[int, i
     if magic != fmt.MAGIC:
         raise BundleError("not_a_bundle", f"bad magic {bytes(magic)!r}: not an .nbvh bundle")
     if major > fmt.FORMAT_MAJOR:
-        raise BundleError("future_version", f"bundle format {major}.{minor} is newer than this reader "
-                                            f"({fmt.FORMAT_MAJOR}.{fmt.FORMAT_MINOR}); upgrade nbvh")
+        raise BundleError(
+            "future_version",
+            f"bundle format {major}.{minor} is newer than this reader "
+            f"({fmt.FORMAT_MAJOR}.{fmt.FORMAT_MINOR}); upgrade nbvh",
+        )
     if major < 1:
         raise BundleError("unsupported", f"bundle format {major}.{minor} is not supported")
     header = bytearray(buf[:64])
@@ -167,12 +187,12 @@ def _parse_sections(buf: memoryview, max_bytes: int) -> dict[bytes, tuple[int, i
             raise BundleError("corrupt", f"section {name} appears twice")
         if off % fmt.ALIGNMENT or off < table_offset + count * entry_size or off + length > size:
             raise BundleError("corrupt", f"section {name} [{off}, +{length}) is misaligned or outside the file")
-        if zlib.crc32(buf[off:off + length]) != s_crc:
+        if zlib.crc32(buf[off : off + length]) != s_crc:
             raise BundleError("corrupt", f"section {name} checksum mismatch")
         sections[bytes(tag)] = (off, length)
         spans.append((off, off + length, name))
     spans.sort()
-    for (a0, a1, an), (b0, _b1, bn) in zip(spans, spans[1:]):
+    for (_a0, a1, an), (b0, _b1, bn) in itertools.pairwise(spans):
         if b0 < a1:
             raise BundleError("corrupt", f"sections {an} and {bn} overlap")
     for tag in fmt.REQUIRED_SECTIONS:
@@ -202,10 +222,9 @@ def _validate_nodes(nodes: np.ndarray, model: ModelHeader) -> None:
 def _validate_scales(model: ModelHeader, weights: np.ndarray) -> None:
     for index in range(model.network_tensor_count, len(model.tensors)):
         t = model.tensors[index]
-        scale = weights[t.offset:t.offset + t.nbytes].view(fmt.DTYPES[t.dtype])
+        scale = weights[t.offset : t.offset + t.nbytes].view(fmt.DTYPES[t.dtype])
         if not (np.isfinite(scale).all() and (scale > 0).all()):
-            raise BundleError("corrupt", f"MODL: scale tensor {index} holds a value that is not finite and "
-                                         "positive")
+            raise BundleError("corrupt", f"MODL: scale tensor {index} holds a value that is not finite and positive")
 
 
 def read_bundle(path: str | os.PathLike, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Bundle:
@@ -233,7 +252,7 @@ def decode_bundle(buf: memoryview | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES
 
     def section(tag: bytes) -> memoryview:
         off, length = sections[tag]
-        return buf[off:off + length]
+        return buf[off : off + length]
 
     weights = np.frombuffer(section(fmt.TAG_WEIGHTS), dtype=np.uint8)
     model = ModelHeader.unpack(bytes(section(fmt.TAG_MODEL)), len(weights))
@@ -252,5 +271,12 @@ def decode_bundle(buf: memoryview | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES
     except (json_format.ParseError, UnicodeDecodeError, ValueError) as exc:
         raise BundleError("corrupt", f"MANI: manifest is not valid nbvh.v1 JSON: {exc}") from exc
     manifest.bundle_bytes = len(buf)
-    return Bundle(manifest, model, nodes, weights, bytes(section(fmt.TAG_ONNX)), file_size=len(buf),
-                  sections={tag.decode(): length for tag, (_, length) in sections.items()})
+    return Bundle(
+        manifest,
+        model,
+        nodes,
+        weights,
+        bytes(section(fmt.TAG_ONNX)),
+        file_size=len(buf),
+        sections={tag.decode(): length for tag, (_, length) in sections.items()},
+    )

@@ -3,6 +3,7 @@
 All integers and floats are little-endian. Sections start on 64-byte boundaries so each can be memory-mapped
 and handed to SIMD code without copying.
 """
+
 from __future__ import annotations
 
 import struct
@@ -78,8 +79,9 @@ DTYPES: dict[int, np.dtype] = {DTYPE_FP16: np.dtype("<f2"), DTYPE_INT8: np.dtype
 DTYPE_NAMES = {DTYPE_FP16: "fp16", DTYPE_INT8: "int8", DTYPE_FP32: "fp32"}
 INT8_MAX = 127
 
-NODE_DTYPE = np.dtype([("bmin", "<f4", 3), ("bmax", "<f4", 3), ("child", "<u4"), ("lod", "u1"),
-                       ("flags", "u1"), ("reserved", "<u2")])
+NODE_DTYPE = np.dtype(
+    [("bmin", "<f4", 3), ("bmax", "<f4", 3), ("child", "<u4"), ("lod", "u1"), ("flags", "u1"), ("reserved", "<u2")]
+)
 """One cut-BVH node, 32 bytes. ``child`` is the index of the first of two consecutive children (0: none, since
 the root is never a child). ``lod`` is the coarsest level of detail the node belongs to; an inner node is a leaf
 at LoD L when its children's lod > L."""
@@ -110,9 +112,9 @@ def grid_levels(levels: int, log2_table_size: int, base_resolution: int, per_lev
     out: list[GridLevel] = []
     offset = 0
     for level in range(levels):
-        res = max(2, int(np.floor(base_resolution * per_level_scale ** level + 1e-9)))
-        dense = res ** 3 <= table
-        entries = res ** 3 if dense else table
+        res = max(2, int(np.floor(base_resolution * per_level_scale**level + 1e-9)))
+        dense = res**3 <= table
+        entries = res**3 if dense else table
         out.append(GridLevel(res, entries, offset, dense))
         offset += entries
     return out

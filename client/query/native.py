@@ -2,6 +2,7 @@
 
 The shared library is looked up in $NBVH_RUNTIME_LIB (a file), then the repository's build folder
 (`scripts/build_runtime.sh` writes build/runtime/libnbvh_runtime.so), then the system's library path."""
+
 from __future__ import annotations
 
 import ctypes
@@ -9,14 +10,20 @@ import ctypes.util
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from nbvh.client.bundle import BundleError
 
-_STATUS_CODES = {1: "not_a_bundle", 2: "future_version", 3: "unsupported", 4: "corrupt", 5: "truncated",
-                 6: "too_large", 7: "unreadable"}
+_STATUS_CODES = {
+    1: "not_a_bundle",
+    2: "future_version",
+    3: "unsupported",
+    4: "corrupt",
+    5: "truncated",
+    6: "too_large",
+    7: "unreadable",
+}
 
 
 class _OpenOptions(ctypes.Structure):
@@ -24,8 +31,12 @@ class _OpenOptions(ctypes.Structure):
 
 
 class _Hit(ctypes.Structure):
-    _fields_ = [("t", ctypes.c_float), ("normal", ctypes.c_float * 3), ("albedo", ctypes.c_float * 3),
-                ("hit", ctypes.c_uint32)]
+    _fields_ = [
+        ("t", ctypes.c_float),
+        ("normal", ctypes.c_float * 3),
+        ("albedo", ctypes.c_float * 3),
+        ("hit", ctypes.c_uint32),
+    ]
 
 
 HIT_DTYPE = np.dtype([("t", "<f4"), ("normal", "<f4", 3), ("albedo", "<f4", 3), ("hit", "<u4")])
@@ -45,7 +56,7 @@ def _candidates() -> list[str]:
 
 
 @lru_cache(maxsize=1)
-def load_library() -> Optional[ctypes.CDLL]:
+def load_library() -> ctypes.CDLL | None:
     """The runtime library, or None when it is not built."""
     for candidate in _candidates():
         if candidate and (os.path.isabs(candidate) is False or os.path.exists(candidate)):
@@ -65,11 +76,27 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.nbvh_close.argtypes = [ctypes.c_void_p]
     lib.nbvh_close.restype = None
     lib.nbvh_last_error_message.restype = ctypes.c_char_p
-    lib.nbvh_closest_hit.argtypes = [ctypes.c_void_p, f32p, f32p, f32p, f32p, ctypes.POINTER(ctypes.c_int32),
-                                     ctypes.c_size_t, ctypes.c_void_p]
+    lib.nbvh_closest_hit.argtypes = [
+        ctypes.c_void_p,
+        f32p,
+        f32p,
+        f32p,
+        f32p,
+        ctypes.POINTER(ctypes.c_int32),
+        ctypes.c_size_t,
+        ctypes.c_void_p,
+    ]
     lib.nbvh_closest_hit.restype = ctypes.c_int
-    lib.nbvh_occluded.argtypes = [ctypes.c_void_p, f32p, f32p, f32p, f32p, ctypes.POINTER(ctypes.c_int32),
-                                  ctypes.c_size_t, ctypes.POINTER(ctypes.c_uint8)]
+    lib.nbvh_occluded.argtypes = [
+        ctypes.c_void_p,
+        f32p,
+        f32p,
+        f32p,
+        f32p,
+        ctypes.POINTER(ctypes.c_int32),
+        ctypes.c_size_t,
+        ctypes.POINTER(ctypes.c_uint8),
+    ]
     lib.nbvh_occluded.restype = ctypes.c_int
     lib.nbvh_segment_query.argtypes = [ctypes.c_void_p, f32p, f32p, ctypes.c_size_t, f32p, f32p, f32p, f32p]
     lib.nbvh_segment_query.restype = ctypes.c_int
@@ -83,7 +110,7 @@ def _f32(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def _ptr(a: Optional[np.ndarray], ctype=ctypes.c_float):
+def _ptr(a: np.ndarray | None, ctype=ctypes.c_float):
     return None if a is None else a.ctypes.data_as(ctypes.POINTER(ctype))
 
 
@@ -101,7 +128,7 @@ class NativeBundle:
         if status != 0:
             message = (lib.nbvh_last_error_message() or b"").decode("utf-8", "replace")
             raise BundleError(_STATUS_CODES.get(status, "unreadable"), message or f"nbvh_open failed ({status})")
-        self._handle: Optional[ctypes.c_void_p] = handle  # None once closed
+        self._handle: ctypes.c_void_p | None = handle  # None once closed
 
     def close(self) -> None:
         if getattr(self, "_handle", None):
@@ -120,16 +147,36 @@ class NativeBundle:
         o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
         lods = np.ascontiguousarray(lods, np.int32)
         out = np.zeros(len(o), HIT_DTYPE)
-        self._check(self._lib.nbvh_closest_hit(self._handle, _ptr(o), _ptr(d), _ptr(tmin), _ptr(tmax),
-                                               _ptr(lods, ctypes.c_int32), len(o), out.ctypes.data))
+        self._check(
+            self._lib.nbvh_closest_hit(
+                self._handle,
+                _ptr(o),
+                _ptr(d),
+                _ptr(tmin),
+                _ptr(tmax),
+                _ptr(lods, ctypes.c_int32),
+                len(o),
+                out.ctypes.data,
+            )
+        )
         return out
 
     def occluded(self, o, d, tmin, tmax, lods) -> np.ndarray:
         o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
         lods = np.ascontiguousarray(lods, np.int32)
         out = np.zeros(len(o), np.uint8)
-        self._check(self._lib.nbvh_occluded(self._handle, _ptr(o), _ptr(d), _ptr(tmin), _ptr(tmax),
-                                            _ptr(lods, ctypes.c_int32), len(o), _ptr(out, ctypes.c_uint8)))
+        self._check(
+            self._lib.nbvh_occluded(
+                self._handle,
+                _ptr(o),
+                _ptr(d),
+                _ptr(tmin),
+                _ptr(tmax),
+                _ptr(lods, ctypes.c_int32),
+                len(o),
+                _ptr(out, ctypes.c_uint8),
+            )
+        )
         return out.astype(bool)
 
     def segment_query(self, entry, exit_) -> dict[str, np.ndarray]:
@@ -137,6 +184,9 @@ class NativeBundle:
         n = len(entry)
         vis, depth = np.zeros(n, np.float32), np.zeros(n, np.float32)
         normal, albedo = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)
-        self._check(self._lib.nbvh_segment_query(self._handle, _ptr(entry), _ptr(exit_), n, _ptr(vis), _ptr(depth),
-                                                 _ptr(normal), _ptr(albedo)))
+        self._check(
+            self._lib.nbvh_segment_query(
+                self._handle, _ptr(entry), _ptr(exit_), n, _ptr(vis), _ptr(depth), _ptr(normal), _ptr(albedo)
+            )
+        )
         return {"visibility": vis, "depth": depth, "normal": normal, "albedo": albedo}

@@ -3,12 +3,12 @@
 Traversal per the N-BVH recipe: near child first, one leaf segment per ray per batched network call, culling of
 entries beyond the best hit, and for rays starting inside a leaf box the reversed chord with its
 self-intersection guard."""
+
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import onnxruntime as ort
@@ -44,8 +44,9 @@ class NeuralBVH:
     ``backend``: "native" is the C++ runtime through its C API (the fast path; needs the bundle's file and a built
     runtime), "onnxruntime" the reference path here, "auto" the native one whenever it can be used."""
 
-    def __init__(self, bundle: Bundle | str | os.PathLike, *, threads: int = 0,
-                 chunk: int = DEFAULT_CHUNK, backend: str = "auto") -> None:
+    def __init__(
+        self, bundle: Bundle | str | os.PathLike, *, threads: int = 0, chunk: int = DEFAULT_CHUNK, backend: str = "auto"
+    ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}")
         self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
@@ -59,8 +60,10 @@ class NeuralBVH:
             if native.available() and self.bundle.path is not None:
                 self.native = native.NativeBundle(self.bundle.path, threads)
             elif backend == "native":
-                raise RuntimeError("the native backend needs a built runtime (scripts/build_runtime.sh) and a bundle "
-                                   "opened from a file")
+                raise RuntimeError(
+                    "the native backend needs a built runtime (scripts/build_runtime.sh) and a bundle "
+                    "opened from a file"
+                )
         self.backend = "native" if self.native is not None else "onnxruntime"
         self._threads = threads
         self._session = None
@@ -82,7 +85,7 @@ class NeuralBVH:
         return ort.InferenceSession(self.bundle.onnx, options, providers=["CPUExecutionProvider"])
 
     @classmethod
-    def open(cls, path: str | os.PathLike, **kwargs) -> "NeuralBVH":
+    def open(cls, path: str | os.PathLike, **kwargs) -> NeuralBVH:
         return cls(read_bundle(Path(path)), **kwargs)
 
     @property
@@ -94,10 +97,11 @@ class NeuralBVH:
         if self.native is not None:
             return self.native.segment_query(entry, exit_)
         vis, depth, normal, albedo = self.session.run(
-            None, {"entry": np.ascontiguousarray(entry, np.float32), "exit": np.ascontiguousarray(exit_, np.float32)})
+            None, {"entry": np.ascontiguousarray(entry, np.float32), "exit": np.ascontiguousarray(exit_, np.float32)}
+        )
         return {"visibility": vis[:, 0], "depth": depth[:, 0], "normal": normal, "albedo": albedo}
 
-    def _lods(self, lod: Optional[int | np.ndarray], n: int) -> np.ndarray:
+    def _lods(self, lod: int | np.ndarray | None, n: int) -> np.ndarray:
         finest = self.lod_count - 1
         if lod is None:
             return np.full(n, finest, np.int64)
@@ -106,13 +110,25 @@ class NeuralBVH:
             raise ValueError(f"lod must be in 0..{finest}")
         return lods
 
-    def closest_hit(self, origins: np.ndarray, directions: np.ndarray, tmin: float | np.ndarray = 0.0,
-                    tmax: float | np.ndarray = np.inf, lod: Optional[int | np.ndarray] = None) -> QueryResult:
+    def closest_hit(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tmin: float | np.ndarray = 0.0,
+        tmax: float | np.ndarray = np.inf,
+        lod: int | np.ndarray | None = None,
+    ) -> QueryResult:
         """Closest hit of every ray within [tmin, tmax]. ``lod`` (scalar or per ray) picks the cut; default finest."""
         return self._trace(origins, directions, tmin, tmax, lod, any_hit=False)
 
-    def occluded(self, origins: np.ndarray, directions: np.ndarray, tmin: float | np.ndarray = 0.0,
-                 tmax: float | np.ndarray = np.inf, lod: Optional[int | np.ndarray] = None) -> np.ndarray:
+    def occluded(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tmin: float | np.ndarray = 0.0,
+        tmax: float | np.ndarray = np.inf,
+        lod: int | np.ndarray | None = None,
+    ) -> np.ndarray:
         """Any-hit (shadow) query: stops at the first leaf that reports a hit in range."""
         return self._trace(origins, directions, tmin, tmax, lod, any_hit=True).hit
 
@@ -128,21 +144,33 @@ class NeuralBVH:
         if self.native is not None:
             if any_hit:
                 hit = self.native.occluded(o, d, tmin, tmax, lods)
-                return QueryResult(hit, np.where(hit, 0, np.inf).astype(np.float32), np.zeros((n, 3), np.float32),
-                                   np.zeros((n, 3), np.float32))
+                return QueryResult(
+                    hit,
+                    np.where(hit, 0, np.inf).astype(np.float32),
+                    np.zeros((n, 3), np.float32),
+                    np.zeros((n, 3), np.float32),
+                )
             out = self.native.closest_hit(o, d, tmin, tmax, lods)
             hit = out["hit"].astype(bool)
             if self.model.constant_albedo is not None:  # a 1.0 native library would not apply it
                 out["albedo"] = np.broadcast_to(self.model.constant_albedo, (n, 3))
-            return QueryResult(hit, np.where(hit, out["t"], np.inf).astype(np.float32),
-                               np.where(hit[:, None], out["normal"], 0).astype(np.float32),
-                               np.where(hit[:, None], out["albedo"], 0).astype(np.float32))
-        result = QueryResult(np.zeros(n, bool), np.full(n, np.inf, np.float32), np.zeros((n, 3), np.float32),
-                             np.zeros((n, 3), np.float32))
+            return QueryResult(
+                hit,
+                np.where(hit, out["t"], np.inf).astype(np.float32),
+                np.where(hit[:, None], out["normal"], 0).astype(np.float32),
+                np.where(hit[:, None], out["albedo"], 0).astype(np.float32),
+            )
+        result = QueryResult(
+            np.zeros(n, bool),
+            np.full(n, np.inf, np.float32),
+            np.zeros((n, 3), np.float32),
+            np.zeros((n, 3), np.float32),
+        )
         for start in range(0, n, self.chunk):
             sl = slice(start, min(n, start + self.chunk))
-            result.segments_evaluated += self._trace_chunk(o[sl], d[sl], tmin[sl], tmax[sl], lods[sl], any_hit,
-                                                           result, start)
+            result.segments_evaluated += self._trace_chunk(
+                o[sl], d[sl], tmin[sl], tmax[sl], lods[sl], any_hit, result, start
+            )
         return result
 
     def _trace_chunk(self, o, d, tmin, tmax, lods, any_hit, result: QueryResult, offset: int) -> int:
@@ -168,16 +196,21 @@ class NeuralBVH:
             # depth_epsilon is a world length; t is in units of the direction's length.
             step = out["depth"].astype(np.float64) * (length + eps / np.linalg.norm(rd, axis=1))
             t_hit = np.where(inside, tb - step, ta + step)
-            accept = ((out["visibility"] > 0.5) & (t_hit >= tmin[rays]) & (t_hit <= best[rays])
-                      & (~inside | (t_hit - tmin[rays] >= guard * length)))
+            accept = (
+                (out["visibility"] > 0.5)
+                & (t_hit >= tmin[rays])
+                & (t_hit <= best[rays])
+                & (~inside | (t_hit - tmin[rays] >= guard * length))
+            )
             r = rays[accept]
             best[r] = t_hit[accept]
             hit[r] = True
             result.normal[offset + r] = out["normal"][accept]
-            result.albedo[offset + r] = (out["albedo"][accept] if self.model.constant_albedo is None
-                                         else self.model.constant_albedo)
+            result.albedo[offset + r] = (
+                out["albedo"][accept] if self.model.constant_albedo is None else self.model.constant_albedo
+            )
             if any_hit:
                 wf.sp[r] = 0
-        result.hit[offset:offset + len(o)] = hit
-        result.t[offset:offset + len(o)] = np.where(hit, best, np.inf)
+        result.hit[offset : offset + len(o)] = hit
+        result.t[offset : offset + len(o)] = np.where(hit, best, np.inf)
         return evaluated

@@ -4,6 +4,7 @@ Every ray owns a small stack of (node, t_near) entries; each iteration pops one 
 pushed far first, so the near child is popped next (near-child-first order), and entries whose t_near lies beyond
 the ray's current best hit are culled when popped.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -59,10 +60,14 @@ class CutTree:
         return (c == 0) | (self.lod[c] > lods)
 
     @classmethod
-    def from_records(cls, records: np.ndarray) -> "CutTree":
+    def from_records(cls, records: np.ndarray) -> CutTree:
         """From the bundle's NODE records (format.NODE_DTYPE)."""
-        return cls(np.ascontiguousarray(records["bmin"], np.float32), np.ascontiguousarray(records["bmax"], np.float32),
-                   records["child"].astype(np.int64), records["lod"].astype(np.int64))
+        return cls(
+            np.ascontiguousarray(records["bmin"], np.float32),
+            np.ascontiguousarray(records["bmax"], np.float32),
+            records["child"].astype(np.int64),
+            records["lod"].astype(np.int64),
+        )
 
 
 def safe_inverse(directions: np.ndarray) -> np.ndarray:
@@ -71,7 +76,9 @@ def safe_inverse(directions: np.ndarray) -> np.ndarray:
     return 1.0 / d
 
 
-def slab(origins: np.ndarray, inv_dirs: np.ndarray, bmin: np.ndarray, bmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def slab(
+    origins: np.ndarray, inv_dirs: np.ndarray, bmin: np.ndarray, bmax: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Entry and exit parameters of the line o + t d through each box (t may be negative); empty when t0 > t1."""
     a = (bmin - origins) * inv_dirs
     b = (bmax - origins) * inv_dirs
@@ -83,8 +90,15 @@ def slab(origins: np.ndarray, inv_dirs: np.ndarray, bmin: np.ndarray, bmax: np.n
 class Wavefront:
     """Per-ray stacks over a :class:`CutTree` for a batch of rays."""
 
-    def __init__(self, tree: CutTree, origins: np.ndarray, directions: np.ndarray, lods: np.ndarray,
-                 tmin: np.ndarray, tmax: np.ndarray) -> None:
+    def __init__(
+        self,
+        tree: CutTree,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        lods: np.ndarray,
+        tmin: np.ndarray,
+        tmax: np.ndarray,
+    ) -> None:
         self.tree = tree
         self.o = np.ascontiguousarray(origins, np.float64)
         self.d = np.ascontiguousarray(directions, np.float64)
@@ -146,8 +160,9 @@ class Wavefront:
         return np.concatenate(out_rays), np.concatenate(out_nodes)
 
 
-def first_leaf(tree: CutTree, origins: np.ndarray, directions: np.ndarray, lods: np.ndarray,
-               tmin: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def first_leaf(
+    tree: CutTree, origins: np.ndarray, directions: np.ndarray, lods: np.ndarray, tmin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The first leaf each ray reaches in near-child-first order, with the leaf box's full chord [t0, t1]
     (t0 may be negative when the origin is inside the box). leaf = -1 for rays that hit no leaf."""
     n = len(origins)

@@ -9,6 +9,7 @@ packages the server itself depends on (grpcio, grpcio-health-checking), so the i
 With NBVH_SERVER_TLS_CERT set (the server then serves TLS only) it connects over TLS, trusting that certificate;
 --tls-server-name is the name the certificate was issued for (default: localhost).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,14 +32,16 @@ def main(argv: list[str] | None = None) -> int:
     if cert:
         with open(cert, "rb") as f:
             credentials = grpc.ssl_channel_credentials(root_certificates=f.read())
-        channel = grpc.secure_channel(args.address, credentials,
-                                      options=[("grpc.ssl_target_name_override", args.tls_server_name)])
+        channel = grpc.secure_channel(
+            args.address, credentials, options=[("grpc.ssl_target_name_override", args.tls_server_name)]
+        )
     else:
         channel = grpc.insecure_channel(args.address)
     try:
         with channel:
             reply = health_pb2_grpc.HealthStub(channel).Check(
-                health_pb2.HealthCheckRequest(service=args.service), timeout=args.timeout)
+                health_pb2.HealthCheckRequest(service=args.service), timeout=args.timeout
+            )
     except grpc.RpcError as exc:
         print(f"unhealthy: {exc.code().name}: {exc.details()}", file=sys.stderr)
         return 1

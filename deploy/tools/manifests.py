@@ -13,6 +13,7 @@
 
 Why per-document files: check-jsonschema validates one instance per file, and failures then name the object.
 """
+
 from __future__ import annotations
 
 import json
@@ -81,11 +82,14 @@ def keda_schema(outdir: Path) -> int:
         # The models accept a missing apiVersion/kind (they default them); a manifest must state both.
         schema["required"] = sorted(set(schema.get("required", [])) | {"apiVersion", "kind", "metadata", "spec"})
         schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
-        schema["description"] = (f"KEDA {kind} (keda.sh/v1alpha1), from cloudcoil-models-keda "
-                                 f"{version('cloudcoil.models.keda')}, made strict by deploy/tools/manifests.py")
+        schema["description"] = (
+            f"KEDA {kind} (keda.sh/v1alpha1), from cloudcoil-models-keda "
+            f"{version('cloudcoil.models.keda')}, made strict by deploy/tools/manifests.py"
+        )
         (outdir / f"{kind.lower()}.json").write_text(json.dumps(schema, indent=1, sort_keys=True))
-    print(f"{outdir}: schemas for {', '.join(KEDA_KINDS)} from cloudcoil-models-keda "
-          f"{version('cloudcoil.models.keda')}")
+    print(
+        f"{outdir}: schemas for {', '.join(KEDA_KINDS)} from cloudcoil-models-keda {version('cloudcoil.models.keda')}"
+    )
     return 0
 
 

@@ -1,6 +1,7 @@
 """nbvh.server.dispatch: runs queued jobs. ``local`` runs each job in a process on this machine (the embedded
 default); ``celery`` sends them to ``nbvh-worker serve`` processes through Redis. Both implement
 ``protocol.Dispatcher`` over one ``protocol.DispatchContext`` and record runs with ``runs.RunRecorder``."""
+
 from __future__ import annotations
 
 from nbvh.server.dispatch.protocol import DispatchContext, Dispatcher

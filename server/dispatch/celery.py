@@ -19,6 +19,7 @@ with its keys and encodings in ``nbvh.proto.worker``).
   dispatched again with a new run id, until ``max_attempts``; then it fails with WORKER_LOST.
 * **Lost sends**: a QUEUED job whose message was never confirmed sent (Redis down at that moment) is sent again.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -27,7 +28,8 @@ import os
 import secrets
 import socket
 import time
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import redis.asyncio as aioredis
 
@@ -107,13 +109,15 @@ def refresh_after_s(config: ServerConfig) -> float:
 
 def check_presign_expiry(config: ServerConfig) -> None:
     if config.presign_expiry_s > MAX_PRESIGN_EXPIRY_S:
-        raise ValueError(f"presign_expiry_s is {config.presign_expiry_s} s; S3 accepts at most "
-                         f"{MAX_PRESIGN_EXPIRY_S} s (7 days)")
+        raise ValueError(
+            f"presign_expiry_s is {config.presign_expiry_s} s; S3 accepts at most {MAX_PRESIGN_EXPIRY_S} s (7 days)"
+        )
     if refresh_after_s(config) < RESEND_AFTER_S:
         raise ValueError(
             f"presign_expiry_s ({config.presign_expiry_s} s) must exceed job_timeout_s ({config.job_timeout_s:.0f} s) "
             f"by more than {REFRESH_MARGIN_S + RESEND_AFTER_S:.0f} s: the URLs a worker gets must outlive the longest "
-            "job it may run")
+            "job it may run"
+        )
 
 
 class CeleryDispatcher:
@@ -147,8 +151,10 @@ class CeleryDispatcher:
             if "BUSYGROUP" not in str(exc):
                 raise
         self._redis_ok = True
-        self._tasks = [asyncio.create_task(self._consume(), name="nbvh-consume"),
-                       asyncio.create_task(self._watchdog(), name="nbvh-watchdog")]
+        self._tasks = [
+            asyncio.create_task(self._consume(), name="nbvh-consume"),
+            asyncio.create_task(self._watchdog(), name="nbvh-watchdog"),
+        ]
 
     async def stop(self) -> None:
         for task in self._tasks:
@@ -172,14 +178,16 @@ class CeleryDispatcher:
         def assign(job: pb.Job) -> None:
             if job.state == pb.QUEUED and job.run_id == current and not job.follows:  # followers wait
                 job.run_id = new_run
+
         try:
             job, _ = await asyncio.to_thread(self.store.update, job_id, assign)
         except NotFound:
             return
         if job.run_id == new_run:
             if current:
-                log.info("job %s: run %s replaces %s (its message waited past the URL refresh age)", job_id, new_run,
-                         current)
+                log.info(
+                    "job %s: run %s replaces %s (its message waited past the URL refresh age)", job_id, new_run, current
+                )
             await self._send(job_id, new_run)
 
     async def _send(self, job_id: str, run_id: str) -> None:
@@ -199,8 +207,9 @@ class CeleryDispatcher:
             if job.state != pb.QUEUED or job.run_id != run_id:
                 return
             task = await asyncio.to_thread(self._task, job)
-            moved = await self.redis.eval(_MOVE_RUN, 1, wire.run_key(job_id), run_id, run_generation(run_id),
-                                          SENT_TTL_S)
+            moved = await self.redis.eval(
+                _MOVE_RUN, 1, wire.run_key(job_id), run_id, run_generation(run_id), SENT_TTL_S
+            )
             if not moved:
                 log.warning("job %s: run %s is no longer the broker's run for it; not sent", job_id, run_id)
                 return
@@ -223,12 +232,20 @@ class CeleryDispatcher:
     def _task(self, job: pb.Job) -> wire.RunTask:
         row = self.store.get_row(job.id)
         expiry = self.config.presign_expiry_s
-        results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry)
-                   for name in wire.RESULT_NAMES}
-        return wire.RunTask(job_id=job.id, run_id=job.run_id, spec=job.spec, filename=job.asset_filename,
-                            asset_url=self.blobs.asset_url(job.asset_sha256, expiry), asset_sha256=job.asset_sha256,
-                            result_urls=results, root_file=row.root_file, limits=limits_message(self.context.limits),
-                            preview=self.config.preview, timeout_s=self.config.job_timeout_s)
+        results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry) for name in wire.RESULT_NAMES}
+        return wire.RunTask(
+            job_id=job.id,
+            run_id=job.run_id,
+            spec=job.spec,
+            filename=job.asset_filename,
+            asset_url=self.blobs.asset_url(job.asset_sha256, expiry),
+            asset_sha256=job.asset_sha256,
+            result_urls=results,
+            root_file=row.root_file,
+            limits=limits_message(self.context.limits),
+            preview=self.config.preview,
+            timeout_s=self.config.job_timeout_s,
+        )
 
     # -- cancel ------------------------------------------------------------------------------------------------------
     def cancel(self, job_id: str, message: str) -> bool:
@@ -259,9 +276,9 @@ class CeleryDispatcher:
         backlog = True  # first this consumer's own unacknowledged entries (a crash mid-apply), then new ones
         while True:
             try:
-                reply: Any = await self.redis.xreadgroup(GROUP, self.consumer,
-                                                    {wire.EVENTS_STREAM: "0" if backlog else ">"}, count=100,
-                                                    block=1000)
+                reply: Any = await self.redis.xreadgroup(
+                    GROUP, self.consumer, {wire.EVENTS_STREAM: "0" if backlog else ">"}, count=100, block=1000
+                )
                 self._redis_ok = True
                 entries = reply[0][1] if reply else []
                 if backlog and not entries:
@@ -282,8 +299,7 @@ class CeleryDispatcher:
 
     async def _claim_abandoned(self) -> None:
         """Entries a dead replica read but never acknowledged go to this one after 30 s."""
-        reply = await self.redis.xautoclaim(wire.EVENTS_STREAM, GROUP, self.consumer, min_idle_time=30_000,
-                                            count=100)
+        reply = await self.redis.xautoclaim(wire.EVENTS_STREAM, GROUP, self.consumer, min_idle_time=30_000, count=100)
         for entry_id, fields in reply[1]:
             if fields:
                 await asyncio.to_thread(self._apply_entry, entry_id, fields)
@@ -293,8 +309,10 @@ class CeleryDispatcher:
         try:
             event = wire.event_from_entry(fields)
         except Exception:  # not a RunEvent (a worker of another version?): applying it again would not help
-            log.error("stream entry %s holds no RunEvent; dropped (are all workers on this server's version?)",
-                      entry_id.decode(errors="replace"))
+            log.error(
+                "stream entry %s holds no RunEvent; dropped (are all workers on this server's version?)",
+                entry_id.decode(errors="replace"),
+            )
             return
         self._apply(event)
 
@@ -407,9 +425,15 @@ class CeleryDispatcher:
             patience = self.config.heartbeat_timeout_s if claim is None else DONE_OUTCOME_GRACE_S
             if now - first >= patience:
                 del self._missing_since[job.run_id]
-                await asyncio.to_thread(self._lost, job.id, job.run_id, "WORKER_LOST",
-                                        "the worker stopped sending heartbeats (lost or killed)" if claim is None
-                                        else "the worker ended the run but its outcome never arrived")
+                await asyncio.to_thread(
+                    self._lost,
+                    job.id,
+                    job.run_id,
+                    "WORKER_LOST",
+                    "the worker stopped sending heartbeats (lost or killed)"
+                    if claim is None
+                    else "the worker ended the run but its outcome never arrived",
+                )
         for run_id in list(self._missing_since):
             if run_id not in seen:
                 del self._missing_since[run_id]
@@ -423,7 +447,7 @@ class CeleryDispatcher:
         assigned = [j for j in jobs if j.run_id]
         keys = [sent_key(j.run_id) for j in assigned] + [wire.claim_key(j.run_id) for j in assigned]
         replies: list[Any] = await self.redis.mget(keys) if assigned else []
-        sent, claims = replies[:len(assigned)], replies[len(assigned):]
+        sent, claims = replies[: len(assigned)], replies[len(assigned) :]
         for job in unassigned:
             await self._first_run(job.id)
         stale_before = time.time() - refresh_after_s(self.config)

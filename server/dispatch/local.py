@@ -8,6 +8,7 @@ as the distributed dispatcher applies a remote worker's: a run that ends without
 runs again until ``max_attempts``, then the job fails with the tail of its log. On start, jobs left RUNNING by
 a previous server process (killed, machine rebooted) are retried the same way.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -16,7 +17,6 @@ import logging
 import shutil
 import time
 from pathlib import Path
-from typing import Optional
 
 from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -38,7 +38,7 @@ class LocalDispatcher:
         config = context.config
         self.work_dir = Path(config.data_dir) / "jobs"
         self.runs = RunRecorder(context)
-        self._launcher: Optional[Launcher] = None
+        self._launcher: Launcher | None = None
         self._queue: asyncio.Queue[str] = asyncio.Queue()
         self._running: dict[str, JobProcess] = {}
         """Jobs whose run is in a slot, from the start of its process until its outcome is recorded."""
@@ -67,9 +67,16 @@ class LocalDispatcher:
     def _recover(self) -> None:
         """Runs a previous server process left behind: that process and its job processes are gone."""
         for job_id in self.context.store.ids_in_states([pb.RUNNING]):
-            self.runs.change(job_id, lambda j: transitions.lose_run(
-                j, "WORKER_LOST", "the server stopped while the job ran", self.runs.rules.max_attempts)
-                if j.state == pb.RUNNING else None)
+            self.runs.change(
+                job_id,
+                lambda j: (
+                    transitions.lose_run(
+                        j, "WORKER_LOST", "the server stopped while the job ran", self.runs.rules.max_attempts
+                    )
+                    if j.state == pb.RUNNING
+                    else None
+                ),
+            )
 
     def submit(self, job_id: str) -> None:
         self._queue.put_nowait(job_id)
@@ -111,8 +118,16 @@ class LocalDispatcher:
             except Exception:  # a bug here must not stop the slot; the job fails with the reason
                 log.exception("dispatching job %s", job_id)
                 try:
-                    self.runs.change(job_id, lambda j: None if j.done else transitions.failed(
-                        j, "INTERNAL", "the dispatcher failed while running this job; see the server log"))
+                    self.runs.change(
+                        job_id,
+                        lambda j: (
+                            None
+                            if j.done
+                            else transitions.failed(
+                                j, "INTERNAL", "the dispatcher failed while running this job; see the server log"
+                            )
+                        ),
+                    )
                 except NotFound:
                     pass
 
@@ -132,16 +147,30 @@ class LocalDispatcher:
             await asyncio.to_thread(c.blobs.fetch, job.asset_sha256, upload)
         except Exception as exc:  # the upload vanished or the store is down: nothing a retry here would change
             log.exception("fetching the upload of job %s", job_id)
-            await self._finish(job_dir, run.event(failed=wire.RunFailed(
-                code="UPLOAD_UNAVAILABLE", message=f"the uploaded asset cannot be read: {exc}")))
+            await self._finish(
+                job_dir,
+                run.event(
+                    failed=wire.RunFailed(
+                        code="UPLOAD_UNAVAILABLE", message=f"the uploaded asset cannot be read: {exc}"
+                    )
+                ),
+            )
             return
         row = await asyncio.to_thread(c.store.get_row, job_id)
-        JobFiles(job_id=job_id, upload=str(upload), filename=job.asset_filename, spec_json=_spec_json(job.spec),
-                 root_file=row.root_file, threads=c.config.threads_per_job(), preview=c.config.preview,
-                 limits=dataclasses.asdict(c.limits)).save(job_dir)
+        JobFiles(
+            job_id=job_id,
+            upload=str(upload),
+            filename=job.asset_filename,
+            spec_json=_spec_json(job.spec),
+            root_file=row.root_file,
+            threads=c.config.threads_per_job(),
+            preview=c.config.preview,
+            limits=dataclasses.asdict(c.limits),
+        ).save(job_dir)
         assert self._launcher is not None  # slots exist only when start() chose one
-        process = await asyncio.to_thread(JobProcess, self._launcher, job_dir, run, self._on_event,
-                                          time.monotonic() + c.config.job_timeout_s)
+        process = await asyncio.to_thread(
+            JobProcess, self._launcher, job_dir, run, self._on_event, time.monotonic() + c.config.job_timeout_s
+        )
         self._running[job_id] = process
         c.metrics.running.set(len(self._running))
         try:
@@ -165,12 +194,12 @@ class LocalDispatcher:
         if job is not None and job.state == pb.QUEUED and not self._stopping:
             self.submit(job.id)  # retried: back in line (a shutdown's retry waits for the next server start)
 
-    def _record(self, job_dir: Path, outcome: wire.RunEvent) -> Optional[pb.Job]:
+    def _record(self, job_dir: Path, outcome: wire.RunEvent) -> pb.Job | None:
         """Apply the run's outcome; tidy the job's scratch folder. The job as it is now (None: deleted)."""
         try:
             if wire.kind(outcome) == "done":
                 outcome = self._store_results(outcome)
-            job: Optional[pb.Job] = self.runs.apply(outcome)[0]
+            job: pb.Job | None = self.runs.apply(outcome)[0]
         except NotFound:
             job = None
         if job is None or (job.done and job.state != pb.FAILED):
@@ -193,7 +222,7 @@ class LocalDispatcher:
         stored.done.bundle.sha256 = stored.done.files[0].sha256
         return stored
 
-    def _safe_get(self, job_id: str) -> Optional[pb.Job]:
+    def _safe_get(self, job_id: str) -> pb.Job | None:
         try:
             return self.context.store.get(job_id)
         except NotFound:

@@ -1,6 +1,7 @@
 """What the service core needs of a dispatcher, and what it gives one: every kind is built from one
 :class:`DispatchContext` and offers the same :class:`Dispatcher` methods, so ``ServiceCore`` never asks which
 kind it has (``dispatch.make_dispatcher`` picks it from the configuration)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -4,11 +4,12 @@ A job runs as a series of runs (a retry is a new run), each with an id ``<genera
 generation counts the job's runs, so whoever holds two ids of one job can tell the later one (the distributed
 dispatcher relies on it to never point the workers back at a superseded run).
 """
+
 from __future__ import annotations
 
 import secrets
 import time
-from typing import Callable, Optional
+from collections.abc import Callable
 
 from nbvh.proto import worker as wire
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -16,7 +17,7 @@ from nbvh.server import transitions
 from nbvh.server.dispatch.protocol import DispatchContext
 from nbvh.server.events import record_change
 
-Mutate = Callable[[pb.Job], Optional[pb.JobEvent]]
+Mutate = Callable[[pb.Job], pb.JobEvent | None]
 
 
 def run_generation(run_id: str) -> int:
@@ -34,18 +35,20 @@ class RunRecorder:
 
     def __init__(self, context: DispatchContext):
         self.context = context
-        self.rules = transitions.RunRules(max_attempts=context.config.max_attempts,
-                                          job_timeout_s=context.config.job_timeout_s)
+        self.rules = transitions.RunRules(
+            max_attempts=context.config.max_attempts, job_timeout_s=context.config.job_timeout_s
+        )
 
-    def change(self, job_id: str, mutate: Mutate) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+    def change(self, job_id: str, mutate: Mutate) -> tuple[pb.Job, pb.JobEvent | None]:
         """``mutate`` the job in one transaction (``events.record_change``); raises ``NotFound``."""
         c = self.context
         return record_change(c.store, c.hub, c.metrics, job_id, mutate)
 
-    def begin(self, job_id: str) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+    def begin(self, job_id: str) -> tuple[pb.Job, pb.JobEvent | None]:
         """Start a QUEUED job on a new run, in one transaction: for the embedded dispatcher, which starts its
         runs itself (no event None: the job was no longer queued)."""
-        def mutate(job: pb.Job) -> Optional[pb.JobEvent]:
+
+        def mutate(job: pb.Job) -> pb.JobEvent | None:
             if job.state != pb.QUEUED:
                 return None
             job.run_id = next_run_id(job.run_id)
@@ -54,7 +57,7 @@ class RunRecorder:
 
         return self._observe_start(*self.change(job_id, mutate))
 
-    def apply(self, event: wire.RunEvent, retry_run: str = "") -> tuple[pb.Job, Optional[pb.JobEvent]]:
+    def apply(self, event: wire.RunEvent, retry_run: str = "") -> tuple[pb.Job, pb.JobEvent | None]:
         """Apply one run event to its job (``transitions.apply_run_event``). ``retry_run``: the run id a retry
         moves the job to, in the same transaction (so that replicas judging the same run at once make one).
 
@@ -66,7 +69,7 @@ class RunRecorder:
         if self._not_started(event):
             self._start(_started(event))
 
-        def mutate(job: pb.Job) -> Optional[pb.JobEvent]:
+        def mutate(job: pb.Job) -> pb.JobEvent | None:
             change = transitions.apply_run_event(job, event, self.rules)
             if change is not None and change.type == pb.EVENT_RETRY and retry_run:
                 job.run_id = retry_run
@@ -81,11 +84,12 @@ class RunRecorder:
         job = self.context.store.get(event.job_id)
         return job.state == pb.QUEUED and job.run_id == event.run_id
 
-    def _start(self, event: wire.RunEvent) -> tuple[pb.Job, Optional[pb.JobEvent]]:
-        return self._observe_start(*self.change(event.job_id,
-                                                lambda j: transitions.apply_run_event(j, event, self.rules)))
+    def _start(self, event: wire.RunEvent) -> tuple[pb.Job, pb.JobEvent | None]:
+        return self._observe_start(
+            *self.change(event.job_id, lambda j: transitions.apply_run_event(j, event, self.rules))
+        )
 
-    def _observe_start(self, job: pb.Job, change: Optional[pb.JobEvent]) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+    def _observe_start(self, job: pb.Job, change: pb.JobEvent | None) -> tuple[pb.Job, pb.JobEvent | None]:
         if change is not None:
             self.context.metrics.submit_to_start.observe(time.time() - job.create_time.ToNanoseconds() / 1e9)
         return job, change

@@ -4,15 +4,17 @@ A blob becomes visible only complete and synced: bytes go to a temporary file in
 and renamed onto its final name (then the folder is fsynced), so a crash never leaves a partial blob under a
 real name, and writing the same content twice is harmless.
 """
+
 from __future__ import annotations
 
 import hashlib
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator, Optional, Protocol
+from typing import BinaryIO, Protocol
 
 from nbvh.client.digest import file_sha256
 
@@ -29,7 +31,7 @@ class BlobStore(Protocol):
     Blobs are named by their SHA-256. "Staging" objects are a worker's results under a per-run key, invisible
     to readers of blobs until the server has checked their digest and adopted them."""
 
-    def put_file(self, path: Path, digest: Optional[str] = None, move: bool = False) -> str: ...
+    def put_file(self, path: Path, digest: str | None = None, move: bool = False) -> str: ...
     def read_all(self, digest: str) -> bytes: ...
     def iter_range(self, digest: str, start: int, end: int, chunk: int) -> Iterator[bytes]: ...
     def fetch(self, digest: str, dest: Path) -> None: ...
@@ -43,7 +45,7 @@ class BlobStore(Protocol):
     def staging_url(self, key: str, expires_s: int) -> str: ...
     def adopt_staging(self, key: str, expected_sha256: str) -> int: ...
     def delete_staging(self, prefix: str) -> None: ...
-    def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]: ...
+    def download_url(self, digest: str, filename: str, expires_s: int) -> str | None: ...
 
 
 class ChecksumMismatch(ValueError):
@@ -68,7 +70,7 @@ class WrittenBlob:
 class BlobWriter:
     """Streams bytes into the store; ``commit`` syncs, names the blob by its digest and returns it."""
 
-    def __init__(self, store: "LocalBlobStore"):
+    def __init__(self, store: LocalBlobStore):
         self._store = store
         fd, name = tempfile.mkstemp(prefix=".incoming-", dir=store.root)
         self._file = os.fdopen(fd, "wb")
@@ -98,7 +100,7 @@ class BlobWriter:
             self._file.close()
         self._tmp.unlink(missing_ok=True)
 
-    def __enter__(self) -> "BlobWriter":
+    def __enter__(self) -> BlobWriter:
         return self
 
     def __exit__(self, exc_type, *_exc) -> None:
@@ -121,7 +123,7 @@ class LocalBlobStore:
     def writer(self) -> BlobWriter:
         return BlobWriter(self)
 
-    def put_file(self, path: Path, digest: Optional[str] = None, move: bool = False) -> str:
+    def put_file(self, path: Path, digest: str | None = None, move: bool = False) -> str:
         """Store a finished file. ``move``: take the file itself (same filesystem: a rename, no copy); ``digest``:
         its SHA-256 when the caller already computed it while writing."""
         if move and digest and os.stat(path).st_dev == os.stat(self.root).st_dev:
@@ -200,7 +202,7 @@ class LocalBlobStore:
     def delete_staging(self, prefix: str) -> None:
         shutil.rmtree(self._staging_path(prefix), ignore_errors=True)
 
-    def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]:
+    def download_url(self, digest: str, filename: str, expires_s: int) -> str | None:
         return None  # served by the API itself
 
     def _adopt(self, tmp: Path, digest: str) -> None:
@@ -234,5 +236,3 @@ class LocalBlobStore:
         for folder in list(self.root.iterdir()):
             if folder.is_dir() and len(folder.name) == 2:
                 yield from (p.name for p in folder.iterdir() if p.is_file())
-
-

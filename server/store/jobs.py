@@ -9,6 +9,7 @@ the read-modify-write (``SELECT ... FOR UPDATE`` on PostgreSQL; on SQLite, which
 transactions start with ``BEGIN IMMEDIATE`` and so hold the file's write lock from their first read), so updates
 from several threads, processes or replicas queue up instead of overwriting each other.
 """
+
 from __future__ import annotations
 
 import base64
@@ -17,9 +18,9 @@ import json
 import secrets
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Callable, Iterable, Optional, Sequence
 
 import sqlalchemy as sa
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -41,7 +42,8 @@ NAMING_CONVENTION = {
 }
 metadata = sa.MetaData(naming_convention=NAMING_CONVENTION)
 jobs_table = sa.Table(
-    "jobs", metadata,
+    "jobs",
+    metadata,
     sa.Column("id", sa.String(40), primary_key=True),
     sa.Column("tenant", sa.String(128), nullable=False, index=True),
     sa.Column("state", sa.Integer, nullable=False, index=True),
@@ -59,20 +61,23 @@ jobs_table = sa.Table(
     sa.Index("ix_jobs_tenant_request_id", "tenant", "request_id", unique=True),
 )
 labels_table = sa.Table(
-    "job_labels", metadata,
+    "job_labels",
+    metadata,
     sa.Column("job_id", sa.String(40), sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
     sa.Column("key", sa.String(256), primary_key=True),
     sa.Column("value", sa.String(256), nullable=False),
     sa.Index("ix_job_labels_key_value", "key", "value"),
 )
 events_table = sa.Table(
-    "job_events", metadata,
+    "job_events",
+    metadata,
     sa.Column("job_id", sa.String(40), sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
     sa.Column("seq", sa.Integer, primary_key=True),
     sa.Column("data", sa.LargeBinary, nullable=False),
 )
 tokens_table = sa.Table(
-    "api_tokens", metadata,
+    "api_tokens",
+    metadata,
     sa.Column("id", sa.String(16), primary_key=True),
     sa.Column("tenant", sa.String(128), nullable=False),
     sa.Column("token_hash", sa.String(64), nullable=False, unique=True),
@@ -106,7 +111,7 @@ class TokenRow:
     tenant: str
     description: str
     created: float
-    revoked: Optional[float]
+    revoked: float | None
 
 
 class DuplicateRequest(Exception):
@@ -159,7 +164,7 @@ class JobStore:
         self.engine.dispose()
 
     # -- jobs --------------------------------------------------------------------------------------------------
-    def create(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent] = None) -> None:
+    def create(self, job: pb.Job, root_file: str, cache_key: str, first_event: pb.JobEvent | None = None) -> None:
         """Insert the job (and its first event); raises :class:`DuplicateRequest` when its request id is taken."""
         try:
             self._insert(job, root_file, cache_key, first_event)
@@ -168,27 +173,42 @@ class JobStore:
                 raise DuplicateRequest(job.request_id) from None
             raise
 
-    def find_by_request(self, tenant: str, request_id: str) -> Optional[pb.Job]:
+    def find_by_request(self, tenant: str, request_id: str) -> pb.Job | None:
         with self.engine.connect() as db:
-            row = db.execute(sa.select(jobs_table.c.data).where(jobs_table.c.tenant == tenant,
-                                                                jobs_table.c.request_id == request_id)).first()
+            row = db.execute(
+                sa.select(jobs_table.c.data).where(jobs_table.c.tenant == tenant, jobs_table.c.request_id == request_id)
+            ).first()
         return pb.Job.FromString(row.data) if row else None
 
-    def _insert(self, job: pb.Job, root_file: str, cache_key: str, first_event: Optional[pb.JobEvent]) -> None:
+    def _insert(self, job: pb.Job, root_file: str, cache_key: str, first_event: pb.JobEvent | None) -> None:
         with self._lock, self._writer.begin() as db:
             seq = 0
             if first_event is not None:
                 seq = 1
                 first_event.sequence = 1
                 first_event.job_id = job.id
-            db.execute(jobs_table.insert().values(
-                id=job.id, tenant=job.tenant, state=job.state, create_time=job.create_time.ToNanoseconds() / 1e9,
-                end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None,
-                cache_key=cache_key, asset_sha=job.asset_sha256, bundle_sha=job.bundle.sha256 or None, root_file=root_file, last_seq=seq,
-                data=job.SerializeToString(), request_id=job.request_id or None, follows=job.follows or None))
+            db.execute(
+                jobs_table.insert().values(
+                    id=job.id,
+                    tenant=job.tenant,
+                    state=job.state,
+                    create_time=job.create_time.ToNanoseconds() / 1e9,
+                    end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None,
+                    cache_key=cache_key,
+                    asset_sha=job.asset_sha256,
+                    bundle_sha=job.bundle.sha256 or None,
+                    root_file=root_file,
+                    last_seq=seq,
+                    data=job.SerializeToString(),
+                    request_id=job.request_id or None,
+                    follows=job.follows or None,
+                )
+            )
             if job.spec.labels:
-                db.execute(labels_table.insert(), [{"job_id": job.id, "key": k, "value": v}
-                                                   for k, v in job.spec.labels.items()])
+                db.execute(
+                    labels_table.insert(),
+                    [{"job_id": job.id, "key": k, "value": v} for k, v in job.spec.labels.items()],
+                )
             if first_event is not None:
                 db.execute(events_table.insert().values(job_id=job.id, seq=1, data=first_event.SerializeToString()))
 
@@ -197,26 +217,34 @@ class JobStore:
 
     def get_row(self, job_id: str) -> JobRow:
         with self.engine.connect() as db:
-            row = db.execute(sa.select(jobs_table.c.data, jobs_table.c.root_file, jobs_table.c.cache_key)
-                             .where(jobs_table.c.id == job_id)).first()
+            row = db.execute(
+                sa.select(jobs_table.c.data, jobs_table.c.root_file, jobs_table.c.cache_key).where(
+                    jobs_table.c.id == job_id
+                )
+            ).first()
         if row is None:
             raise NotFound(job_id)
         return JobRow(pb.Job.FromString(row.data), row.root_file, row.cache_key)
 
-    def update(self, job_id: str, mutate: Callable[[pb.Job], Optional[pb.JobEvent]]) -> tuple[pb.Job, Optional[pb.JobEvent]]:
+    def update(self, job_id: str, mutate: Callable[[pb.Job], pb.JobEvent | None]) -> tuple[pb.Job, pb.JobEvent | None]:
         """Read the job, let ``mutate`` change it in place and return the event announcing the change (or None),
         then write both in one transaction. ``mutate`` may raise to abort without writing."""
         with self._lock, self._writer.begin() as db:
-            row = db.execute(sa.select(jobs_table.c.data, jobs_table.c.last_seq)
-                             .where(jobs_table.c.id == job_id).with_for_update()).first()
+            row = db.execute(
+                sa.select(jobs_table.c.data, jobs_table.c.last_seq).where(jobs_table.c.id == job_id).with_for_update()
+            ).first()
             if row is None:
                 raise NotFound(job_id)
             job = pb.Job.FromString(row.data)
             event = mutate(job)
             seq = row.last_seq
-            values = dict(state=job.state, bundle_sha=job.bundle.sha256 or None, data=job.SerializeToString(),
-                          follows=job.follows or None,
-                          end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None)
+            values = dict(
+                state=job.state,
+                bundle_sha=job.bundle.sha256 or None,
+                data=job.SerializeToString(),
+                follows=job.follows or None,
+                end_time=job.end_time.ToNanoseconds() / 1e9 if job.HasField("end_time") else None,
+            )
             if event is not None:
                 seq += 1
                 event.job_id, event.sequence = job_id, seq
@@ -227,18 +255,28 @@ class JobStore:
             db.execute(jobs_table.update().where(jobs_table.c.id == job_id).values(last_seq=seq, **values))
         return job, event
 
-    def list(self, tenant: str, page_size: int, page_token: str = "", states: Sequence[int] = (),
-             labels: dict[str, str] | None = None) -> tuple[list[pb.Job], str]:
+    def list(
+        self,
+        tenant: str,
+        page_size: int,
+        page_token: str = "",
+        states: Sequence[int] = (),
+        labels: dict[str, str] | None = None,
+    ) -> tuple[list[pb.Job], str]:
         q = sa.select(jobs_table.c.data, jobs_table.c.create_time, jobs_table.c.id).where(jobs_table.c.tenant == tenant)
         if states:
             q = q.where(jobs_table.c.state.in_(list(states)))
         for key, value in (labels or {}).items():
-            q = q.where(sa.exists().where(labels_table.c.job_id == jobs_table.c.id, labels_table.c.key == key,
-                                          labels_table.c.value == value))
+            q = q.where(
+                sa.exists().where(
+                    labels_table.c.job_id == jobs_table.c.id, labels_table.c.key == key, labels_table.c.value == value
+                )
+            )
         if page_token:
             t, last_id = decode_page_token(page_token)
-            q = q.where(sa.or_(jobs_table.c.create_time < t,
-                               sa.and_(jobs_table.c.create_time == t, jobs_table.c.id < last_id)))
+            q = q.where(
+                sa.or_(jobs_table.c.create_time < t, sa.and_(jobs_table.c.create_time == t, jobs_table.c.id < last_id))
+            )
         q = q.order_by(jobs_table.c.create_time.desc(), jobs_table.c.id.desc()).limit(page_size + 1)
         with self.engine.connect() as db:
             rows = db.execute(q).all()
@@ -250,11 +288,14 @@ class JobStore:
     def ids_in_states(self, states: Iterable[int]) -> builtins.list[str]:
         """Oldest first: the order queued jobs are run in."""
         with self.engine.connect() as db:
-            rows = db.execute(sa.select(jobs_table.c.id).where(jobs_table.c.state.in_(list(states)))
-                              .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
+            rows = db.execute(
+                sa.select(jobs_table.c.id)
+                .where(jobs_table.c.state.in_(list(states)))
+                .order_by(jobs_table.c.create_time, jobs_table.c.id)
+            ).all()
         return [r.id for r in rows]
 
-    def jobs_in_states(self, states: Iterable[int], created_before: Optional[float] = None) -> builtins.list[pb.Job]:
+    def jobs_in_states(self, states: Iterable[int], created_before: float | None = None) -> builtins.list[pb.Job]:
         """The jobs themselves, oldest first, in one query (the distributed watchdog's scan)."""
         q = sa.select(jobs_table.c.data).where(jobs_table.c.state.in_(list(states)))
         if created_before is not None:
@@ -263,41 +304,63 @@ class JobStore:
             rows = db.execute(q.order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
         return [pb.Job.FromString(r.data) for r in rows]
 
-    def find_in_flight(self, tenant: str, cache_key: str) -> Optional[pb.Job]:
+    def find_in_flight(self, tenant: str, cache_key: str) -> pb.Job | None:
         """The oldest queued or running job of the tenant with this cache key that trains itself (follows none)."""
         with self.engine.connect() as db:
-            row = db.execute(sa.select(jobs_table.c.data).where(
-                jobs_table.c.tenant == tenant, jobs_table.c.cache_key == cache_key,
-                jobs_table.c.state.in_(list(ACTIVE_STATES)), jobs_table.c.follows.is_(None))
-                .order_by(jobs_table.c.create_time, jobs_table.c.id).limit(1)).first()
+            row = db.execute(
+                sa.select(jobs_table.c.data)
+                .where(
+                    jobs_table.c.tenant == tenant,
+                    jobs_table.c.cache_key == cache_key,
+                    jobs_table.c.state.in_(list(ACTIVE_STATES)),
+                    jobs_table.c.follows.is_(None),
+                )
+                .order_by(jobs_table.c.create_time, jobs_table.c.id)
+                .limit(1)
+            ).first()
         return pb.Job.FromString(row.data) if row else None
 
     def queued_followers(self) -> builtins.list[pb.Job]:
         """Queued jobs waiting for an identical job, oldest first (an indexed query: cheap to poll)."""
         with self.engine.connect() as db:
-            rows = db.execute(sa.select(jobs_table.c.data).where(jobs_table.c.follows.is_not(None),
-                                                                 jobs_table.c.state == pb.QUEUED)
-                              .order_by(jobs_table.c.create_time, jobs_table.c.id)).all()
+            rows = db.execute(
+                sa.select(jobs_table.c.data)
+                .where(jobs_table.c.follows.is_not(None), jobs_table.c.state == pb.QUEUED)
+                .order_by(jobs_table.c.create_time, jobs_table.c.id)
+            ).all()
         return [pb.Job.FromString(r.data) for r in rows]
 
     def count_active(self, tenant: str) -> int:
         with self.engine.connect() as db:
-            return db.execute(sa.select(sa.func.count()).select_from(jobs_table).where(
-                jobs_table.c.tenant == tenant, jobs_table.c.state.in_(list(ACTIVE_STATES)))).scalar_one()
+            return db.execute(
+                sa.select(sa.func.count())
+                .select_from(jobs_table)
+                .where(jobs_table.c.tenant == tenant, jobs_table.c.state.in_(list(ACTIVE_STATES)))
+            ).scalar_one()
 
-    def find_succeeded(self, tenant: str, cache_key: str) -> Optional[pb.Job]:
+    def find_succeeded(self, tenant: str, cache_key: str) -> pb.Job | None:
         with self.engine.connect() as db:
-            row = db.execute(sa.select(jobs_table.c.data).where(
-                jobs_table.c.tenant == tenant, jobs_table.c.cache_key == cache_key,
-                jobs_table.c.state == pb.SUCCEEDED, jobs_table.c.bundle_sha.is_not(None))
-                .order_by(jobs_table.c.create_time.desc()).limit(1)).first()
+            row = db.execute(
+                sa.select(jobs_table.c.data)
+                .where(
+                    jobs_table.c.tenant == tenant,
+                    jobs_table.c.cache_key == cache_key,
+                    jobs_table.c.state == pb.SUCCEEDED,
+                    jobs_table.c.bundle_sha.is_not(None),
+                )
+                .order_by(jobs_table.c.create_time.desc())
+                .limit(1)
+            ).first()
         return pb.Job.FromString(row.data) if row else None
 
     def events_after(self, job_id: str, after: int, limit: int = 1000) -> builtins.list[pb.JobEvent]:
         with self.engine.connect() as db:
-            rows = db.execute(sa.select(events_table.c.data).where(
-                events_table.c.job_id == job_id, events_table.c.seq > after)
-                .order_by(events_table.c.seq).limit(limit)).all()
+            rows = db.execute(
+                sa.select(events_table.c.data)
+                .where(events_table.c.job_id == job_id, events_table.c.seq > after)
+                .order_by(events_table.c.seq)
+                .limit(limit)
+            ).all()
         return [pb.JobEvent.FromString(r.data) for r in rows]
 
     def delete(self, job_id: str) -> None:
@@ -308,14 +371,23 @@ class JobStore:
 
     def ended_before(self, cutoff: float) -> builtins.list[str]:
         with self.engine.connect() as db:
-            rows = db.execute(sa.select(jobs_table.c.id).where(
-                jobs_table.c.state.in_(list(TERMINAL_STATES)), jobs_table.c.end_time < cutoff)).all()
+            rows = db.execute(
+                sa.select(jobs_table.c.id).where(
+                    jobs_table.c.state.in_(list(TERMINAL_STATES)), jobs_table.c.end_time < cutoff
+                )
+            ).all()
         return [r.id for r in rows]
 
     def blob_in_use(self, digest: str) -> bool:
         with self.engine.connect() as db:
-            return db.execute(sa.select(jobs_table.c.id).where(
-                sa.or_(jobs_table.c.asset_sha == digest, jobs_table.c.bundle_sha == digest)).limit(1)).first() is not None
+            return (
+                db.execute(
+                    sa.select(jobs_table.c.id)
+                    .where(sa.or_(jobs_table.c.asset_sha == digest, jobs_table.c.bundle_sha == digest))
+                    .limit(1)
+                ).first()
+                is not None
+            )
 
     def referenced_blobs(self) -> set[str]:
         """Every blob some job needs: its upload, its bundle and its report files (kept in the record itself)."""
@@ -329,19 +401,32 @@ class JobStore:
     # -- API tokens ----------------------------------------------------------------------------------------------
     def add_token(self, token_id: str, tenant: str, token_hash: str, description: str) -> None:
         with self._lock, self._writer.begin() as db:
-            db.execute(tokens_table.insert().values(id=token_id, tenant=tenant, token_hash=token_hash,
-                                                    description=description, created=time.time(), revoked=None))
+            db.execute(
+                tokens_table.insert().values(
+                    id=token_id,
+                    tenant=tenant,
+                    token_hash=token_hash,
+                    description=description,
+                    created=time.time(),
+                    revoked=None,
+                )
+            )
 
-    def token_tenant(self, token_hash: str) -> Optional[str]:
+    def token_tenant(self, token_hash: str) -> str | None:
         with self.engine.connect() as db:
-            row = db.execute(sa.select(tokens_table.c.tenant).where(
-                tokens_table.c.token_hash == token_hash, tokens_table.c.revoked.is_(None))).first()
+            row = db.execute(
+                sa.select(tokens_table.c.tenant).where(
+                    tokens_table.c.token_hash == token_hash, tokens_table.c.revoked.is_(None)
+                )
+            ).first()
         return row.tenant if row else None
 
     def has_tokens(self) -> bool:
         with self.engine.connect() as db:
-            return db.execute(sa.select(tokens_table.c.id).where(tokens_table.c.revoked.is_(None)).limit(1)).first() \
+            return (
+                db.execute(sa.select(tokens_table.c.id).where(tokens_table.c.revoked.is_(None)).limit(1)).first()
                 is not None
+            )
 
     def tokens(self) -> builtins.list[TokenRow]:
         with self.engine.connect() as db:
@@ -350,9 +435,11 @@ class JobStore:
 
     def revoke_token(self, token_id: str) -> bool:
         with self._lock, self._writer.begin() as db:
-            result = db.execute(tokens_table.update().where(tokens_table.c.id == token_id,
-                                                            tokens_table.c.revoked.is_(None))
-                                .values(revoked=time.time()))
+            result = db.execute(
+                tokens_table.update()
+                .where(tokens_table.c.id == token_id, tokens_table.c.revoked.is_(None))
+                .values(revoked=time.time())
+            )
         return result.rowcount > 0
 
 
@@ -364,8 +451,8 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     # INSERT or UPDATE: too late for update(), which must not let another process write between its read and write.
     dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA journal_mode=WAL")   # readers never block the writer, and the reverse
-    cursor.execute("PRAGMA synchronous=FULL")   # an acknowledged job survives power loss
+    cursor.execute("PRAGMA journal_mode=WAL")  # readers never block the writer, and the reverse
+    cursor.execute("PRAGMA synchronous=FULL")  # an acknowledged job survives power loss
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")
     cursor.close()

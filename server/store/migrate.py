@@ -7,11 +7,12 @@ PostgreSQL queue on an advisory lock held for the whole upgrade transaction; on 
 and does nothing. The Alembic config is built here, not read from an ``alembic.ini``, so an installed server needs
 no file beside it.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 import sqlalchemy as sa
 from alembic import command
@@ -28,7 +29,7 @@ PG_LOCK_KEY = int.from_bytes(b"nbvhmig", "big")
 _VERSION_TABLE = "alembic_version"
 
 
-def alembic_config(url: str = "", connection: Optional[sa.Connection] = None) -> Config:
+def alembic_config(url: str = "", connection: sa.Connection | None = None) -> Config:
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS_DIR))
     if url:
@@ -47,7 +48,7 @@ def head_revision() -> str:
     return head
 
 
-def current_revision(target: Union[str, sa.Engine]) -> Optional[str]:
+def current_revision(target: str | sa.Engine) -> str | None:
     """The revision the database is at (None: never migrated)."""
     engine, owned = _engine_for(target)
     try:
@@ -58,7 +59,7 @@ def current_revision(target: Union[str, sa.Engine]) -> Optional[str]:
             engine.dispose()
 
 
-def upgrade(target: Union[str, sa.Engine], revision: str = "head") -> None:
+def upgrade(target: str | sa.Engine, revision: str = "head") -> None:
     """Bring the database at ``target`` (a SQLAlchemy URL, or an engine for in-memory SQLite) to ``revision``.
 
     Safe to call from several processes at once, and cheap when the schema is already there."""
@@ -85,19 +86,20 @@ def upgrade(target: Union[str, sa.Engine], revision: str = "head") -> None:
                 except CommandError:
                     raise RuntimeError(
                         f"the job store's schema is at revision {current}, which this nbvh does not know (its newest "
-                        f"is {head_revision()}): a newer release migrated it; run that release") from None
+                        f"is {head_revision()}): a newer release migrated it; run that release"
+                    ) from None
             command.upgrade(config, revision)
     finally:
         if owned:
             engine.dispose()
 
 
-def _revision_of(engine: sa.Engine) -> Optional[str]:
+def _revision_of(engine: sa.Engine) -> str | None:
     with engine.connect() as conn:
         return MigrationContext.configure(conn).get_current_revision()
 
 
-def _engine_for(target: Union[str, sa.Engine]) -> tuple[sa.Engine, bool]:
+def _engine_for(target: str | sa.Engine) -> tuple[sa.Engine, bool]:
     """The engine to migrate through, and whether it is ours to dispose of."""
     if isinstance(target, sa.Engine):
         return target, False

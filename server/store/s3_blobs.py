@@ -7,13 +7,14 @@ on receipt (boto3's multipart transfer for big files), and every adopted object 
 so a corrupt or truncated upload never becomes a blob. An S3 PUT or multipart upload is invisible until it is
 complete, so a worker that dies mid-upload leaves nothing a reader could see.
 """
+
 from __future__ import annotations
 
 import base64
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, Optional
 from urllib.parse import urlparse
 
 import boto3
@@ -38,16 +39,26 @@ def parse_s3_url(url: str) -> tuple[str, str]:
 class S3BlobStore:
     def __init__(self, url: str, endpoint_url: str = "", region: str = "", public_endpoint_url: str = ""):
         self.bucket, self.prefix = parse_s3_url(url)
-        config = Config(signature_version="s3v4", retries={"max_attempts": 8, "mode": "adaptive"},
-                        s3={"addressing_style": "path"} if endpoint_url else None,
-                        request_checksum_calculation="when_required", response_checksum_validation="when_required")
+        config = Config(
+            signature_version="s3v4",
+            retries={"max_attempts": 8, "mode": "adaptive"},
+            s3={"addressing_style": "path"} if endpoint_url else None,
+            request_checksum_calculation="when_required",
+            response_checksum_validation="when_required",
+        )
         session = boto3.session.Session()
-        kwargs = dict(endpoint_url=endpoint_url or None, region_name=region or os.environ.get("AWS_DEFAULT_REGION")
-                      or "us-east-1", config=config)
+        kwargs = dict(
+            endpoint_url=endpoint_url or None,
+            region_name=region or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1",
+            config=config,
+        )
         self.s3 = session.client("s3", **kwargs)
         # Presigned URLs handed to workers and clients may need the address they can reach.
-        self.presigner = session.client("s3", **{**kwargs, "endpoint_url": public_endpoint_url or
-                                                 endpoint_url or None}) if public_endpoint_url else self.s3
+        self.presigner = (
+            session.client("s3", **{**kwargs, "endpoint_url": public_endpoint_url or endpoint_url or None})
+            if public_endpoint_url
+            else self.s3
+        )
         self.transfer = TransferConfig(multipart_threshold=MULTIPART_THRESHOLD, multipart_chunksize=MULTIPART_THRESHOLD)
 
     def _key(self, *parts: str) -> str:
@@ -62,7 +73,7 @@ class S3BlobStore:
         return exc.response.get("Error", {}).get("Code") in ("404", "NoSuchKey", "NotFound")
 
     # -- blobs ---------------------------------------------------------------------------------------------------
-    def put_file(self, path: Path, digest: Optional[str] = None, move: bool = False) -> str:
+    def put_file(self, path: Path, digest: str | None = None, move: bool = False) -> str:
         digest = digest or file_sha256(path)
         if not self.exists(digest):
             extra = {"ChecksumAlgorithm": "SHA256"}
@@ -85,8 +96,9 @@ class S3BlobStore:
         if end <= start:
             return
         try:
-            body = self.s3.get_object(Bucket=self.bucket, Key=self._blob_key(digest),
-                                      Range=f"bytes={start}-{end - 1}")["Body"]
+            body = self.s3.get_object(Bucket=self.bucket, Key=self._blob_key(digest), Range=f"bytes={start}-{end - 1}")[
+                "Body"
+            ]
         except ClientError as exc:
             if self._missing(exc):
                 raise BlobNotFound(digest) from None
@@ -108,7 +120,7 @@ class S3BlobStore:
             raise ChecksumMismatch(f"blob {digest} read back with another digest")
         os.replace(tmp, dest)
 
-    def _head(self, key: str) -> Optional[dict]:
+    def _head(self, key: str) -> dict | None:
         try:
             return self.s3.head_object(Bucket=self.bucket, Key=key)
         except ClientError as exc:
@@ -152,12 +164,14 @@ class S3BlobStore:
 
     # -- URLs for workers and clients -------------------------------------------------------------------------------
     def asset_url(self, digest: str, expires_s: int) -> str:
-        return self.presigner.generate_presigned_url("get_object", ExpiresIn=expires_s, Params={
-            "Bucket": self.bucket, "Key": self._blob_key(digest)})
+        return self.presigner.generate_presigned_url(
+            "get_object", ExpiresIn=expires_s, Params={"Bucket": self.bucket, "Key": self._blob_key(digest)}
+        )
 
     def staging_url(self, key: str, expires_s: int) -> str:
-        return self.presigner.generate_presigned_url("put_object", ExpiresIn=expires_s, Params={
-            "Bucket": self.bucket, "Key": self._key("staging", key)})
+        return self.presigner.generate_presigned_url(
+            "put_object", ExpiresIn=expires_s, Params={"Bucket": self.bucket, "Key": self._key("staging", key)}
+        )
 
     def adopt_staging(self, key: str, expected_sha256: str) -> int:
         """Check a worker's upload byte for byte against the digest it reported, then make it a blob."""
@@ -181,10 +195,15 @@ class S3BlobStore:
     def delete_staging(self, prefix: str) -> None:
         keys = [{"Key": o["Key"]} for o in self._list(self._key("staging", prefix).rstrip("/") + "/")]
         for start in range(0, len(keys), 1000):
-            self.s3.delete_objects(Bucket=self.bucket, Delete={"Objects": keys[start:start + 1000]})
+            self.s3.delete_objects(Bucket=self.bucket, Delete={"Objects": keys[start : start + 1000]})
 
-    def download_url(self, digest: str, filename: str, expires_s: int) -> Optional[str]:
-        return self.presigner.generate_presigned_url("get_object", ExpiresIn=expires_s, Params={
-            "Bucket": self.bucket, "Key": self._blob_key(digest),
-            "ResponseContentDisposition": f'attachment; filename="{filename}"'})
-
+    def download_url(self, digest: str, filename: str, expires_s: int) -> str | None:
+        return self.presigner.generate_presigned_url(
+            "get_object",
+            ExpiresIn=expires_s,
+            Params={
+                "Bucket": self.bucket,
+                "Key": self._blob_key(digest),
+                "ResponseContentDisposition": f'attachment; filename="{filename}"',
+            },
+        )

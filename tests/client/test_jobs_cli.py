@@ -1,4 +1,5 @@
 """``nbvh submit`` / ``nbvh jobs`` as subprocesses against a real server (what a pipeline TD runs)."""
+
 from __future__ import annotations
 
 import json
@@ -17,13 +18,13 @@ pytestmark = pytest.mark.slow
 
 
 def nbvh(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "nbvh.client.cli", *args], capture_output=True, text=True,
-                          env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "nbvh.client.cli", *args], capture_output=True, text=True, env=env, timeout=300
+    )
 
 
 def test_submit_wait_download_and_jobs_commands(tmp_path):
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "server"))
-    from service_fixtures import write_test_glb  # the service tests' asset generator
+    from tests.support.assets import write_test_glb
 
     asset = write_test_glb(tmp_path / "cli.glb", seed=31)
     data = tmp_path / "data"
@@ -36,8 +37,22 @@ def test_submit_wait_download_and_jobs_commands(tmp_path):
         for name in ("NBVH_SERVER", "NBVH_TOKEN", "NBVH_PROFILE"):
             env.pop(name, None)
         out = tmp_path / "cli.nbvh"
-        done = nbvh("submit", str(asset), "--preset", "tiny", "--steps", "30", "--label", "shot=sq1", "--wait",
-                    "-o", str(out), "--json", "-q", env=env)
+        done = nbvh(
+            "submit",
+            str(asset),
+            "--preset",
+            "tiny",
+            "--steps",
+            "30",
+            "--label",
+            "shot=sq1",
+            "--wait",
+            "-o",
+            str(out),
+            "--json",
+            "-q",
+            env=env,
+        )
         assert done.returncode == 0, done.stderr
         job = json.loads(done.stdout)
         assert job["state"] == "SUCCEEDED" and out.stat().st_size == int(job["bundle"]["size"])

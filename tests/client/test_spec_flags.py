@@ -1,4 +1,5 @@
 """The knob flags both command lines take (nbvh submit, nbvh-worker compress) come from one declaration."""
+
 import argparse
 
 import pytest
@@ -33,5 +34,9 @@ def test_ranges_checked_only_where_asked(capsys):
 def test_values_by_field_name():
     args = _parser(False).parse_args(["--batch", "512", "--no-point-normals", "--device", "gpu"])
     values = knob_values(args)
-    assert (values["batch_size"], values["point_normals"], values["device"], values["nodes"]) == \
-        (512, False, "gpu", None)
+    assert (values["batch_size"], values["point_normals"], values["device"], values["nodes"]) == (
+        512,
+        False,
+        "gpu",
+        None,
+    )

@@ -4,6 +4,7 @@ Dockerfiles, plus the schema validation of scripts/validate_deploy.sh (the slow 
 No container engine or cluster is needed: the commands are parsed by the real nbvh CLIs, the environment
 variable names are checked against ServerConfig and WorkerSettings, selectors against pod labels.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,9 +25,16 @@ QUEUES = {"gpu", "cpu"}
 # Credentials only the server holds: workers get presigned URLs and talk to Redis only.
 SERVER_ONLY = {"NBVH_SERVER_DATABASE_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"}
 # Names the deployment contract fixes (the distributed mode reads them), on top of ServerConfig's fields.
-CONTRACT_SERVER_ENV = {"NBVH_SERVER_DATA_DIR", "NBVH_SERVER_DATABASE_URL", "NBVH_SERVER_BLOB_URL",
-                       "NBVH_SERVER_S3_ENDPOINT_URL", "NBVH_SERVER_BROKER_URL", "NBVH_SERVER_REQUIRE_AUTH",
-                       "NBVH_SERVER_TLS_CERT", "NBVH_SERVER_TLS_KEY"}
+CONTRACT_SERVER_ENV = {
+    "NBVH_SERVER_DATA_DIR",
+    "NBVH_SERVER_DATABASE_URL",
+    "NBVH_SERVER_BLOB_URL",
+    "NBVH_SERVER_S3_ENDPOINT_URL",
+    "NBVH_SERVER_BROKER_URL",
+    "NBVH_SERVER_REQUIRE_AUTH",
+    "NBVH_SERVER_TLS_CERT",
+    "NBVH_SERVER_TLS_KEY",
+}
 AWS_ENV = {"AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION"}
 CONTRACT_WORKER_ENV = {"NBVH_WORKER_BROKER_URL", "NBVH_WORKER_THREADS", "NBVH_WORKER_SCRATCH_DIR"}
 
@@ -45,14 +53,14 @@ def k8s() -> list[dict]:
     objects = []
     for path in _manifest_files():
         for doc in _docs(path):
-            doc.setdefault("metadata", {}).setdefault("namespace", "nbvh")   # kustomization.yaml sets it
+            doc.setdefault("metadata", {}).setdefault("namespace", "nbvh")  # kustomization.yaml sets it
             objects.append(doc)
     return objects
 
 
 @pytest.fixture(scope="module")
 def compose() -> dict:
-    return yaml.safe_load((DEPLOY / "compose.yaml").read_text())   # SafeLoader resolves the `<<` merges
+    return yaml.safe_load((DEPLOY / "compose.yaml").read_text())  # SafeLoader resolves the `<<` merges
 
 
 def _kind(objects, kind):
@@ -66,8 +74,11 @@ def _named(objects, kind, name):
 
 
 def _pod_spec(obj):
-    return obj["spec"]["jobTemplate"]["spec"]["template"]["spec"] if obj["kind"] == "CronJob" \
+    return (
+        obj["spec"]["jobTemplate"]["spec"]["template"]["spec"]
+        if obj["kind"] == "CronJob"
         else obj["spec"]["template"]["spec"]
+    )
 
 
 def _workloads(objects):
@@ -194,8 +205,9 @@ def test_every_deployment_has_a_disruption_budget_selecting_it_alone(k8s):
     def selects(pdb, deployment):
         wanted = pdb["spec"]["selector"]["matchLabels"].items()
         labels = deployment["spec"]["template"]["metadata"]["labels"]
-        return (pdb["metadata"]["namespace"] == deployment["metadata"]["namespace"]
-                and all(labels.get(k) == v for k, v in wanted))
+        return pdb["metadata"]["namespace"] == deployment["metadata"]["namespace"] and all(
+            labels.get(k) == v for k, v in wanted
+        )
 
     for deployment in deployments:
         matching = [p for p in budgets if selects(p, deployment)]
@@ -217,7 +229,7 @@ def test_keda_scales_each_worker_on_its_queue(k8s):
         (trigger,) = so["spec"]["triggers"]
         assert trigger["type"] == "redis"
         assert trigger["metadata"]["listName"] == queue, f"{so['metadata']['name']} watches the wrong list"
-        assert trigger["metadata"]["listLength"] == "1"     # one job per worker process
+        assert trigger["metadata"]["listLength"] == "1"  # one job per worker process
         auth = _named(k8s, "TriggerAuthentication", trigger["authenticationRef"]["name"])
         for ref in auth["spec"]["secretTargetRef"]:
             secret = _named(k8s, "Secret", ref["name"])
@@ -242,8 +254,9 @@ def _allowed_env() -> tuple[set[str], set[str]]:
     worker = set(CONTRACT_WORKER_ENV)
     try:
         from nbvh.worker.jobs.worker_settings import WorkerSettings
+
         worker |= {f"NBVH_WORKER_{f.name.upper()}" for f in dataclasses.fields(WorkerSettings)}
-    except ImportError:      # the distributed worker not installed: the contract's names only
+    except ImportError:  # the distributed worker not installed: the contract's names only
         pass
     return server | CONTRACT_SERVER_ENV | AWS_ENV, worker
 
@@ -280,10 +293,21 @@ def test_env_names_are_settings_the_programs_read(k8s, compose):
     assert checked >= 10
     # The server reaches everything the distributed mode needs.
     (server,) = _pod_spec(_named(k8s, "Deployment", "nbvh-server"))["containers"]
-    assert {"NBVH_SERVER_DATABASE_URL", "NBVH_SERVER_BLOB_URL", "NBVH_SERVER_BROKER_URL",
-            "NBVH_SERVER_REQUIRE_AUTH", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"} <= _k8s_env(k8s, server)
-    assert {"NBVH_SERVER_DATABASE_URL", "NBVH_SERVER_BLOB_URL", "NBVH_SERVER_S3_ENDPOINT_URL",
-            "NBVH_SERVER_BROKER_URL", "NBVH_SERVER_REQUIRE_AUTH"} <= set(compose["services"]["server"]["environment"])
+    assert {
+        "NBVH_SERVER_DATABASE_URL",
+        "NBVH_SERVER_BLOB_URL",
+        "NBVH_SERVER_BROKER_URL",
+        "NBVH_SERVER_REQUIRE_AUTH",
+        "AWS_ACCESS_KEY_ID",
+        "AWS_SECRET_ACCESS_KEY",
+    } <= _k8s_env(k8s, server)
+    assert {
+        "NBVH_SERVER_DATABASE_URL",
+        "NBVH_SERVER_BLOB_URL",
+        "NBVH_SERVER_S3_ENDPOINT_URL",
+        "NBVH_SERVER_BROKER_URL",
+        "NBVH_SERVER_REQUIRE_AUTH",
+    } <= set(compose["services"]["server"]["environment"])
     assert compose["services"]["server"]["environment"]["NBVH_SERVER_REQUIRE_AUTH"] == "true"
 
 
@@ -297,7 +321,7 @@ def test_secret_and_configmap_references_resolve(k8s):
 
 def test_secret_templates_hold_placeholders_only(k8s):
     """No credential is ever committed: every secret value is marked for replacement."""
-    not_secret = {"redis-address"}      # where KEDA finds Redis: an address, kept beside its password
+    not_secret = {"redis-address"}  # where KEDA finds Redis: an address, kept beside its password
     for secret in _kind(k8s, "Secret"):
         for key, value in secret["stringData"].items():
             if key not in not_secret:
@@ -324,7 +348,8 @@ def test_validate_deploy_script_passes():
     kubernetes-validate, as CI runs them (scripts/validate_deploy.sh)."""
     if shutil.which("bash") is None:
         pytest.skip("bash not found")
-    result = subprocess.run(["bash", str(ROOT / "scripts" / "validate_deploy.sh")], cwd=ROOT,
-                            capture_output=True, text=True, timeout=1700)
+    result = subprocess.run(
+        ["bash", str(ROOT / "scripts" / "validate_deploy.sh")], cwd=ROOT, capture_output=True, text=True, timeout=1700
+    )
     assert result.returncode == 0, result.stdout[-6000:] + result.stderr[-3000:]
     assert "deploy validation passed" in result.stdout

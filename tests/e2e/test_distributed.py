@@ -1,5 +1,6 @@
 """The distributed mode on real parts: Redis (broker and events), PostgreSQL (job store), MinIO (blobs), two
 ``nbvh-server`` replicas and two ``nbvh-worker serve`` processes, all on loopback."""
+
 from __future__ import annotations
 
 import hashlib
@@ -11,7 +12,6 @@ import pytest
 
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-
 from tests.support.assets import write_test_glb
 from tests.support.backends import MinioServer, RedisServer
 from tests.support.service import ONE_SLOT, ServerProcess, WorkerProcess
@@ -31,9 +31,19 @@ class Cluster:
         self.redis = RedisServer(root / "redis", redis_binary, appendfsync="always")
         self.minio = MinioServer(root / "minio", minio_binary)
         env = {**self.minio.env, "NBVH_SERVER_HEARTBEAT_TIMEOUT_S": "6"}
-        args = ["--database-url", database_url, "--blob-url", f"s3://{self.minio.bucket}/cluster",
-                "--s3-endpoint-url", self.minio.endpoint, "--broker-url", self.redis.url, "--no-preview",
-                "--max-active-jobs-per-tenant", "500"]
+        args = [
+            "--database-url",
+            database_url,
+            "--blob-url",
+            f"s3://{self.minio.bucket}/cluster",
+            "--s3-endpoint-url",
+            self.minio.endpoint,
+            "--broker-url",
+            self.redis.url,
+            "--no-preview",
+            "--max-active-jobs-per-tenant",
+            "500",
+        ]
         self.servers = [ServerProcess(root / f"server{i}", *ONE_SLOT, *args, env=env) for i in range(2)]
         self.workers = [WorkerProcess(root / f"worker{i}", self.redis.url, f"w{i}", env=FAST_WORKER) for i in range(2)]
         try:
@@ -53,8 +63,9 @@ class Cluster:
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory, postgres, redis_binary, minio_binary):
-    c = Cluster(tmp_path_factory.mktemp("cluster"), postgres.create_database("nbvh_cluster"), redis_binary,
-                minio_binary)
+    c = Cluster(
+        tmp_path_factory.mktemp("cluster"), postgres.create_database("nbvh_cluster"), redis_binary, minio_binary
+    )
     try:
         yield c
     finally:
@@ -136,8 +147,10 @@ def test_a_killed_server_s_clients_resume_through_the_other(cluster, tmp_path):
 
 def test_stopping_redis_briefly_delays_jobs_but_loses_none(cluster, tmp_path):
     with cluster.client(1) as client:
-        jobs = [client.submit(write_test_glb(tmp_path / f"r{i}.glb", seed=4000 + i, subdivisions=2), **SPEC)
-                for i in range(4)]
+        jobs = [
+            client.submit(write_test_glb(tmp_path / f"r{i}.glb", seed=4000 + i, subdivisions=2), **SPEC)
+            for i in range(4)
+        ]
         wait_until(lambda: any(client.get(j.id).state == pb.RUNNING for j in jobs), 180, "a job to run")
         cluster.redis.stop()
         time.sleep(3.0)

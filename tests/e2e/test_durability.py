@@ -1,4 +1,5 @@
 """A server killed mid-training loses no job: the restarted server retries the running one and runs the queue."""
+
 from __future__ import annotations
 
 import time
@@ -7,7 +8,6 @@ import pytest
 
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-
 from tests.support.assets import write_test_glb
 
 pytestmark = pytest.mark.slow

@@ -1,4 +1,5 @@
 """End to end over gRPC on loopback: a real server, real worker processes, a tiny preset."""
+
 from __future__ import annotations
 
 import time
@@ -14,7 +15,6 @@ from nbvh.client.query import NeuralBVH
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.worker.assets import load_asset
 from nbvh.worker.oracle import EmbreeOracle
-
 from tests.support.assets import write_test_glb
 from tests.support.service import TINY_SPEC
 
@@ -24,8 +24,13 @@ pytestmark = pytest.mark.slow
 def test_submit_watch_download_query(server, test_glb, tmp_path):
     with Client(server.grpc_target) as client:
         uploads = []
-        job = client.submit(test_glb, **TINY_SPEC, name="parts", labels={"shot": "sq010"},
-                            on_upload=lambda sent, total: uploads.append((sent, total)))
+        job = client.submit(
+            test_glb,
+            **TINY_SPEC,
+            name="parts",
+            labels={"shot": "sq010"},
+            on_upload=lambda sent, total: uploads.append((sent, total)),
+        )
         assert job.state == pb.QUEUED and not job.done and job.name == f"jobs/{job.id}"
         assert uploads[-1] == (test_glb.stat().st_size, test_glb.stat().st_size)
         events = list(client.watch(job.id))
@@ -34,8 +39,13 @@ def test_submit_watch_download_query(server, test_glb, tmp_path):
         kinds = [e.type for e in events]
         assert kinds[0] == pb.EVENT_QUEUED and kinds[-1] == pb.EVENT_DONE
         stages = [e.stage for e in events if e.type == pb.EVENT_STAGE]
-        for stage in (pb.STAGE_IMPORTING, pb.STAGE_BUILDING_BVH, pb.STAGE_TRAINING, pb.STAGE_EXPORTING,
-                      pb.STAGE_EVALUATING):
+        for stage in (
+            pb.STAGE_IMPORTING,
+            pb.STAGE_BUILDING_BVH,
+            pb.STAGE_TRAINING,
+            pb.STAGE_EXPORTING,
+            pb.STAGE_EVALUATING,
+        ):
             assert stage in stages
         progress = [e.progress for e in events if e.type == pb.EVENT_PROGRESS]
         assert progress and progress[-1].step == progress[-1].total_steps == TINY_SPEC["steps"]
@@ -117,8 +127,13 @@ def test_when_the_leader_ends_without_a_bundle_its_oldest_follower_trains(server
         client.cancel(leader.id)
         running = until(lambda: j if (j := client.get(second.id)).state == pb.RUNNING else None, "the follower to run")
         assert running.follows == "" and running.attempts == 1
-        assert until(lambda: j if (j := client.get(third.id)).follows == second.id else None,
-                     "the last follower to follow the new leader").state == pb.QUEUED
+        assert (
+            until(
+                lambda: j if (j := client.get(third.id)).follows == second.id else None,
+                "the last follower to follow the new leader",
+            ).state
+            == pb.QUEUED
+        )
         client.delete(second.id)  # deleted, not just failed: the last one trains itself too
         until(lambda: j if (j := client.get(third.id)).state == pb.RUNNING else None, "the last follower to run")
         client.cancel(third.id)
@@ -213,8 +228,11 @@ def test_a_repeated_request_id_returns_the_first_job(server, tmp_path):
         assert [j.id for j in client.list()].count(first.id) == 1
         for changed, what in ((dict(asset=other), "asset bytes"), (dict(steps=99_999), "spec")):
             with pytest.raises(ApiError) as err:
-                client.submit(changed.get("asset", asset), request_id="shot-0420:take-3",
-                              **{**long, **{k: v for k, v in changed.items() if k != "asset"}})
+                client.submit(
+                    changed.get("asset", asset),
+                    request_id="shot-0420:take-3",
+                    **{**long, **{k: v for k, v in changed.items() if k != "asset"}},
+                )
             assert (err.value.status, err.value.reason) == ("ALREADY_EXISTS", "REQUEST_ID_REUSED")
             assert first.id in err.value.message and what in err.value.message
         with pytest.raises(ApiError) as err:
@@ -240,7 +258,6 @@ def test_submit_retries_until_the_server_answers(tmp_path):
     import threading
 
     from nbvh.server.app import BackgroundServer
-
     from tests.support.service import fast_config
 
     with socket.socket() as s:
@@ -275,8 +292,9 @@ def test_health_and_reflection(server):
     channel = grpc.insecure_channel(server.grpc_target)
     health = health_pb2_grpc.HealthStub(channel)
     for name in ("", "nbvh.v1.CompressionService"):
-        assert health.Check(health_pb2.HealthCheckRequest(service=name)).status == \
-            health_pb2.HealthCheckResponse.SERVING
+        assert (
+            health.Check(health_pb2.HealthCheckRequest(service=name)).status == health_pb2.HealthCheckResponse.SERVING
+        )
     reflect = reflection_pb2_grpc.ServerReflectionStub(channel)
     reply = next(reflect.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
     names = {s.name for s in reply.list_services_response.service}
@@ -298,6 +316,7 @@ def test_async_client(server, tmp_path):
             assert path.stat().st_size == done.bundle.size
             (tmp_path / "stale.nbvh.part").write_bytes(b"x" * (done.bundle.size + 10))  # longer than the bundle
             assert (await client.download(job.id, tmp_path / "stale.nbvh")).read_bytes() == path.read_bytes()
-            assert [j.id async for j in client.list()][0] == job.id
+            listed = [j.id async for j in client.list()]
+            assert listed[0] == job.id
 
     asyncio.run(main())

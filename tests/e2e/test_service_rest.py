@@ -1,4 +1,5 @@
 """End to end over REST (FastAPI) on loopback, with httpx: the same service as gRPC, HTTP conventions."""
+
 from __future__ import annotations
 
 import hashlib
@@ -30,8 +31,11 @@ def sse_events(response: httpx.Response) -> list[dict]:
 def test_multipart_submit_events_range_download_report(server, test_glb, tmp_path):
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
         with open(test_glb, "rb") as f:
-            r = http.post("/v1/jobs", files={"file": ("parts.glb", f, "model/gltf-binary")},
-                          data={"spec": json.dumps({**TINY_SPEC, "labels": {"asset": "parts"}})})
+            r = http.post(
+                "/v1/jobs",
+                files={"file": ("parts.glb", f, "model/gltf-binary")},
+                data={"spec": json.dumps({**TINY_SPEC, "labels": {"asset": "parts"}})},
+            )
         assert r.status_code == 201, r.text
         job = r.json()
         assert job["state"] == "QUEUED" and r.headers["location"] == f"/v1/jobs/{job['id']}"
@@ -60,8 +64,10 @@ def test_multipart_submit_events_range_download_report(server, test_glb, tmp_pat
 
         (tmp_path / "rest.nbvh").write_bytes(whole.content)
         runtime = NeuralBVH.open(tmp_path / "rest.nbvh")
-        hits = runtime.closest_hit(np.array([[0.0, 0.0, 5.0], [0.0, 0.0, 5.0]], np.float32),
-                                   np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], np.float32))
+        hits = runtime.closest_hit(
+            np.array([[0.0, 0.0, 5.0], [0.0, 0.0, 5.0]], np.float32),
+            np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], np.float32),
+        )
         assert hits.hit[0] and not hits.hit[1]  # straight at the sphere, and away from everything
         part = http.get(f"/v1/jobs/{job['id']}/bundle", headers={"Range": "bytes=100-199"})
         assert part.status_code == 206 and part.content == whole.content[100:200]
@@ -85,9 +91,12 @@ def test_multipart_submit_events_range_download_report(server, test_glb, tmp_pat
 def test_raw_body_upload_cancel_delete(server, tmp_path):
     asset = write_test_glb(tmp_path / "raw.glb", seed=11)
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
-        r = http.post("/v1/jobs", params={"filename": "raw.glb", "spec": json.dumps({"preset": "tiny",
-                                                                                      "steps": 100000})},
-                      content=asset.read_bytes(), headers={"content-type": "application/octet-stream"})
+        r = http.post(
+            "/v1/jobs",
+            params={"filename": "raw.glb", "spec": json.dumps({"preset": "tiny", "steps": 100000})},
+            content=asset.read_bytes(),
+            headers={"content-type": "application/octet-stream"},
+        )
         assert r.status_code == 201, r.text
         job_id = r.json()["id"]
         with http.stream("GET", f"/v1/jobs/{job_id}/events") as stream:
@@ -105,8 +114,9 @@ def test_raw_body_upload_cancel_delete(server, tmp_path):
 
 def test_problem_json_for_bad_requests(server, test_glb):
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
-        r = http.post("/v1/jobs", params={"filename": "parts.glb", "spec": '{"lods": 99}'},
-                      content=test_glb.read_bytes())
+        r = http.post(
+            "/v1/jobs", params={"filename": "parts.glb", "spec": '{"lods": 99}'}, content=test_glb.read_bytes()
+        )
         problem = r.json()
         assert r.status_code == 400 and r.headers["content-type"] == "application/problem+json"
         assert problem["code"] == "INVALID_SPEC" and problem["invalid_params"][0]["name"] == "spec.lods"
@@ -121,12 +131,19 @@ def test_problem_json_for_bad_requests(server, test_glb):
 def test_openapi_health_ready_metrics(server, test_glb):
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
         spec = http.get("/openapi.json").json()
-        assert {"/v1/jobs", "/v1/jobs/{job_id}", "/v1/jobs/{job_id}/events", "/v1/jobs/{job_id}:cancel",
-                "/v1/jobs/{job_id}/bundle", "/v1/jobs/{job_id}/report"} <= set(spec["paths"])
+        assert {
+            "/v1/jobs",
+            "/v1/jobs/{job_id}",
+            "/v1/jobs/{job_id}/events",
+            "/v1/jobs/{job_id}:cancel",
+            "/v1/jobs/{job_id}/bundle",
+            "/v1/jobs/{job_id}/report",
+        } <= set(spec["paths"])
         assert http.get("/healthz").json() == {"status": "ok"}
         assert http.get("/readyz").status_code == 200
-        http.post("/v1/jobs", params={"filename": "parts.glb", "spec": '{"preset": "nope"}'},
-                  content=test_glb.read_bytes())
+        http.post(
+            "/v1/jobs", params={"filename": "parts.glb", "spec": '{"preset": "nope"}'}, content=test_glb.read_bytes()
+        )
         metrics = http.get("/metrics").text
         assert 'nbvh_uploads_rejected_total{code="INVALID_SPEC"} 1.0' in metrics
         assert 'nbvh_requests_total{code="400",method="POST /v1/jobs",surface="rest"} 1.0' in metrics
@@ -140,8 +157,7 @@ def test_list_paging(server, tmp_path):
     with Client(server.grpc_target) as client:
         ids = []
         for seed in range(5):
-            job = client.submit(write_test_glb(tmp_path / f"p{seed}.glb", seed=100 + seed), preset="tiny",
-                                steps=100000)
+            job = client.submit(write_test_glb(tmp_path / f"p{seed}.glb", seed=100 + seed), preset="tiny", steps=100000)
             ids.append(job.id)
         with httpx.Client(base_url=server.http_url, timeout=60) as http:
             seen, token = [], ""
@@ -166,11 +182,16 @@ def test_idempotency_key_makes_a_retried_upload_safe(server, tmp_path):
     asset = write_test_glb(tmp_path / "key.glb", seed=51).read_bytes()
     spec = json.dumps({"preset": "tiny", "steps": 100000})
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
+
         def post(body: bytes, key: str, multipart: bool = False) -> httpx.Response:
             headers = {"Idempotency-Key": key}
             if multipart:
-                return http.post("/v1/jobs", files={"file": ("key.glb", body, "model/gltf-binary")},
-                                 data={"spec": spec}, headers=headers)
+                return http.post(
+                    "/v1/jobs",
+                    files={"file": ("key.glb", body, "model/gltf-binary")},
+                    data={"spec": spec},
+                    headers=headers,
+                )
             return http.post("/v1/jobs", params={"filename": "key.glb", "spec": spec}, content=body, headers=headers)
 
         first = post(asset, "8d1f7a52-0b7e-4c55-9d0e-1f4b3f6c2a10")

@@ -1,4 +1,5 @@
 """The JobSpec knobs as the contract declares them: validation messages, the builder's words, identity."""
+
 import pytest
 
 from nbvh.proto import job_spec
@@ -17,18 +18,21 @@ def test_every_jobspec_field_but_name_and_labels_is_a_knob():
     assert len(set(flags)) == len(flags) and BY_FIELD["batch_size"].flag == "batch"
 
 
-@pytest.mark.parametrize("spec, field, message", [
-    (pb.JobSpec(lods=9), "lods", "must be in 1..7, got 9"),
-    (pb.JobSpec(table_log2=30), "table_log2", "must be in 8..24, got 30"),
-    (pb.JobSpec(target_flip=2.0), "target_flip", "must be in [0, 1), got 2"),
-    (pb.JobSpec(target_flip=1.0), "target_flip", "must be in [0, 1), got 1"),
-    (pb.JobSpec(max_bytes=10), "max_bytes", "at least 16384 bytes (a bundle's fixed overhead), got 10"),
-    (pb.JobSpec(preset="x"), "preset", "unknown preset 'x'; choose one of tiny, fast, balanced, paper"),
-    (pb.JobSpec(device=7), "device", "unknown device '7'; choose one of auto, cpu, gpu"),
-    (pb.JobSpec(lr_decay_start=1.5), "lr_decay_start", "must be in [0, 1], got 1.5"),
-    (pb.JobSpec(labels={"a b": "c"}), "labels", "label 'a b'"),
-    (pb.JobSpec(display_name="x" * 1025), "display_name", "at most 1024 characters"),
-])
+@pytest.mark.parametrize(
+    "spec, field, message",
+    [
+        (pb.JobSpec(lods=9), "lods", "must be in 1..7, got 9"),
+        (pb.JobSpec(table_log2=30), "table_log2", "must be in 8..24, got 30"),
+        (pb.JobSpec(target_flip=2.0), "target_flip", "must be in [0, 1), got 2"),
+        (pb.JobSpec(target_flip=1.0), "target_flip", "must be in [0, 1), got 1"),
+        (pb.JobSpec(max_bytes=10), "max_bytes", "at least 16384 bytes (a bundle's fixed overhead), got 10"),
+        (pb.JobSpec(preset="x"), "preset", "unknown preset 'x'; choose one of tiny, fast, balanced, paper"),
+        (pb.JobSpec(device=7), "device", "unknown device '7'; choose one of auto, cpu, gpu"),
+        (pb.JobSpec(lr_decay_start=1.5), "lr_decay_start", "must be in [0, 1], got 1.5"),
+        (pb.JobSpec(labels={"a b": "c"}), "labels", "label 'a b'"),
+        (pb.JobSpec(display_name="x" * 1025), "display_name", "at most 1024 characters"),
+    ],
+)
 def test_refused_values_name_their_field(spec, field, message):
     with pytest.raises(SpecError) as err:
         job_spec.validate(spec)
@@ -45,15 +49,32 @@ def test_builder_takes_words_and_keeps_what_it_is_not_given():
     base = pb.JobSpec(steps=5, preset="tiny")
     spec = pb.JobSpec()
     spec.CopyFrom(base)
-    set_fields(spec, dict(device="cuda", grid_precision="INT8", mlp_precision="fp16", point_normals=False,
-                          lr_decay_start=0.0, steps=0, nodes=None, seed=3))
-    assert (spec.steps, spec.preset, spec.device, spec.grid_precision, spec.mlp_precision, spec.seed) == \
-        (5, "tiny", pb.DEVICE_GPU, pb.PRECISION_INT8, pb.PRECISION_FP16, 3)
+    set_fields(
+        spec,
+        dict(
+            device="cuda",
+            grid_precision="INT8",
+            mlp_precision="fp16",
+            point_normals=False,
+            lr_decay_start=0.0,
+            steps=0,
+            nodes=None,
+            seed=3,
+        ),
+    )
+    assert (spec.steps, spec.preset, spec.device, spec.grid_precision, spec.mlp_precision, spec.seed) == (
+        5,
+        "tiny",
+        pb.DEVICE_GPU,
+        pb.PRECISION_INT8,
+        pb.PRECISION_FP16,
+        3,
+    )
     assert spec.HasField("point_normals") and not spec.point_normals
     assert spec.HasField("lr_decay_start") and spec.lr_decay_start == 0.0
     set_fields(spec, dict(device="auto"))
     assert spec.device == pb.DEVICE_UNSPECIFIED
-    with pytest.raises(SpecError, match="spec.device: unknown device 'tpu'"):
+    with pytest.raises(SpecError, match=r"spec\.device: unknown device 'tpu'"):
         set_fields(spec, dict(device="tpu"))
     set_fields(spec, dict(lods=8, preset="huge"))  # ranges and choices are the server's to check
     with pytest.raises(SpecError, match=r"spec.preset: unknown preset 'huge'"):

@@ -1,4 +1,5 @@
 """Bearer tokens and tenant isolation, through both faces of a real server."""
+
 from __future__ import annotations
 
 import subprocess
@@ -13,15 +14,29 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.app import BackgroundServer, ConfigurationError, check_bind
 from nbvh.server.auth import Authenticator, create_token, hash_token
 from nbvh.server.store.jobs import JobStore
-
 from tests.support.service import TINY_SPEC, fast_config
 
 pytestmark = pytest.mark.slow
 
 
 def make_token(data_dir, tenant: str) -> str:
-    result = subprocess.run([sys.executable, "-m", "nbvh.server.cli", "token", "create", "--tenant", tenant, "-q",
-                             "--data-dir", str(data_dir)], capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "nbvh.server.cli",
+            "token",
+            "create",
+            "--tenant",
+            tenant,
+            "-q",
+            "--data-dir",
+            str(data_dir),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return result.stdout.strip()
 
 
@@ -33,9 +48,14 @@ def test_tenants_see_only_their_jobs(tmp_path, test_glb):
         with Client(server.grpc_target, token_a) as a, Client(server.grpc_target, token_b) as b:
             job = a.wait(a.submit(test_glb, **TINY_SPEC).id)
             assert job.state == pb.SUCCEEDED and job.tenant == "studio-a"
-            for call in (lambda: b.get(job.id), lambda: list(b.watch(job.id)), lambda: b.cancel(job.id),
-                         lambda: b.delete(job.id), lambda: b.download(job.id, tmp_path / "stolen.nbvh"),
-                         lambda: b.report(job.id)):
+            for call in (
+                lambda: b.get(job.id),
+                lambda: list(b.watch(job.id)),
+                lambda: b.cancel(job.id),
+                lambda: b.delete(job.id),
+                lambda: b.download(job.id, tmp_path / "stolen.nbvh"),
+                lambda: b.report(job.id),
+            ):
                 with pytest.raises(ApiError) as err:
                     call()
                 assert err.value.status == "NOT_FOUND"
@@ -47,8 +67,9 @@ def test_tenants_see_only_their_jobs(tmp_path, test_glb):
             assert a.get(job.id).state == pb.SUCCEEDED  # B's attempts changed nothing
         with httpx.Client(base_url=server.http_url) as http:
             assert http.get(f"/v1/jobs/{job.id}", headers={"Authorization": f"Bearer {token_b}"}).status_code == 404
-            assert http.get(f"/v1/jobs/{job.id}/bundle",
-                            headers={"Authorization": f"Bearer {token_a}"}).status_code == 200
+            assert (
+                http.get(f"/v1/jobs/{job.id}/bundle", headers={"Authorization": f"Bearer {token_a}"}).status_code == 200
+            )
 
 
 def test_requests_without_a_valid_token_are_refused(tmp_path, test_glb):

@@ -8,6 +8,7 @@ naming the culprit, and leave no job and no blob behind. Uploads that only the w
 headers lie, references leaving the asset folder) are acknowledged and must end FAILED with the exact error code,
 next to the good job, which must still succeed with a bundle that downloads and opens.
 """
+
 from __future__ import annotations
 
 import collections
@@ -17,14 +18,16 @@ import re
 import socket
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import grpc
 import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from malformed_corpus import CASES, GOOD_BYTES_CASE_ID, MAX_FILES, MAX_UNPACKED, MAX_UPLOAD, Case, glb_bytes
 
 from nbvh.client import ApiError, Client
 from nbvh.client.api.errors import from_rpc_error
@@ -33,20 +36,19 @@ from nbvh.client.api.upload import make_spec
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 from nbvh.server.app import BackgroundServer
-
 from tests.support.assets import write_test_glb
 from tests.support.service import fast_config
-from malformed_corpus import CASES, GOOD_BYTES_CASE_ID, MAX_FILES, MAX_UNPACKED, MAX_UPLOAD, Case, glb_bytes
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
-GOOD_STEPS = 300          # a few seconds of training on one thread: long enough to submit the corpus meanwhile
+GOOD_STEPS = 300  # a few seconds of training on one thread: long enough to submit the corpus meanwhile
 BAD_SPEC = dict(preset="tiny", steps=40)
 CHUNK = 64 << 10
 TERMINAL = {pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED}
 
 
 # --- submitting -------------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Outcome:
@@ -105,12 +107,14 @@ def _from_response(o: Outcome, r: httpx.Response) -> Outcome:
     return o
 
 
-def _stub_submit(c: "_Ctx", o: Outcome, data: bytes, *, size: int = 0, sha256: str = "") -> Outcome:
+def _stub_submit(c: _Ctx, o: Outcome, data: bytes, *, size: int = 0, sha256: str = "") -> Outcome:
     case = o.case
-    header = pb.UploadHeader(spec=make_spec(**BAD_SPEC), filename=case.filename, root_file=case.root_file,
-                             size=size, sha256=sha256)
-    requests = [pb.CreateJobRequest(header=header)] + [pb.CreateJobRequest(chunk=data[i:i + CHUNK])
-                                                       for i in range(0, len(data), CHUNK)]
+    header = pb.UploadHeader(
+        spec=make_spec(**BAD_SPEC), filename=case.filename, root_file=case.root_file, size=size, sha256=sha256
+    )
+    requests = [pb.CreateJobRequest(header=header)] + [
+        pb.CreateJobRequest(chunk=data[i : i + CHUNK]) for i in range(0, len(data), CHUNK)
+    ]
     try:
         job = c.stub.CreateJob(iter(requests), timeout=60)
     except grpc.RpcError as exc:
@@ -126,11 +130,13 @@ def _rest_params(case: Case, **extra: str) -> dict[str, str]:
     return params
 
 
-def _interrupted(c: "_Ctx", o: Outcome, data: bytes) -> Outcome:
+def _interrupted(c: _Ctx, o: Outcome, data: bytes) -> Outcome:
     """Announce the whole body, send half of it, then stop sending (as a client that crashed or lost its link)."""
     host, port = c.endpoints.http_url.rsplit("/", 1)[1].rsplit(":", 1)
-    head = (f"POST /v1/jobs?filename={o.case.filename} HTTP/1.1\r\nHost: {host}\r\nContent-Length: {len(data)}\r\n"
-            "Content-Type: application/octet-stream\r\n\r\n").encode()
+    head = (
+        f"POST /v1/jobs?filename={o.case.filename} HTTP/1.1\r\nHost: {host}\r\nContent-Length: {len(data)}\r\n"
+        "Content-Type: application/octet-stream\r\n\r\n"
+    ).encode()
     with socket.create_connection((host, int(port)), timeout=30) as sock:
         sock.sendall(head + data[: len(data) // 2])
         sock.shutdown(socket.SHUT_WR)
@@ -174,21 +180,45 @@ def submit(c: _Ctx, case: Case, data: bytes, surface: str) -> Outcome:
     if surface == "grpc-bad-sha":
         return _stub_submit(c, o, data, size=len(data), sha256="0" * 64)
     if surface == "rest-raw":
-        return _from_response(o, c.http.post("/v1/jobs", params=_rest_params(case), content=data,
-                                             headers={"content-type": "application/octet-stream"}))
+        return _from_response(
+            o,
+            c.http.post(
+                "/v1/jobs",
+                params=_rest_params(case),
+                content=data,
+                headers={"content-type": "application/octet-stream"},
+            ),
+        )
     if surface == "rest-bad-sha":
-        return _from_response(o, c.http.post("/v1/jobs", params=_rest_params(case, sha256="0" * 64), content=data,
-                                             headers={"content-type": "application/octet-stream"}))
+        return _from_response(
+            o,
+            c.http.post(
+                "/v1/jobs",
+                params=_rest_params(case, sha256="0" * 64),
+                content=data,
+                headers={"content-type": "application/octet-stream"},
+            ),
+        )
     if surface == "rest-chunked":  # a generator body: Transfer-Encoding chunked, no Content-Length
+
         def body() -> Iterator[bytes]:
             for i in range(0, len(data), CHUNK):
-                yield data[i:i + CHUNK]
-        return _from_response(o, c.http.post("/v1/jobs", params=_rest_params(case), content=body(),
-                                             headers={"content-type": "application/octet-stream"}))
+                yield data[i : i + CHUNK]
+
+        return _from_response(
+            o,
+            c.http.post(
+                "/v1/jobs",
+                params=_rest_params(case),
+                content=body(),
+                headers={"content-type": "application/octet-stream"},
+            ),
+        )
     if surface == "rest-multipart":
         form = {"spec": json.dumps(BAD_SPEC), **({"root_file": case.root_file} if case.root_file else {})}
-        return _from_response(o, c.http.post("/v1/jobs", files={"file": (case.filename, data,
-                                                                          "application/octet-stream")}, data=form))
+        return _from_response(
+            o, c.http.post("/v1/jobs", files={"file": (case.filename, data, "application/octet-stream")}, data=form)
+        )
     if surface == "rest-interrupted":
         return _interrupted(c, o, data)
     raise AssertionError(f"unknown surface {surface}")
@@ -196,9 +226,17 @@ def submit(c: _Ctx, case: Case, data: bytes, surface: str) -> Outcome:
 
 # --- the campaign: one server, one good job, the whole corpus beside it -----------------------------------------
 
+
 def corpus_config(data_dir: Path):
-    return fast_config(data_dir, workers=3, worker_threads=1, preview=False, max_upload_bytes=MAX_UPLOAD,
-                       max_unpacked_bytes=MAX_UNPACKED, max_archive_files=MAX_FILES)
+    return fast_config(
+        data_dir,
+        workers=3,
+        worker_threads=1,
+        preview=False,
+        max_upload_bytes=MAX_UPLOAD,
+        max_unpacked_bytes=MAX_UNPACKED,
+        max_archive_files=MAX_FILES,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -206,12 +244,15 @@ def campaign(tmp_path_factory) -> Iterator[Campaign]:
     root = tmp_path_factory.mktemp("malformed")
     good_path = write_test_glb(root / "good.glb", seed=2024)
     # Every file is built before the good job starts, so that the submissions themselves are all that runs beside it.
-    corpus = [(case, case.build()) for case in CASES + (good_bytes_case(good_path.read_bytes),)]
+    corpus = [(case, case.build()) for case in (*CASES, good_bytes_case(good_path.read_bytes))]
     server = BackgroundServer(corpus_config(root / "data"))
     t0 = time.monotonic()
-    with server as endpoints, Client(endpoints.grpc_target) as client, \
-            httpx.Client(base_url=endpoints.http_url, timeout=60) as http, \
-            grpc.insecure_channel(endpoints.grpc_target, channel_options()) as channel:
+    with (
+        server as endpoints,
+        Client(endpoints.grpc_target) as client,
+        httpx.Client(base_url=endpoints.http_url, timeout=60) as http,
+        grpc.insecure_channel(endpoints.grpc_target, channel_options()) as channel,
+    ):
         good = client.submit(good_path, preset="tiny", steps=GOOD_STEPS, name="good")
         for event in client.watch(good.id):
             assert event.type not in TERMINAL, f"the good job ended before the corpus was sent: {event}"
@@ -220,23 +261,34 @@ def campaign(tmp_path_factory) -> Iterator[Campaign]:
         ctx = _Ctx(endpoints, client, http, pb_grpc.CompressionServiceStub(channel), root / "files")
         started = time.monotonic()
         print(f"good job training after {started - t0:.1f} s")
-        outcomes = {(case.id, surface): submit(ctx, case, data, surface)
-                    for case, data in corpus for surface in case.surfaces}
+        outcomes = {
+            (case.id, surface): submit(ctx, case, data, surface) for case, data in corpus for surface in case.surfaces
+        }
         seconds = time.monotonic() - started
         print(f"{len(outcomes)} submissions in {seconds:.1f} s")
         yield Campaign(endpoints, server, root / "data", client, http, good, client.get(good.id), seconds, outcomes)
 
 
 def _params(cases, marks_for=lambda case: ()) -> list:
-    return [pytest.param(case.id, surface, id=f"{case.id}-{surface}", marks=marks_for(case))
-            for case in cases for surface in case.surfaces]
+    return [
+        pytest.param(case.id, surface, id=f"{case.id}-{surface}", marks=marks_for(case))
+        for case in cases
+        for surface in case.surfaces
+    ]
 
 
 def good_bytes_case(build) -> Case:
     """The good job's own upload again, with a root_file a single file cannot have: refused, and the refusal must
     not take the good job's (content-addressed, so shared) blob with it."""
-    return Case(GOOD_BYTES_CASE_ID, "good.glb", build, "ASSET_ROOT_FILE_MISSING", ("'other.glb'", "not a .zip"),
-                root_file="other.glb", shares_good_blob=True)
+    return Case(
+        GOOD_BYTES_CASE_ID,
+        "good.glb",
+        build,
+        "ASSET_ROOT_FILE_MISSING",
+        ("'other.glb'", "not a .zip"),
+        root_file="other.glb",
+        shares_good_blob=True,
+    )
 
 
 REJECTED = [c for c in CASES if not c.accepted and c.reason] + [good_bytes_case(bytes)]
@@ -249,6 +301,7 @@ def _known_bug(case: Case):
 
 # --- rejected at submission -------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("case_id, surface", _params(REJECTED, _known_bug))
 def test_rejected_with_a_clear_error_and_nothing_kept(campaign, case_id, surface):
     o = campaign.outcomes[(case_id, surface)]
@@ -258,8 +311,9 @@ def test_rejected_with_a_clear_error_and_nothing_kept(campaign, case_id, surface
     # Nothing of it lingers: no job lists its upload, and the blob store does not hold it.
     holders = [j.id for j in campaign.client.list() if j.asset_sha256 == o.digest]
     if case.shares_good_blob:
-        assert holders == [campaign.good.id] and campaign.blob_exists(o.digest), \
+        assert holders == [campaign.good.id] and campaign.blob_exists(o.digest), (
             "rejecting a copy of the good job's upload must keep the good job's blob"
+        )
     else:
         assert holders == [] and not campaign.blob_exists(o.digest)
 
@@ -286,6 +340,7 @@ def test_interrupted_rest_upload_leaves_nothing(campaign):
 
 
 # --- acknowledged, then failed by the worker ------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("case_id, surface", _params(ACCEPTED, _known_bug))
 def test_accepted_then_failed_with_the_exact_code(campaign, case_id, surface):
@@ -320,6 +375,7 @@ def test_failed_job_folder_keeps_the_log_not_the_upload(campaign, case_id, surfa
 
 # --- messages ---------------------------------------------------------------------------------------------------
 
+
 def test_rejection_names_the_upload_once(campaign):
     o = campaign.outcomes[("zip-slip", "grpc")]
     assert o.message.count("slip.zip") == 1, o.message
@@ -333,6 +389,7 @@ def test_failure_messages_do_not_reveal_server_paths(campaign):
 
 # --- the good job, and the server, survived -------------------------------------------------------------------
 
+
 def test_good_job_running_beside_the_corpus_succeeds(campaign, tmp_path):
     from nbvh.client.query import NeuralBVH
 
@@ -343,8 +400,11 @@ def test_good_job_running_beside_the_corpus_succeeds(campaign, tmp_path):
     assert good.state == pb.SUCCEEDED, (good.error.code, good.error.message)
     assert good.attempts == 1 and good.progress.step == GOOD_STEPS
     # The failing workers really ran beside it, not after it.
-    beside = [o for o in campaign.accepted()
-              if campaign.client.get(o.job_id).start_time.ToNanoseconds() < good.end_time.ToNanoseconds()]
+    beside = [
+        o
+        for o in campaign.accepted()
+        if campaign.client.get(o.job_id).start_time.ToNanoseconds() < good.end_time.ToNanoseconds()
+    ]
     assert beside, "no failing job ran while the good one trained"
 
     bundle = campaign.client.download(good.id, tmp_path / "good.nbvh")
@@ -380,8 +440,11 @@ def test_nothing_of_the_rejected_uploads_lingers(campaign):
     assert {j.id for j in campaign.client.list()} == accepted_ids | {campaign.good.id}
     # Blobs: exactly what those jobs (and the good job's report) reference.
     good = campaign.client.get(campaign.good.id)
-    expected = {good.asset_sha256, good.bundle.sha256} | {o.digest for o in campaign.accepted()} | \
-        {f.sha256 for f in good.report_files}
+    expected = (
+        {good.asset_sha256, good.bundle.sha256}
+        | {o.digest for o in campaign.accepted()}
+        | {f.sha256 for f in good.report_files}
+    )
     assert set(core.blobs.digests()) == expected
     # Job folders: only acknowledged jobs ever get one (the good job's went when it succeeded).
     folders = {p.name for p in (campaign.data_dir / "jobs").iterdir()}
@@ -418,9 +481,8 @@ def test_deleted_jobs_leave_no_folder(campaign):
     assert left == []
 
 
-
-
 # --- a rejected upload must not take a concurrent good upload's blob with it --------------------------------------
+
 
 def test_rejected_duplicate_keeps_a_concurrent_uploads_blob(tmp_path, monkeypatch):
     import nbvh.server.core as core_module
@@ -430,7 +492,7 @@ def test_rejected_duplicate_keeps_a_concurrent_uploads_blob(tmp_path, monkeypatc
 
     def held_inspect(path, filename, root_file="", limits=None):
         if filename == "same.glb" and not root_file:  # the valid upload: held between "blob committed" and
-            inspecting.set()                           # "job registered" until the duplicate has been refused
+            inspecting.set()  # "job registered" until the duplicate has been refused
             released.wait(30)
         return real(path, filename, root_file, limits)
 

@@ -1,4 +1,5 @@
 """TLS on both faces, and the per-tenant limit on active jobs."""
+
 from __future__ import annotations
 
 import shutil
@@ -13,7 +14,6 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.app import BackgroundServer
 from nbvh.server.auth import create_token
 from nbvh.server.store.jobs import JobStore
-
 from tests.support.assets import write_test_glb
 from tests.support.service import fast_config
 
@@ -25,9 +25,28 @@ def certificate(tmp_path):
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed (needed to make a test certificate)")
     key, cert = tmp_path / "key.pem", tmp_path / "cert.pem"
-    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
-                    str(cert), "-days", "1", "-subj", "/CN=localhost",
-                    "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
+    subprocess.run(
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+            "-days",
+            "1",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=DNS:localhost,IP:127.0.0.1",
+        ],
+        check=True,
+        capture_output=True,
+    )
     return cert, key
 
 
@@ -45,17 +64,23 @@ def test_tls_grpc_and_rest(tmp_path, certificate):
             with pytest.raises(ApiError) as err:
                 list(plaintext.list())
             assert err.value.status == "UNAVAILABLE"
-        with httpx.Client(base_url=f"https://localhost:{server.http_port}", verify=ssl.create_default_context(cafile=str(cert))) as http:
+        with httpx.Client(
+            base_url=f"https://localhost:{server.http_port}", verify=ssl.create_default_context(cafile=str(cert))
+        ) as http:
             assert http.get("/v1/jobs", headers={"Authorization": f"Bearer {token}"}).status_code == 200
         with pytest.raises(httpx.ConnectError):
             httpx.get(f"https://localhost:{server.http_port}/healthz")  # an unknown CA is not trusted
 
 
 def test_active_jobs_per_tenant_are_limited(tmp_path):
-    with BackgroundServer(fast_config(tmp_path / "data", max_active_jobs_per_tenant=2)) as server, \
-            Client(server.grpc_target) as client:
-        jobs = [client.submit(write_test_glb(tmp_path / f"{i}.glb", seed=60 + i), preset="tiny", steps=100_000)
-                for i in range(2)]
+    with (
+        BackgroundServer(fast_config(tmp_path / "data", max_active_jobs_per_tenant=2)) as server,
+        Client(server.grpc_target) as client,
+    ):
+        jobs = [
+            client.submit(write_test_glb(tmp_path / f"{i}.glb", seed=60 + i), preset="tiny", steps=100_000)
+            for i in range(2)
+        ]
         with pytest.raises(ApiError) as err:
             client.submit(write_test_glb(tmp_path / "third.glb", seed=70), preset="tiny")
         assert err.value.status == "RESOURCE_EXHAUSTED" and err.value.reason == "TOO_MANY_ACTIVE_JOBS"

@@ -1,5 +1,6 @@
 """Zip builders for uploads that lie: members written with :mod:`zipfile` (crafted ``ZipInfo`` entries for links
 and other special files), then patched byte by byte with :mod:`struct` where zipfile refuses to write the lie."""
+
 from __future__ import annotations
 
 import io
@@ -7,9 +8,8 @@ import re
 import struct
 import warnings
 import zipfile
-from typing import Optional, Union
 
-Member = tuple[Union[str, zipfile.ZipInfo], bytes]
+Member = tuple[str | zipfile.ZipInfo, bytes]
 
 
 def zip_bytes(members: list[Member], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
@@ -35,11 +35,12 @@ def central_headers(data: bytes) -> list[int]:
 
 
 def patch(data: bytes, at: int, fmt: str, value: int) -> bytes:
-    return data[:at] + struct.pack(fmt, value) + data[at + struct.calcsize(fmt):]
+    return data[:at] + struct.pack(fmt, value) + data[at + struct.calcsize(fmt) :]
 
 
-def patch_member(data: bytes, index: int, *, local: Optional[tuple[int, str]] = None,
-                 central: Optional[tuple[int, str]] = None, value: int) -> bytes:
+def patch_member(
+    data: bytes, index: int, *, local: tuple[int, str] | None = None, central: tuple[int, str] | None = None, value: int
+) -> bytes:
     """Overwrite one field of member ``index`` in its local header (offset from 'PK\\3\\4') and/or its central
     record (offset from 'PK\\1\\2')."""
     info = zipfile.ZipFile(io.BytesIO(data)).infolist()[index]

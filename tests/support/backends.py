@@ -9,6 +9,7 @@ Binaries: ``redis-server`` from PATH (Debian's redis-server); ``minio`` from $NB
 loop runs without them). PostgreSQL refuses to run as root: as root the server runs as the ``postgres`` user (Debian's
 package creates it) or a system user made for it.
 """
+
 from __future__ import annotations
 
 import glob
@@ -21,7 +22,7 @@ import subprocess
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 from tests.support.processes import REPO, Child, MissingBinary, free_port
 
@@ -44,7 +45,7 @@ class RedisServer(Child):
     """Append-only file, fsync every second as in deploy/compose.yaml (``appendfsync="always"``: every write, so a
     stop and a start again on the same port and folder lose nothing, as a broker restart must not)."""
 
-    def __init__(self, folder: Path, binary: Optional[str] = None, appendfsync: str = "everysec"):
+    def __init__(self, folder: Path, binary: str | None = None, appendfsync: str = "everysec"):
         super().__init__("redis-server", folder / "redis.log")
         self.binary = binary or redis_server_binary()
         self.folder, self.appendfsync, self.port = folder, appendfsync, free_port()
@@ -53,10 +54,27 @@ class RedisServer(Child):
     def url(self) -> str:
         return f"redis://127.0.0.1:{self.port}/0"
 
-    def start(self) -> "RedisServer":
+    def start(self) -> RedisServer:
         self.folder.mkdir(parents=True, exist_ok=True)
-        self.spawn([self.binary, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.folder),
-                    "--appendonly", "yes", "--appendfsync", self.appendfsync, "--save", "", "--protected-mode", "no"])
+        self.spawn(
+            [
+                self.binary,
+                "--port",
+                str(self.port),
+                "--bind",
+                "127.0.0.1",
+                "--dir",
+                str(self.folder),
+                "--appendonly",
+                "yes",
+                "--appendfsync",
+                self.appendfsync,
+                "--save",
+                "",
+                "--protected-mode",
+                "no",
+            ]
+        )
         self.wait_for_port(self.port)
         return self
 
@@ -67,16 +85,24 @@ def minio_binary() -> str:
     candidates = [os.environ.get("NBVH_MINIO"), shutil.which("minio"), str(REPO / "build/tools/bin/minio")]
     binary = next((c for c in candidates if c and Path(c).is_file()), None)
     if binary is None:
-        raise MissingBinary("minio not found ($NBVH_MINIO, PATH, build/tools/bin): .ci/run builds it from its Go "
-                            "module into build/tools/bin")
+        raise MissingBinary(
+            "minio not found ($NBVH_MINIO, PATH, build/tools/bin): .ci/run builds it from its Go "
+            "module into build/tools/bin"
+        )
     return binary
 
 
 class MinioServer(Child):
     """Data in ``folder``/data, one bucket (created by ``start``)."""
 
-    def __init__(self, folder: Path, binary: Optional[str] = None, bucket: str = "nbvh-test",
-                 user: str = "nbvhtest", password: str = "nbvhtest-secret-key"):
+    def __init__(
+        self,
+        folder: Path,
+        binary: str | None = None,
+        bucket: str = "nbvh-test",
+        user: str = "nbvhtest",
+        password: str = "nbvhtest-secret-key",
+    ):
         super().__init__("minio", folder / "minio.log")
         self.binary = binary or minio_binary()
         self.folder, self.bucket, self.user, self.password = folder, bucket, user, password
@@ -89,14 +115,22 @@ class MinioServer(Child):
     @property
     def env(self) -> dict[str, str]:
         """What a server (or an S3 client) needs to reach the bucket."""
-        return {"AWS_ACCESS_KEY_ID": self.user, "AWS_SECRET_ACCESS_KEY": self.password,
-                "AWS_DEFAULT_REGION": "us-east-1"}
+        return {
+            "AWS_ACCESS_KEY_ID": self.user,
+            "AWS_SECRET_ACCESS_KEY": self.password,
+            "AWS_DEFAULT_REGION": "us-east-1",
+        }
 
-    def start(self) -> "MinioServer":
+    def start(self) -> MinioServer:
         data = self.folder / "data"
         data.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "MINIO_ROOT_USER": self.user, "MINIO_ROOT_PASSWORD": self.password,
-               "MINIO_BROWSER": "off", "MINIO_UPDATE": "off"}
+        env = {
+            **os.environ,
+            "MINIO_ROOT_USER": self.user,
+            "MINIO_ROOT_PASSWORD": self.password,
+            "MINIO_BROWSER": "off",
+            "MINIO_UPDATE": "off",
+        }
         self.spawn([self.binary, "server", str(data), "--address", f"127.0.0.1:{self.port}", "--quiet"], env=env)
         self.wait_for_port(self.port)
         client = self.client()
@@ -115,9 +149,14 @@ class MinioServer(Child):
         import boto3
         from botocore.config import Config
 
-        return boto3.client("s3", endpoint_url=self.endpoint, aws_access_key_id=self.user,
-                            aws_secret_access_key=self.password, region_name="us-east-1",
-                            config=Config(s3={"addressing_style": "path"}))
+        return boto3.client(
+            "s3",
+            endpoint_url=self.endpoint,
+            aws_access_key_id=self.user,
+            aws_secret_access_key=self.password,
+            region_name="us-east-1",
+            config=Config(s3={"addressing_style": "path"}),
+        )
 
     def keys(self, prefix: str = "") -> list[str]:
         pages = self.client().get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=prefix)
@@ -128,6 +167,7 @@ class MinioServer(Child):
 def postgres_bindir() -> Path:
     """Where initdb and postgres are: Debian keeps them in a versioned folder, off PATH; newest version first."""
     _refuse_when_switched_off("PostgreSQL")
+
     def version(path: str) -> tuple[int, ...]:
         return tuple(int(p) for p in Path(path).parent.name.split(".") if p.isdigit())
 
@@ -137,8 +177,10 @@ def postgres_bindir() -> Path:
     initdb = shutil.which("initdb")
     if initdb and (Path(initdb).resolve().parent / "postgres").is_file():
         return Path(initdb).resolve().parent
-    raise MissingBinary("PostgreSQL server binaries (initdb, postgres) not found in /usr/lib/postgresql/*/bin or on "
-                        "PATH: install the 'postgresql' package (.ci/run does)")
+    raise MissingBinary(
+        "PostgreSQL server binaries (initdb, postgres) not found in /usr/lib/postgresql/*/bin or on "
+        "PATH: install the 'postgresql' package (.ci/run does)"
+    )
 
 
 def _server_user(fallback: str) -> tuple[int, int]:
@@ -151,8 +193,11 @@ def _server_user(fallback: str) -> tuple[int, int]:
             return entry.pw_uid, entry.pw_gid
         except KeyError:
             continue
-    subprocess.run(["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", fallback],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["useradd", "--system", "--no-create-home", "--shell", "/usr/sbin/nologin", fallback],
+        check=True,
+        capture_output=True,
+    )
     entry = pwd.getpwnam(fallback)
     return entry.pw_uid, entry.pw_gid
 
@@ -170,8 +215,14 @@ class PostgresServer(Child):
     SUPERUSER = "nbvh"
     START_TIMEOUT_S = 60.0
 
-    def __init__(self, bindir: Optional[Path] = None, durable: bool = False, database: str = "nbvh_test",
-                 prefix: str = "nbvh-pg-", fallback_user: str = "nbvhtest"):
+    def __init__(
+        self,
+        bindir: Path | None = None,
+        durable: bool = False,
+        database: str = "nbvh_test",
+        prefix: str = "nbvh-pg-",
+        fallback_user: str = "nbvhtest",
+    ):
         self.bindir = bindir or postgres_bindir()
         self.root = Path(tempfile.mkdtemp(prefix=prefix))
         super().__init__("postgres", self.root / "server.log", group=False)  # the postmaster stops its backends
@@ -184,19 +235,33 @@ class PostgresServer(Child):
         """subprocess arguments that drop root for the child, or nothing when we are not root."""
         return {"user": self.uid, "group": self.gid, "extra_groups": []} if os.geteuid() == 0 else {}
 
-    def url(self, database: Optional[str] = None) -> str:
+    def url(self, database: str | None = None) -> str:
         database = self.database if database is None else database
         return f"postgresql+psycopg://{self.SUPERUSER}:{self.password}@127.0.0.1:{self.port}/{database}"
 
-    def start(self) -> "PostgresServer":
+    def start(self) -> PostgresServer:
         data, pwfile = self.root / "data", self.root / "pwfile"
         pwfile.write_text(self.password + "\n")
         if os.geteuid() == 0:
             os.chown(self.root, self.uid, self.gid)
             os.chown(pwfile, self.uid, self.gid)
-        subprocess.run([str(self.bindir / "initdb"), "-D", str(data), "-U", self.SUPERUSER, f"--pwfile={pwfile}",
-                        "--auth=scram-sha-256", "--encoding=UTF8", "--locale=C", "--no-sync"],
-                       check=True, capture_output=True, **self._as_user())
+        subprocess.run(
+            [
+                str(self.bindir / "initdb"),
+                "-D",
+                str(data),
+                "-U",
+                self.SUPERUSER,
+                f"--pwfile={pwfile}",
+                "--auth=scram-sha-256",
+                "--encoding=UTF8",
+                "--locale=C",
+                "--no-sync",
+            ],
+            check=True,
+            capture_output=True,
+            **self._as_user(),
+        )
         pwfile.unlink()
         for _ in range(3):  # the port may be taken between choosing it and the server binding it
             self.port = free_port()
@@ -208,8 +273,12 @@ class PostgresServer(Child):
         return self
 
     def _launch(self, data: Path) -> bool:
-        settings = {"listen_addresses": "127.0.0.1", "port": str(self.port),
-                    "unix_socket_directories": str(self.root), "max_connections": "200"}
+        settings = {
+            "listen_addresses": "127.0.0.1",
+            "port": str(self.port),
+            "unix_socket_directories": str(self.root),
+            "max_connections": "200",
+        }
         if not self.durable:
             settings.update(fsync="off", full_page_writes="off")
         args = [str(self.bindir / "postgres"), "-D", str(data)]
@@ -226,15 +295,23 @@ class PostgresServer(Child):
             except Exception:
                 time.sleep(0.05)
         self.stop()
-        raise RuntimeError(f"PostgreSQL did not accept connections in {self.START_TIMEOUT_S:.0f} s:\n"
-                           f"{self.log_tail(4000)}")
+        raise RuntimeError(
+            f"PostgreSQL did not accept connections in {self.START_TIMEOUT_S:.0f} s:\n{self.log_tail(4000)}"
+        )
 
     def execute(self, database: str, sql: str) -> None:
         """One statement, autocommitted (CREATE DATABASE cannot run in a transaction)."""
         import psycopg
 
-        with psycopg.connect(host="127.0.0.1", port=self.port, user=self.SUPERUSER, password=self.password,
-                             dbname=database, autocommit=True, connect_timeout=5) as conn:
+        with psycopg.connect(
+            host="127.0.0.1",
+            port=self.port,
+            user=self.SUPERUSER,
+            password=self.password,
+            dbname=database,
+            autocommit=True,
+            connect_timeout=5,
+        ) as conn:
             conn.execute(sql)
 
     def create_database(self, name: str) -> str:

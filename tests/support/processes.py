@@ -1,6 +1,7 @@
 """Child processes of a test or a benchmark: each in a session of its own, logging to a file, sent a signal when its
 parent dies (even by SIGKILL), and stopped by the code that started it.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -10,7 +11,6 @@ import socket
 import subprocess
 import time
 from pathlib import Path
-from typing import Optional
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -49,14 +49,22 @@ class Child:
 
     def __init__(self, label: str, log: Path, group: bool = True):
         self.label, self.log, self.group = label, log, group
-        self.proc: Optional[subprocess.Popen] = None
+        self.proc: subprocess.Popen | None = None
 
-    def spawn(self, args: list[str], env: Optional[dict] = None, cwd: Optional[Path] = None, **kwargs) -> None:
+    def spawn(self, args: list[str], env: dict | None = None, cwd: Path | None = None, **kwargs) -> None:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                         env=env, cwd=cwd, start_new_session=True,
-                                         preexec_fn=_parent_death_signal, **kwargs)
+            self.proc = subprocess.Popen(
+                args,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                cwd=cwd,
+                start_new_session=True,
+                preexec_fn=_parent_death_signal,
+                **kwargs,
+            )
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None

@@ -1,5 +1,6 @@
 """The nbvh service on loopback: ``fast_config`` for an in-process (embedded) ``BackgroundServer``, and
 ``nbvh-server serve`` / ``nbvh-worker serve`` as child processes that a test can kill and start again."""
+
 from __future__ import annotations
 
 import json
@@ -8,7 +9,6 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 from tests.support.processes import REPO, Child
 
@@ -35,21 +35,36 @@ class ServerProcess(Child):
     the same address. Its log and ports file lie beside the data folder. Signals go to the server alone: stopping
     its job processes is its own business (see ``Child``)."""
 
-    def __init__(self, data_dir: Path, *args: str, env: Optional[dict[str, str]] = None,
-                 label: str = "nbvh-server"):
+    def __init__(self, data_dir: Path, *args: str, env: dict[str, str] | None = None, label: str = "nbvh-server"):
         super().__init__(label, data_dir.parent / f"{data_dir.name}-server.log", group=False)
         self.data_dir, self.args = data_dir, list(args)
         self.env = {**os.environ, **(env or {})}
         self.grpc_port = self.http_port = 0
 
-    def start(self, timeout: float = 60.0, ready: bool = False) -> "ServerProcess":
+    def start(self, timeout: float = 60.0, ready: bool = False) -> ServerProcess:
         """Until the server has bound its ports; with ``ready``, until ``/readyz`` says its store, blob store and
         broker are reachable too. Raises, with the log's tail, when it exits or ``timeout`` passes first."""
         ports = self.data_dir.parent / f"{self.data_dir.name}-ports.json"
         ports.unlink(missing_ok=True)
-        self.spawn([sys.executable, "-m", "nbvh.server.cli", "serve", "--data-dir", str(self.data_dir),
-                    "--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port), "--ports-file",
-                    str(ports), *self.args], env=self.env, cwd=REPO)
+        self.spawn(
+            [
+                sys.executable,
+                "-m",
+                "nbvh.server.cli",
+                "serve",
+                "--data-dir",
+                str(self.data_dir),
+                "--grpc-port",
+                str(self.grpc_port),
+                "--http-port",
+                str(self.http_port),
+                "--ports-file",
+                str(ports),
+                *self.args,
+            ],
+            env=self.env,
+            cwd=REPO,
+        )
         deadline = time.monotonic() + timeout
         while not ports.exists():
             self.check()
@@ -99,19 +114,43 @@ class WorkerProcess(Child):
     """``nbvh-worker serve`` with the scratch folder and log in ``folder``. Signals go to its whole group: the
     worker, and the job process it runs (``kill`` takes both at once)."""
 
-    def __init__(self, folder: Path, broker_url: str, name: str, queues: str = "cpu", threads: int = 1,
-                 env: Optional[dict[str, str]] = None):
+    def __init__(
+        self,
+        folder: Path,
+        broker_url: str,
+        name: str,
+        queues: str = "cpu",
+        threads: int = 1,
+        env: dict[str, str] | None = None,
+    ):
         super().__init__(f"worker {name}", folder / "worker.log")
         self.folder, self.broker_url, self.name, self.queues, self.threads = folder, broker_url, name, queues, threads
         self.env = {**os.environ, **(env or {})}
         self.spawned_at = self.ready_at = 0.0
 
-    def start(self) -> "WorkerProcess":
+    def start(self) -> WorkerProcess:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.spawned_at = time.time()
-        self.spawn([sys.executable, "-m", "nbvh.worker.cli", "serve", "--broker-url", self.broker_url, "--queues",
-                    self.queues, "--threads", str(self.threads), "--scratch-dir", str(self.folder / "scratch"),
-                    "--name", self.name], env=self.env, cwd=REPO)
+        self.spawn(
+            [
+                sys.executable,
+                "-m",
+                "nbvh.worker.cli",
+                "serve",
+                "--broker-url",
+                self.broker_url,
+                "--queues",
+                self.queues,
+                "--threads",
+                str(self.threads),
+                "--scratch-dir",
+                str(self.folder / "scratch"),
+                "--name",
+                self.name,
+            ],
+            env=self.env,
+            cwd=REPO,
+        )
         return self
 
     def wait_ready(self, timeout: float = 120.0) -> float:

@@ -1,8 +1,10 @@
 """Polling for a condition, with a deadline that fails the test (saying what it waited for) instead of hanging."""
+
 from __future__ import annotations
 
 import time
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 T = TypeVar("T")
 

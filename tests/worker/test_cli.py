@@ -1,4 +1,5 @@
 """The command lines as users run them: real entry points in subprocesses."""
+
 import json
 import os
 import subprocess
@@ -12,8 +13,13 @@ BIN = Path(sys.executable).parent
 
 
 def run(*args, ok=True):
-    proc = subprocess.run([str(BIN / args[0]), *map(str, args[1:])], capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "COLUMNS": "200"})
+    proc = subprocess.run(
+        [str(BIN / args[0]), *map(str, args[1:])],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "COLUMNS": "200"},
+    )
     if ok:
         assert proc.returncode == 0, proc.stderr + proc.stdout
     return proc
@@ -29,8 +35,24 @@ def sample(tmp_path_factory):
 @pytest.mark.slow
 def test_compress_inspect_query(sample, tmp_path):
     bundle, summary = tmp_path / "s.nbvh", tmp_path / "s.json"
-    run("nbvh-worker", "-q", "compress", sample / "sample_scene.usda", "-o", bundle, "--preset", "tiny",
-        "--steps", "80", "--nodes", "31", "--lods", "2", "--json", summary)
+    run(
+        "nbvh-worker",
+        "-q",
+        "compress",
+        sample / "sample_scene.usda",
+        "-o",
+        bundle,
+        "--preset",
+        "tiny",
+        "--steps",
+        "80",
+        "--nodes",
+        "31",
+        "--lods",
+        "2",
+        "--json",
+        summary,
+    )
     report = json.loads(summary.read_text())
     assert report["cut_nodes"] == 31 and report["bundle_bytes"] == bundle.stat().st_size
     assert len(report["accuracy"]) == 2
@@ -60,8 +82,9 @@ def test_errors_are_reported_not_raised(sample, tmp_path):
     (tmp_path / "junk.nbvh").write_bytes(b"\x89NBVH\r\n\x1a\x01\x00\x00\x00" + bytes(100))  # v1.0, CRC wrong
     proc = run("nbvh", "inspect", tmp_path / "junk.nbvh", ok=False)
     assert proc.returncode == 2 and "checksum" in proc.stderr
-    proc = run("nbvh-worker", "compress", sample / "sample_scene.glb", "-o", tmp_path / "y.nbvh", "--lods", "9",
-               ok=False)
+    proc = run(
+        "nbvh-worker", "compress", sample / "sample_scene.glb", "-o", tmp_path / "y.nbvh", "--lods", "9", ok=False
+    )
     assert proc.returncode == 2 and "--lods" in proc.stderr
 
 

@@ -1,11 +1,11 @@
 """``JobProcess``: one job process, fresh or forked warm, from its start to its typed outcome, as both the
 embedded server and a distributed worker run it."""
+
 from __future__ import annotations
 
 import json
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -18,11 +18,10 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.worker.jobs.process import FreshLauncher, JobProcess, RunIdentity, launcher
 from nbvh.worker.jobs.runner import JobFiles
 from nbvh.worker.jobs.warm import WarmRunner
+from tests.support.assets import write_test_glb
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "server"))
-from service_fixtures import write_test_glb  # noqa: E402  (the service tests' asset generator)
 
 RUN = RunIdentity("job-1", "1-abc")
 
@@ -31,8 +30,9 @@ def job_dir(root: Path, name: str, spec: dict) -> Path:
     folder = root / name
     folder.mkdir(parents=True)
     asset = write_test_glb(root / f"{name}.glb", seed=len(name))
-    JobFiles(job_id=RUN.job_id, upload=str(asset), filename="asset.glb", threads=1, preview=False,
-             spec_json=json.dumps(spec)).save(folder)
+    JobFiles(
+        job_id=RUN.job_id, upload=str(asset), filename="asset.glb", threads=1, preview=False, spec_json=json.dumps(spec)
+    ).save(folder)
     return folder
 
 

@@ -1,5 +1,6 @@
 """JobSpec -> CompressConfig: every knob reaches the engine option it declares; the worker's command line trains
 exactly what a service job with the same spec trains."""
+
 import dataclasses
 
 import pytest
@@ -30,9 +31,22 @@ def test_every_knob_names_an_engine_option_of_its_type():
             assert isinstance(value, knob.kind) or (knob.kind is float and isinstance(value, (int, float))), knob
 
 
-SET_ALL = dict(preset="tiny", max_bytes=1 << 20, target_flip=0.05, lods=2, nodes=31, table_log2=10, steps=7,
-               seed=11, device="cpu", batch_size=2048, lr_decay_start=0.0, grid_precision="int8",
-               mlp_precision="int8", point_normals=True)
+SET_ALL = dict(
+    preset="tiny",
+    max_bytes=1 << 20,
+    target_flip=0.05,
+    lods=2,
+    nodes=31,
+    table_log2=10,
+    steps=7,
+    seed=11,
+    device="cpu",
+    batch_size=2048,
+    lr_decay_start=0.0,
+    grid_precision="int8",
+    mlp_precision="int8",
+    point_normals=True,
+)
 
 
 def test_every_knob_reaches_its_option():
@@ -50,10 +64,14 @@ def test_unset_knobs_keep_the_preset():
     assert gpu.train.device == "cuda"
 
 
-@pytest.mark.parametrize("argv", [
-    [], ["--preset", "tiny", "--steps", "9", "--lr-decay-start", "0", "--no-point-normals"],
-    ["--table-log2", "12", "--batch", "4096", "--grid-precision", "fp16", "--max-bytes", "200000"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["--preset", "tiny", "--steps", "9", "--lr-decay-start", "0", "--no-point-normals"],
+        ["--table-log2", "12", "--batch", "4096", "--grid-precision", "fp16", "--max-bytes", "200000"],
+    ],
+)
 def test_worker_command_line_trains_what_the_spec_trains(argv):
     args = build_parser().parse_args(["compress", "a.glb", "-o", "b.nbvh", *argv])
     values = {k.field: getattr(args, k.field) for k in KNOBS if k.field != "device"}

@@ -1,5 +1,6 @@
 """Job processes forked from the warm fork server (``nbvh-worker serve``'s default): a real ``runner.main`` in a
 process of its own session, its events on the pipe, its output in the log, and no life beyond the worker's."""
+
 from __future__ import annotations
 
 import json
@@ -15,19 +16,25 @@ import pytest
 
 from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, JobFiles
 from nbvh.worker.jobs.warm import WarmRunner
+from tests.support.assets import write_test_glb
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "server"))
-from service_fixtures import write_test_glb  # noqa: E402  (the service tests' asset generator)
 
 
 def job_dir(root: Path, steps: int, spec: dict | None = None) -> Path:
     folder = root / f"job-{steps}"
     folder.mkdir(parents=True)
     asset = write_test_glb(root / f"asset-{steps}.glb", seed=steps)
-    JobFiles(job_id="j", upload=str(asset), filename="asset.glb", root_file="", threads=1, preview=False,
-             spec_json=json.dumps(spec if spec is not None else {"preset": "tiny", "steps": steps})).save(folder)
+    JobFiles(
+        job_id="j",
+        upload=str(asset),
+        filename="asset.glb",
+        root_file="",
+        threads=1,
+        preview=False,
+        spec_json=json.dumps(spec if spec is not None else {"preset": "tiny", "steps": steps}),
+    ).save(folder)
     return folder
 
 
@@ -78,16 +85,25 @@ def test_a_warm_job_runs_in_its_own_session_and_reports_on_its_pipe(tmp_path):
 def test_a_warm_job_dies_with_its_worker(tmp_path):
     """SIGKILL to the worker process alone (not its group): its job process must not train on as an orphan."""
     folder = job_dir(tmp_path, 100_000)
-    owner = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    owner = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import time
         from pathlib import Path
         from nbvh.worker.jobs.warm import WarmRunner
-        job = WarmRunner().start(Path({str(folder)!r}), Path({str(folder / 'worker.log')!r}))
+        job = WarmRunner().start(Path({str(folder)!r}), Path({str(folder / "worker.log")!r}))
         with open(job.events_fd) as events:
             events.readline()  # the job is running
             print(job.pid, flush=True)
             time.sleep(600)
-        """)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        """),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     try:
         pid = int(owner.stdout.readline())
         assert alive(pid)

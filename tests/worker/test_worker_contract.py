@@ -1,5 +1,6 @@
 """The worker contract's encodings (``nbvh.proto.worker``): what a Celery task and a stream entry carry, and
 the unpacking limits a task hands a worker."""
+
 from __future__ import annotations
 
 import json
@@ -13,9 +14,18 @@ from nbvh.worker.jobs.limits import limits_fields, limits_message
 
 
 def test_a_task_travels_as_a_json_object_with_the_proto_field_names():
-    task = wire.RunTask(job_id="j", run_id="1-ab", spec=pb.JobSpec(preset="tiny", steps=40), filename="a.glb",
-                        asset_url="file:///a", asset_sha256="0" * 64, result_urls={wire.BUNDLE_NAME: "file:///b"},
-                        limits=limits_message(PackageLimits()), preview=True, timeout_s=60.0)
+    task = wire.RunTask(
+        job_id="j",
+        run_id="1-ab",
+        spec=pb.JobSpec(preset="tiny", steps=40),
+        filename="a.glb",
+        asset_url="file:///a",
+        asset_sha256="0" * 64,
+        result_urls={wire.BUNDLE_NAME: "file:///b"},
+        limits=limits_message(PackageLimits()),
+        preview=True,
+        timeout_s=60.0,
+    )
     message = json.loads(json.dumps(wire.task_message(task)))  # what Celery's JSON serializer does to it
     assert message["run_id"] == "1-ab" and message["spec"]["preset"] == "tiny"
     assert wire.task_from_message(message) == task

@@ -1,4 +1,5 @@
 """``nbvh-worker serve`` settings: defaults, then NBVH_WORKER_* variables, then flags."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,5 +15,9 @@ def test_environment_then_flags(monkeypatch):
     monkeypatch.setenv("NBVH_WORKER_THREADS", "3")
     monkeypatch.setenv("NBVH_WORKER_SCRATCH_DIR", "/tmp/nbvh-scratch-test")
     settings = WorkerSettings.from_env(warm_runner=True, queues="gpu")
-    assert (settings.threads, settings.scratch_dir, settings.warm_runner, settings.queues) == \
-        (3, Path("/tmp/nbvh-scratch-test"), True, "gpu")
+    assert (settings.threads, settings.scratch_dir, settings.warm_runner, settings.queues) == (
+        3,
+        Path("/tmp/nbvh-scratch-test"),
+        True,
+        "gpu",
+    )

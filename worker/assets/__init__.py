@@ -5,11 +5,13 @@
     >>> asset.scene.triangle_count, asset.report.to_dict()
 
 Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``usd_import`` (format readers,
-with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and ``usd_materials`` for USD), ``triangulate``, ``normals``, ``mesh_part``
-(intermediate form, welding), ``materials`` / ``textures`` (tables, image decoding), ``paths`` (asset-root
-confinement), ``finalize`` (validation, instancing expansion), ``report``, ``limits``. Raises :class:`AssetError` (its reason codes live with the upload intake,
-:mod:`nbvh.worker.intake`, which sits below this package and turns an upload into a folder to import from).
+with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and ``usd_materials`` for USD),
+``triangulate``, ``normals``, ``mesh_part`` (intermediate form, welding), ``materials`` / ``textures`` (tables,
+image decoding), ``paths`` (asset-root confinement), ``finalize`` (validation, instancing expansion), ``report``,
+``limits``. Raises :class:`AssetError`; its reason codes live with the upload intake (:mod:`nbvh.worker.intake`),
+which sits below this package and turns an upload into a folder to import from.
 """
+
 from nbvh.worker.intake.errors import AssetError
 from nbvh.worker.intake.formats import FORMATS
 
@@ -18,5 +20,15 @@ from .loader import ImportedAsset, detect_format, load_asset
 from .report import ImportReport
 from .scene import Material, Texture, TriangleScene
 
-__all__ = ["AssetError", "FORMATS", "ImportLimits", "ImportReport", "ImportedAsset", "Material", "Texture",
-           "TriangleScene", "detect_format", "load_asset"]
+__all__ = [
+    "FORMATS",
+    "AssetError",
+    "ImportLimits",
+    "ImportReport",
+    "ImportedAsset",
+    "Material",
+    "Texture",
+    "TriangleScene",
+    "detect_format",
+    "load_asset",
+]

@@ -3,6 +3,7 @@
 This is where instancing pays off: every distinct :class:`MeshPart` is transformed by all of its placement
 matrices in one batched einsum and written straight into preallocated output arrays.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ import numpy as np
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 from .materials import MaterialTable
 from .mesh_part import MeshInstance, MeshPart, check_finite_positions
@@ -32,17 +34,23 @@ def check_limits(instances: list[MeshInstance], limits: ImportLimits, *, source:
     tris = sum(i.part.triangle_count * i.count for i in instances)
     verts = sum(i.part.vertex_count * i.count for i in instances)
     placed = sum(i.count for i in instances)
-    for what, value, limit in (("triangles", tris, min(limits.max_triangles, 2**31 - 1)),  # int32 indices
-                               ("vertices", verts, min(limits.max_vertices, 2**31 - 1)),
-                               ("mesh instances", placed, limits.max_instances)):
+    for what, value, limit in (
+        ("triangles", tris, min(limits.max_triangles, 2**31 - 1)),  # int32 indices
+        ("vertices", verts, min(limits.max_vertices, 2**31 - 1)),
+        ("mesh instances", placed, limits.max_instances),
+    ):
         if value > limit:
-            raise AssetError(errors.TOO_LARGE, f"{source}: the flattened scene has {value} {what}, over the "
-                             f"limit of {limit}", source=source)
+            raise AssetError(
+                errors.TOO_LARGE,
+                f"{source}: the flattened scene has {value} {what}, over the limit of {limit}",
+                source=source,
+            )
     return tris, verts, placed
 
 
-def assemble(instances: list[MeshInstance], table: MaterialTable, limits: ImportLimits, log: WarningLog, *,
-             source: str) -> TriangleScene:
+def assemble(
+    instances: list[MeshInstance], table: MaterialTable, limits: ImportLimits, log: WarningLog, *, source: str
+) -> TriangleScene:
     """Flatten placed parts into a validated TriangleScene (float32 positions/normals, int32 indices)."""
     instances = [i for i in instances if i.part.triangle_count and i.count]
     if not instances:
@@ -71,10 +79,10 @@ def assemble(instances: list[MeshInstance], table: MaterialTable, limits: Import
         if not np.isfinite(world).all():
             bad = int(np.argmin(np.isfinite(world).reshape(n, -1).all(axis=1)))
             check_finite_positions(world[bad], source=source, mesh=f"{part.name} (placed at {g.paths[bad]})")
-        positions[v0:v0 + n * nv] = world.reshape(-1, 3)
+        positions[v0 : v0 + n * nv] = world.reshape(-1, 3)
         nmat = normal_matrices(lin)
         wn = np.matmul(part.normals, nmat).reshape(-1, 3)
-        normals[v0:v0 + n * nv] = _unit(wn, part.normals, n)
+        normals[v0 : v0 + n * nv] = _unit(wn, part.normals, n)
 
         # A mirroring transform (negative determinant) turns counter-clockwise faces clockwise: swap two
         # corners so front faces stay front faces (glTF and USD both specify this).
@@ -85,26 +93,37 @@ def assemble(instances: list[MeshInstance], table: MaterialTable, limits: Import
         if mirrored.any():
             tri = tri.copy()
             tri[mirrored] = tri[mirrored][:, :, [0, 2, 1]]
-        triangles[t0:t0 + n * nt] = tri.reshape(-1, 3)
+        triangles[t0 : t0 + n * nt] = tri.reshape(-1, 3)
 
         slot_mats = g.slot_materials
         if part.uvs is None:
             slot_mats = np.vectorize(table.untextured, otypes=[np.int32])(slot_mats) if slot_mats.size else slot_mats
             if any(table.materials[int(m)].texture is not None for m in g.slot_materials.reshape(-1)):
-                log.warn(f"mesh {part.name!r} has a textured material but no texture coordinates; "
-                         f"the texture is ignored for it")
-        material_ids[t0:t0 + n * nt] = np.take_along_axis(
-            slot_mats, np.broadcast_to(part.slots[None], (n, nt)).astype(np.int64), axis=1).reshape(-1)
+                log.warn(
+                    f"mesh {part.name!r} has a textured material but no texture coordinates; "
+                    f"the texture is ignored for it"
+                )
+        material_ids[t0 : t0 + n * nt] = np.take_along_axis(
+            slot_mats, np.broadcast_to(part.slots[None], (n, nt)).astype(np.int64), axis=1
+        ).reshape(-1)
         if uvs is not None and part.uvs is not None:
-            uvs[v0:v0 + n * nv] = np.tile(part.uvs, (n, 1))
+            uvs[v0 : v0 + n * nv] = np.tile(part.uvs, (n, 1))
         if colors is not None and part.colors is not None:
-            colors[v0:v0 + n * nv] = np.tile(part.colors, (n, 1))
+            colors[v0 : v0 + n * nv] = np.tile(part.colors, (n, 1))
         v0 += n * nv
         t0 += n * nt
 
     materials, textures, material_ids = _compact(table.materials, table.textures, material_ids)
-    scene = TriangleScene(positions=positions, triangles=triangles, normals=normals, material_ids=material_ids,
-                          materials=materials, textures=textures, uvs=uvs, vertex_colors=colors)
+    scene = TriangleScene(
+        positions=positions,
+        triangles=triangles,
+        normals=normals,
+        material_ids=material_ids,
+        materials=materials,
+        textures=textures,
+        uvs=uvs,
+        vertex_colors=colors,
+    )
     try:
         scene.validate()
     except ValueError as exc:  # an importer bug, but report it in the same vocabulary
@@ -112,8 +131,9 @@ def assemble(instances: list[MeshInstance], table: MaterialTable, limits: Import
     return scene
 
 
-def _compact(materials: list[Material], textures: list[Texture], material_ids: np.ndarray
-             ) -> tuple[list[Material], list[Texture], np.ndarray]:
+def _compact(
+    materials: list[Material], textures: list[Texture], material_ids: np.ndarray
+) -> tuple[list[Material], list[Texture], np.ndarray]:
     """Drop materials no triangle uses and textures no kept material uses (fallback variants, textures of
     meshes without UVs), renumbering the rest: decoded textures count towards the scene's size."""
     used = np.unique(material_ids)
@@ -122,8 +142,10 @@ def _compact(materials: list[Material], textures: list[Texture], material_ids: n
     kept = [materials[int(i)] for i in used]
     tex_used = sorted({m.texture for m in kept if m.texture is not None})
     tex_remap = {old: new for new, old in enumerate(tex_used)}
-    out = [Material(name=m.name, base_color=m.base_color,
-                    texture=None if m.texture is None else tex_remap[m.texture]) for m in kept]
+    out = [
+        Material(name=m.name, base_color=m.base_color, texture=None if m.texture is None else tex_remap[m.texture])
+        for m in kept
+    ]
     return out, [textures[i] for i in tex_used], remap[material_ids]
 
 
@@ -147,5 +169,7 @@ def _group(instances: list[MeshInstance]) -> list[_Group]:
         entry[1].append(mats)
         entry[2].append(np.repeat(slot_row, mats.shape[0], axis=0))
         entry[3].extend([inst.path] * mats.shape[0])
-    return [_Group(part, np.concatenate(mats), np.concatenate(slots), paths)
-            for part, mats, slots, paths in pending.values()]
+    return [
+        _Group(part, np.concatenate(mats), np.concatenate(slots), paths)
+        for part, mats, slots, paths in pending.values()
+    ]

@@ -4,13 +4,14 @@ trimesh parses the geometry; this module only (a) rejects truncated or mislabell
 before trimesh fails in an arbitrary place, and (b) recovers which image each material's baseColorTexture uses,
 which trimesh does not keep, so the report can name textures and list missing ones.
 """
+
 from __future__ import annotations
 
 import json
 import os
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
@@ -38,23 +39,27 @@ def check_glb(path: str) -> None:
         raise AssetError(errors.UNREADABLE, f"{path}: not a GLB file (missing the 'glTF' magic bytes)", source=path)
     version, length = struct.unpack_from("<II", head, 4)
     if version != 2:
-        raise AssetError(errors.UNREADABLE, f"{path}: GLB container version {version}; only glTF 2.0 is supported",
-                         source=path)
+        raise AssetError(
+            errors.UNREADABLE, f"{path}: GLB container version {version}; only glTF 2.0 is supported", source=path
+        )
     if length > size:
-        raise AssetError(errors.UNREADABLE, f"{path}: truncated GLB: header declares {length} bytes but the file "
-                         f"has {size}", source=path)
+        raise AssetError(
+            errors.UNREADABLE,
+            f"{path}: truncated GLB: header declares {length} bytes but the file has {size}",
+            source=path,
+        )
     if len(head) < 20:
         raise AssetError(errors.UNREADABLE, f"{path}: truncated GLB: no JSON chunk", source=path)
     chunk_len, chunk_type = struct.unpack_from("<II", head, 12)
     if chunk_type != _CHUNK_JSON or 20 + chunk_len > length:
-        raise AssetError(errors.UNREADABLE, f"{path}: corrupt GLB: first chunk is not an in-bounds JSON chunk",
-                         source=path)
+        raise AssetError(
+            errors.UNREADABLE, f"{path}: corrupt GLB: first chunk is not an in-bounds JSON chunk", source=path
+        )
     if read_gltf_json(path, is_glb=True) is None:
-        raise AssetError(errors.UNREADABLE, f"{path}: corrupt GLB: the JSON chunk is not valid UTF-8 JSON",
-                         source=path)
+        raise AssetError(errors.UNREADABLE, f"{path}: corrupt GLB: the JSON chunk is not valid UTF-8 JSON", source=path)
 
 
-def read_gltf_json(path: str, is_glb: bool) -> Optional[dict[str, Any]]:
+def read_gltf_json(path: str, is_glb: bool) -> dict[str, Any] | None:
     """The glTF JSON document, or None when it cannot be parsed (trimesh will then report the real error)."""
     try:
         with open(path, "rb") as f:
@@ -70,7 +75,7 @@ def read_gltf_json(path: str, is_glb: bool) -> Optional[dict[str, Any]]:
         return None
 
 
-def image_labels(doc: Optional[dict[str, Any]], file_name: str) -> GltfImages:
+def image_labels(doc: dict[str, Any] | None, file_name: str) -> GltfImages:
     """Map material names to their base-colour image labels (best effort: malformed entries are skipped)."""
     out = GltfImages()
     if not doc:

@@ -1,4 +1,5 @@
 """Upper bounds an import enforces, so that a hostile or accidental upload fails fast instead of exhausting memory."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,7 +27,13 @@ class ImportLimits:
     """Pixels summed over all decoded textures (each pixel costs 12 bytes as float32 RGB)."""
 
     def __post_init__(self) -> None:
-        for name in ("max_triangles", "max_vertices", "max_instances", "max_file_bytes", "max_texture_pixels",
-                     "max_total_texture_pixels"):
+        for name in (
+            "max_triangles",
+            "max_vertices",
+            "max_instances",
+            "max_file_bytes",
+            "max_texture_pixels",
+            "max_total_texture_pixels",
+        ):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"ImportLimits.{name} must be positive")

@@ -1,14 +1,16 @@
 """The import entry point: pick the importer by extension, confine it to the asset root, flatten, report."""
+
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Union
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS
+
 from .finalize import assemble
 from .limits import ImportLimits
 from .materials import MaterialTable
@@ -17,7 +19,6 @@ from .report import ImportReport, WarningLog
 from .scene import TriangleScene
 
 PathLike = Union[str, "os.PathLike[str]"]
-
 
 
 @dataclass
@@ -32,14 +33,18 @@ def detect_format(path: PathLike) -> str:
     """The format name for ``path``'s extension, or raise ``unsupported_format``."""
     ext = Path(os.fspath(path)).suffix.lower().lstrip(".")
     if ext not in FORMATS:
-        raise AssetError(errors.UNSUPPORTED_FORMAT,
-                         f"{os.fspath(path)}: unsupported file type {('.' + ext) if ext else '(no extension)'}; "
-                         f"supported: {', '.join('.' + f for f in FORMATS)}", source=os.fspath(path))
+        raise AssetError(
+            errors.UNSUPPORTED_FORMAT,
+            f"{os.fspath(path)}: unsupported file type {('.' + ext) if ext else '(no extension)'}; "
+            f"supported: {', '.join('.' + f for f in FORMATS)}",
+            source=os.fspath(path),
+        )
     return ext
 
 
-def load_asset(path: PathLike, *, asset_root: Optional[PathLike] = None,
-               limits: Optional[ImportLimits] = None) -> ImportedAsset:
+def load_asset(
+    path: PathLike, *, asset_root: PathLike | None = None, limits: ImportLimits | None = None
+) -> ImportedAsset:
     """Import a 3D asset file as a world-space triangle scene.
 
     ``asset_root`` (default: the folder containing ``path``) bounds every file the import may read: the entry
@@ -61,16 +66,27 @@ def load_asset(path: PathLike, *, asset_root: Optional[PathLike] = None,
     table = MaterialTable(limits, log)
     if fmt in TRIMESH_FORMATS:
         from .trimesh_import import import_trimesh
+
         parts = import_trimesh(entry, fmt, root, table, limits, log)
     else:
         from .usd_import import import_usd  # pxr is heavy to import; only pay for it when needed
+
         parts = import_usd(entry, fmt, root, table, limits, log)
 
     scene = assemble(parts.instances, table, limits, log, source=str(entry))
     report = ImportReport(
-        source=str(entry), format=fmt, triangles=scene.triangle_count, vertices=scene.vertex_count,
-        meshes=parts.meshes, instances=sum(i.count for i in parts.instances if i.part.triangle_count),
-        meters_per_unit=float(parts.meters_per_unit), up_axis=parts.up_axis, warnings=log.as_list(),
-        textures=[t.name for t in scene.textures], missing_textures=list(table.missing_textures),
-        subdivision_cages=list(parts.subdivision_cages), skipped_prims=list(parts.skipped_prims))
+        source=str(entry),
+        format=fmt,
+        triangles=scene.triangle_count,
+        vertices=scene.vertex_count,
+        meshes=parts.meshes,
+        instances=sum(i.count for i in parts.instances if i.part.triangle_count),
+        meters_per_unit=float(parts.meters_per_unit),
+        up_axis=parts.up_axis,
+        warnings=log.as_list(),
+        textures=[t.name for t in scene.textures],
+        missing_textures=list(table.missing_textures),
+        subdivision_cages=list(parts.subdivision_cages),
+        skipped_prims=list(parts.skipped_prims),
+    )
     return ImportedAsset(scene=scene, report=report)

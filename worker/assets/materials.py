@@ -1,12 +1,14 @@
 """The scene's material and texture tables, shared by all importers, with de-duplication and fallbacks."""
+
 from __future__ import annotations
 
-from typing import Callable, Hashable, Optional
+from collections.abc import Callable, Hashable
 
 import numpy as np
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 from .report import WarningLog
 from .scene import Material, Texture
@@ -30,11 +32,11 @@ class MaterialTable:
         self.limits = limits
         self._log = log
         self._material_keys: dict[Hashable, int] = {}
-        self._texture_keys: dict[Hashable, Optional[int]] = {}
+        self._texture_keys: dict[Hashable, int | None] = {}
         self._untextured: dict[int, int] = {}
         self._texture_pixels = 0
 
-    def material(self, key: Hashable, name: str, base_color, texture: Optional[int] = None) -> int:
+    def material(self, key: Hashable, name: str, base_color, texture: int | None = None) -> int:
         """Index of the material for ``key``, adding it on first use."""
         full_key = (key, texture)
         found = self._material_keys.get(full_key)
@@ -53,8 +55,7 @@ class MaterialTable:
         """The 0.8-grey material used for geometry without any material."""
         return self.material(("<default>",), "default", FALLBACK_GREY)
 
-    def texture(self, key: Hashable, name: str, decode: Callable[[], np.ndarray], wrap: str = "repeat"
-                ) -> Optional[int]:
+    def texture(self, key: Hashable, name: str, decode: Callable[[], np.ndarray], wrap: str = "repeat") -> int | None:
         """Index of the texture for ``key``, decoding it on first use; None when it is missing or undecodable.
 
         ``decode`` returns (H, W, 3) float32 linear RGB. It may raise FileNotFoundError (missing file) or
@@ -79,8 +80,11 @@ class MaterialTable:
         h, w = pixels.shape[:2]
         self._texture_pixels += h * w
         if self._texture_pixels > self.limits.max_total_texture_pixels:
-            raise AssetError(errors.TOO_LARGE, f"textures total more than {self.limits.max_total_texture_pixels} "
-                             f"pixels (at {name!r})", source=name)
+            raise AssetError(
+                errors.TOO_LARGE,
+                f"textures total more than {self.limits.max_total_texture_pixels} pixels (at {name!r})",
+                source=name,
+            )
         self.textures.append(Texture(name=name, pixels=pixels, wrap=wrap if wrap in ("repeat", "clamp") else "repeat"))
         idx = len(self.textures) - 1
         self._texture_keys[key] = idx

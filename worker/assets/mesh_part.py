@@ -4,10 +4,11 @@ Importers build one :class:`MeshPart` per *distinct* source mesh (a glTF primiti
 one :class:`MeshInstance` per placement, so that instanced geometry is triangulated and welded once and only
 transformed per instance (see finalize.py).
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -29,9 +30,9 @@ class MeshPart:
     """(V, 3) float64 unit normals (computed where the source has none)."""
     slots: np.ndarray
     """(T,) int32 material slot of every triangle; a :class:`MeshInstance` maps slots to scene materials."""
-    uvs: Optional[np.ndarray] = None
+    uvs: np.ndarray | None = None
     """(V, 2) float64, v up (glTF/OpenGL convention as in scene.py), or None."""
-    colors: Optional[np.ndarray] = None
+    colors: np.ndarray | None = None
     """(V, 3) float64 linear RGB multiplied into the albedo, or None."""
     slot_has_color: list[bool] = field(default_factory=list)
     """Per slot: whether ``colors`` carries that slot's requested colour primvar (USD) for its triangles."""
@@ -70,9 +71,12 @@ def check_part(part: MeshPart, *, source: str) -> None:
         lo, hi = int(part.triangles.min()), int(part.triangles.max())
         if lo < 0 or hi >= v:
             bad = lo if lo < 0 else hi
-            raise AssetError(errors.INDEX_OUT_OF_RANGE,
-                             f"{source}: mesh {part.name!r} has a face referencing vertex {bad}, "
-                             f"but only {v} vertices exist", source=source, where=part.name)
+            raise AssetError(
+                errors.INDEX_OUT_OF_RANGE,
+                f"{source}: mesh {part.name!r} has a face referencing vertex {bad}, but only {v} vertices exist",
+                source=source,
+                where=part.name,
+            )
     check_finite_positions(part.positions, source=source, mesh=part.name)
 
 
@@ -80,13 +84,18 @@ def check_finite_positions(positions: np.ndarray, *, source: str, mesh: str) -> 
     finite = np.isfinite(positions).all(axis=1)
     if not finite.all():
         first = int(np.argmin(finite))
-        raise AssetError(errors.NON_FINITE,
-                         f"{source}: mesh {mesh!r} has {int((~finite).sum())} vertices with NaN/inf coordinates "
-                         f"(first: vertex {first} = {positions[first].tolist()})", source=source, where=mesh)
+        raise AssetError(
+            errors.NON_FINITE,
+            f"{source}: mesh {mesh!r} has {int((~finite).sum())} vertices with NaN/inf coordinates "
+            f"(first: vertex {first} = {positions[first].tolist()})",
+            source=source,
+            where=mesh,
+        )
 
 
-def weld(point_ids: np.ndarray, attributes: Sequence[Optional[np.ndarray]]
-         ) -> tuple[np.ndarray, list[Optional[np.ndarray]], np.ndarray]:
+def weld(
+    point_ids: np.ndarray, attributes: Sequence[np.ndarray | None]
+) -> tuple[np.ndarray, list[np.ndarray | None], np.ndarray]:
     """Merge corners that agree on (point, every attribute) into one vertex.
 
     ``point_ids`` is (C,) and every attribute (C, k) (or None). Returns (vertex point ids (V,), vertex attributes,
@@ -107,13 +116,13 @@ def weld(point_ids: np.ndarray, attributes: Sequence[Optional[np.ndarray]]
     row = np.dtype((np.void, table.dtype.itemsize * table.shape[1]))
     _, first, inverse = np.unique(table.view(row).reshape(-1), return_index=True, return_inverse=True)
     unique_rows = table[first]
-    out: list[Optional[np.ndarray]] = []
+    out: list[np.ndarray | None] = []
     col = 1
     for a, w in zip(attributes, widths):
         if a is None:
             out.append(None)
         else:
-            out.append(unique_rows[:, col:col + w])
+            out.append(unique_rows[:, col : col + w])
             col += w
     return unique_rows[:, 0].astype(np.int64), out, inverse.reshape(-1).astype(np.int64)
 

@@ -1,7 +1,6 @@
 """Vertex normals: area-weighted computation, normalisation with fallbacks, and transforming by a matrix."""
-from __future__ import annotations
 
-from typing import Optional
+from __future__ import annotations
 
 import numpy as np
 
@@ -29,7 +28,7 @@ def area_weighted_vertex_normals(positions: np.ndarray, triangles: np.ndarray) -
     return normalize(acc)
 
 
-def normalize(normals: np.ndarray, fallback: Optional[np.ndarray] = None) -> np.ndarray:
+def normalize(normals: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
     """Unit-length rows. Zero-length or non-finite rows take the matching ``fallback`` row (already unit), or +Z."""
     n = np.asarray(normals, dtype=np.float64)
     length = np.sqrt(np.einsum("ij,ij->i", n, n))

@@ -4,6 +4,7 @@ Uploaded assets are untrusted. A glTF buffer URI, an MTL texture, a USD sublayer
 any file on the worker (``../../etc/passwd``, an absolute path, a symlink planted in the upload); this module is
 the single place that decides whether such a path may be read.
 """
+
 from __future__ import annotations
 
 import os
@@ -12,6 +13,7 @@ from typing import Union
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -48,14 +50,20 @@ class AssetRoot:
         """Return ``path`` as an absolute Path, or raise ``outside_reference`` naming it and who referenced it."""
         p = os.fspath(path)
         if not self.contains(p) and referrer == ENTRY:
-            raise AssetError(errors.OUTSIDE_REFERENCE, f"entry file {p!r} is outside the asset root "
-                             f"{str(self.path)!r}", source=p, where=p)
+            raise AssetError(
+                errors.OUTSIDE_REFERENCE,
+                f"entry file {p!r} is outside the asset root {str(self.path)!r}",
+                source=p,
+                where=p,
+            )
         if not self.contains(p):
             raise AssetError(
                 errors.OUTSIDE_REFERENCE,
                 f"{referrer} references {what} {p!r}, which resolves to "
                 f"{os.path.realpath(package_file(p))!r}, outside the asset root {str(self.path)!r}",
-                source=referrer, where=p)
+                source=referrer,
+                where=p,
+            )
         return Path(os.path.abspath(p))
 
     def read_bytes(self, path: PathLike, *, referrer: str, what: str = "file") -> bytes:
@@ -69,6 +77,8 @@ def check_file_size(path: PathLike, limits: ImportLimits) -> None:
     """Raise ``too_large`` before reading a file bigger than ``limits.max_file_bytes``."""
     size = os.path.getsize(path)
     if size > limits.max_file_bytes:
-        raise AssetError(errors.TOO_LARGE,
-                         f"{os.fspath(path)!r} is {size} bytes, over the limit of {limits.max_file_bytes} bytes",
-                         source=os.fspath(path))
+        raise AssetError(
+            errors.TOO_LARGE,
+            f"{os.fspath(path)!r} is {size} bytes, over the limit of {limits.max_file_bytes} bytes",
+            source=os.fspath(path),
+        )

@@ -1,4 +1,5 @@
 """What an import found, as a JSON-serialisable record (shown to users and stored beside the trained model)."""
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field

@@ -3,10 +3,10 @@
 Every importer (glTF/OBJ/PLY/STL through trimesh, USD through usd-core) produces a :class:`TriangleScene`;
 everything downstream (oracle, BVH, training, size accounting) reads only this.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 
@@ -37,7 +37,7 @@ class Material:
     name: str
     base_color: np.ndarray = field(default_factory=lambda: np.full(3, 0.8, np.float32))
     """(3,) float32 linear RGB factor (glTF baseColorFactor, USD diffuseColor, or the fallback colour)."""
-    texture: Optional[int] = None
+    texture: int | None = None
     """Index into :attr:`TriangleScene.textures`, or None for a constant colour."""
 
 
@@ -58,9 +58,9 @@ class TriangleScene:
     """(T,) int32 index into :attr:`materials` for every triangle."""
     materials: list[Material]
     textures: list[Texture] = field(default_factory=list)
-    uvs: Optional[np.ndarray] = None
+    uvs: np.ndarray | None = None
     """(V, 2) float32 texture coordinates (glTF convention: v up, origin bottom-left), or None."""
-    vertex_colors: Optional[np.ndarray] = None
+    vertex_colors: np.ndarray | None = None
     """(V, 3) float32 linear RGB multiplied into the albedo (USD displayColor, PLY/OBJ colours), or None."""
 
     @property
@@ -115,7 +115,7 @@ class TriangleScene:
         total += sum(t.nbytes_decoded for t in self.textures)
         return int(total)
 
-    def constant_albedo(self) -> Optional[np.ndarray]:
+    def constant_albedo(self) -> np.ndarray | None:
         """The one linear RGB albedo of every triangle when there is one (the materials the triangles use share
         one base colour, none is textured, no vertex colours), else None. Untextured scans are the common case;
         the bundle then stores the colour exactly instead of relying on the network's albedo head."""

@@ -1,18 +1,19 @@
 """Image decoding: bytes or PIL image -> (H, W, 3) float32 linear RGB, row 0 = top (see scene.Texture)."""
+
 from __future__ import annotations
 
 import io
 import warnings as _pywarnings
-from typing import Union
 
 import numpy as np
 from PIL import Image
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 
-ImageSource = Union[bytes, Image.Image]
+ImageSource = bytes | Image.Image
 
 
 def srgb_to_linear(c: np.ndarray) -> np.ndarray:
@@ -42,8 +43,11 @@ def decode_image(source: ImageSource, *, name: str, color_space: str, limits: Im
         raise AssetError(errors.UNREADABLE, f"texture {name!r} cannot be decoded: {exc}", source=name) from exc
     w, h = img.size
     if w * h > limits.max_texture_pixels:
-        raise AssetError(errors.TOO_LARGE, f"texture {name!r} is {w}x{h} pixels, over the limit of "
-                         f"{limits.max_texture_pixels} pixels", source=name)
+        raise AssetError(
+            errors.TOO_LARGE,
+            f"texture {name!r} is {w}x{h} pixels, over the limit of {limits.max_texture_pixels} pixels",
+            source=name,
+        )
     try:
         with _pywarnings.catch_warnings():
             # Our own pixel limit replaces PIL's decompression-bomb heuristic.

@@ -1,8 +1,8 @@
 """Fan triangulation of polygon meshes given as (faceVertexCounts, faceVertexIndices), fully vectorised."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -22,7 +22,7 @@ class Triangulation:
     """Faces listed in holeIndices, dropped."""
 
 
-def fan_triangulate(counts: np.ndarray, *, holes: Optional[np.ndarray] = None, flip: bool = False) -> Triangulation:
+def fan_triangulate(counts: np.ndarray, *, holes: np.ndarray | None = None, flip: bool = False) -> Triangulation:
     """Triangulate every face (v0, v1, ..., vn-1) as the fan (v0, vk, vk+1), k = 1 .. n-2.
 
     A fan is exact for convex polygons and is what USD's own triangulation (and Hydra) does for n-gons, so the

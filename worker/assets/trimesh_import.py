@@ -4,14 +4,16 @@ trimesh is asked for the raw data (``process=False``: no vertex merging, so coun
 graph is flattened by hand: every graph node that carries a geometry becomes one placement of that geometry, so a
 mesh instanced by several glTF nodes is converted once and appears once per node.
 """
+
 from __future__ import annotations
 
 import logging
 import os
 import urllib.parse
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional, cast
+from typing import cast
 
 import numpy as np
 import trimesh
@@ -20,9 +22,9 @@ from trimesh.visual.material import PBRMaterial, SimpleMaterial
 from trimesh.visual.texture import TextureVisuals
 
 from nbvh.worker.intake import errors
+from nbvh.worker.intake.errors import AssetError
 
 from . import gltf_header
-from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .materials import FALLBACK_GREY, MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart, check_finite_positions, weld
@@ -32,8 +34,21 @@ from .report import WarningLog
 from .textures import decode_image, srgb_to_linear
 
 FORMATS = ("gltf", "glb", "obj", "ply", "stl")
-_IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tga", ".tif", ".tiff", ".gif", ".webp", ".ktx2", ".dds", ".exr",
-               ".hdr"}
+_IMAGE_EXTS = {
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".bmp",
+    ".tga",
+    ".tif",
+    ".tiff",
+    ".gif",
+    ".webp",
+    ".ktx2",
+    ".dds",
+    ".exr",
+    ".hdr",
+}
 
 
 @dataclass
@@ -52,7 +67,7 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
     recorded in the shared state and re-raised by the importer after trimesh returns.
     """
 
-    def __init__(self, base_dir: Path, root: AssetRoot, referrer: str, state: Optional[_ResolverState] = None):
+    def __init__(self, base_dir: Path, root: AssetRoot, referrer: str, state: _ResolverState | None = None):
         # trimesh's Resolver.__init__ only raises "use a subclass", so it is deliberately not called.
         self.base_dir = base_dir
         self.root = root
@@ -67,10 +82,13 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
         for candidate in dict.fromkeys([raw, urllib.parse.unquote(raw)]):
             path = self.base_dir / candidate  # an absolute candidate replaces base_dir, and is confined below
             if not self.root.contains(path):
-                err = AssetError(errors.OUTSIDE_REFERENCE,
-                                 f"{self.referrer} references {candidate!r}, which resolves to "
-                                 f"{os.path.realpath(path)!r}, outside the asset root {str(self.root.path)!r}",
-                                 source=self.referrer, where=candidate)
+                err = AssetError(
+                    errors.OUTSIDE_REFERENCE,
+                    f"{self.referrer} references {candidate!r}, which resolves to "
+                    f"{os.path.realpath(path)!r}, outside the asset root {str(self.root.path)!r}",
+                    source=self.referrer,
+                    where=candidate,
+                )
                 self.state.refused.append(err)
                 raise err
             if path.is_file():
@@ -80,7 +98,7 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
         self.state.missing.append(raw)
         raise FileNotFoundError(raw)
 
-    def namespaced(self, namespace: str) -> "_ConfinedResolver":
+    def namespaced(self, namespace: str) -> _ConfinedResolver:
         return _ConfinedResolver(self.base_dir / namespace, self.root, self.referrer, self.state)
 
     def keys(self) -> Iterator[str]:
@@ -94,8 +112,9 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
         raise PermissionError("asset import never writes files")
 
 
-def import_trimesh(path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits,
-                   log: WarningLog) -> ImportedParts:
+def import_trimesh(
+    path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits, log: WarningLog
+) -> ImportedParts:
     """Load one trimesh-supported file into placements (see module docstring)."""
     source = str(path)
     if fmt == "glb":
@@ -107,8 +126,11 @@ def import_trimesh(path: Path, fmt: str, root: AssetRoot, table: MaterialTable, 
     if resolver.state.refused:
         raise resolver.state.refused[0]
 
-    labels = gltf_header.image_labels(gltf_header.read_gltf_json(source, fmt == "glb"), path.name) \
-        if fmt in ("gltf", "glb") else gltf_header.GltfImages()
+    labels = (
+        gltf_header.image_labels(gltf_header.read_gltf_json(source, fmt == "glb"), path.name)
+        if fmt in ("gltf", "glb")
+        else gltf_header.GltfImages()
+    )
     for name in dict.fromkeys(resolver.state.missing):
         if Path(urllib.parse.unquote(name)).suffix.lower() in _IMAGE_EXTS:
             table.missing(name, "file not found")
@@ -128,8 +150,9 @@ def import_trimesh(path: Path, fmt: str, root: AssetRoot, table: MaterialTable, 
         part, material_id = converter.part(str(geom_name), geom)
         # trimesh matrices are column-vector (p' = M @ p); MeshInstance uses row vectors (p' = p @ M.T).
         m = np.asarray(matrix, np.float64).T
-        instances.append(MeshInstance(part=part, matrices=m[None], slot_materials=np.array([material_id], np.int32),
-                                      path=str(node)))
+        instances.append(
+            MeshInstance(part=part, matrices=m[None], slot_materials=np.array([material_id], np.int32), path=str(node))
+        )
     for kind, count in skipped.items():
         log.warn(f"{source}: skipped {count} non-mesh geometr{'y' if count == 1 else 'ies'} ({kind})")
     up = "Y"  # glTF is Y-up by spec; OBJ/PLY/STL carry no axis metadata and Y-up is their usual convention
@@ -149,14 +172,21 @@ def _load(path: Path, fmt: str, resolver: _ConfinedResolver) -> trimesh.Scene:
         if resolver.state.refused:
             raise resolver.state.refused[0] from exc
         if fmt == "obj" and isinstance(exc, IndexError):
-            raise AssetError(errors.INDEX_OUT_OF_RANGE, f"{source}: a face references a vertex that does not exist "
-                             f"({exc})", source=source) from exc
+            raise AssetError(
+                errors.INDEX_OUT_OF_RANGE,
+                f"{source}: a face references a vertex that does not exist ({exc})",
+                source=source,
+            ) from exc
         needed = [m for m in resolver.state.missing if Path(m).suffix.lower() not in _IMAGE_EXTS]
         if needed:
-            raise AssetError(errors.NOT_FOUND, f"{source}: referenced file {needed[0]!r} not found",
-                             source=source, where=needed[0]) from exc
-        raise AssetError(errors.UNREADABLE, f"{source}: cannot parse {fmt.upper()} file (corrupt or truncated): "
-                         f"{type(exc).__name__}: {exc}", source=source) from exc
+            raise AssetError(
+                errors.NOT_FOUND, f"{source}: referenced file {needed[0]!r} not found", source=source, where=needed[0]
+            ) from exc
+        raise AssetError(
+            errors.UNREADABLE,
+            f"{source}: cannot parse {fmt.upper()} file (corrupt or truncated): {type(exc).__name__}: {exc}",
+            source=source,
+        ) from exc
     finally:
         trimesh_log.setLevel(level)
     if not isinstance(loaded, trimesh.Scene):  # force="scene" should guarantee this
@@ -187,8 +217,12 @@ class _Converter:
         v = positions.shape[0]
         if faces.size and (faces.min() < 0 or faces.max() >= v):
             bad = int(faces.min()) if faces.min() < 0 else int(faces.max())
-            raise AssetError(errors.INDEX_OUT_OF_RANGE, f"{self.source}: mesh {name!r} has a face referencing "
-                             f"vertex {bad}, but only {v} vertices exist", source=self.source, where=name)
+            raise AssetError(
+                errors.INDEX_OUT_OF_RANGE,
+                f"{self.source}: mesh {name!r} has a face referencing vertex {bad}, but only {v} vertices exist",
+                source=self.source,
+                where=name,
+            )
         check_finite_positions(positions, source=self.source, mesh=name)
 
         computed = area_weighted_vertex_normals(positions, faces) if faces.size else np.tile((0.0, 0.0, 1.0), (v, 1))
@@ -199,9 +233,9 @@ class _Converter:
                 normals = normalize(given, fallback=computed)
 
         visual = geom.visual
-        uvs: Optional[np.ndarray] = None
-        colors: Optional[np.ndarray] = None
-        face_colors: Optional[np.ndarray] = None
+        uvs: np.ndarray | None = None
+        colors: np.ndarray | None = None
+        face_colors: np.ndarray | None = None
         if isinstance(visual, TextureVisuals):
             uv = getattr(visual, "uv", None)
             if uv is not None:
@@ -212,8 +246,9 @@ class _Converter:
                         uv = np.where(np.isfinite(uv), uv, 0.0)
                     uvs = uv
                 else:
-                    self.log.warn(f"{self.source}: mesh {name!r}: {uv.shape[0]} texture coordinates for {v} "
-                                  f"vertices, ignored")
+                    self.log.warn(
+                        f"{self.source}: mesh {name!r}: {uv.shape[0]} texture coordinates for {v} vertices, ignored"
+                    )
             raw = visual.vertex_attributes.get("color") if hasattr(visual, "vertex_attributes") else None
             if raw is not None and len(raw) == v:
                 colors = _normalized_color(np.asarray(raw))  # glTF COLOR_0: linear by spec
@@ -238,8 +273,16 @@ class _Converter:
             uvs = attrs[2] if uvs is not None else None
             faces = inverse.reshape(-1, 3)
 
-        part = MeshPart(name=name, positions=positions, triangles=faces, normals=normals,
-                        slots=np.zeros(len(faces), np.int32), uvs=uvs, colors=colors, slot_has_color=[colors is not None])
+        part = MeshPart(
+            name=name,
+            positions=positions,
+            triangles=faces,
+            normals=normals,
+            slots=np.zeros(len(faces), np.int32),
+            uvs=uvs,
+            colors=colors,
+            slot_has_color=[colors is not None],
+        )
         return part, material_id
 
     def _file_color(self, rgba: np.ndarray) -> np.ndarray:
@@ -288,11 +331,14 @@ class _Converter:
             return self.table.material(("<vertex color>",), "vertex_color", (1.0, 1.0, 1.0))
         return self.table.default_material()
 
-    def _texture(self, image, label: str, wrap: str = "repeat") -> Optional[int]:
+    def _texture(self, image, label: str, wrap: str = "repeat") -> int | None:
         limits = self.table.limits
-        return self.table.texture(("pil", id(image)), label,
-                                  lambda: decode_image(image, name=label, color_space="srgb", limits=limits),
-                                  wrap=wrap)
+        return self.table.texture(
+            ("pil", id(image)),
+            label,
+            lambda: decode_image(image, name=label, color_space="srgb", limits=limits),
+            wrap=wrap,
+        )
 
 
 def _has_authored_normals(geom: trimesh.Trimesh) -> bool:

@@ -5,16 +5,17 @@ PointInstancers (recursively: prototypes may contain instancers). Meshes are rea
 instances share a USD prototype prim) and placed by their world matrices, so a thousand instanced teapots cost
 one triangulation plus one batched transform in finalize.py.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from pxr import Usd, UsdGeom
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 from .materials import MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart
@@ -28,22 +29,34 @@ FORMATS = ("usda", "usdc", "usd", "usdz")
 _SKIPPED_PURPOSES = (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
 
 
-def import_usd(path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits,
-               log: WarningLog) -> ImportedParts:
+def import_usd(
+    path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits, log: WarningLog
+) -> ImportedParts:
     stage = open_stage(path, root, limits, log)
     walker = _Walker(stage, table, root, limits, log, str(path))
     walker.walk(stage.GetPseudoRoot(), frames=None)
     walker.summarize()
     up = str(UsdGeom.GetStageUpAxis(stage))
-    return ImportedParts(instances=walker.instances, meshes=len(walker.mesh_keys),
-                         meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
-                         up_axis=up if up in ("Y", "Z") else "Y",
-                         subdivision_cages=walker.cages, skipped_prims=walker.skipped)
+    return ImportedParts(
+        instances=walker.instances,
+        meshes=len(walker.mesh_keys),
+        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        up_axis=up if up in ("Y", "Z") else "Y",
+        subdivision_cages=walker.cages,
+        skipped_prims=walker.skipped,
+    )
 
 
 class _Walker:
-    def __init__(self, stage: Usd.Stage, table: MaterialTable, root: AssetRoot, limits: ImportLimits,
-                 log: WarningLog, source: str):
+    def __init__(
+        self,
+        stage: Usd.Stage,
+        table: MaterialTable,
+        root: AssetRoot,
+        limits: ImportLimits,
+        log: WarningLog,
+        source: str,
+    ):
         self.stage = stage
         self.time = Usd.TimeCode.Default()
         self.xforms = UsdGeom.XformCache(self.time)
@@ -52,7 +65,7 @@ class _Walker:
         self.log = log
         self.source = source
         self.instances: list[MeshInstance] = []
-        self.cache: dict[tuple, Optional[MeshPart]] = {}
+        self.cache: dict[tuple, MeshPart | None] = {}
         self.mesh_keys: set[str] = set()
         self.cages: list[str] = []
         self.skipped: list[str] = []
@@ -62,7 +75,7 @@ class _Walker:
         self._placed = 0
 
     # -- traversal -----------------------------------------------------------------------------------------
-    def walk(self, root: Usd.Prim, frames: Optional[np.ndarray]) -> None:
+    def walk(self, root: Usd.Prim, frames: np.ndarray | None) -> None:
         """Visit ``root``'s subtree. ``frames`` is None for the stage itself (prims are placed by their world
         transform) or (N, 4, 4): the N placements of ``root`` by a PointInstancer, prims being placed by their
         transform relative to ``root`` times each frame."""
@@ -105,26 +118,28 @@ class _Walker:
             self.log.warn(f"{self.source}: {n} {kind} prim(s) ignored: only Mesh geometry is imported")
 
     # -- placement -----------------------------------------------------------------------------------------
-    def _world(self, prim: Usd.Prim, root: Usd.Prim, frames: Optional[np.ndarray]) -> np.ndarray:
+    def _world(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None) -> np.ndarray:
         """(N, 4, 4) row-vector local-to-world matrices of ``prim`` (see :meth:`walk`)."""
         if frames is None:
             return np.array(self.xforms.GetLocalToWorldTransform(prim), dtype=np.float64)[None]
         rel, _ = self.xforms.ComputeRelativeTransform(prim, root)
         return np.matmul(np.array(rel, dtype=np.float64)[None], frames)
 
-    def _point_instancer(self, prim: Usd.Prim, root: Usd.Prim, frames: Optional[np.ndarray]) -> None:
+    def _point_instancer(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None) -> None:
         pi = UsdGeom.PointInstancer(prim)
         path = str(prim.GetPath())
         proto_indices = np.asarray(value_at_default(pi.GetProtoIndicesAttr()) or [], dtype=np.int64)
         if not len(proto_indices):
             return
-        xforms = pi.ComputeInstanceTransformsAtTime(self.time, self.time,
-                                                    UsdGeom.PointInstancer.IncludeProtoXform,
-                                                    UsdGeom.PointInstancer.IgnoreMask)
+        xforms = pi.ComputeInstanceTransformsAtTime(
+            self.time, self.time, UsdGeom.PointInstancer.IncludeProtoXform, UsdGeom.PointInstancer.IgnoreMask
+        )
         local = np.array(xforms, dtype=np.float64).reshape(-1, 4, 4)
         if len(local) != len(proto_indices):
-            self.log.warn(f"{self.source}: PointInstancer {path}: positions/orientations/scales do not match its "
-                          f"{len(proto_indices)} protoIndices; skipped")
+            self.log.warn(
+                f"{self.source}: PointInstancer {path}: positions/orientations/scales do not match its "
+                f"{len(proto_indices)} protoIndices; skipped"
+            )
             return
         keep = np.ones(len(proto_indices), dtype=bool)
         mask = pi.ComputeMaskAtTime(self.time)  # invisibleIds and inactive ids; empty when all are shown
@@ -133,8 +148,10 @@ class _Walker:
         targets = pi.GetPrototypesRel().GetTargets()
         out_of_range = int(((proto_indices < 0) | (proto_indices >= len(targets))).sum())
         if out_of_range:
-            self.log.warn(f"{self.source}: PointInstancer {path}: {out_of_range} protoIndices reference missing "
-                          f"prototypes; those instances are skipped")
+            self.log.warn(
+                f"{self.source}: PointInstancer {path}: {out_of_range} protoIndices reference missing "
+                f"prototypes; those instances are skipped"
+            )
         world = self._world(prim, root, frames)
         for index, target in enumerate(targets):
             selected = local[keep & (proto_indices == index)]
@@ -142,8 +159,13 @@ class _Walker:
                 continue
             n = len(selected) * len(world)
             if self._placed + n > self.limits.max_instances:
-                raise AssetError(errors.TOO_LARGE, f"{self.source}: PointInstancer {path} expands past the limit of "
-                                 f"{self.limits.max_instances} mesh instances", source=self.source, where=path)
+                raise AssetError(
+                    errors.TOO_LARGE,
+                    f"{self.source}: PointInstancer {path} expands past the limit of "
+                    f"{self.limits.max_instances} mesh instances",
+                    source=self.source,
+                    where=path,
+                )
             proto = self.stage.GetPrimAtPath(target)
             if not proto:
                 self.log.warn(f"{self.source}: PointInstancer {path}: prototype {target} does not exist")
@@ -151,7 +173,7 @@ class _Walker:
             # instance m of prototype p, placed by frame k: proto-local -> instancer -> world.
             self.walk(proto, np.matmul(selected[:, None], world[None]).reshape(-1, 4, 4))
 
-    def _mesh(self, prim: Usd.Prim, root: Usd.Prim, frames: Optional[np.ndarray]) -> None:
+    def _mesh(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None) -> None:
         path = str(prim.GetPath())
         key_prim = prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim
         key_path = str(key_prim.GetPath())
@@ -161,8 +183,9 @@ class _Walker:
         colors = tuple(s.color_primvar for s in slots)
         cache_key = (key_path, uv_name, colors)
         if cache_key not in self.cache:
-            read = read_mesh(prim, subsets, uv_primvar=uv_name, color_primvars=colors, name=path,
-                             source=self.source, log=self.log)
+            read = read_mesh(
+                prim, subsets, uv_primvar=uv_name, color_primvars=colors, name=path, source=self.source, log=self.log
+            )
             self.cache[cache_key] = read.part if read else None
             if read and read.subdivision and key_path not in self.mesh_keys:
                 self.cages.append(path)
@@ -174,12 +197,21 @@ class _Walker:
         matrices = self._world(prim, root, frames)
         self._placed += len(matrices)
         self._triangles += part.triangle_count * len(matrices)
-        for what, value, limit in (("triangles", self._triangles, self.limits.max_triangles),
-                                   ("mesh instances", self._placed, self.limits.max_instances)):
+        for what, value, limit in (
+            ("triangles", self._triangles, self.limits.max_triangles),
+            ("mesh instances", self._placed, self.limits.max_instances),
+        ):
             if value > limit:  # checked while walking, before any instance is expanded
-                raise AssetError(errors.TOO_LARGE, f"{self.source}: the flattened scene exceeds the limit of {limit} "
-                                 f"{what} (reached at {path})", source=self.source, where=path)
-        slot_ids = [s.material_id if s.color_primvar is None or part.slot_has_color[k] else s.fallback_id
-                    for k, s in enumerate(slots)]
-        self.instances.append(MeshInstance(part=part, matrices=matrices,
-                                           slot_materials=np.asarray(slot_ids, np.int32), path=path))
+                raise AssetError(
+                    errors.TOO_LARGE,
+                    f"{self.source}: the flattened scene exceeds the limit of {limit} {what} (reached at {path})",
+                    source=self.source,
+                    where=path,
+                )
+        slot_ids = [
+            s.material_id if s.color_primvar is None or part.slot_has_color[k] else s.fallback_id
+            for k, s in enumerate(slots)
+        ]
+        self.instances.append(
+            MeshInstance(part=part, matrices=matrices, slot_materials=np.asarray(slot_ids, np.int32), path=path)
+        )

@@ -1,16 +1,18 @@
 """UsdShade materials -> scene materials: UsdPreviewSurface ``diffuseColor`` as a constant, a UsdUVTexture, or a
 UsdPrimvarReader (the albedo then comes from a mesh primvar such as displayColor)."""
+
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 from pxr import Ar, Sdf, Usd, UsdShade
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .materials import FALLBACK_GREY, MaterialTable
 from .paths import AssetRoot, package_file
 from .report import WarningLog
@@ -21,8 +23,11 @@ PREVIEW_DIFFUSE_DEFAULT = (0.18, 0.18, 0.18)
 
 # Surface shaders other than UsdPreviewSurface whose base colour input we understand (MaterialX standard surface,
 # OpenPBR); anything else gets the grey fallback with a warning.
-_BASE_COLOR_INPUTS = {"ND_standard_surface_surfaceshader": "base_color", "ND_open_pbr_surface_surfaceshader":
-                      "base_color", "ND_UsdPreviewSurface_surfaceshader": "diffuseColor"}
+_BASE_COLOR_INPUTS = {
+    "ND_standard_surface_surfaceshader": "base_color",
+    "ND_open_pbr_surface_surfaceshader": "base_color",
+    "ND_UsdPreviewSurface_surfaceshader": "diffuseColor",
+}
 
 
 @dataclass(frozen=True)
@@ -31,11 +36,11 @@ class SlotMaterial:
 
     material_id: int
     """Scene material to use."""
-    color_primvar: Optional[str] = None
+    color_primvar: str | None = None
     """When set, the albedo is this primvar (as vertex colours) times the material's base colour."""
-    fallback_id: Optional[int] = None
+    fallback_id: int | None = None
     """Scene material to use instead when the mesh lacks ``color_primvar``."""
-    uv_primvar: Optional[str] = None
+    uv_primvar: str | None = None
     """The primvar the material's texture is sampled with (None: "st", else the first texCoord primvar)."""
 
 
@@ -56,11 +61,14 @@ class UsdMaterialResolver:
         material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial(UsdShade.Tokens.preview)
         return self.resolve(material)
 
-    def resolve(self, material: Optional[UsdShade.Material]) -> SlotMaterial:
+    def resolve(self, material: UsdShade.Material | None) -> SlotMaterial:
         if not material:
             # Unbound geometry shows its displayColor (Hydra's fallback); without one it is plain grey.
-            return SlotMaterial(self.table.material(("<displayColor>",), "displayColor", (1.0, 1.0, 1.0)),
-                                color_primvar="displayColor", fallback_id=self.table.default_material())
+            return SlotMaterial(
+                self.table.material(("<displayColor>",), "displayColor", (1.0, 1.0, 1.0)),
+                color_primvar="displayColor",
+                fallback_id=self.table.default_material(),
+            )
         prim = material.GetPrim()
         key = str((prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim).GetPath())
         hit = self._cache.get(key)
@@ -82,13 +90,15 @@ class UsdMaterialResolver:
                     input_name = candidate
                     break
         if input_name is None:
-            self.log.warn(f"{self.source}: material {key}: surface shader {shader_id or '(no id)'} has no base "
-                          f"colour input we understand; using grey")
+            self.log.warn(
+                f"{self.source}: material {key}: surface shader {shader_id or '(no id)'} has no base "
+                f"colour input we understand; using grey"
+            )
             return SlotMaterial(self.table.material(key, name, FALLBACK_GREY))
         default = PREVIEW_DIFFUSE_DEFAULT if input_name == "diffuseColor" else FALLBACK_GREY
         return self._from_input(shader.GetInput(input_name), default, key, name)
 
-    def _from_input(self, inp: Optional[UsdShade.Input], default, key: str, name: str) -> SlotMaterial:
+    def _from_input(self, inp: UsdShade.Input | None, default, key: str, name: str) -> SlotMaterial:
         if not inp:
             return SlotMaterial(self.table.material(key, name, default))
         literal = inp.Get(self.time)  # the value authored on the input itself, even when it is also connected
@@ -104,8 +114,10 @@ class UsdMaterialResolver:
                         return self._textured(src, constant, key, name)
                     if src_id.startswith("UsdPrimvarReader"):
                         return self._primvar_reader(src, constant, key, name)
-                    self.log.warn(f"{self.source}: material {key}: base colour comes from unsupported shader "
-                                  f"{src_id or src.GetPath()}; using its constant colour")
+                    self.log.warn(
+                        f"{self.source}: material {key}: base colour comes from unsupported shader "
+                        f"{src_id or src.GetPath()}; using its constant colour"
+                    )
                 else:
                     value = attr.Get(self.time)
                     if value is not None:
@@ -116,13 +128,19 @@ class UsdMaterialResolver:
     def _primvar_reader(self, reader: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
         varname = _string_input(reader, "varname", self.time)
         fallback_value = _input_value(reader, "fallback", self.time)
-        fallback = _rgb(fallback_value) if fallback_value is not None else (
-            constant if constant is not None else FALLBACK_GREY)
+        fallback = (
+            _rgb(fallback_value)
+            if fallback_value is not None
+            else (constant if constant is not None else FALLBACK_GREY)
+        )
         fallback_id = self.table.material((key, "fallback"), name, fallback)
         if not varname:
             return SlotMaterial(fallback_id)
-        return SlotMaterial(self.table.material((key, "primvar", varname), name, (1.0, 1.0, 1.0)),
-                            color_primvar=varname, fallback_id=fallback_id)
+        return SlotMaterial(
+            self.table.material((key, "primvar", varname), name, (1.0, 1.0, 1.0)),
+            color_primvar=varname,
+            fallback_id=fallback_id,
+        )
 
     def _textured(self, tex: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
         fallback = constant if constant is not None else FALLBACK_GREY
@@ -131,8 +149,9 @@ class UsdMaterialResolver:
         uv_name = _uv_primvar(tex, self.time)
         asset, anchor = _asset_input(tex, "file", self.time)
         if asset is None or not asset.path:
-            self.log.warn(f"{self.source}: material {key}: texture shader {tex.GetPath()} has no file; "
-                          f"using its constant colour")
+            self.log.warn(
+                f"{self.source}: material {key}: texture shader {tex.GetPath()} has no file; using its constant colour"
+            )
             return SlotMaterial(self.table.material(key, name, fallback))
         referrer = f"{self.source} ({tex.GetPath()}.inputs:file)"
         anchored = anchor.ComputeAbsolutePath(asset.path) if anchor is not None else asset.path
@@ -144,13 +163,13 @@ class UsdMaterialResolver:
         if "<UDIM>" in asset.path.upper():
             self.table.missing(label, "UDIM texture sets are not supported")
             return SlotMaterial(self.table.material(key, name, fallback))
-        color_space = {"sRGB": "srgb", "raw": "raw"}.get(str(_input_value(tex, "sourceColorSpace", self.time)),
-                                                         "auto")
+        color_space = {"sRGB": "srgb", "raw": "raw"}.get(str(_input_value(tex, "sourceColorSpace", self.time)), "auto")
         wrap = "clamp" if str(_input_value(tex, "wrapS", self.time)) == "clamp" else "repeat"
         scale_value = _input_value(tex, "scale", self.time)
         scale = _rgb(scale_value) if scale_value is not None else (1.0, 1.0, 1.0)
-        tid = self.table.texture((resolved or anchored, color_space), label,
-                                 lambda: self._decode(resolved, label, color_space), wrap=wrap)
+        tid = self.table.texture(
+            (resolved or anchored, color_space), label, lambda: self._decode(resolved, label, color_space), wrap=wrap
+        )
         if tid is None:
             return SlotMaterial(self.table.material(key, name, fallback))
         return SlotMaterial(self.table.material(key, name, scale, tid), uv_primvar=uv_name)
@@ -165,8 +184,11 @@ class UsdMaterialResolver:
             if asset is None:
                 raise FileNotFoundError(label)
             if asset.GetSize() > limits.max_file_bytes:
-                raise AssetError(errors.TOO_LARGE, f"texture {label!r} is {asset.GetSize()} bytes, over the limit of "
-                                 f"{limits.max_file_bytes}", source=resolved)
+                raise AssetError(
+                    errors.TOO_LARGE,
+                    f"texture {label!r} is {asset.GetSize()} bytes, over the limit of {limits.max_file_bytes}",
+                    source=resolved,
+                )
             data = bytes(asset.GetBuffer())
         else:
             if not os.path.isfile(resolved):
@@ -181,10 +203,10 @@ class UsdMaterialResolver:
             rel = os.path.relpath(os.path.realpath(outer), self.root.path)
         except ValueError:
             rel = outer
-        return rel + path[len(outer):]
+        return rel + path[len(outer) :]
 
 
-def _surface_shader(material: UsdShade.Material) -> Optional[UsdShade.Shader]:
+def _surface_shader(material: UsdShade.Material) -> UsdShade.Shader | None:
     for context in ("", "mtlx"):  # universal render context first, then MaterialX
         found = material.ComputeSurfaceSource(context)
         shader = found[0] if isinstance(found, tuple) else found
@@ -206,13 +228,14 @@ def _input_value(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> Any:
     return inp.Get(time)
 
 
-def _string_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> Optional[str]:
+def _string_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> str | None:
     value = _input_value(shader, name, time)
     return str(value) if value not in (None, "") else None
 
 
-def _asset_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode
-                 ) -> tuple[Optional[Sdf.AssetPath], Optional[Sdf.Layer]]:
+def _asset_input(
+    shader: UsdShade.Shader, name: str, time: Usd.TimeCode
+) -> tuple[Sdf.AssetPath | None, Sdf.Layer | None]:
     """An asset-valued input and the layer that authored it (relative paths are anchored to that layer)."""
     inp = shader.GetInput(name)
     if not inp:
@@ -226,7 +249,7 @@ def _asset_input(shader: UsdShade.Shader, name: str, time: Usd.TimeCode
     return None, None
 
 
-def _uv_primvar(tex: UsdShade.Shader, time: Usd.TimeCode) -> Optional[str]:
+def _uv_primvar(tex: UsdShade.Shader, time: Usd.TimeCode) -> str | None:
     """The primvar name read by the UsdPrimvarReader feeding the texture's ``st`` input."""
     inp = tex.GetInput("st")
     if not inp:

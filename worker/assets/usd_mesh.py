@@ -4,16 +4,19 @@ Handles fan triangulation with holes, leftHanded winding, subdivision surfaces (
 GeomSubset material slots, and primvars of every interpolation (constant, uniform, vertex, varying,
 faceVarying, indexed or not). Per-corner or per-face data splits vertices exactly where values differ.
 """
+
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence, cast
+from typing import cast
 
 import numpy as np
 from pxr import Usd, UsdGeom
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .mesh_part import MeshPart, check_finite_positions, weld
 from .normals import area_weighted_vertex_normals, normalize
 from .report import WarningLog
@@ -54,9 +57,16 @@ def _primvar_time(pv: UsdGeom.Primvar) -> Usd.TimeCode:
     return DEFAULT
 
 
-def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: Optional[str],
-              color_primvars: Sequence[Optional[str]], name: str, source: str, log: WarningLog
-              ) -> Optional[MeshRead]:
+def read_mesh(
+    prim: Usd.Prim,
+    subsets: Sequence[UsdGeom.Subset],
+    *,
+    uv_primvar: str | None,
+    color_primvars: Sequence[str | None],
+    name: str,
+    source: str,
+    log: WarningLog,
+) -> MeshRead | None:
     """Read ``prim`` as a welded triangle mesh; None (with a warning) when it has no points or faces.
 
     ``subsets`` are the materialBind GeomSubsets: slot 0 is the mesh's own material, slot k+1 is subsets[k].
@@ -71,21 +81,30 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
         log.warn(f"{source}: mesh {name} has no points or faces; skipped")
         return None
     if counts.min() < 0 or int(counts.sum()) != len(indices):
-        raise AssetError(errors.INVALID_TOPOLOGY, f"{source}: mesh {name}: faceVertexCounts sum to "
-                         f"{int(counts.sum())} but faceVertexIndices has {len(indices)} entries",
-                         source=source, where=name)
+        raise AssetError(
+            errors.INVALID_TOPOLOGY,
+            f"{source}: mesh {name}: faceVertexCounts sum to "
+            f"{int(counts.sum())} but faceVertexIndices has {len(indices)} entries",
+            source=source,
+            where=name,
+        )
     if indices.min() < 0 or indices.max() >= len(points):
         bad = int(indices.min()) if indices.min() < 0 else int(indices.max())
-        raise AssetError(errors.INDEX_OUT_OF_RANGE, f"{source}: mesh {name}: faceVertexIndices references point "
-                         f"{bad}, but only {len(points)} points exist", source=source, where=name)
+        raise AssetError(
+            errors.INDEX_OUT_OF_RANGE,
+            f"{source}: mesh {name}: faceVertexIndices references point {bad}, but only {len(points)} points exist",
+            source=source,
+            where=name,
+        )
     check_finite_positions(points, source=source, mesh=name)
 
     scheme = mesh.GetSubdivisionSchemeAttr().Get()
     subdivision = scheme not in (None, UsdGeom.Tokens.none)
     left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
     holes = value_at_default(mesh.GetHoleIndicesAttr())
-    tri = fan_triangulate(counts, holes=np.asarray(holes, np.int64) if holes is not None and len(holes) else None,
-                         flip=left_handed)
+    tri = fan_triangulate(
+        counts, holes=np.asarray(holes, np.int64) if holes is not None and len(holes) else None, flip=left_handed
+    )
     if tri.degenerate_faces:
         log.warn(f"{source}: mesh {name}: {tri.degenerate_faces} faces with fewer than 3 vertices ignored")
     n_faces, n_corners, n_points = len(counts), len(indices), len(points)
@@ -93,14 +112,15 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
 
     primvars = UsdGeom.PrimvarsAPI(prim)
 
-    def mapped(values, interpolation: str, what: str) -> Optional[_Attr]:
-        return _map_interpolation(values, interpolation, n_faces, n_corners, n_points,
-                                  what=f"{source}: mesh {name}: {what}", log=log)
+    def mapped(values, interpolation: str, what: str) -> _Attr | None:
+        return _map_interpolation(
+            values, interpolation, n_faces, n_corners, n_points, what=f"{source}: mesh {name}: {what}", log=log
+        )
 
     # Normals. USD ignores authored normals on subdivision surfaces (the limit surface defines them), and so do
     # we; primvars:normals wins over the normals attribute, as in UsdGeomMesh.
     computed = area_weighted_vertex_normals(points, point_tris)
-    normal_attr: Optional[_Attr] = None
+    normal_attr: _Attr | None = None
     if not subdivision:
         pv = primvars.GetPrimvar("normals")
         if pv and pv.HasAuthoredValue():
@@ -108,11 +128,12 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
         elif mesh.GetNormalsAttr().HasAuthoredValue():
             normal_attr = mapped(value_at_default(mesh.GetNormalsAttr()), mesh.GetNormalsInterpolation(), "normals")
 
-    uv_attr: Optional[_Attr] = None
+    uv_attr: _Attr | None = None
     uv_pv = _find_uv_primvar(primvars, uv_primvar)
     if uv_pv is not None:
-        uv_attr = mapped(uv_pv.ComputeFlattened(_primvar_time(uv_pv)), uv_pv.GetInterpolation(),
-                         f"primvars:{uv_pv.GetPrimvarName()}")
+        uv_attr = mapped(
+            uv_pv.ComputeFlattened(_primvar_time(uv_pv)), uv_pv.GetInterpolation(), f"primvars:{uv_pv.GetPrimvarName()}"
+        )
         if uv_attr is not None and uv_attr.values.shape[1] != 2:
             log.warn(f"{source}: mesh {name}: primvars:{uv_pv.GetPrimvarName()} is not 2-component; ignored")
             uv_attr = None
@@ -123,8 +144,9 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
         ids = np.asarray(subset.GetIndicesAttr().Get(DEFAULT) or [], dtype=np.int64).reshape(-1)
         valid = ids[(ids >= 0) & (ids < n_faces)]
         if len(valid) != len(ids):
-            log.warn(f"{source}: mesh {name}: GeomSubset {subset.GetPrim().GetName()} lists faces that do not "
-                     f"exist; ignored")
+            log.warn(
+                f"{source}: mesh {name}: GeomSubset {subset.GetPrim().GetName()} lists faces that do not exist; ignored"
+            )
         free = valid[face_slot[valid] == 0]
         if len(free) != len(valid):
             log.warn(f"{source}: mesh {name}: GeomSubsets overlap; the first subset listing a face wins")
@@ -157,12 +179,20 @@ def read_mesh(prim: Usd.Prim, subsets: Sequence[UsdGeom.Subset], *, uv_primvar: 
     if colors is not None:
         colors = np.clip(np.nan_to_num(colors, nan=1.0), 0.0, None)
 
-    part = MeshPart(name=name, positions=positions, triangles=triangles, normals=normals, slots=tri_slot,
-                    uvs=uvs, colors=colors, slot_has_color=slot_has_color)
+    part = MeshPart(
+        name=name,
+        positions=positions,
+        triangles=triangles,
+        normals=normals,
+        slots=tri_slot,
+        uvs=uvs,
+        colors=colors,
+        slot_has_color=slot_has_color,
+    )
     return MeshRead(part=part, subdivision=subdivision)
 
 
-def _find_uv_primvar(primvars: UsdGeom.PrimvarsAPI, wanted: Optional[str]) -> Optional[UsdGeom.Primvar]:
+def _find_uv_primvar(primvars: UsdGeom.PrimvarsAPI, wanted: str | None) -> UsdGeom.Primvar | None:
     """The material's texture-coordinate primvar, else "st", else the first texCoord2f-typed primvar."""
     for candidate in (wanted, "st"):
         if candidate:
@@ -177,8 +207,15 @@ def _find_uv_primvar(primvars: UsdGeom.PrimvarsAPI, wanted: Optional[str]) -> Op
     return None
 
 
-def _colors(primvars: UsdGeom.PrimvarsAPI, wanted: Sequence[Optional[str]], tri_slot: np.ndarray, mapped,
-            name: str, source: str, log: WarningLog) -> tuple[Optional[_Attr], list[bool]]:
+def _colors(
+    primvars: UsdGeom.PrimvarsAPI,
+    wanted: Sequence[str | None],
+    tri_slot: np.ndarray,
+    mapped,
+    name: str,
+    source: str,
+    log: WarningLog,
+) -> tuple[_Attr | None, list[bool]]:
     """Vertex colours for the slots whose material reads a primvar as albedo; white on the other slots.
 
     Returns the colour attribute and, per slot, whether its primvar was found (a slot whose primvar is missing
@@ -186,7 +223,7 @@ def _colors(primvars: UsdGeom.PrimvarsAPI, wanted: Sequence[Optional[str]], tri_
     """
     has = [False] * len(wanted)
     used = set(np.unique(tri_slot).tolist())
-    found: dict[str, Optional[_Attr]] = {}
+    found: dict[str, _Attr | None] = {}
     for slot, pv_name in enumerate(wanted):
         if not pv_name or slot not in used:
             continue
@@ -199,12 +236,13 @@ def _colors(primvars: UsdGeom.PrimvarsAPI, wanted: Sequence[Optional[str]], tri_
     if len(sources) == 1 and all(has[s] for s in used):
         return next(iter(sources.values())), has  # the common case: one primvar colours the whole mesh
     # Several primvars, or some slots without one: choose per triangle by its slot, white where none applies.
-    pieces = [(sources[pv_name], tri_slot == slot) for slot, pv_name in enumerate(wanted)
-              if has[slot] and pv_name in sources]
+    pieces = [
+        (sources[pv_name], tri_slot == slot) for slot, pv_name in enumerate(wanted) if has[slot] and pv_name in sources
+    ]
     return _SlotColors(pieces), has
 
 
-def _color_primvar(primvars: UsdGeom.PrimvarsAPI, pv_name: str, mapped) -> Optional[_Attr]:
+def _color_primvar(primvars: UsdGeom.PrimvarsAPI, pv_name: str, mapped) -> _Attr | None:
     pv = primvars.GetPrimvar(pv_name)
     if not (pv and pv.HasAuthoredValue()):
         return None
@@ -228,7 +266,7 @@ class _SlotColors(_Attr):
         self.pieces = pieces
 
 
-def _gather(a: Optional[_Attr], pid: np.ndarray, corner: np.ndarray, face: np.ndarray) -> Optional[np.ndarray]:
+def _gather(a: _Attr | None, pid: np.ndarray, corner: np.ndarray, face: np.ndarray) -> np.ndarray | None:
     """Rows of ``a`` for every triangle corner, given the corner's point id, corner id and face id."""
     if a is None:
         return None
@@ -253,8 +291,9 @@ def _per_point(a: _Attr, n_points: int) -> np.ndarray:
     return a.values
 
 
-def _map_interpolation(values, interpolation: str, n_faces: int, n_corners: int, n_points: int, *, what: str,
-                       log: WarningLog) -> Optional[_Attr]:
+def _map_interpolation(
+    values, interpolation: str, n_faces: int, n_corners: int, n_points: int, *, what: str, log: WarningLog
+) -> _Attr | None:
     """Check a flattened primvar's length against its interpolation; a mismatch is a warning, not an error,
     because a broken optional attribute should not reject the geometry."""
     if values is None:
@@ -263,10 +302,20 @@ def _map_interpolation(values, interpolation: str, n_faces: int, n_corners: int,
     if a.ndim == 1:
         a = a.reshape(-1, 1)
     n = len(a)
-    expected = {"constant": 1, "uniform": n_faces, "vertex": n_points, "varying": n_points,
-                "faceVarying": n_corners}.get(str(interpolation))
-    mode = {"constant": "constant", "uniform": "face", "vertex": "point", "varying": "point",
-            "faceVarying": "corner"}.get(str(interpolation))
+    expected = {
+        "constant": 1,
+        "uniform": n_faces,
+        "vertex": n_points,
+        "varying": n_points,
+        "faceVarying": n_corners,
+    }.get(str(interpolation))
+    mode = {
+        "constant": "constant",
+        "uniform": "face",
+        "vertex": "point",
+        "varying": "point",
+        "faceVarying": "corner",
+    }.get(str(interpolation))
     if mode is None or n < 1 or (mode != "constant" and n != expected):
         log.warn(f"{what} has {n} values for interpolation {interpolation!r} (expected {expected}); ignored")
         return None

@@ -5,6 +5,7 @@ with Sdf (one layer at a time, each dependency confined *before* it is opened); 
 Afterwards every layer the stage actually used is checked again, which also covers anything the pre-walk could
 not predict (resolver search paths, expression-valued asset paths).
 """
+
 from __future__ import annotations
 
 import os
@@ -15,6 +16,7 @@ from pxr import Sdf, Tf, Usd
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
+
 from .limits import ImportLimits
 from .paths import ENTRY, AssetRoot, check_file_size, package_file
 from .report import WarningLog
@@ -28,8 +30,9 @@ def open_stage(path: Path, root: AssetRoot, limits: ImportLimits, log: WarningLo
     try:
         stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
-        raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage: {_tf_message(exc)}",
-                         source=source) from exc
+        raise AssetError(
+            errors.UNREADABLE, f"{source}: cannot open USD stage: {_tf_message(exc)}", source=source
+        ) from exc
     if stage is None:
         raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage", source=source)
     for layer in stage.GetUsedLayers():
@@ -65,11 +68,16 @@ def confine_layer_graph(entry: str, root: AssetRoot, limits: ImportLimits) -> li
             layer = Sdf.Layer.FindOrOpen(identifier)
         except Tf.ErrorException as exc:
             via = "" if referrer == ENTRY else f" (referenced by {referrer})"
-            raise AssetError(errors.UNREADABLE, f"{identifier}: cannot read USD layer{via}: {_tf_message(exc)}",
-                             source=identifier) from exc
+            raise AssetError(
+                errors.UNREADABLE, f"{identifier}: cannot read USD layer{via}: {_tf_message(exc)}", source=identifier
+            ) from exc
         if layer is None:
-            raise AssetError(errors.UNREADABLE, f"{identifier}: cannot read USD layer (referenced by {referrer})",
-                             source=identifier, where=referrer)
+            raise AssetError(
+                errors.UNREADABLE,
+                f"{identifier}: cannot read USD layer (referenced by {referrer})",
+                source=identifier,
+                where=referrer,
+            )
         opened.append(layer)
         for dep in layer.GetCompositionAssetDependencies():
             if not dep or dep.startswith("`"):  # expression-valued: only composition can evaluate it

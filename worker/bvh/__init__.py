@@ -8,6 +8,7 @@ Layout: nodes in depth-first pre-order, root = 0; an inner node's left child is 
 explicit. Every node (inner or leaf) owns the contiguous range ``tri_order[first : first + count]`` of the
 triangles under it, so the triangles under any cut node are one slice.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -98,7 +99,7 @@ class FullBVH:
     def triangles_under(self, node: int) -> np.ndarray:
         """The triangle indices under ``node`` (a view into :attr:`tri_order`)."""
         f, c = int(self.first[node]), int(self.count[node])
-        return self.tri_order[f:f + c]
+        return self.tri_order[f : f + c]
 
     def surface_areas(self) -> np.ndarray:
         """(N,) float64 surface area of every node's box."""
@@ -117,7 +118,8 @@ class FullBVH:
         if root <= 0.0:
             return float("nan")
         total = traversal_cost * float(area[~leaf].sum()) + intersection_cost * float(
-            (area[leaf] * self.count[leaf]).sum())
+            (area[leaf] * self.count[leaf]).sum()
+        )
         return total / root
 
 
@@ -130,8 +132,9 @@ def _native():
     try:
         from nbvh.worker.bvh import _sah
     except ImportError as exc:  # pragma: no cover - depends on the build
-        raise ImportError("nbvh.worker.bvh._sah is not compiled; run `pip install --no-build-isolation -e .` "
-                          "in the repository root") from exc
+        raise ImportError(
+            "nbvh.worker.bvh._sah is not compiled; run `pip install --no-build-isolation -e .` in the repository root"
+        ) from exc
     return _sah
 
 
@@ -155,14 +158,18 @@ def _validate(positions: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray,
     finite = np.isfinite(pos32).all(axis=1)
     if not finite.all():
         bad = int(np.flatnonzero(~finite)[0])
-        raise ValueError(f"positions contain non-finite values (in float32): vertex {bad} is {pos[bad].tolist()} "
-                         f"({int((~finite).sum())} bad vertices)")
+        raise ValueError(
+            f"positions contain non-finite values (in float32): vertex {bad} is {pos[bad].tolist()} "
+            f"({int((~finite).sum())} bad vertices)"
+        )
     lo, hi = int(tri.min()), int(tri.max())
     v = pos32.shape[0]
     if lo < 0 or hi >= v:
         bad_rows = np.flatnonzero(((tri < 0) | (tri >= v)).any(axis=1))
-        raise ValueError(f"triangle vertex indices must be in [0, {v}); triangle {int(bad_rows[0])} is "
-                         f"{tri[bad_rows[0]].tolist()} ({bad_rows.size} bad triangles)")
+        raise ValueError(
+            f"triangle vertex indices must be in [0, {v}); triangle {int(bad_rows[0])} is "
+            f"{tri[bad_rows[0]].tolist()} ({bad_rows.size} bad triangles)"
+        )
     tri32 = np.ascontiguousarray(tri, dtype=np.int32)
     return pos32, tri32
 

@@ -2,6 +2,7 @@
 tree cut and its levels of detail), ``sampling`` and ``first_leaf`` (training rays and their segments), ``model``
 (hash grid + MLPs), ``quantize``, ``losses``, ``trainer``, ``budget`` (the byte-budget search), ``export_onnx`` and
 ``export_bundle``, ``evaluate`` (held-out accuracy), ``pipeline`` (the whole job); native kernels in ``native/``."""
+
 import os
 
 # A training step alternates PyTorch's OpenMP regions with the engine's own threads (sampler, hash-grid kernels)

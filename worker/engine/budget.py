@@ -1,10 +1,12 @@
 """Fitting a configuration into a byte budget (``compress --max-bytes``).
 
 A bundle is a fixed overhead (header, section table, manifest, MODL, ONNX graph: a few kB), 32 B per cut node and
-the weights (fp16, or int8 with float32 scales), whose size the table size sets. The search tries every table size; for each, the node count
-takes whatever bytes the table leaves (up to the most nodes the asset's full BVH has), and the pair with the best
-predicted quality wins. So the budget is spent, not just respected: the residual a power-of-two table leaves goes
-to nodes. Levels of detail cost no bytes (every node stores its coarsest LoD), so the LoD count is kept."""
+the weights (fp16, or int8 with float32 scales), whose size the table size sets. The search tries every table
+size; for each, the node count takes whatever bytes the table leaves (up to the most nodes the asset's full BVH
+has), and the pair with the best predicted quality wins. So the budget is spent, not just respected: the residual
+a power-of-two table leaves goes to nodes. Levels of detail cost no bytes (every node stores its coarsest LoD), so
+the LoD count is kept."""
+
 from __future__ import annotations
 
 import copy
@@ -14,9 +16,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
-
-from nbvh.client.bundle import weight_layout
 from nbvh.client.bundle import format as fmt
+from nbvh.client.bundle import weight_layout
 from nbvh.worker.engine.config import CompressConfig, bundle_model_header
 
 MIN_LOG2_TABLE = 8
@@ -56,8 +57,11 @@ class QualityModel:
 
     def score(self, log2_table: int, nodes: int) -> float:
         n = max(1, nodes)
-        return (self.table_gain * log2_table + self.node_gain * math.log2(min(n, self.saturation))
-                + self.node_gain_beyond * math.log2(max(n, self.saturation) / self.saturation))
+        return (
+            self.table_gain * log2_table
+            + self.node_gain * math.log2(min(n, self.saturation))
+            + self.node_gain_beyond * math.log2(max(n, self.saturation) / self.saturation)
+        )
 
 
 @dataclass(frozen=True)
@@ -83,8 +87,17 @@ def overhead_bytes(config: CompressConfig, source_bytes: int = 0) -> int:
     and measured: its size depends on the configuration, the point-normal MLP doubles the grid's subgraph), the
     manifest, the configuration JSON it carries and ``source_bytes`` of source description."""
     onnx_bytes = _graph_bytes(json.dumps(dataclasses.asdict(config.model), sort_keys=True))
-    return (HEADER_AND_TABLE + SECTION_PADDING + fmt.MODEL_SECTION_SIZE + onnx_bytes + MANIFEST_BASE
-            + PER_LOD * max(1, config.cut.lods) + BUDGET_NOTE + len(config.to_json()) + source_bytes)
+    return (
+        HEADER_AND_TABLE
+        + SECTION_PADDING
+        + fmt.MODEL_SECTION_SIZE
+        + onnx_bytes
+        + MANIFEST_BASE
+        + PER_LOD * max(1, config.cut.lods)
+        + BUDGET_NOTE
+        + len(config.to_json())
+        + source_bytes
+    )
 
 
 @functools.lru_cache(maxsize=256)
@@ -119,8 +132,13 @@ def _most_nodes(config: CompressConfig, max_bytes: int, cap: int, source_bytes: 
     return max(0, nodes)
 
 
-def fit_to_budget(config: CompressConfig, max_bytes: int, full_bvh_nodes: int | None = None,
-                  source_bytes: int = 0, model: QualityModel = QualityModel()) -> BudgetChoice:
+def fit_to_budget(
+    config: CompressConfig,
+    max_bytes: int,
+    full_bvh_nodes: int | None = None,
+    source_bytes: int = 0,
+    model: QualityModel = QualityModel(),
+) -> BudgetChoice:
     """A copy of ``config`` whose bundle is guaranteed to be at most ``max_bytes``, with the table size and node
     count of best predicted quality. ``full_bvh_nodes`` caps the node count (a cut cannot have more nodes than
     the full BVH it is cut from); ``source_bytes`` is the size of the source description the manifest will carry."""
@@ -137,8 +155,10 @@ def fit_to_budget(config: CompressConfig, max_bytes: int, full_bvh_nodes: int | 
     if not found:
         cfg = copy.deepcopy(config)
         cfg.model.grid.log2_table_size = MIN_LOG2_TABLE
-        raise ValueError(f"--max-bytes {max_bytes} is below the smallest possible bundle "
-                         f"({predicted_bytes(cfg, 1, source_bytes)} bytes with table 2^{MIN_LOG2_TABLE} and one node)")
+        raise ValueError(
+            f"--max-bytes {max_bytes} is below the smallest possible bundle "
+            f"({predicted_bytes(cfg, 1, source_bytes)} bytes with table 2^{MIN_LOG2_TABLE} and one node)"
+        )
     found.sort(key=lambda c: (-c.score, c.predicted_bytes))
     best = found[0]
     cfg = copy.deepcopy(config)
@@ -146,11 +166,15 @@ def fit_to_budget(config: CompressConfig, max_bytes: int, full_bvh_nodes: int | 
     best = Candidate(best.log2_table, best.nodes, predicted_bytes(cfg, best.nodes, source_bytes), best.score)
     found[0] = best
     capped = " (every node of the full BVH)" if best.nodes == cap else ""
-    reason = (f"table 2^{best.log2_table} x {best.nodes:,} nodes{capped}: predicted {best.predicted_bytes:,} of "
-              f"{max_bytes:,} bytes ({best.predicted_bytes / max_bytes:.1%}), best predicted quality of "
-              f"{len(found)} table sizes")
+    reason = (
+        f"table 2^{best.log2_table} x {best.nodes:,} nodes{capped}: predicted {best.predicted_bytes:,} of "
+        f"{max_bytes:,} bytes ({best.predicted_bytes / max_bytes:.1%}), best predicted quality of "
+        f"{len(found)} table sizes"
+    )
     if len(found) > 1:
         runner = found[1]
-        reason += (f" (runner-up 2^{runner.log2_table} x {runner.nodes:,} nodes, predicted FLIP "
-                   f"{math.exp(best.score - runner.score) - 1:.1%} higher)")
+        reason += (
+            f" (runner-up 2^{runner.log2_table} x {runner.nodes:,} nodes, predicted FLIP "
+            f"{math.exp(best.score - runner.score) - 1:.1%} higher)"
+        )
     return BudgetChoice(cfg, best.predicted_bytes, reason[:BUDGET_NOTE], found)

@@ -1,5 +1,6 @@
 """Typed configuration of the model and its training. Every option is documented where it is declared; the
 command line, the presets and the bundle manifest all read these dataclasses."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,16 +78,31 @@ def bundle_model_header(model: ModelConfig, **constants: Any) -> ModelHeader:
     self_hit_guard, constant_albedo), placeholders otherwise (enough for sizes: the budget's use)."""
     g, m = model.grid, model.mlp
     fields: dict[str, Any] = dict(
-        output_count=8, lod_count=1, node_count=1, norm_min=np.zeros(3, np.float32),
-        norm_max=np.ones(3, np.float32), depth_epsilon=1.0, normal_scale=1.0, self_hit_guard=0.0)
+        output_count=8,
+        lod_count=1,
+        node_count=1,
+        norm_min=np.zeros(3, np.float32),
+        norm_max=np.ones(3, np.float32),
+        depth_epsilon=1.0,
+        normal_scale=1.0,
+        self_hit_guard=0.0,
+    )
     fields.update(constants)
     header = ModelHeader(
-        levels=g.levels, features_per_level=g.features_per_level, log2_table_size=g.log2_table_size,
-        base_resolution=g.base_resolution, per_level_scale=g.per_level_scale,
-        points_per_segment=model.points_per_segment, mlp_width=m.width, mlp_hidden_layers=m.hidden_layers,
-        grid_dtype=DTYPE_OF_PRECISION[model.grid_precision], mlp_dtype=DTYPE_OF_PRECISION[model.mlp_precision],
+        levels=g.levels,
+        features_per_level=g.features_per_level,
+        log2_table_size=g.log2_table_size,
+        base_resolution=g.base_resolution,
+        per_level_scale=g.per_level_scale,
+        points_per_segment=model.points_per_segment,
+        mlp_width=m.width,
+        mlp_hidden_layers=m.hidden_layers,
+        grid_dtype=DTYPE_OF_PRECISION[model.grid_precision],
+        mlp_dtype=DTYPE_OF_PRECISION[model.mlp_precision],
         point_normal_width=model.point_normal_width if model.point_normals else 0,
-        point_normal_layers=model.point_normal_layers if model.point_normals else 0, **fields)
+        point_normal_layers=model.point_normal_layers if model.point_normals else 0,
+        **fields,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_specs())
     return header
 
@@ -201,14 +217,13 @@ class CompressConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "CompressConfig":
+    def from_dict(cls, data: dict[str, Any]) -> CompressConfig:
         model = dict(data.get("model", {}))
         grid, mlp = HashGridConfig(**model.pop("grid", {})), MLPConfig(**model.pop("mlp", {}))
         return cls(
             model=ModelConfig(grid=grid, mlp=mlp, **model),
             cut=CutConfig(**data.get("cut", {})),
-            train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v
-                                 for k, v in data.get("train", {}).items()}),  # type: ignore[arg-type]
+            train=TrainConfig(**{k: tuple(v) if k == "adam_betas" else v for k, v in data.get("train", {}).items()}),  # type: ignore[arg-type]
             targets=TargetConfig(**data.get("targets", {})),
             preset=data.get("preset", "custom"),
         )
@@ -221,22 +236,22 @@ def _preset_fast() -> CompressConfig:
     # from 0.0189 to 0.0153 at 1.3 MB and from 0.0325 to 0.0287 at 124 kB; point normals then to 0.0240 at 124 kB
     # (docs/fidelity.md, "Results").
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=14), grid_precision="int8", mlp_precision="int8",
-                          point_normals=True),
+        model=ModelConfig(
+            grid=HashGridConfig(log2_table_size=14), grid_precision="int8", mlp_precision="int8", point_normals=True
+        ),
         cut=CutConfig(target_nodes=1243),
-        train=TrainConfig(steps=2100, batch_size=1 << 14, survival_quantile=0.5, lr_decay_start=0.6,
-                          outside_rays=0.5),
+        train=TrainConfig(steps=2100, batch_size=1 << 14, survival_quantile=0.5, lr_decay_start=0.6, outside_rays=0.5),
         preset="fast",
     )
 
 
 def _preset_balanced() -> CompressConfig:
     return CompressConfig(
-        model=ModelConfig(grid=HashGridConfig(log2_table_size=18), grid_precision="int8", mlp_precision="int8",
-                          point_normals=True),
+        model=ModelConfig(
+            grid=HashGridConfig(log2_table_size=18), grid_precision="int8", mlp_precision="int8", point_normals=True
+        ),
         cut=CutConfig(target_nodes=10903),
-        train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5, lr_decay_start=0.6,
-                          outside_rays=0.5),
+        train=TrainConfig(steps=5000, batch_size=1 << 16, survival_quantile=0.5, lr_decay_start=0.6, outside_rays=0.5),
         preset="balanced",
     )
 

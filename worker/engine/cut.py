@@ -1,5 +1,6 @@
 """The tree cut: which nodes of the full BVH form the shallow N-BVH, their levels of detail, and the per-node
 error statistics that drive splitting and importance sampling."""
+
 from __future__ import annotations
 
 import math
@@ -36,14 +37,14 @@ def split_schedule(steps: int, config: CutConfig) -> list[SplitEvent]:
     lo, hi = 1.0, 64.0
     for _ in range(100):  # bisection for the growth g with sum_{i<events} g^i = total
         g = 0.5 * (lo + hi)
-        s = sum(g ** i for i in range(events))
+        s = sum(g**i for i in range(events))
         lo, hi = (g, hi) if s < total else (lo, g)
     g = 0.5 * (lo + hi)
-    interval = max(1, end // (2 ** events - 1))
+    interval = max(1, end // (2**events - 1))
     out, done, step = [], 0, 0
     for i in range(events):
-        step += interval * 2 ** i
-        k = total - done if i == events - 1 else min(total - done, max(1, int(round(g ** i))))
+        step += interval * 2**i
+        k = total - done if i == events - 1 else min(total - done, max(1, int(round(g**i))))
         if k > 0:
             out.append(SplitEvent(min(step, end), k))
             done += k
@@ -57,7 +58,7 @@ def lod_targets(config: CutConfig) -> list[int]:
     finest = max(1, config.target_nodes | 1)
     targets = [finest]
     for i in range(1, k):
-        wanted = int(round(finest / config.lod_ratio ** i)) | 1
+        wanted = int(round(finest / config.lod_ratio**i)) | 1
         targets.insert(0, max(1, min(wanted, targets[0] - 2)))
     return targets
 
@@ -161,8 +162,7 @@ class CutState:
             # Rounded outward so the float32 boxes still contain their triangles after dilation.
             bmin = np.nextafter((bvh.bounds_min[full_ids] - self.dilation).astype(np.float32), np.float32(-np.inf))
             bmax = np.nextafter((bvh.bounds_max[full_ids] + self.dilation).astype(np.float32), np.float32(np.inf))
-            self._tree = CutTree(bmin, bmax, child.astype(np.int64),
-                                 self.node_lod[full_ids].astype(np.int64))
+            self._tree = CutTree(bmin, bmax, child.astype(np.int64), self.node_lod[full_ids].astype(np.int64))
             self._compact_to_full = full_ids
         assert self._compact_to_full is not None  # set together with _tree
         return self._tree, self._compact_to_full

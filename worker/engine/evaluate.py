@@ -1,4 +1,5 @@
 """Accuracy of a bundle against the original asset on held-out rays from the training distribution."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,8 +26,14 @@ class AccuracyReport:
     both_hit: int
 
     def to_proto(self) -> Accuracy:
-        return Accuracy(rays=self.rays, hit_agreement=self.hit_agreement, depth_error_rel_diag=self.depth_error_rel_diag,
-                        normal_error_deg=self.normal_error_deg, albedo_mae=self.albedo_mae, lod=self.lod)
+        return Accuracy(
+            rays=self.rays,
+            hit_agreement=self.hit_agreement,
+            depth_error_rel_diag=self.depth_error_rel_diag,
+            normal_error_deg=self.normal_error_deg,
+            albedo_mae=self.albedo_mae,
+            lod=self.lod,
+        )
 
 
 def held_out_rays(bounds: tuple[np.ndarray, np.ndarray], n: int, box_scale: float, seed: int):
@@ -34,8 +41,14 @@ def held_out_rays(bounds: tuple[np.ndarray, np.ndarray], n: int, box_scale: floa
     return random_rays(rng, n, np.asarray(bounds[0], np.float64), np.asarray(bounds[1], np.float64), box_scale)
 
 
-def compare(runtime: NeuralBVH, oracle: EmbreeOracle, origins: np.ndarray, directions: np.ndarray,
-            diag: float, lod: int | None = None) -> AccuracyReport:
+def compare(
+    runtime: NeuralBVH,
+    oracle: EmbreeOracle,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    diag: float,
+    lod: int | None = None,
+) -> AccuracyReport:
     """Closest-hit queries through the bundle vs Embree on the original triangles."""
     ref = oracle.closest_hit(origins.astype(np.float32), directions.astype(np.float32))
     got = runtime.closest_hit(origins, directions, lod=lod)
@@ -49,5 +62,4 @@ def compare_hits(ref, got, diag: float, lod: int = 0) -> AccuracyReport:
     cos = np.clip(np.sum(got.normal[both] * ref.normal[both], axis=1), -1, 1)
     normal = float(np.degrees(np.arccos(cos)).mean()) if both.any() else float("nan")
     albedo = float(np.abs(got.albedo[both] - ref.albedo[both]).mean()) if both.any() else float("nan")
-    return AccuracyReport(len(ref.hit), lod, float(np.mean(ref.hit == got.hit)), depth, normal, albedo,
-                          int(both.sum()))
+    return AccuracyReport(len(ref.hit), lod, float(np.mean(ref.hit == got.hit)), depth, normal, albedo, int(both.sum()))

@@ -1,4 +1,5 @@
 """Assemble a trained model and its cut into a .nbvh bundle."""
+
 from __future__ import annotations
 
 import datetime as dt
@@ -29,21 +30,37 @@ def model_header(trained: TrainedModel, config: CompressConfig) -> tuple[ModelHe
     tensors = trained.model.stored_tensors()
     tree, _ = trained.cut.tree()
     header = bundle_model_header(
-        config.model, output_count=OUTPUTS, lod_count=trained.cut.lod_count, node_count=tree.node_count,
-        norm_min=trained.norm_min.astype(np.float32), norm_max=trained.norm_max.astype(np.float32),
-        depth_epsilon=float(trained.depth_epsilon), normal_scale=NORMAL_SCALE, self_hit_guard=SELF_HIT_GUARD,
-        constant_albedo=trained.constant_albedo)
+        config.model,
+        output_count=OUTPUTS,
+        lod_count=trained.cut.lod_count,
+        node_count=tree.node_count,
+        norm_min=trained.norm_min.astype(np.float32),
+        norm_max=trained.norm_max.astype(np.float32),
+        depth_epsilon=float(trained.depth_epsilon),
+        normal_scale=NORMAL_SCALE,
+        self_hit_guard=SELF_HIT_GUARD,
+        constant_albedo=trained.constant_albedo,
+    )
     shapes = [(t.rows, t.cols) for t in header.tensors]
     if [a.shape for a in tensors] != shapes:
         raise RuntimeError(f"model tensors {[a.shape for a in tensors]} do not match the header's {shapes}")
     return header, tensors
 
 
-def build_manifest(trained: TrainedModel, config: CompressConfig, header: ModelHeader, source: dict,
-                   asset_bounds: tuple[np.ndarray, np.ndarray], steps_done: int,
-                   accuracy: list[Accuracy] | None = None) -> BundleManifest:
-    man = BundleManifest(producer=PRODUCER, onnx_opset=str(OPSET),
-                         created_utc=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+def build_manifest(
+    trained: TrainedModel,
+    config: CompressConfig,
+    header: ModelHeader,
+    source: dict,
+    asset_bounds: tuple[np.ndarray, np.ndarray],
+    steps_done: int,
+    accuracy: list[Accuracy] | None = None,
+) -> BundleManifest:
+    man = BundleManifest(
+        producer=PRODUCER,
+        onnx_opset=str(OPSET),
+        created_utc=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    )
     for k, v in source.items():
         if isinstance(v, list):
             getattr(man.source, k).extend(v)
@@ -77,9 +94,15 @@ def build_manifest(trained: TrainedModel, config: CompressConfig, header: ModelH
     return man
 
 
-def export_bundle(path: str | os.PathLike, trained: TrainedModel, config: CompressConfig, source: dict,
-                  asset_bounds: tuple[np.ndarray, np.ndarray], accuracy: list[Accuracy] | None = None,
-                  quality: Quality | None = None) -> int:
+def export_bundle(
+    path: str | os.PathLike,
+    trained: TrainedModel,
+    config: CompressConfig,
+    source: dict,
+    asset_bounds: tuple[np.ndarray, np.ndarray],
+    accuracy: list[Accuracy] | None = None,
+    quality: Quality | None = None,
+) -> int:
     """Write the bundle (validated ONNX graph included); returns its size in bytes."""
     header, tensors = model_header(trained, config)
     graph = build_graph(header)

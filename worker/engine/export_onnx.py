@@ -1,5 +1,6 @@
 """Export the per-segment query to ONNX, written node by node so the graph is exactly the model's math and its
 weights stay where the bundle keeps them: every initializer is external data pointing into the WGHT section."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -90,51 +91,53 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         n("Unsqueeze", ["seg", "ax1"], ["seg3"]),
         n("Unsqueeze", ["entry", "ax1"], ["entry3"]),
         n("Mul", ["seg3", "along"], ["offs"]),
-        n("Add", ["entry3", "offs"], ["points"]),                      # (N, P, 3)
+        n("Add", ["entry3", "offs"], ["points"]),  # (N, P, 3)
         n("Sub", ["points", "norm_min"], ["p_shift"]),
         n("Div", ["p_shift", "norm_extent"], ["x_raw"]),
         n("Clip", ["x_raw", "zero", "one"], ["x_clip"]),
-        n("Reshape", ["x_clip", "shape_points"], ["x"]),               # (M, 1, 3)
+        n("Reshape", ["x_clip", "shape_points"], ["x"]),  # (M, 1, 3)
     ]
 
     def grid_features(p: str, x: str) -> str:
         """Nodes of §7.2 for points ``x`` (M, 1, 3); returns the name of their features (M, L, F)."""
-        nodes.extend([
-            n("Mul", [x, "res_m1"], [p + "pos"]),                          # (M, L, 3)
-            n("Floor", [p + "pos"], [p + "pos_floor"]),
-            n("Min", [p + "pos_floor", "res_m2"], [p + "cell_hi"]),
-            n("Max", [p + "cell_hi", "zero"], [p + "cell"]),
-            n("Sub", [p + "pos", p + "cell"], [p + "frac"]),
-            n("Cast", [p + "cell"], [p + "base"], to=TensorProto.INT64),
-            n("Unsqueeze", [p + "base", "ax2"], [p + "base4"]),             # (M, L, 1, 3)
-            n("Add", [p + "base4", "corners"], [p + "c"]),                  # (M, L, 8, 3)
-            n("Gather", [p + "c", "idx0"], [p + "cx"], axis=3),
-            n("Gather", [p + "c", "idx1"], [p + "cy"], axis=3),
-            n("Gather", [p + "c", "idx2"], [p + "cz"], axis=3),             # (M, L, 8, 1)
-            n("Mul", [p + "cy", "res_i"], [p + "cy_r"]),
-            n("Mul", [p + "cz", "res_sq"], [p + "cz_r"]),
-            n("Add", [p + "cx", p + "cy_r"], [p + "d0"]),
-            n("Add", [p + "d0", p + "cz_r"], [p + "dense_idx"]),
-            n("Mul", [p + "c", "primes"], [p + "cp"]),
-            n("Gather", [p + "cp", "idx0"], [p + "hx"], axis=3),
-            n("Gather", [p + "cp", "idx1"], [p + "hy"], axis=3),
-            n("Gather", [p + "cp", "idx2"], [p + "hz"], axis=3),
-            n("BitwiseXor", [p + "hx", p + "hy"], [p + "h0"]),
-            n("BitwiseXor", [p + "h0", p + "hz"], [p + "h1"]),
-            n("BitwiseAnd", [p + "h1", "mask"], [p + "hash_idx"]),
-            n("Squeeze", [p + "dense_idx", "ax_last"], [p + "dense3"]),
-            n("Squeeze", [p + "hash_idx", "ax_last"], [p + "hash3"]),      # (M, L, 8)
-            n("Where", ["is_dense", p + "dense3", p + "hash3"], [p + "local_idx"]),
-            n("Add", [p + "local_idx", "offset"], [p + "index"]),
-            n("Unsqueeze", [p + "frac", "ax2"], [p + "frac4"]),             # (M, L, 1, 3)
-            n("Sub", ["one", p + "frac4"], [p + "frac4_inv"]),
-            n("Where", ["corner_sel", p + "frac4", p + "frac4_inv"], [p + "w_axes"]),  # (M, L, 8, 3)
-            n("ReduceProd", [p + "w_axes", "ax_last"], [p + "w"], keepdims=1),     # (M, L, 8, 1)
-            n("Gather", ["grid_table", p + "index"], [p + "rows16"], axis=0),      # (M, L, 8, F)
-            n("Cast", [p + "rows16"], [p + "rows"], to=TensorProto.FLOAT),
-            n("Mul", [p + "rows", p + "w"], [p + "wrows"]),
-            n("ReduceSum", [p + "wrows", "ax2"], [p + "feat"], keepdims=0),        # (M, L, F)
-        ])
+        nodes.extend(
+            [
+                n("Mul", [x, "res_m1"], [p + "pos"]),  # (M, L, 3)
+                n("Floor", [p + "pos"], [p + "pos_floor"]),
+                n("Min", [p + "pos_floor", "res_m2"], [p + "cell_hi"]),
+                n("Max", [p + "cell_hi", "zero"], [p + "cell"]),
+                n("Sub", [p + "pos", p + "cell"], [p + "frac"]),
+                n("Cast", [p + "cell"], [p + "base"], to=TensorProto.INT64),
+                n("Unsqueeze", [p + "base", "ax2"], [p + "base4"]),  # (M, L, 1, 3)
+                n("Add", [p + "base4", "corners"], [p + "c"]),  # (M, L, 8, 3)
+                n("Gather", [p + "c", "idx0"], [p + "cx"], axis=3),
+                n("Gather", [p + "c", "idx1"], [p + "cy"], axis=3),
+                n("Gather", [p + "c", "idx2"], [p + "cz"], axis=3),  # (M, L, 8, 1)
+                n("Mul", [p + "cy", "res_i"], [p + "cy_r"]),
+                n("Mul", [p + "cz", "res_sq"], [p + "cz_r"]),
+                n("Add", [p + "cx", p + "cy_r"], [p + "d0"]),
+                n("Add", [p + "d0", p + "cz_r"], [p + "dense_idx"]),
+                n("Mul", [p + "c", "primes"], [p + "cp"]),
+                n("Gather", [p + "cp", "idx0"], [p + "hx"], axis=3),
+                n("Gather", [p + "cp", "idx1"], [p + "hy"], axis=3),
+                n("Gather", [p + "cp", "idx2"], [p + "hz"], axis=3),
+                n("BitwiseXor", [p + "hx", p + "hy"], [p + "h0"]),
+                n("BitwiseXor", [p + "h0", p + "hz"], [p + "h1"]),
+                n("BitwiseAnd", [p + "h1", "mask"], [p + "hash_idx"]),
+                n("Squeeze", [p + "dense_idx", "ax_last"], [p + "dense3"]),
+                n("Squeeze", [p + "hash_idx", "ax_last"], [p + "hash3"]),  # (M, L, 8)
+                n("Where", ["is_dense", p + "dense3", p + "hash3"], [p + "local_idx"]),
+                n("Add", [p + "local_idx", "offset"], [p + "index"]),
+                n("Unsqueeze", [p + "frac", "ax2"], [p + "frac4"]),  # (M, L, 1, 3)
+                n("Sub", ["one", p + "frac4"], [p + "frac4_inv"]),
+                n("Where", ["corner_sel", p + "frac4", p + "frac4_inv"], [p + "w_axes"]),  # (M, L, 8, 3)
+                n("ReduceProd", [p + "w_axes", "ax_last"], [p + "w"], keepdims=1),  # (M, L, 8, 1)
+                n("Gather", ["grid_table", p + "index"], [p + "rows16"], axis=0),  # (M, L, 8, F)
+                n("Cast", [p + "rows16"], [p + "rows"], to=TensorProto.FLOAT),
+                n("Mul", [p + "rows", p + "w"], [p + "wrows"]),
+                n("ReduceSum", [p + "wrows", "ax2"], [p + "feat"], keepdims=0),  # (M, L, F)
+            ]
+        )
         if model.grid_dtype != fmt.DTYPE_INT8:
             return p + "feat"
         # int8: interpolate the integers, then scale per level and feature
@@ -154,8 +157,9 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
                 rows = model.scale_rows(i)
                 const(f"rows_from_{layer}", np.array([rows.start], np.int64))
                 const(f"rows_to_{layer}", np.array([rows.stop], np.int64))
-                nodes.append(n("Slice", ["layer_scales", f"rows_from_{layer}", f"rows_to_{layer}", "ax0"],
-                               [f"{layer}_scale"]))
+                nodes.append(
+                    n("Slice", ["layer_scales", f"rows_from_{layer}", f"rows_to_{layer}", "ax0"], [f"{layer}_scale"])
+                )
                 nodes.append(n("Mul", [weight, f"{layer}_scale"], [f"{layer}_dq"]))
                 weight = f"{layer}_dq"
             nodes.append(n("Gemm", [h, weight], [f"{layer}_out"], transB=1))
@@ -168,22 +172,24 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
 
     def decode_normal(p: str, ns: str, out: str) -> None:
         """§7.4: the linearised sigmoid ``ns`` (N, 3) -> unit normal ``out``."""
-        nodes.extend([
-            n("Sub", [ns, "half"], [p + "nc"]),
-            n("Mul", [p + "nc", "normal_scale"], [p + "nl"]),
-            n("Add", [p + "nl", "half"], [p + "n01_raw"]),
-            n("Clip", [p + "n01_raw", "zero", "one"], [p + "n01"]),
-            n("Mul", [p + "n01", "two"], [p + "n2"]),
-            n("Sub", [p + "n2", "one"], [p + "nv"]),
-            n("Mul", [p + "nv", p + "nv"], [p + "nsq"]),
-            n("ReduceSum", [p + "nsq", "ax1"], [p + "nsum"], keepdims=1),
-            n("Sqrt", [p + "nsum"], [p + "nlen"]),
-            n("Max", [p + "nlen", "tiny"], [p + "nlen_safe"]),
-            n("Div", [p + "nv", p + "nlen_safe"], [out]),
-        ])
+        nodes.extend(
+            [
+                n("Sub", [ns, "half"], [p + "nc"]),
+                n("Mul", [p + "nc", "normal_scale"], [p + "nl"]),
+                n("Add", [p + "nl", "half"], [p + "n01_raw"]),
+                n("Clip", [p + "n01_raw", "zero", "one"], [p + "n01"]),
+                n("Mul", [p + "n01", "two"], [p + "n2"]),
+                n("Sub", [p + "n2", "one"], [p + "nv"]),
+                n("Mul", [p + "nv", p + "nv"], [p + "nsq"]),
+                n("ReduceSum", [p + "nsq", "ax1"], [p + "nsum"], keepdims=1),
+                n("Sqrt", [p + "nsum"], [p + "nlen"]),
+                n("Max", [p + "nlen", "tiny"], [p + "nlen_safe"]),
+                n("Div", [p + "nv", p + "nlen_safe"], [out]),
+            ]
+        )
 
     feat = grid_features("", "x")
-    nodes.append(n("Reshape", [feat, "shape_features"], ["h0_in"]))      # (N, P*L*F)
+    nodes.append(n("Reshape", [feat, "shape_features"], ["h0_in"]))  # (N, P*L*F)
     chord_layers = model.mlp_hidden_layers + 1
     h = mlp("h0_in", 1, chord_layers)
     nodes += [
@@ -201,38 +207,44 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         nodes += [
             n("Mul", ["seg", "seg"], ["seg_sq"]),
             n("ReduceSum", ["seg_sq", "ax1"], ["seg_len_sq"], keepdims=1),
-            n("Sqrt", ["seg_len_sq"], ["seg_len"]),                        # (N, 1)
+            n("Sqrt", ["seg_len_sq"], ["seg_len"]),  # (N, 1)
             n("Max", ["seg_len", "tiny"], ["seg_len_safe"]),
             n("Add", ["seg_len", "depth_epsilon"], ["seg_len_eps"]),
             n("Mul", ["depth", "seg_len_eps"], ["hit_dist"]),
             n("Div", ["hit_dist", "seg_len_safe"], ["hit_frac"]),
             n("Mul", ["seg", "hit_frac"], ["hit_offs"]),
-            n("Add", ["entry", "hit_offs"], ["hit"]),                      # (N, 3) world space
+            n("Add", ["entry", "hit_offs"], ["hit"]),  # (N, 3) world space
             n("Sub", ["hit", "norm_min"], ["hit_shift"]),
             n("Div", ["hit_shift", "norm_extent"], ["hit_raw"]),
             n("Clip", ["hit_raw", "zero", "one"], ["hit_clip"]),
-            n("Reshape", ["hit_clip", "shape_point"], ["hit_x"]),          # (N, 1, 3)
+            n("Reshape", ["hit_clip", "shape_point"], ["hit_x"]),  # (N, 1, 3)
         ]
         point_feat = grid_features("pn_", "hit_x")
         const("shape_point_features", np.array([-1, L * F], np.int64))
-        nodes.append(n("Reshape", [point_feat, "shape_point_features"], ["pn_in"]))   # (N, L*F)
+        nodes.append(n("Reshape", [point_feat, "shape_point_features"], ["pn_in"]))  # (N, L*F)
         z = mlp("pn_in", 1 + chord_layers, len(model.normal_layer_shapes()))
         nodes.append(n("Sigmoid", [z], ["pn_s"]))
         decode_normal("pn_", "pn_s", "normal")
     weights = [_external(name, t.rows, t.cols, t.offset, t.dtype) for name, t in zip(names, model.tensors)]
     f32 = TensorProto.FLOAT
     graph = helper.make_graph(
-        nodes, "nbvh_segment_query",
+        nodes,
+        "nbvh_segment_query",
         [helper.make_tensor_value_info(name, f32, ["N", 3]) for name in INPUTS],
-        [helper.make_tensor_value_info("visibility", f32, ["N", 1]),
-         helper.make_tensor_value_info("depth", f32, ["N", 1]),
-         helper.make_tensor_value_info("normal", f32, ["N", 3]),
-         helper.make_tensor_value_info("albedo", f32, ["N", 3])],
-        initializer=weights + consts)
+        [
+            helper.make_tensor_value_info("visibility", f32, ["N", 1]),
+            helper.make_tensor_value_info("depth", f32, ["N", 1]),
+            helper.make_tensor_value_info("normal", f32, ["N", 3]),
+            helper.make_tensor_value_info("albedo", f32, ["N", 3]),
+        ],
+        initializer=weights + consts,
+    )
     _compact_names(graph, keep=set(INPUTS) | set(OUTPUTS) | set(names))
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="nbvh")
-    proto.doc_string = ("N-BVH per-segment query. Initializers with external location 'nbvh:WGHT' live in the "
-                        "bundle's WGHT section at the given byte offsets.")
+    proto.doc_string = (
+        "N-BVH per-segment query. Initializers with external location 'nbvh:WGHT' live in the "
+        "bundle's WGHT section at the given byte offsets."
+    )
     return proto
 
 

@@ -1,4 +1,5 @@
 """The four N-BVH losses, per sample, with depth/normal/albedo masked where the chord truly misses."""
+
 from __future__ import annotations
 
 import torch
@@ -7,8 +8,9 @@ import torch.nn.functional as F
 from nbvh.worker.engine.model import ALBEDO, DEPTH, NORMAL, NORMAL_SCALE, VIS
 
 
-def segment_losses(logits: torch.Tensor, vis: torch.Tensor, depth: torch.Tensor, normal01: torch.Tensor,
-                   albedo: torch.Tensor) -> dict[str, torch.Tensor]:
+def segment_losses(
+    logits: torch.Tensor, vis: torch.Tensor, depth: torch.Tensor, normal01: torch.Tensor, albedo: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Per-sample losses (B,) for each head; all weights 1 (recipe).
 
     - visibility: binary cross-entropy (on logits, for stability);

@@ -1,5 +1,6 @@
 """The N-BVH network in PyTorch: one multiresolution hash grid shared by the segment points, their features
 concatenated in chord order, a bias-free ReLU MLP and four sigmoid heads (visibility, depth, normal, albedo)."""
+
 from __future__ import annotations
 
 from typing import cast
@@ -28,12 +29,14 @@ class _FusedEncoding(torch.autograd.Function):
     """Hash encoding on the CPU through the fused native kernels; gradient w.r.t. the table only."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, table: torch.Tensor, levels: torch.Tensor, log2_table: int,
-                threads: int) -> torch.Tensor:
+    def forward(
+        ctx, x: torch.Tensor, table: torch.Tensor, levels: torch.Tensor, log2_table: int, threads: int
+    ) -> torch.Tensor:
         x = x.detach().contiguous().float()
         out = torch.empty(x.shape[0], levels.shape[0] * table.shape[1], dtype=torch.float32)
-        _hashgrid_cpu.encode_forward(x.numpy(), table.detach().contiguous().numpy(), levels.numpy(), log2_table,
-                                     threads, out.numpy())
+        _hashgrid_cpu.encode_forward(
+            x.numpy(), table.detach().contiguous().numpy(), levels.numpy(), log2_table, threads, out.numpy()
+        )
         ctx.save_for_backward(x, levels)
         ctx.table_shape = table.shape
         ctx.log2_table, ctx.threads = log2_table, threads
@@ -43,8 +46,14 @@ class _FusedEncoding(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         x, levels = ctx.saved_tensors
         grad_table = torch.zeros(ctx.table_shape, dtype=torch.float32)
-        _hashgrid_cpu.encode_backward(x.numpy(), grad.contiguous().float().numpy(), levels.numpy(),
-                                      ctx.log2_table, ctx.threads, grad_table.numpy())
+        _hashgrid_cpu.encode_backward(
+            x.numpy(),
+            grad.contiguous().float().numpy(),
+            levels.numpy(),
+            ctx.log2_table,
+            ctx.threads,
+            grad_table.numpy(),
+        )
         return None, grad_table, None, None, None
 
 
@@ -62,8 +71,7 @@ class HashGrid(nn.Module):
     def __init__(self, config: HashGridConfig) -> None:
         super().__init__()
         self.config = config
-        levels = fmt.grid_levels(config.levels, config.log2_table_size, config.base_resolution,
-                                 config.per_level_scale)
+        levels = fmt.grid_levels(config.levels, config.log2_table_size, config.base_resolution, config.per_level_scale)
         self.levels = levels
         entries = sum(level.entries for level in levels)
         self.table = nn.Parameter(torch.empty(entries, config.features_per_level).uniform_(-1e-4, 1e-4))
@@ -72,8 +80,9 @@ class HashGrid(nn.Module):
         self.register_buffer("dense", torch.tensor([lv.dense for lv in levels], dtype=torch.bool))
         self.register_buffer("primes", torch.tensor(fmt.HASH_PRIMES, dtype=torch.int64))
         self.mask = (1 << config.log2_table_size) - 1
-        self.level_table = torch.tensor([[lv.resolution, lv.entry_offset, int(lv.dense)] for lv in levels],
-                                        dtype=torch.int64)
+        self.level_table = torch.tensor(
+            [[lv.resolution, lv.entry_offset, int(lv.dense)] for lv in levels], dtype=torch.int64
+        )
         self.use_fused = _hashgrid_cpu is not None
         """Use the native kernels when the table lives on the CPU (switch off to run the reference path)."""
         self.threads = torch.get_num_threads()
@@ -94,21 +103,24 @@ class HashGrid(nn.Module):
         Corner c = bx + 2 by + 4 bz. Built per axis and combined by broadcasting, which is several times faster
         than materialising (M, L, 8, 3) corner coordinates."""
         res = self.res.to(x.dtype)
-        pos = x.clamp(0.0, 1.0)[:, None, :] * (res - 1)[None, :, None]          # (M, L, 3)
+        pos = x.clamp(0.0, 1.0)[:, None, :] * (res - 1)[None, :, None]  # (M, L, 3)
         cell = torch.minimum(pos.floor(), (res - 2)[None, :, None]).clamp_min(0)
         frac = pos - cell
         base = cell.to(torch.int64)
-        axis = torch.stack([base, base + 1], dim=-1)                             # (M, L, 3, 2)
-        ax, ay, az = axis[:, :, 0], axis[:, :, 1], axis[:, :, 2]                 # (M, L, 2)
+        axis = torch.stack([base, base + 1], dim=-1)  # (M, L, 3, 2)
+        ax, ay, az = axis[:, :, 0], axis[:, :, 1], axis[:, :, 2]  # (M, L, 2)
         r = self.res[None, :, None]
         dense = (az * r * r)[..., :, None, None] + (ay * r)[..., None, :, None] + ax[..., None, None, :]
-        hashed = ((az * self.primes[2])[..., :, None, None] ^ (ay * self.primes[1])[..., None, :, None]
-                  ^ (ax * self.primes[0])[..., None, None, :]) & self.mask
+        hashed = (
+            (az * self.primes[2])[..., :, None, None]
+            ^ (ay * self.primes[1])[..., None, :, None]
+            ^ (ax * self.primes[0])[..., None, None, :]
+        ) & self.mask
         m, levels = x.shape[0], self.res.shape[0]
         index = torch.where(self.dense[None, :, None, None, None], dense, hashed).reshape(m, levels, 8)
         index = index + self.offset[None, :, None]
-        w = torch.stack([1.0 - frac, frac], dim=-1)                              # (M, L, 3, 2)
-        weights = (w[:, :, 2, :, None, None] * w[:, :, 1, None, :, None] * w[:, :, 0, None, None, :])
+        w = torch.stack([1.0 - frac, frac], dim=-1)  # (M, L, 3, 2)
+        weights = w[:, :, 2, :, None, None] * w[:, :, 1, None, :, None] * w[:, :, 0, None, None, :]
         return index, weights.reshape(m, levels, 8)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -116,15 +128,15 @@ class HashGrid(nn.Module):
         if self.use_fused and table.device.type == "cpu" and table.dtype == torch.float32:
             return _FusedEncoding.apply(x, table, self.level_table, self.config.log2_table_size, self.threads)
         index, weights = self.corner_indices(x)
-        rows = table[index]                                                      # (M, L, 8, F)
-        features = (rows * weights[..., None].to(rows.dtype)).sum(dim=2)         # (M, L, F)
+        rows = table[index]  # (M, L, 8, F)
+        features = (rows * weights[..., None].to(rows.dtype)).sum(dim=2)  # (M, L, F)
         return features.reshape(x.shape[0], -1)
 
 
 class NeuralBVHModel(nn.Module):
     """Maps a leaf chord (world-space entry and exit points) to the eight raw outputs (logits)."""
 
-    norm_min: torch.Tensor     # buffers: the asset box the points are normalised by, and the chord's sample
+    norm_min: torch.Tensor  # buffers: the asset box the points are normalised by, and the chord's sample
     norm_extent: torch.Tensor  # positions in [0, 1]
     along: torch.Tensor
 
@@ -138,8 +150,9 @@ class NeuralBVHModel(nn.Module):
         self.fake_quantize_mlp = False
         """Forward through the int8 layer weights the bundle will store (quantization-aware training)."""
         self.register_buffer("norm_min", torch.tensor(norm_min, dtype=torch.float32))
-        self.register_buffer("norm_extent", torch.tensor(np.asarray(norm_max) - np.asarray(norm_min),
-                                                         dtype=torch.float32))
+        self.register_buffer(
+            "norm_extent", torch.tensor(np.asarray(norm_max) - np.asarray(norm_min), dtype=torch.float32)
+        )
         p = config.points_per_segment
         self.register_buffer("along", torch.linspace(0.0, 1.0, p))
         dims = [p * self.grid.output_width] + [config.mlp.width] * config.mlp.hidden_layers + [OUTPUTS]
@@ -158,7 +171,7 @@ class NeuralBVHModel(nn.Module):
             nn.init.kaiming_uniform_(cast(nn.Linear, layer).weight, nonlinearity="relu")
 
     def encode(self, entry: torch.Tensor, exit_: torch.Tensor) -> torch.Tensor:
-        points = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]   # (B, P, 3)
+        points = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]  # (B, P, 3)
         x = (points - self.norm_min) / self.norm_extent
         return self.grid(x.reshape(-1, 3)).reshape(entry.shape[0], -1)
 
@@ -180,15 +193,16 @@ class NeuralBVHModel(nn.Module):
         """(B, 3) normal logits of the point-normal MLP at world-space points (``ModelConfig.point_normals``)."""
         return self.normal_mlp(self.grid(self._normalised_points(points)))
 
-    def forward_with_point_normals(self, entry: torch.Tensor, exit_: torch.Tensor,
-                                   points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_with_point_normals(
+        self, entry: torch.Tensor, exit_: torch.Tensor, points: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``forward(entry, exit_)`` and ``point_normal_logits(points)`` through one grid evaluation: one pass
         over the table (and its fake quantization) and one gradient scatter per step instead of two."""
         b, p = entry.shape[0], self.config.points_per_segment
-        chord = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]   # (B, P, 3)
+        chord = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]  # (B, P, 3)
         x = torch.cat([((chord - self.norm_min) / self.norm_extent).reshape(-1, 3), self._normalised_points(points)])
         features = self.grid(x)
-        return self.mlp(features[:b * p].reshape(b, -1)), self.normal_mlp(features[b * p:])
+        return self.mlp(features[: b * p].reshape(b, -1)), self.normal_mlp(features[b * p :])
 
     def _normalised_points(self, points: torch.Tensor) -> torch.Tensor:
         return ((points - self.norm_min) / self.norm_extent).clamp(0.0, 1.0)
@@ -259,6 +273,6 @@ class NeuralBVHModel(nn.Module):
             for layer, w in zip(self.all_layers(), tensors[1:count]):
                 value = w.astype(np.float32)
                 if row_scales is not None:
-                    value = value * row_scales[start:start + len(w)]
+                    value = value * row_scales[start : start + len(w)]
                     start += len(w)
                 layer.weight.copy_(torch.from_numpy(value))

@@ -1,12 +1,13 @@
 """The compression job: import -> full BVH -> Embree oracle -> training -> bundle -> accuracy on held-out rays."""
+
 from __future__ import annotations
 
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 from google.protobuf import json_format
@@ -37,11 +38,11 @@ class CompressResult:
     import_report: ImportReport
     timings: dict[str, float] = field(default_factory=dict)
     accuracy: list[AccuracyReport] = field(default_factory=list)
-    quality: Optional[Quality] = None
+    quality: Quality | None = None
     """Validation-render quality (FLIP etc.) and which limit stopped training."""
     flip_checks: list[tuple[int, float]] = field(default_factory=list)
     """(step, validation FLIP) of every --target-flip check."""
-    config: Optional[CompressConfig] = None
+    config: CompressConfig | None = None
     """The configuration actually trained (after fitting a byte budget)."""
 
     @property
@@ -50,20 +51,31 @@ class CompressResult:
 
     def summary(self) -> dict:
         return {
-            "bundle": str(self.bundle_path), "bundle_bytes": self.bundle_bytes,
-            "original_bytes": self.original_bytes, "ratio": round(self.ratio, 2), "triangles": self.triangles,
-            "full_bvh_nodes": self.full_bvh_nodes, "cut_nodes": self.cut_nodes,
+            "bundle": str(self.bundle_path),
+            "bundle_bytes": self.bundle_bytes,
+            "original_bytes": self.original_bytes,
+            "ratio": round(self.ratio, 2),
+            "triangles": self.triangles,
+            "full_bvh_nodes": self.full_bvh_nodes,
+            "cut_nodes": self.cut_nodes,
             "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
             "accuracy": [a.__dict__ for a in self.accuracy],
-            "quality": json_format.MessageToDict(self.quality, preserving_proto_field_name=True) if self.quality else None,
+            "quality": json_format.MessageToDict(self.quality, preserving_proto_field_name=True)
+            if self.quality
+            else None,
             "flip_checks": self.flip_checks,
             "table_log2": self.config.model.grid.log2_table_size if self.config else None,
         }
 
 
-def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: CompressConfig,
-                   progress: Optional[ProgressCallback] = None, stage: Optional[StageCallback] = None,
-                   asset_root: str | os.PathLike | None = None) -> CompressResult:
+def compress_asset(
+    asset: str | os.PathLike,
+    out: str | os.PathLike,
+    config: CompressConfig,
+    progress: ProgressCallback | None = None,
+    stage: StageCallback | None = None,
+    asset_root: str | os.PathLike | None = None,
+) -> CompressResult:
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
     folder). ``config.targets`` may ask for a byte budget and/or a FLIP target."""
     from nbvh.worker.engine.budget import fit_to_budget
@@ -90,18 +102,24 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
     oracle = EmbreeOracle(scene, threads=config.train.threads)
     original = scene.in_memory_bytes(bvh.node_count)
     source = {
-        "name": Path(asset).name, "sha256": file_sha256(asset), "format": report.format,
-        "triangles": scene.triangle_count, "vertices": scene.vertex_count, "full_bvh_nodes": bvh.node_count,
-        "in_memory_bytes": original, "meters_per_unit": report.meters_per_unit, "up_axis": report.up_axis,
+        "name": Path(asset).name,
+        "sha256": file_sha256(asset),
+        "format": report.format,
+        "triangles": scene.triangle_count,
+        "vertices": scene.vertex_count,
+        "full_bvh_nodes": bvh.node_count,
+        "in_memory_bytes": original,
+        "meters_per_unit": report.meters_per_unit,
+        "up_axis": report.up_axis,
         "import_warnings": list(report.warnings),
     }
     if targets.max_bytes:  # now the full BVH's size (the most nodes a cut can have) and the manifest's are known
-        choice = fit_to_budget(config, targets.max_bytes, full_bvh_nodes=bvh.node_count,
-                               source_bytes=len(json.dumps(source)))
+        choice = fit_to_budget(
+            config, targets.max_bytes, full_bvh_nodes=bvh.node_count, source_bytes=len(json.dumps(source))
+        )
         config, budget_note = choice.config, choice.reason
     bounds = scene.bounds()
-    validation = ValidationRenders(oracle, framing_points(scene.referenced_positions()), report.up_axis,
-                                   targets)
+    validation = ValidationRenders(oracle, framing_points(scene.referenced_positions()), report.up_axis, targets)
     checks: list[tuple[int, float]] = []
 
     def check(step: int, partial) -> bool:
@@ -112,8 +130,15 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
         return flip <= targets.target_flip
 
     stage("training")
-    trained = train_nbvh(scene, bvh, oracle, config, progress,
-                         checkpoint=check if targets.target_flip > 0 else None, checkpoint_every=targets.check_every)
+    trained = train_nbvh(
+        scene,
+        bvh,
+        oracle,
+        config,
+        progress,
+        checkpoint=check if targets.target_flip > 0 else None,
+        checkpoint_every=targets.check_every,
+    )
     timings["train"] = trained.seconds
 
     t = time.perf_counter()
@@ -139,5 +164,17 @@ def compress_asset(asset: str | os.PathLike, out: str | os.PathLike, config: Com
     if targets.max_bytes and size > targets.max_bytes:  # cannot happen unless the overhead margin is wrong
         raise RuntimeError(f"bundle is {size} bytes, over --max-bytes {targets.max_bytes}")
     tree, _ = trained.cut.tree()
-    return CompressResult(Path(out), size, original, scene.triangle_count, bvh.node_count, tree.node_count, report,
-                          timings, accuracy, quality=quality, flip_checks=checks, config=config)
+    return CompressResult(
+        Path(out),
+        size,
+        original,
+        scene.triangle_count,
+        bvh.node_count,
+        tree.node_count,
+        report,
+        timings,
+        accuracy,
+        quality=quality,
+        flip_checks=checks,
+        config=config,
+    )

@@ -5,6 +5,7 @@ One rule serves training and export, so what the optimiser saw is exactly what t
 value ``q * scale``. Symmetric, so the many hash-table entries near zero stay exactly zero; a group that is all
 zero gets scale 1. In training the forward pass uses the dequantized values and the gradient passes straight
 through the rounding to the float weights (the straight-through estimator)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,5 +1,6 @@
 """Training samples: rays from the training distribution, the first cut leaf each one enters, and the ground
 truth of the WHOLE asset inside that leaf's chord."""
+
 from __future__ import annotations
 
 import os
@@ -34,8 +35,15 @@ class SegmentBatch:
     """Rays generated to fill the batch (acceptance statistics)."""
 
 
-def random_rays(rng: np.random.Generator, n: int, lo: np.ndarray, hi: np.ndarray, box_scale: float,
-                outside_fraction: float = 0.0, outside_distance: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+def random_rays(
+    rng: np.random.Generator,
+    n: int,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    box_scale: float,
+    outside_fraction: float = 0.0,
+    outside_distance: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Origins uniform in the box scaled by ``box_scale`` about its centre, directions uniform on the sphere; or,
     for ``outside_fraction`` of the rays, origins uniform on a sphere of ``outside_distance`` bounding-sphere
     radii aimed at a point uniform in the box (camera-like, outside-in)."""
@@ -55,14 +63,19 @@ def random_rays(rng: np.random.Generator, n: int, lo: np.ndarray, hi: np.ndarray
     return origins, d
 
 
-def chord_ground_truth(oracle: EmbreeOracle, entry: np.ndarray, exit_: np.ndarray,
-                       depth_epsilon: float) -> tuple[np.ndarray, ...]:
+def chord_ground_truth(
+    oracle: EmbreeOracle, entry: np.ndarray, exit_: np.ndarray, depth_epsilon: float
+) -> tuple[np.ndarray, ...]:
     """Targets for chords: first hit of the whole asset between entry and exit."""
     seg = exit_ - entry
     length = np.linalg.norm(seg, axis=1)
     d = seg / np.maximum(length, 1e-30)[:, None]
-    hits = oracle.closest_hit(entry.astype(np.float32), d.astype(np.float32), tnear=np.zeros(len(entry), np.float32),
-                              tfar=length.astype(np.float32))
+    hits = oracle.closest_hit(
+        entry.astype(np.float32),
+        d.astype(np.float32),
+        tnear=np.zeros(len(entry), np.float32),
+        tfar=length.astype(np.float32),
+    )
     vis = hits.hit.astype(np.float32)
     depth = np.where(hits.hit, hits.t / (length + depth_epsilon), 0.0).astype(np.float32)
     normal01 = np.where(hits.hit[:, None], (hits.normal + 1) * 0.5, 0.5).astype(np.float32)
@@ -78,9 +91,18 @@ class SegmentSampler:
     be regenerated from the seed and its index, whatever the thread count). Without them, the numpy reference
     draws from the same distribution with numpy's generator (different rays, same statistics)."""
 
-    def __init__(self, oracle: EmbreeOracle, bounds: tuple[np.ndarray, np.ndarray], box_scale: float,
-                 depth_epsilon: float, seed: int, native: bool = True, threads: int = 0,
-                 outside_fraction: float = 0.0, outside_distance: float = 2.0) -> None:
+    def __init__(
+        self,
+        oracle: EmbreeOracle,
+        bounds: tuple[np.ndarray, np.ndarray],
+        box_scale: float,
+        depth_epsilon: float,
+        seed: int,
+        native: bool = True,
+        threads: int = 0,
+        outside_fraction: float = 0.0,
+        outside_distance: float = 2.0,
+    ) -> None:
         self.oracle = oracle
         self.lo, self.hi = (np.asarray(b, np.float64) for b in bounds)
         self.box_scale = box_scale
@@ -103,23 +125,48 @@ class SegmentSampler:
         """``survival[i]`` is the keep probability of a sample landing in compact node i."""
         if self.native:
             entry, exit_, nodes, lods, _rays, drawn, self._next_ray, self._acceptance = _first_leaf_cpu.draw_segments(
-                tree.bmin, tree.bmax, tree.child, tree.lod, np.ascontiguousarray(survival, np.float64), self.lo,
-                self.hi, float(self.box_scale), int(max_lod), int(batch), self.seed, self._next_ray,
-                float(self._acceptance), self.threads, self.outside_fraction, self.outside_distance)
+                tree.bmin,
+                tree.bmax,
+                tree.child,
+                tree.lod,
+                np.ascontiguousarray(survival, np.float64),
+                self.lo,
+                self.hi,
+                float(self.box_scale),
+                int(max_lod),
+                int(batch),
+                self.seed,
+                self._next_ray,
+                float(self._acceptance),
+                self.threads,
+                self.outside_fraction,
+                self.outside_distance,
+            )
         else:
             entry, exit_, nodes, lods, drawn = self._sample_reference(tree, max_lod, survival, batch)
         vis, depth, normal01, albedo = chord_ground_truth(self.oracle, entry, exit_, self.depth_epsilon)
-        return SegmentBatch(np.asarray(entry, np.float32), np.asarray(exit_, np.float32), vis, depth, normal01,
-                            albedo, nodes, lods, int(drawn))
+        return SegmentBatch(
+            np.asarray(entry, np.float32),
+            np.asarray(exit_, np.float32),
+            vis,
+            depth,
+            normal01,
+            albedo,
+            nodes,
+            lods,
+            int(drawn),
+        )
 
-    def _sample_reference(self, tree: CutTree, max_lod: int, survival: np.ndarray,
-                          batch: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    def _sample_reference(
+        self, tree: CutTree, max_lod: int, survival: np.ndarray, batch: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         parts: list[tuple[np.ndarray, ...]] = []
         have, drawn = 0, 0
         while have < batch:
             n = int(min(4 * batch, max(1024, (batch - have) / max(self._acceptance, 0.02) * 1.1)))
-            o, d = random_rays(self.rng, n, self.lo, self.hi, self.box_scale, self.outside_fraction,
-                               self.outside_distance)
+            o, d = random_rays(
+                self.rng, n, self.lo, self.hi, self.box_scale, self.outside_fraction, self.outside_distance
+            )
             lods = self.rng.integers(0, max_lod + 1, size=n)
             leaf, t0, t1 = first_leaf(tree, o, d, lods)
             ok = leaf >= 0

@@ -1,12 +1,13 @@
 """Training of one N-BVH: sampling, the four losses, Adam, and the error-driven tree-cut schedule."""
+
 from __future__ import annotations
 
 import functools
 import operator
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -59,7 +60,7 @@ class TrainedModel:
     steps_done: int = 0
     stopped_by: str = "steps"
     """"steps" (the configured step count) or "checkpoint" (the checkpoint callback asked to stop)."""
-    constant_albedo: Optional[np.ndarray] = None
+    constant_albedo: np.ndarray | None = None
     """The asset's one albedo when it has one (see TriangleScene.constant_albedo); the bundle stores it."""
 
 
@@ -111,8 +112,9 @@ def quantize_start_step(steps: int, split_end: int, tc: TrainConfig) -> int:
     return max(split_end, int(round(tc.quantize_start * steps)))
 
 
-def step_losses(model: NeuralBVHModel, t: dict[str, torch.Tensor], config: CompressConfig, depth_eps: float,
-                use_amp: bool = False) -> dict[str, torch.Tensor]:
+def step_losses(
+    model: NeuralBVHModel, t: dict[str, torch.Tensor], config: CompressConfig, depth_eps: float, use_amp: bool = False
+) -> dict[str, torch.Tensor]:
     """Per-sample losses (B,) of one batch: the recipe's four, the normal's from the point MLP at the true hit
     point when ``config.model.point_normals`` (the chord head's normal is then not trained: it is not used)."""
     device_type = t["entry"].device.type
@@ -131,9 +133,16 @@ def step_losses(model: NeuralBVHModel, t: dict[str, torch.Tensor], config: Compr
     return losses
 
 
-def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config: CompressConfig,
-               progress: Optional[ProgressCallback] = None, progress_every: int = 10,
-               checkpoint: Optional[CheckpointCallback] = None, checkpoint_every: int = 250) -> TrainedModel:
+def train_nbvh(
+    scene: TriangleScene,
+    bvh: FullBVH,
+    oracle: EmbreeOracle,
+    config: CompressConfig,
+    progress: ProgressCallback | None = None,
+    progress_every: int = 10,
+    checkpoint: CheckpointCallback | None = None,
+    checkpoint_every: int = 250,
+) -> TrainedModel:
     """Train the model and optimise the cut; deterministic for a given seed and device."""
     tc = config.train
     seed_everything(tc.seed)
@@ -147,16 +156,25 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
     cut = CutState(bvh, config.cut)
     schedule = {event.step: event.splits for event in split_schedule(tc.steps, config.cut)}
     model.grid.use_fused = model.grid.use_fused and tc.native_kernels
-    sampler = SegmentSampler(oracle, scene.bounds(), tc.ray_box_scale, depth_eps, tc.seed + 1,
-                             native=tc.native_kernels, threads=tc.threads, outside_fraction=tc.outside_rays,
-                             outside_distance=tc.outside_ray_distance)
+    sampler = SegmentSampler(
+        oracle,
+        scene.bounds(),
+        tc.ray_box_scale,
+        depth_eps,
+        tc.seed + 1,
+        native=tc.native_kernels,
+        threads=tc.threads,
+        outside_fraction=tc.outside_rays,
+        outside_distance=tc.outside_ray_distance,
+    )
     use_amp = device.type == "cuda" and tc.mixed_precision
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}
-    split_end = max([0] + list(schedule))
+    split_end = max([0, *list(schedule)])
     quantize_from = quantize_start_step(tc.steps, split_end, tc)
-    result = TrainedModel(model, cut, norm_min, norm_max, depth_eps, str(device), 0.0,
-                          constant_albedo=scene.constant_albedo())
+    result = TrainedModel(
+        model, cut, norm_min, norm_max, depth_eps, str(device), 0.0, constant_albedo=scene.constant_albedo()
+    )
     for step in range(tc.steps):
         if step in schedule:
             cut.split(schedule[step], step)
@@ -168,8 +186,10 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
         err = cut.error(compact_to_full, step)
         survival = survival_probabilities(err, tc)
         batch = sampler.sample(tree, cut.current_lod, survival, tc.batch_size)
-        t = {name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
-             for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")}
+        t = {
+            name: torch.from_numpy(getattr(batch, name)).to(device, non_blocking=True)
+            for name in ("entry", "exit", "visibility", "depth", "normal01", "albedo")
+        }
         losses = step_losses(model, t, config, depth_eps, use_amp)
         per_sample = functools.reduce(operator.add, losses.values())
         total = per_sample.mean()
@@ -183,8 +203,12 @@ def train_nbvh(scene: TriangleScene, bvh: FullBVH, oracle: EmbreeOracle, config:
             eta = elapsed / (step + 1) * (tc.steps - step - 1)
             progress(TrainProgress(step + 1, tc.steps, losses_mean, cut.node_count, cut.current_lod, elapsed, eta))
         result.steps_done = step + 1
-        if (checkpoint is not None and step + 1 > split_end and (step + 1) % checkpoint_every == 0
-                and step + 1 < tc.steps):
+        if (
+            checkpoint is not None
+            and step + 1 > split_end
+            and (step + 1) % checkpoint_every == 0
+            and step + 1 < tc.steps
+        ):
             cut.finish()
             result.seconds = time.perf_counter() - start
             if checkpoint(step + 1, result):

@@ -12,11 +12,11 @@
 Everything here is CPU-only and deterministic. ``fast_simplification`` keeps the mesh in C++ module globals, so
 do not call :func:`decimate_to_bytes` from several threads of one process at once (processes are fine).
 """
+
 from __future__ import annotations
 
 import io
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -67,7 +67,7 @@ class Decimated:
     """Triangle count of :attr:`scene`."""
     reduction: float
     """Fraction of the original triangles removed, ``1 - triangles / original triangles``."""
-    warning: Optional[str] = None
+    warning: str | None = None
     """Set when the target could not be met (textures alone exceed it, or even the smallest decimated mesh
     does -- the result is then that minimum and ``runtime_bytes > target_bytes``) or when the best mesh found
     fits but lies more than ``tolerance`` below the target (triangle granularity)."""
@@ -79,8 +79,7 @@ class Decimated:
 # Geometry helpers
 
 
-def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closest point of each row of ``p`` on triangle (a, b, c), all (n, 3) float64.
 
     Returns ((n,) squared distance, (n, 3) barycentric weights of a, b, c, in [0, 1], summing to 1).
@@ -138,8 +137,9 @@ def _closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nda
 
 def _row_ids(*columns: np.ndarray) -> np.ndarray:
     """Dense ids of the distinct rows of the horizontally stacked float32 ``columns`` (bitwise, -0 == +0)."""
-    bits = np.concatenate([(np.asarray(col, dtype=np.float32) + np.float32(0.0)).view(np.uint32)
-                           for col in columns], axis=1)
+    bits = np.concatenate(
+        [(np.asarray(col, dtype=np.float32) + np.float32(0.0)).view(np.uint32) for col in columns], axis=1
+    )
     _, inverse = np.unique(bits, axis=0, return_inverse=True)
     return inverse.reshape(-1).astype(np.int64)
 
@@ -148,15 +148,15 @@ def _row_ids(*columns: np.ndarray) -> np.ndarray:
 class _Run:
     """One decimation run: the parts' fast_simplification outputs plus the split vertices and their byte count."""
 
-    target_count: int         # nominal total triangle target, split over the parts by _Prepared.targets
-    part_floor: int           # the per-part floor of this run (_PART_FLOOR unless the target forced it lower)
-    at_minimum: bool          # every part at its smallest target: this run is the minimum mesh
-    points: np.ndarray        # (J, 3) float64 decimated welded vertices, part by part in part order
-    faces: np.ndarray         # (T', 3) int32 into points, part by part
-    collapses: np.ndarray     # (K, 2) int64 collapse history of all parts, in _Prepared's sorted-vertex space
-    source: np.ndarray        # (T',) index into _Prepared.kept: the original triangle behind each output one
-    vertex_keys: np.ndarray   # (V',) sorted keys j * charts + chart of the output (split) vertices
-    triangles: np.ndarray     # (T', 3) int32 into the split vertices
+    target_count: int  # nominal total triangle target, split over the parts by _Prepared.targets
+    part_floor: int  # the per-part floor of this run (_PART_FLOOR unless the target forced it lower)
+    at_minimum: bool  # every part at its smallest target: this run is the minimum mesh
+    points: np.ndarray  # (J, 3) float64 decimated welded vertices, part by part in part order
+    faces: np.ndarray  # (T', 3) int32 into points, part by part
+    collapses: np.ndarray  # (K, 2) int64 collapse history of all parts, in _Prepared's sorted-vertex space
+    source: np.ndarray  # (T',) index into _Prepared.kept: the original triangle behind each output one
+    vertex_keys: np.ndarray  # (V',) sorted keys j * charts + chart of the output (split) vertices
+    triangles: np.ndarray  # (T', 3) int32 into the split vertices
     bytes: int
 
 
@@ -178,7 +178,7 @@ class _Prepared:
         self.kept = np.flatnonzero(distinct)
         if self.kept.size == 0:
             raise ValueError("the scene has no triangle with three distinct vertex positions to decimate")
-        self.kept_tri = tri[self.kept]                                    # split-vertex indices
+        self.kept_tri = tri[self.kept]  # split-vertex indices
         self.kept_tri_w = np.ascontiguousarray(tri_w[self.kept], dtype=np.int32)
         self._init_parts()
         # 3. Charts: connected components of the triangles over vertices welded by (position, uv, colour).
@@ -191,7 +191,7 @@ class _Prepared:
         cols = np.concatenate([a[:, 1], a[:, 2]])
         graph = coo_matrix((np.ones(rows.size, dtype=np.int8), (rows, cols)), shape=(n, n))
         self.chart_count, comp = connected_components(graph, directed=False)
-        self.chart = comp[a[:, 0]].astype(np.int64)                      # (Tk,) chart of each kept triangle
+        self.chart = comp[a[:, 0]].astype(np.int64)  # (Tk,) chart of each kept triangle
         # 4. Original kept triangles as float64 corner arrays and a centroid tree for nearest-triangle queries.
         p64 = pos32.astype(np.float64)
         self.corners = (p64[self.kept_tri[:, 0]], p64[self.kept_tri[:, 1]], p64[self.kept_tri[:, 2]])
@@ -199,8 +199,8 @@ class _Prepared:
         self.tree = cKDTree(self.centroids)
         lo, hi = self.weld_positions.min(axis=0), self.weld_positions.max(axis=0)
         self.chart_spacing = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
-        self._chart_tree: Optional[cKDTree] = None
-        self._part_tree: Optional[cKDTree] = None
+        self._chart_tree: cKDTree | None = None
+        self._part_tree: cKDTree | None = None
         self.texture_bytes = int(sum(t.nbytes_decoded for t in scene.textures))
         self.has_uvs = scene.uvs is not None
 
@@ -214,29 +214,32 @@ class _Prepared:
         """
         tw = self.kept_tri_w.astype(np.int64)
         nw = self.weld_positions.shape[0]
-        graph = coo_matrix((np.ones(2 * tw.shape[0], dtype=np.int8),
-                            (np.concatenate([tw[:, 0], tw[:, 1]]), np.concatenate([tw[:, 1], tw[:, 2]]))),
-                           shape=(nw, nw))
+        graph = coo_matrix(
+            (
+                np.ones(2 * tw.shape[0], dtype=np.int8),
+                (np.concatenate([tw[:, 0], tw[:, 1]]), np.concatenate([tw[:, 1], tw[:, 2]])),
+            ),
+            shape=(nw, nw),
+        )
         _, label = connected_components(graph, directed=False)
-        used = np.unique(tw)                                              # ascending welded ids
+        used = np.unique(tw)  # ascending welded ids
         part_labels, v_part = np.unique(label[used], return_inverse=True)
         v_part = v_part.reshape(-1)
         self.part_count = int(part_labels.size)
         self.tri_part = np.searchsorted(part_labels, label[tw[:, 0]]).astype(np.int64)  # (Tk,) part, kept order
         perm = np.argsort(v_part, kind="stable")
-        self.order_v = used[perm]                                          # sorted-vertex index -> welded id
-        self.sv_part = v_part[perm]                                        # part of each sorted vertex
+        self.order_v = used[perm]  # sorted-vertex index -> welded id
+        self.sv_part = v_part[perm]  # part of each sorted vertex
         sv_of_weld = np.full(nw, -1, dtype=np.int64)
         sv_of_weld[self.order_v] = np.arange(self.order_v.size)
         self.part_vcount = np.bincount(v_part, minlength=self.part_count).astype(np.int64)
         self.part_vstart = np.concatenate([[0], np.cumsum(self.part_vcount)[:-1]]).astype(np.int64)
-        self.tri_order = np.argsort(self.tri_part, kind="stable")         # sorted-triangle index -> kept index
+        self.tri_order = np.argsort(self.tri_part, kind="stable")  # sorted-triangle index -> kept index
         self.st_part = self.tri_part[self.tri_order]
         self.part_tri = np.bincount(self.tri_part, minlength=self.part_count).astype(np.int64)
         self.part_tstart = np.concatenate([[0], np.cumsum(self.part_tri)[:-1]]).astype(np.int64)
-        self.faces_sv = sv_of_weld[tw[self.tri_order]]                     # (Tk, 3) in sorted-vertex space
-        self.faces_local = np.ascontiguousarray(
-            self.faces_sv - self.part_vstart[self.st_part][:, None], dtype=np.int32)
+        self.faces_sv = sv_of_weld[tw[self.tri_order]]  # (Tk, 3) in sorted-vertex space
+        self.faces_local = np.ascontiguousarray(self.faces_sv - self.part_vstart[self.st_part][:, None], dtype=np.int32)
         self.weld_sorted = np.ascontiguousarray(self.weld_positions[self.order_v])
         self.min_count = int(np.minimum(self.part_tri, _MIN_TARGET_COUNT).sum())
         self.part_stall = np.zeros(self.part_count, dtype=np.int64)
@@ -244,7 +247,7 @@ class _Prepared:
         its iteration limit and flip test can leave a part far above a small target (a UV sphere's 288-valent
         pole fans stop it at 6-9 % of its triangles), so the part is held there and the ratio is solved over the
         others."""
-        self.stall_piece: dict[int, Optional[tuple]] = {}
+        self.stall_piece: dict[int, tuple | None] = {}
         """The stalled result of each part in :attr:`part_stall`, reused for a target of exactly that count."""
 
     def targets(self, count: int) -> tuple[np.ndarray, int]:
@@ -266,7 +269,7 @@ class _Prepared:
         if int(f.sum()) >= count:
             return f, floor
         nf = n.astype(np.float64)
-        lo_r, hi_r = 0.0, 1.0                            # sum clip(r n, f, n) is monotone, continuous in r
+        lo_r, hi_r = 0.0, 1.0  # sum clip(r n, f, n) is monotone, continuous in r
         for _ in range(64):
             mid = 0.5 * (lo_r + hi_r)
             if np.clip(mid * nf, f, n).sum() < count:
@@ -277,13 +280,13 @@ class _Prepared:
         t = np.minimum(np.maximum(np.floor(x).astype(np.int64), f), n)
         frac = x - t
         rem = count - int(t.sum())
-        while rem > 0:                                   # one pass in practice (rem < number of fractional x)
+        while rem > 0:  # one pass in practice (rem < number of fractional x)
             idx = np.flatnonzero(t < n)
             idx = idx[np.lexsort((idx, -frac[idx]))][:rem]
             t[idx] += 1
             frac[idx] = -1.0
             rem -= idx.size
-        while rem < 0:                                   # only after float slop
+        while rem < 0:  # only after float slop
             idx = np.flatnonzero(t > f)
             idx = idx[np.lexsort((-idx, frac[idx]))][:-rem]
             t[idx] -= 1
@@ -292,8 +295,9 @@ class _Prepared:
 
     # -- nearest original triangle -----------------------------------------------------------------------------
 
-    def nearest_triangles(self, points: np.ndarray, charts: Optional[np.ndarray] = None,
-                          parts: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def nearest_triangles(
+        self, points: np.ndarray, charts: np.ndarray | None = None, parts: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Index into ``kept`` of the original triangle nearest to each point (restricted to chart ``charts[i]``
         or part ``parts[i]`` when given), the squared distance and the barycentric weights of the closest
         point on it.
@@ -305,8 +309,8 @@ class _Prepared:
         (where all plain candidates are in the group, both trees give the same ones).
         """
         k = min(_CANDIDATES, self.kept.size)
-        groups: Optional[np.ndarray]
-        labels: Optional[np.ndarray]
+        groups: np.ndarray | None
+        labels: np.ndarray | None
         if charts is not None:
             groups, labels = charts, self.chart
         elif parts is not None and self.part_count > 1:
@@ -354,7 +358,7 @@ class _Prepared:
         the triangles it could not give up (parts whose target did not change are not decimated again).
         """
         n = self.part_tri
-        done: dict[int, tuple[int, Optional[tuple]]] = {}   # part -> (its target, its piece or None: whole)
+        done: dict[int, tuple[int, tuple | None]] = {}  # part -> (its target, its piece or None: whole)
         for _ in range(_MAX_RESPLITS):
             targets, floor = self.targets(target_count)
             stalled = False
@@ -369,12 +373,13 @@ class _Prepared:
                 done[p] = (target, piece)
                 if stall and (self.part_stall[p] == 0 or stall < self.part_stall[p]):
                     self.part_stall[p] = stall
-                    self.stall_piece[p] = piece    # also the part's result for a target of exactly `stall`
+                    self.stall_piece[p] = piece  # also the part's result for a target of exactly `stall`
                     stalled = True
             if not stalled:
                 break
-        at_minimum = floor == _MIN_TARGET_COUNT and bool(np.all(
-            targets == np.maximum(np.minimum(n, _MIN_TARGET_COUNT), self.part_stall)))
+        at_minimum = floor == _MIN_TARGET_COUNT and bool(
+            np.all(targets == np.maximum(np.minimum(n, _MIN_TARGET_COUNT), self.part_stall))
+        )
         whole = np.ones(self.part_count, dtype=bool)
         out_v, out_t = self.part_vcount.copy(), n.copy()
         pieces = []
@@ -399,10 +404,11 @@ class _Prepared:
         whole_rows = to[pt] + st - self.part_tstart[pt]
         faces[whole_rows] = self.faces_local[st] + vo[pt][:, None]
         for p, pts, fcs, _ in pieces:
-            points[vo[p]:vo[p] + pts.shape[0]] = pts
-            faces[to[p]:to[p] + fcs.shape[0]] = fcs + vo[p]
-        collapses = (np.concatenate([c.reshape(-1, 2) for *_, c in pieces]) if pieces
-                     else np.zeros((0, 2), dtype=np.int64))
+            points[vo[p] : vo[p] + pts.shape[0]] = pts
+            faces[to[p] : to[p] + fcs.shape[0]] = fcs + vo[p]
+        collapses = (
+            np.concatenate([c.reshape(-1, 2) for *_, c in pieces]) if pieces else np.zeros((0, 2), dtype=np.int64)
+        )
         face_part = np.repeat(np.arange(self.part_count), out_t)
 
         # Material / chart source: a copied triangle is its own; a decimated one takes its part's nearest.
@@ -419,14 +425,28 @@ class _Prepared:
         positions = points[vertex_keys // self.chart_count].astype(np.float32)
         nodes = build_bvh(positions, triangles).node_count
         counting = TriangleScene(  # only counts and the presence of uvs matter to in_memory_bytes
-            positions=positions, triangles=triangles, normals=positions,
-            material_ids=np.zeros(triangles.shape[0], np.int32), materials=self.scene.materials,
+            positions=positions,
+            triangles=triangles,
+            normals=positions,
+            material_ids=np.zeros(triangles.shape[0], np.int32),
+            materials=self.scene.materials,
             textures=self.scene.textures,
-            uvs=np.zeros((positions.shape[0], 2), np.float32) if self.has_uvs else None)
-        return _Run(int(target_count), floor, at_minimum, points, faces.astype(np.int32), collapses, source,
-                    vertex_keys, triangles, int(counting.in_memory_bytes(nodes)))
+            uvs=np.zeros((positions.shape[0], 2), np.float32) if self.has_uvs else None,
+        )
+        return _Run(
+            int(target_count),
+            floor,
+            at_minimum,
+            points,
+            faces.astype(np.int32),
+            collapses,
+            source,
+            vertex_keys,
+            triangles,
+            int(counting.in_memory_bytes(nodes)),
+        )
 
-    def _decimate_part(self, p: int, target: int, need: int, agg: float) -> tuple[Optional[tuple], int]:
+    def _decimate_part(self, p: int, target: int, need: int, agg: float) -> tuple[tuple | None, int]:
         """Part ``p`` simplified to ``target`` triangles, with at least ``need``: a result below it is redone
         with the target raised by the deficit. Returns ``((p, points, faces, collapses in sorted-vertex space)
         or None -- keep the part whole, once the target reaches its triangle count --, stall)``, ``stall`` the
@@ -435,10 +455,11 @@ class _Prepared:
 
         vs, nv = int(self.part_vstart[p]), int(self.part_vcount[p])
         ts, nt = int(self.part_tstart[p]), int(self.part_tri[p])
-        pts_in, faces_in = self.weld_sorted[vs:vs + nv], self.faces_local[ts:ts + nt]
+        pts_in, faces_in = self.weld_sorted[vs : vs + nv], self.faces_local[ts : ts + nt]
         while target < nt:
-            pts, fcs, col = fast_simplification.simplify(pts_in, faces_in, target_count=target, agg=agg,
-                                                         return_collapses=True)
+            pts, fcs, col = fast_simplification.simplify(
+                pts_in, faces_in, target_count=target, agg=agg, return_collapses=True
+            )
             fcs = np.asarray(fcs).reshape(-1, 3)
             got = fcs.shape[0]
             if got >= need:
@@ -447,7 +468,7 @@ class _Prepared:
             target += need - got
         return None, 0
 
-    def vertex_mapping(self, run: _Run) -> Optional[np.ndarray]:
+    def vertex_mapping(self, run: _Run) -> np.ndarray | None:
         """(welded vertices,) index of the decimated vertex each original welded vertex collapsed into (-1 for
         none), from the collapse history; None if replaying it does not reproduce ``run.faces`` exactly.
 
@@ -483,8 +504,8 @@ class _Prepared:
     def finish(self, run: _Run) -> TriangleScene:
         """Build the decimated scene of ``run``: positions, triangles, materials, uvs, colours, normals."""
         scene, charts = self.scene, self.chart_count
-        vj = run.vertex_keys // charts                  # decimated welded vertex of each split vertex
-        vc = run.vertex_keys % charts                   # its chart
+        vj = run.vertex_keys // charts  # decimated welded vertex of each split vertex
+        vc = run.vertex_keys % charts  # its chart
         vpos = run.points[vj]
         nv = vj.size
 
@@ -496,7 +517,7 @@ class _Prepared:
         # Candidates for split vertex (j, c): the original triangles of chart c touching a welded vertex that
         # collapsed into j. The attribute source is the one whose closest point to the vertex is nearest.
         tk = self.kept.size
-        pj = mapping[self.kept_tri_w.astype(np.int64)]                   # (Tk, 3)
+        pj = mapping[self.kept_tri_w.astype(np.int64)]  # (Tk, 3)
         pair_tri = np.repeat(np.arange(tk), 3)
         pair_j = pj.reshape(-1)
         ok = pair_j >= 0
@@ -507,9 +528,10 @@ class _Prepared:
         ok = run.vertex_keys[slot] == pair_key
         combo = np.unique(slot[ok] * np.int64(tk) + pair_tri[ok])  # a triangle counts once per vertex
         slot, pair_tri = combo // tk, combo % tk
-        d2, w = _closest_on_triangles(vpos[slot], self.corners[0][pair_tri], self.corners[1][pair_tri],
-                                      self.corners[2][pair_tri])
-        order = np.lexsort((pair_tri, d2, slot))         # by vertex, then distance, then triangle (ties)
+        d2, w = _closest_on_triangles(
+            vpos[slot], self.corners[0][pair_tri], self.corners[1][pair_tri], self.corners[2][pair_tri]
+        )
+        order = np.lexsort((pair_tri, d2, slot))  # by vertex, then distance, then triangle (ties)
         slot_sorted = slot[order]
         first = np.ones(order.size, dtype=bool)
         first[1:] = slot_sorted[1:] != slot_sorted[:-1]
@@ -525,7 +547,7 @@ class _Prepared:
         better = dd < src_d2
         src_tri[better], src_w[better] = t[better], ww[better]
 
-        corner = self.kept_tri[src_tri]                  # (V', 3) split-vertex indices of the source triangle
+        corner = self.kept_tri[src_tri]  # (V', 3) split-vertex indices of the source triangle
 
         def interpolate(attr: np.ndarray) -> np.ndarray:
             a = np.asarray(attr, dtype=np.float64)
@@ -554,9 +576,15 @@ class _Prepared:
 
         material_ids = np.asarray(scene.material_ids)[self.kept[run.source]].astype(np.int32)
         out = TriangleScene(
-            positions=vpos.astype(np.float32), triangles=run.triangles, normals=n.astype(np.float32),
-            material_ids=material_ids, materials=list(scene.materials), textures=list(scene.textures),
-            uvs=uvs, vertex_colors=colors)
+            positions=vpos.astype(np.float32),
+            triangles=run.triangles,
+            normals=n.astype(np.float32),
+            material_ids=material_ids,
+            materials=list(scene.materials),
+            textures=list(scene.textures),
+            uvs=uvs,
+            vertex_colors=colors,
+        )
         out.validate()
         return out
 
@@ -565,8 +593,9 @@ class _Prepared:
 # Public API
 
 
-def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: float = 0.02,
-                      agg: float = 7.0) -> Decimated:
+def decimate_to_bytes(
+    scene: TriangleScene, target_bytes: int, *, tolerance: float = 0.02, agg: float = 7.0
+) -> Decimated:
     """Quadric-decimate ``scene`` to the largest mesh whose :func:`runtime_bytes` is ``<= target_bytes``.
 
     **Parts.** After welding vertices by exact position, the scene's connected parts (components over shared
@@ -655,21 +684,27 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
         return prep.run(prep.min_count, agg)
 
     def below_minimum(r: _Run) -> str:
-        return (f"target {target} B is below the smallest decimated mesh ({r.faces.shape[0]} triangles, {r.bytes} "
-                f"B, each of the {prep.part_count} parts kept at >= min(its triangles, {r.part_floor})); "
-                f"returned that minimum")
+        return (
+            f"target {target} B is below the smallest decimated mesh ({r.faces.shape[0]} triangles, {r.bytes} "
+            f"B, each of the {prep.part_count} parts kept at >= min(its triangles, {r.part_floor})); "
+            f"returned that minimum"
+        )
 
-    def result(r: _Run, warning: Optional[str]) -> Decimated:
+    def result(r: _Run, warning: str | None) -> Decimated:
         out = prep.finish(r)
-        return Decimated(out, r.bytes, target, out.triangle_count, 1.0 - out.triangle_count / original_triangles,
-                         warning, runs)
+        return Decimated(
+            out, r.bytes, target, out.triangle_count, 1.0 - out.triangle_count / original_triangles, warning, runs
+        )
 
     if prep.texture_bytes >= target:
         r = minimum()
-        return result(r, f"the textures alone take {prep.texture_bytes} B >= target {target} B (textures are "
-                         f"not decimated); returned the minimum mesh ({r.faces.shape[0]} triangles, {r.bytes} B)")
+        return result(
+            r,
+            f"the textures alone take {prep.texture_bytes} B >= target {target} B (textures are "
+            f"not decimated); returned the minimum mesh ({r.faces.shape[0]} triangles, {r.bytes} B)",
+        )
 
-    lo: Optional[_Run] = None                        # largest fitting run so far
+    lo: _Run | None = None  # largest fitting run so far
     # Smallest non-fitting count; the original is the first anchor, one past the largest count a run can use
     # (welding may make the full-count run smaller than the original, even small enough to fit).
     hi_count, hi_bytes = total + 1, float(original_bytes)
@@ -718,15 +753,21 @@ def decimate_to_bytes(scene: TriangleScene, target_bytes: int, *, tolerance: flo
         lo = r
     notes = []
     if lo.bytes < window_low and lo.target_count >= total:
-        notes.append(f"no decimation needed: the re-indexed full mesh (vertices welded by position, split only at "
-                     f"UV / colour seams, smooth normals) takes {lo.bytes} B, "
-                     f"{100.0 * (1.0 - lo.bytes / target):.2f}% below the target")
+        notes.append(
+            f"no decimation needed: the re-indexed full mesh (vertices welded by position, split only at "
+            f"UV / colour seams, smooth normals) takes {lo.bytes} B, "
+            f"{100.0 * (1.0 - lo.bytes / target):.2f}% below the target"
+        )
     elif lo.bytes < window_low:
-        notes.append(f"best fitting mesh ({lo.bytes} B) is {100.0 * (1.0 - lo.bytes / target):.2f}% below the "
-                     f"target, outside the {100.0 * tolerance:g}% tolerance, after {runs} runs")
+        notes.append(
+            f"best fitting mesh ({lo.bytes} B) is {100.0 * (1.0 - lo.bytes / target):.2f}% below the "
+            f"target, outside the {100.0 * tolerance:g}% tolerance, after {runs} runs"
+        )
     if lo.part_floor < _PART_FLOOR and prep.part_count > 1:
-        notes.append(f"the target leaves no room for {_PART_FLOOR} triangles in each of the {prep.part_count} "
-                     f"parts: parts were kept at >= min(their triangles, {lo.part_floor})")
+        notes.append(
+            f"the target leaves no room for {_PART_FLOOR} triangles in each of the {prep.part_count} "
+            f"parts: parts were kept at >= min(their triangles, {lo.part_floor})"
+        )
     return result(lo, "; ".join(notes) if notes else None)
 
 
@@ -745,9 +786,16 @@ def png_bytes(pixels: np.ndarray) -> int:
     return len(buf.getvalue())
 
 
-def draco_bytes(scene: TriangleScene, *, quantization_bits: int = 14, compression_level: int = 7,
-                tex_coord_quantization_bits: int = 12, include_normals: bool = False,
-                normal_quantization_bits: int = 10, include_vertex_colors: bool = True) -> int:
+def draco_bytes(
+    scene: TriangleScene,
+    *,
+    quantization_bits: int = 14,
+    compression_level: int = 7,
+    tex_coord_quantization_bits: int = 12,
+    include_normals: bool = False,
+    normal_quantization_bits: int = 10,
+    include_vertex_colors: bool = True,
+) -> int:
     """On-disk bytes of ``scene`` as Draco-compressed geometry plus PNG textures, as a glTF would store it.
 
     Counted, exactly:
@@ -789,18 +837,29 @@ def draco_bytes(scene: TriangleScene, *, quantization_bits: int = 14, compressio
     for m in np.unique(material_ids):
         tri = triangles[material_ids == m]
         used, local = np.unique(tri.reshape(-1), return_inverse=True)
-        kwargs = dict(quantization_bits=int(quantization_bits), compression_level=int(compression_level),
-                      quantization_range=extent, quantization_origin=[float(x) for x in lo])
+        kwargs = dict(
+            quantization_bits=int(quantization_bits),
+            compression_level=int(compression_level),
+            quantization_range=extent,
+            quantization_origin=[float(x) for x in lo],
+        )
         if scene.uvs is not None:
-            kwargs.update(tex_coord=np.ascontiguousarray(scene.uvs[used], dtype=np.float64),  # float64 only
-                          tex_coord_quantization_bits=int(tex_coord_quantization_bits))
+            kwargs.update(
+                tex_coord=np.ascontiguousarray(scene.uvs[used], dtype=np.float64),  # float64 only
+                tex_coord_quantization_bits=int(tex_coord_quantization_bits),
+            )
         if colors8 is not None:
             kwargs.update(colors=np.ascontiguousarray(colors8[used]))
         if include_normals:
-            kwargs.update(normals=np.ascontiguousarray(scene.normals[used], dtype=np.float64),
-                          normal_quantization_bits=int(normal_quantization_bits))
-        encoded = DracoPy.encode(np.ascontiguousarray(positions[used]),
-                                 np.ascontiguousarray(local.reshape(-1, 3).astype(np.uint32)), **kwargs)
+            kwargs.update(
+                normals=np.ascontiguousarray(scene.normals[used], dtype=np.float64),
+                normal_quantization_bits=int(normal_quantization_bits),
+            )
+        encoded = DracoPy.encode(
+            np.ascontiguousarray(positions[used]),
+            np.ascontiguousarray(local.reshape(-1, 3).astype(np.uint32)),
+            **kwargs,
+        )
         total += len(encoded)
     total += sum(png_bytes(t.pixels) for t in scene.textures)
     return int(total)

@@ -21,20 +21,34 @@ come back as one ``a``.)
 Special values: EXR ``FLOAT`` is IEEE-754 binary32, so ``inf`` (the depth of a pixel that misses) and ``nan``
 are stored and read back unchanged; only lossless compressions are offered, so this holds for all of them.
 """
+
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import OpenEXR
 
-__all__ = ["write_exr", "read_exr", "read_exr_header", "VECTOR_KEYS", "COMPRESSIONS"]
+__all__ = ["COMPRESSIONS", "VECTOR_KEYS", "read_exr", "read_exr_header", "write_exr"]
 
-VECTOR_KEYS = frozenset({"normal", "normals", "position", "positions", "direction", "directions", "velocity",
-                         "motion", "tangent", "bitangent"})
+VECTOR_KEYS = frozenset(
+    {
+        "normal",
+        "normals",
+        "position",
+        "positions",
+        "direction",
+        "directions",
+        "velocity",
+        "motion",
+        "tangent",
+        "bitangent",
+    }
+)
 """Last name component (case-insensitive) that marks an ``(H, W, k)`` array as a vector (``.X .Y .Z .W``)."""
 
 _COLOUR = {3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
@@ -85,8 +99,10 @@ def _expand(channels: Mapping[str, np.ndarray], vectors: frozenset[str]) -> dict
             table = _VECTOR if _is_vector(name, vectors) else _COLOUR
             if k not in table:
                 kind = "vector" if table is _VECTOR else "colour"
-                raise ValueError(f"channel {name!r}: {kind} data needs k in {sorted(table)}, got {k} "
-                                 f"(split it into (H, W) channels or list it in vectors=)")
+                raise ValueError(
+                    f"channel {name!r}: {kind} data needs k in {sorted(table)}, got {k} "
+                    f"(split it into (H, W) channels or list it in vectors=)"
+                )
             parts = {f"{name}.{s}": a[..., i] for i, s in enumerate(table[k])}
         for full, plane in parts.items():
             if full in out:
@@ -95,8 +111,14 @@ def _expand(channels: Mapping[str, np.ndarray], vectors: frozenset[str]) -> dict
     return out
 
 
-def write_exr(path: str | os.PathLike, channels: Mapping[str, np.ndarray], *, compression: str = "zip",
-              vectors: Iterable[str] = (), attributes: Mapping[str, Any] | None = None) -> None:
+def write_exr(
+    path: str | os.PathLike,
+    channels: Mapping[str, np.ndarray],
+    *,
+    compression: str = "zip",
+    vectors: Iterable[str] = (),
+    attributes: Mapping[str, Any] | None = None,
+) -> None:
     """Write ``channels`` as one single-part scanline EXR, every channel 32-bit FLOAT (see the module docstring for
     how ``(H, W, k)`` arrays are named).
 
@@ -140,8 +162,13 @@ def _group(flat: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             for table in (_COLOUR, _VECTOR):
                 for k in sorted(table, reverse=True):  # longest complete set wins (RGBA over RGB)
                     names = [f"{prefix}.{s}" for s in table[k]]
-                    if name in names and all(n in flat and n not in used for n in names) and \
-                            len({flat[n].shape for n in names}) == 1 and prefix not in flat and prefix not in out:
+                    if (
+                        name in names
+                        and all(n in flat and n not in used for n in names)
+                        and len({flat[n].shape for n in names}) == 1
+                        and prefix not in flat
+                        and prefix not in out
+                    ):
                         out[prefix] = np.stack([flat[n] for n in names], axis=-1)
                         used.update(names)
                         break

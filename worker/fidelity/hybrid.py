@@ -10,6 +10,7 @@ A scene file is JSON, paths relative to it::
 
 A bundle entry names its source asset too: the reference render traces every entry as triangles. Memory counts
 each distinct bundle or asset once (instancing shares it)."""
+
 from __future__ import annotations
 
 import json
@@ -17,7 +18,6 @@ import os
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -33,7 +33,7 @@ from nbvh.worker.oracle import EmbreeOracle
 @dataclass
 class Entry:
     asset: Path
-    bundle: Optional[Path]
+    bundle: Path | None
     transform: np.ndarray
 
     @property
@@ -63,12 +63,12 @@ class HybridScene:
     _scenes: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "HybridScene":
+    def load(cls, path: str | os.PathLike) -> HybridScene:
         path = Path(path)
         data = json.loads(path.read_text())
         items = data.get("entries") if isinstance(data, dict) else None
         if not isinstance(items, list) or not items:
-            raise ValueError(f"{path}: expected {{\"entries\": [...]}} with at least one entry")
+            raise ValueError(f'{path}: expected {{"entries": [...]}} with at least one entry')
         entries = []
         for i, item in enumerate(items):
             where = f"{path} entry {i}"
@@ -95,15 +95,19 @@ class HybridScene:
         """Neural entries through their bundles (``neural=True``) or everything as triangles (the reference)."""
         parts = []
         for e in self.entries:
-            inner = NeuralTracer(self._runtimes[e.bundle]) if (neural and e.bundle is not None) else TriangleTracer(
-                self._oracles[e.asset])
+            inner = (
+                NeuralTracer(self._runtimes[e.bundle])
+                if (neural and e.bundle is not None)
+                else TriangleTracer(self._oracles[e.asset])
+            )
             parts.append(Placed(inner, e.transform))
         return ClosestOf(parts)
 
     def triangle_only_tracer(self) -> ClosestOf:
         """Only the classical entries (to check that neural entries leave the rest of the image untouched)."""
-        return ClosestOf([Placed(TriangleTracer(self._oracles[e.asset]), e.transform)
-                          for e in self.entries if not e.neural])
+        return ClosestOf(
+            [Placed(TriangleTracer(self._oracles[e.asset]), e.transform) for e in self.entries if not e.neural]
+        )
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         corners = []
@@ -120,5 +124,9 @@ class HybridScene:
         neural = sum(b.stat().st_size for b in {e.bundle for e in self.entries if e.bundle is not None})
         classical = sum(runtime_bytes(self.scene_of(a)) for a in {e.asset for e in self.entries if not e.neural})
         all_triangles = sum(runtime_bytes(self.scene_of(a)) for a in {e.asset for e in self.entries})
-        return {"neural_bytes": neural, "classical_bytes": classical, "total_bytes": neural + classical,
-                "all_triangles_bytes": all_triangles}
+        return {
+            "neural_bytes": neural,
+            "classical_bytes": classical,
+            "total_bytes": neural + classical,
+            "all_triangles_bytes": all_triangles,
+        }

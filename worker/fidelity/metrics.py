@@ -16,19 +16,30 @@ Metrics (all per view, see :class:`ViewMetrics`):
 
 Metrics over "pixels hit in both" are ``nan`` when no pixel is hit in both renders.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from PIL import Image
 
-__all__ = ["Channels", "ViewMetrics", "linear_to_srgb", "flip_ldr", "psnr", "compare_views", "aggregate",
-           "error_map_png", "DEFAULT_PIXELS_PER_DEGREE"]
+__all__ = [
+    "DEFAULT_PIXELS_PER_DEGREE",
+    "Channels",
+    "ViewMetrics",
+    "aggregate",
+    "compare_views",
+    "error_map_png",
+    "flip_ldr",
+    "linear_to_srgb",
+    "psnr",
+]
 
 DEFAULT_PIXELS_PER_DEGREE = 67.0
 """FLIP's default viewing condition: 0.7 m from a 0.7 m wide, 3840 pixel wide monitor (67.02 ppd, rounded)."""
@@ -125,8 +136,9 @@ def _srgb_image(name: str, img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.clip(a, 0.0, 1.0))
 
 
-def flip_ldr(reference_srgb: np.ndarray, test_srgb: np.ndarray,
-             pixels_per_degree: float = DEFAULT_PIXELS_PER_DEGREE) -> tuple[float, np.ndarray]:
+def flip_ldr(
+    reference_srgb: np.ndarray, test_srgb: np.ndarray, pixels_per_degree: float = DEFAULT_PIXELS_PER_DEGREE
+) -> tuple[float, np.ndarray]:
     """Mean LDR-FLIP error and the per-pixel ``(H, W)`` float32 error map (values in [0, 1]).
 
     Both images are ``(H, W, 3)`` **sRGB-encoded** values in [0, 1] (e.g. ``linear_to_srgb(shaded)``); values are
@@ -146,8 +158,9 @@ def flip_ldr(reference_srgb: np.ndarray, test_srgb: np.ndarray,
     # Validate here: flip_evaluator.evaluate prints and calls sys.exit() on a bad ppd.
     if not math.isfinite(ppd) or ppd <= 0:
         raise ValueError(f"pixels_per_degree must be finite and > 0, got {pixels_per_degree!r}")
-    error_map, mean, _params = flip_evaluator.evaluate(ref, test, "LDR", inputsRGB=True, applyMagma=False,
-                                                       computeMeanError=True, parameters={"ppd": ppd})
+    error_map, mean, _params = flip_evaluator.evaluate(
+        ref, test, "LDR", inputsRGB=True, applyMagma=False, computeMeanError=True, parameters={"ppd": ppd}
+    )
     error_map = np.asarray(error_map, dtype=np.float32).reshape(ref.shape[:2])  # (H, W, 1) -> (H, W)
     return float(mean), error_map
 
@@ -167,7 +180,7 @@ def psnr(reference: np.ndarray, test: np.ndarray, mask: np.ndarray | None = None
         raise ValueError(f"peak must be > 0, got {peak!r}")
     if mask is not None:
         m = np.asarray(mask, dtype=bool)
-        if m.shape != ref.shape[:m.ndim]:
+        if m.shape != ref.shape[: m.ndim]:
             raise ValueError(f"mask shape {m.shape} is not the leading shape of the images {ref.shape}")
         ref, tst = ref[m], tst[m]
     if ref.size == 0:
@@ -183,8 +196,9 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
 
 
-def compare_views(reference: Channels, test: Channels, diagonal: float,
-                  pixels_per_degree: float = DEFAULT_PIXELS_PER_DEGREE) -> tuple[ViewMetrics, np.ndarray]:
+def compare_views(
+    reference: Channels, test: Channels, diagonal: float, pixels_per_degree: float = DEFAULT_PIXELS_PER_DEGREE
+) -> tuple[ViewMetrics, np.ndarray]:
     """Score ``test`` against ``reference`` (same camera); returns the metrics and the ``(H, W)`` FLIP error map.
 
     * FLIP: :func:`flip_ldr` of ``linear_to_srgb(shaded)`` (reference first).
@@ -217,8 +231,14 @@ def compare_views(reference: Channels, test: Channels, diagonal: float,
         cos = np.clip(np.sum(n_ref * n_test, axis=-1), -1.0, 1.0)
         normal_err = float(np.mean(np.degrees(np.arccos(cos))))
         albedo_db = psnr(reference.albedo, test.albedo, mask=both, peak=1.0)
-    metrics = ViewMetrics(flip=flip, hit_mismatch=hit_mismatch, depth_error_rel_diag=depth_err,
-                          normal_error_deg=normal_err, albedo_psnr_db=albedo_db, pixels_both_hit=n)
+    metrics = ViewMetrics(
+        flip=flip,
+        hit_mismatch=hit_mismatch,
+        depth_error_rel_diag=depth_err,
+        normal_error_deg=normal_err,
+        albedo_psnr_db=albedo_db,
+        pixels_both_hit=n,
+    )
     return metrics, error_map
 
 
@@ -247,8 +267,10 @@ def aggregate(views: Sequence[ViewMetrics]) -> ViewMetrics:
     """
     if len(views) == 0:
         raise ValueError("aggregate() needs at least one view")
-    col = {name: np.array([getattr(v, name) for v in views], dtype=np.float64)
-           for name in ("flip", "hit_mismatch", "depth_error_rel_diag", "normal_error_deg", "albedo_psnr_db")}
+    col = {
+        name: np.array([getattr(v, name) for v in views], dtype=np.float64)
+        for name in ("flip", "hit_mismatch", "depth_error_rel_diag", "normal_error_deg", "albedo_psnr_db")
+    }
     w = np.array([v.pixels_both_hit for v in views], dtype=np.float64)
     with np.errstate(over="ignore"):
         mse = np.power(10.0, -col["albedo_psnr_db"] / 10.0)  # inf dB -> 0, nan -> nan
@@ -259,13 +281,17 @@ def aggregate(views: Sequence[ViewMetrics]) -> ViewMetrics:
         albedo_db = math.inf
     else:
         albedo_db = -10.0 * math.log10(pooled_mse)
-    return ViewMetrics(flip=_nanmean(col["flip"]), hit_mismatch=_nanmean(col["hit_mismatch"]),
-                       depth_error_rel_diag=_nanmean(col["depth_error_rel_diag"], w),
-                       normal_error_deg=_nanmean(col["normal_error_deg"], w),
-                       albedo_psnr_db=albedo_db, pixels_both_hit=int(w.sum()))
+    return ViewMetrics(
+        flip=_nanmean(col["flip"]),
+        hit_mismatch=_nanmean(col["hit_mismatch"]),
+        depth_error_rel_diag=_nanmean(col["depth_error_rel_diag"], w),
+        normal_error_deg=_nanmean(col["normal_error_deg"], w),
+        albedo_psnr_db=albedo_db,
+        pixels_both_hit=int(w.sum()),
+    )
 
 
-def error_map_png(error: np.ndarray) -> "Image.Image":
+def error_map_png(error: np.ndarray) -> Image.Image:
     """Colour an ``(H, W)`` error map in [0, 1] with the magma colour map, as FLIP's own tools do; RGB ``PIL`` image.
 
     Matches ``flip_evaluator``'s ``applyMagma`` output: the value is clamped to [0, 1] and indexes matplotlib's

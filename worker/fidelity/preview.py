@@ -1,5 +1,6 @@
 """One-image preview of a bundle: reference | neural | difference from a single orbit camera, rendered with the
 same cameras, tracers and shading as ``eval`` (worker/fidelity/render.py)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,8 +14,15 @@ from nbvh.worker.fidelity.render import NeuralTracer, TriangleTracer, orbit_came
 from nbvh.worker.oracle import EmbreeOracle
 
 
-def render_comparison(runtime: NeuralBVH, oracle: EmbreeOracle, bounds, path: str | Path, width: int = 256,
-                      height: int = 192, up_axis: str = "Z") -> dict[str, float]:
+def render_comparison(
+    runtime: NeuralBVH,
+    oracle: EmbreeOracle,
+    bounds,
+    path: str | Path,
+    width: int = 256,
+    height: int = 192,
+    up_axis: str = "Z",
+) -> dict[str, float]:
     """Write reference | neural | difference as one PNG; returns the image-space hit agreement and mean absolute
     shading error. Red in the difference: shading error (x4); blue: pixels where exactly one of the two hits."""
     camera = orbit_cameras(bounds, up_axis, views=1, width=width, height=height)[0]

@@ -1,11 +1,13 @@
 """Renders for fidelity evaluation: cameras, tracers (original triangles through Embree, a bundle through the
 runtime, or a hybrid scene of both, closest hit wins) and one simple shading shared by all of them."""
+
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -57,16 +59,29 @@ class Camera:
         return np.broadcast_to(np.asarray(self.eye, float), d.shape).copy(), d
 
     def to_dict(self) -> dict:
-        return {"eye": list(map(float, self.eye)), "target": list(map(float, self.target)),
-                "up": list(map(float, self.up)), "fov_deg": self.fov_deg, "width": self.width, "height": self.height}
+        return {
+            "eye": list(map(float, self.eye)),
+            "target": list(map(float, self.target)),
+            "up": list(map(float, self.up)),
+            "fov_deg": self.fov_deg,
+            "width": self.width,
+            "height": self.height,
+        }
 
 
 def up_vector(up_axis: str) -> np.ndarray:
     return np.array([0.0, 0.0, 1.0]) if up_axis.upper() == "Z" else np.array([0.0, 1.0, 0.0])
 
 
-def orbit_cameras(bounds: tuple[np.ndarray, np.ndarray], up_axis: str = "Y", views: int = 4, width: int = 320,
-                  height: int = 240, elevation_deg: float = 25.0, fov_deg: float = 40.0) -> list[Camera]:
+def orbit_cameras(
+    bounds: tuple[np.ndarray, np.ndarray],
+    up_axis: str = "Y",
+    views: int = 4,
+    width: int = 320,
+    height: int = 240,
+    elevation_deg: float = 25.0,
+    fov_deg: float = 40.0,
+) -> list[Camera]:
     """``views`` cameras evenly around the asset, each framing its bounding sphere."""
     lo, hi = (np.asarray(b, float) for b in bounds)
     centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-9)
@@ -93,9 +108,17 @@ def framing_points(positions: np.ndarray, limit: int = 65536) -> np.ndarray:
     return pts[::stride]
 
 
-def framed_cameras(points: np.ndarray, up_axis: str = "Y", views: int = 4, width: int = 1920, height: int = 1080,
-                   fill: float = 0.95, elevation_deg: float = 25.0, fov_deg: float = 40.0,
-                   azimuth0_deg: float = 35.0) -> list[Camera]:
+def framed_cameras(
+    points: np.ndarray,
+    up_axis: str = "Y",
+    views: int = 4,
+    width: int = 1920,
+    height: int = 1080,
+    fill: float = 0.95,
+    elevation_deg: float = 25.0,
+    fov_deg: float = 40.0,
+    azimuth0_deg: float = 35.0,
+) -> list[Camera]:
     """``views`` cameras evenly around the asset, each placed so the asset fills the frame (the paper's views).
 
     For each direction the camera looks along, the tightest perspective frustum around ``points`` is solved in
@@ -158,9 +181,16 @@ def load_cameras(path: str | Path) -> list[Camera]:
     cams = []
     for i, c in enumerate(data):
         try:
-            cams.append(Camera(np.array(c["eye"], float), np.array(c["target"], float),
-                               np.array(c.get("up", [0, 1, 0]), float), float(c.get("fov_deg", 40.0)),
-                               int(c.get("width", 320)), int(c.get("height", 240))))
+            cams.append(
+                Camera(
+                    np.array(c["eye"], float),
+                    np.array(c["target"], float),
+                    np.array(c.get("up", [0, 1, 0]), float),
+                    float(c.get("fov_deg", 40.0)),
+                    int(c.get("width", 320)),
+                    int(c.get("height", 240)),
+                )
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: camera {i} is invalid ({exc})") from exc
     return cams
@@ -238,11 +268,11 @@ class ClosestOf:
 
 def shade(hits: Hits, directions: np.ndarray, light: Light) -> np.ndarray:
     """Two-sided diffuse shading (normals of open meshes may face away from the camera)."""
-    l = np.asarray(light.direction, float)
-    l = l / np.linalg.norm(l)
+    towards_light = np.asarray(light.direction, float)
+    towards_light = towards_light / np.linalg.norm(towards_light)
     facing = np.sum(hits.normal * directions, axis=1) > 0
     n = np.where(facing[:, None], -hits.normal, hits.normal)
-    lit = hits.albedo * (light.ambient + light.intensity * np.clip(n @ l, 0, 1))[:, None]
+    lit = hits.albedo * (light.ambient + light.intensity * np.clip(n @ towards_light, 0, 1))[:, None]
     return np.where(hits.hit[:, None], lit, BACKGROUND).astype(np.float32)
 
 
@@ -251,7 +281,10 @@ def render(tracer: Tracer, camera: Camera, light: Light | None = None) -> Channe
     origins, dirs = camera.rays()
     h = tracer.trace(origins, dirs)
     shape = (camera.height, camera.width)
-    return Channels(hit=h.hit.reshape(shape), depth=np.where(h.hit, h.t, np.inf).astype(np.float32).reshape(shape),
-                    normal=np.asarray(h.normal, np.float32).reshape(*shape, 3),
-                    albedo=np.asarray(h.albedo, np.float32).reshape(*shape, 3),
-                    shaded=shade(h, dirs, light).reshape(*shape, 3))
+    return Channels(
+        hit=h.hit.reshape(shape),
+        depth=np.where(h.hit, h.t, np.inf).astype(np.float32).reshape(shape),
+        normal=np.asarray(h.normal, np.float32).reshape(*shape, 3),
+        albedo=np.asarray(h.albedo, np.float32).reshape(*shape, 3),
+        shaded=shade(h, dirs, light).reshape(*shape, 3),
+    )

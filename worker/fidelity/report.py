@@ -1,14 +1,15 @@
 """Fidelity evaluation of a bundle against its original: renders from the same cameras (EXR + PNG previews),
 the paper's metric (mean LDR FLIP of the shaded images), geometric metrics on renders and on held-out rays, the
 paper's size accounting, and the quadric-decimation baseline at the same runtime bytes."""
+
 from __future__ import annotations
 
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 from PIL import Image
@@ -22,8 +23,17 @@ from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
 from nbvh.worker.fidelity.exr_io import write_exr
 from nbvh.worker.fidelity.hybrid import HybridScene
 from nbvh.worker.fidelity.metrics import Channels, aggregate, compare_views, error_map_png, linear_to_srgb
-from nbvh.worker.fidelity.render import (Camera, NeuralTracer, Tracer, TriangleTracer, framed_cameras,
-                                         framing_points, load_cameras, orbit_cameras, render)
+from nbvh.worker.fidelity.render import (
+    Camera,
+    NeuralTracer,
+    Tracer,
+    TriangleTracer,
+    framed_cameras,
+    framing_points,
+    load_cameras,
+    orbit_cameras,
+    render,
+)
 from nbvh.worker.oracle import EmbreeOracle
 
 
@@ -43,13 +53,13 @@ class EvalConfig:
     "orbit": the camera frames the asset's bounding sphere (the asset covers about a third of the image)."""
     fill: float = 0.95
     """Fraction of the limiting image axis the asset spans under ``framing="fill"``."""
-    cameras: Optional[Path] = None
+    cameras: Path | None = None
     """JSON file of cameras (see render.load_cameras) instead of the framed ``views``."""
     baseline: bool = True
     """Also decimate the original to the bundle's runtime bytes and score it the same way."""
     held_out_rays: int = 1 << 15
     """Rays from the training distribution for the geometric metrics."""
-    lod: Optional[int] = None
+    lod: int | None = None
     """Level of detail to render (default: finest)."""
 
 
@@ -71,8 +81,13 @@ def _png(linear: np.ndarray) -> Image.Image:
 
 
 def _exr_channels(prefix: str, c: Channels) -> dict[str, np.ndarray]:
-    return {f"{prefix}.shaded": c.shaded, f"{prefix}.albedo": c.albedo, f"{prefix}.normal": c.normal,
-            f"{prefix}.depth": c.depth, f"{prefix}.hit": c.hit.astype(np.float32)}
+    return {
+        f"{prefix}.shaded": c.shaded,
+        f"{prefix}.albedo": c.albedo,
+        f"{prefix}.normal": c.normal,
+        f"{prefix}.depth": c.depth,
+        f"{prefix}.hit": c.hit.astype(np.float32),
+    }
 
 
 def eval_cameras(config: EvalConfig, points: np.ndarray, up_axis: str) -> list[Camera]:
@@ -90,14 +105,19 @@ def eval_cameras(config: EvalConfig, points: np.ndarray, up_axis: str) -> list[C
 def framing_record(config: EvalConfig, cameras: list[Camera], coverage: list[float]) -> dict:
     """What metrics.json says about the views: how they were framed, their size, how much of each the asset
     covers (fraction of the reference's pixels that hit it)."""
-    return {"mode": "cameras_file" if config.cameras else config.framing,
-            "fill": config.fill if (config.framing == "fill" and not config.cameras) else None,
-            "resolutions": sorted({f"{c.width}x{c.height}" for c in cameras}), "views": len(cameras),
-            "coverage": coverage, "mean_coverage": float(np.mean(coverage)) if coverage else None}
+    return {
+        "mode": "cameras_file" if config.cameras else config.framing,
+        "fill": config.fill if (config.framing == "fill" and not config.cameras) else None,
+        "resolutions": sorted({f"{c.width}x{c.height}" for c in cameras}),
+        "views": len(cameras),
+        "coverage": coverage,
+        "mean_coverage": float(np.mean(coverage)) if coverage else None,
+    }
 
 
-def render_views(out: Path, cameras: list[Camera], tracers: dict[str, Tracer], diagonal: float,
-                 log: Callable[[str], None]) -> tuple[dict[str, list], list[float]]:
+def render_views(
+    out: Path, cameras: list[Camera], tracers: dict[str, Tracer], diagonal: float, log: Callable[[str], None]
+) -> tuple[dict[str, list], list[float]]:
     """Render every camera with every tracer ("reference" first), write EXR + PNGs; return per-view metrics and
     the fraction of each view's pixels that hit the reference."""
     per_view: dict[str, list] = {name: [] for name in tracers if name != "reference"}
@@ -127,9 +147,14 @@ def render_views(out: Path, cameras: list[Camera], tracers: dict[str, Tracer], d
     return per_view, coverage
 
 
-def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLike, out_dir: str | os.PathLike,
-                    config: EvalConfig = EvalConfig(), asset_root: str | os.PathLike | None = None,
-                    log: Callable[[str], None] = lambda _m: None) -> dict:
+def evaluate_bundle(
+    bundle_path: str | os.PathLike,
+    asset_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: EvalConfig = EvalConfig(),
+    asset_root: str | os.PathLike | None = None,
+    log: Callable[[str], None] = lambda _m: None,
+) -> dict:
     """Score a bundle against its original; writes view EXRs, PNGs and metrics.json into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -143,19 +168,31 @@ def evaluate_bundle(bundle_path: str | os.PathLike, asset_path: str | os.PathLik
     diagonal = float(np.linalg.norm(hi - lo))
     cameras = eval_cameras(config, framing_points(scene.referenced_positions()), imported.report.up_axis)
     tracers: dict[str, Tracer] = {"reference": TriangleTracer(oracle), "nbvh": NeuralTracer(runtime, config.lod)}
-    sizes: dict[str, float] = {"original_bytes": scene.in_memory_bytes(bvh_nodes), "bundle_bytes": bundle.file_size,
-             "draco_bytes": draco_bytes(scene)}
+    sizes: dict[str, float] = {
+        "original_bytes": scene.in_memory_bytes(bvh_nodes),
+        "bundle_bytes": bundle.file_size,
+        "draco_bytes": draco_bytes(scene),
+    }
     sizes["ratio"] = sizes["original_bytes"] / sizes["bundle_bytes"]
-    report: dict = {"bundle": str(bundle_path), "asset": str(asset_path), "triangles": scene.triangle_count,
-                    "sizes": sizes, "cameras": [c.to_dict() for c in cameras]}
+    report: dict = {
+        "bundle": str(bundle_path),
+        "asset": str(asset_path),
+        "triangles": scene.triangle_count,
+        "sizes": sizes,
+        "cameras": [c.to_dict() for c in cameras],
+    }
     decimated_oracle = None
     if config.baseline:
         t = time.perf_counter()
         dec = decimate_to_bytes(scene, bundle.file_size)
         decimated_oracle = EmbreeOracle(dec.scene)
         tracers["decimated"] = TriangleTracer(decimated_oracle)
-        report["decimation"] = {"triangles": dec.triangles, "runtime_bytes": dec.runtime_bytes,
-                                "target_bytes": dec.target_bytes, "seconds": time.perf_counter() - t}
+        report["decimation"] = {
+            "triangles": dec.triangles,
+            "runtime_bytes": dec.runtime_bytes,
+            "target_bytes": dec.target_bytes,
+            "seconds": time.perf_counter() - t,
+        }
         log(f"decimated to {dec.triangles:,} triangles ({dec.runtime_bytes:,} B) for {bundle.file_size:,} B")
     per_view, coverage = render_views(out, cameras, tracers, diagonal, log)
     report["framing"] = framing_record(config, cameras, coverage)
@@ -176,8 +213,12 @@ def _held_out_triangles(test: EmbreeOracle, ref: EmbreeOracle, origins, dirs, di
     return compare_hits(ref.closest_hit(o32, d32), test.closest_hit(o32, d32), diagonal).__dict__
 
 
-def evaluate_scene(scene_path: str | os.PathLike, out_dir: str | os.PathLike, config: EvalConfig = EvalConfig(),
-                   log: Callable[[str], None] = lambda _m: None) -> dict:
+def evaluate_scene(
+    scene_path: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: EvalConfig = EvalConfig(),
+    log: Callable[[str], None] = lambda _m: None,
+) -> dict:
     """Render a hybrid scene (bundles + triangle assets, closest hit wins) against its all-triangle reference."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -185,11 +226,20 @@ def evaluate_scene(scene_path: str | os.PathLike, out_dir: str | os.PathLike, co
     lo, hi = hybrid.bounds()
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     cameras = eval_cameras(config, corners, "Y")
-    per_view, coverage = render_views(out, cameras, {"reference": hybrid.tracer(neural=False),
-                                                     "hybrid": hybrid.tracer()}, float(np.linalg.norm(hi - lo)), log)
-    report = {"scene": str(scene_path), "memory": hybrid.memory(), "cameras": [c.to_dict() for c in cameras],
-              "framing": framing_record(config, cameras, coverage),
-              "views": {k: [m.to_dict() for m in v] for k, v in per_view.items()},
-              "mean": {k: aggregate(v).to_dict() for k, v in per_view.items()}}
+    per_view, coverage = render_views(
+        out,
+        cameras,
+        {"reference": hybrid.tracer(neural=False), "hybrid": hybrid.tracer()},
+        float(np.linalg.norm(hi - lo)),
+        log,
+    )
+    report = {
+        "scene": str(scene_path),
+        "memory": hybrid.memory(),
+        "cameras": [c.to_dict() for c in cameras],
+        "framing": framing_record(config, cameras, coverage),
+        "views": {k: [m.to_dict() for m in v] for k, v in per_view.items()},
+        "mean": {k: aggregate(v).to_dict() for k, v in per_view.items()},
+    }
     (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2))
     return report

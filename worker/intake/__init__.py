@@ -7,9 +7,18 @@ job); ``archive`` checks and extracts a .zip, ``sniff`` checks a file's content 
 ``formats`` lists the accepted types, ``limits`` bounds an upload, ``culprit`` names the file or member at fault
 and ``errors`` holds the reason codes shared with the importer. The rules are listed in ``docs/uploads.md``.
 """
+
 from .errors import AssetError, PackageError
 from .limits import PackageLimits
 from .upload import UnpackedAsset, inspect_upload, sanitise_filename, sniff_asset, unpack_upload
 
-__all__ = ["AssetError", "PackageError", "PackageLimits", "UnpackedAsset", "inspect_upload", "sanitise_filename",
-           "sniff_asset", "unpack_upload"]
+__all__ = [
+    "AssetError",
+    "PackageError",
+    "PackageLimits",
+    "UnpackedAsset",
+    "inspect_upload",
+    "sanitise_filename",
+    "sniff_asset",
+    "unpack_upload",
+]

@@ -1,9 +1,9 @@
 """Naming the culprit of a refused upload: the upload itself, or one member of it. Every message starts with
 the culprit's label, so whoever uploaded the file can act on it without further context."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 from .errors import PackageError
 
@@ -14,16 +14,16 @@ class Culprit:
 
     label: str
     source: str
-    where: Optional[str] = None
+    where: str | None = None
 
     @staticmethod
-    def upload(filename: str) -> "Culprit":
+    def upload(filename: str) -> Culprit:
         return Culprit(label=repr(filename) if filename else "the upload", source=filename)
 
-    def member(self, name: str) -> "Culprit":
+    def member(self, name: str) -> Culprit:
         return Culprit(label=f"{self.label} member {name!r}", source=self.source, where=name)
 
-    def error(self, code: str, message: str, *, where: Optional[str] = None) -> PackageError:
+    def error(self, code: str, message: str, *, where: str | None = None) -> PackageError:
         return PackageError(code, f"{self.label}: {message}", source=self.source, where=where or self.where)
 
 

@@ -1,8 +1,9 @@
 """The exception type of a refused upload or asset import, with a machine-readable reason code: shared by the
 upload intake (this package) and the importer (:mod:`nbvh.worker.assets`), which sits above it."""
+
 from __future__ import annotations
 
-from typing import Final, Optional
+from typing import Final
 
 # Reason codes. Callers (the server's upload endpoint, the CLI) branch on these, so they are stable strings.
 EMPTY: Final = "empty"
@@ -51,10 +52,28 @@ ROOT_FILE_MISSING: Final = "root_file_missing"
 ROOT_FILE_AMBIGUOUS: Final = "root_file_ambiguous"
 """A .zip holds several asset files and no root file was named to say which one to import."""
 
-ALL_CODES: Final = frozenset({EMPTY, UNSUPPORTED_FORMAT, NOT_FOUND, UNREADABLE, NON_FINITE, INDEX_OUT_OF_RANGE,
-                              INVALID_TOPOLOGY, OUTSIDE_REFERENCE, TOO_LARGE, NOT_AN_ASSET, TRUNCATED,
-                              UNSAFE_ARCHIVE, ARCHIVE_BOMB, TOO_MANY_FILES, PATH_TOO_LONG, ENCRYPTED,
-                              ROOT_FILE_MISSING, ROOT_FILE_AMBIGUOUS})
+ALL_CODES: Final = frozenset(
+    {
+        EMPTY,
+        UNSUPPORTED_FORMAT,
+        NOT_FOUND,
+        UNREADABLE,
+        NON_FINITE,
+        INDEX_OUT_OF_RANGE,
+        INVALID_TOPOLOGY,
+        OUTSIDE_REFERENCE,
+        TOO_LARGE,
+        NOT_AN_ASSET,
+        TRUNCATED,
+        UNSAFE_ARCHIVE,
+        ARCHIVE_BOMB,
+        TOO_MANY_FILES,
+        PATH_TOO_LONG,
+        ENCRYPTED,
+        ROOT_FILE_MISSING,
+        ROOT_FILE_AMBIGUOUS,
+    }
+)
 
 
 class AssetError(ValueError):
@@ -64,7 +83,7 @@ class AssetError(ValueError):
     path, so that it can be shown to whoever uploaded the asset without further context.
     """
 
-    def __init__(self, code: str, message: str, *, source: Optional[str] = None, where: Optional[str] = None):
+    def __init__(self, code: str, message: str, *, source: str | None = None, where: str | None = None):
         if code not in ALL_CODES:  # a typo here would silently break callers that branch on the code
             raise ValueError(f"unknown AssetError code {code!r}")
         super().__init__(message)
@@ -78,7 +97,7 @@ class AssetError(ValueError):
     def __str__(self) -> str:
         return f"[{self.code}] {self.message}"
 
-    def to_dict(self) -> dict[str, Optional[str]]:
+    def to_dict(self) -> dict[str, str | None]:
         return {"code": self.code, "message": self.message, "source": self.source, "where": self.where}
 
 

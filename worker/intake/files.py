@@ -1,5 +1,6 @@
 """Opening and creating files without following links, blocking on FIFOs or writing through anything planted
 at a target; placing an upload by hard link or copy."""
+
 from __future__ import annotations
 
 import contextlib
@@ -7,8 +8,9 @@ import errno
 import os
 import shutil
 import stat
+from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO
 
 from . import errors
 from .culprit import Culprit

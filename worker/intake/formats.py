@@ -1,4 +1,5 @@
 """The file types an upload may be, by extension: the asset formats the importer reads, and .zip of a folder."""
+
 from __future__ import annotations
 
 TRIMESH_FORMATS = ("gltf", "glb", "obj", "ply", "stl")

@@ -1,4 +1,5 @@
 """Bounds on an upload, checked before anything is unpacked."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -28,8 +29,14 @@ class PackageLimits:
     kilobytes of zeros compress past any ratio yet cannot exhaust anything."""
 
     def __post_init__(self) -> None:
-        for name in ("max_upload_bytes", "max_unpacked_bytes", "max_files", "max_path_depth", "max_path_length",
-                     "ratio_grace_bytes"):
+        for name in (
+            "max_upload_bytes",
+            "max_unpacked_bytes",
+            "max_files",
+            "max_path_depth",
+            "max_path_length",
+            "ratio_grace_bytes",
+        ):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"PackageLimits.{name} must be positive")
         if not self.max_compression_ratio >= 1.0:

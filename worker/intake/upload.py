@@ -14,6 +14,7 @@ extension (:func:`sniff_asset`). What the asset *references* is checked later by
 Zip reading is Python's :mod:`zipfile`; nothing here parses the zip format by hand. The rules are listed in
 ``docs/uploads.md``.
 """
+
 from __future__ import annotations
 
 import os
@@ -66,8 +67,9 @@ def inspect_upload(path: Path, filename: str, root_file: str = "", limits: Packa
         sniff(Path(path), ext, who, limits)
 
 
-def unpack_upload(path: Path, filename: str, dest: Path, root_file: str = "",
-                  limits: PackageLimits = PackageLimits()) -> UnpackedAsset:
+def unpack_upload(
+    path: Path, filename: str, dest: Path, root_file: str = "", limits: PackageLimits = PackageLimits()
+) -> UnpackedAsset:
     """Validate the upload and lay it out in ``dest`` (which must be an empty folder or not exist).
 
     A single asset file becomes ``dest/<sanitised filename>``, hard-linked to ``path`` when both are on one
@@ -113,8 +115,9 @@ def sniff_asset(path: Path, *, limits: PackageLimits = PackageLimits()) -> None:
     who = Culprit.upload(path.name)
     ext = extension(path.name)
     if ext not in ASSET_EXTENSIONS:
-        raise who.error(errors.UNSUPPORTED_FORMAT, f"{extension_text(ext)} is not an asset type; supported: "
-                        f"{asset_types()}")
+        raise who.error(
+            errors.UNSUPPORTED_FORMAT, f"{extension_text(ext)} is not an asset type; supported: {asset_types()}"
+        )
     sniff(path, ext, who, limits)
 
 
@@ -124,8 +127,8 @@ def sanitise_filename(filename: str) -> str:
     base = filename.replace("\\", "/").rsplit("/", 1)[-1]
     base = "".join(c for c in base if c.isprintable()).strip()
     ext_len = len(extension(base))
-    stem = base[:-ext_len - 1] if ext_len else base
-    suffix = base[len(stem):]  # the extension as sent, case kept
+    stem = base[: -ext_len - 1] if ext_len else base
+    suffix = base[len(stem) :]  # the extension as sent, case kept
     stem = stem.lstrip(".").strip() or "asset"  # a leading dot would hide the file
     while len((stem + suffix).encode("utf-8")) > NAME_MAX and len(stem) > 1:
         stem = stem[:-1]
@@ -142,24 +145,30 @@ def _check_upload_file(path: Path, who: Culprit, limits: PackageLimits) -> int:
     if st.st_size == 0:
         raise who.error(errors.EMPTY, "the upload is empty (0 bytes)")
     if st.st_size > limits.max_upload_bytes:
-        raise who.error(errors.TOO_LARGE, f"the upload is {st.st_size} bytes, over the limit of "
-                        f"{limits.max_upload_bytes} bytes")
+        raise who.error(
+            errors.TOO_LARGE, f"the upload is {st.st_size} bytes, over the limit of {limits.max_upload_bytes} bytes"
+        )
     return st.st_size
 
 
 def _upload_kind(filename: str, who: Culprit) -> str:
     ext = extension(filename)
     if ext != ARCHIVE_EXTENSION and ext not in ASSET_EXTENSIONS:
-        raise who.error(errors.UNSUPPORTED_FORMAT, f"{extension_text(ext)} is not an upload type; supported: "
-                        f"{asset_types()}, or .zip of a folder")
+        raise who.error(
+            errors.UNSUPPORTED_FORMAT,
+            f"{extension_text(ext)} is not an upload type; supported: {asset_types()}, or .zip of a folder",
+        )
     return ext
 
 
 def _check_single_root_file(filename: str, root_file: str, who: Culprit) -> None:
     # A root file only means something inside a .zip; silently ignoring one would hide a client bug.
     if root_file and root_file not in (filename, sanitise_filename(filename)):
-        raise who.error(errors.ROOT_FILE_MISSING, f"root_file {root_file!r} was given, but the upload is a single "
-                        "asset file, not a .zip", where=root_file)
+        raise who.error(
+            errors.ROOT_FILE_MISSING,
+            f"root_file {root_file!r} was given, but the upload is a single asset file, not a .zip",
+            where=root_file,
+        )
 
 
 def _check_dest(dest: Path) -> None:
@@ -176,8 +185,9 @@ def _publish(tmp: Path, dest: Path) -> None:
         raise FileExistsError(f"unpack destination {str(dest)!r} changed while unpacking: {exc}") from exc
 
 
-def _unpack_zip(path: Path, size: int, tmp: Path, root_file: str, limits: PackageLimits,
-                who: Culprit) -> tuple[tuple[str, ...], int, int]:
+def _unpack_zip(
+    path: Path, size: int, tmp: Path, root_file: str, limits: PackageLimits, who: Culprit
+) -> tuple[tuple[str, ...], int, int]:
     with open_zip(path, who) as zf:
         members = scan_members(zf, size, limits, who)
         entry = choose_entry(members, root_file, who)

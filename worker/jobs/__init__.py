@@ -6,6 +6,7 @@ process, fresh or forked from the warm fork server (``warm``), and turns its pip
 ``RunEvent``s of worker.proto, for both the embedded server and a distributed worker (``remote``, run as a
 Celery task by ``celery_app``).
 """
+
 from .spec import spec_to_config
 
 __all__ = ["spec_to_config"]

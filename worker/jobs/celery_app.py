@@ -6,6 +6,7 @@ acknowledgement (a message is acked only after its job ended), one message prefe
 the worker process is lost, and a visibility timeout above the longest job so Redis never redelivers a message
 whose job is still running. A redelivery that arrives anyway is dropped by the run check.
 """
+
 from __future__ import annotations
 
 from celery import Celery
@@ -65,5 +66,17 @@ def serve(settings) -> None:
     unknown = set(queues) - set(QUEUES)
     if unknown:
         raise ValueError(f"unknown queue(s) {', '.join(sorted(unknown))}; use {', '.join(QUEUES)}")
-    app.worker_main(["worker", "--pool=solo", "--concurrency=1", "-Q", ",".join(queues), "-n",
-                     f"nbvh@{settings.name}", "--loglevel=INFO", "--without-gossip", "--without-mingle"])
+    app.worker_main(
+        [
+            "worker",
+            "--pool=solo",
+            "--concurrency=1",
+            "-Q",
+            ",".join(queues),
+            "-n",
+            f"nbvh@{settings.name}",
+            "--loglevel=INFO",
+            "--without-gossip",
+            "--without-mingle",
+        ]
+    )

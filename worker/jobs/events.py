@@ -10,6 +10,7 @@ dependency writes can be mistaken for an event. The channel is private to ``runn
 * ``done``     ``{"bundle": path, "summary": {...}, "report": path, "images": [paths]}``
 * ``failed``   ``{"code", "message"}``: the job cannot succeed (bad input, bad spec); not retried.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,13 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import StageEntered
 
 STAGE, PROGRESS, DONE, FAILED = "stage", "progress", "done", "failed"
-STAGES = {"importing": pb.STAGE_IMPORTING, "building_bvh": pb.STAGE_BUILDING_BVH, "training": pb.STAGE_TRAINING,
-          "exporting": pb.STAGE_EXPORTING, "evaluating": pb.STAGE_EVALUATING}
+STAGES = {
+    "importing": pb.STAGE_IMPORTING,
+    "building_bvh": pb.STAGE_BUILDING_BVH,
+    "training": pb.STAGE_TRAINING,
+    "exporting": pb.STAGE_EXPORTING,
+    "evaluating": pb.STAGE_EVALUATING,
+}
 """The pipeline's stage names -> the API's stages. Any other name is a step inside the current stage."""
 
 
@@ -68,10 +74,14 @@ def stage_of(line: dict[str, Any]) -> StageEntered:
 
 def progress_of(line: dict[str, Any]) -> pb.TrainingProgress:
     """A ``progress`` line as the contract's event."""
-    report = pb.TrainingProgress(step=int(line.get("step", 0)), total_steps=int(line.get("steps", 0)),
-                                 nodes=int(line.get("nodes", 0)), lod=int(line.get("lod", 0)),
-                                 elapsed_seconds=float(line.get("elapsed_s", 0.0)),
-                                 eta_seconds=float(line.get("eta_s", 0.0)))
+    report = pb.TrainingProgress(
+        step=int(line.get("step", 0)),
+        total_steps=int(line.get("steps", 0)),
+        nodes=int(line.get("nodes", 0)),
+        lod=int(line.get("lod", 0)),
+        elapsed_seconds=float(line.get("elapsed_s", 0.0)),
+        eta_seconds=float(line.get("eta_s", 0.0)),
+    )
     for name, value in (line.get("losses") or {}).items():
         report.losses[name] = float(value)
     return report

@@ -13,6 +13,7 @@ the upload) to :class:`JobProcess`, which
 What an outcome means for the job (retry, fail, store the results) is the server's business
 (``server/transitions.py``); this module only reports faithfully what happened to the process.
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -23,16 +24,26 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional, Protocol
+from typing import Any, Protocol
 
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from nbvh.client.digest import file_sha256
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-from nbvh.proto.worker import (BUNDLE_NAME, STOP_TIMEOUT, ResultFile, RunCrashed, RunEvent, RunFailed, RunStopped,
-                               RunSucceeded, StopReason)
+from nbvh.proto.worker import (
+    BUNDLE_NAME,
+    STOP_TIMEOUT,
+    ResultFile,
+    RunCrashed,
+    RunEvent,
+    RunFailed,
+    RunStopped,
+    RunSucceeded,
+    StopReason,
+)
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line, progress_of, stage_of
 from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, LOG_NAME, PARENT_PID_VARIABLE, log_tail
 
@@ -48,7 +59,7 @@ class JobHandle(Protocol):
     @property
     def pid(self) -> int: ...
 
-    def poll(self) -> Optional[int]: ...
+    def poll(self) -> int | None: ...
 
     def wait(self) -> int: ...
 
@@ -70,7 +81,7 @@ class FreshJob:
     def pid(self) -> int:
         return self._process.pid
 
-    def poll(self) -> Optional[int]:
+    def poll(self) -> int | None:
         return self._process.poll()
 
     def wait(self) -> int:
@@ -86,11 +97,23 @@ class FreshLauncher:
         try:
             with open(log_path, "ab") as log_file:
                 process = subprocess.Popen(
-                    [sys.executable, "-m", "nbvh.worker.cli", "-q", "run-job", str(job_dir), "--events-fd",
-                     str(write_fd)],
-                    stdin=subprocess.DEVNULL, stdout=log_file, stderr=log_file, pass_fds=(write_fd,),
+                    [
+                        sys.executable,
+                        "-m",
+                        "nbvh.worker.cli",
+                        "-q",
+                        "run-job",
+                        str(job_dir),
+                        "--events-fd",
+                        str(write_fd),
+                    ],
+                    stdin=subprocess.DEVNULL,
+                    stdout=log_file,
+                    stderr=log_file,
+                    pass_fds=(write_fd,),
                     start_new_session=True,
-                    env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())})
+                    env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_PID_VARIABLE: str(os.getpid())},
+                )
         except BaseException:
             os.close(read_fd)
             raise
@@ -129,17 +152,23 @@ class JobProcess:
     this object (it must not block for long: the job's pipe waits meanwhile); :meth:`wait` (or the future
     :attr:`outcome`) gives the one outcome event once the process is gone and its pipe drained."""
 
-    def __init__(self, launcher: Launcher, job_dir: Path, run: RunIdentity, on_event: Callable[[RunEvent], None],
-                 deadline: Optional[float] = None):
+    def __init__(
+        self,
+        launcher: Launcher,
+        job_dir: Path,
+        run: RunIdentity,
+        on_event: Callable[[RunEvent], None],
+        deadline: float | None = None,
+    ):
         """Start the job in ``job_dir`` (``job.json`` written) now. ``deadline``: ``time.monotonic()`` value at
         which the run is stopped with ``STOP_TIMEOUT`` (immediately when it already passed)."""
         self.job_dir, self.run, self._on_event = job_dir, run, on_event
         self.outcome: concurrent.futures.Future[RunEvent] = concurrent.futures.Future()
         self._lock = threading.Lock()
-        self._stop: Optional[tuple[StopReason, str]] = None
+        self._stop: tuple[StopReason, str] | None = None
         self._ended = False
         self.process: JobHandle = launcher.start(job_dir, job_dir / LOG_NAME)
-        self._timer: Optional[threading.Timer] = None
+        self._timer: threading.Timer | None = None
         if deadline is not None:
             self._timer = threading.Timer(max(0.0, deadline - time.monotonic()), self.stop, args=(STOP_TIMEOUT,))
             self._timer.daemon = True
@@ -162,7 +191,7 @@ class JobProcess:
             pass
         return True
 
-    def wait(self, timeout: Optional[float] = None) -> RunEvent:
+    def wait(self, timeout: float | None = None) -> RunEvent:
         return self.outcome.result(timeout)
 
     # -- the reader thread ------------------------------------------------------------------------------------------
@@ -209,8 +238,12 @@ class JobProcess:
             reason, message = self._stop
             return self.run.event(stopped=RunStopped(reason=reason, message=message))
         if final.get("type") == FAILED or code == EXIT_JOB_FAILED:
-            return self.run.event(failed=RunFailed(code=str(final.get("code") or "JOB_FAILED"),
-                                                   message=str(final.get("message") or log_tail(self.job_dir))))
+            return self.run.event(
+                failed=RunFailed(
+                    code=str(final.get("code") or "JOB_FAILED"),
+                    message=str(final.get("message") or log_tail(self.job_dir)),
+                )
+            )
         how = f"was killed by signal {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
         return self.run.event(crashed=RunCrashed(reason=f"the job process {how}", log_tail=log_tail(self.job_dir)))
 
@@ -219,11 +252,17 @@ class JobProcess:
         if final.get("report"):
             paths.append((Path(final["report"]).name, Path(final["report"])))
         paths += [(Path(p).name, Path(p)) for p in final.get("images", [])]
-        files = [ResultFile(name=name, sha256=file_sha256(path), size=path.stat().st_size, path=str(path))
-                 for name, path in paths if path.is_file()]
+        files = [
+            ResultFile(name=name, sha256=file_sha256(path), size=path.stat().st_size, path=str(path))
+            for name, path in paths
+            if path.is_file()
+        ]
         if not files or files[0].name != BUNDLE_NAME:
-            return self.run.event(crashed=RunCrashed(reason=f"the job process reported done but wrote no "
-                                                            f"{BUNDLE_NAME}", log_tail=log_tail(self.job_dir)))
+            return self.run.event(
+                crashed=RunCrashed(
+                    reason=f"the job process reported done but wrote no {BUNDLE_NAME}", log_tail=log_tail(self.job_dir)
+                )
+            )
         bundle = bundle_info(files[0].sha256, files[0].size, final.get("summary") or {})
         return self.run.event(done=RunSucceeded(bundle=bundle, files=files))
 
@@ -237,7 +276,12 @@ class JobProcess:
 def bundle_info(digest: str, size: int, summary: dict[str, Any]) -> pb.BundleInfo:
     """What the job record says of its bundle, from the engine's summary (the finest LoD's accuracy)."""
     accuracy = summary.get("accuracy") or [{}]
-    return pb.BundleInfo(size=size, sha256=digest, original_bytes=int(summary.get("original_bytes", 0)),
-                         ratio=float(summary.get("ratio", 0.0)), triangles=int(summary.get("triangles", 0)),
-                         cut_nodes=int(summary.get("cut_nodes", 0)),
-                         hit_agreement=float(accuracy[-1].get("hit_agreement", 0.0)))
+    return pb.BundleInfo(
+        size=size,
+        sha256=digest,
+        original_bytes=int(summary.get("original_bytes", 0)),
+        ratio=float(summary.get("ratio", 0.0)),
+        triangles=int(summary.get("triangles", 0)),
+        cut_nodes=int(summary.get("cut_nodes", 0)),
+        hit_agreement=float(accuracy[-1].get("hit_agreement", 0.0)),
+    )

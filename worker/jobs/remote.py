@@ -15,22 +15,39 @@ Redis, with the keys and encodings of ``nbvh.proto.worker``:
 The compression itself runs in a job process of its own (``process.JobProcess``, forked warm by default),
 exactly as in the embedded server.
 """
+
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import shutil
 import threading
 import time
 from pathlib import Path
-from typing import Optional, cast
+from typing import cast
 
 import redis
 from google.protobuf import json_format
 
-from nbvh.proto.worker import (CLAIM_DONE, EVENTS_STREAM, STOP_CANCEL, STOP_SUPERSEDED, ResultFile, RunCrashed,
-                               RunEvent, RunFailed, RunStarted, RunSucceeded, RunTask, cancel_key, claim_key,
-                               event_entry, kind, run_key)
+from nbvh.proto.worker import (
+    CLAIM_DONE,
+    EVENTS_STREAM,
+    STOP_CANCEL,
+    STOP_SUPERSEDED,
+    ResultFile,
+    RunCrashed,
+    RunEvent,
+    RunFailed,
+    RunStarted,
+    RunSucceeded,
+    RunTask,
+    cancel_key,
+    claim_key,
+    event_entry,
+    kind,
+    run_key,
+)
 from nbvh.worker.jobs import transport
 from nbvh.worker.jobs.limits import limits_fields
 from nbvh.worker.jobs.process import JobProcess, RunIdentity, launcher
@@ -62,7 +79,7 @@ class EventPublisher:
 
     def __init__(self, client: redis.Redis):
         self.client = client
-        self._queue: "queue.Queue[Optional[RunEvent]]" = queue.Queue()
+        self._queue: queue.Queue[RunEvent | None] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="nbvh-events", daemon=True)
         self._thread.start()
 
@@ -72,9 +89,10 @@ class EventPublisher:
     def _run(self) -> None:
         while (event := self._queue.get()) is not None:
             entry = event_entry(event)
-            _redis_retry(lambda: self.client.xadd(EVENTS_STREAM, cast(dict, entry), maxlen=EVENTS_MAXLEN,
-                                                  approximate=True),
-                         "publishing an event")
+            publish = functools.partial(
+                self.client.xadd, EVENTS_STREAM, cast(dict, entry), maxlen=EVENTS_MAXLEN, approximate=True
+            )
+            _redis_retry(publish, "publishing an event")
 
     def close(self, timeout_s: float = 600.0) -> None:
         self._queue.put(None)
@@ -87,7 +105,7 @@ class Heartbeat:
 
     def __init__(self, client: redis.Redis, task: RunTask, settings: WorkerSettings):
         self.client, self.task, self.settings = client, task, settings
-        self.process: Optional[JobProcess] = None
+        self.process: JobProcess | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="nbvh-heartbeat", daemon=True)
         self._thread.start()
@@ -123,8 +141,10 @@ def execute(task: RunTask, settings: WorkerSettings) -> str:
     if current is None or current.decode() != task.run_id:
         log.info("job %s run %s: stale task (current run %s), dropped", task.job_id, task.run_id, current)
         return "stale"
-    claimed = _redis_retry(lambda: client.set(claim_key(task.run_id), settings.name, nx=True,
-                                              ex=int(settings.claim_ttl_s)), "claiming the run")
+    claimed = _redis_retry(
+        lambda: client.set(claim_key(task.run_id), settings.name, nx=True, ex=int(settings.claim_ttl_s)),
+        "claiming the run",
+    )
     if not claimed:
         return "claimed"
     deadline = time.monotonic() + task.timeout_s  # the limit counts from the claim: downloads included
@@ -145,22 +165,35 @@ def execute(task: RunTask, settings: WorkerSettings) -> str:
         events.emit(outcome)
         heartbeat.stop()
         events.close()
-        _redis_retry(lambda: client.set(claim_key(task.run_id), CLAIM_DONE, ex=CLAIM_DONE_TTL_S),
-                     "releasing the claim")
+        _redis_retry(lambda: client.set(claim_key(task.run_id), CLAIM_DONE, ex=CLAIM_DONE_TTL_S), "releasing the claim")
         shutil.rmtree(job_dir, ignore_errors=True)
         client.close()
     return kind(outcome)
 
 
-def _run(task: RunTask, settings: WorkerSettings, run: RunIdentity, job_dir: Path, events: EventPublisher,
-         heartbeat: Heartbeat, deadline: float) -> RunEvent:
+def _run(
+    task: RunTask,
+    settings: WorkerSettings,
+    run: RunIdentity,
+    job_dir: Path,
+    events: EventPublisher,
+    heartbeat: Heartbeat,
+    deadline: float,
+) -> RunEvent:
     shutil.rmtree(job_dir, ignore_errors=True)
     job_dir.mkdir(parents=True)
     upload = job_dir / "upload"
     transport.fetch(task.asset_url, upload, task.asset_sha256)
-    JobFiles(job_id=task.job_id, upload=str(upload), filename=task.filename,
-             spec_json=json_format.MessageToJson(task.spec), root_file=task.root_file, threads=settings.threads,
-             preview=task.preview, limits=limits_fields(task.limits)).save(job_dir)
+    JobFiles(
+        job_id=task.job_id,
+        upload=str(upload),
+        filename=task.filename,
+        spec_json=json_format.MessageToJson(task.spec),
+        root_file=task.root_file,
+        threads=settings.threads,
+        preview=task.preview,
+        limits=limits_fields(task.limits),
+    ).save(job_dir)
     process = JobProcess(launcher(settings.warm_runner), job_dir, run, events.emit, deadline)
     heartbeat.process = process
     outcome = process.wait()

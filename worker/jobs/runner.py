@@ -5,6 +5,7 @@ or a cancel ends this process only. ``JOB_DIR/job.json`` says what to do (:class
 ``JOB_DIR/out/``. Exit status: 0 done, 2 the job failed for a reason retrying cannot fix (its ``failed`` event
 says why), anything else a crash the dispatcher may retry.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -19,10 +20,10 @@ from pathlib import Path
 
 from google.protobuf import json_format
 
+from nbvh.proto.job_spec import SpecError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
-from nbvh.proto.job_spec import SpecError
 from nbvh.worker.jobs.spec import spec_to_config
 
 EXIT_DONE, EXIT_JOB_FAILED, EXIT_ORPHANED = 0, 2, 3
@@ -53,7 +54,7 @@ class JobFiles:
         (job_dir / "job.json").write_text(json.dumps(asdict(self), indent=2))
 
     @classmethod
-    def load(cls, job_dir: Path) -> "JobFiles":
+    def load(cls, job_dir: Path) -> JobFiles:
         return cls(**json.loads((job_dir / "job.json").read_text()))
 
 
@@ -91,8 +92,7 @@ def die_with_parent() -> None:
 
 
 def run_job(job_dir: Path, events: EventWriter) -> int:
-    from nbvh.worker.intake import AssetError
-    from nbvh.worker.intake import PackageLimits, sniff_asset, unpack_upload
+    from nbvh.worker.intake import AssetError, PackageLimits, sniff_asset, unpack_upload
 
     job = JobFiles.load(job_dir)
     out = job_dir / "out"
@@ -104,8 +104,9 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
         events.emit(STAGE, stage="importing", message=f"unpacking {job.filename}")
         package_dir = job_dir / "asset"
         shutil.rmtree(package_dir, ignore_errors=True)
-        unpacked = unpack_upload(Path(job.upload), job.filename, package_dir, root_file=job.root_file,
-                                 limits=PackageLimits(**job.limits))
+        unpacked = unpack_upload(
+            Path(job.upload), job.filename, package_dir, root_file=job.root_file, limits=PackageLimits(**job.limits)
+        )
         sniff_asset(unpacked.entry)
     except SpecError as exc:
         events.emit(FAILED, code="INVALID_SPEC", message=str(exc))
@@ -117,14 +118,27 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     from nbvh.worker.engine.pipeline import compress_asset
 
     def on_progress(p) -> None:
-        events.emit(PROGRESS, step=p.step, steps=p.steps, losses=p.losses, nodes=p.nodes, lod=p.lod,
-                    elapsed_s=p.elapsed_s, eta_s=p.eta_s)
+        events.emit(
+            PROGRESS,
+            step=p.step,
+            steps=p.steps,
+            losses=p.losses,
+            nodes=p.nodes,
+            lod=p.lod,
+            elapsed_s=p.elapsed_s,
+            eta_s=p.eta_s,
+        )
 
     bundle = out / BUNDLE_NAME
     try:
-        result = compress_asset(unpacked.entry, bundle, config, progress=on_progress,
-                                stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
-                                asset_root=unpacked.root)
+        result = compress_asset(
+            unpacked.entry,
+            bundle,
+            config,
+            progress=on_progress,
+            stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
+            asset_root=unpacked.root,
+        )
     except AssetError as exc:
         events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
         return EXIT_JOB_FAILED
@@ -132,8 +146,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     summary["bundle"] = BUNDLE_NAME
     images = []
     if job.preview:
-        images.append(str(_write_preview(unpacked, bundle, out / PREVIEW_NAME, result.import_report.up_axis,
-                                         summary)))
+        images.append(str(_write_preview(unpacked, bundle, out / PREVIEW_NAME, result.import_report.up_axis, summary)))
     report = out / REPORT_NAME
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
@@ -156,8 +169,9 @@ def _write_preview(unpacked, bundle: Path, png: Path, up_axis: str, summary: dic
     from nbvh.worker.oracle import EmbreeOracle
 
     scene = load_asset(unpacked.entry, asset_root=unpacked.root).scene
-    summary["preview"] = render_comparison(NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png,
-                                           up_axis=up_axis)
+    summary["preview"] = render_comparison(
+        NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png, up_axis=up_axis
+    )
     return png
 
 

@@ -1,5 +1,6 @@
 """The API's JobSpec -> the engine's CompressConfig: the spec's preset, then every knob it sets on top
 (the knobs and their validation are declared in the contract: nbvh.proto.job_spec)."""
+
 from __future__ import annotations
 
 from nbvh.proto import job_spec
@@ -15,4 +16,3 @@ def spec_to_config(spec: pb.JobSpec, threads: int = 0) -> CompressConfig:
     if threads:
         config.train.threads = threads
     return config
-

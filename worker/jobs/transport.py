@@ -1,5 +1,6 @@
 """Moving a job's files between a remote worker and the blob store by URL: ``file://`` for a store on the same
 machine, ``http(s)://`` for presigned S3 URLs (so a worker needs no storage credentials of its own)."""
+
 from __future__ import annotations
 
 import os
@@ -29,10 +30,11 @@ def _retrying(action, what: str):
         try:
             return action()
         except (httpx.TransportError, httpx.HTTPStatusError, OSError) as exc:
-            if attempt == RETRIES - 1 or (isinstance(exc, httpx.HTTPStatusError) and
-                                          exc.response.status_code in (400, 403, 404)):
+            if attempt == RETRIES - 1 or (
+                isinstance(exc, httpx.HTTPStatusError) and exc.response.status_code in (400, 403, 404)
+            ):
                 raise TransferError(f"{what}: {exc}") from exc
-            time.sleep(min(8.0, 0.5 * 2 ** attempt))
+            time.sleep(min(8.0, 0.5 * 2**attempt))
 
 
 def fetch(url: str, dest: Path, sha256: str) -> None:
@@ -59,6 +61,7 @@ def fetch(url: str, dest: Path, sha256: str) -> None:
 
 def put(path: Path, url: str) -> None:
     """Upload one result file. A presigned PUT (or a rename here) makes the object appear whole or not at all."""
+
     def upload() -> None:
         target = _local(url)
         if target is not None:
@@ -72,4 +75,3 @@ def put(path: Path, url: str) -> None:
         response.raise_for_status()
 
     _retrying(upload, f"uploading {path.name}")
-

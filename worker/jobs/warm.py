@@ -16,23 +16,30 @@ the same guarantees as the subprocess path:
 The fork server never touches CUDA (importing torch does not initialise it), so each job initialises its GPU
 context itself after the fork.
 """
+
 from __future__ import annotations
 
 import multiprocessing
 import multiprocessing.connection
 import multiprocessing.forkserver
-from multiprocessing.process import BaseProcess
 import os
 import select
 import signal
 import sys
 import threading
 import time
+from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Optional
 
-PRELOAD = ("torch", "nbvh.worker.jobs.runner", "nbvh.worker.engine.pipeline", "nbvh.worker.assets",
-           "nbvh.worker.oracle", "nbvh.worker.fidelity.preview", "nbvh.client.query")
+PRELOAD = (
+    "torch",
+    "nbvh.worker.jobs.runner",
+    "nbvh.worker.engine.pipeline",
+    "nbvh.worker.assets",
+    "nbvh.worker.oracle",
+    "nbvh.worker.fidelity.preview",
+    "nbvh.client.query",
+)
 """Imported once by the fork server: what every job needs and what takes long to import."""
 
 
@@ -49,7 +56,7 @@ class WarmJob:
         assert self._process.pid is not None
         return self._process.pid
 
-    def poll(self) -> Optional[int]:
+    def poll(self) -> int | None:
         return self._process.exitcode
 
     def wait(self) -> int:
@@ -75,8 +82,11 @@ class WarmRunner:
         read_fd, write_fd = os.pipe()
         events = multiprocessing.connection.Connection(write_fd, readable=False)
         try:
-            process = self._context.Process(target=_job_main, name=f"nbvh-job-{job_dir.name}",
-                                            args=(str(job_dir), events, str(log_path), os.getpid()))
+            process = self._context.Process(
+                target=_job_main,
+                name=f"nbvh-job-{job_dir.name}",
+                args=(str(job_dir), events, str(log_path), os.getpid()),
+            )
             process.start()
         except BaseException:
             os.close(read_fd)
@@ -87,7 +97,7 @@ class WarmRunner:
         return WarmJob(process, read_fd)
 
 
-_shared: Optional[WarmRunner] = None
+_shared: WarmRunner | None = None
 _shared_lock = threading.Lock()
 
 

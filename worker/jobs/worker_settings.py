@@ -1,5 +1,6 @@
 """How a distributed worker (``nbvh-worker serve``) runs; each field is also a ``serve`` flag and an
 ``NBVH_WORKER_<NAME>`` variable."""
+
 from __future__ import annotations
 
 import os
@@ -36,7 +37,7 @@ class WorkerSettings:
     fresh ``nbvh-worker run-job`` interpreter (1.5 to 2.5 s of imports per job)."""
 
     @classmethod
-    def from_env(cls, **overrides: Any) -> "WorkerSettings":
+    def from_env(cls, **overrides: Any) -> WorkerSettings:
         """Defaults, then ``NBVH_WORKER_*`` environment variables, then ``overrides`` (the CLI's flags)."""
         config = settings.from_env(cls, ENV_PREFIX, overrides)
         config.scratch_dir = Path(config.scratch_dir)

@@ -29,19 +29,20 @@ embreex notes (4.4, measured; see the module tests)
 * The scene is built with ``robust=True`` (RTC_SCENE_FLAG_ROBUST): at no measurable cost it removes most
   false misses for rays through shared vertices.
 """
+
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Union
 
 import numpy as np
 
 from nbvh.worker.assets.scene import TriangleScene
 from nbvh.worker.oracle.texture_sampling import WRAP_MODES, as_rgb_texels, sample_bilinear
 
-ArrayOrScalar = Union[np.ndarray, float, None]
+ArrayOrScalar = np.ndarray | float | None
 
 DEFAULT_CHUNK = 1 << 16
 """Rays per Embree call and per post-processing step (bounds temporary memory)."""
@@ -70,7 +71,7 @@ class RayHits:
         return int(self.hit.shape[0])
 
     @classmethod
-    def misses(cls, n: int) -> "RayHits":
+    def misses(cls, n: int) -> RayHits:
         return cls(
             hit=np.zeros(n, bool),
             t=np.full(n, np.inf, np.float32),
@@ -416,4 +417,4 @@ class EmbreeOracle:
         return tri, bary
 
 
-__all__ = ["EmbreeOracle", "RayHits", "DEFAULT_CHUNK"]
+__all__ = ["DEFAULT_CHUNK", "EmbreeOracle", "RayHits"]

@@ -14,6 +14,7 @@ Neighbour indices outside the image are resolved by the wrap mode:
 
 Non-finite coordinates are sampled as (0, 0) rather than raising.
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -5,6 +5,7 @@ its transaction), through ``config.attributes["connection"]``; migrations then r
 replica that waited on the lock sees the finished schema and does nothing. Without a connection (the ``alembic``
 command line, e.g. ``alembic revision --autogenerate`` while writing a new revision) the URL in the config is used.
 """
+
 from __future__ import annotations
 
 import sqlalchemy as sa
@@ -17,8 +18,9 @@ config = context.config
 
 def _run(connection: sa.Connection) -> None:
     # SQLite cannot ALTER most things in place: batch mode lets later revisions rewrite a table instead.
-    context.configure(connection=connection, target_metadata=metadata,
-                      render_as_batch=connection.dialect.name == "sqlite")
+    context.configure(
+        connection=connection, target_metadata=metadata, render_as_batch=connection.dialect.name == "sqlite"
+    )
     with context.begin_transaction():
         context.run_migrations()
 

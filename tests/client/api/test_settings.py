@@ -1,4 +1,5 @@
 """Where the client finds server and token: arguments, then environment, then the config file's profile."""
+
 from __future__ import annotations
 
 import pytest
@@ -20,8 +21,10 @@ def test_precedence(clean_env, monkeypatch, tmp_path):
     assert ClientSettings.resolve() == ClientSettings(DEFAULT_SERVER, "", "")
     secret = tmp_path / "token"
     secret.write_text("nbvh_from_file\n")
-    clean_env.write_text(f'[default]\nserver = "farm:1"\ntoken = "nbvh_cfg"\n'
-                         f'[staging]\nserver = "grpcs://stage:443"\ntoken_file = "{secret}"\n')
+    clean_env.write_text(
+        f'[default]\nserver = "farm:1"\ntoken = "nbvh_cfg"\n'
+        f'[staging]\nserver = "grpcs://stage:443"\ntoken_file = "{secret}"\n'
+    )
     assert ClientSettings.resolve() == ClientSettings("farm:1", "nbvh_cfg", "")
     staging = ClientSettings.resolve(profile="staging")
     assert staging.token == "nbvh_from_file" and staging.tls and staging.target == "stage:443"
@@ -36,14 +39,19 @@ def test_precedence(clean_env, monkeypatch, tmp_path):
 
 def test_bad_config_file_is_named(clean_env):
     clean_env.write_text("[default\nserver=")
-    with pytest.raises(ValueError, match="config.toml: not valid TOML"):
+    with pytest.raises(ValueError, match=r"config\.toml: not valid TOML"):
         ClientSettings.resolve()
 
 
 def test_spec_and_upload_stream(tmp_path):
     spec = make_spec(preset="tiny", steps=5, labels={"a": "b"}, device="gpu", name="n")
-    assert (spec.preset, spec.steps, dict(spec.labels), spec.device, spec.display_name) == \
-        ("tiny", 5, {"a": "b"}, pb.DEVICE_GPU, "n")
+    assert (spec.preset, spec.steps, dict(spec.labels), spec.device, spec.display_name) == (
+        "tiny",
+        5,
+        {"a": "b"},
+        pb.DEVICE_GPU,
+        "n",
+    )
     with pytest.raises(ValueError, match="device"):
         make_spec(device="tpu")
     asset = tmp_path / "a.obj"

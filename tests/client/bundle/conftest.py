@@ -1,4 +1,5 @@
 """A small bundle built without training: a hand-made model header, random fp16 weights, five cut nodes."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -16,10 +17,23 @@ ONNX_STANDIN = b"not really ONNX: the codec stores these bytes verbatim" * 3
 
 def small_header() -> ModelHeader:
     header = ModelHeader(
-        levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
-        points_per_segment=3, mlp_width=8, mlp_hidden_layers=1, output_count=8, lod_count=2, node_count=5,
-        norm_min=np.array([-0.1, -0.1, -0.1], np.float32), norm_max=np.array([1.1, 1.1, 1.1], np.float32),
-        depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2)
+        levels=2,
+        features_per_level=2,
+        log2_table_size=6,
+        base_resolution=4,
+        per_level_scale=2.0,
+        points_per_segment=3,
+        mlp_width=8,
+        mlp_hidden_layers=1,
+        output_count=8,
+        lod_count=2,
+        node_count=5,
+        norm_min=np.array([-0.1, -0.1, -0.1], np.float32),
+        norm_max=np.array([1.1, 1.1, 1.1], np.float32),
+        depth_epsilon=0.01,
+        normal_scale=10.0,
+        self_hit_guard=0.2,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     return header
 
@@ -27,8 +41,13 @@ def small_header() -> ModelHeader:
 def small_nodes() -> np.ndarray:
     """Root 0 -> (1, 2) at LoD 0; node 2 -> (3, 4) at LoD 1 (so node 2 is a leaf at LoD 0 only)."""
     nodes = np.zeros(5, fmt.NODE_DTYPE)
-    boxes = [((0, 0, 0), (1, 1, 1)), ((0, 0, 0), (0.5, 1, 1)), ((0.5, 0, 0), (1, 1, 1)),
-             ((0.5, 0, 0), (1, 0.5, 1)), ((0.5, 0.5, 0), (1, 1, 1))]
+    boxes = [
+        ((0, 0, 0), (1, 1, 1)),
+        ((0, 0, 0), (0.5, 1, 1)),
+        ((0.5, 0, 0), (1, 1, 1)),
+        ((0.5, 0, 0), (1, 0.5, 1)),
+        ((0.5, 0.5, 0), (1, 1, 1)),
+    ]
     for i, (lo, hi) in enumerate(boxes):
         nodes[i]["bmin"], nodes[i]["bmax"] = lo, hi
     nodes["child"] = [1, 0, 3, 0, 0]
@@ -41,8 +60,10 @@ def small_manifest(header: ModelHeader) -> BundleManifest:
     man.source.name, man.source.sha256, man.source.format = "box.obj", "ab" * 32, "obj"
     man.source.triangles, man.source.vertices = 12, 8
     man.source.import_warnings.extend(["one", "two"])
-    for box, (lo, hi) in ((man.asset_bounds, ((0, 0, 0), (1, 1, 1))),
-                          (man.normalization_bounds, (header.norm_min, header.norm_max))):
+    for box, (lo, hi) in (
+        (man.asset_bounds, ((0, 0, 0), (1, 1, 1))),
+        (man.normalization_bounds, (header.norm_min, header.norm_max)),
+    ):
         box.min.x, box.min.y, box.min.z = map(float, lo)
         box.max.x, box.max.y, box.max.z = map(float, hi)
     g = man.model.grid
@@ -50,11 +71,15 @@ def small_manifest(header: ModelHeader) -> BundleManifest:
     g.base_resolution, g.per_level_scale = header.base_resolution, header.per_level_scale
     man.model.mlp.width, man.model.mlp.hidden_layers = header.mlp_width, header.mlp_hidden_layers
     man.model.points_per_segment = header.points_per_segment
-    man.model.parameter_count = 2 ** 40 + 3  # a uint64 beyond 2^32: proto3 JSON writes it as a string
-    man.outputs.extend([OutputHead(name="visibility", channels=1, meaning="p(hit)"),
-                        OutputHead(name="depth", channels=1, meaning="fraction"),
-                        OutputHead(name="normal", channels=3, meaning="unit"),
-                        OutputHead(name="albedo", channels=3, meaning="linear rgb")])
+    man.model.parameter_count = 2**40 + 3  # a uint64 beyond 2^32: proto3 JSON writes it as a string
+    man.outputs.extend(
+        [
+            OutputHead(name="visibility", channels=1, meaning="p(hit)"),
+            OutputHead(name="depth", channels=1, meaning="fraction"),
+            OutputHead(name="normal", channels=3, meaning="unit"),
+            OutputHead(name="albedo", channels=3, meaning="linear rgb"),
+        ]
+    )
     man.lods.extend([LodCut(lod=0, node_count=3, leaf_count=2), LodCut(lod=1, node_count=5, leaf_count=3)])
     man.training.steps, man.training.seed, man.training.final_loss = 10, 7, 0.25
     man.training.final_losses.update({"vis": 0.125, "depth": 0.125})
@@ -70,8 +95,13 @@ def small_tensors(header: ModelHeader, seed: int = 0) -> list[np.ndarray]:
 @pytest.fixture
 def parts() -> SimpleNamespace:
     header = small_header()
-    return SimpleNamespace(manifest=small_manifest(header), header=header, nodes=small_nodes(),
-                           tensors=small_tensors(header), onnx=ONNX_STANDIN)
+    return SimpleNamespace(
+        manifest=small_manifest(header),
+        header=header,
+        nodes=small_nodes(),
+        tensors=small_tensors(header),
+        onnx=ONNX_STANDIN,
+    )
 
 
 @pytest.fixture

@@ -3,6 +3,7 @@
 Structural tampering goes through :class:`Blob`, which edits header / section-table / section fields at the offsets
 the specification gives (not through nbvh.client.bundle.format, so these tests also check the document) and then
 rebuilds the CRCs, so each case reaches the check it is aimed at instead of stopping at a checksum."""
+
 from __future__ import annotations
 
 import json
@@ -20,20 +21,60 @@ from nbvh.proto.manifest import BundleManifest
 
 # --- offsets from docs/bundle-format.md -------------------------------------------------------------------------
 
-HEADER_FIELDS = {"magic": (0, "8s"), "major": (8, "<H"), "minor": (10, "<H"), "header_size": (12, "<I"),
-                 "file_size": (16, "<Q"), "section_count": (24, "<I"), "table_offset": (28, "<I"),
-                 "entry_size": (32, "<I"), "header_crc": (36, "<I")}
-ENTRY_FIELDS = {"tag": (0, "4s"), "flags": (4, "<I"), "offset": (8, "<Q"), "size": (16, "<Q"), "crc": (24, "<I"),
-                "reserved": (28, "<I")}
-MODL_U32 = ["levels", "features_per_level", "log2_table_size", "base_resolution", "points_per_segment",
-            "mlp_width", "mlp_hidden_layers", "output_count", "lod_count", "node_count", "grid_entries",
-            "tensor_count", "flags"]
+HEADER_FIELDS = {
+    "magic": (0, "8s"),
+    "major": (8, "<H"),
+    "minor": (10, "<H"),
+    "header_size": (12, "<I"),
+    "file_size": (16, "<Q"),
+    "section_count": (24, "<I"),
+    "table_offset": (28, "<I"),
+    "entry_size": (32, "<I"),
+    "header_crc": (36, "<I"),
+}
+ENTRY_FIELDS = {
+    "tag": (0, "4s"),
+    "flags": (4, "<I"),
+    "offset": (8, "<Q"),
+    "size": (16, "<Q"),
+    "crc": (24, "<I"),
+    "reserved": (28, "<I"),
+}
+MODL_U32 = [
+    "levels",
+    "features_per_level",
+    "log2_table_size",
+    "base_resolution",
+    "points_per_segment",
+    "mlp_width",
+    "mlp_hidden_layers",
+    "output_count",
+    "lod_count",
+    "node_count",
+    "grid_entries",
+    "tensor_count",
+    "flags",
+]
 MODL_FIELDS = {name: (4 * i, "<I") for i, name in enumerate(MODL_U32)}
-MODL_FIELDS.update({"per_level_scale": (64, "<f"), "norm_min": (68, "<3f"), "norm_max": (80, "<3f"),
-                    "depth_epsilon": (92, "<f"), "normal_scale": (96, "<f"), "self_hit_guard": (100, "<f")})
+MODL_FIELDS.update(
+    {
+        "per_level_scale": (64, "<f"),
+        "norm_min": (68, "<3f"),
+        "norm_max": (80, "<3f"),
+        "depth_epsilon": (92, "<f"),
+        "normal_scale": (96, "<f"),
+        "self_hit_guard": (100, "<f"),
+    }
+)
 LEVEL_TABLE, TENSOR_TABLE, MODL_SIZE = 112, 368, 624
-NODE_FIELDS = {"bmin": (0, "<3f"), "bmax": (12, "<3f"), "child": (24, "<I"), "lod": (28, "B"), "flags": (29, "B"),
-               "reserved": (30, "<H")}
+NODE_FIELDS = {
+    "bmin": (0, "<3f"),
+    "bmax": (12, "<3f"),
+    "child": (24, "<I"),
+    "lod": (28, "B"),
+    "flags": (29, "B"),
+    "reserved": (30, "<H"),
+}
 REQUIRED = ("MANI", "MODL", "NODE", "WGHT", "ONNX")
 
 
@@ -55,7 +96,7 @@ class Blob:
     def header(self, name: str):
         return self._get(0, HEADER_FIELDS[name])
 
-    def set_header(self, **fields) -> "Blob":
+    def set_header(self, **fields) -> Blob:
         for k, v in fields.items():
             self._set(0, HEADER_FIELDS[k], v)
         return self
@@ -76,7 +117,7 @@ class Blob:
     def entry(self, tag: str, name: str):
         return self._get(64 + 32 * self.index(tag), ENTRY_FIELDS[name])
 
-    def set_entry(self, which: str, /, **fields) -> "Blob":
+    def set_entry(self, which: str, /, **fields) -> Blob:
         base = 64 + 32 * self.index(which)
         for k, v in fields.items():
             self._set(base, ENTRY_FIELDS[k], v)
@@ -87,43 +128,43 @@ class Blob:
 
     def data(self, tag: str) -> bytes:
         off, size = self.span(tag)
-        return bytes(self.b[off:off + size])
+        return bytes(self.b[off : off + size])
 
-    def put(self, tag: str, data: bytes) -> "Blob":
+    def put(self, tag: str, data: bytes) -> Blob:
         """Replace a section's bytes in place (no longer than the space up to the next section)."""
         off, _ = self.span(tag)
-        self.b[off:off + len(data)] = data
+        self.b[off : off + len(data)] = data
         return self.set_entry(tag, size=len(data))
 
     def modl(self, name: str):
         return self._get(self.entry("MODL", "offset"), MODL_FIELDS[name])
 
-    def set_modl(self, **fields) -> "Blob":
+    def set_modl(self, **fields) -> Blob:
         base = self.entry("MODL", "offset")
         for k, v in fields.items():
             self._set(base, MODL_FIELDS[k], v)
         return self
 
-    def set_tensor(self, i: int, offset=None, rows=None, cols=None, dtype=None) -> "Blob":
+    def set_tensor(self, i: int, offset=None, rows=None, cols=None, dtype=None) -> Blob:
         at = self.entry("MODL", "offset") + TENSOR_TABLE + 16 * i
         old = struct.unpack_from("<4I", self.b, at)
         new = [old[k] if v is None else v for k, v in enumerate((offset, rows, cols, dtype))]
         struct.pack_into("<4I", self.b, at, *new)
         return self
 
-    def set_node(self, i: int, **fields) -> "Blob":
+    def set_node(self, i: int, **fields) -> Blob:
         base = self.entry("NODE", "offset") + 32 * i
         for k, v in fields.items():
             self._set(base, NODE_FIELDS[k], v)
         return self
 
-    def fix(self, sections: bool = True) -> "Blob":
+    def fix(self, sections: bool = True) -> Blob:
         if sections:
             for i in range(min(self.count, 5)):
                 base = 64 + 32 * i
                 off, size = self._get(base, ENTRY_FIELDS["offset"]), self._get(base, ENTRY_FIELDS["size"])
                 if off + size <= len(self.b):
-                    self._set(base, ENTRY_FIELDS["crc"], zlib.crc32(self.b[off:off + size]))
+                    self._set(base, ENTRY_FIELDS["crc"], zlib.crc32(self.b[off : off + size]))
         self.set_header(header_crc=0)
         self.set_header(header_crc=zlib.crc32(self.b[:64]))
         return self
@@ -160,6 +201,7 @@ def _same_header(a: ModelHeader, b: ModelHeader) -> bool:
 
 # --- round trip -------------------------------------------------------------------------------------------------
 
+
 def test_round_trip_from_file(bundle_path, parts):
     b = read_bundle(bundle_path)
     size = bundle_path.stat().st_size
@@ -176,13 +218,23 @@ def test_round_trip_from_file(bundle_path, parts):
     got.CopyFrom(b.manifest)
     got.bundle_bytes = 0
     assert got == written
-    assert b.manifest.model.parameter_count == 2 ** 40 + 3
+    assert b.manifest.model.parameter_count == 2**40 + 3
     assert dict(b.manifest.training.final_losses) == {"vis": 0.125, "depth": 0.125}
     assert list(b.manifest.source.import_warnings) == ["one", "two"]
 
     h, w = b.model, parts.header
-    for name in ("levels", "features_per_level", "log2_table_size", "base_resolution", "points_per_segment",
-                 "mlp_width", "mlp_hidden_layers", "output_count", "lod_count", "node_count"):
+    for name in (
+        "levels",
+        "features_per_level",
+        "log2_table_size",
+        "base_resolution",
+        "points_per_segment",
+        "mlp_width",
+        "mlp_hidden_layers",
+        "output_count",
+        "lod_count",
+        "node_count",
+    ):
         assert getattr(h, name) == getattr(w, name), name
     for name in ("per_level_scale", "depth_epsilon", "normal_scale", "self_hit_guard"):
         assert getattr(h, name) == np.float32(getattr(w, name)), name  # stored as float32
@@ -239,10 +291,13 @@ def test_write_bundle_refuses_inconsistent_inputs(tmp_path, parts):
     assert not path.exists()
 
 
-@pytest.mark.parametrize("base,scale,levels", [
-    (10, 1.4, 2),                                  # 10 * 1.4 = 14 in float64, 13.9999998 in float32
-    (16, math.exp(math.log(2048 / 16) / 15), 16),  # the Instant-NGP grid 16..2048: level 15 is 2048 vs 2047
-])
+@pytest.mark.parametrize(
+    "base,scale,levels",
+    [
+        (10, 1.4, 2),  # 10 * 1.4 = 14 in float64, 13.9999998 in float32
+        (16, math.exp(math.log(2048 / 16) / 15), 16),  # the Instant-NGP grid 16..2048: level 15 is 2048 vs 2047
+    ],
+)
 def test_round_trip_with_a_scale_float32_cannot_represent(tmp_path, parts, base, scale, levels):
     """The MODL stores per_level_scale as float32 and the reader re-derives the level table from it; the writer
     must therefore derive the table from the same float32 value, or it writes bundles nobody can open."""
@@ -256,6 +311,7 @@ def test_round_trip_with_a_scale_float32_cannot_represent(tmp_path, parts, base,
 
 
 # --- the byte layout the specification describes ----------------------------------------------------------------
+
 
 def test_file_layout(bundle_bytes, parts):
     blob = Blob(bundle_bytes)
@@ -274,8 +330,8 @@ def test_file_layout(bundle_bytes, parts):
         off, size = blob.span(tag)
         assert off == expected_offset and off % 64 == 0
         assert blob.entry(tag, "flags") == 0 and blob.entry(tag, "reserved") == 0
-        assert blob.entry(tag, "crc") == zlib.crc32(bundle_bytes[off:off + size])
-        covered[off:off + size] = True
+        assert blob.entry(tag, "crc") == zlib.crc32(bundle_bytes[off : off + size])
+        covered[off : off + size] = True
         expected_offset = (off + size + 63) // 64 * 64
     assert expected_offset == len(bundle_bytes)
     assert not np.frombuffer(bundle_bytes, np.uint8)[~covered].any()  # padding is zero
@@ -293,8 +349,18 @@ def test_header_crc_is_zlib_crc32_with_its_field_zeroed(bundle_bytes):
 def test_modl_fields_at_the_documented_offsets(bundle_bytes, parts):
     blob, h = Blob(bundle_bytes), parts.header
     assert blob.span("MODL")[1] == MODL_SIZE
-    for name in ("levels", "features_per_level", "log2_table_size", "base_resolution", "points_per_segment",
-                 "mlp_width", "mlp_hidden_layers", "output_count", "lod_count", "node_count"):
+    for name in (
+        "levels",
+        "features_per_level",
+        "log2_table_size",
+        "base_resolution",
+        "points_per_segment",
+        "mlp_width",
+        "mlp_hidden_layers",
+        "output_count",
+        "lod_count",
+        "node_count",
+    ):
         assert blob.modl(name) == getattr(h, name), name
     assert blob.modl("grid_entries") == 128 and blob.modl("tensor_count") == 3 and blob.modl("flags") == 0
     assert blob.modl("per_level_scale") == 2.0
@@ -330,12 +396,13 @@ def test_manifest_is_proto3_json_with_proto_field_names(bundle_bytes):
     assert doc["schema"] == "nbvh.v1.BundleManifest" and doc["format_major"] == 1
     assert "format_minor" not in doc  # proto3 JSON leaves default values out
     assert doc["model"]["grid"]["log2_table_size"] == 6 and doc["node_count"] == 5
-    assert doc["model"]["parameter_count"] == str(2 ** 40 + 3)  # 64-bit integers are JSON strings
+    assert doc["model"]["parameter_count"] == str(2**40 + 3)  # 64-bit integers are JSON strings
     assert "bundle_bytes" not in doc
     assert list(doc) == sorted(doc)
 
 
 # --- versioning -------------------------------------------------------------------------------------------------
+
 
 def test_newer_minor_version_is_read(bundle_bytes):
     b = decode_bundle(Blob(bundle_bytes).set_header(minor=9).fix().bytes())
@@ -346,7 +413,7 @@ def test_unknown_section_is_ignored(bundle_bytes):
     """A minor version may add sections: the table has room for a sixth entry before the first section."""
     blob = Blob(bundle_bytes + bytes(64))
     extra_off = len(bundle_bytes)
-    blob.b[extra_off:extra_off + 5] = b"extra"
+    blob.b[extra_off : extra_off + 5] = b"extra"
     struct.pack_into("<4sIQQII", blob.b, 64 + 5 * 32, b"XTRA", 0, extra_off, 5, zlib.crc32(b"extra"), 0)
     b = decode_bundle(blob.set_header(section_count=6, file_size=len(blob.b)).fix().bytes())
     assert b.sections["XTRA"] == 5 and b.model.levels == 2
@@ -358,6 +425,7 @@ def test_section_flags_and_reserved_fields_are_ignored(bundle_bytes):
 
 
 # --- rejections: whole file and header --------------------------------------------------------------------------
+
 
 def test_empty_file(tmp_path):
     rejects(b"", "truncated", "shorter than the 64-byte header")
@@ -392,8 +460,12 @@ def test_future_major_version(bundle_bytes, fix_crc):
     blob = Blob(bundle_bytes).set_header(major=2, minor=0)
     if fix_crc:
         blob.fix()
-    rejects(blob.bytes(), "future_version", rf"bundle format 2\.0 is newer than this reader \(1\.{fmt.FORMAT_MINOR}\); "
-                                            "upgrade")
+    rejects(
+        blob.bytes(),
+        "future_version",
+        rf"bundle format 2\.0 is newer than this reader \(1\.{fmt.FORMAT_MINOR}\); "
+        "upgrade",
+    )
 
 
 def test_major_version_zero_is_unsupported(bundle_bytes):
@@ -407,26 +479,47 @@ def test_header_crc_mismatch(bundle_bytes, offset):
     rejects(bytes(data), "corrupt", "header checksum mismatch")
 
 
-@pytest.mark.parametrize("fields,match", [
-    ({"header_size": 80}, "header size 80"),
-    ({"entry_size": 40}, "section entry size 40"),
-    ({"section_count": 0}, "section count 0 out of range"),
-    ({"section_count": 65}, "section count 65 out of range"),
-    ({"table_offset": 0}, "section table lies outside the file"),
-    ({"table_offset": 3776 - 100}, "section table lies outside the file"),
-    ({"section_count": 6}, "section .* misaligned or outside the file"),  # a zero entry in the padding
-])
+@pytest.mark.parametrize(
+    "fields,match",
+    [
+        ({"header_size": 80}, "header size 80"),
+        ({"entry_size": 40}, "section entry size 40"),
+        ({"section_count": 0}, "section count 0 out of range"),
+        ({"section_count": 65}, "section count 65 out of range"),
+        ({"table_offset": 0}, "section table lies outside the file"),
+        ({"table_offset": 3776 - 100}, "section table lies outside the file"),
+        ({"section_count": 6}, "section .* misaligned or outside the file"),  # a zero entry in the padding
+    ],
+)
 def test_bad_header_fields(bundle_bytes, fields, match):
     rejects(Blob(bundle_bytes).set_header(**fields).fix().bytes(), "corrupt", match)
 
 
-@pytest.mark.parametrize("where", ["inside header", "after header", "inside section table", "after table",
-                                   "inside MANI", "inside MODL", "inside NODE", "inside WGHT", "inside ONNX",
-                                   "in final padding", "last byte"])
+@pytest.mark.parametrize(
+    "where",
+    [
+        "inside header",
+        "after header",
+        "inside section table",
+        "after table",
+        "inside MANI",
+        "inside MODL",
+        "inside NODE",
+        "inside WGHT",
+        "inside ONNX",
+        "in final padding",
+        "last byte",
+    ],
+)
 def test_truncated(bundle_bytes, tmp_path, where):
     blob = Blob(bundle_bytes)
-    cut = {"inside header": 40, "after header": 64, "inside section table": 100, "after table": 224,
-           "last byte": len(bundle_bytes) - 1}.get(where)
+    cut = {
+        "inside header": 40,
+        "after header": 64,
+        "inside section table": 100,
+        "after table": 224,
+        "last byte": len(bundle_bytes) - 1,
+    }.get(where)
     if cut is None and where.startswith("inside "):
         off, size = blob.span(where.split()[1])
         cut = off + size // 2
@@ -434,8 +527,13 @@ def test_truncated(bundle_bytes, tmp_path, where):
         off, size = blob.span("ONNX")
         cut = off + size + 1
     data = bundle_bytes[:cut]
-    err = rejects(data, "truncated", "shorter than the 64-byte header" if cut < 64 else
-                  f"file is {cut} bytes but its header records {len(bundle_bytes)}")
+    err = rejects(
+        data,
+        "truncated",
+        "shorter than the 64-byte header"
+        if cut < 64
+        else f"file is {cut} bytes but its header records {len(bundle_bytes)}",
+    )
     path = tmp_path / "cut.nbvh"
     path.write_bytes(data)
     with pytest.raises(BundleError) as info:
@@ -445,8 +543,11 @@ def test_truncated(bundle_bytes, tmp_path, where):
 
 @pytest.mark.parametrize("extra", [b"\0", b"garbage", bytes(64)])
 def test_trailing_garbage(bundle_bytes, extra):
-    rejects(bundle_bytes + extra, "corrupt", f"file is {len(bundle_bytes) + len(extra)} bytes but its header "
-                                             f"records {len(bundle_bytes)}")
+    rejects(
+        bundle_bytes + extra,
+        "corrupt",
+        f"file is {len(bundle_bytes) + len(extra)} bytes but its header records {len(bundle_bytes)}",
+    )
 
 
 def test_file_size_field_disagrees(bundle_bytes):
@@ -474,6 +575,7 @@ def test_unreadable_paths(tmp_path):
 
 # --- rejections: section table ----------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("tag", REQUIRED)
 def test_section_misaligned(bundle_bytes, tag):
     blob = Blob(bundle_bytes)
@@ -481,14 +583,19 @@ def test_section_misaligned(bundle_bytes, tag):
     rejects(blob.fix().bytes(), "corrupt", f"section {tag} .*misaligned or outside the file")
 
 
-@pytest.mark.parametrize("change", ["offset past end", "size past end", "huge offset", "over the table",
-                                    "over the header"])
+@pytest.mark.parametrize(
+    "change", ["offset past end", "size past end", "huge offset", "over the table", "over the header"]
+)
 def test_section_outside_file(bundle_bytes, change):
     blob = Blob(bundle_bytes)
     n = len(bundle_bytes)
-    fields = {"offset past end": {"offset": n}, "size past end": {"size": n},
-              "huge offset": {"offset": 1 << 62}, "over the table": {"offset": 192},
-              "over the header": {"offset": 0}}[change]
+    fields = {
+        "offset past end": {"offset": n},
+        "size past end": {"size": n},
+        "huge offset": {"offset": 1 << 62},
+        "over the table": {"offset": 192},
+        "over the header": {"offset": 0},
+    }[change]
     blob.set_entry("WGHT", **fields)
     rejects(blob.fix().bytes(), "corrupt", "section WGHT .*misaligned or outside the file")
 
@@ -534,38 +641,42 @@ def test_section_crc_mismatch(bundle_bytes, tag, where):
 
 # --- rejections: MODL -------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("fields,match", [
-    ({"levels": 0}, "levels = 0"),
-    ({"levels": 17}, "levels = 17"),
-    ({"features_per_level": 0}, "features_per_level = 0"),
-    ({"features_per_level": 17}, "features_per_level = 17"),
-    ({"log2_table_size": 3}, "log2_table_size = 3"),
-    ({"log2_table_size": 27}, "log2_table_size = 27"),
-    ({"base_resolution": 1}, "base_resolution = 1"),
-    ({"base_resolution": (1 << 16) + 1}, "base_resolution = 65537"),
-    ({"per_level_scale": 0.5}, "per_level_scale = 0.5"),
-    ({"per_level_scale": 4.5}, "per_level_scale = 4.5"),
-    ({"per_level_scale": float("nan")}, "per_level_scale = nan"),
-    ({"points_per_segment": 1}, "points_per_segment = 1"),
-    ({"points_per_segment": 65}, "points_per_segment = 65"),
-    ({"mlp_width": 0}, "MLP 1 x 0"),
-    ({"mlp_width": 1025}, "MLP 1 x 1025"),
-    ({"mlp_hidden_layers": 0}, "MLP 0 x 8"),
-    ({"mlp_hidden_layers": 17}, "MLP 17 x 8"),
-    ({"output_count": 7}, "output_count = 7"),
-    ({"lod_count": 0}, "lod_count = 0"),
-    ({"lod_count": 17}, "lod_count = 17"),
-    ({"node_count": 0}, "node_count = 0"),
-    ({"tensor_count": 2}, "tensor_count = 2, expected at least 3"),
-    ({"norm_max": (1.1, -0.1, 1.1)}, "normalisation box is empty or not finite"),
-    ({"norm_min": (float("nan"), 0, 0)}, "normalisation box is empty or not finite"),
-    ({"norm_max": (float("inf"), 1, 1)}, "normalisation box is empty or not finite"),
-    ({"depth_epsilon": 0.0}, "depth epsilon / normal scale invalid"),
-    ({"normal_scale": -1.0}, "depth epsilon / normal scale invalid"),
-    ({"self_hit_guard": float("nan")}, "depth epsilon / normal scale invalid"),
-    ({"grid_entries": 129}, "grid has 129 entries, its configuration implies 128"),
-    ({"base_resolution": 3}, "grid has 128 entries, its configuration implies 91"),  # 27 dense + 64 hashed
-])
+
+@pytest.mark.parametrize(
+    "fields,match",
+    [
+        ({"levels": 0}, "levels = 0"),
+        ({"levels": 17}, "levels = 17"),
+        ({"features_per_level": 0}, "features_per_level = 0"),
+        ({"features_per_level": 17}, "features_per_level = 17"),
+        ({"log2_table_size": 3}, "log2_table_size = 3"),
+        ({"log2_table_size": 27}, "log2_table_size = 27"),
+        ({"base_resolution": 1}, "base_resolution = 1"),
+        ({"base_resolution": (1 << 16) + 1}, "base_resolution = 65537"),
+        ({"per_level_scale": 0.5}, "per_level_scale = 0.5"),
+        ({"per_level_scale": 4.5}, "per_level_scale = 4.5"),
+        ({"per_level_scale": float("nan")}, "per_level_scale = nan"),
+        ({"points_per_segment": 1}, "points_per_segment = 1"),
+        ({"points_per_segment": 65}, "points_per_segment = 65"),
+        ({"mlp_width": 0}, "MLP 1 x 0"),
+        ({"mlp_width": 1025}, "MLP 1 x 1025"),
+        ({"mlp_hidden_layers": 0}, "MLP 0 x 8"),
+        ({"mlp_hidden_layers": 17}, "MLP 17 x 8"),
+        ({"output_count": 7}, "output_count = 7"),
+        ({"lod_count": 0}, "lod_count = 0"),
+        ({"lod_count": 17}, "lod_count = 17"),
+        ({"node_count": 0}, "node_count = 0"),
+        ({"tensor_count": 2}, "tensor_count = 2, expected at least 3"),
+        ({"norm_max": (1.1, -0.1, 1.1)}, "normalisation box is empty or not finite"),
+        ({"norm_min": (float("nan"), 0, 0)}, "normalisation box is empty or not finite"),
+        ({"norm_max": (float("inf"), 1, 1)}, "normalisation box is empty or not finite"),
+        ({"depth_epsilon": 0.0}, "depth epsilon / normal scale invalid"),
+        ({"normal_scale": -1.0}, "depth epsilon / normal scale invalid"),
+        ({"self_hit_guard": float("nan")}, "depth epsilon / normal scale invalid"),
+        ({"grid_entries": 129}, "grid has 129 entries, its configuration implies 128"),
+        ({"base_resolution": 3}, "grid has 128 entries, its configuration implies 91"),  # 27 dense + 64 hashed
+    ],
+)
 def test_modl_bad_values(bundle_bytes, fields, match):
     rejects(Blob(bundle_bytes).set_modl(**fields).fix().bytes(), "corrupt", "MODL: .*" + match)
 
@@ -576,12 +687,15 @@ def test_modl_level_table_disagrees(bundle_bytes):
     rejects(blob.fix().bytes(), "corrupt", r"MODL: level 1 table \(8, 64, 65, 0\) disagrees")
 
 
-@pytest.mark.parametrize("index,shape,match", [
-    (0, (129, 2), "tensor 0 is 129x2 fp16, expected 128x2 fp16"),
-    (1, (9, 12), "tensor 1 is 9x12 fp16, expected 8x12 fp16"),
-    (1, (8, 11), "tensor 1 is 8x11 fp16, expected 8x12 fp16"),
-    (2, (8, 12), "tensor 2 is 8x12 fp16, expected 8x8 fp16"),
-])
+@pytest.mark.parametrize(
+    "index,shape,match",
+    [
+        (0, (129, 2), "tensor 0 is 129x2 fp16, expected 128x2 fp16"),
+        (1, (9, 12), "tensor 1 is 9x12 fp16, expected 8x12 fp16"),
+        (1, (8, 11), "tensor 1 is 8x11 fp16, expected 8x12 fp16"),
+        (2, (8, 12), "tensor 2 is 8x12 fp16, expected 8x8 fp16"),
+    ],
+)
 def test_modl_tensor_shape_mismatch(bundle_bytes, index, shape, match):
     blob = Blob(bundle_bytes).set_tensor(index, rows=shape[0], cols=shape[1])
     rejects(blob.fix().bytes(), "corrupt", "MODL: " + match)
@@ -606,14 +720,20 @@ def test_modl_tensor_count_must_match_the_dtypes(bundle_bytes):
 
 @pytest.mark.parametrize("dtype", [0, 4, 10])
 def test_modl_unknown_dtype(bundle_bytes, dtype):
-    rejects(Blob(bundle_bytes).set_tensor(1, dtype=dtype).fix().bytes(), "unsupported",
-            f"MODL: tensor 1 has dtype code {dtype}; this reader knows fp16 \\(1\\), int8 \\(2\\), fp32 \\(3\\)")
+    rejects(
+        Blob(bundle_bytes).set_tensor(1, dtype=dtype).fix().bytes(),
+        "unsupported",
+        f"MODL: tensor 1 has dtype code {dtype}; this reader knows fp16 \\(1\\), int8 \\(2\\), fp32 \\(3\\)",
+    )
 
 
 @pytest.mark.parametrize("index,dtype", [(1, 2), (2, 2), (1, 3), (0, 3)])
 def test_modl_network_dtypes_must_be_fp16_or_int8_and_layers_alike(bundle_bytes, index, dtype):
-    rejects(Blob(bundle_bytes).set_tensor(index, dtype=dtype).fix().bytes(), "unsupported",
-            "MODL: the grid table and the layers must each be fp16 or int8")
+    rejects(
+        Blob(bundle_bytes).set_tensor(index, dtype=dtype).fix().bytes(),
+        "unsupported",
+        "MODL: the grid table and the layers must each be fp16 or int8",
+    )
 
 
 def test_modl_wrong_size(bundle_bytes):
@@ -635,33 +755,41 @@ def test_modl_more_tensors_than_the_table_holds(bundle_bytes, hidden):
 
 # --- rejections: NODE -------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("node,fields,match", [
-    (2, {"child": 4}, "a child index points outside the node array"),  # children 4 and 5, only 0..4 exist
-    (2, {"child": 5}, "a child index points outside the node array"),
-    (0, {"child": 0xFFFFFFFF}, "a child index points outside the node array"),
-    (2, {"child": 1}, "a child precedes its parent"),
-    (2, {"child": 2}, "a child precedes its parent"),
-    (3, {"child": 1}, "a child precedes its parent"),
-    (3, {"lod": 2}, "a node's LoD is beyond lod_count 2"),
-    (0, {"lod": 255}, "a node's LoD is beyond lod_count 2"),
-    (1, {"bmin": (float("nan"), 0, 0)}, "non-finite box"),
-    (4, {"bmax": (1, float("inf"), 1)}, "non-finite box"),
-    (1, {"bmin": (0.6, 0, 0)}, r"a box has min > max"),
-    (3, {"bmax": (1, 0.5, -1)}, r"a box has min > max"),
-])
+
+@pytest.mark.parametrize(
+    "node,fields,match",
+    [
+        (2, {"child": 4}, "a child index points outside the node array"),  # children 4 and 5, only 0..4 exist
+        (2, {"child": 5}, "a child index points outside the node array"),
+        (0, {"child": 0xFFFFFFFF}, "a child index points outside the node array"),
+        (2, {"child": 1}, "a child precedes its parent"),
+        (2, {"child": 2}, "a child precedes its parent"),
+        (3, {"child": 1}, "a child precedes its parent"),
+        (3, {"lod": 2}, "a node's LoD is beyond lod_count 2"),
+        (0, {"lod": 255}, "a node's LoD is beyond lod_count 2"),
+        (1, {"bmin": (float("nan"), 0, 0)}, "non-finite box"),
+        (4, {"bmax": (1, float("inf"), 1)}, "non-finite box"),
+        (1, {"bmin": (0.6, 0, 0)}, r"a box has min > max"),
+        (3, {"bmax": (1, 0.5, -1)}, r"a box has min > max"),
+    ],
+)
 def test_node_bad_records(bundle_bytes, node, fields, match):
     rejects(Blob(bundle_bytes).set_node(node, **fields).fix().bytes(), "corrupt", "NODE: " + match)
 
 
 def test_node_count_disagrees_with_modl(bundle_bytes):
-    rejects(Blob(bundle_bytes).set_entry("NODE", size=4 * 32).fix().bytes(), "corrupt",
-            "NODE holds 4 nodes, MODL says 5")
+    rejects(
+        Blob(bundle_bytes).set_entry("NODE", size=4 * 32).fix().bytes(), "corrupt", "NODE holds 4 nodes, MODL says 5"
+    )
     rejects(Blob(bundle_bytes).set_modl(node_count=6).fix().bytes(), "corrupt", "NODE holds 5 nodes, MODL says 6")
 
 
 def test_node_section_not_whole_records(bundle_bytes):
-    rejects(Blob(bundle_bytes).set_entry("NODE", size=5 * 32 - 4).fix().bytes(), "corrupt",
-            "NODE section is 156 bytes, not a multiple of 32")
+    rejects(
+        Blob(bundle_bytes).set_entry("NODE", size=5 * 32 - 4).fix().bytes(),
+        "corrupt",
+        "NODE section is 156 bytes, not a multiple of 32",
+    )
 
 
 def test_node_degenerate_box_is_accepted(bundle_bytes):
@@ -671,14 +799,25 @@ def test_node_degenerate_box_is_accepted(bundle_bytes):
 
 # --- rejections: MANI -------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("text", [b"{not json", b"", b"{\"node_count\": \"many\"}", b"{\"lods\": 3}",
-                                  b"\xff\xfe{}", b"{\"schema\": \"\xc3\"}", b"null", b"123"])
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        b"{not json",
+        b"",
+        b'{"node_count": "many"}',
+        b'{"lods": 3}',
+        b"\xff\xfe{}",
+        b'{"schema": "\xc3"}',
+        b"null",
+        b"123",
+    ],
+)
 def test_manifest_not_valid(bundle_bytes, text):
-    rejects(Blob(bundle_bytes).put("MANI", text).fix().bytes(), "corrupt",
-            "MANI: manifest is not valid nbvh.v1 JSON")
+    rejects(Blob(bundle_bytes).put("MANI", text).fix().bytes(), "corrupt", "MANI: manifest is not valid nbvh.v1 JSON")
 
 
-@pytest.mark.parametrize("text", [b"[]", b"\"text\""])
+@pytest.mark.parametrize("text", [b"[]", b'"text"'])
 def test_manifest_top_level_must_be_an_object(bundle_bytes, text):
     """proto3 JSON of a message is a JSON object; protobuf's parser happens to accept [] and strings."""
     rejects(Blob(bundle_bytes).put("MANI", text).fix().bytes(), "corrupt", "MANI")
@@ -697,6 +836,7 @@ def test_manifest_accepts_lower_camel_case_names(bundle_bytes):
 
 # --- fuzzing ----------------------------------------------------------------------------------------------------
 
+
 def _unchecked_bytes(data: bytes) -> np.ndarray:
     """Bytes no check covers: padding between / after sections and the section entries' flags and reserved."""
     blob = Blob(data)
@@ -704,12 +844,12 @@ def _unchecked_bytes(data: bytes) -> np.ndarray:
     free[:64] = False
     for i in range(5):
         base = 64 + 32 * i
-        free[base:base + 32] = False
-        free[base + 4:base + 8] = True
-        free[base + 28:base + 32] = True
+        free[base : base + 32] = False
+        free[base + 4 : base + 8] = True
+        free[base + 28 : base + 32] = True
     for tag in REQUIRED:
         off, size = blob.span(tag)
-        free[off:off + size] = False
+        free[off : off + size] = False
     return free
 
 
@@ -738,7 +878,7 @@ def test_fuzz_truncations(bundle_bytes):
     rng = np.random.default_rng(99)
     for cut in rng.integers(0, len(bundle_bytes), 100):
         with pytest.raises(BundleError) as info:
-            decode_bundle(bundle_bytes[:int(cut)])
+            decode_bundle(bundle_bytes[: int(cut)])
         assert info.value.code == "truncated"
 
 
@@ -761,6 +901,7 @@ def test_fuzz_tampered_fields_with_valid_crcs(bundle_bytes):
 
 
 # --- the specification's worked example -------------------------------------------------------------------------
+
 
 def _dump(doc: str, first_line: str) -> bytes:
     """The bytes of the xxd block in the document whose first line starts with ``first_line``."""
@@ -796,6 +937,7 @@ def test_worked_example_in_the_specification_is_consistent():
 
 # --- format 1.1: a constant albedo in MODL ----------------------------------------------------------------------
 
+
 def test_constant_albedo_round_trips_at_its_documented_offsets(tmp_path, parts):
     h = parts.header
     h.constant_albedo = np.array([0.8, 0.25, 0.5], np.float32)
@@ -826,6 +968,7 @@ def test_constant_albedo_outside_the_unit_range_is_corrupt(tmp_path, parts, valu
 
 # --- format 1.2: int8 weights with float32 scales ---------------------------------------------------------------
 
+
 def _int8_parts(parts, grid: bool = True, mlp: bool = True):
     """parts' header with an int8 grid and/or layers, and tensors to match: integers and positive scales."""
     h = parts.header
@@ -833,9 +976,14 @@ def _int8_parts(parts, grid: bool = True, mlp: bool = True):
     h.mlp_dtype = fmt.DTYPE_INT8 if mlp else fmt.DTYPE_FP16
     h.tensors, _ = weight_layout(h.expected_tensor_specs())
     rng = np.random.default_rng(3)
-    tensors = [rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8) if t.dtype == fmt.DTYPE_INT8
-               else rng.uniform(0.001, 0.1, (t.rows, t.cols)).astype(np.float32) if t.dtype == fmt.DTYPE_FP32
-               else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in h.tensors]
+    tensors = [
+        rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8)
+        if t.dtype == fmt.DTYPE_INT8
+        else rng.uniform(0.001, 0.1, (t.rows, t.cols)).astype(np.float32)
+        if t.dtype == fmt.DTYPE_FP32
+        else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16)
+        for t in h.tensors
+    ]
     return h, tensors
 
 
@@ -862,7 +1010,8 @@ def test_int8_round_trip(tmp_path, parts, grid, mlp):
         np.testing.assert_array_equal(b.dequantized(layer), tensors[layer].astype(np.float32) * column[rows])
     names = b.model.tensor_names()
     assert names[:3] == ["grid_table", "layer0", "layer1"] and names[3:] == (
-        (["grid_table_scale"] if grid else []) + (["layer_scales"] if mlp else []))
+        (["grid_table_scale"] if grid else []) + (["layer_scales"] if mlp else [])
+    )
 
 
 def test_int8_tensors_must_be_given_as_int8(tmp_path, parts):
@@ -886,15 +1035,19 @@ def test_int8_scale_tensor_with_the_wrong_shape_or_dtype(tmp_path, parts):
     h, tensors = _int8_parts(parts)
     write_bundle(tmp_path / "q.nbvh", parts.manifest, h, parts.nodes, tensors, parts.onnx)
     data = (tmp_path / "q.nbvh").read_bytes()
-    rejects(Blob(data).set_tensor(3, rows=3).fix().bytes(), "corrupt",
-            "MODL: tensor 3 is 3x2 fp32, expected 2x2 fp32")
-    rejects(Blob(data).set_tensor(4, dtype=1).fix().bytes(), "corrupt",
-            "MODL: tensor 4 is 16x1 fp16, expected 16x1 fp32")
-    rejects(Blob(data).set_modl(tensor_count=4).fix().bytes(), "corrupt",
-            "MODL: tensor_count = 4, expected 5 for grid int8 and layers int8")
+    rejects(Blob(data).set_tensor(3, rows=3).fix().bytes(), "corrupt", "MODL: tensor 3 is 3x2 fp32, expected 2x2 fp32")
+    rejects(
+        Blob(data).set_tensor(4, dtype=1).fix().bytes(), "corrupt", "MODL: tensor 4 is 16x1 fp16, expected 16x1 fp32"
+    )
+    rejects(
+        Blob(data).set_modl(tensor_count=4).fix().bytes(),
+        "corrupt",
+        "MODL: tensor_count = 4, expected 5 for grid int8 and layers int8",
+    )
 
 
 # --- format 1.2: the point-normal MLP ---------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("int8", [False, True])
 def test_point_normal_mlp_round_trips_at_its_documented_offsets(tmp_path, parts, int8):
@@ -924,8 +1077,10 @@ def test_point_normal_mlp_round_trips_at_its_documented_offsets(tmp_path, parts,
         np.testing.assert_array_equal(b.tensor(i), t)
 
 
-@pytest.mark.parametrize("width,layers,match", [(0, 2, "point-normal MLP 2 x 0"), (8, 0, "point-normal MLP 0 x 8"),
-                                                (2000, 1, "point-normal MLP 1 x 2000")])
+@pytest.mark.parametrize(
+    "width,layers,match",
+    [(0, 2, "point-normal MLP 2 x 0"), (8, 0, "point-normal MLP 0 x 8"), (2000, 1, "point-normal MLP 1 x 2000")],
+)
 def test_point_normal_mlp_shape_out_of_range(bundle_bytes, width, layers, match):
     blob = Blob(bundle_bytes).set_modl(flags=fmt.MODEL_FLAG_POINT_NORMALS)
     struct.pack_into("<II", blob.b, blob.entry("MODL", "offset") + 104, width, layers)

@@ -6,6 +6,7 @@ initializers external): visibility = [entry.x > threshold], depth = a constant, 
 itself, unnormalised, so a result tells which chord was accepted) and albedo = entry. The closest hit is then a
 brute-force minimum over leaves, which these tests compute independently. The real network is covered by
 tests/worker/engine/test_runtime_graph.py."""
+
 from __future__ import annotations
 
 import math
@@ -28,29 +29,51 @@ def analytic_graph(header: ModelHeader, threshold: float, depth: float) -> bytes
     weights = ["grid_table"] + [f"layer{i}" for i in range(len(header.tensors) - 1)]
     inits = []
     for name, t in zip(weights, header.tensors):
-        w = TensorProto(name=name, data_type=TensorProto.FLOAT16, dims=[t.rows, t.cols],
-                        data_location=TensorProto.EXTERNAL)
+        w = TensorProto(
+            name=name, data_type=TensorProto.FLOAT16, dims=[t.rows, t.cols], data_location=TensorProto.EXTERNAL
+        )
         for key, value in (("location", "nbvh:WGHT"), ("offset", str(t.offset)), ("length", str(t.nbytes))):
             e = w.external_data.add()
             e.key, e.value = key, value
         inits.append(w)
-    consts = {"a0": np.array([0], np.int64), "a1": np.array([1], np.int64), "zero": np.float32(0),
-              "thr": np.float32(threshold), "c": np.float32(depth)}
+    consts = {
+        "a0": np.array([0], np.int64),
+        "a1": np.array([1], np.int64),
+        "zero": np.float32(0),
+        "thr": np.float32(threshold),
+        "c": np.float32(depth),
+    }
     inits += [numpy_helper.from_array(np.asarray(v), k) for k, v in consts.items()]
-    nodes = [n("Slice", ["entry", "a0", "a1", "a1"], ["ex"]),             # (N, 1) entry x
-             n("Mul", ["ex", "zero"], ["z0"])]
+    nodes = [
+        n("Slice", ["entry", "a0", "a1", "a1"], ["ex"]),  # (N, 1) entry x
+        n("Mul", ["ex", "zero"], ["z0"]),
+    ]
     for i, name in enumerate(weights):  # the weights must be used, or onnxruntime drops them
-        nodes += [n("Cast", [name], [name + "_f"], to=f32), n("ReduceSum", [name + "_f"], [name + "_s"], keepdims=0),
-                  n("Mul", [name + "_s", "zero"], [name + "_z"]), n("Add", [f"z{i}", name + "_z"], [f"z{i + 1}"])]
+        nodes += [
+            n("Cast", [name], [name + "_f"], to=f32),
+            n("ReduceSum", [name + "_f"], [name + "_s"], keepdims=0),
+            n("Mul", [name + "_s", "zero"], [name + "_z"]),
+            n("Add", [f"z{i}", name + "_z"], [f"z{i + 1}"]),
+        ]
     z = f"z{len(weights)}"
-    nodes += [n("Greater", ["ex", "thr"], ["vis_b"]), n("Cast", ["vis_b"], ["vis_f"], to=f32),
-              n("Add", ["vis_f", z], ["visibility"]), n("Add", [z, "c"], ["depth"]),
-              n("Sub", ["exit", "entry"], ["normal"]), n("Identity", ["entry"], ["albedo"])]
+    nodes += [
+        n("Greater", ["ex", "thr"], ["vis_b"]),
+        n("Cast", ["vis_b"], ["vis_f"], to=f32),
+        n("Add", ["vis_f", z], ["visibility"]),
+        n("Add", [z, "c"], ["depth"]),
+        n("Sub", ["exit", "entry"], ["normal"]),
+        n("Identity", ["entry"], ["albedo"]),
+    ]
     graph = helper.make_graph(
-        nodes, "analytic", [helper.make_tensor_value_info(x, f32, ["N", 3]) for x in ("entry", "exit")],
-        [helper.make_tensor_value_info(name, f32, ["N", c])
-         for name, c in (("visibility", 1), ("depth", 1), ("normal", 3), ("albedo", 3))],
-        initializer=inits)
+        nodes,
+        "analytic",
+        [helper.make_tensor_value_info(x, f32, ["N", 3]) for x in ("entry", "exit")],
+        [
+            helper.make_tensor_value_info(name, f32, ["N", c])
+            for name, c in (("visibility", 1), ("depth", 1), ("normal", 3), ("albedo", 3))
+        ],
+        initializer=inits,
+    )
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString()
 
 
@@ -60,25 +83,41 @@ def records(tree: CutTree) -> np.ndarray:
     return rec
 
 
-def make_runtime(tmp_path, tree: CutTree, *, threshold=-math.inf, depth=0.25, eps=EPS, guard=GUARD,
-                 chunk=1 << 15, name="a.nbvh") -> NeuralBVH:
-    header = ModelHeader(levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
-                         points_per_segment=3, mlp_width=8, mlp_hidden_layers=1, output_count=8,
-                         lod_count=tree.lod_count, node_count=tree.node_count,
-                         norm_min=np.full(3, -2, np.float32), norm_max=np.full(3, 2, np.float32),
-                         depth_epsilon=eps, normal_scale=10.0, self_hit_guard=guard)
+def make_runtime(
+    tmp_path, tree: CutTree, *, threshold=-math.inf, depth=0.25, eps=EPS, guard=GUARD, chunk=1 << 15, name="a.nbvh"
+) -> NeuralBVH:
+    header = ModelHeader(
+        levels=2,
+        features_per_level=2,
+        log2_table_size=6,
+        base_resolution=4,
+        per_level_scale=2.0,
+        points_per_segment=3,
+        mlp_width=8,
+        mlp_hidden_layers=1,
+        output_count=8,
+        lod_count=tree.lod_count,
+        node_count=tree.node_count,
+        norm_min=np.full(3, -2, np.float32),
+        norm_max=np.full(3, 2, np.float32),
+        depth_epsilon=eps,
+        normal_scale=10.0,
+        self_hit_guard=guard,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     rng = np.random.default_rng(0)
     tensors = [rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
     path = tmp_path / name
-    write_bundle(path, BundleManifest(producer="test"), header, records(tree), tensors,
-                 analytic_graph(header, threshold, depth))
+    write_bundle(
+        path, BundleManifest(producer="test"), header, records(tree), tensors, analytic_graph(header, threshold, depth)
+    )
     return NeuralBVH(path, chunk=chunk, threads=1, backend="onnxruntime")
 
 
 def unit_box() -> CutTree:
-    return CutTree(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.zeros(1, np.int64),
-                   np.zeros(1, np.int64))
+    return CutTree(
+        np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    )
 
 
 def chord(o, d, lo, hi):
@@ -146,6 +185,7 @@ def scene(tmp_path_factory, random_cut_tree):
 
 # --- closest hit against brute force ----------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("lod", [0, 1])
 def test_closest_hit_matches_brute_force(scene, lod):
     tree, rt = scene
@@ -179,7 +219,7 @@ def test_closest_hit_with_per_ray_interval_and_lod(scene):
 
 
 def test_default_lod_is_the_finest(scene):
-    tree, rt = scene
+    _tree, rt = scene
     o, d = rays(np.random.default_rng(21), 100)
     default, finest = rt.closest_hit(o, d), rt.closest_hit(o, d, lod=rt.lod_count - 1)
     assert rt.lod_count == 2
@@ -209,22 +249,26 @@ def test_chunking_gives_identical_results(scene, tmp_path):
 
 # --- the per-leaf rule on one box -------------------------------------------------------------------------------
 
+
 def test_forward_chord_depth_decoding(tmp_path):
     rt = make_runtime(tmp_path, unit_box(), depth=0.25)
     res = rt.closest_hit(np.array([[-1.0, 0.5, 0.5]]), np.array([[1.0, 0.0, 0.0]]))
     assert res.hit[0] and res.t[0] == pytest.approx(1 + 0.25 * (1 + EPS), rel=1e-6)
-    np.testing.assert_allclose(res.normal[0], [1, 0, 0], atol=1e-6)   # chord entry -> exit
+    np.testing.assert_allclose(res.normal[0], [1, 0, 0], atol=1e-6)  # chord entry -> exit
     np.testing.assert_allclose(res.albedo[0], [0, 0.5, 0.5], atol=1e-6)  # network saw the box entry first
     assert res.segments_evaluated == 1
 
 
-@pytest.mark.parametrize("depth,tmin,accepted", [
-    (0.25, 0.0, True),    # t = 0.5 - 0.2525 = 0.2475; 0.2475 >= 0.2 * 1
-    (0.3, 0.0, False),    # t = 0.197 < guard
-    (0.6, 0.0, False),    # t < tmin (behind the origin)
-    (0.15, 0.1, True),    # t - tmin = 0.2485 >= 0.2
-    (0.2, 0.1, False),    # t - tmin = 0.198 < 0.2
-])
+@pytest.mark.parametrize(
+    "depth,tmin,accepted",
+    [
+        (0.25, 0.0, True),  # t = 0.5 - 0.2525 = 0.2475; 0.2475 >= 0.2 * 1
+        (0.3, 0.0, False),  # t = 0.197 < guard
+        (0.6, 0.0, False),  # t < tmin (behind the origin)
+        (0.15, 0.1, True),  # t - tmin = 0.2485 >= 0.2
+        (0.2, 0.1, False),  # t - tmin = 0.198 < 0.2
+    ],
+)
 def test_reversed_chord_and_self_hit_guard(tmp_path, depth, tmin, accepted):
     """From inside the box the network sees the chord from the exit back to the entry."""
     rt = make_runtime(tmp_path, unit_box(), depth=depth)
@@ -232,7 +276,7 @@ def test_reversed_chord_and_self_hit_guard(tmp_path, depth, tmin, accepted):
     assert res.hit[0] == accepted
     if accepted:
         assert res.t[0] == pytest.approx(0.5 - depth * (1 + EPS), rel=1e-6)
-        np.testing.assert_allclose(res.normal[0], [-1, 0, 0], atol=1e-6)    # exit -> entry
+        np.testing.assert_allclose(res.normal[0], [-1, 0, 0], atol=1e-6)  # exit -> entry
         np.testing.assert_allclose(res.albedo[0], [1, 0.5, 0.5], atol=1e-6)  # starts at the exit point
     else:
         assert np.isinf(res.t[0]) and not res.normal.any()
@@ -267,6 +311,7 @@ def test_hit_is_independent_of_the_direction_length(tmp_path):
 
 # --- invalid and degenerate input -------------------------------------------------------------------------------
 
+
 def test_invalid_rays_miss(scene):
     tree, rt = scene
     o, d = rays(np.random.default_rng(30), 40)
@@ -297,8 +342,9 @@ def test_empty_batch(scene):
     assert rt.occluded(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
 
 
-@pytest.mark.parametrize("o_shape,d_shape", [((4, 3), (5, 3)), ((4, 3), (4, 2)), ((5,), (5,)), ((2, 3), (3, 2)),
-                                             ((3, 4), (3, 4))])
+@pytest.mark.parametrize(
+    "o_shape,d_shape", [((4, 3), (5, 3)), ((4, 3), (4, 2)), ((5,), (5,)), ((2, 3), (3, 2)), ((3, 4), (3, 4))]
+)
 def test_shape_mismatch(scene, o_shape, d_shape):
     """Rays are (N, 3) arrays; anything else, even with a multiple of 3 elements, is refused."""
     _, rt = scene
@@ -310,9 +356,9 @@ def test_shape_mismatch(scene, o_shape, d_shape):
 def test_lod_out_of_range(scene, lod):
     _, rt = scene
     o, d = np.zeros((3, 3)), np.ones((3, 3))
-    with pytest.raises(ValueError, match="lod must be in 0..1"):
+    with pytest.raises(ValueError, match=r"lod must be in 0\.\.1"):
         rt.closest_hit(o, d, lod=lod)
-    with pytest.raises(ValueError, match="lod must be in 0..1"):
+    with pytest.raises(ValueError, match=r"lod must be in 0\.\.1"):
         rt.occluded(o, d, lod=lod)
 
 
@@ -321,8 +367,11 @@ def test_open_and_construct_from_bundle(scene, tmp_path):
     rt = make_runtime(tmp_path, tree, threshold=-0.2)
     path = tmp_path / "a.nbvh"
     o, d = rays(np.random.default_rng(40), 50)
-    for other in (NeuralBVH.open(path, backend="onnxruntime"), NeuralBVH(read_bundle(path), backend="onnxruntime"),
-                  NeuralBVH(str(path), backend="onnxruntime")):
+    for other in (
+        NeuralBVH.open(path, backend="onnxruntime"),
+        NeuralBVH(read_bundle(path), backend="onnxruntime"),
+        NeuralBVH(str(path), backend="onnxruntime"),
+    ):
         np.testing.assert_array_equal(other.closest_hit(o, d).t, rt.closest_hit(o, d).t)
     out = rt.segment_query(np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 2.0, 3.0]]))
     assert set(out) == {"visibility", "depth", "normal", "albedo"}

@@ -1,4 +1,5 @@
 """The numpy wavefront traversal against a plain recursive reference and brute force on random cut trees."""
+
 from __future__ import annotations
 
 import math
@@ -13,6 +14,7 @@ INF = math.inf
 
 
 # --- trees and rays ---------------------------------------------------------------------------------------------
+
 
 def random_tree(rng: np.random.Generator, splits: int, lod_starts: tuple[int, ...] = ()) -> CutTree:
     """Random binary tree grown by splitting random leaves; children are appended as consecutive pairs (so parents
@@ -62,6 +64,7 @@ def random_rays(rng: np.random.Generator, n: int, axis_parallel: float = 0.25) -
 
 # --- the reference ----------------------------------------------------------------------------------------------
 
+
 def ref_slab(o, d, lo, hi) -> tuple[float, float]:
     """The chord [t0, t1] of the line o + t d through the closed box; (inf, -inf) when it misses."""
     t0, t1 = -INF, INF
@@ -98,7 +101,7 @@ def ref_dfs(tree: CutTree, o, d, lod: int, tmin: float = 0.0, tmax: float = INF)
             return
         c = int(tree.child[n])
         key_a, key_b = max(chord(c)[0], tmin), max(chord(c + 1)[0], tmin)
-        for k in ((c, c + 1) if key_a <= key_b else (c + 1, c)):
+        for k in (c, c + 1) if key_a <= key_b else (c + 1, c):
             if overlaps(k):
                 visit(k)
 
@@ -157,13 +160,15 @@ def tree_and_rays(request):
 
 # --- CutTree ----------------------------------------------------------------------------------------------------
 
+
 def test_depth_and_leaves_of_the_small_tree():
     tree = small_tree()
     assert tree.node_count == 5 and tree.lod_count == 2 and tree.depth() == 2
     assert tree.leaves(0).tolist() == [1, 2]
     assert tree.leaves(1).tolist() == [1, 3, 4]
-    single = CutTree(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.zeros(1, np.int64),
-                     np.zeros(1, np.int64))
+    single = CutTree(
+        np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    )
     assert single.depth() == 0 and single.leaves(0).tolist() == [0] and single.lod_count == 1
 
 
@@ -189,6 +194,7 @@ def test_from_records():
 
 
 # --- first_leaf -------------------------------------------------------------------------------------------------
+
 
 def test_first_leaf_matches_the_recursive_reference(tree_and_rays):
     tree, o, d = tree_and_rays
@@ -247,10 +253,11 @@ def test_first_leaf_origin_inside_and_behind(tree_and_rays):
     tree, o, d = tree_and_rays
     lod = tree.lod_count - 1
     inside = ((o >= tree.bmin[0]) & (o <= tree.bmax[0])).all(1)
-    leaf, t0, t1 = first_leaf(tree, o, d, np.full(len(o), lod))
+    leaf, _t0, _t1 = first_leaf(tree, o, d, np.full(len(o), lod))
     for r in np.nonzero(inside)[0]:
-        chords = [ref_slab(o[r], d[r], tree.bmin[n].astype(float), tree.bmax[n].astype(float))
-                  for n in ref_leaves(tree, lod)]
+        chords = [
+            ref_slab(o[r], d[r], tree.bmin[n].astype(float), tree.bmax[n].astype(float)) for n in ref_leaves(tree, lod)
+        ]
         assert (leaf[r] >= 0) == any(a <= b and b >= 0 for a, b in chords)
     # A ray pointing away from the whole tree misses.
     far = np.array([[5.0, 5.0, 5.0]])
@@ -258,6 +265,7 @@ def test_first_leaf_origin_inside_and_behind(tree_and_rays):
 
 
 # --- Wavefront.next_leaves --------------------------------------------------------------------------------------
+
 
 def test_next_leaves_enumerates_every_leaf_in_dfs_order(tree_and_rays):
     tree, o, d = tree_and_rays
@@ -343,6 +351,7 @@ def test_empty_batch():
 
 
 # --- zero direction components ----------------------------------------------------------------------------------
+
 
 def test_safe_inverse_keeps_the_sign_of_zero():
     inv = safe_inverse(np.array([[0.0, -0.0, 2.0]]))

@@ -1,4 +1,5 @@
 """Shared helpers of the native-runtime tests (client/runtime, docs/runtime.md)."""
+
 from __future__ import annotations
 
 import os
@@ -22,9 +23,11 @@ def runtime_build_dir() -> Path:
 def parity_exe() -> Path:
     exe = runtime_build_dir() / PARITY_EXE
     if not exe.is_file() or not os.access(exe, os.X_OK):
-        pytest.skip(f"the native runtime is not built ({exe} missing): run "
-                    f"`cmake -S client/runtime -B build/runtime -DCMAKE_BUILD_TYPE=Release && "
-                    f"cmake --build build/runtime -j2`, or set NBVH_RUNTIME_BUILD")
+        pytest.skip(
+            f"the native runtime is not built ({exe} missing): run "
+            f"`cmake -S client/runtime -B build/runtime -DCMAKE_BUILD_TYPE=Release && "
+            f"cmake --build build/runtime -j2`, or set NBVH_RUNTIME_BUILD"
+        )
     return exe
 
 
@@ -47,6 +50,8 @@ def trace_exe() -> Path:
     """The nbvh-trace example path tracer of the build folder (built with the Embree adapter)."""
     exe = runtime_build_dir() / "nbvh-trace"
     if not exe.is_file() or not os.access(exe, os.X_OK):
-        pytest.skip(f"nbvh-trace is not built ({exe} missing; it needs Embree, nlohmann-json, tinyobjloader, stb and "
-                    f"OpenEXR: scripts/build_runtime.sh installs them)")
+        pytest.skip(
+            f"nbvh-trace is not built ({exe} missing; it needs Embree, nlohmann-json, tinyobjloader, stb and "
+            f"OpenEXR: scripts/build_runtime.sh installs them)"
+        )
     return exe

@@ -2,6 +2,7 @@
 a C program through pkg-config, a C++ program through find_package(nbvh_runtime) and a C++ program using the
 Embree adapter through find_package(nbvh_runtime COMPONENTS embree), all tracing rays through a bundle and agreeing
 with the Python reference runtime."""
+
 from __future__ import annotations
 
 import os
@@ -171,22 +172,44 @@ def run(cmd, **kwargs) -> subprocess.CompletedProcess:
 def make_bundle(path: Path) -> None:
     """A small bundle (random weights, a two-level tree) with the real ONNX graph, so the reference can trace it."""
     from nbvh.worker.engine.export_onnx import build_graph
-    header = ModelHeader(levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
-                         points_per_segment=3, mlp_width=8, mlp_hidden_layers=2, output_count=8, lod_count=1,
-                         node_count=7, norm_min=np.full(3, -0.1, np.float32), norm_max=np.full(3, 1.1, np.float32),
-                         depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2)
+
+    header = ModelHeader(
+        levels=2,
+        features_per_level=2,
+        log2_table_size=6,
+        base_resolution=4,
+        per_level_scale=2.0,
+        points_per_segment=3,
+        mlp_width=8,
+        mlp_hidden_layers=2,
+        output_count=8,
+        lod_count=1,
+        node_count=7,
+        norm_min=np.full(3, -0.1, np.float32),
+        norm_max=np.full(3, 1.1, np.float32),
+        depth_epsilon=0.01,
+        normal_scale=10.0,
+        self_hit_guard=0.2,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     nodes = np.zeros(7, fmt.NODE_DTYPE)
-    boxes = [((0, 0, 0), (1, 1, 1)), ((0, 0, 0), (0.5, 1, 1)), ((0.5, 0, 0), (1, 1, 1)),
-             ((0, 0, 0), (0.5, 0.5, 1)), ((0, 0.5, 0), (0.5, 1, 1)), ((0.5, 0, 0), (1, 1, 0.5)),
-             ((0.5, 0, 0.5), (1, 1, 1))]
+    boxes = [
+        ((0, 0, 0), (1, 1, 1)),
+        ((0, 0, 0), (0.5, 1, 1)),
+        ((0.5, 0, 0), (1, 1, 1)),
+        ((0, 0, 0), (0.5, 0.5, 1)),
+        ((0, 0.5, 0), (0.5, 1, 1)),
+        ((0.5, 0, 0), (1, 1, 0.5)),
+        ((0.5, 0, 0.5), (1, 1, 1)),
+    ]
     for i, (lo, hi) in enumerate(boxes):
         nodes[i]["bmin"], nodes[i]["bmax"] = lo, hi
     nodes["child"] = [1, 3, 5, 0, 0, 0, 0]
     rng = np.random.default_rng(3)
     tensors = [rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
-    write_bundle(path, BundleManifest(producer="nbvh tests"), header, nodes, tensors,
-                 build_graph(header).SerializeToString())
+    write_bundle(
+        path, BundleManifest(producer="nbvh tests"), header, nodes, tensors, build_graph(header).SerializeToString()
+    )
 
 
 def parse(output: str) -> np.ndarray:
@@ -261,8 +284,13 @@ def test_c_program_through_pkg_config(installed, scene, tmp_path):
     data = bytearray(bundle.read_bytes())
     data[0] = 0
     broken.write_bytes(bytes(data))
-    proc = subprocess.run([exe, broken, rays], capture_output=True, text=True,
-                          env=dict(os.environ, LD_LIBRARY_PATH=str(libdir)), timeout=60)
+    proc = subprocess.run(
+        [exe, broken, rays],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, LD_LIBRARY_PATH=str(libdir)),
+        timeout=60,
+    )
     assert proc.returncode == 1 and "not_a_bundle: bad magic" in proc.stderr
 
 
@@ -272,8 +300,10 @@ def test_cpp_program_through_find_package(installed, scene, tmp_path, cmake):
     (project / "main.cpp").write_text(CPP_PROGRAM)
     (project / "CMakeLists.txt").write_text(CPP_CMAKE)
     build = tmp_path / "consumer-build"
-    run([cmake, "-S", project, "-B", build, "-DCMAKE_BUILD_TYPE=Release", f"-DCMAKE_PREFIX_PATH={installed}"],
-        timeout=300)
+    run(
+        [cmake, "-S", project, "-B", build, "-DCMAKE_BUILD_TYPE=Release", f"-DCMAKE_PREFIX_PATH={installed}"],
+        timeout=300,
+    )
     run([cmake, "--build", build, "-j2"], timeout=600)
     bundle, rays, expected = scene
     for name in ("trace_shared", "trace_static"):
@@ -293,8 +323,10 @@ def test_embree_adapter_through_find_package(installed, scene, tmp_path, cmake):
     (project / "main.cpp").write_text(EMBREE_PROGRAM)
     (project / "CMakeLists.txt").write_text(EMBREE_CMAKE)
     build = tmp_path / "embree-consumer-build"
-    run([cmake, "-S", project, "-B", build, "-DCMAKE_BUILD_TYPE=Release", f"-DCMAKE_PREFIX_PATH={installed}"],
-        timeout=300)
+    run(
+        [cmake, "-S", project, "-B", build, "-DCMAKE_BUILD_TYPE=Release", f"-DCMAKE_PREFIX_PATH={installed}"],
+        timeout=300,
+    )
     run([cmake, "--build", build, "-j2"], timeout=600)
     bundle, rays, expected = scene
     got = parse(run([build / "trace_embree", bundle, rays], timeout=60).stdout)

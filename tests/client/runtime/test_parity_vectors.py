@@ -4,6 +4,7 @@ Trains three tiny bundles on procedural meshes (one with two levels of detail), 
 the reference's closest-hit / any-hit answers and chords with its raw network outputs, format in docs/runtime.md —
 and runs the C++ parity tool on them. The tool reports agreement per bundle; the thresholds are asserted here too.
 """
+
 from __future__ import annotations
 
 import json
@@ -30,14 +31,18 @@ SEGMENTS = 2000
 
 def _meshes(folder: Path) -> dict[str, tuple[Path, dict]]:
     sphere = trimesh.creation.icosphere(3)
-    shapes = trimesh.util.concatenate([trimesh.creation.icosphere(2),
-                                       trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0.0, 0.0))])
+    shapes = trimesh.util.concatenate(
+        [trimesh.creation.icosphere(2), trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0.0, 0.0))]
+    )
     capsule = trimesh.creation.capsule(height=1.5, radius=0.4)
     torus = trimesh.creation.torus(1.0, 0.35)
     out = {}
-    for name, mesh, overrides in (("sphere", sphere, {}), ("shapes", shapes, {"lods": 2}),
-                                  ("capsule", capsule, {"points": 4, "point_normals": True}),
-                                  ("torus_int8", torus, {"int8": True, "point_normals": True})):
+    for name, mesh, overrides in (
+        ("sphere", sphere, {}),
+        ("shapes", shapes, {"lods": 2}),
+        ("capsule", capsule, {"points": 4, "point_normals": True}),
+        ("torus_int8", torus, {"int8": True, "point_normals": True}),
+    ):
         path = folder / f"{name}.ply"
         mesh.export(path)
         out[name] = (path, overrides)
@@ -47,6 +52,7 @@ def _meshes(folder: Path) -> dict[str, tuple[Path, dict]]:
 def _train(asset: Path, out: Path, overrides: dict) -> None:
     from nbvh.worker.engine.config import preset
     from nbvh.worker.engine.pipeline import compress_asset
+
     config = preset("tiny")
     config.train.steps = 100
     config.train.threads = 2
@@ -72,7 +78,7 @@ def _rays(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, lod_count: i
     o[:k] = centre + radius * v / np.linalg.norm(v, axis=1, keepdims=True)
     o[k:] = rng.uniform(lo, hi, (n - k, 3))
     target = rng.uniform(lo + 0.2 * extent, hi - 0.2 * extent, (n, 3))
-    d = (target - o)
+    d = target - o
     d[k:] = rng.normal(size=(n - k, 3))
     d *= rng.uniform(0.25, 4.0, (n, 1)) / np.linalg.norm(d, axis=1, keepdims=True)
     axis = rng.random(n) < 0.05
@@ -84,8 +90,13 @@ def _rays(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, lod_count: i
     d[1] = 0.0
     d[2] = [np.inf, 0, 0]
     tmin[3] = np.nan
-    return (o.astype(np.float32), d.astype(np.float32), tmin.astype(np.float32), tmax.astype(np.float32),
-            lods.astype(np.int32))
+    return (
+        o.astype(np.float32),
+        d.astype(np.float32),
+        tmin.astype(np.float32),
+        tmax.astype(np.float32),
+        lods.astype(np.int32),
+    )
 
 
 def _write(folder: Path, name: str, arrays: dict[str, np.ndarray]) -> dict:
@@ -116,17 +127,32 @@ def write_vectors(folder: Path, bundle_path: Path, name: str, seed: int) -> dict
     exit_ = rng.uniform(nlo - pad, nhi + pad, (SEGMENTS, 3)).astype(np.float32)
     seg = runtime.segment_query(entry, exit_)
     arrays = {
-        "origins": o, "directions": d, "tmin": tmin, "tmax": tmax, "lods": lods,
-        "hit": result.hit.astype(np.uint8), "t": result.t.astype(np.float32),
-        "normal": result.normal.astype(np.float32), "albedo": result.albedo.astype(np.float32),
+        "origins": o,
+        "directions": d,
+        "tmin": tmin,
+        "tmax": tmax,
+        "lods": lods,
+        "hit": result.hit.astype(np.uint8),
+        "t": result.t.astype(np.float32),
+        "normal": result.normal.astype(np.float32),
+        "albedo": result.albedo.astype(np.float32),
         "occluded": occluded.astype(np.uint8),
-        "seg_entry": entry, "seg_exit": exit_,
-        "seg_visibility": seg["visibility"].astype(np.float32), "seg_depth": seg["depth"].astype(np.float32),
-        "seg_normal": seg["normal"].astype(np.float32), "seg_albedo": seg["albedo"].astype(np.float32),
+        "seg_entry": entry,
+        "seg_exit": exit_,
+        "seg_visibility": seg["visibility"].astype(np.float32),
+        "seg_depth": seg["depth"].astype(np.float32),
+        "seg_normal": seg["normal"].astype(np.float32),
+        "seg_albedo": seg["albedo"].astype(np.float32),
     }
-    return {"name": name, "bundle": bundle_path.name, "rays": RAYS, "segments": SEGMENTS,
-            "lod_count": int(runtime.lod_count), "arrays": _write(folder, name, arrays),
-            "reference_hits": int(result.hit.sum())}
+    return {
+        "name": name,
+        "bundle": bundle_path.name,
+        "rays": RAYS,
+        "segments": SEGMENTS,
+        "lod_count": int(runtime.lod_count),
+        "arrays": _write(folder, name, arrays),
+        "reference_hits": int(result.hit.sum()),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -149,8 +175,19 @@ def test_native_runtime_matches_the_python_reference(vectors, parity_exe):
     assert [c["name"] for c in report["cases"]] == [c["name"] for c in index["cases"]]
     assert any(c["lod_count"] == 2 for c in index["cases"])
     for case in report["cases"]:
-        summary = {k: case[k] for k in ("name", "hit_agreement", "t_agreement", "t_max_abs_error", "normal_max_error",
-                                        "albedo_max_error", "segment_visibility_max_error", "failures")}
+        summary = {
+            k: case[k]
+            for k in (
+                "name",
+                "hit_agreement",
+                "t_agreement",
+                "t_max_abs_error",
+                "normal_max_error",
+                "albedo_max_error",
+                "segment_visibility_max_error",
+                "failures",
+            )
+        }
         print(json.dumps(summary))
         assert case["hit_agreement"] >= 0.999, summary
         assert case["occluded_agreement"] >= 0.999, summary
@@ -174,22 +211,51 @@ def test_parity_tool_rejects_a_bad_index(tmp_path, parity_exe):
 
 # --- reader parity: the status code of every damaged file --------------------------------------------------------
 
+
 def _small_bundle(path: Path, precision: str = "fp16") -> None:
     dtype = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}[precision]
-    header = ModelHeader(levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
-                         points_per_segment=3, mlp_width=8, mlp_hidden_layers=2, output_count=8, lod_count=2,
-                         node_count=5, norm_min=np.full(3, -0.1, np.float32), norm_max=np.full(3, 1.1, np.float32),
-                         depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2, grid_dtype=dtype, mlp_dtype=dtype)
+    header = ModelHeader(
+        levels=2,
+        features_per_level=2,
+        log2_table_size=6,
+        base_resolution=4,
+        per_level_scale=2.0,
+        points_per_segment=3,
+        mlp_width=8,
+        mlp_hidden_layers=2,
+        output_count=8,
+        lod_count=2,
+        node_count=5,
+        norm_min=np.full(3, -0.1, np.float32),
+        norm_max=np.full(3, 1.1, np.float32),
+        depth_epsilon=0.01,
+        normal_scale=10.0,
+        self_hit_guard=0.2,
+        grid_dtype=dtype,
+        mlp_dtype=dtype,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_specs())
     nodes = np.zeros(5, fmt.NODE_DTYPE)
-    for i, (lo, hi) in enumerate([((0, 0, 0), (1, 1, 1)), ((0, 0, 0), (0.5, 1, 1)), ((0.5, 0, 0), (1, 1, 1)),
-                                  ((0.5, 0, 0), (1, 0.5, 1)), ((0.5, 0.5, 0), (1, 1, 1))]):
+    for i, (lo, hi) in enumerate(
+        [
+            ((0, 0, 0), (1, 1, 1)),
+            ((0, 0, 0), (0.5, 1, 1)),
+            ((0.5, 0, 0), (1, 1, 1)),
+            ((0.5, 0, 0), (1, 0.5, 1)),
+            ((0.5, 0.5, 0), (1, 1, 1)),
+        ]
+    ):
         nodes[i]["bmin"], nodes[i]["bmax"] = lo, hi
     nodes["child"], nodes["lod"] = [1, 0, 3, 0, 0], [0, 0, 0, 1, 1]
     rng = np.random.default_rng(0)
-    tensors = [rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8) if t.dtype == fmt.DTYPE_INT8
-               else rng.uniform(0.01, 1, (t.rows, t.cols)).astype(np.float32) if t.dtype == fmt.DTYPE_FP32
-               else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
+    tensors = [
+        rng.integers(-127, 128, (t.rows, t.cols)).astype(np.int8)
+        if t.dtype == fmt.DTYPE_INT8
+        else rng.uniform(0.01, 1, (t.rows, t.cols)).astype(np.float32)
+        if t.dtype == fmt.DTYPE_FP32
+        else rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16)
+        for t in header.tensors
+    ]
     write_bundle(path, BundleManifest(producer="reader parity"), header, nodes, tensors, b"opaque onnx bytes")
 
 
@@ -201,7 +267,7 @@ def _fix_crcs(data: bytearray) -> None:
             break
         off, size = struct.unpack_from("<QQ", data, e + 8)
         if off + size <= len(data):
-            struct.pack_into("<I", data, e + 24, zlib.crc32(bytes(data[off:off + size])))
+            struct.pack_into("<I", data, e + 24, zlib.crc32(bytes(data[off : off + size])))
     data[36:40] = b"\0\0\0\0"
     data[36:40] = zlib.crc32(bytes(data[:64])).to_bytes(4, "little")
 
@@ -237,7 +303,7 @@ def damaged_variants(base: bytes, rng: np.random.Generator):
         else:
             off, size = sections[where.encode() if isinstance(where, str) else where]
             at = off + 4 * int(rng.integers(0, size // 4))
-        value = values[int(rng.integers(len(values)))] if rng.random() < 0.8 else int(rng.integers(0, 2 ** 32))
+        value = values[int(rng.integers(len(values)))] if rng.random() < 0.8 else int(rng.integers(0, 2**32))
         struct.pack_into("<I", data, at, value)
         _fix_crcs(data)
         yield bytes(data)

@@ -18,6 +18,7 @@ errors off the surface, so bounces start under the surface the next ray sees; in
 in, the runtime's reversed chord and self-hit guard reject that surface, but a box entered just after the origin is
 a forward chord with no guard and re-hits it at once. The last test renders with nbvh-trace and measures it.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,7 @@ import numpy as np
 import pytest
 
 from nbvh.client.bundle import read_bundle
-from nbvh.client.query import NeuralBVH
-from nbvh.client.query import native
+from nbvh.client.query import NeuralBVH, native
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -60,8 +60,7 @@ def cosine_directions(rng: np.random.Generator, normals: np.ndarray) -> np.ndarr
     t = np.cross(normals, helper)
     t /= np.linalg.norm(t, axis=1, keepdims=True)
     b = np.cross(normals, t)
-    return (t * (np.cos(phi) * sr)[:, None] + b * (np.sin(phi) * sr)[:, None]
-            + normals * np.sqrt(1 - r2)[:, None])
+    return t * (np.cos(phi) * sr)[:, None] + b * (np.sin(phi) * sr)[:, None] + normals * np.sqrt(1 - r2)[:, None]
 
 
 def facing(normals: np.ndarray, directions: np.ndarray) -> np.ndarray:
@@ -105,7 +104,10 @@ class Case:
         pick = rng.choice(leaves, len(i))
         origins = tree.bmin[pick] + rng.random((len(i), 3)) * (tree.bmax[pick] - tree.bmin[pick])
         dirs = rng.normal(size=(len(i), 3))
-        self.inside = (origins.astype(np.float32), (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32))
+        self.inside = (
+            origins.astype(np.float32),
+            (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32),
+        )
 
         # bounce: the neural hit points of camera rays that hit in both.
         j = np.repeat(np.nonzero(ref.hit & neu.hit)[0], bounces_per_hit)
@@ -118,8 +120,7 @@ class Case:
         neural_points = o[j] + neu.t[j, None] * d[j].astype(np.float64)
         true_points = o[j] + ref.t[j, None] * d[j].astype(np.float64)
         self.bounce = ((neural_points + eps * nn).astype(np.float32), dirs.astype(np.float32))
-        self.bounce_truth = self.oracle.closest_hit((true_points + eps * ng).astype(np.float32),
-                                                    self.bounce[1]).hit
+        self.bounce_truth = self.oracle.closest_hit((true_points + eps * ng).astype(np.float32), self.bounce[1]).hit
 
     def truth(self, family: str) -> np.ndarray:
         if family == "bounce":
@@ -131,8 +132,12 @@ class Case:
         o, d = getattr(self, family)
         hit = self.runtime.closest_hit(o, d, tmin=np.float32(tmin)).hit
         truth = self.truth(family)
-        return {"rays": len(hit), "disagree": float(np.mean(hit != truth)),
-                "neural_only": float(np.mean(hit & ~truth)), "embree_only": float(np.mean(~hit & truth))}
+        return {
+            "rays": len(hit),
+            "disagree": float(np.mean(hit != truth)),
+            "neural_only": float(np.mean(hit & ~truth)),
+            "embree_only": float(np.mean(~hit & truth)),
+        }
 
 
 def _train_shapes(folder: Path) -> tuple[Path, Path]:
@@ -142,9 +147,13 @@ def _train_shapes(folder: Path) -> tuple[Path, Path]:
     from nbvh.worker.engine.config import preset
     from nbvh.worker.engine.pipeline import compress_asset
 
-    mesh = trimesh.util.concatenate([trimesh.creation.torus(1.0, 0.35),
-                                     trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.9, 0.0, 0.0)),
-                                     trimesh.creation.icosphere(2, 0.45)])
+    mesh = trimesh.util.concatenate(
+        [
+            trimesh.creation.torus(1.0, 0.35),
+            trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.9, 0.0, 0.0)),
+            trimesh.creation.icosphere(2, 0.45),
+        ]
+    )
     asset = folder / "shapes.ply"
     mesh.export(asset)
     mesh.export(folder / "shapes.obj")
@@ -168,8 +177,10 @@ def case(request, tmp_path_factory) -> Case:
         asset = assets / "medium" / "armadillo_100k.obj"
         bundle = REPO / "bench" / "results" / "armadillo_100k.nbvh"
         if not asset.is_file() or not bundle.is_file():
-            pytest.skip(f"needs {asset} ($NBVH_TEST_ASSETS) and {bundle} (nbvh-worker compress {asset.name} -o "
-                        f"{bundle} --preset fast)")
+            pytest.skip(
+                f"needs {asset} ($NBVH_TEST_ASSETS) and {bundle} (nbvh-worker compress {asset.name} -o "
+                f"{bundle} --preset fast)"
+            )
     return Case(request.param, bundle, asset)
 
 
@@ -275,19 +286,27 @@ def speckle(img: np.ndarray, mask: np.ndarray, fraction: float = 0.8) -> float:
     lum = _luminance(img)
     h, w = lum.shape
     pad = np.pad(lum, 2, mode="edge")
-    median = np.median(np.stack([pad[y:y + h, x:x + w] for y in range(5) for x in range(5)], axis=-1), axis=-1)
+    median = np.median(np.stack([pad[y : y + h, x : x + w] for y in range(5) for x in range(5)], axis=-1), axis=-1)
     return float(np.mean((lum < fraction * median)[mask]))
 
 
 def render(exe: Path, folder: Path, name: str, obj: dict, camera, size: int, spp: int, extra=()) -> np.ndarray:
-    scene = {"image": {"width": size, "height": size, "spp": spp, "bounces": 3, "seed": 7},
-             "camera": {"position": list(map(float, camera.eye)), "look_at": list(map(float, camera.target)),
-                        "up": list(map(float, camera.up)), "fov_deg": float(camera.fov_deg)},
-             "environment": list(ENVIRONMENT), "objects": [obj]}
+    scene = {
+        "image": {"width": size, "height": size, "spp": spp, "bounces": 3, "seed": 7},
+        "camera": {
+            "position": list(map(float, camera.eye)),
+            "look_at": list(map(float, camera.target)),
+            "up": list(map(float, camera.up)),
+            "fov_deg": float(camera.fov_deg),
+        },
+        "environment": list(ENVIRONMENT),
+        "objects": [obj],
+    }
     path = folder / f"{name}.json"
     path.write_text(json.dumps(scene))
-    proc = subprocess.run([str(exe), str(path), str(folder / name), *extra], capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [str(exe), str(path), str(folder / name), *extra], capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return _read_rgb(folder / f"{name}.exr")
 
@@ -296,8 +315,9 @@ def test_nbvh_trace_bounces_leave_no_speckle(case, trace_exe, tmp_path):
     """The bundle rendered by nbvh-trace next to a render of its source triangles (same albedo, camera, seed):
     with tnear = 0 on bounces (--neural-tnear 0, the tracer before the fix) the neural surface has dark pixels well
     above the triangle render's Monte Carlo floor and is darker on average; the default rule removes most of both."""
-    from nbvh.worker.fidelity.render import orbit_cameras
     import trimesh
+
+    from nbvh.worker.fidelity.render import orbit_cameras
 
     camera = orbit_cameras(case.scene.bounds(), "Y", 1, 1, 1)[0]
     mesh = case.asset.with_suffix(".obj")
@@ -335,5 +355,7 @@ if __name__ == "__main__":
     print("--- | --- | --- | --- | --- | ---")
     for fam, k in (("surface", 0), ("surface", TNEAR_ERRORS), ("inside", 0), ("bounce", 0), ("bounce", TNEAR_ERRORS)):
         r = measured.disagreement(fam, k * measured.error)
-        print(f"{fam} | {k:g} x error | {r['rays']} | {r['disagree']:.2%} | {r['neural_only']:.2%} | "
-              f"{r['embree_only']:.2%}")
+        print(
+            f"{fam} | {k:g} x error | {r['rays']} | {r['disagree']:.2%} | {r['neural_only']:.2%} | "
+            f"{r['embree_only']:.2%}"
+        )

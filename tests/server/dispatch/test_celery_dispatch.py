@@ -1,6 +1,7 @@
 """The distributed dispatcher's run protocol with two replicas on one real Redis and one job store: every replica
 runs the same watchdog, so two of them can judge the same run lost at the same moment. One new run must come
 of it, and the broker's record of the job's run must agree with the job store's."""
+
 from __future__ import annotations
 
 import asyncio
@@ -16,15 +17,21 @@ from nbvh.proto.worker import RunCrashed, RunEvent, RunStarted, claim_key, run_k
 from nbvh.server import transitions
 from nbvh.server.config import ServerConfig
 from nbvh.server.dispatch import DispatchContext
-from nbvh.server.dispatch.celery import (_HOLD_LEASE, _MOVE_RUN, WATCHDOG_LEASE_KEY, CeleryDispatcher,
-                                         check_presign_expiry, refresh_after_s, sent_key)
+from nbvh.server.dispatch.celery import (
+    _HOLD_LEASE,
+    _MOVE_RUN,
+    WATCHDOG_LEASE_KEY,
+    CeleryDispatcher,
+    check_presign_expiry,
+    refresh_after_s,
+    sent_key,
+)
 from nbvh.server.dispatch.runs import next_run_id, run_generation
 from nbvh.server.events import EventHub
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.blobs import LocalBlobStore
 from nbvh.server.store.jobs import JobStore, new_job_id, now_timestamp
 from nbvh.worker.intake import PackageLimits
-
 from tests.support.backends import RedisServer
 
 
@@ -40,17 +47,28 @@ def broker(tmp_path_factory, redis_binary):
 def replicas(root: Path, broker_url: str, count: int = 2) -> list[CeleryDispatcher]:
     """Dispatchers with stores of their own over the same database and blob folder, as server replicas have."""
     config = ServerConfig(data_dir=root, broker_url=broker_url, max_attempts=2)
-    return [CeleryDispatcher(DispatchContext(JobStore(f"sqlite:///{root / 'jobs.sqlite'}"),
-                                             LocalBlobStore(root / "blobs"), EventHub(), ServiceMetrics(), config,
-                                             PackageLimits())) for _ in range(count)]
+    return [
+        CeleryDispatcher(
+            DispatchContext(
+                JobStore(f"sqlite:///{root / 'jobs.sqlite'}"),
+                LocalBlobStore(root / "blobs"),
+                EventHub(),
+                ServiceMetrics(),
+                config,
+                PackageLimits(),
+            )
+        )
+        for _ in range(count)
+    ]
 
 
 def queued_job(replica: CeleryDispatcher, age_s: float = 0.0) -> str:
     with replica.blobs.writer() as w:
         w.write(b"glTF asset bytes")
         digest = w.commit().digest
-    job = pb.Job(id=new_job_id(), tenant="t", asset_sha256=digest, asset_filename="a.glb",
-                 spec=pb.JobSpec(preset="tiny"))
+    job = pb.Job(
+        id=new_job_id(), tenant="t", asset_sha256=digest, asset_filename="a.glb", spec=pb.JobSpec(preset="tiny")
+    )
     job.create_time.FromNanoseconds(now_timestamp().ToNanoseconds() - int(age_s * 1e9))
     replica.store.create(job, "", "key", first_event=transitions.queued(job))
     return job.id
@@ -90,8 +108,9 @@ def test_two_replicas_give_a_lost_run_one_successor(broker, tmp_path):
         assert b.store.get(job_id).state == pb.RUNNING
 
         # The worker vanished; both watchdogs judge the run lost in the same instant.
-        await asyncio.gather(*(asyncio.to_thread(rep._lost, job_id, first, "WORKER_LOST", "no heartbeat")
-                               for rep in (a, b)))
+        await asyncio.gather(
+            *(asyncio.to_thread(rep._lost, job_id, first, "WORKER_LOST", "no heartbeat") for rep in (a, b))
+        )
         for _ in range(100):
             if len(sent_runs(r)) > 1:
                 break
@@ -228,8 +247,10 @@ def test_a_message_that_waited_too_long_is_replaced_by_a_fresh_one(broker, tmp_p
 
 
 def test_presigned_urls_must_outlive_the_longest_job(tmp_path):
-    for expiry, timeout, what in ((3600, 6 * 3600.0, "must exceed job_timeout_s"),
-                                  (8 * 24 * 3600, 3600.0, "at most 604800 s")):
+    for expiry, timeout, what in (
+        (3600, 6 * 3600.0, "must exceed job_timeout_s"),
+        (8 * 24 * 3600, 3600.0, "at most 604800 s"),
+    ):
         with pytest.raises(ValueError, match=what):
             check_presign_expiry(ServerConfig(data_dir=tmp_path, presign_expiry_s=expiry, job_timeout_s=timeout))
     check_presign_expiry(ServerConfig(data_dir=tmp_path))  # the defaults pass

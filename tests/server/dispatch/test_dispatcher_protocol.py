@@ -1,5 +1,6 @@
 """Both dispatchers are ``Dispatcher``s: built from one ``DispatchContext``, with the protocol's methods under
 the same signatures, so ``ServiceCore`` never needs to know which one it has."""
+
 from __future__ import annotations
 
 import inspect
@@ -27,8 +28,14 @@ def celery_dispatcher():
 
 
 def context(tmp_path, **config) -> DispatchContext:
-    return DispatchContext(JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite'}"), LocalBlobStore(tmp_path / "blobs"),
-                           EventHub(), ServiceMetrics(), ServerConfig(data_dir=tmp_path, **config), PackageLimits())
+    return DispatchContext(
+        JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite'}"),
+        LocalBlobStore(tmp_path / "blobs"),
+        EventHub(),
+        ServiceMetrics(),
+        ServerConfig(data_dir=tmp_path, **config),
+        PackageLimits(),
+    )
 
 
 def test_the_protocol_names_what_the_core_uses():

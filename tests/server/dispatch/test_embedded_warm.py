@@ -1,5 +1,6 @@
 """The embedded server forks its jobs from the warm fork server (``warm_runner``, the default), as
 ``nbvh-worker serve`` does; ``--no-warm-runner`` starts a fresh interpreter per job."""
+
 from __future__ import annotations
 
 import os
@@ -13,7 +14,6 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.app import BackgroundServer
 from nbvh.server.cli import build_parser, config_from_args
 from nbvh.server.config import ServerConfig
-
 from tests.support.assets import write_test_glb
 from tests.support.service import TINY_SPEC, fast_config
 

@@ -1,5 +1,6 @@
 """What a run's events do to its job: ``transitions.apply_run_event``, which both dispatchers apply, and the
 ``RunRecorder`` around it (run ids, events applied out of order, the retry's new run)."""
+
 from __future__ import annotations
 
 import pytest
@@ -64,14 +65,20 @@ def test_stages_and_progress():
 def test_done_records_the_bundle_and_the_report_files():
     job = running_job()
     bundle = pb.BundleInfo(size=10, sha256="b" * 64, cut_nodes=3, hit_agreement=0.9)
-    done = wire.RunSucceeded(bundle=bundle, files=[
-        wire.ResultFile(name=wire.BUNDLE_NAME, sha256="b" * 64, size=10),
-        wire.ResultFile(name=wire.REPORT_NAME, sha256="m" * 64, size=5),
-        wire.ResultFile(name=wire.PREVIEW_NAME, sha256="p" * 64, size=7)])
+    done = wire.RunSucceeded(
+        bundle=bundle,
+        files=[
+            wire.ResultFile(name=wire.BUNDLE_NAME, sha256="b" * 64, size=10),
+            wire.ResultFile(name=wire.REPORT_NAME, sha256="m" * 64, size=5),
+            wire.ResultFile(name=wire.PREVIEW_NAME, sha256="p" * 64, size=7),
+        ],
+    )
     change = transitions.apply_run_event(job, event(done=done), RULES)
     assert change.type == pb.EVENT_DONE and job.state == pb.SUCCEEDED and job.bundle == bundle
     assert [(f.name, f.media_type, f.size) for f in job.report_files] == [
-        ("metrics.json", "application/json", 5), ("preview.png", "image/png", 7)]
+        ("metrics.json", "application/json", 5),
+        ("preview.png", "image/png", 7),
+    ]
 
 
 def test_failed_keeps_the_code_or_says_job_failed():
@@ -83,11 +90,14 @@ def test_failed_keeps_the_code_or_says_job_failed():
     assert other.error.code == "JOB_FAILED"
 
 
-@pytest.mark.parametrize("reason, state, code", [
-    (wire.STOP_CANCEL, pb.CANCELLED, "CANCELLED"),
-    (wire.STOP_TIMEOUT, pb.FAILED, "TIMEOUT"),
-    (wire.STOP_SHUTDOWN, pb.QUEUED, ""),
-])
+@pytest.mark.parametrize(
+    "reason, state, code",
+    [
+        (wire.STOP_CANCEL, pb.CANCELLED, "CANCELLED"),
+        (wire.STOP_TIMEOUT, pb.FAILED, "TIMEOUT"),
+        (wire.STOP_SHUTDOWN, pb.QUEUED, ""),
+    ],
+)
 def test_a_stopped_run(reason, state, code):
     job = running_job()
     change = transitions.apply_run_event(job, event(stopped=wire.RunStopped(reason=reason, message="no need")), RULES)
@@ -126,8 +136,14 @@ def test_an_event_kind_this_server_does_not_know_changes_nothing():
 @pytest.fixture
 def recorder(tmp_path):
     store = JobStore(f"sqlite:///{tmp_path / 'jobs.sqlite'}")
-    context = DispatchContext(store, LocalBlobStore(tmp_path / "blobs"), EventHub(), ServiceMetrics(),
-                              ServerConfig(data_dir=tmp_path, max_attempts=2), PackageLimits())
+    context = DispatchContext(
+        store,
+        LocalBlobStore(tmp_path / "blobs"),
+        EventHub(),
+        ServiceMetrics(),
+        ServerConfig(data_dir=tmp_path, max_attempts=2),
+        PackageLimits(),
+    )
     yield RunRecorder(context)
     store.close()
 

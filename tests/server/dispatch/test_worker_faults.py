@@ -1,4 +1,5 @@
 """Worker crashes, timeouts and retention, on an in-process server whose dispatcher the test can reach."""
+
 from __future__ import annotations
 
 import os
@@ -10,7 +11,6 @@ import pytest
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.app import BackgroundServer
-
 from tests.support.assets import write_test_glb
 from tests.support.service import TINY_SPEC, fast_config
 from tests.support.waiting import wait_until
@@ -32,10 +32,12 @@ def test_a_crashing_worker_is_retried_then_failed_and_its_neighbour_finishes(tmp
         good = client.submit(good_asset, preset="tiny", steps=150)
         for attempt in (1, 2):
             run = wait_for(lambda: dispatcher._running.get(doomed.id), what=f"attempt {attempt} to start")
-            wait_for(lambda: client.get(doomed.id).progress.step > 0 and client.get(doomed.id).attempts == attempt,
-                     what="training to report progress")
+            wait_for(
+                lambda: client.get(doomed.id).progress.step > 0 and client.get(doomed.id).attempts == attempt,  # noqa: B023  (waited for here)
+                what="training to report progress",
+            )
             os.kill(run.process.pid, signal.SIGKILL)  # the OOM killer, say
-            wait_for(lambda: dispatcher._running.get(doomed.id) is not run, what="the crash to be noticed")
+            wait_for(lambda: dispatcher._running.get(doomed.id) is not run, what="the crash to be noticed")  # noqa: B023
         failed = wait_for(lambda: (j := client.get(doomed.id)).done and j, what="the job to fail")
         assert failed.state == pb.FAILED and failed.error.code == "WORKER_CRASHED" and failed.attempts == 2
         assert "SIGKILL" in failed.error.message
@@ -47,8 +49,10 @@ def test_a_crashing_worker_is_retried_then_failed_and_its_neighbour_finishes(tmp
 
 def test_timeout_fails_the_job(tmp_path):
     asset = write_test_glb(tmp_path / "slow.glb", seed=43)
-    with BackgroundServer(fast_config(tmp_path / "data", job_timeout_s=3.0)) as server, \
-            Client(server.grpc_target) as client:
+    with (
+        BackgroundServer(fast_config(tmp_path / "data", job_timeout_s=3.0)) as server,
+        Client(server.grpc_target) as client,
+    ):
         job = client.wait(client.submit(asset, preset="tiny", steps=100_000).id)
         assert job.state == pb.FAILED and job.error.code == "TIMEOUT" and "3 s" in job.error.message
 

@@ -1,9 +1,10 @@
 """The job store's databases: every store test runs on SQLite and on PostgreSQL (which skips, saying why, without
 PostgreSQL's server binaries)."""
+
 from __future__ import annotations
 
 import secrets
-from typing import Iterator
+from collections.abc import Iterator
 
 import pytest
 

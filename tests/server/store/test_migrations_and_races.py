@@ -1,6 +1,7 @@
 """The job store on SQLite and on PostgreSQL (``database_url``): updates racing from several processes, and the
 Alembic migrations (schema equals the model, several replicas migrating at once, a pre-migration database
 adopted)."""
+
 from __future__ import annotations
 
 import multiprocessing
@@ -30,7 +31,7 @@ def _make_job(tenant: str = "t", labels: dict[str, str] | None = None) -> pb.Job
 
 
 # -- several processes updating one job --------------------------------------------------------------------------
-def _append_events(url: str, job_id: str, writer: str, count: int, start: "multiprocessing.synchronize.Barrier") -> None:
+def _append_events(url: str, job_id: str, writer: str, count: int, start: multiprocessing.synchronize.Barrier) -> None:
     store = JobStore(url)
 
     def bump(job: pb.Job) -> pb.JobEvent:
@@ -49,8 +50,10 @@ def test_updates_from_two_processes_are_serialised(database_url):
     job = _make_job()
     store.create(job, "", "key", first_event=transitions.queued(job))
     start = MP.Barrier(2)
-    writers = [MP.Process(target=_append_events, args=(database_url, job.id, name, UPDATES_PER_WRITER, start))
-               for name in ("A", "B")]
+    writers = [
+        MP.Process(target=_append_events, args=(database_url, job.id, name, UPDATES_PER_WRITER, start))
+        for name in ("A", "B")
+    ]
     for w in writers:
         w.start()
     for w in writers:
@@ -109,7 +112,7 @@ def test_downgrade_to_base_and_back(database_url):
     assert _schema_diffs(database_url, metadata) == []
 
 
-def _open_store(url: str, start: "multiprocessing.synchronize.Barrier") -> None:
+def _open_store(url: str, start: multiprocessing.synchronize.Barrier) -> None:
     start.wait(timeout=60)
     JobStore(url).close()
 
@@ -126,8 +129,9 @@ def test_replicas_starting_together_migrate_once(database_url):
     engine = sa.create_engine(database_url)
     try:
         with engine.connect() as conn:
-            assert conn.execute(sa.text("SELECT version_num FROM alembic_version")).scalars().all() == \
-                [migrate.head_revision()]
+            assert conn.execute(sa.text("SELECT version_num FROM alembic_version")).scalars().all() == [
+                migrate.head_revision()
+            ]
     finally:
         engine.dispose()
     assert _schema_diffs(database_url, metadata) == []
@@ -141,8 +145,13 @@ def test_database_made_before_migrations_is_adopted(database_url):
     try:
         with engine.begin() as conn:
             conn.execute(sa.text("DROP TABLE alembic_version"))
-            conn.execute(sa.text("INSERT INTO api_tokens (id, tenant, token_hash, description, created) "
-                                 "VALUES ('old', 'studio', :h, '', 1.0)"), {"h": "f" * 64})
+            conn.execute(
+                sa.text(
+                    "INSERT INTO api_tokens (id, tenant, token_hash, description, created) "
+                    "VALUES ('old', 'studio', :h, '', 1.0)"
+                ),
+                {"h": "f" * 64},
+            )
     finally:
         engine.dispose()
     store = JobStore(database_url)
@@ -172,9 +181,13 @@ def test_upgrade_to_request_ids_keeps_existing_jobs(database_url):
     engine = sa.create_engine(database_url)
     try:
         with engine.begin() as conn:
-            conn.execute(sa.text("INSERT INTO jobs (id, tenant, state, create_time, cache_key, asset_sha, root_file, "
-                                 "last_seq, data) VALUES (:id, 'studio', :state, 1.0, 'k', :sha, '', 0, :data)"),
-                         {"id": old.id, "state": pb.SUCCEEDED, "sha": "a" * 64, "data": old.SerializeToString()})
+            conn.execute(
+                sa.text(
+                    "INSERT INTO jobs (id, tenant, state, create_time, cache_key, asset_sha, root_file, "
+                    "last_seq, data) VALUES (:id, 'studio', :state, 1.0, 'k', :sha, '', 0, :data)"
+                ),
+                {"id": old.id, "state": pb.SUCCEEDED, "sha": "a" * 64, "data": old.SerializeToString()},
+            )
     finally:
         engine.dispose()
     store = JobStore(database_url)

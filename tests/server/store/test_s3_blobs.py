@@ -1,5 +1,6 @@
 """The S3 blob store against a real MinIO server: multipart uploads, ranges, staging adoption with digest checks,
 presigned URLs."""
+
 from __future__ import annotations
 
 import hashlib
@@ -11,7 +12,6 @@ import pytest
 from nbvh.client.digest import file_sha256
 from nbvh.server.store.blobs import BlobNotFound, ChecksumMismatch
 from nbvh.server.store.s3_blobs import MULTIPART_THRESHOLD, S3BlobStore, parse_s3_url
-
 from tests.support.backends import MinioServer
 
 pytestmark = pytest.mark.slow

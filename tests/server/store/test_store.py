@@ -1,5 +1,6 @@
 """Job store, blob store, state transitions and filters: fast, on real SQLite files and PostgreSQL databases
 (``database_url``: every ``store`` test runs on both) and a real folder."""
+
 from __future__ import annotations
 
 import time
@@ -7,12 +8,12 @@ import time
 import pytest
 import sqlalchemy as sa
 
+from nbvh.proto.job_spec import SpecError, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
 from nbvh.server.core import ServiceError, parse_filter
 from nbvh.server.store.blobs import BlobNotFound, LocalBlobStore
 from nbvh.server.store.jobs import DuplicateRequest, NotFound, new_job_id, now_timestamp
-from nbvh.proto.job_spec import SpecError, spec_key
 from nbvh.worker.jobs.spec import spec_to_config
 
 
@@ -27,8 +28,9 @@ def test_job_and_its_events_are_written_together(store):
     store.create(job, "", "key", first_event=transitions.queued(job))
     job, event = store.update(job.id, transitions.started)
     assert (job.state, job.attempts, event.sequence, event.state) == (pb.RUNNING, 1, 2, pb.RUNNING)
-    store.update(job.id, lambda j: transitions.progress(j, pb.TrainingProgress(step=5, total_steps=10,
-                                                                                losses={"depth": 0.5})))
+    store.update(
+        job.id, lambda j: transitions.progress(j, pb.TrainingProgress(step=5, total_steps=10, losses={"depth": 0.5}))
+    )
     with pytest.raises(RuntimeError):  # a failing mutation writes neither the job nor an event
         store.update(job.id, lambda j: (setattr(j, "message", "lost"), (_ for _ in ()).throw(RuntimeError()))[1])
     assert store.get(job.id).message != "lost"
@@ -124,15 +126,26 @@ def test_blob_store_is_atomic_and_content_addressed(tmp_path):
 def test_spec_to_config_and_cache_key():
     spec = pb.JobSpec(preset="tiny", steps=7, lods=2, table_log2=10, nodes=31, device=pb.DEVICE_CPU, max_bytes=1 << 20)
     config = spec_to_config(spec, threads=3)
-    assert (config.preset, config.train.steps, config.cut.lods, config.model.grid.log2_table_size,
-            config.cut.target_nodes, config.train.device, config.train.threads, config.targets.max_bytes) == \
-        ("tiny", 7, 2, 10, 31, "cpu", 3, 1 << 20)
+    assert (
+        config.preset,
+        config.train.steps,
+        config.cut.lods,
+        config.model.grid.log2_table_size,
+        config.cut.target_nodes,
+        config.train.device,
+        config.train.threads,
+        config.targets.max_bytes,
+    ) == ("tiny", 7, 2, 10, 31, "cpu", 3, 1 << 20)
     assert spec_to_config(pb.JobSpec()).preset == "fast"
     named = pb.JobSpec(preset="fast", display_name="x", labels={"a": "b"})
     assert spec_key(named) == spec_key(pb.JobSpec()) != spec_key(pb.JobSpec(steps=3))
-    for bad, field in ((pb.JobSpec(lods=9), "lods"), (pb.JobSpec(preset="x"), "preset"),
-                       (pb.JobSpec(max_bytes=10), "max_bytes"), (pb.JobSpec(labels={"a b": "c"}), "labels"),
-                       (pb.JobSpec(target_flip=2.0), "target_flip")):
+    for bad, field in (
+        (pb.JobSpec(lods=9), "lods"),
+        (pb.JobSpec(preset="x"), "preset"),
+        (pb.JobSpec(max_bytes=10), "max_bytes"),
+        (pb.JobSpec(labels={"a b": "c"}), "labels"),
+        (pb.JobSpec(target_flip=2.0), "target_flip"),
+    ):
         with pytest.raises(SpecError) as err:
             spec_to_config(bad)
         assert err.value.field == field
@@ -147,8 +160,10 @@ def test_late_worker_events_never_move_a_job_backwards():
     assert transitions.progress(job, pb.TrainingProgress(step=30, total_steps=40)) is not None
     assert transitions.progress(job, pb.TrainingProgress(step=20, total_steps=40)) is None and job.progress.step == 30
     assert transitions.stage(job, pb.STAGE_EXPORTING) is not None
-    assert transitions.progress(job, pb.TrainingProgress(step=40, total_steps=40)) is None \
+    assert (
+        transitions.progress(job, pb.TrainingProgress(step=40, total_steps=40)) is None
         and job.stage == pb.STAGE_EXPORTING
+    )
     assert transitions.stage(job, pb.STAGE_IMPORTING) is None and job.stage == pb.STAGE_EXPORTING
     transitions.retry(job, "worker lost")
     transitions.started(job)

@@ -3,13 +3,14 @@
 Named distinctively (not ``helpers.py``) because test folders here have no ``__init__.py`` and pytest puts each
 test folder on sys.path, so module names must be unique across the test tree.
 """
+
 from __future__ import annotations
 
 import io
 import json
 import struct
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 from PIL import Image
@@ -49,9 +50,20 @@ def linear(rgb8: Sequence[int]) -> np.ndarray:
     return np.array([srgb_to_linear(c / 255.0) for c in rgb8], np.float32)
 
 
-def write_gltf(path: Path, positions, indices, *, uvs=None, normals=None, colors=None, image: Optional[bytes] = None,
-               image_uri: Optional[str] = None, base_color_factor=None, buffer_uri: Optional[str] = None,
-               node_matrices: Optional[list] = None) -> Path:
+def write_gltf(
+    path: Path,
+    positions,
+    indices,
+    *,
+    uvs=None,
+    normals=None,
+    colors=None,
+    image: bytes | None = None,
+    image_uri: str | None = None,
+    base_color_factor=None,
+    buffer_uri: str | None = None,
+    node_matrices: list | None = None,
+) -> Path:
     """A minimal glTF 2.0 written byte by byte (not by trimesh), so the import's handling of glTF conventions
     (UV origin top-left, column-major node matrices) is tested against the spec rather than against trimesh.
 
@@ -63,7 +75,7 @@ def write_gltf(path: Path, positions, indices, *, uvs=None, normals=None, colors
     blobs: list[bytes] = []
     views, accessors = [], []
 
-    def add(data: bytes, target: Optional[int] = None) -> int:
+    def add(data: bytes, target: int | None = None) -> int:
         offset = sum(len(b) for b in blobs)
         blobs.append(data + b"\0" * (-len(data) % 4))
         view = {"buffer": 0, "byteOffset": offset, "byteLength": len(data)}
@@ -73,7 +85,7 @@ def write_gltf(path: Path, positions, indices, *, uvs=None, normals=None, colors
         return len(views) - 1
 
     def accessor(arr: np.ndarray, kind: str, comp: int, target: int, minmax: bool = False) -> int:
-        acc = {"bufferView": add(arr.tobytes(), target), "componentType": comp, "count": int(len(arr)), "type": kind}
+        acc = {"bufferView": add(arr.tobytes(), target), "componentType": comp, "count": len(arr), "type": kind}
         if minmax:
             acc["min"] = arr.min(axis=0).tolist()
             acc["max"] = arr.max(axis=0).tolist()
@@ -91,8 +103,12 @@ def write_gltf(path: Path, positions, indices, *, uvs=None, normals=None, colors
     pbr: dict = {"metallicFactor": 0.0}
     if base_color_factor is not None:
         pbr["baseColorFactor"] = list(base_color_factor)
-    doc: dict = {"asset": {"version": "2.0"}, "scene": 0, "meshes": [{"name": "quad", "primitives": [prim]}],
-                 "materials": [{"name": "mat", "pbrMetallicRoughness": pbr}]}
+    doc: dict = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "meshes": [{"name": "quad", "primitives": [prim]}],
+        "materials": [{"name": "mat", "pbrMetallicRoughness": pbr}],
+    }
     if image is not None or image_uri is not None:
         img = {"uri": image_uri} if image_uri else {"bufferView": add(image), "mimeType": "image/png"}
         doc["images"] = [img]
@@ -117,8 +133,13 @@ def write_gltf(path: Path, positions, indices, *, uvs=None, normals=None, colors
             doc["buffers"] = [{"byteLength": len(binary), "uri": buffer_uri}]
         else:
             import base64
-            doc["buffers"] = [{"byteLength": len(binary),
-                               "uri": "data:application/octet-stream;base64," + base64.b64encode(binary).decode()}]
+
+            doc["buffers"] = [
+                {
+                    "byteLength": len(binary),
+                    "uri": "data:application/octet-stream;base64," + base64.b64encode(binary).decode(),
+                }
+            ]
         path.write_text(json.dumps(doc))
     return path
 
@@ -136,9 +157,11 @@ def geometric_normals(scene) -> np.ndarray:
 
 # --- USD -------------------------------------------------------------------------------------------------------
 
+
 def usd_mesh(stage, path: str, points, counts, indices, **attrs):
     """Define a UsdGeom.Mesh; ``attrs`` may set subdivisionScheme, orientation, holeIndices, normals."""
     from pxr import Gf, UsdGeom
+
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr([Gf.Vec3f(*map(float, p)) for p in points])
     mesh.CreateFaceVertexCountsAttr(list(map(int, counts)))
@@ -160,10 +183,12 @@ def usd_quad(stage, path: str, **attrs):
     return usd_mesh(stage, path, QUAD_POSITIONS, [4], [0, 1, 2, 3], **attrs)
 
 
-def preview_material(stage, path: str, *, diffuse=None, texture: Optional[str] = None, st_name: str = "st",
-                     fallback_diffuse=None):
+def preview_material(
+    stage, path: str, *, diffuse=None, texture: str | None = None, st_name: str = "st", fallback_diffuse=None
+):
     """A UsdPreviewSurface material, constant or textured through UsdUVTexture + UsdPrimvarReader_float2."""
     from pxr import Gf, Sdf, UsdShade
+
     mat = UsdShade.Material.Define(stage, path)
     shader = UsdShade.Shader.Define(stage, f"{path}/Surface")
     shader.CreateIdAttr("UsdPreviewSurface")
@@ -187,4 +212,5 @@ def preview_material(stage, path: str, *, diffuse=None, texture: Optional[str] =
 
 def bind(prim, material) -> None:
     from pxr import UsdShade
+
     UsdShade.MaterialBindingAPI.Apply(prim).Bind(material)

@@ -1,13 +1,14 @@
 """Every failure mode raises AssetError with a specific code and a message naming the file and the culprit."""
+
 from __future__ import annotations
 
 import os
 
 import numpy as np
 import pytest
+from asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, usd_mesh, usd_quad, write_gltf
 
 from nbvh.worker.assets import AssetError, ImportLimits, load_asset
-from asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, usd_mesh, usd_quad, write_gltf
 
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom  # noqa: E402
@@ -24,6 +25,7 @@ def expect(code: str, path, *needles: str, **kwargs) -> AssetError:
 
 
 # -- format, existence, corruption ---------------------------------------------------------------------------
+
 
 def test_unsupported_extension(tmp_path):
     (tmp_path / "model.fbx").write_bytes(b"Kaydara FBX Binary")
@@ -48,8 +50,9 @@ def test_glb_with_garbage_after_a_valid_header(tmp_path):
 
 @pytest.mark.parametrize("keep", [0.3, 0.9])
 def test_truncated_glb(tmp_path, keep):
-    good = write_gltf(tmp_path / "good.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4,
-                      image=png_bytes(quadrant_image(64))).read_bytes()
+    good = write_gltf(
+        tmp_path / "good.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image=png_bytes(quadrant_image(64))
+    ).read_bytes()
     (tmp_path / "cut.glb").write_bytes(good[: int(len(good) * keep)])
     expect("unreadable", tmp_path / "cut.glb", "cut.glb", "truncated")
 
@@ -70,12 +73,14 @@ def test_corrupt_usda_text(tmp_path):
 
 def test_truncated_binary_ply(tmp_path):
     import trimesh
+
     data = trimesh.creation.icosphere().export(file_type="ply")  # binary little-endian
     (tmp_path / "cut.ply").write_bytes(data[: len(data) // 2])
     expect("unreadable", tmp_path / "cut.ply", "cut.ply")
 
 
 # -- geometry validity ---------------------------------------------------------------------------------------
+
 
 def test_nan_vertex_obj_names_the_mesh(tmp_path):
     (tmp_path / "nan.obj").write_text("o Wing\nv 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -92,7 +97,8 @@ def test_inf_point_usd_names_the_prim(tmp_path):
 def test_out_of_range_index_ply(tmp_path):
     (tmp_path / "oor.ply").write_text(
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
-        "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"
+    )
     expect("index_out_of_range", tmp_path / "oor.ply", "7", "3 vertices")
 
 
@@ -116,8 +122,10 @@ def test_face_counts_disagree_with_indices_usd(tmp_path):
 
 
 def test_ply_point_cloud_is_empty(tmp_path):
-    (tmp_path / "pc.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
-                                     "property float z\nend_header\n0 0 0\n1 1 1\n")
+    (tmp_path / "pc.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 1 1\n"
+    )
     expect("empty", tmp_path / "pc.ply", "pc.ply")
 
 
@@ -133,6 +141,7 @@ def test_usd_without_meshes_is_empty(tmp_path):
 
 
 # -- asset root confinement ----------------------------------------------------------------------------------
+
 
 @pytest.fixture
 def outside(tmp_path):
@@ -156,14 +165,21 @@ def test_obj_mtllib_outside_root(outside):
 
 
 def test_gltf_image_outside_root(outside):
-    path = write_gltf(outside / "q.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4,
-                      image_uri="../outside/secret.png", buffer_uri="q.bin")
+    path = write_gltf(
+        outside / "q.gltf",
+        QUAD_POSITIONS,
+        QUAD_INDICES,
+        uvs=[(0, 0)] * 4,
+        image_uri="../outside/secret.png",
+        buffer_uri="q.bin",
+    )
     expect("outside_reference", path, "secret.png")
 
 
 def test_gltf_buffer_absolute_path_outside_root(outside):
     write_gltf(outside.parent / "outside" / "real.gltf", QUAD_POSITIONS, QUAD_INDICES, buffer_uri="real.bin")
     import json
+
     doc = json.loads((outside.parent / "outside" / "real.gltf").read_text())
     doc["buffers"][0]["uri"] = str(outside.parent / "outside" / "real.bin")
     (outside / "abs.gltf").write_text(json.dumps(doc))
@@ -187,6 +203,7 @@ def test_usd_sublayer_symlink_escaping_root(outside):
 
 def test_usd_texture_outside_root(outside):
     from asset_builders import bind, preview_material
+
     stage = Usd.Stage.CreateNew(str(outside / "t.usda"))
     mesh = usd_quad(stage, "/M")
     bind(mesh.GetPrim(), preview_material(stage, "/Mat", texture="../outside/secret.png"))
@@ -196,8 +213,9 @@ def test_usd_texture_outside_root(outside):
 
 def test_texture_symlink_escaping_root(outside):
     os.symlink(outside.parent / "outside" / "secret.png", outside / "tex.png")
-    path = write_gltf(outside / "q.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image_uri="tex.png",
-                      buffer_uri="q.bin")
+    path = write_gltf(
+        outside / "q.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image_uri="tex.png", buffer_uri="q.bin"
+    )
     expect("outside_reference", path, "tex.png")
 
 
@@ -216,6 +234,7 @@ def test_entry_file_outside_given_root(outside):
 
 # -- limits --------------------------------------------------------------------------------------------------
 
+
 def test_triangle_limit_checked_before_instances_are_expanded(tmp_path):
     stage = Usd.Stage.CreateNew(str(tmp_path / "many.usda"))
     pi = UsdGeom.PointInstancer.Define(stage, "/PI")
@@ -229,8 +248,9 @@ def test_triangle_limit_checked_before_instances_are_expanded(tmp_path):
 
 
 def test_texture_pixel_limit(tmp_path):
-    path = write_gltf(tmp_path / "big.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4,
-                      image=png_bytes(quadrant_image(64)))
+    path = write_gltf(
+        tmp_path / "big.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image=png_bytes(quadrant_image(64))
+    )
     expect("too_large", path, "64x64", limits=ImportLimits(max_texture_pixels=1000))
 
 

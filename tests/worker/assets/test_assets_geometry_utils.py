@@ -1,4 +1,5 @@
 """Unit tests of the vectorised building blocks: fan triangulation, welding, normals."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +23,7 @@ def test_weld_merges_identical_corners_only():
     pid = np.array([0, 1, 2, 2, 1, 3])
     uv = np.array([[0, 0], [1, 0], [1, 1], [1, 1], [0.5, 0], [0, 1]])  # point 1 has two different UVs
     normal = np.array([[0, 0, 1], [0, 0, 1], [0, 0, -0.0], [0, 0, 0.0], [0, 0, 1], [0, 0, 1]])  # -0 == 0
-    vertex_pid, (uv_out, n_out), inverse = weld(pid, [uv, normal])
+    vertex_pid, (uv_out, _n_out), inverse = weld(pid, [uv, normal])
     assert len(vertex_pid) == 5
     np.testing.assert_array_equal(vertex_pid[inverse], pid)
     np.testing.assert_array_equal(uv_out[inverse], uv)

@@ -3,6 +3,7 @@
 The expected numbers are read from MANIFEST.md itself (meshes table: ``tris``, using the "as placed in scene"
 figure where given; USD table: ``tris rendered``), so the test follows the manifest if assets are added.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,8 @@ DEVIATIONS = {
         "MANIFEST 314 includes the meshes under /Geom/NestedInstancing/ProtoRed and ProtoGreen, which are "
         "visibility=invisible (2 x 6 triangles; their PointInstancer copies, whose prototype roots override "
         "visibility, are counted), and the 11 triangles of faces listed in holeIndices "
-        "(PolygonMeshWithHole0/1/2 and PolygonMeshTwoHoles: 1 + 2 + 3 + 5)."),
+        "(PolygonMeshWithHole0/1/2 and PolygonMeshTwoHoles: 1 + 2 + 3 + 5).",
+    ),
 }
 SLOW = {"usd/intent-vfx_teapots/scenes/teapotScene_layout.usd"}
 
@@ -36,7 +38,7 @@ SLOW = {"usd/intent-vfx_teapots/scenes/teapotScene_layout.usd"}
 def _tables(text: str) -> list[list[dict[str, str]]]:
     """Markdown tables as lists of {header: cell} rows."""
     tables, rows, header = [], [], None
-    for line in text.splitlines() + [""]:
+    for line in [*text.splitlines(), ""]:
         if line.startswith("|"):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             if header is None:

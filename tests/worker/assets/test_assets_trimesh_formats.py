@@ -1,4 +1,5 @@
 """glTF/GLB, OBJ+MTL, PLY and STL through nbvh.worker.assets (trimesh path)."""
+
 from __future__ import annotations
 
 import json
@@ -6,10 +7,21 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from asset_builders import (
+    BOTTOM_RIGHT,
+    QUAD_INDICES,
+    QUAD_POSITIONS,
+    TOP_LEFT,
+    TOP_RIGHT,
+    geometric_normals,
+    linear,
+    png_bytes,
+    quadrant_image,
+    sample,
+    write_gltf,
+)
 
 from nbvh.worker.assets import load_asset
-from asset_builders import (BOTTOM_RIGHT, QUAD_INDICES, QUAD_POSITIONS, TOP_LEFT, TOP_RIGHT, geometric_normals,
-                            linear, png_bytes, quadrant_image, sample, write_gltf)
 
 
 def _texel_at_triangle_corner(scene, tri: int, corner: int) -> np.ndarray:
@@ -21,8 +33,14 @@ def _texel_at_triangle_corner(scene, tri: int, corner: int) -> np.ndarray:
 def test_glb_uvs_follow_gltf_convention_and_texture_is_linear(tmp_path):
     # glTF UV (0, 0) is the image's TOP-left. Corner 0 of the quad gets UV (0.1, 0.1): must sample red.
     uvs = [(0.1, 0.1), (0.9, 0.1), (0.9, 0.9), (0.1, 0.9)]
-    path = write_gltf(tmp_path / "quad.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=uvs, image=png_bytes(quadrant_image()),
-                      base_color_factor=(0.5, 0.5, 0.5, 1.0))
+    path = write_gltf(
+        tmp_path / "quad.glb",
+        QUAD_POSITIONS,
+        QUAD_INDICES,
+        uvs=uvs,
+        image=png_bytes(quadrant_image()),
+        base_color_factor=(0.5, 0.5, 0.5, 1.0),
+    )
     asset = load_asset(path)
     s, r = asset.scene, asset.report
     s.validate()
@@ -41,6 +59,7 @@ def test_glb_uvs_follow_gltf_convention_and_texture_is_linear(tmp_path):
 
 def test_srgb_decode_is_the_standard_piecewise_curve(tmp_path):
     from PIL import Image
+
     levels = np.array([[0, 10, 11, 128, 200, 255]], np.uint8)
     img = Image.fromarray(np.repeat(levels[..., None], 3, axis=2))
     path = write_gltf(tmp_path / "ramp.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image=png_bytes(img))
@@ -52,15 +71,28 @@ def test_srgb_decode_is_the_standard_piecewise_curve(tmp_path):
 
 def test_gltf_with_external_buffer_and_image(tmp_path):
     quadrant_image().save(tmp_path / "albedo.png")
-    path = write_gltf(tmp_path / "quad.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0), (1, 0), (1, 1), (0, 1)],
-                      image_uri="albedo.png", buffer_uri="quad.bin")
+    path = write_gltf(
+        tmp_path / "quad.gltf",
+        QUAD_POSITIONS,
+        QUAD_INDICES,
+        uvs=[(0, 0), (1, 0), (1, 1), (0, 1)],
+        image_uri="albedo.png",
+        buffer_uri="quad.bin",
+    )
     r = load_asset(path).report
     assert (r.format, r.triangles, r.textures, r.missing_textures) == ("gltf", 2, ["albedo.png"], [])
 
 
 def test_gltf_missing_image_warns_and_falls_back_to_constant(tmp_path):
-    path = write_gltf(tmp_path / "quad.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4,
-                      image_uri="gone.png", buffer_uri="quad.bin", base_color_factor=(0.2, 0.4, 0.6, 1))
+    path = write_gltf(
+        tmp_path / "quad.gltf",
+        QUAD_POSITIONS,
+        QUAD_INDICES,
+        uvs=[(0, 0)] * 4,
+        image_uri="gone.png",
+        buffer_uri="quad.bin",
+        base_color_factor=(0.2, 0.4, 0.6, 1),
+    )
     asset = load_asset(path)
     assert asset.report.missing_textures == ["gone.png"]
     assert any("gone.png" in w for w in asset.report.warnings)
@@ -73,8 +105,7 @@ def test_gltf_node_matrices_instancing_and_mirroring(tmp_path):
     # One mesh used by three nodes: identity, translated by +5 in x, and mirrored in x (negative determinant).
     translate = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 5, 0, 0, 1]  # column-major, as glTF stores it
     mirror = [-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
-    path = write_gltf(tmp_path / "nodes.glb", QUAD_POSITIONS, QUAD_INDICES,
-                      node_matrices=[None, translate, mirror])
+    path = write_gltf(tmp_path / "nodes.glb", QUAD_POSITIONS, QUAD_INDICES, node_matrices=[None, translate, mirror])
     asset = load_asset(path)
     s, r = asset.scene, asset.report
     assert (r.triangles, r.meshes, r.instances) == (6, 1, 3)
@@ -101,14 +132,18 @@ def test_glb_written_by_trimesh_scene_graph(tmp_path):
     asset = load_asset(path)
     assert asset.report.triangles == 2 * 12 + len(sphere.faces)
     assert asset.report.instances == 3 and asset.report.meshes == 2
-    lo, hi = asset.scene.bounds()
+    _lo, hi = asset.scene.bounds()
     assert hi[0] == pytest.approx(11.0, abs=1e-5)  # rotated box: its 2-unit side now along x, centred at 10
 
 
 def test_textured_glb_written_by_trimesh(tmp_path):
     uv = np.array([(0.1, 0.9), (0.9, 0.9), (0.9, 0.1), (0.1, 0.1)])  # trimesh's UVs are v-up (OBJ convention)
-    mesh = trimesh.Trimesh(np.array(QUAD_POSITIONS, float), np.array(QUAD_INDICES).reshape(-1, 3), process=False,
-                           visual=trimesh.visual.TextureVisuals(uv=uv, image=quadrant_image()))
+    mesh = trimesh.Trimesh(
+        np.array(QUAD_POSITIONS, float),
+        np.array(QUAD_INDICES).reshape(-1, 3),
+        process=False,
+        visual=trimesh.visual.TextureVisuals(uv=uv, image=quadrant_image()),
+    )
     path = tmp_path / "tm.glb"
     path.write_bytes(trimesh.Scene(mesh).export(file_type="glb"))
     s = load_asset(path).scene
@@ -132,7 +167,8 @@ def _write_obj(tmp_path, *, kd="0.5 0.5 0.5", map_kd="tex.png", quad=True):
     face = "f 1/1 2/2 3/3 4/4\n" if quad else "f 1/1 2/2 3/3\n"
     (tmp_path / "m.obj").write_text(
         "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
-        "vt 0.1 0.9\nvt 0.9 0.9\nvt 0.9 0.1\nvt 0.1 0.1\nusemtl painted\n" + face)
+        "vt 0.1 0.9\nvt 0.9 0.9\nvt 0.9 0.1\nvt 0.1 0.1\nusemtl painted\n" + face
+    )
     return tmp_path / "m.obj"
 
 
@@ -181,7 +217,8 @@ def test_ply_with_srgb_vertex_colors(tmp_path):
         "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nelement face 1\n"
         "property list uchar int vertex_indices\nend_header\n"
-        "0 0 0 255 0 0\n1 0 0 0 128 0\n0 1 0 0 0 255\n3 0 1 2\n")
+        "0 0 0 255 0 0\n1 0 0 0 128 0\n0 1 0 0 0 255\n3 0 1 2\n"
+    )
     asset = load_asset(tmp_path / "c.ply")
     s = asset.scene
     assert asset.report.format == "ply" and s.triangle_count == 1

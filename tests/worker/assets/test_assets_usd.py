@@ -1,15 +1,26 @@
 """USD import: composition, instancing, purpose/visibility, topology, primvars, materials, packages."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 pxr = pytest.importorskip("pxr")
+from asset_builders import (  # noqa: E402
+    BOTTOM_RIGHT,
+    TOP_LEFT,
+    bind,
+    geometric_normals,
+    linear,
+    preview_material,
+    quadrant_image,
+    sample,
+    usd_mesh,
+    usd_quad,
+)
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdUtils, Vt  # noqa: E402
 
 from nbvh.worker.assets import load_asset  # noqa: E402
-from asset_builders import (BOTTOM_RIGHT, TOP_LEFT, bind, geometric_normals, linear, preview_material,  # noqa: E402
-                            quadrant_image, sample, usd_mesh, usd_quad)
 
 
 def new_stage(path, *, up="Y", mpu=1.0):
@@ -78,7 +89,9 @@ def test_point_instancer_with_two_prototypes_and_invisible_ids(tmp_path):
     pi = UsdGeom.PointInstancer.Define(stage, "/World/Instancer")
     usd_quad(stage, "/World/Instancer/Protos/Quad")  # 2 triangles
     usd_mesh(stage, "/World/Instancer/Protos/Tri", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [3], [0, 1, 2])
-    pi.CreatePrototypesRel().SetTargets([Sdf.Path("/World/Instancer/Protos/Quad"), Sdf.Path("/World/Instancer/Protos/Tri")])
+    pi.CreatePrototypesRel().SetTargets(
+        [Sdf.Path("/World/Instancer/Protos/Quad"), Sdf.Path("/World/Instancer/Protos/Tri")]
+    )
     pi.CreateProtoIndicesAttr([0, 1, 0, 1])
     pi.CreatePositionsAttr([Gf.Vec3f(0, 0, 0), Gf.Vec3f(10, 0, 0), Gf.Vec3f(20, 0, 0), Gf.Vec3f(30, 0, 0)])
     pi.CreateScalesAttr([Gf.Vec3f(1), Gf.Vec3f(2), Gf.Vec3f(1), Gf.Vec3f(1)])
@@ -127,13 +140,17 @@ def test_purpose_guide_proxy_and_invisible_are_skipped(tmp_path):
 
 def test_geomsubsets_bind_two_materials(tmp_path):
     stage = new_stage(tmp_path / "g.usda")
-    mesh = usd_mesh(stage, "/M", [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
-                    [4, 4], [0, 1, 2, 3, 1, 4, 5, 2])
+    mesh = usd_mesh(
+        stage,
+        "/M",
+        [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
+        [4, 4],
+        [0, 1, 2, 3, 1, 4, 5, 2],
+    )
     red = preview_material(stage, "/Mat/Red", diffuse=(1, 0, 0))
     blue = preview_material(stage, "/Mat/Blue", diffuse=(0, 0, 1))
     for name, face, mat in (("left", 0, red), ("right", 1, blue)):
-        subset = UsdGeom.Subset.CreateGeomSubset(mesh, name, UsdGeom.Tokens.face, Vt.IntArray([face]),
-                                                 "materialBind")
+        subset = UsdGeom.Subset.CreateGeomSubset(mesh, name, UsdGeom.Tokens.face, Vt.IntArray([face]), "materialBind")
         bind(subset.GetPrim(), mat)
     stage.Save()
     s = load_asset(tmp_path / "g.usda").scene
@@ -171,8 +188,13 @@ def test_ngon_fan_triangulation_and_holes(tmp_path):
 
 def test_facevarying_indexed_st_splits_vertices(tmp_path):
     stage = new_stage(tmp_path / "st.usda")
-    mesh = usd_mesh(stage, "/M", [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
-                    [4, 4], [0, 1, 2, 3, 1, 4, 5, 2])
+    mesh = usd_mesh(
+        stage,
+        "/M",
+        [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
+        [4, 4],
+        [0, 1, 2, 3, 1, 4, 5, 2],
+    )
     # Two UV islands: the shared edge (points 1, 2) gets different UVs on each face -> split there only.
     st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
     st.Set([(0, 0), (0.5, 0), (0.5, 1), (0, 1), (0.6, 0), (1, 0), (1, 1), (0.6, 1)])
@@ -191,8 +213,13 @@ def test_facevarying_indexed_st_splits_vertices(tmp_path):
 
 def test_display_color_uniform_without_material(tmp_path):
     stage = new_stage(tmp_path / "dc.usda")
-    mesh = usd_mesh(stage, "/M", [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
-                    [4, 4], [0, 1, 2, 3, 1, 4, 5, 2])
+    mesh = usd_mesh(
+        stage,
+        "/M",
+        [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (2, 0, 0), (2, 1, 0)],
+        [4, 4],
+        [0, 1, 2, 3, 1, 4, 5, 2],
+    )
     dc = mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.uniform)
     dc.Set([(1, 0, 0), (0, 1, 0)])
     stage.Save()
@@ -311,7 +338,9 @@ def test_point_instancer_inside_native_instances(tmp_path):
 @pytest.mark.slow
 def test_many_instances_import_in_seconds(tmp_path):
     import time
+
     import trimesh
+
     sphere = trimesh.creation.icosphere(subdivisions=2)  # 320 triangles
     stage = new_stage(tmp_path / "crowd.usda")
     pi = UsdGeom.PointInstancer.Define(stage, "/PI")

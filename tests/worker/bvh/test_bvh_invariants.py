@@ -1,4 +1,5 @@
 """Structural invariants of nbvh.worker.bvh.build_bvh on procedural meshes (each case well under a second)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,7 +41,7 @@ def check_invariants(bvh: FullBVH, positions: np.ndarray, triangles: np.ndarray,
     # parent / child / depth consistency
     i_in = idx[inner]
     lc, rc = bvh.left[inner], bvh.right[inner]
-    np.testing.assert_array_equal(lc, i_in + 1)            # pre-order: left child follows its parent
+    np.testing.assert_array_equal(lc, i_in + 1)  # pre-order: left child follows its parent
     assert np.all(rc > lc) and np.all(rc < n)
     np.testing.assert_array_equal(bvh.parent[lc], i_in)
     np.testing.assert_array_equal(bvh.parent[rc], i_in)
@@ -64,8 +65,8 @@ def check_invariants(bvh: FullBVH, positions: np.ndarray, triangles: np.ndarray,
     np.testing.assert_array_equal(bvh.bounds_min[i_in], np.minimum(bvh.bounds_min[lc], bvh.bounds_min[rc]))
     np.testing.assert_array_equal(bvh.bounds_max[i_in], np.maximum(bvh.bounds_max[lc], bvh.bounds_max[rc]))
     # ...and a leaf box is exactly the float32 min/max of its triangles' vertices (tight and conservative)
-    verts = pos[tri[bvh.tri_order]]                    # (T, 3 vertices, 3)
-    tmin, tmax = verts.min(axis=1), verts.max(axis=1)   # per-triangle boxes in tri_order
+    verts = pos[tri[bvh.tri_order]]  # (T, 3 vertices, 3)
+    tmin, tmax = verts.min(axis=1), verts.max(axis=1)  # per-triangle boxes in tri_order
     np.testing.assert_array_equal(bvh.bounds_min[leaf], np.minimum.reduceat(tmin, lf, axis=0))
     np.testing.assert_array_equal(bvh.bounds_max[leaf], np.maximum.reduceat(tmax, lf, axis=0))
     # hence every node's box contains every vertex under it; spot-check that directly on the root and a few nodes
@@ -99,8 +100,9 @@ MESHES = {
     "icosphere3": lambda: _icosphere(3),
     "noisy_icosphere4": lambda: _icosphere(4, noise=0.05, seed=1),
     "soup_2000": lambda: _soup(2000, seed=2),
-    "soup_clustered": lambda: (lambda a, b: (np.concatenate([a[0], b[0] * 0.01 + 50]),
-                                             np.concatenate([a[1], b[1] + len(a[0])])))(_soup(700, 3), _soup(700, 4)),
+    "soup_clustered": lambda: (
+        lambda a, b: (np.concatenate([a[0], b[0] * 0.01 + 50]), np.concatenate([a[1], b[1] + len(a[0])]))
+    )(_soup(700, 3), _soup(700, 4)),
     "identical_100": lambda: _identical(100),
     "identical_7": lambda: _identical(7),
     "one_triangle": lambda: _identical(1),
@@ -144,7 +146,7 @@ def test_identical_triangles_split_by_halves() -> None:
     pos, tri = _identical(64)
     bvh = build_bvh(pos, tri)
     check_invariants(bvh, pos, tri, 2)
-    assert bvh.max_depth == 5                      # 64 -> 32 -> ... -> 2: a perfectly balanced tree
+    assert bvh.max_depth == 5  # 64 -> 32 -> ... -> 2: a perfectly balanced tree
     assert np.all(bvh.count[bvh.leaf_mask] == 2)
 
 
@@ -158,7 +160,7 @@ def test_degenerate_geometry() -> None:
     tri[:10] = 0
     bvh = build_bvh(pos, tri)
     check_invariants(bvh, pos, tri, 2)
-    assert np.isnan(bvh.sah_cost())                # root box has zero surface area
+    assert np.isnan(bvh.sah_cost())  # root box has zero surface area
 
 
 def test_extreme_coordinates() -> None:
@@ -187,7 +189,7 @@ def test_chain_of_exponential_spacing() -> None:
 
 def test_shared_vertices_and_unused_vertices() -> None:
     pos, tri = _icosphere(2)
-    extra = np.full((10, 3), 1e6, np.float32)           # unreferenced far-away vertices do not enlarge boxes
+    extra = np.full((10, 3), 1e6, np.float32)  # unreferenced far-away vertices do not enlarge boxes
     pos2 = np.concatenate([pos, extra])
     bvh = build_bvh(pos2, tri)
     check_invariants(bvh, pos2, tri, 2)

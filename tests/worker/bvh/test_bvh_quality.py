@@ -1,4 +1,5 @@
 """Tree quality (SAH against reference splitters), determinism across thread counts, native threading/GIL."""
+
 from __future__ import annotations
 
 import threading
@@ -70,7 +71,7 @@ def median_split(ids: np.ndarray, cent: np.ndarray):
     c = cent[ids]
     axis = int(np.argmax(c.max(0) - c.min(0)))
     order = ids[np.argsort(c[:, axis], kind="stable")]
-    return order[: len(ids) // 2], order[len(ids) // 2:]
+    return order[: len(ids) // 2], order[len(ids) // 2 :]
 
 
 def random_split_factory(seed: int):
@@ -81,13 +82,17 @@ def random_split_factory(seed: int):
         order = ids[np.argsort(cent[ids, axis], kind="stable")]
         k = int(rng.integers(1, len(ids)))
         return order[:k], order[k:]
+
     return split
 
 
 @pytest.mark.parametrize("mesh", ["noisy_sphere", "scene", "soup"])
 def test_sah_beats_median_and_random_splits(mesh: str) -> None:
-    pos, tri = {"noisy_sphere": lambda: _noisy_sphere(4, 0), "scene": lambda: _scene(1),
-                "soup": lambda: _soup(3000, 2)}[mesh]()
+    pos, tri = {
+        "noisy_sphere": lambda: _noisy_sphere(4, 0),
+        "scene": lambda: _scene(1),
+        "soup": lambda: _soup(3000, 2),
+    }[mesh]()
     ours = build_bvh(pos, tri).sah_cost()
     median = reference_sah(pos, tri, median_split)
     rand = reference_sah(pos, tri, random_split_factory(3))
@@ -133,6 +138,7 @@ def test_hardware_threads() -> None:
 def test_build_releases_the_gil() -> None:
     # while the native build runs on a worker thread, the main thread must keep executing Python bytecode
     from nbvh.worker.bvh import _sah
+
     pos, tri = _soup(150000, 6)
     window: dict[str, float] = {}
 

@@ -6,9 +6,13 @@ from nbvh.worker.assets.scene import Material, TriangleScene
 
 
 def scene_from_mesh(mesh: trimesh.Trimesh, color=(0.8, 0.3, 0.2)) -> TriangleScene:
-    return TriangleScene(mesh.vertices.astype(np.float32), mesh.faces.astype(np.int32),
-                         mesh.vertex_normals.astype(np.float32), np.zeros(len(mesh.faces), np.int32),
-                         [Material("m", np.array(color, np.float32))])
+    return TriangleScene(
+        mesh.vertices.astype(np.float32),
+        mesh.faces.astype(np.int32),
+        mesh.vertex_normals.astype(np.float32),
+        np.zeros(len(mesh.faces), np.int32),
+        [Material("m", np.array(color, np.float32))],
+    )
 
 
 @pytest.fixture(scope="session")

@@ -31,7 +31,7 @@ def test_cut_reaches_node_budget_and_tree_is_well_formed(two_shapes_scene):
     config = CutConfig(target_nodes=301, lods=3)
     bvh, cut = _cut(two_shapes_scene, config)
     rng = np.random.default_rng(0)
-    for step, event in enumerate(split_schedule(1000, config), start=1):
+    for _step, event in enumerate(split_schedule(1000, config), start=1):
         frontier = cut.frontier()
         cut.record(frontier, rng.random(len(frontier)))
         cut.split(event.splits, event.step)
@@ -51,13 +51,13 @@ def test_cut_reaches_node_budget_and_tree_is_well_formed(two_shapes_scene):
     # Every leaf box contains its triangles (boxes are dilated, never shrunk).
     for leaf in tree.leaves(2):
         f = full_ids[leaf]
-        tris = bvh.tri_order[bvh.first[f]:bvh.first[f] + bvh.count[f]]
+        tris = bvh.tri_order[bvh.first[f] : bvh.first[f] + bvh.count[f]]
         pts = two_shapes_scene.positions[two_shapes_scene.triangles[tris]].reshape(-1, 3)
         assert (pts >= tree.bmin[leaf]).all() and (pts <= tree.bmax[leaf]).all()
 
 
 def test_splitting_prefers_high_error_nodes(two_shapes_scene):
-    bvh, cut = _cut(two_shapes_scene, CutConfig(target_nodes=101))
+    _bvh, cut = _cut(two_shapes_scene, CutConfig(target_nodes=101))
     cut.split(1, 0)
     a, b = cut.frontier()
     cut.record(np.array([a] * 10 + [b] * 10), np.array([1.0] * 10 + [0.01] * 10))

@@ -1,5 +1,6 @@
 """The exported ONNX graph: valid (onnx checker) and reproduced by onnxruntime within fp16 tolerance, for fp16
 and int8 (format 1.2) storage."""
+
 import numpy as np
 import onnxruntime as ort
 import pytest
@@ -13,29 +14,62 @@ from nbvh.worker.engine.model import NORMAL_SCALE, NeuralBVHModel
 
 def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeader:
     g = config.grid
-    header = ModelHeader(g.levels, g.features_per_level, g.log2_table_size, g.base_resolution, g.per_level_scale,
-                         config.points_per_segment, config.mlp.width, config.mlp.hidden_layers, 8, 1, 1,
-                         np.asarray(lo, np.float32), np.asarray(hi, np.float32), 1e-3, NORMAL_SCALE, 0.2,
-                         grid_dtype=DTYPE_OF_PRECISION[config.grid_precision],
-                         mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision],
-                         point_normal_width=config.point_normal_width if config.point_normals else 0,
-                         point_normal_layers=config.point_normal_layers if config.point_normals else 0)
+    header = ModelHeader(
+        g.levels,
+        g.features_per_level,
+        g.log2_table_size,
+        g.base_resolution,
+        g.per_level_scale,
+        config.points_per_segment,
+        config.mlp.width,
+        config.mlp.hidden_layers,
+        8,
+        1,
+        1,
+        np.asarray(lo, np.float32),
+        np.asarray(hi, np.float32),
+        1e-3,
+        NORMAL_SCALE,
+        0.2,
+        grid_dtype=DTYPE_OF_PRECISION[config.grid_precision],
+        mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision],
+        point_normal_width=config.point_normal_width if config.point_normals else 0,
+        point_normal_layers=config.point_normal_layers if config.point_normals else 0,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_specs())
     assert [(t.rows, t.cols) for t in header.tensors] == [t.shape for t in model.stored_tensors()]
     return header
 
 
-@pytest.fixture(scope="module", params=[
-    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4)),
-    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
-                points_per_segment=4),
-    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), grid_precision="int8"),
-    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
-                points_per_segment=4, grid_precision="int8", mlp_precision="int8"),
-    ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), point_normals=True),
-    ModelConfig(grid=HashGridConfig(levels=8, log2_table_size=14), mlp=MLPConfig(width=32, hidden_layers=2),
-                grid_precision="int8", mlp_precision="int8", point_normals=True, point_normal_layers=1),
-], ids=["small", "paper-like", "small-int8-grid", "paper-like-int8", "small-point-normals", "int8-point-normals"])
+@pytest.fixture(
+    scope="module",
+    params=[
+        ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4)),
+        ModelConfig(
+            grid=HashGridConfig(levels=8, log2_table_size=14),
+            mlp=MLPConfig(width=32, hidden_layers=2),
+            points_per_segment=4,
+        ),
+        ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), grid_precision="int8"),
+        ModelConfig(
+            grid=HashGridConfig(levels=8, log2_table_size=14),
+            mlp=MLPConfig(width=32, hidden_layers=2),
+            points_per_segment=4,
+            grid_precision="int8",
+            mlp_precision="int8",
+        ),
+        ModelConfig(grid=HashGridConfig(levels=4, log2_table_size=10, base_resolution=4), point_normals=True),
+        ModelConfig(
+            grid=HashGridConfig(levels=8, log2_table_size=14),
+            mlp=MLPConfig(width=32, hidden_layers=2),
+            grid_precision="int8",
+            mlp_precision="int8",
+            point_normals=True,
+            point_normal_layers=1,
+        ),
+    ],
+    ids=["small", "paper-like", "small-int8-grid", "paper-like-int8", "small-point-normals", "int8-point-normals"],
+)
 def exported(request):
     config = request.param
     torch.manual_seed(0)
@@ -47,8 +81,7 @@ def exported(request):
     graph = build_graph(header)
     tensors = model.stored_tensors()
     options = ort.SessionOptions()
-    options.add_external_initializers(tensor_names(header),
-                                      [ort.OrtValue.ortvalue_from_numpy(t) for t in tensors])
+    options.add_external_initializers(tensor_names(header), [ort.OrtValue.ortvalue_from_numpy(t) for t in tensors])
     session = ort.InferenceSession(graph.SerializeToString(), options, providers=["CPUExecutionProvider"])
     return model, header, graph, tensors, session, lo, hi
 
@@ -65,8 +98,7 @@ def test_onnxruntime_reproduces_pytorch(exported):
     rng = np.random.default_rng(1)
     entry = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
     exit_ = rng.uniform(lo, hi, (2000, 3)).astype(np.float32)
-    ort_out = dict(zip(("visibility", "depth", "normal", "albedo"),
-                       session.run(None, {"entry": entry, "exit": exit_})))
+    ort_out = dict(zip(("visibility", "depth", "normal", "albedo"), session.run(None, {"entry": entry, "exit": exit_})))
     with torch.no_grad():
         fp32 = model.decode(model(torch.from_numpy(entry), torch.from_numpy(exit_)))
         rounded = NeuralBVHModel(model.config, lo, hi)
@@ -80,11 +112,15 @@ def test_onnxruntime_reproduces_pytorch(exported):
         # Exactly the stored weights: float32 rounding only.
         np.testing.assert_allclose(ort_out[name].reshape(fp16[name].shape), fp16[name].numpy(), atol=2e-5)
         # Against the fp32 training weights: within fp16 tolerance, int8's within its (coarser) step.
-        np.testing.assert_allclose(ort_out[name].reshape(fp32[name].shape), fp32[name].numpy(),
-                                   atol=3e-2 if int8 else 5e-3)
+        np.testing.assert_allclose(
+            ort_out[name].reshape(fp32[name].shape), fp32[name].numpy(), atol=3e-2 if int8 else 5e-3
+        )
         # The fake-quantized forward pass is the stored network (fp16 layers round the same either way).
-        np.testing.assert_allclose(ort_out[name].reshape(seen[name].shape), seen[name].numpy(),
-                                   atol=2e-5 if model.config.mlp_precision == "int8" else 5e-3)
+        np.testing.assert_allclose(
+            ort_out[name].reshape(seen[name].shape),
+            seen[name].numpy(),
+            atol=2e-5 if model.config.mlp_precision == "int8" else 5e-3,
+        )
     if model.config.point_normals:  # §7.5: the point MLP at the hit point the graph's own depth gives
         with torch.no_grad():
             seg = torch.from_numpy(exit_ - entry)
@@ -96,7 +132,8 @@ def test_onnxruntime_reproduces_pytorch(exported):
             fp16["normal"] = rounded.decode(logits)["normal"]
     cos = (ort_out["normal"] * fp16["normal"].numpy()).sum(1)
     assert cos.min() > 0.9999
-    assert [t.dtype for t in tensors[:header.network_tensor_count]] == (
+    assert [t.dtype for t in tensors[: header.network_tensor_count]] == (
         [np.dtype(np.int8) if model.config.grid_precision == "int8" else np.dtype(np.float16)]
         + [np.dtype(np.int8) if model.config.mlp_precision == "int8" else np.dtype(np.float16)]
-        * (header.network_tensor_count - 1))
+        * (header.network_tensor_count - 1)
+    )

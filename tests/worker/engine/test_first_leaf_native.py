@@ -1,4 +1,5 @@
 """The trainer's native first-leaf kernel must agree exactly with the client's numpy reference."""
+
 import numpy as np
 import trimesh
 

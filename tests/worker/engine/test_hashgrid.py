@@ -1,4 +1,5 @@
 """The hash encoding against a direct, loop-by-loop reference implementation of its definition."""
+
 import math
 
 import numpy as np
@@ -24,7 +25,7 @@ def reference_encoding(x: np.ndarray, table: np.ndarray, config: HashGridConfig)
                 b = [(c >> a) & 1 for a in range(3)]
                 ix, iy, iz = (int(cell[a]) + b[a] for a in range(3))
                 if lv.dense:
-                    idx = ix + iy * lv.resolution + iz * lv.resolution ** 2
+                    idx = ix + iy * lv.resolution + iz * lv.resolution**2
                 else:
                     idx = (ix * 1 ^ iy * 2654435761 ^ iz * 805459861) % (1 << config.log2_table_size)
                 w = math.prod(frac[a] if b[a] else 1 - frac[a] for a in range(3))

@@ -20,9 +20,10 @@ def test_masked_heads_have_no_loss_and_no_gradient_on_misses():
 
 def test_loss_values():
     logits = torch.zeros(1, 8)  # sigmoid = 0.5 everywhere
-    losses = segment_losses(logits, torch.ones(1), torch.tensor([0.25]), torch.full((1, 3), 0.6),
-                            torch.full((1, 3), 0.7))
+    losses = segment_losses(
+        logits, torch.ones(1), torch.tensor([0.25]), torch.full((1, 3), 0.6), torch.full((1, 3), 0.7)
+    )
     torch.testing.assert_close(losses["visibility"], torch.tensor([0.693147]), atol=1e-5, rtol=0)
     torch.testing.assert_close(losses["depth"], torch.tensor([0.25]))
-    torch.testing.assert_close(losses["normal"], torch.tensor([0.1]))         # |0.5 - 0.6| on the linearised output
+    torch.testing.assert_close(losses["normal"], torch.tensor([0.1]))  # |0.5 - 0.6| on the linearised output
     torch.testing.assert_close(losses["albedo"], torch.tensor([0.04 / 0.26]))  # (0.5-0.7)^2 / (0.25 + 0.01)

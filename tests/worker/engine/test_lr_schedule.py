@@ -1,5 +1,8 @@
 """The learning-rate schedule: constant by default (the recipe), an exponential decay to the final factor when
 asked, never before the cut is frozen."""
+
+import itertools
+
 import pytest
 
 from nbvh.worker.engine.config import TrainConfig
@@ -16,7 +19,7 @@ def test_decay_reaches_the_final_factor_and_is_monotone():
     rates = [learning_rate_at(s, 1000, 300, tc) for s in range(1000)]
     assert rates[:600] == [0.01] * 600
     assert rates[-1] == pytest.approx(0.01 * 0.05)
-    assert all(a >= b for a, b in zip(rates, rates[1:]))
+    assert all(a >= b for a, b in itertools.pairwise(rates))
 
 
 def test_decay_waits_for_the_frozen_cut():

@@ -1,6 +1,7 @@
 """The trainer's fused native sampler: counter-based rays of the training distribution, each kept segment the
 first cut leaf its ray enters (exactly the reference traversal), kept with the node's survival probability, and
 a result that depends on the seed and the stream position only, never on the thread count."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -25,21 +26,37 @@ def tree(make_scene):
 
 
 def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5, outside=0.0):
-    return _first_leaf_cpu.draw_segments(tree.bmin, tree.bmax, tree.child, tree.lod, survival, LO, HI, 1.5, max_lod,
-                                         batch, seed, start, 0.2, threads, outside, 2.0)
+    return _first_leaf_cpu.draw_segments(
+        tree.bmin,
+        tree.bmax,
+        tree.child,
+        tree.lod,
+        survival,
+        LO,
+        HI,
+        1.5,
+        max_lod,
+        batch,
+        seed,
+        start,
+        0.2,
+        threads,
+        outside,
+        2.0,
+    )
 
 
 def test_training_rays_follow_the_distribution():
     o, d, lods, keep = _first_leaf_cpu.training_rays(LO, HI, 1.5, 2, 11, 0, 200_000)
     centre, half = (LO + HI) / 2, (HI - LO) / 2 * 1.5
     assert (np.abs(o - centre) <= half + 1e-12).all()
-    np.testing.assert_allclose(((o - centre) / half).mean(axis=0), 0, atol=0.01)   # uniform in the box
+    np.testing.assert_allclose(((o - centre) / half).mean(axis=0), 0, atol=0.01)  # uniform in the box
     np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1, atol=1e-12)
-    np.testing.assert_allclose(d.mean(axis=0), 0, atol=0.01)                      # uniform on the sphere
+    np.testing.assert_allclose(d.mean(axis=0), 0, atol=0.01)  # uniform on the sphere
     np.testing.assert_allclose(d.T @ d / len(d), np.eye(3) / 3, atol=0.01)
     assert set(np.unique(lods)) == {0, 1, 2} and abs((lods == 2).mean() - 1 / 3) < 0.01
     assert 0 <= keep.min() and keep.max() < 1 and abs(keep.mean() - 0.5) < 0.01
-    again = _first_leaf_cpu.training_rays(LO, HI, 1.5, 2, 11, 1000, 10)             # any ray regenerates alone
+    again = _first_leaf_cpu.training_rays(LO, HI, 1.5, 2, 11, 1000, 10)  # any ray regenerates alone
     np.testing.assert_array_equal(again[0], o[1000:1010])
 
 
@@ -56,7 +73,7 @@ def test_every_kept_segment_is_its_rays_first_leaf_and_every_other_ray_was_rejec
     np.testing.assert_array_equal(lods, all_lods[idx])
     np.testing.assert_allclose(entry, o[idx] + t0[idx, None] * d[idx], atol=1e-5)
     np.testing.assert_allclose(exit_, o[idx] + t1[idx, None] * d[idx], atol=1e-5)
-    accepted = (ref_leaf >= 0)
+    accepted = ref_leaf >= 0
     accepted[accepted] &= (t1[accepted] - t0[accepted] > 0) & (keep[accepted] < survival[ref_leaf[accepted]])
     np.testing.assert_array_equal(np.nonzero(accepted)[0], idx)  # exactly the accepted rays, in order
 

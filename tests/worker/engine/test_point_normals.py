@@ -1,4 +1,5 @@
 """The point-normal MLP's one-pass training forward equals the two separate evaluations, values and gradients."""
+
 import numpy as np
 import pytest
 import torch
@@ -9,9 +10,13 @@ from nbvh.worker.engine.model import NeuralBVHModel
 
 @pytest.mark.parametrize("precision", ["fp16", "int8"])
 def test_one_grid_pass_equals_two(precision):
-    config = ModelConfig(grid=HashGridConfig(levels=3, log2_table_size=8, base_resolution=4),
-                         mlp=MLPConfig(width=16, hidden_layers=2), grid_precision=precision,
-                         mlp_precision=precision, point_normals=True)
+    config = ModelConfig(
+        grid=HashGridConfig(levels=3, log2_table_size=8, base_resolution=4),
+        mlp=MLPConfig(width=16, hidden_layers=2),
+        grid_precision=precision,
+        mlp_precision=precision,
+        point_normals=True,
+    )
     torch.manual_seed(2)
     model = NeuralBVHModel(config, np.zeros(3), np.ones(3))
     with torch.no_grad():

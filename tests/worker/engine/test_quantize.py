@@ -1,5 +1,6 @@
 """int8 storage of the weights (format 1.2): the quantization rule, straight-through gradients, and that
 quantization-aware training switches on where the configuration says."""
+
 import numpy as np
 import pytest
 import torch
@@ -43,8 +44,12 @@ def test_fake_quantize_passes_gradients_straight_through():
 
 @pytest.mark.parametrize("grid,mlp", [("int8", "fp16"), ("fp16", "int8"), ("int8", "int8")])
 def test_quantization_aware_forward_is_what_the_bundle_stores(grid, mlp):
-    config = ModelConfig(grid=HashGridConfig(levels=3, log2_table_size=8, base_resolution=4),
-                         mlp=MLPConfig(width=16, hidden_layers=2), grid_precision=grid, mlp_precision=mlp)
+    config = ModelConfig(
+        grid=HashGridConfig(levels=3, log2_table_size=8, base_resolution=4),
+        mlp=MLPConfig(width=16, hidden_layers=2),
+        grid_precision=grid,
+        mlp_precision=mlp,
+    )
     torch.manual_seed(1)
     lo, hi = np.zeros(3), np.ones(3)
     model = NeuralBVHModel(config, lo, hi)
@@ -72,5 +77,5 @@ def test_quantization_aware_training_starts_after_the_cut_is_frozen():
 
 
 def test_unknown_precision_is_refused():
-    with pytest.raises(ValueError, match="model.grid_precision must be one of fp16, int8"):
+    with pytest.raises(ValueError, match=r"model\.grid_precision must be one of fp16, int8"):
         NeuralBVHModel(ModelConfig(grid_precision="int4"), np.zeros(3), np.ones(3))

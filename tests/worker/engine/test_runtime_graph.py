@@ -3,6 +3,7 @@
 The key check is that a reader written from the specification alone (struct offsets, the hash-grid and MLP rules,
 the decoding) reproduces what the bundle's ONNX graph computes: :func:`parse_bundle` and :func:`evaluate` below use
 no nbvh code at all. No training: the weights are random."""
+
 from __future__ import annotations
 
 import math
@@ -24,33 +25,56 @@ from nbvh.worker.engine.export_onnx import build_graph, check_graph
 
 # --- a reader and evaluator written from the specification ------------------------------------------------------
 
-SPEC_NODE = np.dtype({"names": ["bmin", "bmax", "child", "lod"], "formats": [("<f4", 3), ("<f4", 3), "<u4", "u1"],
-                      "offsets": [0, 12, 24, 28], "itemsize": 32})
+SPEC_NODE = np.dtype(
+    {
+        "names": ["bmin", "bmax", "child", "lod"],
+        "formats": [("<f4", 3), ("<f4", 3), "<u4", "u1"],
+        "offsets": [0, 12, 24, 28],
+        "itemsize": 32,
+    }
+)
 
 
 def parse_bundle(data: bytes) -> SimpleNamespace:
     magic, major, _minor, header_size, file_size, count, table, entry_size, crc = struct.unpack_from(
-        "<8sHHIQIIII", data, 0)
+        "<8sHHIQIIII", data, 0
+    )
     assert magic == b"\x89NBVH\r\n\x1a" and major == 1 and header_size == 64 and file_size == len(data)
     assert zlib.crc32(data[:36] + bytes(4) + data[40:64]) == crc
     sections = {}
     for i in range(count):
         tag, _flags, off, size, s_crc, _ = struct.unpack_from("<4sIQQII", data, table + i * entry_size)
-        assert off % 64 == 0 and zlib.crc32(data[off:off + size]) == s_crc
-        sections[tag.decode()] = data[off:off + size]
+        assert off % 64 == 0 and zlib.crc32(data[off : off + size]) == s_crc
+        sections[tag.decode()] = data[off : off + size]
     m = sections["MODL"]
     u = struct.unpack_from("<16I", m, 0)
     f = struct.unpack_from("<12f", m, 64)
     levels = [struct.unpack_from("<4I", m, 112 + 16 * i) for i in range(u[0])]
     tensors = [struct.unpack_from("<4I", m, 368 + 16 * i) for i in range(u[11])]
     w = sections["WGHT"]
-    arrays = [np.frombuffer(w, "<f2", rows * cols, off).reshape(rows, cols).astype(np.float64)
-              for off, rows, cols, dtype in tensors if dtype == 1]
+    arrays = [
+        np.frombuffer(w, "<f2", rows * cols, off).reshape(rows, cols).astype(np.float64)
+        for off, rows, cols, dtype in tensors
+        if dtype == 1
+    ]
     return SimpleNamespace(
-        levels=levels, features=u[1], table_size=1 << u[2], points=u[4], lod_count=u[8], node_count=u[9],
-        norm_min=np.array(f[1:4], np.float64), norm_max=np.array(f[4:7], np.float64), depth_epsilon=f[7],
-        normal_scale=f[8], self_hit_guard=f[9], grid=arrays[0], layers=arrays[1:], tensors=tensors,
-        nodes=np.frombuffer(sections["NODE"], SPEC_NODE), sections=sections)
+        levels=levels,
+        features=u[1],
+        table_size=1 << u[2],
+        points=u[4],
+        lod_count=u[8],
+        node_count=u[9],
+        norm_min=np.array(f[1:4], np.float64),
+        norm_max=np.array(f[4:7], np.float64),
+        depth_epsilon=f[7],
+        normal_scale=f[8],
+        self_hit_guard=f[9],
+        grid=arrays[0],
+        layers=arrays[1:],
+        tensors=tensors,
+        nodes=np.frombuffer(sections["NODE"], SPEC_NODE),
+        sections=sections,
+    )
 
 
 def evaluate(spec: SimpleNamespace, entry: np.ndarray, exit_: np.ndarray) -> dict[str, np.ndarray]:
@@ -59,15 +83,20 @@ def evaluate(spec: SimpleNamespace, entry: np.ndarray, exit_: np.ndarray) -> dic
     n01 = np.clip((s[:, 2:5] - 0.5) * spec.normal_scale + 0.5, 0, 1)
     v = 2 * n01 - 1
     length = np.linalg.norm(v, axis=1, keepdims=True)
-    return {"visibility": s[:, 0], "depth": s[:, 1], "normal": v / np.maximum(length, 1e-12), "albedo": s[:, 5:8],
-            "normal_length": length[:, 0]}
+    return {
+        "visibility": s[:, 0],
+        "depth": s[:, 1],
+        "normal": v / np.maximum(length, 1e-12),
+        "albedo": s[:, 5:8],
+        "normal_length": length[:, 0],
+    }
 
 
 def last_hidden(spec: SimpleNamespace, entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
     """Encoding and every MLP layer but the output layer."""
     n, p = len(entry), spec.points
     along = np.arange(p) / (p - 1)
-    points = entry[:, None, :] + (exit_ - entry)[:, None, :] * along[None, :, None]          # (N, P, 3)
+    points = entry[:, None, :] + (exit_ - entry)[:, None, :] * along[None, :, None]  # (N, P, 3)
     x = np.clip((points - spec.norm_min) / (spec.norm_max - spec.norm_min), 0, 1).reshape(-1, 3)
     per_level = []
     for res, entries, offset, dense in spec.levels:
@@ -80,7 +109,7 @@ def last_hidden(spec: SimpleNamespace, entry: np.ndarray, exit_: np.ndarray) -> 
             bit = np.array([c & 1, (c >> 1) & 1, (c >> 2) & 1])
             v = cell + bit
             if dense:
-                assert entries == res ** 3
+                assert entries == res**3
                 local = v[:, 0] + v[:, 1] * res + v[:, 2] * res * res
             else:  # 32-bit wrapping arithmetic, as a C++ reader would do it
                 u = v.astype(np.uint32)
@@ -99,18 +128,42 @@ def last_hidden(spec: SimpleNamespace, entry: np.ndarray, exit_: np.ndarray) -> 
 
 CONFIGS = {
     # the codec tests' shape: level 0 dense (4^3 = 64 entries), level 1 hashed
-    "small": dict(levels=2, features_per_level=2, log2_table_size=6, base_resolution=4, per_level_scale=2.0,
-                  points_per_segment=3, mlp_width=8, mlp_hidden_layers=1),
+    "small": dict(
+        levels=2,
+        features_per_level=2,
+        log2_table_size=6,
+        base_resolution=4,
+        per_level_scale=2.0,
+        points_per_segment=3,
+        mlp_width=8,
+        mlp_hidden_layers=1,
+    ),
     # resolutions 3, 5, 8, 14: two dense levels, two hashed, a fractional scale, two hidden layers
-    "mixed": dict(levels=4, features_per_level=2, log2_table_size=8, base_resolution=3, per_level_scale=1.7,
-                  points_per_segment=4, mlp_width=16, mlp_hidden_layers=2),
+    "mixed": dict(
+        levels=4,
+        features_per_level=2,
+        log2_table_size=8,
+        base_resolution=3,
+        per_level_scale=1.7,
+        points_per_segment=4,
+        mlp_width=16,
+        mlp_hidden_layers=2,
+    ),
 }
 
 
 def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 15):
-    header = ModelHeader(**CONFIGS[name], output_count=8, lod_count=tree.lod_count, node_count=tree.node_count,
-                         norm_min=np.full(3, -1.2, np.float32), norm_max=np.array([1.2, 1.3, 1.1], np.float32),
-                         depth_epsilon=0.01, normal_scale=10.0, self_hit_guard=0.2)
+    header = ModelHeader(
+        **CONFIGS[name],
+        output_count=8,
+        lod_count=tree.lod_count,
+        node_count=tree.node_count,
+        norm_min=np.full(3, -1.2, np.float32),
+        norm_max=np.array([1.2, 1.3, 1.1], np.float32),
+        depth_epsilon=0.01,
+        normal_scale=10.0,
+        self_hit_guard=0.2,
+    )
     header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     rng = np.random.default_rng(seed)
     tensors = [rng.uniform(-1, 1, (header.tensors[0].rows, header.tensors[0].cols))]
@@ -136,8 +189,14 @@ def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 1
 def setup(request, tmp_path_factory, random_cut_tree):
     tree = random_cut_tree(np.random.default_rng(4), 30, lod_starts=(10,))
     path, tensors = build(tmp_path_factory.mktemp(request.param), request.param, tree)
-    return SimpleNamespace(name=request.param, tree=tree, path=path, tensors=tensors, rt=NeuralBVH(path, threads=1, backend="onnxruntime"),
-                           spec=parse_bundle(path.read_bytes()))
+    return SimpleNamespace(
+        name=request.param,
+        tree=tree,
+        path=path,
+        tensors=tensors,
+        rt=NeuralBVH(path, threads=1, backend="onnxruntime"),
+        spec=parse_bundle(path.read_bytes()),
+    )
 
 
 def chords(rng, n):
@@ -151,20 +210,23 @@ def chords(rng, n):
 
 # --- the graph is the specification's math ----------------------------------------------------------------------
 
+
 def test_reader_from_the_spec_sees_the_writer_values(setup):
     spec, tensors = setup.spec, setup.tensors
     assert spec.node_count == setup.tree.node_count and spec.lod_count == 2
-    for got, want in zip([spec.grid] + spec.layers, tensors):
+    for got, want in zip([spec.grid, *spec.layers], tensors):
         np.testing.assert_array_equal(got, want.astype(np.float64))
     np.testing.assert_array_equal(spec.nodes["child"], setup.tree.child)
     np.testing.assert_array_equal(spec.nodes["bmin"], setup.tree.bmin)
     cfg = CONFIGS[setup.name]
-    res = [max(2, math.floor(cfg["base_resolution"] * float(np.float32(cfg["per_level_scale"])) ** l + 1e-9))
-           for l in range(cfg["levels"])]
+    res = [
+        max(2, math.floor(cfg["base_resolution"] * float(np.float32(cfg["per_level_scale"])) ** level + 1e-9))
+        for level in range(cfg["levels"])
+    ]
     assert [lv[0] for lv in spec.levels] == res
     offsets = np.cumsum([0] + [lv[1] for lv in spec.levels])[:-1]
     assert [lv[2] for lv in spec.levels] == offsets.tolist()
-    assert [bool(lv[3]) for lv in spec.levels] == [r ** 3 <= spec.table_size for r in res]
+    assert [bool(lv[3]) for lv in spec.levels] == [r**3 <= spec.table_size for r in res]
 
 
 def test_segment_query_equals_the_spec_math(setup):
@@ -204,7 +266,7 @@ def test_graph_interface_and_external_weights(setup):
         off, length = int(info["offset"]), int(info["length"])
         del t.external_data[:]
         t.data_location = TensorProto.DEFAULT
-        t.raw_data = wght[off:off + length]
+        t.raw_data = wght[off : off + length]
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     entry, exit_ = chords(np.random.default_rng(2), 50)
     inlined = session.run(None, {"entry": entry.astype(np.float32), "exit": exit_.astype(np.float32)})
@@ -214,6 +276,7 @@ def test_graph_interface_and_external_weights(setup):
 
 
 # --- the runtime on a real graph --------------------------------------------------------------------------------
+
 
 def slab(o, d, lo, hi):
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -226,8 +289,9 @@ def brute_force(setup, o, d, lod, tmin=0.0):
     spec, tree = setup.spec, setup.tree
     leaves = tree.leaves(lod)
     n = len(o)
-    ta, tb = slab(o[:, None, :], d[:, None, :], tree.bmin[leaves][None].astype(float),
-                  tree.bmax[leaves][None].astype(float))
+    ta, tb = slab(
+        o[:, None, :], d[:, None, :], tree.bmin[leaves][None].astype(float), tree.bmax[leaves][None].astype(float)
+    )
     ray, k = np.nonzero((ta <= tb) & (tb >= tmin))
     ta, tb = ta[ray, k], tb[ray, k]
     inside = ta < tmin

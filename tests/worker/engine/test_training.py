@@ -1,4 +1,5 @@
 """Training end to end on a procedural asset, measured through the Python runtime against the Embree oracle."""
+
 import numpy as np
 import pytest
 

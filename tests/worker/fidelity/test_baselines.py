@@ -1,4 +1,5 @@
 """Classical baselines: runtime bytes, decimation to a byte budget, Draco size (small procedural meshes)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,8 +14,14 @@ RED = np.array([0.9, 0.1, 0.1], np.float32)
 BLUE = np.array([0.1, 0.1, 0.9], np.float32)
 
 
-def sphere_scene(subdivisions: int = 4, *, two_colours: bool = False, colours: bool = False,
-                 inverted_normals: bool = False, offset=(0.0, 0.0, 0.0)) -> TriangleScene:
+def sphere_scene(
+    subdivisions: int = 4,
+    *,
+    two_colours: bool = False,
+    colours: bool = False,
+    inverted_normals: bool = False,
+    offset=(0.0, 0.0, 0.0),
+) -> TriangleScene:
     m = trimesh.creation.icosphere(subdivisions)
     pos = (m.vertices + np.asarray(offset)).astype(np.float32)
     normals = m.vertex_normals.astype(np.float32) * (-1.0 if inverted_normals else 1.0)
@@ -25,8 +32,9 @@ def sphere_scene(subdivisions: int = 4, *, two_colours: bool = False, colours: b
         mats.append(Material("blue", BLUE))
         ids = (m.vertices[m.faces].mean(axis=1)[:, 2] < 0).astype(np.int32)
     vc = ((m.vertices + 1.0) * 0.5).astype(np.float32) if colours else None
-    return TriangleScene(positions=pos, triangles=tri, normals=normals, material_ids=ids, materials=mats,
-                         vertex_colors=vc)
+    return TriangleScene(
+        positions=pos, triangles=tri, normals=normals, material_ids=ids, materials=mats, vertex_colors=vc
+    )
 
 
 def wavy(x, y):
@@ -45,23 +53,28 @@ def grid_scene(n: int = 40, *, seam: bool = False, texture: int = 16) -> Triangl
     tri = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
     if seam:
         right = pos[tri].mean(axis=1)[:, 0] > 0.5
-        dup = np.flatnonzero(x >= 0.5 - 1e-9)            # the right half's vertices, seam column included
+        dup = np.flatnonzero(x >= 0.5 - 1e-9)  # the right half's vertices, seam column included
         remap = np.arange(len(pos))
         remap[dup] = len(pos) + np.arange(dup.size)
         pos = np.concatenate([pos, pos[dup]])
         uv = np.concatenate([uv, uv[dup] + (1.0, 0.0)])
         tri = np.where(right[:, None], remap[tri], tri)
-        keep = np.unique(tri)                            # drop the left copies only the right half used
+        keep = np.unique(tri)  # drop the left copies only the right half used
         compact = np.full(len(pos), -1)
         compact[keep] = np.arange(keep.size)
         pos, uv, tri = pos[keep], uv[keep], compact[tri]
     mesh = trimesh.Trimesh(pos, tri, process=False)
     rng = np.random.default_rng(0)
     tex = Texture("checker", rng.random((texture, texture, 3)).astype(np.float32))
-    return TriangleScene(positions=pos.astype(np.float32), triangles=tri.astype(np.int32),
-                         normals=mesh.vertex_normals.astype(np.float32),
-                         material_ids=np.zeros(len(tri), np.int32), materials=[Material("tex", texture=0)],
-                         textures=[tex], uvs=uv.astype(np.float32))
+    return TriangleScene(
+        positions=pos.astype(np.float32),
+        triangles=tri.astype(np.int32),
+        normals=mesh.vertex_normals.astype(np.float32),
+        material_ids=np.zeros(len(tri), np.int32),
+        materials=[Material("tex", texture=0)],
+        textures=[tex],
+        uvs=uv.astype(np.float32),
+    )
 
 
 # -- runtime_bytes -------------------------------------------------------------------------------------------
@@ -71,9 +84,13 @@ def test_runtime_bytes_formula_quad():
     # 4 vertices, 2 triangles (one BVH leaf), uvs, a 2x2 texture: 4*(12+12+8) + 2*12 + 2*2*4 + 1*32 = 200
     scene = TriangleScene(
         positions=np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32),
-        triangles=np.array([[0, 1, 2], [0, 2, 3]], np.int32), normals=np.tile([0, 0, 1], (4, 1)).astype(np.float32),
-        material_ids=np.zeros(2, np.int32), materials=[Material("m", texture=0)],
-        textures=[Texture("t", np.zeros((2, 2, 3), np.float32))], uvs=np.zeros((4, 2), np.float32))
+        triangles=np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+        normals=np.tile([0, 0, 1], (4, 1)).astype(np.float32),
+        material_ids=np.zeros(2, np.int32),
+        materials=[Material("m", texture=0)],
+        textures=[Texture("t", np.zeros((2, 2, 3), np.float32))],
+        uvs=np.zeros((4, 2), np.float32),
+    )
     assert runtime_bytes(scene) == 200
 
 
@@ -81,7 +98,7 @@ def test_runtime_bytes_formula_sphere():
     scene = sphere_scene(4)
     assert (scene.vertex_count, scene.triangle_count) == (2562, 5120)
     nodes = build_bvh(scene.positions, scene.triangles).node_count
-    assert 5120 - 1 <= nodes <= 2 * 5120 - 1          # leaves of 1-2 triangles in a binary tree
+    assert 5120 - 1 <= nodes <= 2 * 5120 - 1  # leaves of 1-2 triangles in a binary tree
     assert runtime_bytes(scene) == 24 * 2562 + 12 * 5120 + 32 * nodes
 
 
@@ -136,7 +153,7 @@ def test_unreachable_target_gives_minimum_with_warning():
 
 
 def test_textures_alone_exceed_target():
-    scene = grid_scene(20, texture=64)                     # 64 * 64 * 4 = 16 KiB of texels
+    scene = grid_scene(20, texture=64)  # 64 * 64 * 4 = 16 KiB of texels
     d = decimate_to_bytes(scene, 10_000)
     assert d.warning is not None and "textures" in d.warning
     assert d.scene.textures[0] is scene.textures[0]
@@ -152,8 +169,13 @@ def flat_shaded(scene: TriangleScene) -> TriangleScene:
     p = pos[tri]
     fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-    return TriangleScene(positions=pos, triangles=tri, normals=np.repeat(fn, 3, axis=0).astype(np.float32),
-                         material_ids=scene.material_ids.copy(), materials=scene.materials)
+    return TriangleScene(
+        positions=pos,
+        triangles=tri,
+        normals=np.repeat(fn, 3, axis=0).astype(np.float32),
+        material_ids=scene.material_ids.copy(),
+        materials=scene.materials,
+    )
 
 
 def test_flat_shaded_mesh_is_welded_before_decimation():
@@ -163,7 +185,7 @@ def test_flat_shaded_mesh_is_welded_before_decimation():
     d = decimate_to_bytes(scene, target)
     out = d.scene
     assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
-    assert _border_vertices(out).shape[0] == 0            # closed: decimated as one surface, not 5120 islands
+    assert _border_vertices(out).shape[0] == 0  # closed: decimated as one surface, not 5120 islands
     assert out.vertex_count < 0.6 * out.triangle_count
     r = np.linalg.norm(out.positions, axis=1)
     assert np.all(np.abs(r - 1.0) < 0.1)
@@ -232,12 +254,12 @@ def test_uv_seam_stays_split_and_closed():
     d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.3))
     out = d.scene
     assert d.warning is None
-    offset = out.uvs[:, 0] - out.positions[:, 0]          # 0 on the left chart, 1 on the right one
+    offset = out.uvs[:, 0] - out.positions[:, 0]  # 0 on the left chart, 1 on the right one
     chart = np.rint(offset)
     assert set(np.unique(chart)) == {0.0, 1.0}
     assert np.all(np.abs(out.uvs[:, 1] - out.positions[:, 1]) < 0.01)
     corner_chart = chart[out.triangles]
-    assert np.all(corner_chart == corner_chart[:, :1])     # no triangle mixes the two charts
+    assert np.all(corner_chart == corner_chart[:, :1])  # no triangle mixes the two charts
     cx = out.positions[out.triangles].mean(axis=1)[:, 0]
     far = (cx < 0.4) | (cx > 0.6)
     assert np.all(corner_chart[cx < 0.4] == 0) and np.all(corner_chart[cx > 0.6] == 1)
@@ -255,7 +277,8 @@ def test_multi_part_scene():
         triangles=np.concatenate([a.triangles, b.triangles + a.vertex_count]),
         normals=np.concatenate([a.normals, b.normals]),
         material_ids=np.concatenate([np.zeros(a.triangle_count, np.int32), np.ones(b.triangle_count, np.int32)]),
-        materials=[Material("red", RED), Material("blue", BLUE)])
+        materials=[Material("red", RED), Material("blue", BLUE)],
+    )
     d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.2))
     out = d.scene
     assert d.warning is None
@@ -281,7 +304,6 @@ def test_bad_arguments():
         decimate_to_bytes(scene, 1000, tolerance=1.5)
 
 
-
 # -- decimate_to_bytes: parts ----------------------------------------------------------------------------------
 
 
@@ -292,8 +314,9 @@ def parts_scene(*meshes: trimesh.Trimesh) -> TriangleScene:
     tri = np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]).astype(np.int32)
     normals = np.concatenate([m.vertex_normals for m in meshes]).astype(np.float32)
     ids = np.concatenate([np.full(len(m.faces), i, np.int32) for i, m in enumerate(meshes)])
-    mats = [Material(f"part{i}", np.array([0.1 + 0.8 * i / len(meshes), 0.5, 0.5], np.float32))
-            for i in range(len(meshes))]
+    mats = [
+        Material(f"part{i}", np.array([0.1 + 0.8 * i / len(meshes), 0.5, 0.5], np.float32)) for i in range(len(meshes))
+    ]
     return TriangleScene(positions=pos, triangles=tri, normals=normals, material_ids=ids, materials=mats)
 
 
@@ -310,18 +333,20 @@ def test_small_part_is_not_deleted():
     block = box_at(0.1, (2.0, 0.0, -0.95))
     ground = box_at((6.0, 3.0, 0.02), (0.5, 0.0, -1.01))
     scene = parts_scene(sphere, block, ground)
-    target = int(runtime_bytes(scene) * 0.012)              # ~15 kB: one collapse is ~2-4 % of it
+    target = int(runtime_bytes(scene) * 0.012)  # ~15 kB: one collapse is ~2-4 % of it
     d = decimate_to_bytes(scene, target)
     assert target * 0.97 <= d.runtime_bytes <= target
     assert d.warning is None or "tolerance" in d.warning
     out = d.scene
     out.validate()
     counts = np.bincount(out.material_ids, minlength=3)
-    assert counts[1] == 12 and counts[2] == 12              # parts of <= 12 triangles are copied whole
+    assert counts[1] == 12 and counts[2] == 12  # parts of <= 12 triangles are copied whole
     assert 100 < counts[0] < 300
     block_tri = out.positions[out.triangles[out.material_ids == 1]].reshape(-1, 3)
-    assert np.allclose(np.sort(np.unique(block_tri, axis=0), axis=0),
-                       np.sort(np.unique(block.vertices.astype(np.float32), axis=0), axis=0))
+    assert np.allclose(
+        np.sort(np.unique(block_tri, axis=0), axis=0),
+        np.sort(np.unique(block.vertices.astype(np.float32), axis=0), axis=0),
+    )
     # the block touches the ground slab: each keeps its own material (the source is searched per part)
     ground_z = out.positions[out.triangles[out.material_ids == 2]].reshape(-1, 3)[:, 2]
     assert np.all(ground_z < -0.99)
@@ -329,20 +354,23 @@ def test_small_part_is_not_deleted():
 
 def test_many_small_parts_and_one_sphere_hit_the_budget():
     rng = np.random.default_rng(1)
-    tet = trimesh.Trimesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.05,
-                          [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], process=False)
+    tet = trimesh.Trimesh(
+        np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float) * 0.05,
+        [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+        process=False,
+    )
     tets = []
     for i in range(200):
         t = tet.copy()
         t.apply_translation([3.0 + (i % 20) * 0.1, (i // 20) * 0.1, rng.uniform(-0.5, 0.5)])
         tets.append(t)
     sphere = trimesh.creation.icosphere(5)
-    scene = parts_scene(sphere, trimesh.util.concatenate(tets))   # material 1 for all 200 tetrahedra
-    target = int(runtime_bytes(scene) * 0.15)                # the tetrahedra alone take ~4 % of the bytes
+    scene = parts_scene(sphere, trimesh.util.concatenate(tets))  # material 1 for all 200 tetrahedra
+    target = int(runtime_bytes(scene) * 0.15)  # the tetrahedra alone take ~4 % of the bytes
     d = decimate_to_bytes(scene, target)
     assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
     counts = np.bincount(d.scene.material_ids, minlength=2)
-    assert counts[1] == 800                                  # every tetrahedron kept
+    assert counts[1] == 800  # every tetrahedron kept
     assert 1000 < counts[0] < 0.2 * sphere.faces.shape[0]
     d2 = decimate_to_bytes(scene, target)
     assert np.array_equal(d.scene.positions, d2.scene.positions)
@@ -350,8 +378,8 @@ def test_many_small_parts_and_one_sphere_hit_the_budget():
 
 
 def test_parts_share_one_reduction_ratio():
-    fine = sphere_scene(4, offset=(-2.0, 0.0, 0.0))           # 5120 triangles
-    coarse_mesh = trimesh.creation.icosphere(3)               # 1280 triangles
+    fine = sphere_scene(4, offset=(-2.0, 0.0, 0.0))  # 5120 triangles
+    coarse_mesh = trimesh.creation.icosphere(3)  # 1280 triangles
     coarse_mesh.apply_translation((2.0, 0.0, 0.0))
     scene = parts_scene(trimesh.Trimesh(fine.positions, fine.triangles, process=False), coarse_mesh)
     d = decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.2))
@@ -362,10 +390,10 @@ def test_parts_share_one_reduction_ratio():
 
 
 def test_every_part_keeps_at_least_the_floor():
-    ico = trimesh.creation.icosphere(1)                       # 80 triangles each
+    ico = trimesh.creation.icosphere(1)  # 80 triangles each
     small = [ico.copy().apply_translation((3.0 * (i + 1), 0.0, 0.0)) for i in range(30)]
     scene = parts_scene(trimesh.creation.icosphere(5), *small)
-    target = int(runtime_bytes(scene) * 0.03)                 # a shared ratio below 12 / 80
+    target = int(runtime_bytes(scene) * 0.03)  # a shared ratio below 12 / 80
     d = decimate_to_bytes(scene, target)
     assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
     counts = np.bincount(d.scene.material_ids, minlength=31)
@@ -374,10 +402,10 @@ def test_every_part_keeps_at_least_the_floor():
 
 
 def test_floors_shrink_only_when_the_budget_leaves_no_room():
-    ico = trimesh.creation.icosphere(2)                       # 320 triangles each
+    ico = trimesh.creation.icosphere(2)  # 320 triangles each
     scene = parts_scene(*[ico.copy().apply_translation((3.0 * i, 0.0, 0.0)) for i in range(40)])
     floor_bytes = runtime_bytes(decimate_to_bytes(scene, int(runtime_bytes(scene) * 0.04)).scene)
-    target = int(floor_bytes * 0.7)                           # less than 40 parts at 12 triangles each
+    target = int(floor_bytes * 0.7)  # less than 40 parts at 12 triangles each
     d = decimate_to_bytes(scene, target)
     assert d.runtime_bytes <= target
     assert d.warning is not None and "no room for 12" in d.warning
@@ -387,24 +415,28 @@ def test_floors_shrink_only_when_the_budget_leaves_no_room():
 
 def test_a_part_that_stalls_leaves_its_share_to_the_others():
     # fast_simplification cannot collapse a UV sphere's pole fans: it stalls at ~9 % whatever the target.
-    uv = trimesh.creation.uv_sphere(count=[72, 144])          # 40320 triangles
-    ico = trimesh.creation.icosphere(4)                        # 5120 triangles
+    uv = trimesh.creation.uv_sphere(count=[72, 144])  # 40320 triangles
+    ico = trimesh.creation.icosphere(4)  # 5120 triangles
     ico.apply_translation((3.0, 0.0, 0.0))
     scene = parts_scene(uv, ico)
     target = int(runtime_bytes(scene) * 0.09)
     d = decimate_to_bytes(scene, target)
     assert d.warning is None and target * 0.98 <= d.runtime_bytes <= target
     counts = np.bincount(d.scene.material_ids, minlength=2)
-    assert counts[0] > 0.08 * 40320                            # stalled above its 9 % share
-    assert 0.02 * 5120 < counts[1] < 0.09 * 5120               # so the icosphere gave up more
+    assert counts[0] > 0.08 * 40320  # stalled above its 9 % share
+    assert 0.02 * 5120 < counts[1] < 0.09 * 5120  # so the icosphere gave up more
 
 
 def test_targets_split_by_one_ratio_with_floors():
     from nbvh.worker.fidelity.baselines import _Prepared
 
     ico = trimesh.creation.icosphere(1)
-    parts = [trimesh.creation.icosphere(4), ico.copy().apply_translation((3.0, 0, 0)), box_at(0.5, (6.0, 0, 0)),
-             trimesh.Trimesh([[9, 0, 0], [10, 0, 0], [9, 1, 0]], [[0, 1, 2]], process=False)]
+    parts = [
+        trimesh.creation.icosphere(4),
+        ico.copy().apply_translation((3.0, 0, 0)),
+        box_at(0.5, (6.0, 0, 0)),
+        trimesh.Trimesh([[9, 0, 0], [10, 0, 0], [9, 1, 0]], [[0, 1, 2]], process=False),
+    ]
     prep = _Prepared(parts_scene(*parts))
     n = prep.part_tri
     assert sorted(n.tolist()) == [1, 12, 80, 5120]
@@ -418,12 +450,13 @@ def test_targets_split_by_one_ratio_with_floors():
     r = t[n == 5120] / 5120
     assert abs(t[n == 80] - max(12, r * 80)) <= 1
 
+
 # -- draco_bytes -------------------------------------------------------------------------------------------------
 
 
 def test_draco_bytes_positive_and_smaller_than_raw():
     scene = sphere_scene(4)
-    raw = scene.positions.nbytes + scene.triangles.nbytes       # float32 positions, int32 indices
+    raw = scene.positions.nbytes + scene.triangles.nbytes  # float32 positions, int32 indices
     size = draco_bytes(scene)
     assert 0 < size < raw / 4
 
@@ -436,20 +469,31 @@ def test_draco_bytes_grows_with_quantization_bits():
 
 def test_draco_bytes_counts_uvs_and_textures():
     scene = grid_scene(20)
-    bare = TriangleScene(positions=scene.positions, triangles=scene.triangles, normals=scene.normals,
-                         material_ids=scene.material_ids, materials=[Material("plain")])
-    with_uv = TriangleScene(positions=scene.positions, triangles=scene.triangles, normals=scene.normals,
-                            material_ids=scene.material_ids, materials=[Material("plain")], uvs=scene.uvs)
+    bare = TriangleScene(
+        positions=scene.positions,
+        triangles=scene.triangles,
+        normals=scene.normals,
+        material_ids=scene.material_ids,
+        materials=[Material("plain")],
+    )
+    with_uv = TriangleScene(
+        positions=scene.positions,
+        triangles=scene.triangles,
+        normals=scene.normals,
+        material_ids=scene.material_ids,
+        materials=[Material("plain")],
+        uvs=scene.uvs,
+    )
     b, u, full = draco_bytes(bare), draco_bytes(with_uv), draco_bytes(scene)
     assert 0 < b < u < full
-    assert full - u > 16 * 16 * 3 * 0.5                    # the random 16x16 texture barely compresses
+    assert full - u > 16 * 16 * 3 * 0.5  # the random 16x16 texture barely compresses
     assert draco_bytes(scene, include_normals=True) > full
 
 
 def test_draco_bytes_per_material():
     one = sphere_scene(4)
     two = sphere_scene(4, two_colours=True)
-    assert draco_bytes(two) > draco_bytes(one)            # two primitives; the equator vertices twice
+    assert draco_bytes(two) > draco_bytes(one)  # two primitives; the equator vertices twice
 
 
 def test_draco_bytes_counts_vertex_colours():

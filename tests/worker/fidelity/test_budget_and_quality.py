@@ -1,7 +1,7 @@
 """--max-bytes is honoured exactly; --target-flip stops training; every manifest carries its quality report."""
+
 import copy
 
-import numpy as np
 import pytest
 import trimesh
 
@@ -15,8 +15,9 @@ from nbvh.worker.engine.pipeline import compress_asset
 def asset(tmp_path_factory):
     folder = tmp_path_factory.mktemp("asset")
     # 20k triangles: a full BVH of 40k nodes, so even the largest budget below is spent on nodes, not capped.
-    mesh = trimesh.util.concatenate([trimesh.creation.icosphere(5),
-                                     trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0, 0))])
+    mesh = trimesh.util.concatenate(
+        [trimesh.creation.icosphere(5), trimesh.creation.box((0.8, 0.8, 0.8)).apply_translation((1.6, 0, 0))]
+    )
     path = folder / "shapes.ply"
     mesh.export(path)
     return path
@@ -82,8 +83,10 @@ def test_budget_caps_nodes_at_the_full_bvh_and_then_grows_the_table():
     config = preset("fast")
     small_asset = fit_to_budget(config, 2_000_000, full_bvh_nodes=2_001)
     assert small_asset.config.cut.target_nodes == 2_001 and "every node of the full BVH" in small_asset.reason
-    assert small_asset.config.model.grid.log2_table_size >= fit_to_budget(
-        config, 2_000_000, full_bvh_nodes=400_001).config.model.grid.log2_table_size
+    assert (
+        small_asset.config.model.grid.log2_table_size
+        >= fit_to_budget(config, 2_000_000, full_bvh_nodes=400_001).config.model.grid.log2_table_size
+    )
     even = fit_to_budget(config, 2_000_000, full_bvh_nodes=2_000)
     assert even.config.cut.target_nodes == 1_999
 
@@ -99,9 +102,19 @@ def test_quality_model_prefers_more_of_either():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("max_bytes,precision", [(45_000, "fp16"), (120_000, "fp16"), (700_000, "fp16"),
-                                                 (1_300_000, "fp16"), (45_000, "int8"), (700_000, "int8"),
-                                                 (60_000, "int8-points"), (124_000, "int8-points")])
+@pytest.mark.parametrize(
+    "max_bytes,precision",
+    [
+        (45_000, "fp16"),
+        (120_000, "fp16"),
+        (700_000, "fp16"),
+        (1_300_000, "fp16"),
+        (45_000, "int8"),
+        (700_000, "int8"),
+        (60_000, "int8-points"),
+        (124_000, "int8-points"),
+    ],
+)
 def test_max_bytes_is_honoured(asset, tmp_path, max_bytes, precision):
     """Every bundle configuration the presets use, the point-normal MLP's second grid subgraph included (its ONNX
     graph once made a 124 kB budget come out 2,976 B over)."""

@@ -1,4 +1,5 @@
 """`nbvh-worker eval` outputs, and hybrid scenes (neural + triangle assets, closest hit wins)."""
+
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ from nbvh.worker.engine.config import preset
 from nbvh.worker.engine.pipeline import compress_asset
 from nbvh.worker.fidelity.exr_io import read_exr
 from nbvh.worker.fidelity.hybrid import HybridScene
-from nbvh.worker.fidelity.render import ClosestOf, Placed, NeuralTracer, orbit_cameras, render
+from nbvh.worker.fidelity.render import ClosestOf, NeuralTracer, Placed, orbit_cameras, render
 from nbvh.worker.fidelity.report import EvalConfig, evaluate_bundle, evaluate_scene
 
 pytestmark = pytest.mark.slow
@@ -29,8 +30,12 @@ def trained(tmp_path_factory):
 
 
 def test_eval_writes_exr_png_and_metrics(trained, tmp_path):
-    report = evaluate_bundle(trained / "sphere.nbvh", trained / "sphere.ply", tmp_path,
-                             EvalConfig(views=2, width=64, height=48, held_out_rays=4096))
+    report = evaluate_bundle(
+        trained / "sphere.nbvh",
+        trained / "sphere.ply",
+        tmp_path,
+        EvalConfig(views=2, width=64, height=48, held_out_rays=4096),
+    )
     for i in range(2):
         for name in ("reference", "nbvh", "decimated", "nbvh_flip", "decimated_flip", "side_by_side"):
             assert (tmp_path / f"view{i:02d}_{name}.png").exists()
@@ -69,24 +74,32 @@ def test_an_untextured_asset_keeps_its_one_albedo_exactly(trained):
     assert hits.hit.mean() > 0.1
     np.testing.assert_array_equal(hits.albedo[hits.hit], np.broadcast_to(expected, (int(hits.hit.sum()), 3)))
     if load_library() is not None:  # the C++ reader applies the flag itself (no Python override on this path)
-        raw = NativeBundle(trained / "sphere.nbvh").closest_hit(o, d, np.zeros(len(o)), np.full(len(o), np.inf),
-                                                               np.zeros(len(o)))
+        raw = NativeBundle(trained / "sphere.nbvh").closest_hit(
+            o, d, np.zeros(len(o)), np.full(len(o), np.inf), np.zeros(len(o))
+        )
         hit = raw["hit"].astype(bool)
         np.testing.assert_array_equal(raw["albedo"][hit], np.broadcast_to(expected, (int(hit.sum()), 3)))
 
 
 def test_hybrid_equals_triangles_where_the_neural_asset_is_not_visible(trained, tmp_path):
     scene_file = trained / "scene.json"
-    scene_file.write_text(json.dumps({"entries": [
-        {"bundle": "sphere.nbvh", "asset": "sphere.ply", "translate": [0.0, 1.2, 0.0]},
-        {"asset": "box.obj", "translate": [0.0, -0.2, 0.0]},
-    ]}))
+    scene_file.write_text(
+        json.dumps(
+            {
+                "entries": [
+                    {"bundle": "sphere.nbvh", "asset": "sphere.ply", "translate": [0.0, 1.2, 0.0]},
+                    {"asset": "box.obj", "translate": [0.0, -0.2, 0.0]},
+                ]
+            }
+        )
+    )
     hybrid = HybridScene.load(scene_file)
     cam = orbit_cameras(hybrid.bounds(), "Y", views=1, width=80, height=60)[0]
     mixed = render(hybrid.tracer(), cam)
     triangles_only = render(hybrid.triangle_only_tracer(), cam)
-    neural_alone = render(ClosestOf([Placed(NeuralTracer(next(iter(hybrid._runtimes.values()))),
-                                            hybrid.entries[0].transform)]), cam)
+    neural_alone = render(
+        ClosestOf([Placed(NeuralTracer(next(iter(hybrid._runtimes.values()))), hybrid.entries[0].transform)]), cam
+    )
     neural_visible = neural_alone.hit & (neural_alone.depth < triangles_only.depth)
     assert neural_visible.any() and (~neural_visible & triangles_only.hit).any()
     np.testing.assert_array_equal(mixed.shaded[~neural_visible], triangles_only.shaded[~neural_visible])

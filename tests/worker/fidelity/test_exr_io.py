@@ -1,4 +1,5 @@
 """nbvh.worker.fidelity.exr_io: multi-channel float EXR round trips and the channel-naming convention."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -24,10 +25,10 @@ def _channels() -> dict[str, np.ndarray]:
         "ref.depth": depth,
         "ref.normal": normal,
         "ref.albedo": rng.uniform(0, 1, (H, W, 3)).astype(np.float32),
-        "ref.shaded": rng.uniform(0, 4, (H, W, 3)),          # float64 -> stored as float32
-        "ref.hit": depth < np.inf,                            # bool -> 0.0 / 1.0
-        "nbvh.flip": rng.uniform(0, 1, (H, W, 1)).astype(np.float32),   # (H, W, 1) -> one channel
-        "nbvh.tiny": np.full((H, W), 1e-40, np.float32),     # denormal survives
+        "ref.shaded": rng.uniform(0, 4, (H, W, 3)),  # float64 -> stored as float32
+        "ref.hit": depth < np.inf,  # bool -> 0.0 / 1.0
+        "nbvh.flip": rng.uniform(0, 1, (H, W, 1)).astype(np.float32),  # (H, W, 1) -> one channel
+        "nbvh.tiny": np.full((H, W), 1e-40, np.float32),  # denormal survives
     }
 
 
@@ -59,10 +60,19 @@ def test_channel_names_in_file(tmp_path: Path) -> None:
     write_exr(path, _channels())
     chans = _file_channels(path)
     assert set(chans) == {
-        "ref.depth", "ref.hit", "nbvh.flip", "nbvh.tiny",
-        "ref.normal.X", "ref.normal.Y", "ref.normal.Z",        # vectors -> XYZ
-        "ref.albedo.R", "ref.albedo.G", "ref.albedo.B",        # colour -> RGB
-        "ref.shaded.R", "ref.shaded.G", "ref.shaded.B",
+        "ref.depth",
+        "ref.hit",
+        "nbvh.flip",
+        "nbvh.tiny",
+        "ref.normal.X",
+        "ref.normal.Y",
+        "ref.normal.Z",  # vectors -> XYZ
+        "ref.albedo.R",
+        "ref.albedo.G",
+        "ref.albedo.B",  # colour -> RGB
+        "ref.shaded.R",
+        "ref.shaded.G",
+        "ref.shaded.B",
     }
     assert set(chans.values()) == {OpenEXR.FLOAT}
     flat = read_exr(path, group=False)
@@ -77,13 +87,32 @@ def test_channel_names_in_file(tmp_path: Path) -> None:
 
 def test_four_and_two_component_layouts_and_vectors_override(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
-    src = {"rgba": rng.random((H, W, 4)), "cam.position": rng.random((H, W, 3)), "motion": rng.random((H, W, 2)),
-           "custom": rng.random((H, W, 3)), "lower.NORMAL": rng.random((H, W, 3))}
+    src = {
+        "rgba": rng.random((H, W, 4)),
+        "cam.position": rng.random((H, W, 3)),
+        "motion": rng.random((H, W, 2)),
+        "custom": rng.random((H, W, 3)),
+        "lower.NORMAL": rng.random((H, W, 3)),
+    }
     path = tmp_path / "layouts.exr"
     write_exr(path, src, vectors=["custom"])
-    assert set(_file_channels(path)) == {"rgba.R", "rgba.G", "rgba.B", "rgba.A", "cam.position.X", "cam.position.Y",
-                                         "cam.position.Z", "motion.X", "motion.Y", "custom.X", "custom.Y",
-                                         "custom.Z", "lower.NORMAL.X", "lower.NORMAL.Y", "lower.NORMAL.Z"}
+    assert set(_file_channels(path)) == {
+        "rgba.R",
+        "rgba.G",
+        "rgba.B",
+        "rgba.A",
+        "cam.position.X",
+        "cam.position.Y",
+        "cam.position.Z",
+        "motion.X",
+        "motion.Y",
+        "custom.X",
+        "custom.Y",
+        "custom.Z",
+        "lower.NORMAL.X",
+        "lower.NORMAL.Y",
+        "lower.NORMAL.Z",
+    }
     back = read_exr(path)
     assert set(back) == set(src)
     for name, value in src.items():
@@ -125,19 +154,22 @@ def test_attributes_overwrite_and_no_temp_files(tmp_path: Path) -> None:
     assert hdr["comment"] == "nbvh view 3" and hdr["diag"] == pytest.approx(1.5)
 
 
-@pytest.mark.parametrize("channels, kwargs, error", [
-    ({}, {}, ValueError),
-    ({"a": np.zeros((H, W)), "b": np.zeros((H, W + 1))}, {}, ValueError),        # sizes differ
-    ({"a": np.zeros((H, W, 3)), "a.R": np.zeros((H, W))}, {}, ValueError),       # name collision after expansion
-    ({"a": np.zeros((H, W, 2))}, {}, ValueError),                                # 2-channel colour is undefined
-    ({"a.normal": np.zeros((H, W, 5))}, {}, ValueError),
-    ({"a": np.zeros(W)}, {}, ValueError),
-    ({"a": np.zeros((0, W))}, {}, ValueError),
-    ({"": np.zeros((H, W))}, {}, ValueError),
-    ({"a": np.zeros((H, W), complex)}, {}, TypeError),
-    ({"a": np.zeros((H, W))}, {"compression": "dwaa"}, ValueError),              # lossy: not offered
-    ({"a": np.zeros((H, W))}, {"attributes": {"compression": "zip"}}, ValueError),
-])
+@pytest.mark.parametrize(
+    "channels, kwargs, error",
+    [
+        ({}, {}, ValueError),
+        ({"a": np.zeros((H, W)), "b": np.zeros((H, W + 1))}, {}, ValueError),  # sizes differ
+        ({"a": np.zeros((H, W, 3)), "a.R": np.zeros((H, W))}, {}, ValueError),  # name collision after expansion
+        ({"a": np.zeros((H, W, 2))}, {}, ValueError),  # 2-channel colour is undefined
+        ({"a.normal": np.zeros((H, W, 5))}, {}, ValueError),
+        ({"a": np.zeros(W)}, {}, ValueError),
+        ({"a": np.zeros((0, W))}, {}, ValueError),
+        ({"": np.zeros((H, W))}, {}, ValueError),
+        ({"a": np.zeros((H, W), complex)}, {}, TypeError),
+        ({"a": np.zeros((H, W))}, {"compression": "dwaa"}, ValueError),  # lossy: not offered
+        ({"a": np.zeros((H, W))}, {"attributes": {"compression": "zip"}}, ValueError),
+    ],
+)
 def test_write_rejects(tmp_path: Path, channels: dict, kwargs: dict, error: type[Exception]) -> None:
     path = tmp_path / "bad.exr"
     with pytest.raises(error):
@@ -146,5 +178,5 @@ def test_write_rejects(tmp_path: Path, channels: dict, kwargs: dict, error: type
 
 
 def test_read_missing_file_raises(tmp_path: Path) -> None:
-    with pytest.raises(Exception):
+    with pytest.raises(RuntimeError, match=r"missing\.exr"):  # OpenEXR's error names the file
         read_exr(tmp_path / "missing.exr")

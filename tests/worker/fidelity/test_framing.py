@@ -1,11 +1,12 @@
 """Frame-filling cameras (the paper's full-screen views): the asset spans the requested fraction of the limiting
 image axis, is centred, and stays inside the frame from every direction."""
+
 import numpy as np
 import pytest
 import trimesh
 
 from nbvh.worker.assets.scene import Material, TriangleScene
-from nbvh.worker.fidelity.render import (TriangleTracer, framed_cameras, framing_points, orbit_cameras, render)
+from nbvh.worker.fidelity.render import TriangleTracer, framed_cameras, framing_points, orbit_cameras, render
 from nbvh.worker.fidelity.report import EvalConfig, eval_cameras
 from nbvh.worker.oracle import EmbreeOracle
 
@@ -42,9 +43,13 @@ def test_the_asset_fills_the_limiting_axis_and_is_centred(extent, up_axis):
 
 def test_rendered_silhouette_spans_the_frame_where_an_orbit_leaves_it_small():
     mesh = trimesh.creation.box((3.0, 0.6, 0.6))  # long and low: an orbit's bounding sphere wastes the width
-    scene = TriangleScene(positions=mesh.vertices.astype(np.float32), triangles=mesh.faces.astype(np.int32),
-                          normals=mesh.vertex_normals.astype(np.float32),
-                          material_ids=np.zeros(len(mesh.faces), np.int32), materials=[Material("grey")])
+    scene = TriangleScene(
+        positions=mesh.vertices.astype(np.float32),
+        triangles=mesh.faces.astype(np.int32),
+        normals=mesh.vertex_normals.astype(np.float32),
+        material_ids=np.zeros(len(mesh.faces), np.int32),
+        materials=[Material("grey")],
+    )
     tracer = TriangleTracer(EmbreeOracle(scene))
     fill = framed_cameras(framing_points(scene.positions), "Z", views=2, width=160, height=90, fill=0.95)
     orbit = orbit_cameras(scene.bounds(), "Z", views=2, width=160, height=90)

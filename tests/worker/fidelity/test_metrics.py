@@ -1,4 +1,5 @@
 """nbvh.worker.fidelity.metrics on synthetic image pairs with known answers."""
+
 from __future__ import annotations
 
 import math
@@ -8,8 +9,16 @@ import numpy as np
 import pytest
 from matplotlib import colormaps
 
-from nbvh.worker.fidelity.metrics import (Channels, ViewMetrics, aggregate, compare_views, error_map_png, flip_ldr,
-                                          linear_to_srgb, psnr)
+from nbvh.worker.fidelity.metrics import (
+    Channels,
+    ViewMetrics,
+    aggregate,
+    compare_views,
+    error_map_png,
+    flip_ldr,
+    linear_to_srgb,
+    psnr,
+)
 
 H, W = 24, 32
 
@@ -23,8 +32,9 @@ def _texture(seed: int = 0, h: int = H, w: int = W) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- linear_to_srgb
-@pytest.mark.parametrize("linear, srgb", [(0.0, 0.0), (1.0, 1.0), (0.0031308, 0.04045), (0.5, 0.735357),
-                                          (0.18, 0.461356), (0.001, 0.01292)])
+@pytest.mark.parametrize(
+    "linear, srgb", [(0.0, 0.0), (1.0, 1.0), (0.0031308, 0.04045), (0.5, 0.735357), (0.18, 0.461356), (0.001, 0.01292)]
+)
 def test_linear_to_srgb_known_values(linear: float, srgb: float) -> None:
     assert float(linear_to_srgb(np.float64(linear))) == pytest.approx(srgb, abs=2e-5)
 
@@ -73,8 +83,9 @@ def test_flip_matches_direct_call_and_honours_ppd() -> None:
     ref, test = _texture(0), _texture(1)
     for ppd in (20.0, 67.0):
         mean, emap = flip_ldr(ref, test, pixels_per_degree=ppd)
-        direct, direct_mean, params = flip_evaluator.evaluate(ref, test, "LDR", inputsRGB=True, applyMagma=False,
-                                                              parameters={"ppd": ppd})
+        direct, direct_mean, params = flip_evaluator.evaluate(
+            ref, test, "LDR", inputsRGB=True, applyMagma=False, parameters={"ppd": ppd}
+        )
         assert params["ppd"] == ppd
         assert mean == pytest.approx(direct_mean)
         np.testing.assert_array_equal(emap, direct[..., 0])
@@ -95,15 +106,18 @@ def test_flip_prints_nothing(capfd: pytest.CaptureFixture[str]) -> None:
     assert out == "" and err == ""
 
 
-@pytest.mark.parametrize("ref, test, ppd", [
-    (np.zeros((4, 4)), np.zeros((4, 4)), 67.0),                      # no colour axis
-    (np.zeros((4, 4, 4)), np.zeros((4, 4, 4)), 67.0),                # RGBA
-    (np.zeros((4, 4, 3)), np.zeros((4, 5, 3)), 67.0),                # shapes differ
-    (np.zeros((0, 4, 3)), np.zeros((0, 4, 3)), 67.0),                # empty
-    (np.full((4, 4, 3), np.nan), np.zeros((4, 4, 3)), 67.0),         # nan
-    (np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), 0.0),                 # ppd (FLIP itself would sys.exit)
-    (np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), float("nan")),
-])
+@pytest.mark.parametrize(
+    "ref, test, ppd",
+    [
+        (np.zeros((4, 4)), np.zeros((4, 4)), 67.0),  # no colour axis
+        (np.zeros((4, 4, 4)), np.zeros((4, 4, 4)), 67.0),  # RGBA
+        (np.zeros((4, 4, 3)), np.zeros((4, 5, 3)), 67.0),  # shapes differ
+        (np.zeros((0, 4, 3)), np.zeros((0, 4, 3)), 67.0),  # empty
+        (np.full((4, 4, 3), np.nan), np.zeros((4, 4, 3)), 67.0),  # nan
+        (np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), 0.0),  # ppd (FLIP itself would sys.exit)
+        (np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), float("nan")),
+    ],
+)
 def test_flip_rejects_bad_input(ref: np.ndarray, test: np.ndarray, ppd: float) -> None:
     with pytest.raises(ValueError):
         flip_ldr(ref, test, ppd)
@@ -152,13 +166,19 @@ def _rotate_by(n: np.ndarray, degrees: float, rng: np.random.Generator) -> np.nd
     return n * math.cos(a) + np.cross(axis, n) * math.sin(a)  # Rodrigues with axis . n = 0
 
 
-def _view(hit: np.ndarray, depth: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
-          shaded: np.ndarray | None = None) -> Channels:
+def _view(
+    hit: np.ndarray, depth: np.ndarray, normal: np.ndarray, albedo: np.ndarray, shaded: np.ndarray | None = None
+) -> Channels:
     bg = np.array([0.1, 0.1, 0.1])
     if shaded is None:
         shaded = np.where(hit[..., None], albedo * 0.8, bg)
-    return Channels(hit=hit, depth=np.where(hit, depth, np.inf), normal=np.where(hit[..., None], normal, 0),
-                    albedo=np.where(hit[..., None], albedo, 0), shaded=shaded)
+    return Channels(
+        hit=hit,
+        depth=np.where(hit, depth, np.inf),
+        normal=np.where(hit[..., None], normal, 0),
+        albedo=np.where(hit[..., None], albedo, 0),
+        shaded=shaded,
+    )
 
 
 def _pair(rng: np.random.Generator) -> tuple[Channels, Channels, np.ndarray]:
@@ -171,8 +191,9 @@ def _pair(rng: np.random.Generator) -> tuple[Channels, Channels, np.ndarray]:
     normal = _unit_normals(rng, (H, W))
     albedo = rng.uniform(0.2, 0.8, (H, W, 3))
     ref = _view(hit_ref, depth, normal, albedo)
-    test = _view(hit_test, depth + np.where(np.arange(W) % 2, 0.3, -0.1)[None, :], _rotate_by(normal, 10.0, rng),
-                 albedo + 0.05)
+    test = _view(
+        hit_test, depth + np.where(np.arange(W) % 2, 0.3, -0.1)[None, :], _rotate_by(normal, 10.0, rng), albedo + 0.05
+    )
     return ref, test, hit_ref & hit_test
 
 
@@ -194,7 +215,7 @@ def test_compare_views_known_answers() -> None:
 
 def test_compare_views_ignores_buffers_outside_both_hit() -> None:
     rng = np.random.default_rng(1)
-    ref, test, both = _pair(rng)
+    ref, test, _both = _pair(rng)
     m0, _ = compare_views(ref, test, diagonal=1.0)
     # Garbage where the test does hit but the reference does not (and vice versa) must not move the
     # depth / normal / albedo scores.
@@ -206,8 +227,11 @@ def test_compare_views_ignores_buffers_outside_both_hit() -> None:
     test.albedo[:, 0] = 7.0
     m1, _ = compare_views(ref, test, diagonal=1.0)
     assert m1.pixels_both_hit == m0.pixels_both_hit
-    assert (m1.depth_error_rel_diag, m1.normal_error_deg, m1.albedo_psnr_db) == \
-        (m0.depth_error_rel_diag, m0.normal_error_deg, m0.albedo_psnr_db)
+    assert (m1.depth_error_rel_diag, m1.normal_error_deg, m1.albedo_psnr_db) == (
+        m0.depth_error_rel_diag,
+        m0.normal_error_deg,
+        m0.albedo_psnr_db,
+    )
     assert m1.hit_mismatch == pytest.approx(m0.hit_mismatch + H / (H * W))
 
 
@@ -229,7 +253,9 @@ def test_compare_views_normals_renormalised_and_opposite() -> None:
     assert compare_views(ref, Channels(normal=n * 0.5, **base), 1.0)[0].normal_error_deg == pytest.approx(0, abs=1e-6)
     assert compare_views(ref, Channels(normal=-n, **base), 1.0)[0].normal_error_deg == pytest.approx(180.0)
     # A (slightly) over-long dot product must not produce nan: it is clipped.
-    assert compare_views(ref, Channels(normal=n * 1.0001, **base), 1.0)[0].normal_error_deg == pytest.approx(0, abs=1e-6)
+    assert compare_views(ref, Channels(normal=n * 1.0001, **base), 1.0)[0].normal_error_deg == pytest.approx(
+        0, abs=1e-6
+    )
 
 
 def test_compare_views_no_common_hits_gives_nan() -> None:
@@ -249,33 +275,67 @@ def test_compare_views_validates() -> None:
     for bad in (0.0, -1.0, math.inf, math.nan):
         with pytest.raises(ValueError):
             compare_views(ref, test, bad)
-    small = Channels(hit=ref.hit[:4], depth=ref.depth[:4], normal=ref.normal[:4], albedo=ref.albedo[:4],
-                     shaded=ref.shaded[:4])
+    small = Channels(
+        hit=ref.hit[:4], depth=ref.depth[:4], normal=ref.normal[:4], albedo=ref.albedo[:4], shaded=ref.shaded[:4]
+    )
     with pytest.raises(ValueError):
         compare_views(ref, small, 1.0)
 
 
 def test_channels_converts_and_validates() -> None:
-    c = Channels(hit=np.ones((2, 3), np.uint8), depth=np.ones((2, 3)), normal=np.zeros((2, 3, 3)),
-                 albedo=np.zeros((2, 3, 3)).tolist(), shaded=np.zeros((2, 3, 3), np.float16))
+    c = Channels(
+        hit=np.ones((2, 3), np.uint8),
+        depth=np.ones((2, 3)),
+        normal=np.zeros((2, 3, 3)),
+        albedo=np.zeros((2, 3, 3)).tolist(),
+        shaded=np.zeros((2, 3, 3), np.float16),
+    )
     assert c.hit.dtype == bool and c.shape == (2, 3)
     assert all(getattr(c, k).dtype == np.float32 for k in ("depth", "normal", "albedo", "shaded"))
-    good = dict(hit=np.ones((2, 3), bool), depth=np.ones((2, 3)), normal=np.zeros((2, 3, 3)),
-                albedo=np.zeros((2, 3, 3)), shaded=np.zeros((2, 3, 3)))
-    for key, bad in (("hit", np.ones(6, bool)), ("depth", np.ones((3, 2))), ("normal", np.zeros((2, 3))),
-                     ("albedo", np.zeros((2, 3, 4))), ("shaded", np.zeros((3, 2, 3)))):
+    good = dict(
+        hit=np.ones((2, 3), bool),
+        depth=np.ones((2, 3)),
+        normal=np.zeros((2, 3, 3)),
+        albedo=np.zeros((2, 3, 3)),
+        shaded=np.zeros((2, 3, 3)),
+    )
+    for key, bad in (
+        ("hit", np.ones(6, bool)),
+        ("depth", np.ones((3, 2))),
+        ("normal", np.zeros((2, 3))),
+        ("albedo", np.zeros((2, 3, 4))),
+        ("shaded", np.zeros((3, 2, 3))),
+    ):
         with pytest.raises(ValueError, match=key):
             Channels(**{**good, key: bad})
 
 
 # ----------------------------------------------------------------------------------------------- aggregate
 def test_aggregate_weighting() -> None:
-    v1 = ViewMetrics(flip=0.1, hit_mismatch=0.0, depth_error_rel_diag=0.01, normal_error_deg=2.0,
-                     albedo_psnr_db=20.0, pixels_both_hit=100)
-    v2 = ViewMetrics(flip=0.3, hit_mismatch=0.2, depth_error_rel_diag=0.04, normal_error_deg=8.0,
-                     albedo_psnr_db=30.0, pixels_both_hit=300)
-    empty = ViewMetrics(flip=0.5, hit_mismatch=1.0, depth_error_rel_diag=math.nan, normal_error_deg=math.nan,
-                        albedo_psnr_db=math.nan, pixels_both_hit=0)
+    v1 = ViewMetrics(
+        flip=0.1,
+        hit_mismatch=0.0,
+        depth_error_rel_diag=0.01,
+        normal_error_deg=2.0,
+        albedo_psnr_db=20.0,
+        pixels_both_hit=100,
+    )
+    v2 = ViewMetrics(
+        flip=0.3,
+        hit_mismatch=0.2,
+        depth_error_rel_diag=0.04,
+        normal_error_deg=8.0,
+        albedo_psnr_db=30.0,
+        pixels_both_hit=300,
+    )
+    empty = ViewMetrics(
+        flip=0.5,
+        hit_mismatch=1.0,
+        depth_error_rel_diag=math.nan,
+        normal_error_deg=math.nan,
+        albedo_psnr_db=math.nan,
+        pixels_both_hit=0,
+    )
     a = aggregate([v1, v2, empty])
     assert a.flip == pytest.approx(0.3)  # plain mean over views
     assert a.hit_mismatch == pytest.approx(0.4)
@@ -318,8 +378,14 @@ def test_aggregate_equals_pooled_pixels() -> None:
 
 def test_view_metrics_to_dict() -> None:
     d = ViewMetrics(0.1, 0.2, math.nan, 3.0, math.inf, np.int64(7)).to_dict()
-    assert list(d) == ["flip", "hit_mismatch", "depth_error_rel_diag", "normal_error_deg", "albedo_psnr_db",
-                       "pixels_both_hit"]
+    assert list(d) == [
+        "flip",
+        "hit_mismatch",
+        "depth_error_rel_diag",
+        "normal_error_deg",
+        "albedo_psnr_db",
+        "pixels_both_hit",
+    ]
     assert type(d["pixels_both_hit"]) is int and d["pixels_both_hit"] == 7
     assert all(type(d[k]) is float for k in list(d)[:-1])
     assert math.isnan(d["depth_error_rel_diag"]) and d["albedo_psnr_db"] == math.inf
@@ -337,8 +403,7 @@ def test_error_map_png_colours() -> None:
     lum = px.astype(float) @ [0.2126, 0.7152, 0.0722]
     assert np.all(np.diff(lum[0]) > 0)  # magma brightens monotonically
     # Out-of-range and nan are clamped (nan -> 0).
-    np.testing.assert_array_equal(np.asarray(error_map_png(np.array([[-1.0, 2.0, np.nan]]))),
-                                  px[:1, [0, -1, 0]])
+    np.testing.assert_array_equal(np.asarray(error_map_png(np.array([[-1.0, 2.0, np.nan]]))), px[:1, [0, -1, 0]])
     with pytest.raises(ValueError):
         error_map_png(np.zeros((2, 2, 3)))
 
@@ -346,7 +411,8 @@ def test_error_map_png_colours() -> None:
 def test_error_map_png_matches_flip_magma() -> None:
     ref, test = _texture(0), np.clip(_texture(0) + 0.2 * np.random.default_rng(0).standard_normal((H, W, 3)), 0, 1)
     _, emap = flip_ldr(ref, test)
-    theirs, _, _ = flip_evaluator.evaluate(ref, test.astype(np.float32), "LDR", applyMagma=True,
-                                           parameters={"ppd": 67.0})
+    theirs, _, _ = flip_evaluator.evaluate(
+        ref, test.astype(np.float32), "LDR", applyMagma=True, parameters={"ppd": 67.0}
+    )
     ours = np.asarray(error_map_png(emap)).astype(int)
     assert np.abs(ours - np.rint(theirs * 255).astype(int)).max() <= 1

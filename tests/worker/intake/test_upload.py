@@ -3,6 +3,7 @@
 Every bad input is generated here: zips with crafted ZipInfo entries, zips patched byte by byte (with struct) where
 zipfile refuses to write the lie, GLBs cut short. Nothing is read from disk fixtures.
 """
+
 from __future__ import annotations
 
 import os
@@ -14,8 +15,17 @@ from pathlib import Path
 import pytest
 
 from nbvh.worker.assets import load_asset
-from nbvh.worker.intake import (AssetError, PackageError, PackageLimits, UnpackedAsset, errors, inspect_upload,
-                                sanitise_filename, sniff_asset, unpack_upload)
+from nbvh.worker.intake import (
+    AssetError,
+    PackageError,
+    PackageLimits,
+    UnpackedAsset,
+    errors,
+    inspect_upload,
+    sanitise_filename,
+    sniff_asset,
+    unpack_upload,
+)
 from tests.support.archives import Member, member, patch, patch_member, zip_bytes
 from tests.worker.assets.asset_builders import QUAD_INDICES, QUAD_POSITIONS, png_bytes, quadrant_image, write_gltf
 
@@ -24,14 +34,17 @@ trimesh = pytest.importorskip("trimesh")
 
 # --- builders ---------------------------------------------------------------------------------------------------
 
+
 def glb_bytes(tmp_path: Path) -> bytes:
     return write_gltf(tmp_path / "_quad.glb", QUAD_POSITIONS, QUAD_INDICES).read_bytes()
 
 
 def usda_bytes() -> bytes:
-    return b'#usda 1.0\n(\n    defaultPrim = "Q"\n)\n\ndef Mesh "Q"\n{\n    int[] faceVertexCounts = [4]\n' \
-           b'    int[] faceVertexIndices = [0, 1, 2, 3]\n    point3f[] points = [(0, 0, 0), (1, 0, 0), (1, 1, 0), ' \
-           b'(0, 1, 0)]\n    uniform token subdivisionScheme = "none"\n}\n'
+    return (
+        b'#usda 1.0\n(\n    defaultPrim = "Q"\n)\n\ndef Mesh "Q"\n{\n    int[] faceVertexCounts = [4]\n'
+        b"    int[] faceVertexIndices = [0, 1, 2, 3]\n    point3f[] points = [(0, 0, 0), (1, 0, 0), (1, 1, 0), "
+        b'(0, 1, 0)]\n    uniform token subdivisionScheme = "none"\n}\n'
+    )
 
 
 def upload(tmp_path: Path, data: bytes, name: str = "upload.bin") -> Path:
@@ -51,8 +64,16 @@ def expect(code: str, fn, *args, needles: tuple[str, ...] = (), **kwargs) -> Pac
     return err
 
 
-def expect_unpack(code: str, tmp_path: Path, data: bytes, filename: str, *needles: str, root_file: str = "",
-                  limits: PackageLimits = PackageLimits(), inspect_too: bool = True) -> PackageError:
+def expect_unpack(
+    code: str,
+    tmp_path: Path,
+    data: bytes,
+    filename: str,
+    *needles: str,
+    root_file: str = "",
+    limits: PackageLimits = PackageLimits(),
+    inspect_too: bool = True,
+) -> PackageError:
     """Both entry points reject the upload with ``code``, and unpacking leaves nothing behind."""
     path = upload(tmp_path, data)
     if inspect_too:
@@ -66,26 +87,41 @@ def expect_unpack(code: str, tmp_path: Path, data: bytes, filename: str, *needle
 
 # --- the upload itself ------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("filename", ["model.glb", "kit.zip"])
 def test_empty_upload(tmp_path, filename):
     expect_unpack("empty", tmp_path, b"", filename, "empty", "0 bytes")
 
 
 def test_oversized_upload(tmp_path):
-    err = expect_unpack("too_large", tmp_path, glb_bytes(tmp_path), "model.glb", "over the limit of 100 bytes",
-                        limits=PackageLimits(max_upload_bytes=100))
+    err = expect_unpack(
+        "too_large",
+        tmp_path,
+        glb_bytes(tmp_path),
+        "model.glb",
+        "over the limit of 100 bytes",
+        limits=PackageLimits(max_upload_bytes=100),
+    )
     assert err.source == "model.glb"
 
 
-@pytest.mark.parametrize("filename, shown", [("model.fbx", ".fbx"), ("model", "without an extension"),
-                                             ("model.tar.gz", ".gz")])
+@pytest.mark.parametrize(
+    "filename, shown", [("model.fbx", ".fbx"), ("model", "without an extension"), ("model.tar.gz", ".gz")]
+)
 def test_unknown_upload_extension(tmp_path, filename, shown):
     expect_unpack("unsupported_format", tmp_path, b"data", filename, shown, ".glb", ".zip")
 
 
 def test_single_file_with_a_root_file_is_a_client_error(tmp_path):
-    expect_unpack("root_file_missing", tmp_path, glb_bytes(tmp_path), "model.glb", "other.glb", "not a .zip",
-                  root_file="other.glb")
+    expect_unpack(
+        "root_file_missing",
+        tmp_path,
+        glb_bytes(tmp_path),
+        "model.glb",
+        "other.glb",
+        "not a .zip",
+        root_file="other.glb",
+    )
 
 
 def test_single_file_is_linked_or_copied_under_its_sanitised_name(tmp_path):
@@ -94,8 +130,12 @@ def test_single_file_is_linked_or_copied_under_its_sanitised_name(tmp_path):
     path.chmod(0o644)
     inspect_upload(path, "C:\\fakepath\\My Model.GLB")
     out = unpack_upload(path, "C:\\fakepath\\My Model.GLB", tmp_path / "jobs" / "a1")
-    assert out == UnpackedAsset(root=tmp_path / "jobs" / "a1", entry=tmp_path / "jobs" / "a1" / "My Model.GLB",
-                                files=1, unpacked_bytes=len(data))
+    assert out == UnpackedAsset(
+        root=tmp_path / "jobs" / "a1",
+        entry=tmp_path / "jobs" / "a1" / "My Model.GLB",
+        files=1,
+        unpacked_bytes=len(data),
+    )
     assert out.entry.samefile(path), "a 0o644 upload on the same filesystem is hard-linked, not copied"
     assert load_asset(out.entry, asset_root=out.root).scene.triangle_count == 2
 
@@ -108,17 +148,26 @@ def test_single_file_is_copied_0o644_when_a_link_would_not_do(tmp_path, monkeypa
     if why == "private upload":
         path.chmod(0o600)  # a link would share this mode, and the worker might not read it
     else:
+
         def no_link(*args, **kwargs):
             raise OSError(18, "Invalid cross-device link")
+
         monkeypatch.setattr(os, "link", no_link)
     out = unpack_upload(path, "m.glb", tmp_path / "a")
     assert out.entry.read_bytes() == data and not out.entry.samefile(path)
     assert stat.S_IMODE(out.entry.stat().st_mode) == 0o644
 
 
-@pytest.mark.parametrize("raw, clean", [("../../etc/x.glb", "x.glb"), (".hidden.glb", "hidden.glb"),
-                                        (".glb", "asset.glb"), ("a\x00b\nc.obj", "abc.obj"),
-                                        ("x" * 300 + ".usdz", "x" * 250 + ".usdz")])
+@pytest.mark.parametrize(
+    "raw, clean",
+    [
+        ("../../etc/x.glb", "x.glb"),
+        (".hidden.glb", "hidden.glb"),
+        (".glb", "asset.glb"),
+        ("a\x00b\nc.obj", "abc.obj"),
+        ("x" * 300 + ".usdz", "x" * 250 + ".usdz"),
+    ],
+)
 def test_sanitise_filename(raw, clean):
     assert sanitise_filename(raw) == clean
 
@@ -143,10 +192,12 @@ def test_upload_that_is_a_symlink_is_refused(tmp_path):
 
 # --- content sniffing -------------------------------------------------------------------------------------------
 
+
 def test_truncated_glb_from_trimesh(tmp_path):
     good = trimesh.creation.box().export(file_type="glb")
-    err = expect_unpack("truncated", tmp_path, good[: len(good) * 6 // 10], "box.glb", "truncated GLB",
-                        f"declares {len(good)} bytes")
+    err = expect_unpack(
+        "truncated", tmp_path, good[: len(good) * 6 // 10], "box.glb", "truncated GLB", f"declares {len(good)} bytes"
+    )
     assert err.source == "box.glb"
 
 
@@ -210,17 +261,21 @@ def test_binary_obj(tmp_path):
 
 
 def test_sniff_asset_accepts_valid_files_and_names_unknown_types(tmp_path):
-    for name, data in [("q.glb", glb_bytes(tmp_path)), ("q.usda", usda_bytes()),
-                       ("m.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"),
-                       ("t.stl", b"solid t\nfacet normal 0 0 1\nendfacet\nendsolid t\n"),
-                       ("b.stl", bytes(80) + struct.pack("<I", 1) + bytes(50)),
-                       ("p.ply", b"ply\nformat ascii 1.0\nend_header\n")]:
+    for name, data in [
+        ("q.glb", glb_bytes(tmp_path)),
+        ("q.usda", usda_bytes()),
+        ("m.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"),
+        ("t.stl", b"solid t\nfacet normal 0 0 1\nendfacet\nendsolid t\n"),
+        ("b.stl", bytes(80) + struct.pack("<I", 1) + bytes(50)),
+        ("p.ply", b"ply\nformat ascii 1.0\nend_header\n"),
+    ]:
         sniff_asset(upload(tmp_path, data, name))
     expect("unsupported_format", sniff_asset, upload(tmp_path, b"x", "model.fbx"), needles=(".fbx",))
     expect("empty", sniff_asset, upload(tmp_path, b"", "e.obj"), needles=("empty",))
 
 
 # --- usdz: an asset, sniffed as a package, never unpacked -------------------------------------------------------
+
 
 def usdz_bytes(members: list[Member], compression: int = zipfile.ZIP_STORED) -> bytes:
     return zip_bytes(members, compression)
@@ -272,11 +327,20 @@ def test_usdz_layer_with_wrong_content(tmp_path):
 
 # --- zip: names -------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name, reason", [
-    ("../evil.glb", "'..'"), ("models/../../evil.glb", "'..'"), ("..\\..\\evil.glb", "'..'"),
-    ("/etc/cron.d/evil.glb", "absolute path"), ("\\\\server\\share\\evil.glb", "absolute path"),
-    ("C:\\Windows\\evil.glb", "drive letter"), ("c:evil.glb", "drive letter"), ("bad\x07name.glb", "control"),
-])
+
+@pytest.mark.parametrize(
+    "name, reason",
+    [
+        ("../evil.glb", "'..'"),
+        ("models/../../evil.glb", "'..'"),
+        ("..\\..\\evil.glb", "'..'"),
+        ("/etc/cron.d/evil.glb", "absolute path"),
+        ("\\\\server\\share\\evil.glb", "absolute path"),
+        ("C:\\Windows\\evil.glb", "drive letter"),
+        ("c:evil.glb", "drive letter"),
+        ("bad\x07name.glb", "control"),
+    ],
+)
 def test_zip_slip(tmp_path, name, reason):
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), (name, b"owned")])
     err = expect_unpack("unsafe_archive", tmp_path, data, "kit.zip", repr(name), reason)
@@ -293,9 +357,15 @@ def test_backslash_separators_that_stay_inside_are_folders(tmp_path):
     assert load_asset(out.entry, asset_root=out.root).scene.triangle_count == 2
 
 
-@pytest.mark.parametrize("mode, what", [(stat.S_IFLNK | 0o777, "symbolic link"), (stat.S_IFIFO | 0o644, "FIFO"),
-                                        (stat.S_IFCHR | 0o644, "character device"),
-                                        (stat.S_IFBLK | 0o644, "block device")])
+@pytest.mark.parametrize(
+    "mode, what",
+    [
+        (stat.S_IFLNK | 0o777, "symbolic link"),
+        (stat.S_IFIFO | 0o644, "FIFO"),
+        (stat.S_IFCHR | 0o644, "character device"),
+        (stat.S_IFBLK | 0o644, "block device"),
+    ],
+)
 def test_non_regular_members(tmp_path, mode, what):
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), member("textures/albedo.png", mode, b"/etc/shadow")])
     expect_unpack("unsafe_archive", tmp_path, data, "kit.zip", "'textures/albedo.png'", what)
@@ -319,25 +389,45 @@ def test_member_that_is_both_file_and_folder(tmp_path):
 
 def test_path_too_deep(tmp_path):
     name = "/".join(["d"] * 40) + "/model.glb"
-    expect_unpack("path_too_long", tmp_path, zip_bytes([(name, glb_bytes(tmp_path))]), "kit.zip",
-                  "41 levels deep", "limit of 32")
+    expect_unpack(
+        "path_too_long", tmp_path, zip_bytes([(name, glb_bytes(tmp_path))]), "kit.zip", "41 levels deep", "limit of 32"
+    )
 
 
 def test_path_too_long(tmp_path):
     name = "folder/" + "x" * 60 + ".glb"
-    expect_unpack("path_too_long", tmp_path, zip_bytes([(name, glb_bytes(tmp_path))]), "kit.zip",
-                  "71-character path", "limit of 50", limits=PackageLimits(max_path_length=50))
+    expect_unpack(
+        "path_too_long",
+        tmp_path,
+        zip_bytes([(name, glb_bytes(tmp_path))]),
+        "kit.zip",
+        "71-character path",
+        "limit of 50",
+        limits=PackageLimits(max_path_length=50),
+    )
 
 
 def test_path_component_longer_than_a_file_name(tmp_path):
-    expect_unpack("path_too_long", tmp_path, zip_bytes([("y" * 300 + ".glb", glb_bytes(tmp_path))]), "kit.zip",
-                  "longer than 255 bytes")
+    expect_unpack(
+        "path_too_long",
+        tmp_path,
+        zip_bytes([("y" * 300 + ".glb", glb_bytes(tmp_path))]),
+        "kit.zip",
+        "longer than 255 bytes",
+    )
 
 
 def test_too_many_files(tmp_path):
     members = [("model.glb", glb_bytes(tmp_path))] + [(f"tex/{i}.png", b"x") for i in range(5)]
-    expect_unpack("too_many_files", tmp_path, zip_bytes(members), "kit.zip", "6 members", "limit of 5",
-                  limits=PackageLimits(max_files=5))
+    expect_unpack(
+        "too_many_files",
+        tmp_path,
+        zip_bytes(members),
+        "kit.zip",
+        "6 members",
+        "limit of 5",
+        limits=PackageLimits(max_files=5),
+    )
 
 
 def test_encrypted_member(tmp_path):
@@ -354,6 +444,7 @@ def test_unsupported_compression_method(tmp_path):
 
 # --- zip: bombs -------------------------------------------------------------------------------------------------
 
+
 def test_bomb_by_member_compression_ratio(tmp_path):
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), ("buf.bin", bytes(4 << 20))])
     expect_unpack("archive_bomb", tmp_path, data, "kit.zip", "'buf.bin'", "compression ratio", "limit of 200")
@@ -362,8 +453,7 @@ def test_bomb_by_member_compression_ratio(tmp_path):
 def test_bomb_by_overall_compression_ratio(tmp_path):
     # Each member stays under the ratio grace size; together they still inflate 1000-fold.
     members = [("model.glb", glb_bytes(tmp_path))] + [(f"pad/{i}.bin", bytes(512 << 10)) for i in range(8)]
-    expect_unpack("archive_bomb", tmp_path, zip_bytes(members), "kit.zip", "the archive declares",
-                  "compression ratio")
+    expect_unpack("archive_bomb", tmp_path, zip_bytes(members), "kit.zip", "the archive declares", "compression ratio")
 
 
 def test_small_compressible_members_are_not_bombs(tmp_path):
@@ -373,11 +463,25 @@ def test_small_compressible_members_are_not_bombs(tmp_path):
 
 def test_declared_size_over_the_unpacked_limit(tmp_path):
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), ("buf.bin", os.urandom(5000))], zipfile.ZIP_STORED)
-    expect_unpack("too_large", tmp_path, data, "kit.zip", "'buf.bin'", "declares 5000 bytes",
-                  limits=PackageLimits(max_unpacked_bytes=4000))
+    expect_unpack(
+        "too_large",
+        tmp_path,
+        data,
+        "kit.zip",
+        "'buf.bin'",
+        "declares 5000 bytes",
+        limits=PackageLimits(max_unpacked_bytes=4000),
+    )
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), ("a.bin", os.urandom(2000)), ("b.bin", os.urandom(2000))])
-    expect_unpack("too_large", tmp_path, data, "kit.zip", "the archive declares", "3 files",
-                  limits=PackageLimits(max_unpacked_bytes=4000))
+    expect_unpack(
+        "too_large",
+        tmp_path,
+        data,
+        "kit.zip",
+        "the archive declares",
+        "3 files",
+        limits=PackageLimits(max_unpacked_bytes=4000),
+    )
 
 
 def test_bomb_whose_headers_lie_about_the_size(tmp_path):
@@ -388,8 +492,14 @@ def test_bomb_whose_headers_lie_about_the_size(tmp_path):
     inspect_upload(path, "kit.zip")  # the lie passes every check that reads headers only
     out = tmp_path / "jobs"
     out.mkdir()
-    expect("archive_bomb", unpack_upload, path, "kit.zip", out / "a",
-           needles=("'buf.bin'", "past the 1000 bytes its header declares"))
+    expect(
+        "archive_bomb",
+        unpack_upload,
+        path,
+        "kit.zip",
+        out / "a",
+        needles=("'buf.bin'", "past the 1000 bytes its header declares"),
+    )
     assert list(out.iterdir()) == []
 
 
@@ -400,6 +510,7 @@ def test_overlapping_members(tmp_path):
 
 
 # --- zip: corruption --------------------------------------------------------------------------------------------
+
 
 def test_truncated_zip(tmp_path):
     data = zip_bytes([("model.glb", glb_bytes(tmp_path)), ("buf.bin", os.urandom(4000))])
@@ -422,9 +533,17 @@ def test_empty_archive(tmp_path):
 
 # --- zip: choosing the root file --------------------------------------------------------------------------------
 
+
 def test_single_asset_is_picked_automatically(tmp_path):
-    data = zip_bytes([("./", b""), ("kit/", b""), ("kit/model.glb", glb_bytes(tmp_path)), ("kit/readme.txt", b"hi"),
-                      ("__MACOSX/kit/._model.glb", b"\x00\x05\x16\x07")])
+    data = zip_bytes(
+        [
+            ("./", b""),
+            ("kit/", b""),
+            ("kit/model.glb", glb_bytes(tmp_path)),
+            ("kit/readme.txt", b"hi"),
+            ("__MACOSX/kit/._model.glb", b"\x00\x05\x16\x07"),
+        ]
+    )
     out = unpack_upload(upload(tmp_path, data), "kit.zip", tmp_path / "a")
     assert out.entry == tmp_path / "a" / "kit" / "model.glb"
     assert out.files == 3
@@ -433,16 +552,25 @@ def test_single_asset_is_picked_automatically(tmp_path):
 def test_several_assets_need_a_root_file(tmp_path):
     glb = glb_bytes(tmp_path)
     data = zip_bytes([("car.glb", glb), ("wheel.glb", glb)])
-    expect_unpack("root_file_ambiguous", tmp_path, data, "kit.zip", "2 asset files", "'car.glb'", "'wheel.glb'",
-                  "root_file")
+    expect_unpack(
+        "root_file_ambiguous", tmp_path, data, "kit.zip", "2 asset files", "'car.glb'", "'wheel.glb'", "root_file"
+    )
     out = unpack_upload(upload(tmp_path, data), "kit.zip", tmp_path / "a", root_file="wheel.glb")
     assert out.entry.name == "wheel.glb"
 
 
 def test_root_file_missing(tmp_path):
     data = zip_bytes([("models/Car.glb", glb_bytes(tmp_path))])
-    err = expect_unpack("root_file_missing", tmp_path, data, "kit.zip", "'models/car.glb'", "not in the archive",
-                        "did you mean 'models/Car.glb'", root_file="models/car.glb")
+    err = expect_unpack(
+        "root_file_missing",
+        tmp_path,
+        data,
+        "kit.zip",
+        "'models/car.glb'",
+        "not in the archive",
+        "did you mean 'models/Car.glb'",
+        root_file="models/car.glb",
+    )
     assert err.where == "models/car.glb"
     expect_unpack("root_file_missing", tmp_path, data, "kit.zip", "is a folder", root_file="models")
     expect_unpack("root_file_missing", tmp_path, data, "kit.zip", "'..'", root_file="../x.glb")
@@ -466,14 +594,22 @@ def test_root_file_content_is_sniffed_after_extraction(tmp_path):
 
 # --- zip: end to end through load_asset ---------------------------------------------------------------------------
 
+
 def test_gltf_with_external_buffer_and_texture_unpacks_and_imports(tmp_path):
     src = tmp_path / "src"
     (src / "textures").mkdir(parents=True)
     (src / "textures" / "albedo.png").write_bytes(png_bytes(quadrant_image(8)))
-    write_gltf(src / "car.gltf", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0), (1, 0), (1, 1), (0, 1)],
-               image_uri="textures/albedo.png", buffer_uri="car.bin")
-    members = [("car/", b"")] + [(f"car/{p.relative_to(src).as_posix()}", p.read_bytes())
-                                 for p in sorted(src.rglob("*")) if p.is_file()]
+    write_gltf(
+        src / "car.gltf",
+        QUAD_POSITIONS,
+        QUAD_INDICES,
+        uvs=[(0, 0), (1, 0), (1, 1), (0, 1)],
+        image_uri="textures/albedo.png",
+        buffer_uri="car.bin",
+    )
+    members = [("car/", b"")] + [
+        (f"car/{p.relative_to(src).as_posix()}", p.read_bytes()) for p in sorted(src.rglob("*")) if p.is_file()
+    ]
     path = upload(tmp_path, zip_bytes(members))
     inspect_upload(path, "car.zip", "car/car.gltf")
     out = unpack_upload(path, "car.zip", tmp_path / "jobs" / "42", root_file="car/car.gltf")
@@ -505,6 +641,7 @@ def test_reference_outside_the_archive_is_stopped_by_the_import(tmp_path):
 
 # --- API details ------------------------------------------------------------------------------------------------
 
+
 def test_inspect_does_not_extract(tmp_path):
     path = upload(tmp_path, zip_bytes([("model.glb", glb_bytes(tmp_path))]))
     before = sorted(tmp_path.rglob("*"))
@@ -520,8 +657,17 @@ def test_limits_are_validated():
 
 
 def test_package_error_is_an_asset_error_with_stable_codes():
-    new = {"not_an_asset", "truncated", "unsafe_archive", "archive_bomb", "too_many_files", "path_too_long",
-           "encrypted", "root_file_missing", "root_file_ambiguous"}
+    new = {
+        "not_an_asset",
+        "truncated",
+        "unsafe_archive",
+        "archive_bomb",
+        "too_many_files",
+        "path_too_long",
+        "encrypted",
+        "root_file_missing",
+        "root_file_ambiguous",
+    }
     assert new <= errors.ALL_CODES
     err = PackageError("archive_bomb", "boom", source="kit.zip", where="buf.bin")
     assert isinstance(err, AssetError) and err.to_dict()["where"] == "buf.bin"

@@ -1,4 +1,5 @@
 """Scene builders for the oracle tests: small analytic shapes made in code."""
+
 from __future__ import annotations
 
 from types import SimpleNamespace
@@ -10,8 +11,17 @@ import trimesh
 from nbvh.worker.assets.scene import Material, Texture, TriangleScene
 
 
-def make_scene(positions, triangles, normals=None, *, material_ids=None, materials=None, uvs=None,
-               vertex_colors=None, textures=None) -> TriangleScene:
+def make_scene(
+    positions,
+    triangles,
+    normals=None,
+    *,
+    material_ids=None,
+    materials=None,
+    uvs=None,
+    vertex_colors=None,
+    textures=None,
+) -> TriangleScene:
     positions = np.asarray(positions, np.float32)
     triangles = np.asarray(triangles, np.int32).reshape(-1, 3)
     if normals is None:

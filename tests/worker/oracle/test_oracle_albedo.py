@@ -1,4 +1,5 @@
 """EmbreeOracle albedo: base colour x bilinear texture x vertex colour, and the texture sampler itself."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -80,8 +81,10 @@ def test_material_base_colour_times_vertex_colour(build):
     p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [2, 1, 0]], np.float32)
     t = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
     vc = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.5, 0.5, 0.5], [0.5, 0.5, 0.5], [0.5, 0.5, 0.5]])
-    mats = [build.Material("a", base_color=np.array([1.0, 0.5, 0.25], np.float32)),
-            build.Material("b", base_color=np.array([0.2, 0.4, 0.6], np.float32))]
+    mats = [
+        build.Material("a", base_color=np.array([1.0, 0.5, 0.25], np.float32)),
+        build.Material("b", base_color=np.array([0.2, 0.4, 0.6], np.float32)),
+    ]
     scene = build.scene(p, t, [[0, 0, 1]] * 6, material_ids=[0, 1], materials=mats, vertex_colors=vc)
     oracle = EmbreeOracle(scene)
     hits = _shoot_down(oracle, [[0.25, 0.25], [2.25, 0.25], [0.01, 0.01]])
@@ -98,21 +101,26 @@ def test_material_base_colour_times_vertex_colour(build):
 def test_texture_ignored_without_uvs(build):
     tex = build.Texture("checker", PIXELS.copy())
     mat = build.Material("m", base_color=np.array([0.3, 0.6, 0.9], np.float32), texture=0)
-    scene = build.scene([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], [[0, 0, 1]] * 3, materials=[mat],
-                        textures=[tex])
+    scene = build.scene(
+        [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], [[0, 0, 1]] * 3, materials=[mat], textures=[tex]
+    )
     hits = _shoot_down(EmbreeOracle(scene), [[0.2, 0.2]])
     assert np.allclose(hits.albedo[0], [0.3, 0.6, 0.9])
 
 
 def test_multiple_textures_and_untextured_material(build):
-    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]] * 3, np.float32) + np.repeat([[0, 0, 0], [2, 0, 0], [4, 0, 0]],
-                                                                             3, axis=0)
+    p = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]] * 3, np.float32) + np.repeat(
+        [[0, 0, 0], [2, 0, 0], [4, 0, 0]], 3, axis=0
+    )
     t = np.arange(9, dtype=np.int32).reshape(3, 3)
     uvs = np.tile([[0.25, 0.75], [0.25, 0.75], [0.25, 0.75]], (3, 1))  # every point samples texel (0, 0)
     t0 = build.Texture("a", PIXELS.copy())
     t1 = build.Texture("b", PIXELS[::-1].copy())  # flipped: texel (0, 0) is blue
-    mats = [build.Material("a", np.ones(3, np.float32), 0), build.Material("b", np.ones(3, np.float32), 1),
-            build.Material("c", np.full(3, 0.5, np.float32))]
+    mats = [
+        build.Material("a", np.ones(3, np.float32), 0),
+        build.Material("b", np.ones(3, np.float32), 1),
+        build.Material("c", np.full(3, 0.5, np.float32)),
+    ]
     scene = build.scene(p, t, [[0, 0, 1]] * 9, material_ids=[0, 1, 2], materials=mats, uvs=uvs, textures=[t0, t1])
     hits = _shoot_down(EmbreeOracle(scene), [[0.2, 0.2], [2.2, 0.2], [4.2, 0.2]])
     assert np.allclose(hits.albedo, [RED, BLUE, [0.5, 0.5, 0.5]], atol=1e-6)
@@ -121,8 +129,13 @@ def test_multiple_textures_and_untextured_material(build):
 def test_rgba_texture_uses_rgb(build):
     rgba = np.concatenate([PIXELS, np.full((2, 2, 1), 0.5, np.float32)], axis=2)
     p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
-    scene = build.scene(p, [[0, 1, 2], [0, 2, 3]], [[0, 0, 1]] * 4,
-                        materials=[build.Material("m", np.ones(3, np.float32), 0)], uvs=p[:, :2],
-                        textures=[build.Texture("rgba", rgba)])
+    scene = build.scene(
+        p,
+        [[0, 1, 2], [0, 2, 3]],
+        [[0, 0, 1]] * 4,
+        materials=[build.Material("m", np.ones(3, np.float32), 0)],
+        uvs=p[:, :2],
+        textures=[build.Texture("rgba", rgba)],
+    )
     hits = _shoot_down(EmbreeOracle(scene), [[0.75, 0.75]])
     assert np.allclose(hits.albedo[0], GREEN, atol=1e-6)  # Embree barycentrics are float32: ~1e-7 off the texel centre

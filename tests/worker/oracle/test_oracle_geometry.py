@@ -1,4 +1,5 @@
 """EmbreeOracle geometry: t, triangles, barycentrics, normals, windows, occlusion, robustness."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -227,8 +228,7 @@ def test_occluded_agrees_with_closest_hit(unit_sphere):
 def test_degenerate_rays_are_misses(unit_sphere):
     oracle = EmbreeOracle(unit_sphere)
     nan = np.nan
-    o = np.array([[0, 0, -3], [nan, 0, -3], [0, 0, -3], [0, 0, -3], [np.inf, 0, 0], [0, 0, -3], [0, 0, -3],
-                  [0, 0, -3]])
+    o = np.array([[0, 0, -3], [nan, 0, -3], [0, 0, -3], [0, 0, -3], [np.inf, 0, 0], [0, 0, -3], [0, 0, -3], [0, 0, -3]])
     d = np.array([[0, 0, 1], [0, 0, 1], [0, nan, 1], [0, 0, 0], [0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0, 1]])
     tnear = np.array([0, 0, 0, 0, 0, nan, 0, 3.0])
     tfar = np.array([np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, nan, 2.0])  # last: empty window

@@ -8,17 +8,18 @@ Written out in full rather than built from ``jobs.metadata``: a revision must ke
 at this point after the model moves on. Constraint and index names follow ``jobs.NAMING_CONVENTION`` so that
 later revisions can drop or alter them by name on every backend.
 """
+
 from __future__ import annotations
 
-from typing import Sequence, Union
+from collections.abc import Sequence
 
 import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0001"
-down_revision: Union[str, Sequence[str], None] = None
-branch_labels: Union[str, Sequence[str], None] = None
-depends_on: Union[str, Sequence[str], None] = None
+down_revision: str | Sequence[str] | None = None
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
