@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from pybind11.setup_helpers import Pybind11Extension
@@ -16,6 +17,14 @@ from setuptools import setup
 from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
+
+try:  # setuptools >= 69 ends an editable install on an "Editable installation." note about folders named like the
+    # package shadowing it; nbvh.* is mapped onto the layer folders, and the root holds no nbvh/ folder.
+    from setuptools.warnings import InformationOnly
+
+    warnings.simplefilter("ignore", InformationOnly)
+except ImportError:  # older setuptools: no such note
+    pass
 LAYERS = {"proto": "proto", "client": "client", "worker": "worker", "server": "server"}
 
 
