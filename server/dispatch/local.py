@@ -24,6 +24,7 @@ from nbvh.server import transitions
 from nbvh.server.dispatch.protocol import DispatchContext
 from nbvh.server.dispatch.runs import RunRecorder
 from nbvh.server.store.jobs import NotFound
+from nbvh.worker.jobs.devices import cuda_available
 from nbvh.worker.jobs.process import JobProcess, Launcher, RunIdentity, launcher
 from nbvh.worker.jobs.runner import JobFiles
 
@@ -47,9 +48,7 @@ class LocalDispatcher:
 
     @property
     def has_gpu(self) -> bool:
-        import torch  # only asked when a job requests a GPU
-
-        return torch.cuda.is_available()
+        return cuda_available()  # only asked when a job requests a GPU
 
     async def start(self) -> None:
         c = self.context
