@@ -20,7 +20,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 # Everything that changes what the install produces.
-stamp_inputs=$(cat pyproject.toml setup.py $(find proto worker client server -name '*.proto' -o -name '*.cpp' -o -name '*.h' | sort) | sha256sum | cut -c1-16)
+stamp_inputs=$(cat pyproject.toml setup.py $(find proto worker client server -name '*.proto' -o -name '*.cpp' -o -name '*.h' -o -name '*.hpp' -o -name '*.inc' | sort) | sha256sum | cut -c1-16)
 stamp=.venv/.nbvh-installed-$stamp_inputs
 if [ ! -f "$stamp" ] || ! .venv/bin/python -c 'import nbvh.worker.bvh._sah, nbvh.worker.engine._hashgrid_cpu, nbvh.proto.manifest' 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip

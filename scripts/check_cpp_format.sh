@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Check the formatting of the C++ sources against .clang-format: check_cpp_format.sh [--fix] [FILE...]
 #
-# Without FILE: every tracked *.cpp, *.hpp and *.h file. Exits 1 (listing the offending lines) when one differs
+# Without FILE: every tracked *.cpp, *.hpp, *.h and *.inc file. Exits 1 (listing the offending lines) when one differs
 # from its formatted self; --fix rewrites the files in place instead.
 #
 # The formatting depends on the clang-format release, so the release is pinned: a clang-format on PATH (or
@@ -54,7 +54,7 @@ CLANG_FORMAT_EXE=$(find_clang_format)
 if [ $# -gt 0 ]; then
   files=("$@")
 else
-  mapfile -t files < <(git ls-files -- '*.cpp' '*.hpp' '*.h')
+  mapfile -t files < <(git ls-files -- '*.cpp' '*.hpp' '*.h' '*.inc')
 fi
 if [ ${#files[@]} -eq 0 ]; then
   echo "no C++ files"

@@ -145,7 +145,8 @@ static void encode_level(const KernelModel& m, int level, const float* const q[3
     }
     float w[8];
     for (int c = 0; c < 8; ++c) {
-      const float wx = (c & 1) ? w1[0] : w0[0], wy = ((c >> 1) & 1) ? w1[1] : w0[1], wz = ((c >> 2) & 1) ? w1[2] : w0[2];
+      const float wx = (c & 1) ? w1[0] : w0[0], wy = ((c >> 1) & 1) ? w1[1] : w0[1],
+                  wz = ((c >> 2) & 1) ? w1[2] : w0[2];
       w[c] = (wx * wy) * wz;
     }
     if constexpr (FK == 4) {
@@ -190,8 +191,8 @@ static void encode_point(const KernelModel& m, const float* const q[3], int lane
 template <int G>
 static void encode(const KernelModel& m, const float* lane_in, int lanes, float* act) {
   const int L = m.levels, F = m.features, P = m.points;
-  const float* ex = lane_in;                // entry, [axis][lane]
-  const float* sg = lane_in + 3 * kLanes;   // exit - entry, [axis][lane]
+  const float* ex = lane_in;               // entry, [axis][lane]
+  const float* sg = lane_in + 3 * kLanes;  // exit - entry, [axis][lane]
   alignas(64) float q[3][kLanes];
   const float* const qs[3] = {q[0], q[1], q[2]};
   for (int k = 0; k < P; ++k) {
@@ -201,7 +202,7 @@ static void encode(const KernelModel& m, const float* lane_in, int lanes, float*
       for (int b = 0; b < lanes; ++b) {
         const float p = ex[axis * kLanes + b] + sg[axis * kLanes + b] * a;
         float v = (p - lo) / extent;
-        v = v < 0.0f ? 0.0f : v;        // Clip(x, 0, 1); NaN (absurd inputs) becomes 0 below
+        v = v < 0.0f ? 0.0f : v;  // Clip(x, 0, 1); NaN (absurd inputs) becomes 0 below
         v = v > 1.0f ? 1.0f : v;
         q[axis][b] = v >= 0.0f ? v : 0.0f;
       }
