@@ -16,7 +16,7 @@ def write_test_glb(path: Path, seed: int = 0, subdivisions: int = 3) -> Path:
     sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=0.6)
     sphere.apply_translation(rng.uniform(-0.2, 0.2, 3))
     box = trimesh.creation.box(extents=(0.8, 0.5, 0.7))
-    box.apply_translation((1.0, 0.0, 0.0, *rng.uniform(-0.1, 0.1, 3)))
+    box.apply_translation(np.array([1.0, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, 3))
     scene = trimesh.Scene([sphere, box])
     path.parent.mkdir(parents=True, exist_ok=True)
     scene.export(path)

@@ -13,7 +13,7 @@ from nbvh.worker.engine.model import HashGrid, NeuralBVHModel
 
 def reference_encoding(x: np.ndarray, table: np.ndarray, config: HashGridConfig) -> np.ndarray:
     levels = fmt.grid_levels(config.levels, config.log2_table_size, config.base_resolution, config.per_level_scale)
-    out = []  # noqa: the loops are the point: one corner at a time, straight from the definition
+    out = []  # the loops are the point: one corner at a time, straight from the definition
     for p in x:
         feats = []
         for lv in levels:
