@@ -30,10 +30,10 @@ import numpy as np
 from nbvh.worker.assets import load_asset
 from nbvh.worker.engine.config import preset
 from nbvh.worker.engine.pipeline import compress_asset
-from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
+from nbvh.worker.fidelity.baselines import draco_bytes
 from nbvh.worker.fidelity.metrics import aggregate, compare_views
 from nbvh.worker.fidelity.render import TriangleTracer, framing_points, render
-from nbvh.worker.fidelity.report import EvalConfig, eval_cameras, evaluate_bundle
+from nbvh.worker.fidelity.report import EvalConfig, decimation_baseline, eval_cameras, evaluate_bundle
 from nbvh.worker.oracle import EmbreeOracle
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -98,7 +98,7 @@ def crossover(rows: list[dict], curve: list[tuple[int, float]]) -> dict:
 
 
 def decimation_flip(scene, oracle, cameras, target_bytes: int, diagonal: float) -> tuple[int, float]:
-    dec = decimate_to_bytes(scene, target_bytes)
+    dec, _, _ = decimation_baseline(scene, target_bytes, cameras, oracle, diagonal)  # best texture split too
     tracer = TriangleTracer(EmbreeOracle(dec.scene))
     ref_tracer = TriangleTracer(oracle)
     views = [compare_views(render(ref_tracer, c), render(tracer, c), diagonal)[0] for c in cameras]

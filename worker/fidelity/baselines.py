@@ -15,6 +15,7 @@ do not call :func:`decimate_to_bytes` from several threads of one process at onc
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from dataclasses import dataclass
 
@@ -26,7 +27,7 @@ from scipy.spatial import cKDTree
 from nbvh.worker.assets.scene import TriangleScene
 from nbvh.worker.bvh import build_bvh
 
-__all__ = ["Decimated", "decimate_to_bytes", "draco_bytes", "runtime_bytes"]
+__all__ = ["Decimated", "decimate_to_bytes", "downsample_textures", "draco_bytes", "runtime_bytes", "texture_levels"]
 
 _MAX_RUNS = 12
 """Most decimation runs one :func:`decimate_to_bytes` call makes in its search (2-4 are typical)."""
@@ -591,6 +592,49 @@ class _Prepared:
 
 # --------------------------------------------------------------------------------------------------------------
 # Public API
+
+
+def downsample_textures(scene: TriangleScene, halvings: int) -> TriangleScene:
+    """``scene`` with every texture ``halvings`` mip levels smaller: 2 x 2 texels averaged per level, in linear
+    light (a side of odd length drops its last row or column; a side of 1 stays 1). Texture coordinates address
+    a texture by its extent, so the UVs stay valid. ``halvings`` 0 returns ``scene`` itself."""
+    if halvings <= 0 or not scene.textures:
+        return scene
+    textures = [dataclasses.replace(t, pixels=_mip(t.pixels, halvings)) for t in scene.textures]
+    return dataclasses.replace(scene, textures=textures)
+
+
+def _mip(pixels: np.ndarray, halvings: int) -> np.ndarray:
+    out = np.asarray(pixels, np.float64)
+    for _ in range(halvings):
+        h, w = out.shape[:2]
+        if h == 1 and w == 1:
+            break
+        fy, fx = (2 if h > 1 else 1), (2 if w > 1 else 1)
+        h2, w2 = h // fy, w // fx
+        out = out[: h2 * fy, : w2 * fx].reshape(h2, fy, w2, fx, -1).mean(axis=(1, 3))
+    return out.astype(np.float32)
+
+
+def texture_levels(scene: TriangleScene, target_bytes: int, smallest_share: float = 1 / 64) -> list[int]:
+    """The mip levels worth trying for a decimated baseline of ``target_bytes``: from the first at which the
+    textures leave room for geometry (under ``target_bytes``) down to the first at which they take at most
+    ``smallest_share`` of it, or are 1 x 1. ``[0]`` for an untextured scene. A production decimator at a byte
+    budget lowers texture resolution too; which split of the bytes renders best depends on the asset, so the
+    caller scores each."""
+    if not scene.textures:
+        return [0]
+    levels: list[int] = []
+    for level in range(32):
+        reduced = downsample_textures(scene, level)
+        texture_bytes = sum(t.nbytes_decoded for t in reduced.textures)
+        if texture_bytes < target_bytes:
+            levels.append(level)
+        if texture_bytes <= smallest_share * target_bytes or all(
+            t.pixels.shape[:2] == (1, 1) for t in reduced.textures
+        ):
+            break
+    return levels or [level]
 
 
 def decimate_to_bytes(

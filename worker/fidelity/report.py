@@ -4,6 +4,7 @@ paper's size accounting, and the quadric-decimation baseline at the same runtime
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -16,10 +17,16 @@ from PIL import Image
 
 from nbvh.client.bundle import read_bundle
 from nbvh.client.query import NeuralBVH
-from nbvh.worker.assets import load_asset
+from nbvh.worker.assets import TriangleScene, load_asset
 from nbvh.worker.bvh import build_bvh
 from nbvh.worker.engine.evaluate import compare, compare_hits, held_out_rays
-from nbvh.worker.fidelity.baselines import decimate_to_bytes, draco_bytes
+from nbvh.worker.fidelity.baselines import (
+    Decimated,
+    decimate_to_bytes,
+    downsample_textures,
+    draco_bytes,
+    texture_levels,
+)
 from nbvh.worker.fidelity.exr_io import write_exr
 from nbvh.worker.fidelity.hybrid import HybridScene
 from nbvh.worker.fidelity.metrics import Channels, aggregate, compare_views, error_map_png, linear_to_srgb
@@ -184,16 +191,22 @@ def evaluate_bundle(
     decimated_oracle = None
     if config.baseline:
         t = time.perf_counter()
-        dec = decimate_to_bytes(scene, bundle.file_size)
+        dec, halvings, candidates = decimation_baseline(scene, bundle.file_size, cameras, oracle, diagonal)
         decimated_oracle = EmbreeOracle(dec.scene)
         tracers["decimated"] = TriangleTracer(decimated_oracle)
         report["decimation"] = {
             "triangles": dec.triangles,
             "runtime_bytes": dec.runtime_bytes,
             "target_bytes": dec.target_bytes,
+            "texture_halvings": halvings,
+            "texture_bytes": sum(tex.nbytes_decoded for tex in dec.scene.textures),
+            "candidates": candidates,
             "seconds": time.perf_counter() - t,
         }
-        log(f"decimated to {dec.triangles:,} triangles ({dec.runtime_bytes:,} B) for {bundle.file_size:,} B")
+        log(
+            f"decimated to {dec.triangles:,} triangles ({dec.runtime_bytes:,} B) for {bundle.file_size:,} B"
+            + (f", textures {halvings} mip levels down" if halvings else "")
+        )
     per_view, coverage = render_views(out, cameras, tracers, diagonal, log)
     report["framing"] = framing_record(config, cameras, coverage)
     report["views"] = {name: [m.to_dict() for m in views] for name, views in per_view.items()}
@@ -206,6 +219,59 @@ def evaluate_bundle(
         report["held_out"]["decimated"] = _held_out_triangles(decimated_oracle, oracle, origins, dirs, diagonal)
     (out / "metrics.json").write_text(json.dumps(_json_safe(report), indent=2))
     return report
+
+
+SPLIT_PREVIEW_WIDTH = 320
+"""Width of the renders that choose a textured baseline's split of the bytes between geometry and textures."""
+
+
+def decimation_baseline(
+    scene: TriangleScene, target_bytes: int, cameras: list[Camera], oracle: EmbreeOracle, diagonal: float
+) -> tuple[Decimated, int, list[dict]]:
+    """The decimated mesh at ``target_bytes``, with its textures as many mip levels down as renders best: a
+    textured asset's bytes can go to triangles or to texels, and a studio's decimator would pick the split that
+    looks best, so every level of :func:`texture_levels` is decimated to the budget and scored (mean FLIP over
+    the eval cameras at :data:`SPLIT_PREVIEW_WIDTH` pixels wide); the lowest wins. Untextured: one candidate.
+    Returns the winner, its level and every candidate's record."""
+    levels = texture_levels(scene, target_bytes)
+    if len(levels) == 1:
+        dec = decimate_to_bytes(downsample_textures(scene, levels[0]), target_bytes)
+        return dec, levels[0], [_candidate(levels[0], dec, None)]
+    previews = [_preview_camera(c) for c in cameras]
+    references = [render(TriangleTracer(oracle), c) for c in previews]
+    best: tuple[float, int, Decimated] | None = None
+    candidates = []
+    for level in levels:
+        dec = decimate_to_bytes(downsample_textures(scene, level), target_bytes)
+        tracer = TriangleTracer(EmbreeOracle(dec.scene))
+        flip = aggregate(
+            [compare_views(ref, render(tracer, c), diagonal)[0] for ref, c in zip(references, previews)]
+        ).flip
+        candidates.append(_candidate(level, dec, flip))
+        if dec.runtime_bytes <= target_bytes and (best is None or flip < best[0]):
+            best = (flip, level, dec)
+    if best is None:  # nothing fits (the minimum mesh at every level): the smallest
+        level = levels[-1]
+        return dec, level, candidates
+    return best[2], best[1], candidates
+
+
+def _preview_camera(camera: Camera) -> Camera:
+    scale = min(1.0, SPLIT_PREVIEW_WIDTH / camera.width)
+    return dataclasses.replace(
+        camera, width=max(1, round(camera.width * scale)), height=max(1, round(camera.height * scale))
+    )
+
+
+def _candidate(level: int, dec: Decimated, flip: float | None) -> dict:
+    return {
+        "texture_halvings": level,
+        "triangles": dec.triangles,
+        "runtime_bytes": dec.runtime_bytes,
+        "texture_bytes": sum(t.nbytes_decoded for t in dec.scene.textures),
+        "preview_flip": flip,
+        "warning": dec.warning,
+    }
 
 
 def _held_out_triangles(test: EmbreeOracle, ref: EmbreeOracle, origins, dirs, diagonal: float) -> dict:

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
 
 from nbvh.worker.assets.scene import Material, Texture, TriangleScene
 from nbvh.worker.bvh import build_bvh
-from nbvh.worker.fidelity.baselines import Decimated, decimate_to_bytes, draco_bytes, runtime_bytes
+from nbvh.worker.fidelity.baselines import (
+    Decimated,
+    decimate_to_bytes,
+    downsample_textures,
+    draco_bytes,
+    runtime_bytes,
+    texture_levels,
+)
 
 RED = np.array([0.9, 0.1, 0.1], np.float32)
 BLUE = np.array([0.1, 0.1, 0.9], np.float32)
@@ -499,3 +508,45 @@ def test_draco_bytes_per_material():
 def test_draco_bytes_counts_vertex_colours():
     plain, coloured = sphere_scene(4), sphere_scene(4, colours=True)
     assert draco_bytes(coloured) > draco_bytes(plain) == draco_bytes(coloured, include_vertex_colors=False)
+
+
+# -- textured baselines: mip levels and the split of the bytes -------------------------------------------------
+def test_downsample_textures_averages_2x2_texels_in_linear_light():
+    scene = grid_scene(8, texture=8)
+    pixels = scene.textures[0].pixels
+    once = downsample_textures(scene, 1)
+    assert once.textures[0].pixels.shape == (4, 4, 3) and once.textures[0].nbytes_decoded * 4 == 8 * 8 * 4
+    np.testing.assert_allclose(once.textures[0].pixels[1, 2], pixels[2:4, 4:6].reshape(4, 3).mean(axis=0), rtol=1e-6)
+    assert once.positions is scene.positions and once.uvs is scene.uvs  # geometry and UVs untouched
+    assert downsample_textures(scene, 0) is scene
+    tiny = downsample_textures(scene, 10)  # stops at 1 x 1: the texture's mean
+    assert tiny.textures[0].pixels.shape == (1, 1, 3)
+    np.testing.assert_allclose(tiny.textures[0].pixels[0, 0], pixels.reshape(-1, 3).mean(axis=0), rtol=1e-5)
+    odd = Texture("odd", np.ones((5, 3, 3), np.float32))
+    assert downsample_textures(dataclasses.replace(scene, textures=[odd]), 1).textures[0].pixels.shape == (2, 1, 3)
+
+
+def test_texture_levels_start_where_geometry_fits_and_stop_at_a_small_share():
+    scene = grid_scene(20, texture=256)  # 262,144 B of texels
+    assert texture_levels(sphere_scene(), 10_000) == [0]  # untextured
+    levels = texture_levels(scene, 100_000)
+    assert levels[0] == 1  # 128 x 128 (65,536 B) is the first level under the budget
+    share = [sum(t.nbytes_decoded for t in downsample_textures(scene, k).textures) / 100_000 for k in levels]
+    assert share[-1] <= 1 / 64 < share[-2] and levels == list(range(levels[0], levels[-1] + 1))
+
+
+@pytest.mark.slow  # decimates and renders every candidate split
+def test_the_textured_baseline_takes_the_split_that_renders_best(tmp_path):
+    from nbvh.worker.fidelity.render import framed_cameras
+    from nbvh.worker.fidelity.report import decimation_baseline
+    from nbvh.worker.oracle import EmbreeOracle
+
+    scene = grid_scene(60, texture=256)
+    target = runtime_bytes(scene) // 3
+    cameras = framed_cameras(scene.positions, "Z", 2, 160, 120)
+    dec, level, candidates = decimation_baseline(scene, target, cameras, EmbreeOracle(scene), 1.5)
+    assert [c["texture_halvings"] for c in candidates] == texture_levels(scene, target)
+    fitting = [c for c in candidates if c["runtime_bytes"] <= target]
+    best = min(fitting, key=lambda c: c["preview_flip"])
+    assert level == best["texture_halvings"] and dec.runtime_bytes == best["runtime_bytes"] <= target
+    assert sum(t.nbytes_decoded for t in dec.scene.textures) == best["texture_bytes"]
