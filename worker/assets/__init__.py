@@ -4,8 +4,9 @@
     >>> asset = load_asset("model.glb")
     >>> asset.scene.triangle_count, asset.report.to_dict()
 
-Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``usd_import`` (format readers,
-with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and ``usd_materials`` for USD),
+Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``ply_import`` / ``usd_import``
+(format readers, with ``gltf_header`` for GLB checks and image names, ``usd_stage``, ``usd_mesh`` and
+``usd_materials`` for USD),
 ``triangulate``, ``normals``, ``mesh_part`` (intermediate form, welding), ``materials`` / ``textures`` (tables,
 image decoding), ``paths`` (asset-root confinement), ``finalize`` (validation, instancing expansion), ``report``,
 ``limits``. Raises :class:`AssetError`; its reason codes live with the upload intake (:mod:`nbvh.worker.intake`),

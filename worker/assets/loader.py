@@ -64,7 +64,11 @@ def load_asset(
 
     log = WarningLog()
     table = MaterialTable(limits, log)
-    if fmt in TRIMESH_FORMATS:
+    if fmt == "ply":
+        from .ply_import import import_ply  # plyfile: strips, any index type, the header's own layout
+
+        parts = import_ply(entry, table, limits, log)
+    elif fmt in TRIMESH_FORMATS:
         from .trimesh_import import import_trimesh
 
         parts = import_trimesh(entry, fmt, root, table, limits, log)

@@ -1,4 +1,4 @@
-"""glTF 2.0 (.gltf/.glb), OBJ (+MTL), PLY and STL import through trimesh.
+"""glTF 2.0 (.gltf/.glb), OBJ (+MTL) and STL import through trimesh (PLY has its own reader, ``ply_import``).
 
 trimesh is asked for the raw data (``process=False``: no vertex merging, so counts match the file) and its scene
 graph is flattened by hand: every graph node that carries a geometry becomes one placement of that geometry, so a

@@ -76,7 +76,7 @@ def test_truncated_binary_ply(tmp_path):
 
     data = trimesh.creation.icosphere().export(file_type="ply")  # binary little-endian
     (tmp_path / "cut.ply").write_bytes(data[: len(data) // 2])
-    expect("unreadable", tmp_path / "cut.ply", "cut.ply")
+    expect("truncated", tmp_path / "cut.ply", "cut.ply")  # the body ends before its declared rows
 
 
 # -- geometry validity ---------------------------------------------------------------------------------------
