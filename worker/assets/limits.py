@@ -7,7 +7,10 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ImportLimits:
-    """Resource limits for :func:`~nbvh.worker.assets.load_asset`. Exceeding any raises ``AssetError("too_large")``.
+    """Resource limits for :func:`~nbvh.worker.assets.load_asset`. Exceeding a geometry limit (triangles,
+    vertices, instances) or the size of the entry file or a geometry file raises ``AssetError("too_large")``. A
+    texture over a limit (its pixels, its file's bytes, the total) is dropped instead, with a warning and an
+    entry in ``missing_textures``: its material falls back to its constant colour.
 
     Triangle and instance limits are checked *before* instanced geometry is expanded, so a small file that
     instances a mesh millions of times is rejected without allocating the expanded arrays.

@@ -58,10 +58,12 @@ class MaterialTable:
     def texture(self, key: Hashable, name: str, decode: Callable[[], np.ndarray], wrap: str = "repeat") -> int | None:
         """Index of the texture for ``key``, decoding it on first use; None when it is missing or undecodable.
 
-        ``decode`` returns (H, W, 3) float32 linear RGB. It may raise FileNotFoundError (missing file) or
-        AssetError("unreadable") (corrupt image): both become a warning plus an entry in
-        :attr:`missing_textures`, because a missing texture degrades the albedo, not the geometry. Other
-        AssetErrors (outside_reference, too_large) propagate.
+        ``decode`` returns (H, W, 3) float32 linear RGB. The one rule for textures: one that cannot be used --
+        missing (FileNotFoundError), undecodable (AssetError "unreadable"), or over a limit (AssetError
+        "too_large": its pixels, the file's bytes, or the scene's total texture pixels) -- becomes a warning
+        naming it and why, plus an entry in :attr:`missing_textures`, and its material keeps its constant
+        colour: a lost texture degrades the albedo, not the geometry. A reference outside the asset root
+        (``outside_reference``) is a refusal, not a loss, and propagates.
         """
         if key in self._texture_keys:
             return self._texture_keys[key]
@@ -72,19 +74,21 @@ class MaterialTable:
             self._texture_keys[key] = None
             return None
         except AssetError as exc:
-            if exc.code != errors.UNREADABLE:
+            if exc.code not in (errors.UNREADABLE, errors.TOO_LARGE):
                 raise
             self.missing(name, exc.message)
             self._texture_keys[key] = None
             return None
         h, w = pixels.shape[:2]
-        self._texture_pixels += h * w
-        if self._texture_pixels > self.limits.max_total_texture_pixels:
-            raise AssetError(
-                errors.TOO_LARGE,
-                f"textures total more than {self.limits.max_total_texture_pixels} pixels (at {name!r})",
-                source=name,
+        if self._texture_pixels + h * w > self.limits.max_total_texture_pixels:
+            self.missing(
+                name,
+                f"its {w}x{h} pixels would take the scene's textures past the limit of "
+                f"{self.limits.max_total_texture_pixels} pixels in all",
             )
+            self._texture_keys[key] = None
+            return None
+        self._texture_pixels += h * w
         self.textures.append(Texture(name=name, pixels=pixels, wrap=wrap if wrap in ("repeat", "clamp") else "repeat"))
         idx = len(self.textures) - 1
         self._texture_keys[key] = idx
@@ -94,7 +98,7 @@ class MaterialTable:
         """Record a texture that could not be used (the caller falls back to a constant colour)."""
         if name not in self.missing_textures:
             self.missing_textures.append(name)
-        self._log.warn(f"texture {name!r} is missing ({why}); using the material's constant colour")
+        self._log.warn(f"texture {name!r} is not used ({why}); using the material's constant colour")
 
     def untextured(self, material_id: int) -> int:
         """The same material without its texture: for meshes that have no texture coordinates to sample it."""

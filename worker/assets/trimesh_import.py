@@ -58,6 +58,9 @@ class _ResolverState:
     read: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     refused: list[AssetError] = field(default_factory=list)
+    images: dict[str, Path] = field(default_factory=dict)
+    """Image files trimesh asked for, by the name it used, and where they are: trimesh drops an image it cannot
+    decode without a word, so the importer checks afterwards that each one became a texture or says why not."""
 
 
 class _ConfinedResolver(trimesh.resolvers.Resolver):
@@ -92,6 +95,8 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
                 self.state.refused.append(err)
                 raise err
             if path.is_file():
+                if path.suffix.lower() in _IMAGE_EXTS:
+                    self.state.images[candidate] = path
                 check_file_size(path, self.root.limits)
                 self.state.read.append(candidate)
                 return path.read_bytes()
@@ -155,8 +160,24 @@ def import_trimesh(
         )
     for kind, count in skipped.items():
         log.warn(f"{source}: skipped {count} non-mesh geometr{'y' if count == 1 else 'ies'} ({kind})")
+    _report_dropped_images(resolver.state, table, limits)
     up = "Y"  # glTF is Y-up by spec; OBJ/PLY/STL carry no axis metadata and Y-up is their usual convention
     return ImportedParts(instances=instances, meshes=len(converter.cache), meters_per_unit=1.0, up_axis=up)
+
+
+def _report_dropped_images(state: _ResolverState, table: MaterialTable, limits: ImportLimits) -> None:
+    """Name every image trimesh read but did not turn into a texture because it could not: over a limit or
+    undecodable (what trimesh swallows), with the reason our own decoder gives. An image that decodes but no
+    material uses is not a loss and stays unmentioned."""
+    used = {t.name for t in table.textures} | set(table.missing_textures)
+    for name, path in state.images.items():
+        if name in used:
+            continue
+        try:
+            check_file_size(path, limits)
+            decode_image(path.read_bytes(), name=name, color_space="srgb", limits=limits)
+        except AssetError as exc:
+            table.missing(name, exc.message)
 
 
 def _load(path: Path, fmt: str, resolver: _ConfinedResolver) -> trimesh.Scene:

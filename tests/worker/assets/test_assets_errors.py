@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import struct
+import zlib
 
 import numpy as np
 import pytest
@@ -247,11 +249,41 @@ def test_triangle_limit_checked_before_instances_are_expanded(tmp_path):
     assert load_asset(tmp_path / "many.usda", limits=ImportLimits(max_triangles=2000)).report.triangles == 2000
 
 
-def test_texture_pixel_limit(tmp_path):
+def test_a_texture_over_the_pixel_limit_is_dropped_and_said(tmp_path):
     path = write_gltf(
         tmp_path / "big.glb", QUAD_POSITIONS, QUAD_INDICES, uvs=[(0, 0)] * 4, image=png_bytes(quadrant_image(64))
     )
-    expect("too_large", path, "64x64", limits=ImportLimits(max_texture_pixels=1000))
+    asset = load_asset(path, limits=ImportLimits(max_texture_pixels=1000))
+    assert asset.scene.textures == [] and asset.scene.triangle_count == 2  # the geometry is kept
+    assert len(asset.report.missing_textures) == 1
+    assert any("64x64" in w and "over the limit" in w for w in asset.report.warnings), asset.report.warnings
+    total = load_asset(path, limits=ImportLimits(max_total_texture_pixels=1000))
+    assert total.scene.textures == [] and any("in all" in w for w in total.report.warnings)
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width x height`` and whose data is a few bytes: a decompression bomb."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
+
+
+def test_an_obj_texture_bomb_is_named_not_silently_dropped(tmp_path):
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "tex" / "huge.png").write_bytes(_png_header_only(20000, 20000))
+    (tmp_path / "m.mtl").write_text("newmtl a\nKd 0.5 0.25 1\nmap_Kd tex/huge.png\n")
+    (tmp_path / "q.obj").write_text(
+        "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nusemtl a\nf 1/1 2/2 3/3\n"
+    )
+    asset = load_asset(tmp_path / "q.obj")
+    assert asset.scene.triangle_count == 1 and asset.scene.textures == []
+    assert asset.report.missing_textures == ["tex/huge.png"]
+    assert any("tex/huge.png" in w and "too large" in w for w in asset.report.warnings), asset.report.warnings
+    kd = asset.scene.materials[asset.scene.material_ids[0]].base_color  # Kd, through trimesh's 8-bit colours
+    np.testing.assert_allclose(kd, (0.5, 0.25, 1.0), atol=1 / 255)
 
 
 def test_file_size_limit(tmp_path):
