@@ -38,8 +38,9 @@ Prints tables, writes bench/results/service.json and bench/results/service_timel
 running bar per job). Exits 1 when any job did not succeed, was served from the cache, or a bundle's sha256
 does not match; 2 when the server or a client failed.
 
-Distributed mode (issue 6): ``--distributed`` runs phase 2 only, the same ``--clients`` assets in each of these
-configurations, one after the other (``--embedded-last`` moves the first to the end):
+Distributed mode (Celery workers, Redis, PostgreSQL, MinIO): ``--distributed`` runs phase 2 only, the same
+``--clients`` assets in each of these configurations, one after the other (``--embedded-last`` moves the first
+to the end):
 
     python bench/service.py --distributed                     # embedded 1 slot, then 1 and 2 workers; 20 jobs each
     python bench/service.py --distributed --clients 4 --workers-list 2 --no-embedded     # a one-minute check
@@ -1174,7 +1175,7 @@ def main() -> int:
         type=Path,
         help="results JSON (default bench/results/service.json, service_distributed.json with --distributed)",
     )
-    g = parser.add_argument_group("distributed mode (issue 6)")
+    g = parser.add_argument_group("distributed mode")
     g.add_argument(
         "--distributed",
         action="store_true",

@@ -143,7 +143,8 @@ def test_cancel_mid_training(server, tmp_path):
     asset = write_test_glb(tmp_path / "long.glb", seed=7)
     with Client(server.grpc_target) as client:
         job = client.submit(asset, preset="tiny", steps=100_000)
-        for event in client.watch(job.id):
+        # Bounded: once (a loaded 2-core run) no progress arrived and the test held its 100k-step job for 20 min.
+        for event in client.watch(job.id, timeout_s=180):
             if event.type == pb.EVENT_PROGRESS:
                 break
         started = time.monotonic()

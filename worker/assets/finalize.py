@@ -18,6 +18,7 @@ from .materials import MaterialTable
 from .mesh_part import MeshInstance, MeshPart, check_finite_positions
 from .normals import normal_matrices
 from .report import WarningLog
+from .sanity import check_geometry
 from .scene import Material, Texture, TriangleScene
 
 
@@ -50,8 +51,9 @@ def check_limits(instances: list[MeshInstance], limits: ImportLimits, *, source:
 
 def assemble(
     instances: list[MeshInstance], table: MaterialTable, limits: ImportLimits, log: WarningLog, *, source: str
-) -> TriangleScene:
-    """Flatten placed parts into a validated TriangleScene (float32 positions/normals, int32 indices)."""
+) -> tuple[TriangleScene, int]:
+    """Flatten placed parts into a validated TriangleScene (float32 positions/normals, int32 indices), checked by
+    :func:`~nbvh.worker.assets.sanity.check_geometry`; returns it and the zero-area triangles dropped."""
     instances = [i for i in instances if i.part.triangle_count and i.count]
     if not instances:
         raise AssetError(errors.EMPTY, f"{source}: the asset contains no triangles to render", source=source)
@@ -113,6 +115,10 @@ def assemble(
         v0 += n * nv
         t0 += n * nt
 
+    degenerates = check_geometry(positions, triangles, source=source)
+    if degenerates.dropped:
+        triangles, material_ids = triangles[degenerates.keep], material_ids[degenerates.keep]
+        log.warn(f"{source}: {degenerates.dropped} zero-area triangle(s) dropped (repeated or collinear corners)")
     materials, textures, material_ids = _compact(table.materials, table.textures, material_ids)
     scene = TriangleScene(
         positions=positions,
@@ -128,7 +134,7 @@ def assemble(
         scene.validate()
     except ValueError as exc:  # an importer bug, but report it in the same vocabulary
         raise AssetError(errors.UNREADABLE, f"{source}: imported scene is inconsistent: {exc}", source=source) from exc
-    return scene
+    return scene, degenerates.dropped
 
 
 def _compact(

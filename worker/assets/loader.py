@@ -77,12 +77,13 @@ def load_asset(
 
         parts = import_usd(entry, fmt, root, table, limits, log)
 
-    scene = assemble(parts.instances, table, limits, log, source=str(entry))
+    scene, degenerate = assemble(parts.instances, table, limits, log, source=str(entry))
     report = ImportReport(
         source=str(entry),
         format=fmt,
         triangles=scene.triangle_count,
         vertices=scene.vertex_count,
+        degenerate_triangles=degenerate,
         meshes=parts.meshes,
         instances=sum(i.count for i in parts.instances if i.part.triangle_count),
         meters_per_unit=float(parts.meters_per_unit),

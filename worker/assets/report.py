@@ -19,6 +19,8 @@ class ImportReport:
     """One of "gltf", "glb", "obj", "ply", "stl", "usda", "usdc", "usd", "usdz" (from the file extension)."""
     triangles: int = 0
     vertices: int = 0
+    degenerate_triangles: int = 0
+    """Zero-area triangles (repeated or collinear corners) dropped from the scene; not counted in ``triangles``."""
     meshes: int = 0
     """Distinct source meshes (a glTF primitive / trimesh geometry; a USD mesh prim, each prototype once)."""
     instances: int = 0
@@ -40,7 +42,7 @@ class ImportReport:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of builtins, ready for ``json.dumps``."""
         d = asdict(self)
-        for k in ("triangles", "vertices", "meshes", "instances"):
+        for k in ("triangles", "vertices", "degenerate_triangles", "meshes", "instances"):
             d[k] = int(d[k])
         d["meters_per_unit"] = float(d["meters_per_unit"])
         return d

@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from google.protobuf import json_format
@@ -78,7 +79,7 @@ def compress_asset(
 ) -> CompressResult:
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
     folder). ``config.targets`` may ask for a byte budget and/or a FLIP target."""
-    from nbvh.worker.engine.budget import fit_to_budget
+    from nbvh.worker.engine.budget import fit_to_budget, predicted_bytes
     from nbvh.worker.fidelity.render import framing_points
     from nbvh.worker.fidelity.validation import ValidationRenders
 
@@ -101,7 +102,7 @@ def compress_asset(
 
     oracle = EmbreeOracle(scene, threads=config.train.threads)
     original = scene.in_memory_bytes(bvh.node_count)
-    source = {
+    source: dict[str, Any] = {
         "name": Path(asset).name,
         "sha256": file_sha256(asset),
         "format": report.format,
@@ -118,6 +119,17 @@ def compress_asset(
             config, targets.max_bytes, full_bvh_nodes=bvh.node_count, source_bytes=len(json.dumps(source))
         )
         config, budget_note = choice.config, choice.reason
+    bundle_estimate = predicted_bytes(
+        config, min(config.cut.target_nodes, bvh.node_count), source_bytes=len(json.dumps(source))
+    )
+    if bundle_estimate >= original:  # said in the report, the manifest, the job's message and the CLI summary
+        note = (
+            f"the asset takes {original:,} B in memory, no more than the ~{bundle_estimate:,} B bundle this "
+            "configuration writes: the bundle saves no memory (keep the triangles, or ask for fewer --max-bytes)"
+        )
+        report.warnings.append(note)
+        source["import_warnings"].append(note)
+        stage(f"warning: {note}")
     bounds = scene.bounds()
     validation = ValidationRenders(oracle, framing_points(scene.referenced_positions()), report.up_axis, targets)
     checks: list[tuple[int, float]] = []

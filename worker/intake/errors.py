@@ -18,6 +18,10 @@ UNREADABLE: Final = "unreadable"
 """The file is corrupt, truncated, or cannot be parsed."""
 NON_FINITE: Final = "non_finite"
 """A position (or a transform applied to it) is NaN or infinite."""
+COORDINATE_RANGE: Final = "coordinate_range"
+"""A position's magnitude is too large for float32 ray arithmetic (squared distances overflow), e.g. 1e30."""
+DEGENERATE: Final = "degenerate"
+"""Every triangle has zero area, or every vertex lies at one point: there is no surface to learn."""
 INDEX_OUT_OF_RANGE: Final = "index_out_of_range"
 """A face references a vertex that does not exist."""
 INVALID_TOPOLOGY: Final = "invalid_topology"
@@ -55,6 +59,8 @@ ROOT_FILE_AMBIGUOUS: Final = "root_file_ambiguous"
 ALL_CODES: Final = frozenset(
     {
         EMPTY,
+        COORDINATE_RANGE,
+        DEGENERATE,
         UNSUPPORTED_FORMAT,
         NOT_FOUND,
         UNREADABLE,

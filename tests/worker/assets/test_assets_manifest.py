@@ -31,6 +31,11 @@ DEVIATIONS = {
         "visibility, are counted), and the 11 triangles of faces listed in holeIndices "
         "(PolygonMeshWithHole0/1/2 and PolygonMeshTwoHoles: 1 + 2 + 3 + 5).",
     ),
+    "usd/USD_Mini_Car_Kit/assets/vehicles/vehicleVariants.usda": (
+        1988 - 10,
+        "10 of its triangles have zero area (repeated or collinear corners); the importer drops and counts them "
+        "(ImportReport.degenerate_triangles).",
+    ),
 }
 SLOW = {"usd/intent-vfx_teapots/scenes/teapotScene_layout.usd"}
 

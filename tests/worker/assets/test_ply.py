@@ -64,9 +64,10 @@ def test_face_lists_of_any_integer_type(tmp_path, index, count):
 
 
 def test_polygons_fan_and_short_faces_are_dropped_with_a_warning(tmp_path):
-    faces = [[0, 1, 2, 3, 7, 6, 5, 4], [0, 1]]  # one octagon (6 triangles) and a two-vertex "face"
+    faces = [[0, 1, 2, 3, 7, 6, 5, 4], [0, 1]]  # one octagon (a fan of 6 triangles) and a two-vertex "face"
     asset = load_asset(write(tmp_path / "p.ply", vertices(GRID), index_lists("face", faces), text=True))
-    assert asset.scene.triangle_count == 6
+    # The octagon's corners 1 and 2 lie on its edge 0-3, so two fan triangles have zero area: dropped, counted.
+    assert asset.scene.triangle_count == 4 and asset.report.degenerate_triangles == 2
     assert any("1 face(s) with fewer than 3 vertices dropped" in w for w in asset.report.warnings)
 
 
