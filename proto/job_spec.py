@@ -87,10 +87,7 @@ class Knob:
         """Raise :class:`SpecError` unless ``value`` (a Python value, or an enum's choice word) is accepted."""
         if self.choices:
             if value not in self.choices:
-                raise SpecError(
-                    self.field,
-                    f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of {', '.join(self.choices)}",
-                )
+                raise self._unknown(value)
             return
         if self.kind not in (int, float):
             return
@@ -109,7 +106,8 @@ class Knob:
         elif low is not None:
             text = f"at least {_number(low, self.kind)}{unit}" + (f" ({self.min_reason})" if self.min_reason else "")
         else:
-            text = f"at most {_number(high, self.kind)}" + (" (exclusive)" if self.max_exclusive else "")  # type: ignore[arg-type]
+            assert high is not None  # the accepted case above returned when both bounds are None
+            text = f"at most {_number(high, self.kind)}" + (" (exclusive)" if self.max_exclusive else "")
         raise SpecError(self.field, f"{text}, got {_number(value, self.kind)}")
 
     def value(self, spec: pb.JobSpec) -> Any:
@@ -130,9 +128,8 @@ class Knob:
         """Set the field from a Python value: a number, a bool, or a choice word (an enum also takes its
         ``config_value`` word, e.g. "cuda", and is case-insensitive; a word no enum value has is refused, as it
         cannot be sent). Ranges and string choices are left to :func:`validate`, the server's: it may accept
-        more than this client's copy of the contract knows. Zero, False or
-        "" on a field without presence clears it (the preset's value), as the wire format cannot tell them
-        apart."""
+        more than this client's copy of the contract knows. Zero, False or "" on a field without presence
+        clears it (the preset's value), as the wire format cannot tell them apart."""
         if not self.has_presence and not value:
             spec.ClearField(self.field)
             return
@@ -143,13 +140,14 @@ class Knob:
                 words[choice] = number
             key = str(value).lower()
             if key not in words:
-                raise SpecError(
-                    self.field,
-                    f"unknown {self.field.replace('_', ' ')} {value!r}; choose one of {', '.join(self.choices)}",
-                )
+                raise self._unknown(value)
             setattr(spec, self.field, words[key])
             return
         setattr(spec, self.field, self.kind(value))
+
+    def _unknown(self, value: Any) -> SpecError:
+        what = self.field.replace("_", " ")
+        return SpecError(self.field, f"unknown {what} {value!r}; choose one of {', '.join(self.choices)}")
 
     def _enum_values(self) -> dict[int, tuple[str, str]]:
         assert self.enum is not None

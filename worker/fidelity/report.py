@@ -250,9 +250,8 @@ def decimation_baseline(
         candidates.append(_candidate(level, dec, flip))
         if dec.runtime_bytes <= target_bytes and (best is None or flip < best[0]):
             best = (flip, level, dec)
-    if best is None:  # nothing fits (the minimum mesh at every level): the smallest
-        level = levels[-1]
-        return dec, level, candidates
+    if best is None:  # nothing fits, not even the minimum mesh: the last level's (the smallest textures)
+        return dec, levels[-1], candidates
     return best[2], best[1], candidates
 
 
