@@ -7,35 +7,17 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
+from nbvh.client.bundle import ModelHeader, write_bundle
 from nbvh.client.bundle import format as fmt
 from nbvh.proto.manifest import Accuracy, BundleManifest, LodCut, OutputHead
+from tests.support.bundles import tiny_model_header
 
 ONNX_STANDIN = b"not really ONNX: the codec stores these bytes verbatim" * 3
 """The codec treats the ONNX section as opaque bytes, so its tests need no graph (and no nbvh.worker)."""
 
 
 def small_header() -> ModelHeader:
-    header = ModelHeader(
-        levels=2,
-        features_per_level=2,
-        log2_table_size=6,
-        base_resolution=4,
-        per_level_scale=2.0,
-        points_per_segment=3,
-        mlp_width=8,
-        mlp_hidden_layers=1,
-        output_count=8,
-        lod_count=2,
-        node_count=5,
-        norm_min=np.array([-0.1, -0.1, -0.1], np.float32),
-        norm_max=np.array([1.1, 1.1, 1.1], np.float32),
-        depth_epsilon=0.01,
-        normal_scale=10.0,
-        self_hit_guard=0.2,
-    )
-    header.tensors, _ = weight_layout(header.expected_tensor_shapes())
-    return header
+    return tiny_model_header(lod_count=2)
 
 
 def small_nodes() -> np.ndarray:

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from nbvh.client.bundle import ModelHeader, read_bundle, weight_layout, write_bundle
+from nbvh.client.bundle import ModelHeader, read_bundle, write_bundle
 from nbvh.client.bundle import format as fmt
 from nbvh.client.query import CutTree, NeuralBVH
 from nbvh.proto.manifest import BundleManifest
+from tests.support.bundles import tiny_model_header
 
 EPS, GUARD = 0.01, 0.2
 
@@ -86,25 +87,14 @@ def records(tree: CutTree) -> np.ndarray:
 def make_runtime(
     tmp_path, tree: CutTree, *, threshold=-math.inf, depth=0.25, eps=EPS, guard=GUARD, chunk=1 << 15, name="a.nbvh"
 ) -> NeuralBVH:
-    header = ModelHeader(
-        levels=2,
-        features_per_level=2,
-        log2_table_size=6,
-        base_resolution=4,
-        per_level_scale=2.0,
-        points_per_segment=3,
-        mlp_width=8,
-        mlp_hidden_layers=1,
-        output_count=8,
+    header = tiny_model_header(
         lod_count=tree.lod_count,
         node_count=tree.node_count,
         norm_min=np.full(3, -2, np.float32),
         norm_max=np.full(3, 2, np.float32),
         depth_epsilon=eps,
-        normal_scale=10.0,
         self_hit_guard=guard,
     )
-    header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     rng = np.random.default_rng(0)
     tensors = [rng.uniform(-1, 1, (t.rows, t.cols)).astype(np.float16) for t in header.tensors]
     path = tmp_path / name

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
 from nbvh.client.bundle import format as fmt
+from nbvh.client.bundle import write_bundle
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import BundleManifest
+from tests.support.bundles import tiny_model_header
 
 pytestmark = pytest.mark.slow
 
@@ -173,25 +174,7 @@ def make_bundle(path: Path) -> None:
     """A small bundle (random weights, a two-level tree) with the real ONNX graph, so the reference can trace it."""
     from nbvh.worker.engine.export_onnx import build_graph
 
-    header = ModelHeader(
-        levels=2,
-        features_per_level=2,
-        log2_table_size=6,
-        base_resolution=4,
-        per_level_scale=2.0,
-        points_per_segment=3,
-        mlp_width=8,
-        mlp_hidden_layers=2,
-        output_count=8,
-        lod_count=1,
-        node_count=7,
-        norm_min=np.full(3, -0.1, np.float32),
-        norm_max=np.full(3, 1.1, np.float32),
-        depth_epsilon=0.01,
-        normal_scale=10.0,
-        self_hit_guard=0.2,
-    )
-    header.tensors, _ = weight_layout(header.expected_tensor_shapes())
+    header = tiny_model_header(mlp_hidden_layers=2, node_count=7)
     nodes = np.zeros(7, fmt.NODE_DTYPE)
     boxes = [
         ((0, 0, 0), (1, 1, 1)),

@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from nbvh.client.bundle import BundleError, ModelHeader, read_bundle, weight_layout, write_bundle
+from nbvh.client.bundle import BundleError, read_bundle, write_bundle
 from nbvh.client.bundle import format as fmt
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import BundleManifest
+from tests.support.bundles import tiny_model_header
 
 pytestmark = pytest.mark.slow
 
@@ -214,27 +215,7 @@ def test_parity_tool_rejects_a_bad_index(tmp_path, parity_exe):
 
 def _small_bundle(path: Path, precision: str = "fp16") -> None:
     dtype = {"fp16": fmt.DTYPE_FP16, "int8": fmt.DTYPE_INT8}[precision]
-    header = ModelHeader(
-        levels=2,
-        features_per_level=2,
-        log2_table_size=6,
-        base_resolution=4,
-        per_level_scale=2.0,
-        points_per_segment=3,
-        mlp_width=8,
-        mlp_hidden_layers=2,
-        output_count=8,
-        lod_count=2,
-        node_count=5,
-        norm_min=np.full(3, -0.1, np.float32),
-        norm_max=np.full(3, 1.1, np.float32),
-        depth_epsilon=0.01,
-        normal_scale=10.0,
-        self_hit_guard=0.2,
-        grid_dtype=dtype,
-        mlp_dtype=dtype,
-    )
-    header.tensors, _ = weight_layout(header.expected_tensor_specs())
+    header = tiny_model_header(mlp_hidden_layers=2, lod_count=2, grid_dtype=dtype, mlp_dtype=dtype)
     nodes = np.zeros(5, fmt.NODE_DTYPE)
     for i, (lo, hi) in enumerate(
         [
