@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -120,6 +121,41 @@ def cmd_compress(args: argparse.Namespace) -> int:
     print_summary(result)
     if args.json:
         args.json.write_text(json.dumps(result.summary(), indent=2))
+    return 0
+
+
+def cmd_inspect_asset(args: argparse.Namespace) -> int:
+    """The import report of an asset, without training: what a job would train on, and every warning."""
+    from nbvh.worker.assets import load_asset
+
+    asset = load_asset(args.asset, asset_root=args.asset_root)
+    report, scene = asset.report, asset.scene
+    memory = scene.in_memory_bytes(0)  # without the BVH: the asset's own arrays and decoded textures
+    if args.json:
+        print(json.dumps({**report.to_dict(), "bounds": [b.tolist() for b in scene.bounds()], "bytes": memory}))
+        return 0
+    table = Table(title=f"nbvh: {report.source}", show_header=False)
+    lo, hi = scene.bounds()
+    rows = [
+        ("format", report.format),
+        (
+            "triangles",
+            f"{report.triangles:,}"
+            + (f" ({report.degenerate_triangles:,} zero-area dropped)" if report.degenerate_triangles else ""),
+        ),
+        ("vertices", f"{report.vertices:,}"),
+        ("meshes / instances", f"{report.meshes:,} / {report.instances:,}"),
+        ("units, up axis", f"{report.meters_per_unit:g} m per unit, {report.up_axis} up"),
+        ("bounds", f"{np.round(lo, 4).tolist()} .. {np.round(hi, 4).tolist()}"),
+        ("in memory (without its BVH)", f"{memory:,} B"),
+        ("textures", ", ".join(report.textures) or "none"),
+    ]
+    rows += [("missing texture", name) for name in report.missing_textures]
+    rows += [("subdivision cage", path) for path in report.subdivision_cages]
+    rows += [("warning", w) for w in report.warnings]
+    for k, v in rows:
+        table.add_row(k, v)
+    Console().print(table)
     return 0
 
 
@@ -247,6 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
     p.set_defaults(func=cmd_eval)
+    p = sub.add_parser("inspect-asset", help="import an asset and print its report (counts, units, warnings)")
+    p.add_argument("asset", type=Path)
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
+    p.set_defaults(func=cmd_inspect_asset)
     p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_sample_asset)

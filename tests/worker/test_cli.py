@@ -104,3 +104,18 @@ def test_quiet_flag_before_or_after_the_command():
     parser = build_parser()
     assert parser.parse_args(["-q", "demo"]).quiet and parser.parse_args(["demo", "-q"]).quiet
     assert not parser.parse_args(["demo"]).quiet
+
+
+def test_inspect_asset_reports_without_training(tmp_path, capsys):
+    from nbvh.worker.cli import main
+
+    (tmp_path / "q.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3\nf 1 3 4\nf 1 1 2\n")
+    assert main(["inspect-asset", str(tmp_path / "q.obj"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["format"], report["triangles"], report["degenerate_triangles"]) == ("obj", 2, 1)
+    assert report["bounds"] == [[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]] and report["bytes"] > 0
+    assert any("zero-area" in w for w in report["warnings"])
+    assert main(["inspect-asset", str(tmp_path / "q.obj")]) == 0
+    assert "zero-area dropped" in capsys.readouterr().out
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")
+    assert main(["inspect-asset", str(tmp_path / "bad.ply")]) == 2  # an import error, reported, not raised
