@@ -33,7 +33,8 @@ find_clang_format() {
   local wheel=$TOOLS/clang_format/data/bin/clang-format
   if [ ! -x "$wheel" ]; then
     local python
-    python=$(command -v python3 || command -v python || true)
+    # The project's virtual environment first: a bare machine's python3 may lack pip or refuse installs (PEP 668).
+    python=$( [ -x .venv/bin/python ] && echo .venv/bin/python || command -v python3 || command -v python || true)
     if [ -z "$python" ]; then
       echo "check_cpp_format.sh: needs clang-format $CLANG_FORMAT_VERSION, or python3 to install it from PyPI" >&2
       exit 2
