@@ -604,14 +604,19 @@ def downsample_textures(scene: TriangleScene, halvings: int) -> TriangleScene:
     return dataclasses.replace(scene, textures=textures)
 
 
+def _halved(h: int, w: int) -> tuple[int, int]:
+    """A mip level's size from the one above: each side halved (rounded down), a side of 1 kept."""
+    return (h // 2 if h > 1 else 1), (w // 2 if w > 1 else 1)
+
+
 def _mip(pixels: np.ndarray, halvings: int) -> np.ndarray:
     out = np.asarray(pixels, np.float64)
     for _ in range(halvings):
         h, w = out.shape[:2]
         if h == 1 and w == 1:
             break
+        h2, w2 = _halved(h, w)
         fy, fx = (2 if h > 1 else 1), (2 if w > 1 else 1)
-        h2, w2 = h // fy, w // fx
         out = out[: h2 * fy, : w2 * fx].reshape(h2, fy, w2, fx, -1).mean(axis=(1, 3))
     return out.astype(np.float32)
 
@@ -624,16 +629,15 @@ def texture_levels(scene: TriangleScene, target_bytes: int, smallest_share: floa
     caller scores each."""
     if not scene.textures:
         return [0]
+    shapes = [t.pixels.shape[:2] for t in scene.textures]  # sizes only: no texel is filtered to choose levels
     levels: list[int] = []
     for level in range(32):
-        reduced = downsample_textures(scene, level)
-        texture_bytes = sum(t.nbytes_decoded for t in reduced.textures)
+        texture_bytes = 4 * sum(h * w for h, w in shapes)  # Texture.nbytes_decoded: 8-bit RGBA
         if texture_bytes < target_bytes:
             levels.append(level)
-        if texture_bytes <= smallest_share * target_bytes or all(
-            t.pixels.shape[:2] == (1, 1) for t in reduced.textures
-        ):
+        if texture_bytes <= smallest_share * target_bytes or all(s == (1, 1) for s in shapes):
             break
+        shapes = [_halved(h, w) for h, w in shapes]
     return levels or [level]
 
 

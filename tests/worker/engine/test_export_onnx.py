@@ -6,37 +6,21 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from nbvh.client.bundle import ModelHeader, weight_layout
-from nbvh.worker.engine.config import DTYPE_OF_PRECISION, HashGridConfig, MLPConfig, ModelConfig
+from nbvh.client.bundle import ModelHeader
+from nbvh.worker.engine.config import HashGridConfig, MLPConfig, ModelConfig, bundle_model_header
 from nbvh.worker.engine.export_onnx import OPSET, build_graph, check_graph, tensor_names
 from nbvh.worker.engine.model import NORMAL_SCALE, NeuralBVHModel
 
 
 def header_for(model: NeuralBVHModel, config: ModelConfig, lo, hi) -> ModelHeader:
-    g = config.grid
-    header = ModelHeader(
-        g.levels,
-        g.features_per_level,
-        g.log2_table_size,
-        g.base_resolution,
-        g.per_level_scale,
-        config.points_per_segment,
-        config.mlp.width,
-        config.mlp.hidden_layers,
-        8,
-        1,
-        1,
-        np.asarray(lo, np.float32),
-        np.asarray(hi, np.float32),
-        1e-3,
-        NORMAL_SCALE,
-        0.2,
-        grid_dtype=DTYPE_OF_PRECISION[config.grid_precision],
-        mlp_dtype=DTYPE_OF_PRECISION[config.mlp_precision],
-        point_normal_width=config.point_normal_width if config.point_normals else 0,
-        point_normal_layers=config.point_normal_layers if config.point_normals else 0,
+    header = bundle_model_header(
+        config,
+        norm_min=np.asarray(lo, np.float32),
+        norm_max=np.asarray(hi, np.float32),
+        depth_epsilon=1e-3,
+        normal_scale=NORMAL_SCALE,
+        self_hit_guard=0.2,
     )
-    header.tensors, _ = weight_layout(header.expected_tensor_specs())
     assert [(t.rows, t.cols) for t in header.tensors] == [t.shape for t in model.stored_tensors()]
     return header
 

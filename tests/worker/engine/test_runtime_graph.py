@@ -17,11 +17,12 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto
 
-from nbvh.client.bundle import ModelHeader, weight_layout, write_bundle
 from nbvh.client.bundle import format as fmt
+from nbvh.client.bundle import write_bundle
 from nbvh.client.query import CutTree, NeuralBVH
 from nbvh.proto.manifest import BundleManifest
 from nbvh.worker.engine.export_onnx import build_graph, check_graph
+from tests.support.bundles import tiny_model_header
 
 # --- a reader and evaluator written from the specification ------------------------------------------------------
 
@@ -153,18 +154,13 @@ CONFIGS = {
 
 
 def build(tmp_path, name: str, tree: CutTree, seed: int = 0, chunk: int = 1 << 15):
-    header = ModelHeader(
+    header = tiny_model_header(
         **CONFIGS[name],
-        output_count=8,
         lod_count=tree.lod_count,
         node_count=tree.node_count,
         norm_min=np.full(3, -1.2, np.float32),
         norm_max=np.array([1.2, 1.3, 1.1], np.float32),
-        depth_epsilon=0.01,
-        normal_scale=10.0,
-        self_hit_guard=0.2,
     )
-    header.tensors, _ = weight_layout(header.expected_tensor_shapes())
     rng = np.random.default_rng(seed)
     tensors = [rng.uniform(-1, 1, (header.tensors[0].rows, header.tensors[0].cols))]
     tensors += [rng.normal(0, 1.5 / math.sqrt(t.cols), (t.rows, t.cols)) for t in header.tensors[1:]]
