@@ -27,6 +27,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.store.migrate import upgrade
+from nbvh.server.store.sqlite_wal import enter_wal_mode
 
 TERMINAL_STATES = frozenset({pb.SUCCEEDED, pb.FAILED, pb.CANCELLED})
 ACTIVE_STATES = frozenset({pb.QUEUED, pb.RUNNING})
@@ -450,8 +451,8 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     # Transactions are begun by _sqlite_begin, not by the sqlite3 module, which would begin them only at the first
     # INSERT or UPDATE: too late for update(), which must not let another process write between its read and write.
     dbapi_connection.isolation_level = None
+    enter_wal_mode(dbapi_connection)  # readers never block the writer, and the reverse
     cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA journal_mode=WAL")  # readers never block the writer, and the reverse
     cursor.execute("PRAGMA synchronous=FULL")  # an acknowledged job survives power loss
     cursor.execute("PRAGMA foreign_keys=ON")
     cursor.execute("PRAGMA busy_timeout=30000")

@@ -21,6 +21,8 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from alembic.util import CommandError
 
+from nbvh.server.store.sqlite_wal import enter_wal_mode
+
 MIGRATIONS_DIR = Path(__file__).resolve().with_name("migrations")
 # The revision whose schema equals what ``metadata.create_all`` made before the store had migrations.
 INITIAL_REVISION = "0001"
@@ -116,9 +118,7 @@ def _sqlite_manual_transactions(dbapi_connection: Any, _record: Any) -> None:
     # The sqlite3 module would otherwise start transactions lazily (at the first INSERT, after the version check)
     # and run DDL outside them: two processes could both find no schema and both create it.
     dbapi_connection.isolation_level = None
-    cursor = dbapi_connection.cursor()
-    cursor.execute("PRAGMA journal_mode=WAL")  # the mode JobStore runs the file in, from its very first write
-    cursor.close()
+    enter_wal_mode(dbapi_connection)  # the mode JobStore runs the file in, from its very first write
 
 
 def _sqlite_begin_immediate(connection: sa.Connection) -> None:

@@ -41,7 +41,7 @@ from tests.support.service import fast_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
-GOOD_STEPS = 300  # a few seconds of training on one thread: long enough to submit the corpus meanwhile
+GOOD_STEPS = 1500  # about 15 s of training on one thread, three times what submitting the corpus takes
 BAD_SPEC = dict(preset="tiny", steps=40)
 CHUNK = 64 << 10
 TERMINAL = {pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED}
