@@ -26,7 +26,7 @@ from rich.progress import (
 from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
-from nbvh.client.spec_flags import add_knob_flags, knob_values
+from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
@@ -155,6 +155,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 root_file=args.root_file or "",
                 name=args.name or "",
                 labels=_labels(args.label),
+                variants=args.variants,
                 request_id=args.request_id,
                 **knob_values(args),
                 on_upload=lambda sent, total: bar.update(task, completed=sent, total=total),
@@ -269,6 +270,7 @@ def add_commands(sub) -> None:
     p.add_argument("asset", type=Path)
     p.add_argument("--root-file", help="for a folder or .zip: the asset file inside it")
     add_knob_flags(p, check_ranges=False)  # the server checks ranges: it may accept more than this client knows
+    add_variant_flag(p)
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
     p.add_argument(

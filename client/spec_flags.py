@@ -9,6 +9,13 @@ from collections.abc import Callable, Collection
 from typing import Any
 
 from nbvh.proto.job_spec import KNOBS, Knob, SpecError
+from nbvh.proto.variants import VariantSyntaxError, parse_variant
+
+VARIANT_HELP = (
+    "variant selection, repeatable, later ones winning: SET=NAME (every prim whose set SET has NAME) or "
+    "/Prim/Path{SET=NAME} (that prim only); a glTF's material variants are the set KHR_materials_variants. "
+    "Sets not named keep the asset's own selection"
+)
 
 
 def _checked(knob: Knob) -> Callable[[str], Any]:
@@ -39,6 +46,24 @@ def add_knob_flags(parser: argparse.ArgumentParser, *, check_ranges: bool, skip:
         else:
             options["type"] = _checked(knob) if check_ranges else knob.kind
         parser.add_argument(f"--{knob.flag}", **options)
+
+
+def _variant(text: str) -> str:
+    try:
+        parse_variant(text)
+    except VariantSyntaxError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+_variant.__name__ = "variant selection"
+
+
+def add_variant_flag(parser: argparse.ArgumentParser) -> None:
+    """``--variant SET=NAME`` (repeatable), checked at parse time, stored as ``variants`` (a list, maybe empty)."""
+    parser.add_argument(
+        "--variant", dest="variants", action="append", default=[], type=_variant, metavar="SET=NAME", help=VARIANT_HELP
+    )
 
 
 def knob_values(args: argparse.Namespace) -> dict[str, Any]:

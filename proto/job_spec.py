@@ -19,6 +19,7 @@ from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
 
 from nbvh.proto.nbvh.v1 import options_pb2
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.variants import VariantSyntaxError, parse_variants
 
 _NUMERIC = {
     FieldDescriptor.CPPTYPE_INT32: int,
@@ -203,7 +204,7 @@ BY_FIELD = {k.field: k for k in KNOBS}
 
 def validate(spec: pb.JobSpec) -> None:
     """Raise :class:`SpecError` for the first field that holds a refused value: a knob outside its
-    declaration, too many or malformed labels, an overlong display name."""
+    declaration, too many or malformed labels, an overlong display name, a malformed variant selection."""
     for knob in KNOBS:
         if knob.is_set(spec):
             knob.check(knob.value(spec))
@@ -218,6 +219,10 @@ def validate(spec: pb.JobSpec) -> None:
             )
     if len(spec.display_name) > MAX_DISPLAY_NAME_CHARS:
         raise SpecError("display_name", f"at most {MAX_DISPLAY_NAME_CHARS} characters")
+    try:
+        parse_variants(spec.variants)
+    except VariantSyntaxError as exc:
+        raise SpecError("variants", str(exc)) from None
 
 
 def spec_key(spec: pb.JobSpec) -> str:

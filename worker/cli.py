@@ -16,9 +16,9 @@ from rich.table import Table
 from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
 from nbvh.client.command_line import CommandLine
-from nbvh.client.spec_flags import add_knob_flags, knob_values
+from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
 from nbvh.worker import settings
-from nbvh.worker.assets import AssetError
+from nbvh.worker.assets import AssetError, ImportOptions
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
@@ -35,6 +35,7 @@ def add_compress_options(p: argparse.ArgumentParser) -> None:
     # the service checks them. --device is the engine's own: an exact torch device ("cuda:1"), where a job's
     # spec says only cpu or gpu.
     add_knob_flags(p, check_ranges=True, skip=("device",))
+    add_variant_flag(p)
     train = field_docs(TrainConfig)
     p.add_argument("--device", dest="torch_device", help=train["device"])
     p.add_argument("--threads", type=int, help=train["threads"])
@@ -55,7 +56,12 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
 
 
 def run_compress(
-    asset: Path, out: Path, config: CompressConfig, quiet: bool = False, asset_root: Path | None = None
+    asset: Path,
+    out: Path,
+    config: CompressConfig,
+    quiet: bool = False,
+    asset_root: Path | None = None,
+    options: ImportOptions | None = None,
 ) -> CompressResult:
     columns = [
         TextColumn("[bold]{task.description}"),
@@ -75,7 +81,7 @@ def run_compress(
             loss = sum(p.losses.values())
             bar.update(task, completed=p.step, info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}")
 
-        return compress_asset(asset, out, config, on_progress, on_stage, asset_root)
+        return compress_asset(asset, out, config, on_progress, on_stage, asset_root, options)
 
 
 def print_summary(result: CompressResult) -> None:
@@ -117,7 +123,8 @@ def print_summary(result: CompressResult) -> None:
 
 def cmd_compress(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root)
+    options = ImportOptions.with_variants(args.variants)
+    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, options)
     print_summary(result)
     if args.json:
         args.json.write_text(json.dumps(result.summary(), indent=2))
@@ -128,7 +135,7 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
     """The import report of an asset, without training: what a job would train on, and every warning."""
     from nbvh.worker.assets import load_asset
 
-    asset = load_asset(args.asset, asset_root=args.asset_root)
+    asset = load_asset(args.asset, asset_root=args.asset_root, options=ImportOptions.with_variants(args.variants))
     report, scene = asset.report, asset.scene
     memory = scene.in_memory_bytes(0)  # without the BVH: the asset's own arrays and decoded textures
     if args.json:
@@ -152,11 +159,24 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
     ]
     rows += [("missing texture", name) for name in report.missing_textures]
     rows += [("subdivision cage", path) for path in report.subdivision_cages]
+    rows += [_variant_row(v) for v in report.variant_sets[:SHOWN_VARIANT_SETS]]
+    if len(report.variant_sets) > SHOWN_VARIANT_SETS:
+        rows.append(("variant sets", f"... and {len(report.variant_sets) - SHOWN_VARIANT_SETS} more (--json)"))
     rows += [("warning", w) for w in report.warnings]
     for k, v in rows:
         table.add_row(k, v)
     Console().print(table)
     return 0
+
+
+SHOWN_VARIANT_SETS = 40
+"""Variant sets in inspect-asset's table; --json lists every one."""
+
+
+def _variant_row(v: dict) -> tuple[str, str]:
+    where = f"{v['prim']}{{{v['set']}}}" if v["prim"] else v["set"]
+    others = [name for name in v["variants"] if name != v["selection"]]
+    return ("variant set", f"{where} = {v['selection'] or '(none)'}; others: {', '.join(others) or 'none'}")
 
 
 def cmd_sample_asset(args: argparse.Namespace) -> int:
@@ -180,7 +200,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     asset = files.usd if args.usd else files.glb
     config = config_from_args(args)
     bundle = out / "sample_scene.nbvh"
-    result = run_compress(asset, bundle, config, args.quiet)
+    result = run_compress(asset, bundle, config, args.quiet, options=ImportOptions.with_variants(args.variants))
     print_summary(result)
     # Query the bundle as a renderer would: camera rays through the Python runtime, next to Embree's answer.
     scene = load_asset(asset).scene
@@ -223,7 +243,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         if not (args.bundle and args.asset):
             raise ValueError("eval needs BUNDLE and ASSET (or --scene SCENE.json)")
-        report = evaluate_bundle(args.bundle, args.asset, args.out, config, args.asset_root, log)
+        options = ImportOptions.with_variants(args.variants) if args.variants else None  # None: the manifest's
+        report = evaluate_bundle(args.bundle, args.asset, args.out, config, args.asset_root, log, options)
         table = Table(title=f"{args.bundle} vs {args.asset}")
         table.add_column("")
         columns = list(report["mean"])
@@ -282,11 +303,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lod", type=int, help="level of detail (default finest)")
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
+    p.add_argument(
+        "--variant",
+        dest="variants",
+        action="append",
+        default=[],
+        metavar="SET=NAME",
+        help="variant selection of the asset (repeatable; default: the selections the bundle was trained with)",
+    )
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("inspect-asset", help="import an asset and print its report (counts, units, warnings)")
     p.add_argument("asset", type=Path)
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
+    add_variant_flag(p)
     p.set_defaults(func=cmd_inspect_asset)
     p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)

@@ -7,7 +7,7 @@ import os
 import tempfile
 import uuid
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,12 +23,18 @@ UploadProgress = Callable[[int, int], None]
 
 
 def make_spec(
-    spec: pb.JobSpec | None = None, *, name: str = "", labels: dict[str, str] | None = None, **knobs: Any
+    spec: pb.JobSpec | None = None,
+    *,
+    name: str = "",
+    labels: dict[str, str] | None = None,
+    variants: Sequence[str] = (),
+    **knobs: Any,
 ) -> pb.JobSpec:
     """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
     target_flip, lods, nodes, table_log2, steps, seed, device, batch_size, lr_decay_start, grid_precision,
     mlp_precision, point_normals: see service.proto). Enum knobs take their words ("gpu", "int8"); None, and zero
-    on a field without presence, leave the field as it is. ``name`` is the display name."""
+    on a field without presence, leave the field as it is. ``name`` is the display name. ``variants`` (each
+    "SET=NAME" or "/Prim/Path{SET=NAME}") are appended to the spec's own, so they win over them."""
     out = pb.JobSpec()
     if spec is not None:
         out.CopyFrom(spec)
@@ -36,6 +42,7 @@ def make_spec(
     if name:
         out.display_name = name
     out.labels.update(labels or {})
+    out.variants.extend(variants)
     return out
 
 

@@ -40,3 +40,19 @@ def test_values_by_field_name():
         "gpu",
         None,
     )
+
+
+def test_variant_flag_repeats_in_order_and_checks_its_syntax(capsys):
+    from nbvh.client.api.upload import make_spec
+    from nbvh.client.spec_flags import add_variant_flag
+
+    p = argparse.ArgumentParser(prog="t")
+    add_variant_flag(p)
+    assert p.parse_args([]).variants == []
+    args = p.parse_args(["--variant", "size=big", "--variant", "/Kit/Chair{look=red}"])
+    assert args.variants == ["size=big", "/Kit/Chair{look=red}"]
+    spec = make_spec(make_spec(variants=["size=small"]), variants=args.variants)
+    assert list(spec.variants) == ["size=small", "size=big", "/Kit/Chair{look=red}"]  # the later ones win
+    with pytest.raises(SystemExit):
+        p.parse_args(["--variant", "/Kit/Chair"])
+    assert "argument --variant: variant selection '/Kit/Chair': expected SET=NAME" in capsys.readouterr().err

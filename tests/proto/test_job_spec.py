@@ -6,10 +6,10 @@ from nbvh.proto import job_spec
 from nbvh.proto.job_spec import BY_FIELD, KNOBS, SpecError, set_fields, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-META_FIELDS = {"display_name", "labels"}
+META_FIELDS = {"display_name", "labels", "variants"}  # what the job is called and which content it reads
 
 
-def test_every_jobspec_field_but_name_and_labels_is_a_knob():
+def test_every_jobspec_field_but_name_labels_and_variants_is_a_knob():
     fields = {f.name for f in pb.JobSpec.DESCRIPTOR.fields}
     assert {k.field for k in KNOBS} == fields - META_FIELDS
     assert all(k.doc for k in KNOBS), [k.field for k in KNOBS if not k.doc]
@@ -31,6 +31,8 @@ def test_every_jobspec_field_but_name_and_labels_is_a_knob():
         (pb.JobSpec(lr_decay_start=1.5), "lr_decay_start", "must be in [0, 1], got 1.5"),
         (pb.JobSpec(labels={"a b": "c"}), "labels", "label 'a b'"),
         (pb.JobSpec(display_name="x" * 1025), "display_name", "at most 1024 characters"),
+        (pb.JobSpec(variants=["size"]), "variants", "expected SET=NAME (every prim with the set)"),
+        (pb.JobSpec(variants=["a=b"] * 65), "variants", "at most 64 variant selections, got 65"),
     ],
 )
 def test_refused_values_name_their_field(spec, field, message):
@@ -94,3 +96,10 @@ def test_spec_key_ignores_name_and_labels_and_names_the_default_preset():
     assert spec_key(named) == spec_key(pb.JobSpec()) != spec_key(pb.JobSpec(steps=3))
     # presence: an explicit "no point normals" is another bundle than the preset's choice
     assert spec_key(pb.JobSpec(point_normals=False)) != spec_key(pb.JobSpec())
+
+
+def test_variants_are_part_of_what_a_spec_builds_in_order():
+    plain = spec_key(pb.JobSpec())
+    one = spec_key(pb.JobSpec(variants=["size=big"]))
+    assert one != plain
+    assert spec_key(pb.JobSpec(variants=["a=1", "a=2"])) != spec_key(pb.JobSpec(variants=["a=2", "a=1"]))

@@ -119,3 +119,40 @@ def test_inspect_asset_reports_without_training(tmp_path, capsys):
     assert "zero-area dropped" in capsys.readouterr().out
     (tmp_path / "bad.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")
     assert main(["inspect-asset", str(tmp_path / "bad.ply")]) == 2  # an import error, reported, not raised
+
+
+def test_inspect_asset_takes_variant_selections(tmp_path, capsys):
+    pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+
+    from nbvh.worker.cli import main
+
+    path = tmp_path / "v.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    prim = UsdGeom.Xform.Define(stage, "/Asset").GetPrim()
+    vset = prim.GetVariantSets().AddVariantSet("look")
+    for name, faces in (("plain", 1), ("busy", 3)):
+        vset.AddVariant(name)
+        vset.SetVariantSelection(name)
+        with vset.GetVariantEditContext():
+            mesh = UsdGeom.Mesh.Define(stage, "/Asset/Geo")
+            mesh.CreatePointsAttr([(i, j, 0) for i in range(faces + 1) for j in (0, 1)])
+            mesh.CreateFaceVertexCountsAttr([4] * faces)
+            mesh.CreateFaceVertexIndicesAttr(
+                [k for f in range(faces) for k in (2 * f, 2 * f + 2, 2 * f + 3, 2 * f + 1)]
+            )
+    vset.SetVariantSelection("plain")
+    stage.GetRootLayer().Save()
+    assert main(["inspect-asset", str(path), "--json", "--variant", "look=busy"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["triangles"] == 6
+    assert report["variant_sets"] == [
+        {"prim": "/Asset", "set": "look", "selection": "busy", "variants": ["busy", "plain"]}
+    ]
+    assert main(["inspect-asset", str(path)]) == 0
+    assert "/Asset{look} = plain; others: busy" in capsys.readouterr().out
+    assert main(["inspect-asset", str(path), "--variant", "look=loud"]) == 2
+    assert "no variant set 'look' has a variant 'loud'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["inspect-asset", str(path), "--variant", "look"])  # refused by the parser, before any import
+    assert exit_.value.code == 2 and "expected SET=NAME" in capsys.readouterr().err

@@ -9,11 +9,12 @@ from typing import Union
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
-from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS
+from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS, USD_FORMATS
 
 from .finalize import assemble
 from .limits import ImportLimits
 from .materials import MaterialTable
+from .options import ImportOptions
 from .paths import ENTRY, AssetRoot, check_file_size
 from .report import ImportReport, WarningLog
 from .scene import TriangleScene
@@ -43,7 +44,11 @@ def detect_format(path: PathLike) -> str:
 
 
 def load_asset(
-    path: PathLike, *, asset_root: PathLike | None = None, limits: ImportLimits | None = None
+    path: PathLike,
+    *,
+    asset_root: PathLike | None = None,
+    limits: ImportLimits | None = None,
+    options: ImportOptions | None = None,
 ) -> ImportedAsset:
     """Import a 3D asset file as a world-space triangle scene.
 
@@ -51,9 +56,11 @@ def load_asset(
     file, glTF buffers and images, MTL files and textures, USD layers (sublayers, references, payloads) and
     textures. Anything resolving outside it, symlinks included, raises ``AssetError(code="outside_reference")``.
     Missing textures are not errors: the report lists them and their materials fall back to a constant colour.
-    Every other failure raises :class:`AssetError` with a specific ``code``.
+    Every other failure raises :class:`AssetError` with a specific ``code``. ``options`` chooses what is read
+    (variant selections).
     """
     limits = limits or ImportLimits()
+    options = options or ImportOptions()
     entry = Path(os.path.abspath(os.fspath(path)))
     fmt = detect_format(entry)
     if not entry.is_file():
@@ -64,6 +71,12 @@ def load_asset(
 
     log = WarningLog()
     table = MaterialTable(limits, log)
+    if options.variants and fmt not in USD_FORMATS:
+        raise AssetError(
+            errors.UNKNOWN_VARIANT,
+            f"{entry}: variant selection {options.variants[0]}: a .{fmt} file has no variant sets",
+            source=str(entry),
+        )
     if fmt == "ply":
         from .ply_import import import_ply  # plyfile: strips, any index type, the header's own layout
 
@@ -75,7 +88,7 @@ def load_asset(
     else:
         from .usd_import import import_usd  # pxr is heavy to import; only pay for it when needed
 
-        parts = import_usd(entry, fmt, root, table, limits, log)
+        parts = import_usd(entry, fmt, root, table, limits, log, options)
 
     scene, degenerate = assemble(parts.instances, table, limits, log, source=str(entry))
     report = ImportReport(
@@ -92,6 +105,8 @@ def load_asset(
         textures=[t.name for t in scene.textures],
         missing_textures=list(table.missing_textures),
         subdivision_cages=list(parts.subdivision_cages),
+        subdivided=list(parts.subdivided),
         skipped_prims=list(parts.skipped_prims),
+        variant_sets=list(parts.variant_sets),
     )
     return ImportedAsset(scene=scene, report=report)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -137,4 +138,7 @@ class ImportedParts:
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     subdivision_cages: list[str] = field(default_factory=list)
+    subdivided: list[dict[str, Any]] = field(default_factory=list)
     skipped_prims: list[str] = field(default_factory=list)
+    variant_sets: list[dict[str, Any]] = field(default_factory=list)
+    """Every variant set after the selection: see :attr:`~.report.ImportReport.variant_sets`."""

@@ -35,9 +35,17 @@ class ImportReport:
     missing_textures: list[str] = field(default_factory=list)
     """Referenced textures that could not be found or decoded; their materials use a constant colour instead."""
     subdivision_cages: list[str] = field(default_factory=list)
-    """USD prim paths of subdivision surfaces, imported as their control cage (not subdivided)."""
+    """USD prim paths of subdivision surfaces imported as their control cage: ``--subdivision cage``, or where
+    they could not be refined (a warning says why)."""
+    subdivided: list[dict[str, Any]] = field(default_factory=list)
+    """USD subdivision surfaces refined with OpenSubdiv: ``{"prim": path, "scheme": "catmullClark" | "loop" |
+    "bilinear", "level": the uniform refinement level the tolerance chose}``."""
     skipped_prims: list[str] = field(default_factory=list)
     """USD prim paths pruned from the scene: invisible, or purpose guide/proxy (their subtrees are skipped too)."""
+    variant_sets: list[dict[str, Any]] = field(default_factory=list)
+    """Every variant set the import saw, after the requested selections: ``{"prim": USD prim path ("" for a
+    glTF's KHR_materials_variants), "set": name, "selection": the variant imported ("" when none is selected),
+    "variants": [every variant's name]}``."""
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of builtins, ready for ``json.dumps``."""

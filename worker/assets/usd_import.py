@@ -19,20 +19,29 @@ from nbvh.worker.intake.errors import AssetError
 from .limits import ImportLimits
 from .materials import MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart
+from .options import ImportOptions
 from .paths import AssetRoot
 from .report import WarningLog
 from .usd_materials import UsdMaterialResolver
 from .usd_mesh import read_mesh, value_at_default
 from .usd_stage import open_stage
+from .usd_variants import list_variant_sets
 
 FORMATS = ("usda", "usdc", "usd", "usdz")
 _SKIPPED_PURPOSES = (UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
 
 
 def import_usd(
-    path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits, log: WarningLog
+    path: Path,
+    fmt: str,
+    root: AssetRoot,
+    table: MaterialTable,
+    limits: ImportLimits,
+    log: WarningLog,
+    options: ImportOptions | None = None,
 ) -> ImportedParts:
-    stage = open_stage(path, root, limits, log)
+    options = options or ImportOptions()
+    stage = open_stage(path, root, limits, log, options.variants)
     walker = _Walker(stage, table, root, limits, log, str(path))
     walker.walk(stage.GetPseudoRoot(), frames=None)
     walker.summarize()
@@ -44,6 +53,7 @@ def import_usd(
         up_axis=up if up in ("Y", "Z") else "Y",
         subdivision_cages=walker.cages,
         skipped_prims=walker.skipped,
+        variant_sets=list_variant_sets(stage, log, str(path)),
     )
 
 

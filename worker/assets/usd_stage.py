@@ -10,20 +10,25 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 from pxr import Sdf, Tf, Usd
 
+from nbvh.proto.variants import VariantChoice
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 
 from .limits import ImportLimits
 from .paths import ENTRY, AssetRoot, check_file_size, package_file
 from .report import WarningLog
+from .usd_variants import select_variants
 
 
-def open_stage(path: Path, root: AssetRoot, limits: ImportLimits, log: WarningLog) -> Usd.Stage:
-    """Confine the layer graph, then open the stage with every payload loaded."""
+def open_stage(
+    path: Path, root: AssetRoot, limits: ImportLimits, log: WarningLog, variants: Sequence[VariantChoice] = ()
+) -> Usd.Stage:
+    """Confine the layer graph, then open the stage with every payload loaded and ``variants`` selected."""
     source = str(path)
     # Holding the layers keeps them in Sdf's registry, so composition reuses them instead of parsing again.
     layers = confine_layer_graph(source, root, limits)
@@ -35,6 +40,7 @@ def open_stage(path: Path, root: AssetRoot, limits: ImportLimits, log: WarningLo
         ) from exc
     if stage is None:
         raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage", source=source)
+    select_variants(stage, variants, source)  # before the check below: a selection can bring in layers of its own
     for layer in stage.GetUsedLayers():
         if layer.anonymous:  # the session layer, in memory only
             continue

@@ -16,7 +16,7 @@ from google.protobuf import json_format
 from nbvh.client.digest import file_sha256
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import Quality
-from nbvh.worker.assets import ImportReport, load_asset
+from nbvh.worker.assets import ImportOptions, ImportReport, load_asset
 from nbvh.worker.bvh import BVHConfig, build_bvh
 from nbvh.worker.engine.config import CompressConfig
 from nbvh.worker.engine.evaluate import AccuracyReport, compare, held_out_rays
@@ -76,9 +76,11 @@ def compress_asset(
     progress: ProgressCallback | None = None,
     stage: StageCallback | None = None,
     asset_root: str | os.PathLike | None = None,
+    options: ImportOptions | None = None,
 ) -> CompressResult:
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
-    folder). ``config.targets`` may ask for a byte budget and/or a FLIP target."""
+    folder). ``options``: what the import reads (variant selections). ``config.targets`` may ask for a byte budget
+    and/or a FLIP target."""
     from nbvh.worker.engine.budget import fit_to_budget, predicted_bytes
     from nbvh.worker.fidelity.render import framing_points
     from nbvh.worker.fidelity.validation import ValidationRenders
@@ -91,7 +93,8 @@ def compress_asset(
     timings: dict[str, float] = {}
     t = time.perf_counter()
     stage("importing")
-    imported = load_asset(asset, asset_root=asset_root)
+    options = options or ImportOptions()
+    imported = load_asset(asset, asset_root=asset_root, options=options)
     scene, report = imported.scene, imported.report
     timings["import"] = time.perf_counter() - t
 
@@ -114,6 +117,8 @@ def compress_asset(
         "up_axis": report.up_axis,
         "import_warnings": list(report.warnings),
     }
+    if options.variants:
+        source["variants"] = [str(v) for v in options.variants]
     if targets.max_bytes:  # now the full BVH's size (the most nodes a cut can have) and the manifest's are known
         choice = fit_to_budget(
             config, targets.max_bytes, full_bvh_nodes=bvh.node_count, source_bytes=len(json.dumps(source))

@@ -17,7 +17,7 @@ from PIL import Image
 
 from nbvh.client.bundle import read_bundle
 from nbvh.client.query import NeuralBVH
-from nbvh.worker.assets import TriangleScene, load_asset
+from nbvh.worker.assets import ImportOptions, TriangleScene, load_asset
 from nbvh.worker.bvh import build_bvh
 from nbvh.worker.engine.evaluate import compare, compare_hits, held_out_rays
 from nbvh.worker.fidelity.baselines import (
@@ -161,13 +161,17 @@ def evaluate_bundle(
     config: EvalConfig = EvalConfig(),
     asset_root: str | os.PathLike | None = None,
     log: Callable[[str], None] = lambda _m: None,
+    options: ImportOptions | None = None,
 ) -> dict:
-    """Score a bundle against its original; writes view EXRs, PNGs and metrics.json into ``out_dir``."""
+    """Score a bundle against its original; writes view EXRs, PNGs and metrics.json into ``out_dir``.
+    ``options`` (default: the variant selections the bundle's manifest records) choose what is imported."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bundle = read_bundle(bundle_path)
     runtime = NeuralBVH(bundle)
-    imported = load_asset(asset_path, asset_root=asset_root)
+    if options is None:  # the asset as the bundle was trained on it
+        options = ImportOptions.with_variants(bundle.manifest.source.variants)
+    imported = load_asset(asset_path, asset_root=asset_root, options=options)
     scene = imported.scene
     bvh_nodes = build_bvh(scene.positions, scene.triangles).node_count
     oracle = EmbreeOracle(scene)

@@ -16,6 +16,9 @@ NOT_FOUND: Final = "not_found"
 """The entry file (or a required, non-texture dependency such as a glTF buffer) does not exist."""
 UNREADABLE: Final = "unreadable"
 """The file is corrupt, truncated, or cannot be parsed."""
+UNSUPPORTED_FEATURE: Final = "unsupported_feature"
+"""The file needs a feature the importer cannot read: a glTF extension listed in ``extensionsRequired`` that is not
+supported (the message names it), or one whose decoder is not installed."""
 NON_FINITE: Final = "non_finite"
 """A position (or a transform applied to it) is NaN or infinite."""
 COORDINATE_RANGE: Final = "coordinate_range"
@@ -28,6 +31,9 @@ INVALID_TOPOLOGY: Final = "invalid_topology"
 """Face counts and face indices disagree (USD faceVertexCounts vs faceVertexIndices)."""
 OUTSIDE_REFERENCE: Final = "outside_reference"
 """A referenced file (layer, buffer, texture) resolves outside the asset root, symlinks included."""
+UNKNOWN_VARIANT: Final = "unknown_variant"
+"""A requested variant selection names a variant set, variant or prim the asset does not have (or the format has
+no variants)."""
 TOO_LARGE: Final = "too_large"
 """The asset exceeds one of the :class:`~nbvh.worker.assets.limits.ImportLimits`, or an upload exceeds
 ``PackageLimits.max_upload_bytes`` / declares more than ``max_unpacked_bytes`` uncompressed."""
@@ -64,11 +70,13 @@ ALL_CODES: Final = frozenset(
         UNSUPPORTED_FORMAT,
         NOT_FOUND,
         UNREADABLE,
+        UNSUPPORTED_FEATURE,
         NON_FINITE,
         INDEX_OUT_OF_RANGE,
         INVALID_TOPOLOGY,
         OUTSIDE_REFERENCE,
         TOO_LARGE,
+        UNKNOWN_VARIANT,
         NOT_AN_ASSET,
         TRUNCATED,
         UNSAFE_ARCHIVE,

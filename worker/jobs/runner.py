@@ -24,7 +24,7 @@ from nbvh.proto.job_spec import SpecError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
-from nbvh.worker.jobs.spec import spec_to_config
+from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
 
 EXIT_DONE, EXIT_JOB_FAILED, EXIT_ORPHANED = 0, 2, 3
 
@@ -101,6 +101,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     try:
         spec = json_format.Parse(job.spec_json, pb.JobSpec())
         config = spec_to_config(spec, threads=job.threads)
+        options = spec_to_import_options(spec)
         events.emit(STAGE, stage="importing", message=f"unpacking {job.filename}")
         package_dir = job_dir / "asset"
         shutil.rmtree(package_dir, ignore_errors=True)
@@ -138,6 +139,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
             progress=on_progress,
             stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
             asset_root=unpacked.root,
+            options=options,
         )
     except AssetError as exc:
         events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
@@ -146,7 +148,9 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     summary["bundle"] = BUNDLE_NAME
     images = []
     if job.preview:
-        images.append(str(_write_preview(unpacked, bundle, out / PREVIEW_NAME, result.import_report.up_axis, summary)))
+        images.append(
+            str(_write_preview(unpacked, options, bundle, out / PREVIEW_NAME, result.import_report.up_axis, summary))
+        )
     report = out / REPORT_NAME
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
@@ -162,13 +166,13 @@ def _tenant_view(message: str, job_dir: Path) -> str:
     return message
 
 
-def _write_preview(unpacked, bundle: Path, png: Path, up_axis: str, summary: dict) -> Path:
+def _write_preview(unpacked, options, bundle: Path, png: Path, up_axis: str, summary: dict) -> Path:
     from nbvh.client.query import NeuralBVH
     from nbvh.worker.assets import load_asset
     from nbvh.worker.fidelity.preview import render_comparison
     from nbvh.worker.oracle import EmbreeOracle
 
-    scene = load_asset(unpacked.entry, asset_root=unpacked.root).scene
+    scene = load_asset(unpacked.entry, asset_root=unpacked.root, options=options).scene
     summary["preview"] = render_comparison(
         NeuralBVH.open(bundle), EmbreeOracle(scene), scene.bounds(), png, up_axis=up_axis
     )
