@@ -7,6 +7,7 @@ mesh instanced by several glTF nodes is converted once and appears once per node
 
 from __future__ import annotations
 
+import io
 import logging
 import os
 import urllib.parse
@@ -24,7 +25,7 @@ from trimesh.visual.texture import TextureVisuals
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 
-from . import gltf_header
+from . import gltf_extensions, gltf_header
 from .limits import ImportLimits
 from .materials import FALLBACK_GREY, MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart, check_finite_positions, weld
@@ -118,24 +119,31 @@ class _ConfinedResolver(trimesh.resolvers.Resolver):
 
 
 def import_trimesh(
-    path: Path, fmt: str, root: AssetRoot, table: MaterialTable, limits: ImportLimits, log: WarningLog
+    path: Path,
+    fmt: str,
+    root: AssetRoot,
+    table: MaterialTable,
+    limits: ImportLimits,
+    log: WarningLog,
+    *,
+    material_variant: str | None = None,
 ) -> ImportedParts:
-    """Load one trimesh-supported file into placements (see module docstring)."""
+    """Load one trimesh-supported file into placements (see module docstring). ``material_variant`` picks a glTF
+    KHR_materials_variants variant (see :func:`.gltf_extensions.prepare`)."""
     source = str(path)
     if fmt == "glb":
         gltf_header.check_glb(source)
-    elif fmt == "gltf" and gltf_header.read_gltf_json(source, is_glb=False) is None:
+    doc = gltf_header.read_gltf_json(source, fmt == "glb") if fmt in ("gltf", "glb") else None
+    if fmt == "gltf" and doc is None:
         raise AssetError(errors.UNREADABLE, f"{source}: not a glTF file (not valid UTF-8 JSON)", source=source)
+    # Extensions, quantized and sparse accessors trimesh cannot read are decoded first (gltf_extensions).
+    prepared = gltf_extensions.prepare(path, doc, root, log, material_variant=material_variant) if doc else None
     resolver = _ConfinedResolver(path.parent, root, source)
-    scene = _load(path, fmt, resolver)
+    scene = _load(path, fmt, resolver, prepared.glb if prepared else None)
     if resolver.state.refused:
         raise resolver.state.refused[0]
 
-    labels = (
-        gltf_header.image_labels(gltf_header.read_gltf_json(source, fmt == "glb"), path.name)
-        if fmt in ("gltf", "glb")
-        else gltf_header.GltfImages()
-    )
+    labels = gltf_header.image_labels(doc, path.name) if doc else gltf_header.GltfImages()
     for name in dict.fromkeys(resolver.state.missing):
         if Path(urllib.parse.unquote(name)).suffix.lower() in _IMAGE_EXTS:
             table.missing(name, "file not found")
@@ -162,7 +170,10 @@ def import_trimesh(
         log.warn(f"{source}: skipped {count} non-mesh geometr{'y' if count == 1 else 'ies'} ({kind})")
     _report_dropped_images(resolver.state, table, limits)
     up = "Y"  # glTF is Y-up by spec; OBJ/PLY/STL carry no axis metadata and Y-up is their usual convention
-    return ImportedParts(instances=instances, meshes=len(converter.cache), meters_per_unit=1.0, up_axis=up)
+    variant_sets = [prepared.variant_set] if prepared and prepared.variant_set else []
+    return ImportedParts(
+        instances=instances, meshes=len(converter.cache), meters_per_unit=1.0, up_axis=up, variant_sets=variant_sets
+    )
 
 
 def _report_dropped_images(state: _ResolverState, table: MaterialTable, limits: ImportLimits) -> None:
@@ -180,13 +191,17 @@ def _report_dropped_images(state: _ResolverState, table: MaterialTable, limits: 
             table.missing(name, exc.message)
 
 
-def _load(path: Path, fmt: str, resolver: _ConfinedResolver) -> trimesh.Scene:
+def _load(path: Path, fmt: str, resolver: _ConfinedResolver, glb: bytes | None = None) -> trimesh.Scene:
+    """trimesh's scene for the file, or for ``glb``, the normalised GLB that stands for it."""
     source = str(path)
     trimesh_log = logging.getLogger("trimesh")
     level = trimesh_log.level
     trimesh_log.setLevel(logging.ERROR)  # trimesh logs every recoverable oddity; our report carries what matters
     try:
-        loaded = trimesh.load(source, file_type=fmt, process=False, force="scene", resolver=resolver)
+        if glb is not None:
+            loaded = trimesh.load(io.BytesIO(glb), file_type="glb", process=False, force="scene", resolver=resolver)
+        else:
+            loaded = trimesh.load(source, file_type=fmt, process=False, force="scene", resolver=resolver)
     except AssetError:
         raise
     except Exception as exc:  # trimesh raises a zoo of types on bad input (IndexError, KeyError, struct.error...)
