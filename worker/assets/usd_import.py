@@ -24,6 +24,7 @@ from .paths import AssetRoot
 from .report import WarningLog
 from .usd_materials import UsdMaterialResolver
 from .usd_mesh import read_mesh, value_at_default
+from .usd_mtlx_network import transform_uvs
 from .usd_stage import open_stage
 from .usd_variants import list_variant_sets
 
@@ -190,12 +191,15 @@ class _Walker:
         subsets = UsdGeom.Subset.GetGeomSubsets(UsdGeom.Mesh(prim), UsdGeom.Tokens.face, "materialBind")
         slots = [self.materials.for_prim(prim)] + [self.materials.for_prim(s.GetPrim()) for s in subsets]
         uv_name = next((s.uv_primvar for s in slots if s.uv_primvar), None)
+        uv_xf = next((s.uv_transform for s in slots if s.uv_transform), None)  # one UV set per mesh: the first
         colors = tuple(s.color_primvar for s in slots)
-        cache_key = (key_path, uv_name, colors)
+        cache_key = (key_path, uv_name, colors, uv_xf)
         if cache_key not in self.cache:
             read = read_mesh(
                 prim, subsets, uv_primvar=uv_name, color_primvars=colors, name=path, source=self.source, log=self.log
             )
+            if read and uv_xf and read.part.uvs is not None:  # MaterialX uvtiling/uvoffset, place2d
+                read.part.uvs = transform_uvs(read.part.uvs, uv_xf)
             self.cache[cache_key] = read.part if read else None
             if read and read.subdivision and key_path not in self.mesh_keys:
                 self.cages.append(path)

@@ -1,5 +1,9 @@
 """UsdShade materials -> scene materials: UsdPreviewSurface ``diffuseColor`` as a constant, a UsdUVTexture, or a
-UsdPrimvarReader (the albedo then comes from a mesh primvar such as displayColor)."""
+UsdPrimvarReader (the albedo then comes from a mesh primvar such as displayColor); MaterialX surface shaders
+(standard_surface, open_pbr_surface, gltf_pbr, UsdPreviewSurface as ND_ nodes) through usd_mtlx_network.py.
+
+What cannot be evaluated (a procedural node, an MDL or OSL shader) falls back to the mesh's displayColor, or
+where it has none to the material's constant colour, with a warning naming the material and the reason."""
 
 from __future__ import annotations
 
@@ -17,17 +21,16 @@ from .materials import FALLBACK_GREY, MaterialTable
 from .paths import AssetRoot, package_file
 from .report import WarningLog
 from .textures import decode_image
+from .usd_mtlx_network import SURFACES, Evaluated, TextureRef, UvTransform, evaluate_input, scalar_input
 
 PREVIEW_DIFFUSE_DEFAULT = (0.18, 0.18, 0.18)
 """UsdPreviewSurface's specified default diffuseColor."""
 
-# Surface shaders other than UsdPreviewSurface whose base colour input we understand (MaterialX standard surface,
-# OpenPBR); anything else gets the grey fallback with a warning.
-_BASE_COLOR_INPUTS = {
-    "ND_standard_surface_surfaceshader": "base_color",
-    "ND_open_pbr_surface_surfaceshader": "base_color",
-    "ND_UsdPreviewSurface_surfaceshader": "diffuseColor",
-}
+# Shader code we cannot run but whose materials have a look elsewhere (displayColor, for Hydra's fallback).
+# Other source types (Hydra's own glslfx) keep the plain grey fallback they always had.
+_FALLBACK_SOURCES = frozenset({"mdl", "osl"})
+_TEXTURE_IDS = ("UsdUVTexture", "ND_UsdUVTexture")
+_PRIMVAR_READER_IDS = ("UsdPrimvarReader", "ND_UsdPrimvarReader")
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,8 @@ class SlotMaterial:
     """Scene material to use instead when the mesh lacks ``color_primvar``."""
     uv_primvar: str | None = None
     """The primvar the material's texture is sampled with (None: "st", else the first texCoord primvar)."""
+    uv_transform: UvTransform | None = None
+    """Applied to the mesh's texture coordinates for this texture (MaterialX uvtiling/uvoffset, place2d)."""
 
 
 class UsdMaterialResolver:
@@ -80,10 +85,24 @@ class UsdMaterialResolver:
         name = material.GetPrim().GetName()
         shader = _surface_shader(material)
         if shader is None:
+            other = _other_render_context(material)
+            if other:
+                return self._unevaluable(key, name, other, FALLBACK_GREY)
             self.log.warn(f"{self.source}: material {key} has no surface shader; using grey")
             return SlotMaterial(self.table.material(key, name, FALLBACK_GREY))
         shader_id = shader.GetShaderId() or ""
-        input_name = "diffuseColor" if shader_id == "UsdPreviewSurface" else _BASE_COLOR_INPUTS.get(shader_id)
+        surface = SURFACES.get(shader_id)
+        if surface is not None:
+            weight = scalar_input(shader, surface.weight, self.time) if surface.weight else None
+            return self._from_input(
+                shader.GetInput(surface.color), surface.default, key, name, 1.0 if weight is None else weight
+            )
+        kinds = _source_kinds(shader) & _FALLBACK_SOURCES
+        if kinds:
+            code = ", ".join(sorted(kinds))
+            reason = f"its surface shader {shader.GetPath()} is {code} code, which cannot be evaluated"
+            return self._unevaluable(key, name, reason, FALLBACK_GREY)
+        input_name = "diffuseColor" if shader_id == "UsdPreviewSurface" else None
         if input_name is None:
             for candidate in ("diffuseColor", "base_color", "baseColor"):
                 if shader.GetInput(candidate):
@@ -98,9 +117,12 @@ class UsdMaterialResolver:
         default = PREVIEW_DIFFUSE_DEFAULT if input_name == "diffuseColor" else FALLBACK_GREY
         return self._from_input(shader.GetInput(input_name), default, key, name)
 
-    def _from_input(self, inp: UsdShade.Input | None, default, key: str, name: str) -> SlotMaterial:
+    def _from_input(
+        self, inp: UsdShade.Input | None, default, key: str, name: str, weight: float = 1.0
+    ) -> SlotMaterial:
+        """The slot material for a base colour input; ``weight`` multiplies it (standard_surface ``base``)."""
         if not inp:
-            return SlotMaterial(self.table.material(key, name, default))
+            return SlotMaterial(self.table.material(key, name, _scaled(default, weight)))
         literal = inp.Get(self.time)  # the value authored on the input itself, even when it is also connected
         constant = _rgb(literal) if literal is not None else None
         if inp.HasConnectedSource():
@@ -110,10 +132,12 @@ class UsdMaterialResolver:
                 if UsdShade.Output.IsOutput(attr):
                     src = UsdShade.Shader(attr.GetPrim())
                     src_id = src.GetShaderId() or ""
-                    if src_id == "UsdUVTexture":
-                        return self._textured(src, constant, key, name)
-                    if src_id.startswith("UsdPrimvarReader"):
-                        return self._primvar_reader(src, constant, key, name)
+                    if src_id.startswith(_TEXTURE_IDS):
+                        return self._textured(src, constant, key, name, weight)
+                    if src_id.startswith(_PRIMVAR_READER_IDS):
+                        return self._primvar_reader(src, constant, key, name, weight)
+                    if src_id.startswith("ND_"):
+                        return self._network(evaluate_input(inp, self.time), constant, default, key, name, weight)
                     self.log.warn(
                         f"{self.source}: material {key}: base colour comes from unsupported shader "
                         f"{src_id or src.GetPath()}; using its constant colour"
@@ -123,9 +147,60 @@ class UsdMaterialResolver:
                     if value is not None:
                         constant = _rgb(value)
         color = constant if constant is not None else default
-        return SlotMaterial(self.table.material(key, name, color))
+        return SlotMaterial(self.table.material(key, name, _scaled(color, weight)))
 
-    def _primvar_reader(self, reader: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
+    def _network(self, ev: Evaluated, literal, default, key: str, name: str, weight: float) -> SlotMaterial:
+        """A MaterialX network reduced by usd_mtlx_network: constant, image, or the displayColor fallback."""
+        fallback = literal if literal is not None else default
+        if ev.reason:
+            return self._unevaluable(key, name, ev.reason, _scaled(fallback, weight))
+        if ev.legacy is not None:  # a UsdUVTexture / UsdPrimvarReader behind dot/convert nodes
+            src_id = ev.legacy.GetShaderId() or ""
+            if src_id.startswith(_TEXTURE_IDS):
+                return self._textured(ev.legacy, literal, key, name, weight)
+            return self._primvar_reader(ev.legacy, literal, key, name, weight)
+        scale = _scaled(ev.scale, weight)
+        if ev.texture is not None:
+            return self._image(ev.texture, scale, literal, default, key, name)
+        color = ev.constant if ev.constant is not None else fallback
+        return SlotMaterial(self.table.material(key, name, tuple(c * s for c, s in zip(color, scale))))
+
+    def _image(self, tex: TextureRef, scale, literal, default, key: str, name: str) -> SlotMaterial:
+        """A MaterialX image / tiledimage node. Where the file is lost the material keeps the input's own
+        colour, else the node's ``default``, else the shader's default base colour."""
+        lost = literal if literal is not None else tex.default if tex.default is not None else default
+        if tex.color_space_note:
+            self.log.warn(f"{self.source}: material {key}: texture {tex.asset.path!r}: {tex.color_space_note}")
+        return self._texture(
+            tex.asset,
+            tex.anchor,
+            tex.shader,
+            color_space=tex.color_space,
+            wrap=tex.wrap,
+            scale=scale,
+            fallback=tuple(c * s for c, s in zip(lost, scale)),
+            key=key,
+            name=name,
+            uv_name=tex.uv_primvar,
+            uv_transform=None if tex.uv_transform == (1.0, 1.0, 0.0, 0.0) else tex.uv_transform,
+        )
+
+    def _unevaluable(self, key: str, name: str, reason: str, constant) -> SlotMaterial:
+        """The fallback for a base colour we cannot evaluate: displayColor where the mesh has one (what Hydra
+        shows for an unrenderable material), else ``constant``."""
+        self.log.warn(
+            f"{self.source}: material {key}: {reason}; using displayColor where the mesh has one, "
+            f"else the constant colour {tuple(round(float(c), 4) for c in constant)}"
+        )
+        return SlotMaterial(
+            self.table.material((key, "primvar", "displayColor"), name, (1.0, 1.0, 1.0)),
+            color_primvar="displayColor",
+            fallback_id=self.table.material((key, "fallback"), name, constant),
+        )
+
+    def _primvar_reader(
+        self, reader: UsdShade.Shader, constant, key: str, name: str, weight: float = 1.0
+    ) -> SlotMaterial:
         varname = _string_input(reader, "varname", self.time)
         fallback_value = _input_value(reader, "fallback", self.time)
         fallback = (
@@ -133,17 +208,17 @@ class UsdMaterialResolver:
             if fallback_value is not None
             else (constant if constant is not None else FALLBACK_GREY)
         )
-        fallback_id = self.table.material((key, "fallback"), name, fallback)
+        fallback_id = self.table.material((key, "fallback"), name, _scaled(fallback, weight))
         if not varname:
             return SlotMaterial(fallback_id)
         return SlotMaterial(
-            self.table.material((key, "primvar", varname), name, (1.0, 1.0, 1.0)),
+            self.table.material((key, "primvar", varname), name, _scaled((1.0, 1.0, 1.0), weight)),
             color_primvar=varname,
             fallback_id=fallback_id,
         )
 
-    def _textured(self, tex: UsdShade.Shader, constant, key: str, name: str) -> SlotMaterial:
-        fallback = constant if constant is not None else FALLBACK_GREY
+    def _textured(self, tex: UsdShade.Shader, constant, key: str, name: str, weight: float = 1.0) -> SlotMaterial:
+        fallback = _scaled(constant if constant is not None else FALLBACK_GREY, weight)
         # None when the st input is unconnected; the mesh then uses "st" or its first texCoord primvar
         # (DCC exports often leave st unconnected and name the set "map1" / "UVMap").
         uv_name = _uv_primvar(tex, self.time)
@@ -153,7 +228,40 @@ class UsdMaterialResolver:
                 f"{self.source}: material {key}: texture shader {tex.GetPath()} has no file; using its constant colour"
             )
             return SlotMaterial(self.table.material(key, name, fallback))
-        referrer = f"{self.source} ({tex.GetPath()}.inputs:file)"
+        color_space = {"sRGB": "srgb", "raw": "raw"}.get(str(_input_value(tex, "sourceColorSpace", self.time)), "auto")
+        wrap = "clamp" if str(_input_value(tex, "wrapS", self.time)) == "clamp" else "repeat"
+        scale_value = _input_value(tex, "scale", self.time)
+        scale = _scaled(_rgb(scale_value) if scale_value is not None else (1.0, 1.0, 1.0), weight)
+        return self._texture(
+            asset,
+            anchor,
+            str(tex.GetPath()),
+            color_space=color_space,
+            wrap=wrap,
+            scale=scale,
+            fallback=fallback,
+            key=key,
+            name=name,
+            uv_name=uv_name,
+        )
+
+    def _texture(
+        self,
+        asset: Sdf.AssetPath,
+        anchor: Sdf.Layer | None,
+        shader_path: str,
+        *,
+        color_space: str,
+        wrap: str,
+        scale,
+        fallback,
+        key: str,
+        name: str,
+        uv_name: str | None,
+        uv_transform: UvTransform | None = None,
+    ) -> SlotMaterial:
+        """The one texture rule (MaterialTable.texture) for an image file named by a shader input."""
+        referrer = f"{self.source} ({shader_path}.inputs:file)"
         anchored = anchor.ComputeAbsolutePath(asset.path) if anchor is not None else asset.path
         self.root.check(anchored, referrer=referrer, what="texture")
         resolved = asset.resolvedPath or ""
@@ -163,16 +271,12 @@ class UsdMaterialResolver:
         if "<UDIM>" in asset.path.upper():
             self.table.missing(label, "UDIM texture sets are not supported")
             return SlotMaterial(self.table.material(key, name, fallback))
-        color_space = {"sRGB": "srgb", "raw": "raw"}.get(str(_input_value(tex, "sourceColorSpace", self.time)), "auto")
-        wrap = "clamp" if str(_input_value(tex, "wrapS", self.time)) == "clamp" else "repeat"
-        scale_value = _input_value(tex, "scale", self.time)
-        scale = _rgb(scale_value) if scale_value is not None else (1.0, 1.0, 1.0)
         tid = self.table.texture(
             (resolved or anchored, color_space), label, lambda: self._decode(resolved, label, color_space), wrap=wrap
         )
         if tid is None:
             return SlotMaterial(self.table.material(key, name, fallback))
-        return SlotMaterial(self.table.material(key, name, scale, tid), uv_primvar=uv_name)
+        return SlotMaterial(self.table.material(key, name, scale, tid), uv_primvar=uv_name, uv_transform=uv_transform)
 
     def _decode(self, resolved: str, label: str, color_space: str) -> np.ndarray:
         if not resolved:
@@ -213,6 +317,28 @@ def _surface_shader(material: UsdShade.Material) -> UsdShade.Shader | None:
         if shader and shader.GetPrim().IsValid():
             return shader
     return None
+
+
+def _other_render_context(material: UsdShade.Material) -> str | None:
+    """Why a material without a universal or MaterialX surface still has a look: an MDL, OSL or renderer
+    specific surface output (``outputs:mdl:surface`` ...), which we cannot evaluate; None when it has none."""
+    for output in material.GetSurfaceOutputs():
+        if output.HasConnectedSource():
+            context = output.GetBaseName().rpartition(":")[0] or "universal"
+            return f"its only surface shader is for the {context!r} render context, which cannot be evaluated"
+    return None
+
+
+def _source_kinds(shader: UsdShade.Shader) -> set[str]:
+    """The source types (mdl, osl, glslfx ...) of a shader implemented by source asset or code."""
+    if shader.GetImplementationSource() not in (UsdShade.Tokens.sourceAsset, UsdShade.Tokens.sourceCode):
+        return set()
+    return {str(kind).lower() for kind in shader.GetSourceTypes()}
+
+
+def _scaled(color, weight: float) -> tuple[float, float, float]:
+    c = _rgb(color)
+    return (c[0] * weight, c[1] * weight, c[2] * weight)
 
 
 def _input_value(shader: UsdShade.Shader, name: str, time: Usd.TimeCode) -> Any:

@@ -20,6 +20,7 @@ from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 
 from .limits import ImportLimits
+from .materialx_layer import is_materialx, substitute_materialx
 from .paths import ENTRY, AssetRoot, check_file_size, package_file
 from .report import WarningLog
 from .usd_variants import select_variants
@@ -31,7 +32,7 @@ def open_stage(
     """Confine the layer graph, then open the stage with every payload loaded and ``variants`` selected."""
     source = str(path)
     # Holding the layers keeps them in Sdf's registry, so composition reuses them instead of parsing again.
-    layers = confine_layer_graph(source, root, limits)
+    layers = confine_layer_graph(source, root, limits, log)
     try:
         stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
@@ -51,14 +52,18 @@ def open_stage(
     return stage
 
 
-def confine_layer_graph(entry: str, root: AssetRoot, limits: ImportLimits) -> list[Sdf.Layer]:
+def confine_layer_graph(
+    entry: str, root: AssetRoot, limits: ImportLimits, log: WarningLog | None = None
+) -> list[Sdf.Layer]:
     """Open the entry layer and, transitively, every sublayer/reference/payload it names (all variants
     included), raising ``outside_reference`` for the first one outside the root and ``unreadable`` for one that
     exists but cannot be parsed. Dependencies that do not exist are left to composition, which reports them.
+    A MaterialX document is replaced, in the referencing layer, by an in-memory layer (materialx_layer.py).
     Returns the opened layers."""
     pending: list[tuple[str, str]] = [(entry, ENTRY)]
     seen: set[str] = set()
     opened: list[Sdf.Layer] = []
+    mtlx_layers: dict[str, Sdf.Layer] = {}
     while pending:
         identifier, referrer = pending.pop()
         if identifier in seen:
@@ -93,6 +98,9 @@ def confine_layer_graph(entry: str, root: AssetRoot, limits: ImportLimits) -> li
                 # A search-path style name (no "./") that the resolver could not find stays relative; anchor it
                 # to the referencing layer, as a relative reference is, never to the worker's working folder.
                 resolved = os.path.join(os.path.dirname(layer.realPath), resolved)
+            if is_materialx(resolved):  # usd-core has no usdMtlx file format: composition cannot open it
+                opened.append(substitute_materialx(layer, dep, resolved, root, log, mtlx_layers))
+                continue
             pending.append((resolved, layer.identifier))
     return opened
 
