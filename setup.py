@@ -89,7 +89,30 @@ NATIVE = {
     "nbvh.worker.bvh._sah": "worker/bvh/native/sah_builder.cpp",
     "nbvh.worker.engine._hashgrid_cpu": "worker/engine/native/hashgrid_cpu.cpp",
     "nbvh.worker.engine._first_leaf_cpu": "worker/engine/native/first_leaf_cpu.cpp",
+    "nbvh.worker.assets._subdivision": "worker/assets/native/subdivision.cpp",
 }
+# Extensions that link a system library: (libraries, a header that says it is installed). Where the header is
+# missing (no libosd-dev on a non-root developer machine) the extension is left out and the build still succeeds;
+# the Python side says what that costs (worker/assets/subdivision.py: cages, with a warning).
+NATIVE_LIBRARIES = {
+    "nbvh.worker.assets._subdivision": (["osdCPU"], "opensubdiv/far/topologyRefiner.h"),  # Debian libosd-dev
+}
+
+
+def _system_header(header: str) -> bool:
+    roots = [os.environ.get("OPENSUBDIV_ROOT", ""), sys.prefix, "/usr/local", "/usr"]
+    return any(root and (Path(root) / "include" / header).is_file() for root in roots)
+
+
+def _native_libraries(name: str) -> list[str] | None:
+    """The libraries ``name`` links, or None when they are not installed (the extension is then not built)."""
+    libraries, header = NATIVE_LIBRARIES.get(name, ([], ""))
+    if header and not _system_header(header):
+        print(f"nbvh: {header} not found; {name} is not built (install libosd-dev)", file=sys.stderr)
+        return None
+    return libraries
+
+
 # Native code shared with the C++ runtime (client/native/common/parallel_for.hpp: the one way of fanning out over
 # threads). `depends` rebuilds the extensions when it changes and puts it into the sdist.
 NATIVE_INCLUDE = "client/native"
@@ -102,9 +125,10 @@ ext_modules = [
         depends=NATIVE_DEPENDS,
         cxx_std=17,
         extra_compile_args=["-O3"],
+        libraries=libraries,
     )
     for name, source in NATIVE.items()
-    if (ROOT / source).exists()
+    if (ROOT / source).exists() and (libraries := _native_libraries(name)) is not None
 ]
 
 if __name__ == "__main__":

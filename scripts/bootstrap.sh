@@ -8,21 +8,32 @@ if ! "$PYTHON" -c 'import sys; assert sys.version_info >= (3, 10)' 2>/dev/null; 
   echo "nbvh needs Python >= 3.10 (found: $("$PYTHON" --version 2>&1))" >&2
   exit 1
 fi
+# System packages the native extensions build against: a C++17 compiler (required) and OpenSubdiv (libosd-dev:
+# subdivision surfaces; without it they import as their control cage, with a warning). Installed when root.
+OSD_HEADER=/usr/include/opensubdiv/far/topologyRefiner.h
+missing=()
+command -v c++ >/dev/null 2>&1 || missing+=(g++)
+[ -f "$OSD_HEADER" ] || missing+=(libosd-dev)
+if [ ${#missing[@]} -gt 0 ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
 if ! command -v c++ >/dev/null 2>&1; then
-  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-    apt-get update -qq && apt-get install -y -qq g++ >/dev/null
-  else
-    echo "nbvh needs a C++17 compiler (g++ or clang++) for its native extensions" >&2
-    exit 1
-  fi
+  echo "nbvh needs a C++17 compiler (g++ or clang++) for its native extensions" >&2
+  exit 1
+fi
+if [ ! -f "$OSD_HEADER" ]; then
+  echo "note: OpenSubdiv (libosd-dev) is not installed: USD subdivision surfaces will import as their control" \
+    "cage (apt-get install libosd-dev, then re-run this script)" >&2
 fi
 if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 # Everything that changes what the install produces.
-stamp_inputs=$(cat pyproject.toml setup.py $(find proto worker client server -name '*.proto' -o -name '*.cpp' -o -name '*.h' -o -name '*.hpp' -o -name '*.inc' | sort) | sha256sum | cut -c1-16)
+stamp_inputs=$( (ls "$OSD_HEADER" 2>/dev/null || true; cat pyproject.toml setup.py $(find proto worker client server -name '*.proto' -o -name '*.cpp' -o -name '*.h' -o -name '*.hpp' -o -name '*.inc' | sort)) | sha256sum | cut -c1-16)
 stamp=.venv/.nbvh-installed-$stamp_inputs
-if [ ! -f "$stamp" ] || ! .venv/bin/python -c 'import nbvh.worker.bvh._sah, nbvh.worker.engine._hashgrid_cpu, nbvh.proto.manifest' 2>/dev/null; then
+native=nbvh.worker.bvh._sah,nbvh.worker.engine._hashgrid_cpu
+[ -f "$OSD_HEADER" ] && native+=,nbvh.worker.assets._subdivision
+if [ ! -f "$stamp" ] || ! .venv/bin/python -c "import ${native//,/, }, nbvh.proto.manifest" 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -e '.[test]'
   rm -f .venv/.nbvh-installed-*

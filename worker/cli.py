@@ -123,7 +123,7 @@ def print_summary(result: CompressResult) -> None:
 
 def cmd_compress(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    options = ImportOptions.with_variants(args.variants)
+    options = _with_subdivision(ImportOptions.with_variants(args.variants), args)
     result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, options)
     print_summary(result)
     if args.json:
@@ -135,7 +135,8 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
     """The import report of an asset, without training: what a job would train on, and every warning."""
     from nbvh.worker.assets import load_asset
 
-    asset = load_asset(args.asset, asset_root=args.asset_root, options=ImportOptions.with_variants(args.variants))
+    options = _with_subdivision(ImportOptions.with_variants(args.variants), args)
+    asset = load_asset(args.asset, asset_root=args.asset_root, options=options)
     report, scene = asset.report, asset.scene
     memory = scene.in_memory_bytes(0)  # without the BVH: the asset's own arrays and decoded textures
     if args.json:
@@ -159,6 +160,7 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
     ]
     rows += [("missing texture", name) for name in report.missing_textures]
     rows += [("subdivision cage", path) for path in report.subdivision_cages]
+    rows += [("subdivided", f"{d['prim']} ({d['scheme']}, level {d['level']})") for d in report.subdivided]
     rows += [_variant_row(v) for v in report.variant_sets[:SHOWN_VARIANT_SETS]]
     if len(report.variant_sets) > SHOWN_VARIANT_SETS:
         rows.append(("variant sets", f"... and {len(report.variant_sets) - SHOWN_VARIANT_SETS} more (--json)"))
@@ -177,6 +179,23 @@ def _variant_row(v: dict) -> tuple[str, str]:
     where = f"{v['prim']}{{{v['set']}}}" if v["prim"] else v["set"]
     others = [name for name in v["variants"] if name != v["selection"]]
     return ("variant set", f"{where} = {v['selection'] or '(none)'}; others: {', '.join(others) or 'none'}")
+
+
+def add_subdivision_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--subdivision",
+        choices=["refine", "cage"],
+        default="refine",
+        help="USD subdivision surfaces: refine with OpenSubdiv to a tolerance (default), or keep the control cage",
+    )
+
+
+def _with_subdivision(options: ImportOptions, args: argparse.Namespace) -> ImportOptions:
+    from dataclasses import replace
+
+    from nbvh.worker.assets.subdivision import SubdivisionOptions
+
+    return replace(options, subdivision=SubdivisionOptions(mode=args.subdivision))
 
 
 def cmd_sample_asset(args: argparse.Namespace) -> int:
@@ -285,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     add_compress_options(p)
+    add_subdivision_flag(p)
     p.set_defaults(func=cmd_compress)
     p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
@@ -317,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
     add_variant_flag(p)
+    add_subdivision_flag(p)
     p.set_defaults(func=cmd_inspect_asset)
     p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)

@@ -16,12 +16,14 @@ from pxr import Usd, UsdGeom
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 
+from . import subdivision
 from .limits import ImportLimits
 from .materials import MaterialTable
 from .mesh_part import ImportedParts, MeshInstance, MeshPart
 from .options import ImportOptions
 from .paths import AssetRoot
 from .report import WarningLog
+from .subdivision import SubdivisionOptions
 from .usd_materials import UsdMaterialResolver
 from .usd_mesh import read_mesh, value_at_default
 from .usd_mtlx_network import transform_uvs
@@ -43,8 +45,9 @@ def import_usd(
 ) -> ImportedParts:
     options = options or ImportOptions()
     stage = open_stage(path, root, limits, log, options.variants)
-    walker = _Walker(stage, table, root, limits, log, str(path))
+    walker = _Walker(stage, table, root, limits, log, str(path), options.subdivision)
     walker.walk(stage.GetPseudoRoot(), frames=None)
+    walker.refine_subdivision_surfaces()
     walker.summarize()
     up = str(UsdGeom.GetStageUpAxis(stage))
     return ImportedParts(
@@ -53,6 +56,7 @@ def import_usd(
         meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
         up_axis=up if up in ("Y", "Z") else "Y",
         subdivision_cages=walker.cages,
+        subdivided=walker.subdivided,
         skipped_prims=walker.skipped,
         variant_sets=list_variant_sets(stage, log, str(path)),
     )
@@ -67,6 +71,7 @@ class _Walker:
         limits: ImportLimits,
         log: WarningLog,
         source: str,
+        subdivision: SubdivisionOptions | None = None,
     ):
         self.stage = stage
         self.time = Usd.TimeCode.Default()
@@ -79,6 +84,9 @@ class _Walker:
         self.cache: dict[tuple, MeshPart | None] = {}
         self.mesh_keys: set[str] = set()
         self.cages: list[str] = []
+        self.subdivision = subdivision or SubdivisionOptions()
+        self.subdivided: list[dict] = []
+        self._to_refine: dict[tuple, tuple] = {}  # cache key -> what re-reading the cage refined takes
         self.skipped: list[str] = []
         self._skip_reasons: dict[str, int] = {}
         self._other_gprims: dict[str, int] = {}
@@ -201,7 +209,10 @@ class _Walker:
             if read and uv_xf and read.part.uvs is not None:  # MaterialX uvtiling/uvoffset, place2d
                 read.part.uvs = transform_uvs(read.part.uvs, uv_xf)
             self.cache[cache_key] = read.part if read else None
-            if read and read.subdivision and key_path not in self.mesh_keys:
+            first = key_path not in self.mesh_keys  # reported once per prim, though read once per binding
+            if read and read.subdivision and self.subdivision.mode == "refine":  # once the scene's size is known
+                self._to_refine[cache_key] = (prim, subsets, uv_name, colors, path, first)
+            elif read and read.subdivision and first:
                 self.cages.append(path)
             if read:
                 self.mesh_keys.add(key_path)
@@ -229,3 +240,61 @@ class _Walker:
         self.instances.append(
             MeshInstance(part=part, matrices=matrices, slot_materials=np.asarray(slot_ids, np.int32), path=path)
         )
+
+    # -- subdivision surfaces ------------------------------------------------------------------------------
+    def refine_subdivision_surfaces(self) -> None:
+        """Re-read every subdivision surface refined, now that the placed scene's size is known: the tolerance is
+        a fraction of its world bounding-box diagonal, divided by the largest scale a surface is placed at."""
+        if not self._to_refine:
+            return
+        if not subdivision.available():
+            self.log.warn(
+                f"{self.source}: {len(self._to_refine)} subdivision surface(s) imported as their control cage: "
+                "nbvh was built without OpenSubdiv (install libosd-dev and reinstall); see subdivision_cages"
+            )
+            self.cages.extend(entry[-2] for entry in self._to_refine.values() if entry[-1])
+            return
+        lo, hi = _world_bounds(self.instances)
+        tolerance = self.subdivision.tolerance * float(np.linalg.norm(hi - lo))
+        for key, (prim, subsets, uv_name, colors, path, first) in self._to_refine.items():
+            cage = self.cache[key]
+            placed = [i for i in self.instances if i.part is cage]
+            scale = max((_max_scale(i.matrices) for i in placed), default=1.0)
+            read = read_mesh(
+                prim,
+                subsets,
+                uv_primvar=uv_name,
+                color_primvars=colors,
+                name=path,
+                source=self.source,
+                log=self.log,
+                refine=(self.subdivision, tolerance / scale if scale > 0 else tolerance),
+            )
+            if read is None or read.level is None:
+                if first:
+                    self.cages.append(path)
+                continue
+            scheme = str(UsdGeom.Mesh(prim).GetSubdivisionSchemeAttr().Get())
+            if first:
+                self.subdivided.append({"prim": path, "scheme": scheme, "level": read.level})
+            self.cache[key] = read.part
+            for instance in placed:
+                instance.part = read.part
+
+
+def _world_bounds(instances: list[MeshInstance]) -> tuple[np.ndarray, np.ndarray]:
+    """The placed parts' world bounding box (each part's local box corners through its matrices)."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in instances:
+        if not i.part.vertex_count:
+            continue
+        a, b = i.part.positions.min(axis=0), i.part.positions.max(axis=0)
+        corners = np.array([[x[0], y[1], z[2], 1.0] for x in (a, b) for y in (a, b) for z in (a, b)])
+        world = np.einsum("ck,nkj->ncj", corners, i.matrices)[..., :3]
+        lo, hi = np.minimum(lo, world.min(axis=(0, 1))), np.maximum(hi, world.max(axis=(0, 1)))
+    return (lo, hi) if np.isfinite(lo).all() else (np.zeros(3), np.zeros(3))
+
+
+def _max_scale(matrices: np.ndarray) -> float:
+    """The largest factor any of the (N, 4, 4) row-vector placements stretches a length by."""
+    return float(np.linalg.norm(matrices[:, :3, :3], ord=2, axis=(1, 2)).max()) if len(matrices) else 1.0

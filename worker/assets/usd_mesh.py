@@ -1,8 +1,9 @@
 """One UsdGeom.Mesh prim -> one MeshPart in the prim's local frame.
 
-Handles fan triangulation with holes, leftHanded winding, subdivision surfaces (taken as their control cage),
-GeomSubset material slots, and primvars of every interpolation (constant, uniform, vertex, varying,
-faceVarying, indexed or not). Per-corner or per-face data splits vertices exactly where values differ.
+Handles fan triangulation with holes, leftHanded winding, subdivision surfaces (refined with OpenSubdiv when asked,
+see subdivision.py; otherwise taken as their control cage), GeomSubset material slots, and primvars of every
+interpolation (constant, uniform, vertex, varying, faceVarying, indexed or not). Per-corner or per-face data splits
+vertices exactly where values differ.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from nbvh.worker.intake.errors import AssetError
 from .mesh_part import MeshPart, check_finite_positions, weld
 from .normals import area_weighted_vertex_normals, normalize
 from .report import WarningLog
+from .subdivision import SubdivisionOptions, Surface, choose_level, level_errors, read_topology
 from .triangulate import fan_triangulate
 
 DEFAULT = Usd.TimeCode.Default()
@@ -37,6 +39,9 @@ class _Attr:
 class MeshRead:
     part: MeshPart
     subdivision: bool
+    """The prim is a subdivision surface (subdivisionScheme is not none)."""
+    level: int | None = None
+    """The level it was refined to; None when it was imported as its control cage."""
 
 
 def value_at_default(attr: Usd.Attribute):
@@ -66,8 +71,13 @@ def read_mesh(
     name: str,
     source: str,
     log: WarningLog,
+    refine: tuple[SubdivisionOptions, float] | None = None,
 ) -> MeshRead | None:
     """Read ``prim`` as a welded triangle mesh; None (with a warning) when it has no points or faces.
+
+    ``refine`` = (options, tolerance): refine a subdivision surface to the level whose estimated distance to the
+    limit surface is within ``tolerance`` (in the prim's own units), at most ``options.max_level``. Without it, or
+    where OpenSubdiv cannot refine the mesh (a warning says why), the control cage is read as polygons.
 
     ``subsets`` are the materialBind GeomSubsets: slot 0 is the mesh's own material, slot k+1 is subsets[k].
     ``color_primvars`` (one per slot) name the primvar each slot's material wants as vertex colour; triangles of
@@ -102,20 +112,24 @@ def read_mesh(
     subdivision = scheme not in (None, UsdGeom.Tokens.none)
     left_handed = mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
     holes = value_at_default(mesh.GetHoleIndicesAttr())
+    base_sizes = len(counts), len(indices), len(points)
+    surface = _refine(mesh, points, counts, indices, refine, name, source, log) if subdivision and refine else None
+    if surface is not None:  # from here on the mesh is the refined one: triangles, holes already left out
+        points, indices, holes = surface.positions, surface.triangles.reshape(-1), None
+        counts = np.full(len(surface.triangles), 3, np.int64)
     tri = fan_triangulate(
         counts, holes=np.asarray(holes, np.int64) if holes is not None and len(holes) else None, flip=left_handed
     )
     if tri.degenerate_faces:
         log.warn(f"{source}: mesh {name}: {tri.degenerate_faces} faces with fewer than 3 vertices ignored")
-    n_faces, n_corners, n_points = len(counts), len(indices), len(points)
+    n_points = len(points)
     point_tris = indices[tri.corners]
 
     primvars = UsdGeom.PrimvarsAPI(prim)
 
     def mapped(values, interpolation: str, what: str) -> _Attr | None:
-        return _map_interpolation(
-            values, interpolation, n_faces, n_corners, n_points, what=f"{source}: mesh {name}: {what}", log=log
-        )
+        attr = _map_interpolation(values, interpolation, *base_sizes, what=f"{source}: mesh {name}: {what}", log=log)
+        return attr if attr is None or surface is None else _refined(attr, str(interpolation), surface)
 
     # Normals. USD ignores authored normals on subdivision surfaces (the limit surface defines them), and so do
     # we; primvars:normals wins over the normals attribute, as in UsdGeomMesh.
@@ -139,10 +153,10 @@ def read_mesh(
             uv_attr = None
 
     # Material slots per face: the mesh's own material, overridden by the first subset listing the face.
-    face_slot = np.zeros(n_faces, dtype=np.int32)
+    face_slot = np.zeros(base_sizes[0], dtype=np.int32)
     for k, subset in enumerate(subsets):
         ids = np.asarray(subset.GetIndicesAttr().Get(DEFAULT) or [], dtype=np.int64).reshape(-1)
-        valid = ids[(ids >= 0) & (ids < n_faces)]
+        valid = ids[(ids >= 0) & (ids < len(face_slot))]
         if len(valid) != len(ids):
             log.warn(
                 f"{source}: mesh {name}: GeomSubset {subset.GetPrim().GetName()} lists faces that do not exist; ignored"
@@ -151,6 +165,8 @@ def read_mesh(
         if len(free) != len(valid):
             log.warn(f"{source}: mesh {name}: GeomSubsets overlap; the first subset listing a face wins")
         face_slot[free] = k + 1
+    if surface is not None:
+        face_slot = face_slot[surface.base_faces]
     tri_slot = face_slot[tri.faces]
 
     color_attr, slot_has_color = _colors(primvars, color_primvars, tri_slot, mapped, name, source, log)
@@ -189,7 +205,44 @@ def read_mesh(
         colors=colors,
         slot_has_color=slot_has_color,
     )
-    return MeshRead(part=part, subdivision=subdivision)
+    return MeshRead(part=part, subdivision=subdivision, level=surface.level if surface is not None else None)
+
+
+def _refine(
+    mesh: UsdGeom.Mesh,
+    points: np.ndarray,
+    counts: np.ndarray,
+    indices: np.ndarray,
+    refine: tuple[SubdivisionOptions, float],
+    name: str,
+    source: str,
+    log: WarningLog,
+) -> Surface | None:
+    """The cage refined to the level ``refine`` asks for; None (with a warning) where it cannot be."""
+    options, tolerance = refine
+
+    def warn(message: str) -> None:
+        log.warn(f"{source}: mesh {name}: {message}")
+
+    topology = read_topology(mesh, len(points), len(counts), value_at_default, warn)
+    try:
+        level = choose_level(level_errors(topology, points, counts, indices), tolerance, options.max_level)
+        return Surface(topology, points, counts, indices, level, limit=options.limit)
+    except ValueError as e:  # OpenSubdiv refuses the topology (Loop on quads, a face of 2 vertices, ...)
+        warn(f"subdivisionScheme {topology.scheme} cannot be refined ({e}); imported as its control cage")
+        return None
+
+
+def _refined(a: _Attr, interpolation: str, surface: Surface) -> _Attr:
+    """A primvar mapped onto the cage, carried onto the refined surface's vertices, corners or triangles."""
+    if a.mode == "point":
+        values = surface.varying(a.values) if interpolation == "varying" else surface.vertex(a.values)
+        return _Attr(mode="point", values=values)
+    if a.mode == "corner":
+        return _Attr(mode="corner", values=surface.face_varying(a.values))
+    if a.mode == "face":
+        return _Attr(mode="face", values=a.values[surface.base_faces])
+    return a
 
 
 def _find_uv_primvar(primvars: UsdGeom.PrimvarsAPI, wanted: str | None) -> UsdGeom.Primvar | None:

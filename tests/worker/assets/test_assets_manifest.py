@@ -25,11 +25,18 @@ ASSETS = os.environ.get("NBVH_TEST_ASSETS")
 # over every composed Mesh prim; the importer applies USD's rendering rules.
 DEVIATIONS = {
     "usd/OpenUSD_testUsdImagingGLGeomSubsets/testUsdImagingGLGeomSubsets.usda": (
-        314 - 12 - 11,
-        "MANIFEST 314 includes the meshes under /Geom/NestedInstancing/ProtoRed and ProtoGreen, which are "
+        1712,
+        "MANIFEST 314 counts control cages; its 20 subdivision meshes are refined (default tolerance: 19 of "
+        "them at level 1 or 2, QuadMeshPtex at 0), 1,712 triangles. As cages (--subdivision cage) it is "
+        "314 - 12 - 11 = 291: the meshes under /Geom/NestedInstancing/ProtoRed and ProtoGreen are "
         "visibility=invisible (2 x 6 triangles; their PointInstancer copies, whose prototype roots override "
-        "visibility, are counted), and the 11 triangles of faces listed in holeIndices "
+        "visibility, are counted), and 11 triangles are faces listed in holeIndices "
         "(PolygonMeshWithHole0/1/2 and PolygonMeshTwoHoles: 1 + 2 + 3 + 5).",
+    ),
+    "usd/SubdivisionSurfaces/Creases_SpinningPyramids.usda": (
+        6912,
+        "MANIFEST 144 counts the three pyramids' control cages; refined (default tolerance) to levels 3, 2 "
+        "and 3 (Pyramid_EdgeCreases' sharp edges converge faster): 6,912 triangles.",
     ),
     "usd/USD_Mini_Car_Kit/assets/vehicles/vehicleVariants.usda": (
         1988 - 10,
@@ -38,6 +45,8 @@ DEVIATIONS = {
     ),
 }
 SLOW = {"usd/intent-vfx_teapots/scenes/teapotScene_layout.usd"}
+# The teapots stay at 2,472,000 triangles: the teapot is small beside its 1,000-teapot layout, so the default
+# tolerance asks for level 0 (the cage's topology with its points moved onto the limit surface).
 
 
 def _tables(text: str) -> list[list[dict[str, str]]]:

@@ -275,13 +275,17 @@ def test_missing_texture_warns_and_uses_constant_colour(tmp_path):
     np.testing.assert_allclose(m.base_color, (0.3, 0.3, 0.9), atol=1e-6)
 
 
-def test_subdivision_surface_is_taken_as_cage(tmp_path):
+def test_subdivision_surface_is_taken_as_cage_on_request(tmp_path):
+    from nbvh.worker.assets import ImportOptions
+    from nbvh.worker.assets.subdivision import SubdivisionOptions
+
     stage = new_stage(tmp_path / "sd.usda")
     usd_quad(stage, "/Smooth", subdivisionScheme="catmullClark")
     usd_quad(stage, "/Flat").AddTranslateOp().Set((2, 0, 0))
     stage.Save()
-    r = load_asset(tmp_path / "sd.usda").report
-    assert r.triangles == 4 and r.subdivision_cages == ["/Smooth"]
+    cage = ImportOptions(subdivision=SubdivisionOptions(mode="cage"))
+    r = load_asset(tmp_path / "sd.usda", options=cage).report
+    assert r.triangles == 4 and r.subdivision_cages == ["/Smooth"] and r.subdivided == []
 
 
 def test_authored_facevarying_normals_and_computed_fallback(tmp_path):
