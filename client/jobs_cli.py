@@ -26,6 +26,7 @@ from rich.progress import (
 from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
+from nbvh.client.import_report_view import report_rows
 from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
@@ -156,10 +157,13 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 name=args.name or "",
                 labels=_labels(args.label),
                 variants=args.variants,
+                dry_run=args.dry_run,
                 request_id=args.request_id,
                 **knob_values(args),
                 on_upload=lambda sent, total: bar.update(task, completed=sent, total=total),
             )
+        if args.dry_run:
+            return _dry_run_report(client, job, args)
         if args.json and not (args.wait or args.output):
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
             return 0
@@ -180,6 +184,27 @@ def cmd_submit(args: argparse.Namespace) -> int:
         if args.json:
             print(json_format.MessageToJson(job, preserving_proto_field_name=True))
         return code
+
+
+def _dry_run_report(client, job: pb.Job, args: argparse.Namespace) -> int:
+    """Wait for a dry-run job and print its import report (a table, or with --json the report itself)."""
+    try:
+        job = watch_with_progress(client, job.id, args.quiet, timeout_s=args.timeout) if not job.done else job
+    except ApiError as exc:
+        if exc.status != "DEADLINE_EXCEEDED":
+            raise
+        return _timed_out(job.id, args.timeout)
+    if job.state != pb.SUCCEEDED:
+        return _finish(client, job, None, args.quiet)
+    report = json.loads(client.report(job.id).metrics_json)["import_report"]
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    table = Table(title=f"nbvh dry run {job.id}: {job.asset_filename}", show_header=False)
+    for label, text in report_rows(report):
+        table.add_row(label, text)
+    Console().print(table)
+    return 0
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -271,6 +296,12 @@ def add_commands(sub) -> None:
     p.add_argument("--root-file", help="for a folder or .zip: the asset file inside it")
     add_knob_flags(p, check_ranges=False)  # the server checks ranges: it may accept more than this client knows
     add_variant_flag(p)
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="import only: wait for the service's import of the asset and print its report (counts, units, "
+        "variant sets, warnings); no training, no bundle",
+    )
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")
     p.add_argument(

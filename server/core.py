@@ -297,7 +297,8 @@ class ServiceCore:
         job.name = f"jobs/{job.id}"
         job.create_time.CopyFrom(now_timestamp())
         cache_key = f"{digest}:{header.root_file}:{spec_key(spec)}"
-        earlier = self.store.find_succeeded(tenant, cache_key)
+        # A dry run is cheap and its report names its own job: never cached, never following another.
+        earlier = None if spec.dry_run else self.store.find_succeeded(tenant, cache_key)
         if earlier is not None and self.blobs.exists(earlier.bundle.sha256):
             event = transitions.succeeded(job, earlier.bundle, cached=True, report_files=earlier.report_files)
             job.progress.CopyFrom(earlier.progress)
@@ -305,7 +306,7 @@ class ServiceCore:
             self.metrics.observe_event(event)
             self.metrics.submitted.labels(cached="true").inc()
             return job
-        leader = self.store.find_in_flight(tenant, cache_key)
+        leader = None if spec.dry_run else self.store.find_in_flight(tenant, cache_key)
         if leader is not None:
             job.follows = leader.id  # trains only if that job ends without a bundle (see followers.py)
         event = transitions.queued(job)
@@ -393,6 +394,9 @@ class ServiceCore:
             self.blobs.delete(job.bundle.sha256)
             for f in job.report_files:
                 self.blobs.delete(f.sha256)
+        elif job.spec.dry_run:  # its report names the job (worker/jobs/runner.py), so no other job has that blob
+            for f in job.report_files:
+                self.blobs.delete(f.sha256)
 
     def _in_use(self, digest: str) -> bool:
         return digest in self._pending_digests or self.store.blob_in_use(digest)
@@ -400,6 +404,12 @@ class ServiceCore:
     # -- bundle and report -------------------------------------------------------------------------------------------
     def bundle_info(self, tenant: str, job_id: str) -> pb.BundleInfo:
         job = self.get_job(tenant, job_id)
+        if job.spec.dry_run:
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                f"job {job_id} is a dry run (spec.dry_run): it makes an import report (GetReport), never a bundle",
+                "DRY_RUN_HAS_NO_BUNDLE",
+            )
         if job.state != pb.SUCCEEDED:
             raise ServiceError(
                 "FAILED_PRECONDITION",

@@ -91,7 +91,10 @@ def succeeded(
     job.report_files.extend(report_files)
     job.cached = cached
     job.end_time.CopyFrom(now_timestamp())
-    job.message = "done (bundle from an identical earlier job)" if cached else "done"
+    if job.spec.dry_run:
+        job.message = "done: a dry run, so an import report (GetReport) and no bundle"
+    else:
+        job.message = "done (bundle from an identical earlier job)" if cached else "done"
     return _event(pb.EVENT_DONE, job, job.message)
 
 

@@ -28,13 +28,15 @@ def make_spec(
     name: str = "",
     labels: dict[str, str] | None = None,
     variants: Sequence[str] = (),
+    dry_run: bool = False,
     **knobs: Any,
 ) -> pb.JobSpec:
     """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
     target_flip, lods, nodes, table_log2, steps, seed, device, batch_size, lr_decay_start, grid_precision,
     mlp_precision, point_normals: see service.proto). Enum knobs take their words ("gpu", "int8"); None, and zero
     on a field without presence, leave the field as it is. ``name`` is the display name. ``variants`` (each
-    "SET=NAME" or "/Prim/Path{SET=NAME}") are appended to the spec's own, so they win over them."""
+    "SET=NAME" or "/Prim/Path{SET=NAME}") are appended to the spec's own, so they win over them. ``dry_run``: import
+    only, for the import report (``Client.report``), no bundle."""
     out = pb.JobSpec()
     if spec is not None:
         out.CopyFrom(spec)
@@ -43,6 +45,8 @@ def make_spec(
         out.display_name = name
     out.labels.update(labels or {})
     out.variants.extend(variants)
+    if dry_run:
+        out.dry_run = True
     return out
 
 

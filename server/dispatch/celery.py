@@ -339,7 +339,9 @@ class CeleryDispatcher:
         stored = wire.RunEvent()
         stored.CopyFrom(event)
         try:
-            if not event.done.files or event.done.files[0].name != wire.BUNDLE_NAME:
+            if not event.done.files:
+                raise ValueError("the worker's done event lists no result files")
+            if not job.spec.dry_run and event.done.files[0].name != wire.BUNDLE_NAME:
                 raise ValueError(f"the worker's done event lists no {wire.BUNDLE_NAME}")
             for result in stored.done.files:
                 result.size = self.blobs.adopt_staging(f"{job_id}/{run_id}/{result.name}", result.sha256)
@@ -347,7 +349,8 @@ class CeleryDispatcher:
             log.warning("job %s: results of run %s failed verification", job_id, run_id, exc_info=True)
             self._lost(job_id, run_id, "RESULT_CORRUPT", f"the worker's results failed verification: {exc}")
             return
-        stored.done.bundle.size = stored.done.files[0].size
+        if not job.spec.dry_run:
+            stored.done.bundle.size = stored.done.files[0].size
         self.runs.apply(stored)
         self.blobs.delete_staging(f"{job_id}/{run_id}")
 

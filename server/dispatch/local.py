@@ -218,7 +218,8 @@ class LocalDispatcher:
         for result in outcome.done.files:
             digest = self.context.blobs.put_file(Path(result.path), result.sha256, move=True)
             stored.done.files.add(name=result.name, sha256=digest, size=result.size)
-        stored.done.bundle.sha256 = stored.done.files[0].sha256
+        if stored.done.files and stored.done.files[0].name == wire.BUNDLE_NAME:  # a dry run has no bundle
+            stored.done.bundle.sha256 = stored.done.files[0].sha256
         return stored
 
     def _safe_get(self, job_id: str) -> pb.Job | None:

@@ -6,10 +6,10 @@ from nbvh.proto import job_spec
 from nbvh.proto.job_spec import BY_FIELD, KNOBS, SpecError, set_fields, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-META_FIELDS = {"display_name", "labels", "variants"}  # what the job is called and which content it reads
+META_FIELDS = {"display_name", "labels", "variants", "dry_run"}  # its name, which content it reads, whether it trains
 
 
-def test_every_jobspec_field_but_name_labels_and_variants_is_a_knob():
+def test_every_jobspec_field_but_the_meta_fields_is_a_knob():
     fields = {f.name for f in pb.JobSpec.DESCRIPTOR.fields}
     assert {k.field for k in KNOBS} == fields - META_FIELDS
     assert all(k.doc for k in KNOBS), [k.field for k in KNOBS if not k.doc]

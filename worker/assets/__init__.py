@@ -5,7 +5,8 @@
     >>> asset.scene.triangle_count, asset.report.to_dict()
 
 Modules, one job each: ``loader`` (entry point, dispatch), ``trimesh_import`` / ``ply_import`` / ``usd_import``
-(format readers, with ``gltf_header`` for GLB checks and image names, and ``usd_stage``, ``usd_variants``,
+(format readers, with ``gltf_header`` for GLB checks and image names, ``gltf_extensions`` (and the ``gltf_*``
+modules it uses) for what trimesh would misread, and ``usd_stage``, ``usd_variants``,
 ``usd_mesh`` and ``usd_materials`` for USD), ``triangulate``, ``normals``, ``mesh_part`` (intermediate form,
 welding), ``materials`` / ``textures`` (tables, image decoding), ``paths`` (asset-root confinement), ``finalize``
 (validation, instancing expansion), ``report``, ``limits`` (how much may be read), ``options`` (what is read:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Union
+from typing import Any, Union
 
+from nbvh.proto.variants import GLTF_VARIANT_SET
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS, USD_FORMATS
@@ -28,6 +29,15 @@ class ImportedAsset:
 
     scene: TriangleScene
     report: ImportReport
+
+    def summary(self) -> dict[str, Any]:
+        """The report plus the scene's bounds and in-memory bytes (without a BVH): what ``inspect-asset --json``
+        prints and a dry-run job reports, JSON-serialisable."""
+        return {
+            **self.report.to_dict(),
+            "bounds": [b.tolist() for b in self.scene.bounds()],
+            "bytes": self.scene.in_memory_bytes(0),
+        }
 
 
 def detect_format(path: PathLike) -> str:
@@ -71,12 +81,7 @@ def load_asset(
 
     log = WarningLog()
     table = MaterialTable(limits, log)
-    if options.variants and fmt not in USD_FORMATS:
-        raise AssetError(
-            errors.UNKNOWN_VARIANT,
-            f"{entry}: variant selection {options.variants[0]}: a .{fmt} file has no variant sets",
-            source=str(entry),
-        )
+    material_variant = _gltf_variant(entry, fmt, options)
     if fmt == "ply":
         from .ply_import import import_ply  # plyfile: strips, any index type, the header's own layout
 
@@ -84,7 +89,7 @@ def load_asset(
     elif fmt in TRIMESH_FORMATS:
         from .trimesh_import import import_trimesh
 
-        parts = import_trimesh(entry, fmt, root, table, limits, log)
+        parts = import_trimesh(entry, fmt, root, table, limits, log, material_variant=material_variant)
     else:
         from .usd_import import import_usd  # pxr is heavy to import; only pay for it when needed
 
@@ -110,3 +115,21 @@ def load_asset(
         variant_sets=list(parts.variant_sets),
     )
     return ImportedAsset(scene=scene, report=report)
+
+
+def _gltf_variant(entry: Path, fmt: str, options: ImportOptions) -> str | None:
+    """The KHR_materials_variants variant the choices select (the last one naming it), checking that a format
+    without USD's variant sets gets no other choice."""
+    if not options.variants or fmt in USD_FORMATS:
+        return None
+    chosen = None
+    for choice in options.variants:
+        if fmt in ("gltf", "glb") and choice.variant_set == GLTF_VARIANT_SET and not choice.prim_path:
+            chosen = choice.variant
+            continue
+        if fmt in ("gltf", "glb"):
+            what = f"a glTF's one variant set is {GLTF_VARIANT_SET} (select with {GLTF_VARIANT_SET}=NAME)"
+        else:
+            what = f"a .{fmt} file has no variant sets"
+        raise AssetError(errors.UNKNOWN_VARIANT, f"{entry}: variant selection {choice}: {what}", source=str(entry))
+    return chosen

@@ -248,7 +248,8 @@ class JobProcess:
         return self.run.event(crashed=RunCrashed(reason=f"the job process {how}", log_tail=log_tail(self.job_dir)))
 
     def _done(self, final: dict[str, Any]) -> RunEvent:
-        paths = [(BUNDLE_NAME, Path(final["bundle"]))]
+        dry_run = bool(final.get("dry_run"))
+        paths = [] if dry_run else [(BUNDLE_NAME, Path(final["bundle"]))]
         if final.get("report"):
             paths.append((Path(final["report"]).name, Path(final["report"])))
         paths += [(Path(p).name, Path(p)) for p in final.get("images", [])]
@@ -257,10 +258,13 @@ class JobProcess:
             for name, path in paths
             if path.is_file()
         ]
+        if dry_run and files:
+            return self.run.event(done=RunSucceeded(bundle=pb.BundleInfo(), files=files))
         if not files or files[0].name != BUNDLE_NAME:
+            wanted = "its import report" if dry_run else BUNDLE_NAME
             return self.run.event(
                 crashed=RunCrashed(
-                    reason=f"the job process reported done but wrote no {BUNDLE_NAME}", log_tail=log_tail(self.job_dir)
+                    reason=f"the job process reported done but wrote no {wanted}", log_tail=log_tail(self.job_dir)
                 )
             )
         bundle = bundle_info(files[0].sha256, files[0].size, final.get("summary") or {})

@@ -116,6 +116,9 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
         events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
         return EXIT_JOB_FAILED
 
+    if spec.dry_run:
+        return _dry_run(job, job_dir, unpacked, options, events)
+
     from nbvh.worker.engine.pipeline import compress_asset
 
     def on_progress(p) -> None:
@@ -155,6 +158,35 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
     return EXIT_DONE
+
+
+def _dry_run(job: JobFiles, job_dir: Path, unpacked, options, events: EventWriter) -> int:
+    """Import only: the report a compression job would have started from, as its metrics.json."""
+    from nbvh.worker.assets import AssetError, load_asset
+
+    events.emit(STAGE, stage="importing", message=f"importing {unpacked.entry.name} (dry run)")
+    try:
+        imported = load_asset(unpacked.entry, asset_root=unpacked.root, options=options)
+    except AssetError as exc:
+        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
+        return EXIT_JOB_FAILED
+    # The job id makes the file, so its blob, this job's alone: deleting the job may delete it (core._drop_blobs).
+    summary = {"dry_run": True, "job": job.job_id, "import_report": _tenant_values(imported.summary(), job_dir)}
+    report = job_dir / "out" / REPORT_NAME
+    report.write_text(json.dumps(summary, indent=2))
+    events.emit(DONE, bundle="", report=str(report), images=[], summary=summary, dry_run=True)
+    return EXIT_DONE
+
+
+def _tenant_values(value, job_dir: Path):
+    """``value`` (JSON data) with every string in it as :func:`_tenant_view` shows it."""
+    if isinstance(value, str):
+        return _tenant_view(value, job_dir)
+    if isinstance(value, dict):
+        return {k: _tenant_values(v, job_dir) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_tenant_values(v, job_dir) for v in value]
+    return value
 
 
 def _tenant_view(message: str, job_dir: Path) -> str:

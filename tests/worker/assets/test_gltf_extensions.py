@@ -452,23 +452,24 @@ def test_variants_default_is_each_primitives_own_material_and_names_are_reported
 
 
 def test_a_chosen_variant_uses_its_mapping(tmp_path):
-    from nbvh.worker.assets.limits import ImportLimits as Limits
-    from nbvh.worker.assets.materials import MaterialTable
-    from nbvh.worker.assets.paths import AssetRoot as Root
-    from nbvh.worker.assets.report import WarningLog
-    from nbvh.worker.assets.trimesh_import import import_trimesh
+    from nbvh.worker.assets import ImportOptions
 
     path = _variant_file(tmp_path)
-    log = WarningLog()
-    table = MaterialTable(Limits(), log)
-    parts = import_trimesh(path, "glb", Root(tmp_path, Limits()), table, Limits(), log, material_variant="blue")
-    (instance,) = parts.instances
-    np.testing.assert_allclose(table.materials[int(instance.slot_materials[0])].base_color, (0, 0, 1))
-    assert parts.variant_sets[0]["selection"] == "blue"
-    with pytest.raises(AssetError) as err:
-        import_trimesh(path, "glb", Root(tmp_path, Limits()), table, Limits(), log, material_variant="green")
-    assert err.value.code == errors.UNKNOWN_VARIANT
-    assert "'green'" in err.value.message and "'red', 'blue'" in err.value.message
+    blue = load_asset(path, options=ImportOptions.with_variants(["KHR_materials_variants=blue"]))
+    np.testing.assert_allclose(albedo(blue.scene, 0), (0, 0, 1), atol=3e-3)
+    assert blue.report.variant_sets[0]["selection"] == "blue"
+    later = load_asset(
+        path, options=ImportOptions.with_variants(["KHR_materials_variants=blue", "KHR_materials_variants=red"])
+    )
+    np.testing.assert_allclose(albedo(later.scene, 0), (1, 0, 0), atol=3e-3)  # the later choice wins
+    for choice, message in (
+        ("KHR_materials_variants=green", "no material variant named 'green'; the file's variants: 'red', 'blue'"),
+        ("look=red", "a glTF's one variant set is KHR_materials_variants"),
+        ("/Node{KHR_materials_variants=red}", "a glTF's one variant set is KHR_materials_variants"),
+    ):
+        with pytest.raises(AssetError) as err:
+            load_asset(path, options=ImportOptions.with_variants([choice]))
+        assert err.value.code == errors.UNKNOWN_VARIANT and message in err.value.message, err.value.message
 
 
 # --- sparse accessors ---------------------------------------------------------------------------------------------

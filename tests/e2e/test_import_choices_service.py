@@ -1,6 +1,6 @@
-"""Variant selections through the service: a job's spec chooses the variant that trains, the bundle's manifest
+"""What a job imports, through the service: a job's spec chooses the variant that trains, the bundle's manifest
 records the choice, a choice the asset lacks fails only that job with its code, a malformed one is refused at
-submission (gRPC and REST alike)."""
+submission (gRPC and REST alike); a dry run imports without training and answers the import report."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import pytest
 from nbvh.client import ApiError, Client
 from nbvh.client.bundle import read_bundle
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.server.store.blobs import LocalBlobStore
 from tests.support.service import TINY_SPEC
 
 pytestmark = pytest.mark.slow
@@ -91,3 +92,41 @@ def test_a_malformed_selection_is_refused_at_submission(server, hill):
             content=hill.read_bytes(),
         )
     assert r.status_code == 400 and "spec.variants" in r.text, r.text
+
+
+def test_a_dry_run_answers_the_import_report_and_no_bundle(server, hill, tmp_path):
+    with Client(server.grpc_target) as client:
+        first = client.submit(hill, **TINY_SPEC, variants=["detail=fine"], dry_run=True)
+        again = client.submit(hill, **TINY_SPEC, variants=["detail=fine"], dry_run=True)
+        assert not again.cached and not again.follows  # dry runs are neither cached nor followed
+        for job in (first, again):
+            done = client.wait(job.id)
+            assert done.state == pb.SUCCEEDED and done.bundle.size == 0 and "dry run" in done.message
+            assert done.progress.step == 0  # nothing trained
+        stages = {e.stage for e in client.watch(first.id) if e.type == pb.EVENT_STAGE}
+        assert pb.STAGE_IMPORTING in stages and pb.STAGE_TRAINING not in stages
+        metrics = json.loads(client.report(first.id).metrics_json)
+        assert metrics["dry_run"] and metrics["job"] == first.id
+        report = metrics["import_report"]
+        assert report["triangles"] == 2 * 24 * 24 and report["format"] == "usda"
+        assert report["variant_sets"] == [
+            {"prim": "/Hill", "set": "detail", "selection": "fine", "variants": ["coarse", "fine"]}
+        ]
+        assert report["source"] == "<package>/hill.usda"  # no path of the worker's machine
+        assert report["bounds"][0][0] == pytest.approx(-1.0) and report["bytes"] > 0
+        with pytest.raises(ApiError) as err:
+            client.download(first.id, tmp_path / "none.nbvh")
+        assert err.value.status == "FAILED_PRECONDITION" and err.value.reason == "DRY_RUN_HAS_NO_BUNDLE"
+
+        broken = tmp_path / "broken.usda"
+        broken.write_text('#usda 1.0\ndef Mesh "M" { int[] faceVertexCounts = [3\n')
+        failed = client.wait(client.submit(broken, **TINY_SPEC, dry_run=True).id)
+        assert failed.state == pb.FAILED and failed.error.code == "ASSET_UNREADABLE", failed.error
+
+        blobs = LocalBlobStore(tmp_path / "data" / "blobs")  # the `server` fixture's data folder
+        first_report, again_report = (client.get(j.id).report_files[0].sha256 for j in (first, again))
+        assert first_report != again_report and blobs.exists(first_report) and blobs.exists(again_report)
+        client.delete(first.id)
+        assert not blobs.exists(first_report) and blobs.exists(again_report)  # each dry run's report is its own
+    with httpx.Client(base_url=server.http_url, timeout=60) as http:
+        assert http.get(f"/v1/jobs/{again.id}/report").status_code == 200
