@@ -211,7 +211,7 @@ class _Walker:
             self.cache[cache_key] = read.part if read else None
             first = key_path not in self.mesh_keys  # reported once per prim, though read once per binding
             if read and read.subdivision and self.subdivision.mode == "refine":  # once the scene's size is known
-                self._to_refine[cache_key] = (prim, subsets, uv_name, colors, path, first)
+                self._to_refine[cache_key] = (prim, subsets, uv_name, colors, uv_xf, path, first)
             elif read and read.subdivision and first:
                 self.cages.append(path)
             if read:
@@ -256,7 +256,7 @@ class _Walker:
             return
         lo, hi = _world_bounds(self.instances)
         tolerance = self.subdivision.tolerance * float(np.linalg.norm(hi - lo))
-        for key, (prim, subsets, uv_name, colors, path, first) in self._to_refine.items():
+        for key, (prim, subsets, uv_name, colors, uv_xf, path, first) in self._to_refine.items():
             cage = self.cache[key]
             placed = [i for i in self.instances if i.part is cage]
             scale = max((_max_scale(i.matrices) for i in placed), default=1.0)
@@ -274,6 +274,8 @@ class _Walker:
                 if first:
                     self.cages.append(path)
                 continue
+            if uv_xf and read.part.uvs is not None:
+                read.part.uvs = transform_uvs(read.part.uvs, uv_xf)
             scheme = str(UsdGeom.Mesh(prim).GetSubdivisionSchemeAttr().Get())
             if first:
                 self.subdivided.append({"prim": path, "scheme": scheme, "level": read.level})
