@@ -8,7 +8,6 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -16,6 +15,7 @@ from rich.table import Table
 from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
 from nbvh.client.command_line import CommandLine
+from nbvh.client.import_report_view import report_rows
 from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
 from nbvh.worker import settings
 from nbvh.worker.assets import AssetError, ImportOptions
@@ -137,48 +137,14 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
 
     options = _with_subdivision(ImportOptions.with_variants(args.variants), args)
     asset = load_asset(args.asset, asset_root=args.asset_root, options=options)
-    report, scene = asset.report, asset.scene
-    memory = scene.in_memory_bytes(0)  # without the BVH: the asset's own arrays and decoded textures
     if args.json:
-        print(json.dumps({**report.to_dict(), "bounds": [b.tolist() for b in scene.bounds()], "bytes": memory}))
+        print(json.dumps(asset.summary()))
         return 0
-    table = Table(title=f"nbvh: {report.source}", show_header=False)
-    lo, hi = scene.bounds()
-    rows = [
-        ("format", report.format),
-        (
-            "triangles",
-            f"{report.triangles:,}"
-            + (f" ({report.degenerate_triangles:,} zero-area dropped)" if report.degenerate_triangles else ""),
-        ),
-        ("vertices", f"{report.vertices:,}"),
-        ("meshes / instances", f"{report.meshes:,} / {report.instances:,}"),
-        ("units, up axis", f"{report.meters_per_unit:g} m per unit, {report.up_axis} up"),
-        ("bounds", f"{np.round(lo, 4).tolist()} .. {np.round(hi, 4).tolist()}"),
-        ("in memory (without its BVH)", f"{memory:,} B"),
-        ("textures", ", ".join(report.textures) or "none"),
-    ]
-    rows += [("missing texture", name) for name in report.missing_textures]
-    rows += [("subdivision cage", path) for path in report.subdivision_cages]
-    rows += [("subdivided", f"{d['prim']} ({d['scheme']}, level {d['level']})") for d in report.subdivided]
-    rows += [_variant_row(v) for v in report.variant_sets[:SHOWN_VARIANT_SETS]]
-    if len(report.variant_sets) > SHOWN_VARIANT_SETS:
-        rows.append(("variant sets", f"... and {len(report.variant_sets) - SHOWN_VARIANT_SETS} more (--json)"))
-    rows += [("warning", w) for w in report.warnings]
-    for k, v in rows:
-        table.add_row(k, v)
+    table = Table(title=f"nbvh: {asset.report.source}", show_header=False)
+    for label, text in report_rows(asset.summary()):  # the same rows as `nbvh submit --dry-run`
+        table.add_row(label, text)
     Console().print(table)
     return 0
-
-
-SHOWN_VARIANT_SETS = 40
-"""Variant sets in inspect-asset's table; --json lists every one."""
-
-
-def _variant_row(v: dict) -> tuple[str, str]:
-    where = f"{v['prim']}{{{v['set']}}}" if v["prim"] else v["set"]
-    others = [name for name in v["variants"] if name != v["selection"]]
-    return ("variant set", f"{where} = {v['selection'] or '(none)'}; others: {', '.join(others) or 'none'}")
 
 
 def add_subdivision_flag(p: argparse.ArgumentParser) -> None:
