@@ -27,7 +27,7 @@ from rich.table import Table
 
 from nbvh.client.api.errors import ApiError
 from nbvh.client.import_report_view import report_rows
-from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
+from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_values, knob_values
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
@@ -156,7 +156,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 root_file=args.root_file or "",
                 name=args.name or "",
                 labels=_labels(args.label),
-                variants=args.variants,
+                **import_values(args),
                 dry_run=args.dry_run,
                 request_id=args.request_id,
                 **knob_values(args),
@@ -295,7 +295,7 @@ def add_commands(sub) -> None:
     p.add_argument("asset", type=Path)
     p.add_argument("--root-file", help="for a folder or .zip: the asset file inside it")
     add_knob_flags(p, check_ranges=False)  # the server checks ranges: it may accept more than this client knows
-    add_variant_flag(p)
+    add_import_flags(p)
     p.add_argument(
         "--dry-run",
         action="store_true",

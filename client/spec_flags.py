@@ -8,6 +8,7 @@ import argparse
 from collections.abc import Callable, Collection
 from typing import Any
 
+from nbvh.proto import subdivision_choice
 from nbvh.proto.job_spec import KNOBS, Knob, SpecError
 from nbvh.proto.variants import VariantSyntaxError, parse_variant
 
@@ -64,6 +65,48 @@ def add_variant_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variant", dest="variants", action="append", default=[], type=_variant, metavar="SET=NAME", help=VARIANT_HELP
     )
+
+
+def _tolerance(text: str) -> float:
+    value = float(text)
+    problem = subdivision_choice.tolerance_problem(value)
+    if problem or value == 0:
+        raise argparse.ArgumentTypeError(problem or "must be positive")
+    return value
+
+
+_tolerance.__name__ = "tolerance"
+
+
+def add_import_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags that choose what an import reads, as ``make_spec`` takes them: ``--variant`` (repeatable),
+    ``--subdivision {refine,cage}`` and ``--subdivision-tolerance`` (None where not given: the default)."""
+    add_variant_flag(parser)
+    parser.add_argument(
+        "--subdivision",
+        choices=tuple(subdivision_choice.MODES),
+        default=None,
+        help="USD subdivision surfaces: refine with OpenSubdiv to the tolerance (default, what USD's renderers draw) "
+        "or keep the control cage",
+    )
+    parser.add_argument(
+        "--subdivision-tolerance",
+        type=_tolerance,
+        default=None,
+        metavar="FRACTION",
+        help="largest distance of the refined surface to the limit surface, as a fraction of the asset's "
+        f"bounding-box diagonal (default {subdivision_choice.DEFAULT_TOLERANCE:g}); each mesh gets the coarsest "
+        "level, at most 3, within it",
+    )
+
+
+def import_values(args: argparse.Namespace) -> dict[str, Any]:
+    """``make_spec`` keywords of the import flags ``args`` holds."""
+    return {
+        "variants": getattr(args, "variants", []),
+        "subdivision": getattr(args, "subdivision", None),
+        "subdivision_tolerance": getattr(args, "subdivision_tolerance", None),
+    }
 
 
 def knob_values(args: argparse.Namespace) -> dict[str, Any]:

@@ -17,6 +17,7 @@ from typing import Any
 from google.protobuf import json_format
 from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
 
+from nbvh.proto import subdivision_choice
 from nbvh.proto.nbvh.v1 import options_pb2
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.variants import VariantSyntaxError, parse_variants
@@ -204,7 +205,8 @@ BY_FIELD = {k.field: k for k in KNOBS}
 
 def validate(spec: pb.JobSpec) -> None:
     """Raise :class:`SpecError` for the first field that holds a refused value: a knob outside its
-    declaration, too many or malformed labels, an overlong display name, a malformed variant selection."""
+    declaration, too many or malformed labels, an overlong display name, a malformed variant selection, an
+    unknown subdivision mode or a tolerance out of range."""
     for knob in KNOBS:
         if knob.is_set(spec):
             knob.check(knob.value(spec))
@@ -223,6 +225,13 @@ def validate(spec: pb.JobSpec) -> None:
         parse_variants(spec.variants)
     except VariantSyntaxError as exc:
         raise SpecError("variants", str(exc)) from None
+    try:
+        subdivision_choice.mode_word(spec.subdivision)
+    except ValueError as exc:
+        raise SpecError("subdivision", str(exc)) from None
+    problem = subdivision_choice.tolerance_problem(spec.subdivision_tolerance)
+    if problem:
+        raise SpecError("subdivision_tolerance", problem)
 
 
 def spec_key(spec: pb.JobSpec) -> str:

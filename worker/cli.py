@@ -16,13 +16,13 @@ from nbvh.client.api.upload import make_spec
 from nbvh.client.bundle import BundleError
 from nbvh.client.command_line import CommandLine
 from nbvh.client.import_report_view import report_rows
-from nbvh.client.spec_flags import add_knob_flags, add_variant_flag, knob_values
+from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_values, knob_values
 from nbvh.worker import settings
 from nbvh.worker.assets import AssetError, ImportOptions
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
-from nbvh.worker.jobs.spec import spec_to_config
+from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
 from nbvh.worker.jobs.worker_settings import ENV_PREFIX as WORKER_ENV_PREFIX
 from nbvh.worker.jobs.worker_settings import WorkerSettings
 from nbvh.worker.settings import field_docs
@@ -35,7 +35,7 @@ def add_compress_options(p: argparse.ArgumentParser) -> None:
     # the service checks them. --device is the engine's own: an exact torch device ("cuda:1"), where a job's
     # spec says only cpu or gpu.
     add_knob_flags(p, check_ranges=True, skip=("device",))
-    add_variant_flag(p)
+    add_import_flags(p)
     train = field_docs(TrainConfig)
     p.add_argument("--device", dest="torch_device", help=train["device"])
     p.add_argument("--threads", type=int, help=train["threads"])
@@ -53,6 +53,11 @@ def config_from_args(args: argparse.Namespace) -> CompressConfig:
     if args.torch_device:
         config.train.device = args.torch_device
     return config
+
+
+def import_options_from_args(args: argparse.Namespace) -> ImportOptions:
+    """What the import reads (variants, subdivision), exactly as a service job with the same spec would read it."""
+    return spec_to_import_options(make_spec(**import_values(args)))
 
 
 def run_compress(
@@ -123,8 +128,7 @@ def print_summary(result: CompressResult) -> None:
 
 def cmd_compress(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    options = _with_subdivision(ImportOptions.with_variants(args.variants), args)
-    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, options)
+    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, import_options_from_args(args))
     print_summary(result)
     if args.json:
         args.json.write_text(json.dumps(result.summary(), indent=2))
@@ -135,8 +139,7 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
     """The import report of an asset, without training: what a job would train on, and every warning."""
     from nbvh.worker.assets import load_asset
 
-    options = _with_subdivision(ImportOptions.with_variants(args.variants), args)
-    asset = load_asset(args.asset, asset_root=args.asset_root, options=options)
+    asset = load_asset(args.asset, asset_root=args.asset_root, options=import_options_from_args(args))
     if args.json:
         print(json.dumps(asset.summary()))
         return 0
@@ -145,23 +148,6 @@ def cmd_inspect_asset(args: argparse.Namespace) -> int:
         table.add_row(label, text)
     Console().print(table)
     return 0
-
-
-def add_subdivision_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--subdivision",
-        choices=["refine", "cage"],
-        default="refine",
-        help="USD subdivision surfaces: refine with OpenSubdiv to a tolerance (default), or keep the control cage",
-    )
-
-
-def _with_subdivision(options: ImportOptions, args: argparse.Namespace) -> ImportOptions:
-    from dataclasses import replace
-
-    from nbvh.worker.assets.subdivision import SubdivisionOptions
-
-    return replace(options, subdivision=SubdivisionOptions(mode=args.subdivision))
 
 
 def cmd_sample_asset(args: argparse.Namespace) -> int:
@@ -185,7 +171,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     asset = files.usd if args.usd else files.glb
     config = config_from_args(args)
     bundle = out / "sample_scene.nbvh"
-    result = run_compress(asset, bundle, config, args.quiet, options=ImportOptions.with_variants(args.variants))
+    result = run_compress(asset, bundle, config, args.quiet, options=import_options_from_args(args))
     print_summary(result)
     # Query the bundle as a renderer would: camera rays through the Python runtime, next to Embree's answer.
     scene = load_asset(asset).scene
@@ -228,7 +214,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     else:
         if not (args.bundle and args.asset):
             raise ValueError("eval needs BUNDLE and ASSET (or --scene SCENE.json)")
-        options = ImportOptions.with_variants(args.variants) if args.variants else None  # None: the manifest's
+        chosen = args.variants or args.subdivision or args.subdivision_tolerance
+        options = import_options_from_args(args) if chosen else None  # None: as the bundle's manifest says
         report = evaluate_bundle(args.bundle, args.asset, args.out, config, args.asset_root, log, options)
         table = Table(title=f"{args.bundle} vs {args.asset}")
         table.add_column("")
@@ -270,7 +257,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("asset", type=Path)
     p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
     add_compress_options(p)
-    add_subdivision_flag(p)
     p.set_defaults(func=cmd_compress)
     p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
@@ -289,21 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lod", type=int, help="level of detail (default finest)")
     p.add_argument("--no-baseline", action="store_true", help="skip the decimation baseline")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
-    p.add_argument(
-        "--variant",
-        dest="variants",
-        action="append",
-        default=[],
-        metavar="SET=NAME",
-        help="variant selection of the asset (repeatable; default: the selections the bundle was trained with)",
-    )
+    add_import_flags(p)  # given none, the asset is read as the bundle's manifest says it was trained on
     p.set_defaults(func=cmd_eval)
     p = sub.add_parser("inspect-asset", help="import an asset and print its report (counts, units, warnings)")
     p.add_argument("asset", type=Path)
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--asset-root", type=Path, help="folder the asset's references must stay inside")
-    add_variant_flag(p)
-    add_subdivision_flag(p)
+    add_import_flags(p)
     p.set_defaults(func=cmd_inspect_asset)
     p = sub.add_parser("sample-asset", help="write the project's sample scene (GLB + USD + texture)")
     p.add_argument("folder", type=Path)

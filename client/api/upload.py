@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from nbvh.client.digest import file_sha256
+from nbvh.proto import subdivision_choice
 from nbvh.proto.job_spec import set_fields
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
@@ -29,6 +30,8 @@ def make_spec(
     labels: dict[str, str] | None = None,
     variants: Sequence[str] = (),
     dry_run: bool = False,
+    subdivision: str | None = None,
+    subdivision_tolerance: float | None = None,
     **knobs: Any,
 ) -> pb.JobSpec:
     """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
@@ -36,7 +39,8 @@ def make_spec(
     mlp_precision, point_normals: see service.proto). Enum knobs take their words ("gpu", "int8"); None, and zero
     on a field without presence, leave the field as it is. ``name`` is the display name. ``variants`` (each
     "SET=NAME" or "/Prim/Path{SET=NAME}") are appended to the spec's own, so they win over them. ``dry_run``: import
-    only, for the import report (``Client.report``), no bundle."""
+    only, for the import report (``Client.report``), no bundle. ``subdivision``: "refine" or "cage" (USD
+    subdivision surfaces), with ``subdivision_tolerance`` for refinement; None leaves the spec's."""
     out = pb.JobSpec()
     if spec is not None:
         out.CopyFrom(spec)
@@ -47,6 +51,12 @@ def make_spec(
     out.variants.extend(variants)
     if dry_run:
         out.dry_run = True
+    if subdivision is not None:
+        if subdivision not in subdivision_choice.MODES:
+            raise ValueError(f"subdivision {subdivision!r}: choose one of {', '.join(subdivision_choice.MODES)}")
+        out.subdivision = subdivision_choice.MODES[subdivision]
+    if subdivision_tolerance is not None:
+        out.subdivision_tolerance = subdivision_tolerance
     return out
 
 

@@ -56,3 +56,20 @@ def test_variant_flag_repeats_in_order_and_checks_its_syntax(capsys):
     with pytest.raises(SystemExit):
         p.parse_args(["--variant", "/Kit/Chair"])
     assert "argument --variant: variant selection '/Kit/Chair': expected SET=NAME" in capsys.readouterr().err
+
+
+def test_import_flags_build_the_spec_fields(capsys):
+    from nbvh.client.api.upload import make_spec
+    from nbvh.client.spec_flags import add_import_flags, import_values
+    from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+    p = argparse.ArgumentParser(prog="t")
+    add_import_flags(p)
+    none = make_spec(**import_values(p.parse_args([])))
+    assert none == pb.JobSpec()  # nothing given: the service's defaults, and the same cache key as before
+    spec = make_spec(**import_values(p.parse_args(["--subdivision", "cage", "--subdivision-tolerance", "0.01"])))
+    assert (spec.subdivision, spec.subdivision_tolerance) == (pb.SUBDIVISION_CAGE, 0.01)
+    for bad in (["--subdivision", "smooth"], ["--subdivision-tolerance", "0.5"], ["--subdivision-tolerance", "0"]):
+        with pytest.raises(SystemExit):
+            p.parse_args(bad)
+    assert "must be in [1e-06, 0.1]" in capsys.readouterr().err

@@ -130,3 +130,32 @@ def test_a_dry_run_answers_the_import_report_and_no_bundle(server, hill, tmp_pat
         assert not blobs.exists(first_report) and blobs.exists(again_report)  # each dry run's report is its own
     with httpx.Client(base_url=server.http_url, timeout=60) as http:
         assert http.get(f"/v1/jobs/{again.id}/report").status_code == 200
+
+
+def test_the_spec_chooses_how_subdivision_surfaces_are_read(server, tmp_path):
+    from pxr import Usd, UsdGeom
+
+    path = tmp_path / "pillow.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    mesh = UsdGeom.Mesh.Define(stage, "/Pillow")
+    corners = [(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]
+    mesh.CreatePointsAttr(corners)
+    faces = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
+    mesh.CreateFaceVertexCountsAttr([4] * 6)
+    mesh.CreateFaceVertexIndicesAttr([i for f in faces for i in f])
+    mesh.CreateSubdivisionSchemeAttr("catmullClark")
+    stage.GetRootLayer().Save()
+    with Client(server.grpc_target) as client:
+        jobs = {
+            "cage": client.submit(path, **TINY_SPEC, subdivision="cage"),
+            "coarse": client.submit(path, **TINY_SPEC, subdivision_tolerance=0.05),
+        }
+        sources = {}
+        for name, job in jobs.items():
+            done = client.wait(job.id)
+            assert done.state == pb.SUCCEEDED, done.error.message
+            sources[name] = read_bundle(client.download(job.id, tmp_path / f"{name}.nbvh")).manifest.source
+    assert (sources["cage"].triangles, sources["cage"].subdivision) == (12, "cage")
+    coarse = sources["coarse"]
+    assert coarse.subdivision == "refine" and coarse.subdivision_tolerance == pytest.approx(0.05)
+    assert coarse.triangles == 12 * 16  # level 2 at 5 % of the diagonal (the default 0.2 % gives level 3: 768)

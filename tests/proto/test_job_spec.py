@@ -6,7 +6,8 @@ from nbvh.proto import job_spec
 from nbvh.proto.job_spec import BY_FIELD, KNOBS, SpecError, set_fields, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
-META_FIELDS = {"display_name", "labels", "variants", "dry_run"}  # its name, which content it reads, whether it trains
+# Its name and labels, then what the import reads and whether it trains: not knobs of the engine's configuration.
+META_FIELDS = {"display_name", "labels", "variants", "dry_run", "subdivision", "subdivision_tolerance"}
 
 
 def test_every_jobspec_field_but_the_meta_fields_is_a_knob():
@@ -33,6 +34,9 @@ def test_every_jobspec_field_but_the_meta_fields_is_a_knob():
         (pb.JobSpec(display_name="x" * 1025), "display_name", "at most 1024 characters"),
         (pb.JobSpec(variants=["size"]), "variants", "expected SET=NAME (every prim with the set)"),
         (pb.JobSpec(variants=["a=b"] * 65), "variants", "at most 64 variant selections, got 65"),
+        (pb.JobSpec(subdivision=9), "subdivision", "unknown subdivision 9; choose one of refine, cage"),
+        (pb.JobSpec(subdivision_tolerance=0.5), "subdivision_tolerance", "must be in [1e-06, 0.1]"),
+        (pb.JobSpec(subdivision_tolerance=-1e-3), "subdivision_tolerance", "got -0.001"),
     ],
 )
 def test_refused_values_name_their_field(spec, field, message):

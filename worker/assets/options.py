@@ -5,6 +5,9 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
+from nbvh.proto import subdivision_choice
+from nbvh.proto.nbvh.v1 import manifest_pb2
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.variants import VariantChoice, parse_variants
 
 from .subdivision import SubdivisionOptions
@@ -26,3 +29,23 @@ class ImportOptions:
     def with_variants(cls, texts: Iterable[str]) -> ImportOptions:
         """Options selecting the variants ``texts`` spell (raises ``VariantSyntaxError`` for a malformed one)."""
         return cls(variants=tuple(parse_variants(texts)))
+
+    @classmethod
+    def from_spec(cls, spec: pb.JobSpec) -> ImportOptions:
+        """What a job with ``spec`` reads (raises ``VariantSyntaxError`` / ``ValueError`` for a refused field; the
+        service has validated it already)."""
+        subdivision = SubdivisionOptions(
+            mode=subdivision_choice.mode_word(spec.subdivision),
+            tolerance=spec.subdivision_tolerance or subdivision_choice.DEFAULT_TOLERANCE,
+        )
+        return cls(variants=tuple(parse_variants(spec.variants)), subdivision=subdivision)
+
+    @classmethod
+    def from_manifest(cls, source: manifest_pb2.SourceAsset) -> ImportOptions:
+        """What the import of a bundle's asset read, from its manifest (a bundle older than these fields: the
+        defaults of then, which are today's)."""
+        subdivision = SubdivisionOptions(
+            mode=source.subdivision or "refine",
+            tolerance=source.subdivision_tolerance or subdivision_choice.DEFAULT_TOLERANCE,
+        )
+        return cls(variants=tuple(parse_variants(source.variants)), subdivision=subdivision)

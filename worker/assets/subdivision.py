@@ -23,6 +23,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from nbvh.proto import subdivision_choice
+
 if TYPE_CHECKING:  # pxr is heavy; this module is imported by every import (options.py), USD or not
     from pxr import UsdGeom
 
@@ -32,7 +34,7 @@ try:
 except ImportError:
     _native = None
 
-MODES = ("refine", "cage")
+MODES = tuple(subdivision_choice.MODES)
 SCHEMES = ("catmullClark", "loop", "bilinear")
 CONVERGENCE = 4.0
 """How much closer to the limit surface each level comes: refined points of all three schemes converge
@@ -46,7 +48,7 @@ class SubdivisionOptions:
     mode: str = "refine"
     """"refine": subdivide with OpenSubdiv to the level the tolerance asks for; "cage": import the control cage
     as polygons (faster, fewer triangles, the shape a renderer would not draw)."""
-    tolerance: float = 0.002
+    tolerance: float = subdivision_choice.DEFAULT_TOLERANCE
     """Largest distance to the limit surface, as a fraction of the asset's bounding-box diagonal (world space,
     after instancing): 0.002 of a 1 m asset is 2 mm. Smaller values choose finer levels."""
     max_level: int = 3

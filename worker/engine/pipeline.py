@@ -119,6 +119,9 @@ def compress_asset(
     }
     if options.variants:
         source["variants"] = [str(v) for v in options.variants]
+    source["subdivision"] = options.subdivision.mode
+    if options.subdivision.mode == "refine":
+        source["subdivision_tolerance"] = options.subdivision.tolerance
     if targets.max_bytes:  # now the full BVH's size (the most nodes a cut can have) and the manifest's are known
         choice = fit_to_budget(
             config, targets.max_bytes, full_bvh_nodes=bvh.node_count, source_bytes=len(json.dumps(source))

@@ -170,7 +170,7 @@ def evaluate_bundle(
     bundle = read_bundle(bundle_path)
     runtime = NeuralBVH(bundle)
     if options is None:  # the asset as the bundle was trained on it
-        options = ImportOptions.with_variants(bundle.manifest.source.variants)
+        options = ImportOptions.from_manifest(bundle.manifest.source)
     imported = load_asset(asset_path, asset_root=asset_root, options=options)
     scene = imported.scene
     bvh_nodes = build_bvh(scene.positions, scene.triangles).node_count

@@ -20,6 +20,7 @@ def spec_to_config(spec: pb.JobSpec, threads: int = 0) -> CompressConfig:
 
 
 def spec_to_import_options(spec: pb.JobSpec) -> ImportOptions:
-    """What the job's import reads: its variant selections (raises job_spec.SpecError for a malformed one)."""
+    """What the job's import reads: its variant selections and how subdivision surfaces are read (raises
+    job_spec.SpecError for a refused spec)."""
     job_spec.validate(spec)
-    return ImportOptions.with_variants(spec.variants)
+    return ImportOptions.from_spec(spec)
