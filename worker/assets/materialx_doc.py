@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import os
+import posixpath
 from typing import Any
 
 import MaterialX as mx
@@ -19,6 +20,7 @@ from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
 
 from .paths import AssetRoot, package_file
+from .usd_files import read_usd_file
 
 MAX_INCLUDES = 64
 """xi:include files one document may pull in (a chain of includes is otherwise unbounded)."""
@@ -49,6 +51,14 @@ def anchored(path: str, document: str) -> str:
     """``path`` as named inside ``document`` (a filename, an include href), made absolute: MaterialX paths are
     relative to the document. The "./" keeps Ar from treating a bare name as a search-path lookup, which is
     left unanchored when the file does not exist. Members of a .usdz stay inside it (``/a/p.usdz[tex/b.png]``)."""
+    if package_file(document) != document and not os.path.isabs(path):
+        # Ar anchors to the package's folder on disk, losing the package: join inside it instead, as USD's own
+        # package-relative paths do. A path climbing out of the package's root is read beside the package.
+        package, inner = Ar.SplitPackageRelativePathOuter(document)
+        joined = posixpath.normpath(posixpath.join(posixpath.dirname(inner), path))
+        if not joined.startswith("../"):
+            return str(Ar.JoinPackageRelativePath([package, joined]))
+        document = package
     if not os.path.isabs(path) and not path.startswith(("./", "../")):
         path = "./" + path
     return str(Ar.GetResolver().CreateIdentifier(path, Ar.ResolvedPath(document)))
@@ -91,20 +101,5 @@ class _Reader:
 
     def _read(self, identifier: str, referrer: str) -> str:
         self.seen.add(identifier)
-        limit = self.root.limits.max_file_bytes
-        if package_file(identifier) != identifier:  # a member of a .usdz: Ar reads inside the zip
-            asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(identifier))
-            if asset is None:
-                raise FileNotFoundError(identifier)
-            if asset.GetSize() > limit:
-                raise AssetError(
-                    errors.TOO_LARGE,
-                    f"{identifier!r} is {asset.GetSize()} bytes, over the limit of {limit} bytes",
-                    source=identifier,
-                )
-            data = bytes(asset.GetBuffer())
-        else:
-            if not os.path.isfile(identifier):
-                raise FileNotFoundError(identifier)
-            data = self.root.read_bytes(identifier, referrer=referrer, what="MaterialX document")
+        data = read_usd_file(self.root, identifier, label=identifier, referrer=referrer, what="MaterialX document")
         return data.decode("utf-8", errors="replace")

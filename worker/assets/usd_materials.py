@@ -12,15 +12,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pxr import Ar, Sdf, Usd, UsdShade
-
-from nbvh.worker.intake import errors
-from nbvh.worker.intake.errors import AssetError
+from pxr import Sdf, Usd, UsdShade
 
 from .materials import FALLBACK_GREY, MaterialTable
 from .paths import AssetRoot, package_file
 from .report import WarningLog
 from .textures import decode_image
+from .usd_files import read_usd_file
 from .usd_mtlx_network import SURFACES, Evaluated, TextureRef, UvTransform, evaluate_input, scalar_input
 
 PREVIEW_DIFFUSE_DEFAULT = (0.18, 0.18, 0.18)
@@ -281,24 +279,8 @@ class UsdMaterialResolver:
     def _decode(self, resolved: str, label: str, color_space: str) -> np.ndarray:
         if not resolved:
             raise FileNotFoundError(label)
-        limits = self.table.limits
-        if package_file(resolved) != resolved:
-            # A file inside a .usdz (an uncompressed zip): let Ar's package resolver read the member.
-            asset = Ar.GetResolver().OpenAsset(Ar.ResolvedPath(resolved))
-            if asset is None:
-                raise FileNotFoundError(label)
-            if asset.GetSize() > limits.max_file_bytes:
-                raise AssetError(
-                    errors.TOO_LARGE,
-                    f"texture {label!r} is {asset.GetSize()} bytes, over the limit of {limits.max_file_bytes}",
-                    source=resolved,
-                )
-            data = bytes(asset.GetBuffer())
-        else:
-            if not os.path.isfile(resolved):
-                raise FileNotFoundError(label)
-            data = self.root.read_bytes(resolved, referrer=self.source, what="texture")
-        return decode_image(data, name=label, color_space=color_space, limits=limits)
+        data = read_usd_file(self.root, resolved, label=label, referrer=self.source, what="texture")
+        return decode_image(data, name=label, color_space=color_space, limits=self.table.limits)
 
     def _label(self, path: str) -> str:
         """The texture's path relative to the asset root (package members keep their ``[member]`` suffix)."""

@@ -162,6 +162,30 @@ def test_without_plugin_mtlx_composes_through_in_memory_layer(tmp_path):
         np.testing.assert_allclose(sample(px, corner_uv(s, corner)), linear(expected), atol=1e-6)
 
 
+def test_mtlx_and_its_texture_inside_a_usdz_package(tmp_path):
+    """A .usdz whose layer references a .mtlx beside it in the package, whose image is in the package too: the
+    document and the texture are read through Ar (usd_files.read_usd_file), never from the disk around it."""
+    src = tmp_path / "src"
+    src.mkdir()
+    quadrant_image().save(src / "quad.png")
+    doc = mtlx_doc()
+    add_material(doc, "Tex", graph=image_graph(doc, "NG_tex", "quad.png", colorspace="srgb_texture"))
+    write_mtlx(doc, src / "look.mtlx")
+    looks_stage(src / "scene.usda", "./look.mtlx", {"A": "Tex"})
+    package = tmp_path / "look.usdz"
+    writer = Sdf.ZipFileWriter.CreateNew(str(package))
+    for name in ("scene.usda", "look.mtlx", "quad.png"):  # the root layer first, as a .usdz wants
+        writer.AddFile(str(src / name), name)
+    writer.Save()
+    asset = load_asset(package)
+    s, r = asset.scene, asset.report
+    assert r.triangles == 2 and r.missing_textures == [] and r.textures == ["look.usdz[quad.png]"], r
+    m, _ = material_of(s, 0.0)
+    np.testing.assert_allclose(
+        sample(s.textures[m.texture].pixels, corner_uv(s, (1, 0))), linear(BOTTOM_RIGHT), atol=1e-6
+    )
+
+
 def test_constant_base_colour_of_each_surface_shader(tmp_path):
     doc = mtlx_doc()
     add_material(doc, "SS", "standard_surface", color=(0.8, 0.4, 0.2), inputs={"base": 0.5})
