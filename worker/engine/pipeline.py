@@ -115,7 +115,8 @@ def compress_asset(
         "in_memory_bytes": original,
         "meters_per_unit": report.meters_per_unit,
         "up_axis": report.up_axis,
-        "import_warnings": list(report.warnings),
+        # A bundle travels: its warnings name files relative to the asset root, never the machine it was made on.
+        "import_warnings": [_inside(w, asset_root or Path(asset).parent) for w in report.warnings],
     }
     if options.variants:
         source["variants"] = [str(v) for v in options.variants]
@@ -198,3 +199,10 @@ def compress_asset(
         flip_checks=checks,
         config=config,
     )
+
+
+def _inside(message: str, root: str | os.PathLike) -> str:
+    """``message`` with the asset root's absolute path (as given and resolved) taken off the paths in it."""
+    for form in {os.path.abspath(root), os.path.realpath(root)}:
+        message = message.replace(form + os.sep, "")
+    return message

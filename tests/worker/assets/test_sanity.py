@@ -67,3 +67,21 @@ def test_an_asset_smaller_than_its_bundle_gets_a_warning(tmp_path):
     notes = [w for w in result.import_report.warnings if "saves no memory" in w]
     assert notes and f"{result.original_bytes:,} B" in notes[0]
     assert result.bundle_bytes > result.original_bytes
+
+
+@pytest.mark.slow  # trains (briefly)
+def test_the_bundle_names_files_relative_to_the_asset_root(tmp_path):
+    from nbvh.client.bundle import read_bundle
+    from nbvh.worker.engine.config import preset
+    from nbvh.worker.engine.pipeline import compress_asset
+
+    config = preset("tiny")
+    config.train.steps = 20
+    faces = [(1, 2, 3), (1, 3, 4), (1, 1, 2)]  # one zero-area triangle: a warning that names the file
+    (tmp_path / "parts").mkdir()
+    asset = obj(tmp_path / "parts" / "mixed.obj", QUAD, faces)
+    result = compress_asset(asset, tmp_path / "mixed.nbvh", config, asset_root=tmp_path)
+    assert any(str(tmp_path) in w for w in result.import_report.warnings)  # the local report keeps full paths
+    warnings = list(read_bundle(tmp_path / "mixed.nbvh").manifest.source.import_warnings)
+    assert any(w.startswith("parts/mixed.obj: ") and "zero-area" in w for w in warnings), warnings
+    assert not [w for w in warnings if str(tmp_path) in w]
