@@ -2,18 +2,27 @@
 
 * The four layer folders are mapped onto one import namespace, ``nbvh.*``.
 * Protobuf modules are generated from ``proto/**/*.proto`` at build time (never edited, never committed).
-* The native SAH BVH builder is compiled as a pybind11 extension.
+* The engine's native code (SAH BVH builder, fused CPU kernels, subdivision) is compiled as pybind11 extensions.
+  They ship in every wheel (a few hundred kB, importable without torch), so there is one wheel, not one per layer.
+* The C++ runtime (client/runtime, the SDK's fast path) is built with CMake and shipped as
+  ``nbvh/client/query/lib/libnbvh_runtime.so``, where client/query/native.py looks first. Editable installs skip it
+  (development uses build/runtime, from scripts/build_runtime.sh, so a stale copy never shadows it); without CMake
+  or without client/runtime (the images' build context) the wheel goes without it and queries take the onnxruntime
+  path, unless NBVH_REQUIRE_RUNTIME=1 makes that an error.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 import sys
 import warnings
 from pathlib import Path
 
 from pybind11.setup_helpers import Pybind11Extension
 from setuptools import setup
+from setuptools.command.build_ext import build_ext
 from setuptools.command.build_py import build_py
 
 ROOT = Path(__file__).resolve().parent
@@ -80,6 +89,62 @@ class BuildPyWithProtos(build_py):
         super().run()
 
 
+RUNTIME_SOURCE = ROOT / "client" / "runtime"
+RUNTIME_LIBRARY = "libnbvh_runtime.so"
+RUNTIME_PACKAGE_DIR = ("nbvh", "client", "query", "lib")  # client/query/native.py looks here first
+
+
+class BuildExtWithRuntime(build_ext):
+    """The pybind11 extensions, then the C++ runtime's shared library (CMake) into the package."""
+
+    def run(self) -> None:
+        super().run()
+        if getattr(self, "editable_mode", False) or self.inplace:
+            return
+        library = self._build_runtime()
+        if library is not None:
+            target = Path(self.build_lib, *RUNTIME_PACKAGE_DIR, RUNTIME_LIBRARY)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(library, target)  # the file itself, not the soname links: a wheel holds no links
+            self._runtime_output = str(target)
+
+    def get_outputs(self) -> list[str]:
+        extra = getattr(self, "_runtime_output", None)
+        return super().get_outputs() + ([extra] if extra else [])
+
+    def _build_runtime(self) -> Path | None:
+        required = os.environ.get("NBVH_REQUIRE_RUNTIME") == "1"
+        cmake = shutil.which("cmake")
+        why = (
+            "client/runtime is not in the source tree"
+            if not (RUNTIME_SOURCE / "CMakeLists.txt").is_file()
+            else "cmake not found"
+            if cmake is None
+            else ""
+        )
+        if why:
+            if required:
+                raise RuntimeError(f"NBVH_REQUIRE_RUNTIME=1 but the C++ runtime cannot be built: {why}")
+            print(f"nbvh: {why}; the wheel has no native runtime (queries use onnxruntime)", file=sys.stderr)
+            return None
+        assert cmake is not None
+        build = Path(self.build_temp).resolve() / "runtime"
+        # The library alone: no tests, no Embree adapter (their dependencies are the C++ developer's, not pip's).
+        configure = [cmake, "-S", str(RUNTIME_SOURCE), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release"]
+        configure += ["-DNBVH_BUILD_TESTS=OFF", "-DNBVH_WITH_EMBREE=OFF"]
+        jobs = str(os.cpu_count() or 2)
+        compile_ = [cmake, "--build", str(build), "--target", "nbvh_runtime_shared", "-j", jobs]
+        try:
+            for command in (configure, compile_):
+                subprocess.run(command, check=True, stdout=subprocess.DEVNULL if not self.verbose else None)
+        except subprocess.CalledProcessError as exc:
+            if required:
+                raise
+            print(f"nbvh: building the C++ runtime failed ({exc}); the wheel has no native runtime", file=sys.stderr)
+            return None
+        return (build / RUNTIME_LIBRARY).resolve()
+
+
 packages, package_dir = _packages()
 PACKAGE_DATA = {
     "nbvh.proto": ["nbvh/v1/*.proto", "nbvh/v1/*.pyi"],  # the contracts and the generated modules' type stubs
@@ -144,5 +209,5 @@ if __name__ == "__main__":
             ext_modules=ext_modules,
             include_package_data=False,
             package_data=PACKAGE_DATA,
-            cmdclass={"build_py": BuildPyWithProtos},
+            cmdclass={"build_py": BuildPyWithProtos, "build_ext": BuildExtWithRuntime},
         )

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create .venv and install nbvh (editable: native extensions and protobuf modules are built) with its test tools.
+# Create .venv and install nbvh for development (editable, every extra: .[all,test]; native extensions and protobuf
+# modules are built) with its test tools.
 # Re-running is cheap: the install is skipped while the build inputs are unchanged.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -35,7 +36,7 @@ native=nbvh.worker.bvh._sah,nbvh.worker.engine._hashgrid_cpu
 [ -f "$OSD_HEADER" ] && native+=,nbvh.worker.assets._subdivision
 if [ ! -f "$stamp" ] || ! .venv/bin/python -c "import ${native//,/, }, nbvh.proto.manifest" 2>/dev/null; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e '.[test]'
+  .venv/bin/python -m pip install -q -e '.[all,test]'  # the SDK and every extra (README.md, "Install")
   rm -f .venv/.nbvh-installed-*
   touch "$stamp"
 fi

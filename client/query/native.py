@@ -1,7 +1,9 @@
 """The C++ runtime (client/runtime) through its C API, via ctypes: the SDK's fast path.
 
-The shared library is looked up in $NBVH_RUNTIME_LIB (a file), then the repository's build folder
-(`scripts/build_runtime.sh` writes build/runtime/libnbvh_runtime.so), then the system's library path."""
+The shared library is looked up in $NBVH_RUNTIME_LIB (a file), then beside this module (lib/libnbvh_runtime.so:
+the wheel's copy, built by setup.py), then the repository's build folder (`scripts/build_runtime.sh` writes
+build/runtime/libnbvh_runtime.so; an editable install has no copy of its own), then the system's library path.
+:func:`library_path` says which one was loaded."""
 
 from __future__ import annotations
 
@@ -47,6 +49,8 @@ def _candidates() -> list[str]:
     found = []
     if os.environ.get("NBVH_RUNTIME_LIB"):
         found.append(os.environ["NBVH_RUNTIME_LIB"])
+    packaged = Path(__file__).resolve().parent / "lib" / "libnbvh_runtime.so"
+    found.append(str(packaged))
     repo_build = Path(__file__).resolve().parents[2] / "build" / "runtime" / "libnbvh_runtime.so"
     found.append(str(repo_build))
     system = ctypes.util.find_library("nbvh_runtime")
@@ -67,6 +71,12 @@ def load_library() -> ctypes.CDLL | None:
             _declare(lib)
             return lib
     return None
+
+
+def library_path() -> str | None:
+    """The file (or, from the system's library path, the name) of the loaded runtime; None when there is none."""
+    lib = load_library()
+    return None if lib is None else lib._name
 
 
 def _declare(lib: ctypes.CDLL) -> None:

@@ -7,7 +7,7 @@
 #   PYTHON_IMAGE     base of both stages (the venv is copied between them, so they must be the same image)
 #   TORCH_INDEX_URL  where torch comes from; the CPU index by default (see below)
 #   TORCH_VERSION    e.g. 2.5.1 to pin torch; empty = the newest the index has
-#   NBVH_EXTRAS      optional extras of the nbvh package, e.g. "[s3]" ("" = plain `pip install .`)
+#   NBVH_EXTRAS      extras of the nbvh package (README.md, "Install"): the service, embedded or distributed
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
@@ -33,7 +33,7 @@ COPY proto/ proto/
 COPY client/ client/
 COPY worker/ worker/
 COPY server/ server/
-ARG NBVH_EXTRAS=
+ARG NBVH_EXTRAS=[server,distributed]
 # A regular (not editable) install: the venv must not point back into /src, which the runtime stage lacks.
 # DL3013 (pin pip versions) does not apply: this installs the project itself from /src.
 # hadolint ignore=DL3013

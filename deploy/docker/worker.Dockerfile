@@ -14,7 +14,7 @@
 #   TORCH_VERSION         e.g. 2.5.1 to pin torch; empty = the newest the index has
 #   PYTHON_VERSION        Python of the gpu target (installed by uv: Ubuntu 22.04 ships 3.10)
 #   UV_VERSION            the uv release that installs it
-#   NBVH_EXTRAS           optional extras of the nbvh package, e.g. "[worker]" ("" = plain `pip install .`)
+#   NBVH_EXTRAS           extras of the nbvh package (README.md, "Install"): the engine, as a distributed worker
 
 # The "base" flavour on purpose: torch's CUDA wheels bring their own cuDNN, cuBLAS and CUDA runtime as pip
 # packages, so a cudnn-runtime base would only add a second, unused copy (several GB). The base image still sets
@@ -45,7 +45,7 @@ COPY proto/ proto/
 COPY client/ client/
 COPY worker/ worker/
 COPY server/ server/
-ARG NBVH_EXTRAS=
+ARG NBVH_EXTRAS=[engine,distributed]
 # DL3013 (pin pip versions) does not apply: this installs the project itself from /src.
 # hadolint ignore=DL3013
 RUN pip install ".${NBVH_EXTRAS}" \
@@ -75,7 +75,7 @@ COPY proto/ proto/
 COPY client/ client/
 COPY worker/ worker/
 COPY server/ server/
-ARG NBVH_EXTRAS=
+ARG NBVH_EXTRAS=[engine,distributed]
 # DL3013 (pin pip versions) does not apply: this installs the project itself from /src.
 # hadolint ignore=DL3013
 RUN pip install ".${NBVH_EXTRAS}" \
