@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The fast inner loop, in under two minutes: lint, formatting (Python and C++), types, and the tests that need no
-# services and no training (pytest -m "not slow", with PostgreSQL, Redis and MinIO switched off). The test command
-# (scripts/test.sh) runs it first; extra arguments go to pytest (e.g. -x, -k store).
+# The fast inner loop, in under two minutes: lint, formatting (Python and C++), the protos (buf lint and breaking),
+# types, and the tests that need no services and no training (pytest -m "not slow", with PostgreSQL, Redis and MinIO
+# switched off). The test command (scripts/test.sh) runs it first; extra arguments go to pytest (e.g. -x, -k store).
+# A clean machine's first run also builds buf (scripts/check_proto.sh, a few minutes, once).
 #
 #   scripts/check.sh            everything
 #   scripts/check.sh --fix      rewrite what ruff and clang-format can fix, then check
@@ -27,6 +28,9 @@ fi
 
 phase "clang-format"
 scripts/check_cpp_format.sh
+
+phase "buf (proto lint, breaking changes against the released API)"
+scripts/check_proto.sh
 
 phase "mypy"
 scripts/check_types.sh
