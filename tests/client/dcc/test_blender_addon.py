@@ -37,10 +37,12 @@ def blender_python() -> Path:
         env=env,
         timeout=600,
     )
+    # CI sets NBVH_REQUIRE_BLENDER: there a missing bpy is a failure, not a silent skip.
+    unavailable = pytest.fail if os.environ.get("NBVH_REQUIRE_BLENDER") else pytest.skip
     if out.returncode == 3:
-        pytest.skip(f"bpy cannot be installed here: {out.stderr.strip().splitlines()[-1]}")
+        unavailable(f"bpy cannot be installed here: {out.stderr.strip().splitlines()[-1]}")
     if out.returncode != 0 and "No matching distribution" in out.stderr + out.stdout:
-        pytest.skip(f"bpy cannot be installed here (no wheel for this platform): {out.stderr.strip()[-300:]}")
+        unavailable(f"bpy cannot be installed here (no wheel for this platform): {out.stderr.strip()[-300:]}")
     assert out.returncode == 0, out.stderr
     print(f"blender env in {time.monotonic() - started:.0f} s: {out.stderr.strip()}")
     return VENV / "bin" / "python"
