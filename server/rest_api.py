@@ -13,28 +13,55 @@ from collections.abc import AsyncIterator, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from google.protobuf import json_format
 from google.protobuf.message import Message
+from starlette.convertors import Convertor, register_url_convertor
 from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
+from starlette.routing import Match
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError, invalid
+from nbvh.server.openapi_doc import (
+    CREATE_PARAMS,
+    EVENT_PARAMS,
+    JOB_ID,
+    LIST_PARAMS,
+    MULTIPART_ROOT_FILE_CHARS,
+    MULTIPART_SPEC_CHARS,
+    RANGE,
+    REPORT_IMAGE,
+    complete_document,
+    read_params,
+)
+from nbvh.server.openapi_errors import HTTP_STATUS
 
-HTTP_STATUS = {
-    "INVALID_ARGUMENT": 400,
-    "OUT_OF_RANGE": 416,
-    "UNAUTHENTICATED": 401,
-    "PERMISSION_DENIED": 403,
-    "NOT_FOUND": 404,
-    "ALREADY_EXISTS": 409,
-    "FAILED_PRECONDITION": 409,
-    "RESOURCE_EXHAUSTED": 429,
-    "INTERNAL": 500,
-    "UNAVAILABLE": 503,
-}
+
+class _JobId(Convertor):
+    """A path segment that must be a job id: a malformed one matches no route (404), and ``/v1/jobs/{id}:cancel``
+    cannot be taken for ``/v1/jobs/{id}`` with an id ending in ":cancel" (which would answer 404, not 405)."""
+
+    regex = JOB_ID
+
+    def convert(self, value: str) -> str:
+        return value
+
+    def to_string(self, value: str) -> str:
+        return value
+
+
+class _ReportImage(_JobId):
+    regex = REPORT_IMAGE
+
+
+register_url_convertor("nbvh_job_id", _JobId())
+register_url_convertor("nbvh_report_image", _ReportImage())
+J = "{job_id:nbvh_job_id}"
+
 PROBLEM_TYPE = "https://nbvh.dev/problems/"
 UPLOAD_READ = 1 << 20
 MULTIPART_SLACK = 64 << 10
@@ -81,7 +108,43 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         version="v1",
         description="Submit a 3D asset, follow the training, download the N-BVH bundle. "
         "The same service is served over gRPC (nbvh.v1.CompressionService).",
+        generate_unique_id_function=lambda route: route.name,  # stable operationIds, which the links name
     )
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            document = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            app.openapi_schema = complete_document(document)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        """Routing's own refusals (no such path, a method the path lacks) as problem+json."""
+        if exc.status_code == 405:
+            # Starlette names only the first route that matched the path; the resource has them all.
+            methods = sorted(
+                {
+                    m
+                    for r in app.router.routes
+                    if r.matches(request.scope)[0] == Match.PARTIAL
+                    for m in getattr(r, "methods", None) or ()
+                }
+            )
+            detail = f"{request.method} is not allowed here; use {', '.join(methods)}"
+            return problem(
+                405, "Method not allowed", detail, "METHOD_NOT_ALLOWED", headers={"Allow": ", ".join(methods)}
+            )
+        if exc.status_code == 404:
+            return problem(404, "Not found", f"no resource at {request.url.path}", "NOT_FOUND")
+        return problem(
+            exc.status_code, "Bad request", str(exc.detail), "BAD_PARAMETER", headers=dict(exc.headers or {})
+        )
+
+    @app.exception_handler(Exception)
+    async def internal(_request: Request, exc: Exception) -> JSONResponse:
+        return problem(500, "Internal", "internal error; the server log has the details", "INTERNAL")
 
     @app.exception_handler(ServiceError)
     async def service_error(_request: Request, exc: ServiceError) -> JSONResponse:
@@ -103,7 +166,7 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
     @app.middleware("http")
     async def count_requests(request: Request, call_next):
         response = await call_next(request)
-        route = getattr(request.scope.get("route"), "path", "unmatched")
+        route = getattr(request.scope.get("route"), "path_format", "unmatched")
         core.metrics.requests.labels(
             surface="rest", method=f"{request.method} {route}", code=str(response.status_code)
         ).inc()
@@ -122,10 +185,14 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         "An `Idempotency-Key` header (up to 128 of A-Z a-z 0-9 . _ : -) makes a retry safe: the "
         "same key with the same bytes and spec answers the job the first request created.",
     )
-    async def create_job(
-        request: Request, filename: str = "", root_file: str = "", spec: str = "", sha256: str = ""
-    ) -> JSONResponse:
+    async def create_job(request: Request) -> JSONResponse:
         who = tenant(request)
+        try:
+            params = read_params(CREATE_PARAMS, request.query_params, request.headers)
+        except ServiceError as exc:  # every refused upload is counted under its reason, as the core's are
+            core.metrics.rejected.labels(code=exc.reason).inc()
+            raise
+        filename, root_file, spec, sha256 = (params[k] for k in ("filename", "root_file", "spec", "sha256"))
         content_type = request.headers.get("content-type", "")
         length = request.headers.get("content-length")
         # Refuse before reading a byte when the body announces more than the limit (multipart parsing would
@@ -159,6 +226,14 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             upload = form.get("file")
             if not isinstance(upload, UploadFile):
                 raise invalid("multipart upload needs a 'file' part", "MISSING_FILE", "file")
+            for part, limit in (("spec", MULTIPART_SPEC_CHARS), ("root_file", MULTIPART_ROOT_FILE_CHARS)):
+                if len(str(form.get(part) or "")) > limit:
+                    raise ServiceError(
+                        "INVALID_ARGUMENT",
+                        f"the {part} part holds at most {limit} characters",
+                        "BAD_PARAMETER",
+                        [(part, f"at most {limit} characters")],
+                    )
             header = pb.UploadHeader(
                 spec=_parse_spec(str(form.get("spec") or spec)),
                 filename=filename or upload.filename or "",
@@ -176,29 +251,31 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             )
             chunks = request.stream()
         # The Idempotency-Key header (IETF httpapi draft) is the REST spelling of UploadHeader.request_id.
-        header.request_id = request.headers.get("idempotency-key", "")
+        header.request_id = read_params(CREATE_PARAMS, request.query_params, request.headers)["idempotency_key"]
         job = await core.create_job(who, header, chunks)
         return JSONResponse(to_json(job), status_code=201, headers={"Location": f"/v1/jobs/{job.id}"})
 
     @app.get("/v1/jobs", summary="List jobs, newest first")
-    async def list_jobs(request: Request, page_size: int = 0, page_token: str = "", filter: str = "") -> dict:
-        jobs, token = core.list_jobs(tenant(request), page_size, page_token, filter)
+    async def list_jobs(request: Request) -> dict:
+        who = tenant(request)
+        params = read_params(LIST_PARAMS, request.query_params, request.headers)
+        jobs, token = core.list_jobs(who, params["page_size"], params["page_token"], params["filter"])
         return to_json(pb.ListJobsResponse(jobs=jobs, next_page_token=token))
 
-    @app.get("/v1/jobs/{job_id}", summary="Get a job")
+    @app.get(f"/v1/jobs/{J}", summary="Get a job")
     async def get_job(request: Request, job_id: str) -> dict:
         return to_json(core.get_job(tenant(request), job_id))
 
     @app.get(
-        "/v1/jobs/{job_id}/events",
+        f"/v1/jobs/{J}/events",
         summary="Job events as server-sent events",
         description="Replays the job's events (after `after`, or the Last-Event-ID header) and streams new "
         "ones until the job ends. Each event's `id` is its sequence number.",
     )
-    async def events(request: Request, job_id: str, after: int = 0) -> StreamingResponse:
+    async def events(request: Request, job_id: str) -> StreamingResponse:
         who = tenant(request)
-        last = request.headers.get("last-event-id")
-        start = int(last) if last and last.isdigit() else after
+        params = read_params(EVENT_PARAMS, request.query_params, request.headers)
+        start = params["last_event_id"] if params["last_event_id"] != "" else params["after"]
         core.get_job(who, job_id)  # 404 before the stream starts
 
         async def stream() -> AsyncIterator[bytes]:
@@ -211,16 +288,16 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
         )
 
-    @app.post("/v1/jobs/{job_id}:cancel", summary="Cancel a queued or running job")
+    @app.post(f"/v1/jobs/{J}:cancel", summary="Cancel a queued or running job")
     async def cancel(request: Request, job_id: str) -> dict:
         return to_json(await core.cancel(tenant(request), job_id))
 
-    @app.delete("/v1/jobs/{job_id}", summary="Delete a job and its bundle")
+    @app.delete(f"/v1/jobs/{J}", summary="Delete a job and its bundle")
     async def delete(request: Request, job_id: str) -> dict:
         await core.delete(tenant(request), job_id)
         return {"id": job_id}
 
-    @app.get("/v1/jobs/{job_id}/bundle", summary="Download the bundle (supports Range)")
+    @app.get(f"/v1/jobs/{J}/bundle", summary="Download the bundle (supports Range)")
     async def bundle(request: Request, job_id: str) -> Response:
         who = tenant(request)
         info = core.bundle_info(who, job_id)
@@ -230,19 +307,24 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             "X-Nbvh-Sha256": info.sha256,
             "Content-Disposition": f'attachment; filename="{job_id}.nbvh"',
         }
-        span = _parse_range(request.headers.get("range"), info.size)
+        span = _parse_range(read_params((RANGE,), request.query_params, request.headers)["range"], info.size)
         if span is None:
             headers["Content-Length"] = str(info.size)
-            return StreamingResponse(core.read_bundle(who, job_id), media_type="application/x-nbvh", headers=headers)
+            return StreamingResponse(
+                core.read_bundle(who, job_id), media_type="application/octet-stream", headers=headers
+            )
         start, end = span
         headers["Content-Range"] = f"bytes {start}-{end - 1}/{info.size}"
         headers["Content-Length"] = str(end - start)
         return StreamingResponse(
-            core.read_bundle(who, job_id, start, end), status_code=206, media_type="application/x-nbvh", headers=headers
+            core.read_bundle(who, job_id, start, end),
+            status_code=206,
+            media_type="application/octet-stream",
+            headers=headers,
         )
 
     @app.get(
-        "/v1/jobs/{job_id}/bundle:url",
+        f"/v1/jobs/{J}/bundle:url",
         summary="A presigned URL to fetch the bundle from object storage",
         description="With an S3 blob store: a time-limited URL that downloads the bundle straight from the "
         "store (no traffic through this server). Without one: 409 PRESIGN_UNAVAILABLE; use "
@@ -260,9 +342,17 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             )
         return {"url": url, "expires_in": core.config.presign_expiry_s, "sha256": info.sha256, "size": info.size}
 
-    @app.get("/v1/jobs/{job_id}/report", summary="Metrics of a finished job, with links to its images")
+    @app.get(f"/v1/jobs/{J}/report", summary="Metrics of a finished job, with links to its images")
     async def report(request: Request, job_id: str) -> dict:
-        stored = core.report(tenant(request), job_id, with_images=True)
+        who = tenant(request)
+        job = core.get_job(who, job_id)
+        if job.state != pb.SUCCEEDED:  # the job exists, in a state without a report: as for its bundle, not a 404
+            raise ServiceError(
+                "FAILED_PRECONDITION",
+                f"job {job_id} is {pb.JobState.Name(job.state)}; reports exist for succeeded jobs",
+                "REPORT_NOT_READY",
+            )
+        stored = core.report(who, job_id, with_images=True)
         return {
             "job_id": job_id,
             "metrics": json.loads(stored.metrics_json),
@@ -271,7 +361,7 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             ],
         }
 
-    @app.get("/v1/jobs/{job_id}/report/{name}", summary="One image of a job's report")
+    @app.get(f"/v1/jobs/{J}/report/{{name:nbvh_report_image}}", summary="One image of a job's report")
     async def report_image(request: Request, job_id: str, name: str) -> Response:
         found = core.report_image(tenant(request), job_id, name)
         if found is None:
