@@ -42,6 +42,9 @@ class LocalDispatcher:
         self._launcher: Launcher | None = None
         self._queue: asyncio.Queue[str] = asyncio.Queue()
         self._running: dict[str, JobProcess] = {}
+        # Jobs whose process is being started on a worker thread: a shutdown must wait for them, since cancelling
+        # the slot there would leave the thread to start a process nobody stops (it would outlive the server).
+        self._launching: set[str] = set()
         """Jobs whose run is in a slot, from the start of its process until its outcome is recorded."""
         self._tasks: list[asyncio.Task] = []
         self._stopping = False
@@ -96,10 +99,10 @@ class LocalDispatcher:
     async def stop(self) -> None:
         """Kill running jobs and let their slots record them as queued again, then end the slots."""
         self._stopping = True
-        for process in list(self._running.values()):
-            process.stop(wire.STOP_SHUTDOWN)
         deadline = time.monotonic() + STOP_TIMEOUT_S
-        while self._running and time.monotonic() < deadline:
+        while (self._running or self._launching) and time.monotonic() < deadline:
+            for process in list(self._running.values()):  # again each round: a launch may have just finished
+                process.stop(wire.STOP_SHUTDOWN)
             await asyncio.sleep(0.02)
         for task in self._tasks:
             task.cancel()
@@ -167,15 +170,21 @@ class LocalDispatcher:
             limits=dataclasses.asdict(c.limits),
         ).save(job_dir)
         assert self._launcher is not None  # slots exist only when start() chose one
-        process = await asyncio.to_thread(
-            JobProcess, self._launcher, job_dir, run, self._on_event, time.monotonic() + c.config.job_timeout_s
-        )
-        self._running[job_id] = process
+        self._launching.add(job_id)
+        try:
+            process = await asyncio.to_thread(
+                JobProcess, self._launcher, job_dir, run, self._on_event, time.monotonic() + c.config.job_timeout_s
+            )
+            self._running[job_id] = process
+        finally:
+            self._launching.discard(job_id)
         c.metrics.running.set(len(self._running))
         try:
             current = self._safe_get(job_id)
             if current is None or current.done:  # cancelled or deleted while the process was being started
                 process.stop(wire.STOP_CANCEL, "cancelled by the client")
+            elif self._stopping:  # the server began to stop while it was being started
+                process.stop(wire.STOP_SHUTDOWN)
             await self._finish(job_dir, await asyncio.wrap_future(process.outcome))
         finally:
             self._running.pop(job_id, None)

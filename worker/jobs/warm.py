@@ -86,6 +86,9 @@ class WarmRunner:
                 target=_job_main,
                 name=f"nbvh-job-{job_dir.name}",
                 args=(str(job_dir), events, str(log_path), os.getpid()),
+                # Daemonic: an interpreter that exits with a job still running (a stop that raced a launch) ends
+                # it instead of joining it, which would hang the exit for as long as the job trains.
+                daemon=True,
             )
             process.start()
         except BaseException:
