@@ -51,3 +51,50 @@ def test_each_job_process_comes_from_the_runner_the_server_was_told(tmp_path, wa
             assert parent == os.getpid()
         done = client.wait(job.id)
         assert done.state == pb.SUCCEEDED and done.attempts == 1 and done.run_id.startswith("1-")
+
+
+class SlowLauncher:
+    """The server's own launcher, slowed so that a test can act while a job process is being started."""
+
+    def __init__(self, inner, delay_s: float):
+        import threading
+
+        self.inner, self.delay_s = inner, delay_s
+        self.pids: list[int] = []
+        self.entered = threading.Event()
+
+    def start(self, job_dir, log_path):
+        self.entered.set()
+        time.sleep(self.delay_s)
+        handle = self.inner.start(job_dir, log_path)
+        self.pids.append(handle.pid)
+        return handle
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def test_a_stop_during_a_launch_leaves_no_job_process(tmp_path):
+    """A cancel and a shutdown that arrive while the job process is being started: the process must not outlive
+    the server (it did: nothing had it in hand to stop, and the exiting interpreter waited on it)."""
+    asset = write_test_glb(tmp_path / "long.glb", seed=82)
+    background = BackgroundServer(fast_config(tmp_path / "data"))
+    with background as server, Client(server.grpc_target) as client:
+        dispatcher = background.server.core.dispatcher
+        slow = SlowLauncher(dispatcher._launcher, delay_s=1.5)
+        dispatcher._launcher = slow
+        job = client.submit(asset, preset="tiny", steps=100_000)
+        assert slow.entered.wait(60), "the job's launch never began"
+        client.cancel(job.id)
+    deadline = time.monotonic() + 10
+    while not slow.pids:  # a stop that did not wait for the launch returns first; the process comes after
+        assert time.monotonic() < deadline, "the launch never finished"
+        time.sleep(0.05)
+    while any(alive(pid) for pid in slow.pids):
+        assert time.monotonic() < deadline, f"job process {slow.pids} outlived the server"
+        time.sleep(0.05)
