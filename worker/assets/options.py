@@ -34,18 +34,16 @@ class ImportOptions:
     def from_spec(cls, spec: pb.JobSpec) -> ImportOptions:
         """What a job with ``spec`` reads (raises ``VariantSyntaxError`` / ``ValueError`` for a refused field; the
         service has validated it already)."""
-        subdivision = SubdivisionOptions(
-            mode=subdivision_choice.mode_word(spec.subdivision),
-            tolerance=spec.subdivision_tolerance or subdivision_choice.DEFAULT_TOLERANCE,
-        )
-        return cls(variants=tuple(parse_variants(spec.variants)), subdivision=subdivision)
+        return cls._of(spec.variants, subdivision_choice.mode_word(spec.subdivision), spec.subdivision_tolerance)
 
     @classmethod
     def from_manifest(cls, source: manifest_pb2.SourceAsset) -> ImportOptions:
         """What the import of a bundle's asset read, from its manifest (a bundle older than these fields: the
         defaults of then, which are today's)."""
-        subdivision = SubdivisionOptions(
-            mode=source.subdivision or "refine",
-            tolerance=source.subdivision_tolerance or subdivision_choice.DEFAULT_TOLERANCE,
-        )
-        return cls(variants=tuple(parse_variants(source.variants)), subdivision=subdivision)
+        return cls._of(source.variants, source.subdivision or "refine", source.subdivision_tolerance)
+
+    @classmethod
+    def _of(cls, variants: Iterable[str], mode: str, tolerance: float) -> ImportOptions:
+        """The options the contract's fields spell (a tolerance of 0: the default)."""
+        subdivision = SubdivisionOptions(mode=mode, tolerance=tolerance or subdivision_choice.DEFAULT_TOLERANCE)
+        return cls(variants=tuple(parse_variants(variants)), subdivision=subdivision)
