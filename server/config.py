@@ -43,6 +43,10 @@ class ServerConfig:
     """Queue ("gpu" or "cpu") of jobs whose spec names no device (distributed mode)."""
     heartbeat_timeout_s: float = 30.0
     """A running job whose worker sent no heartbeat for this long is considered lost (distributed mode)."""
+    staging_sweep_interval_s: float = 300.0
+    """How often the watchdog replica deletes the staging objects (``staging/<job>/<run>/``) of runs that are no
+    longer their job's current, unfinished run, which a worker may have uploaded after its run was judged lost
+    (distributed mode; 0: never, leaving them to the deletions when a run ends or is retried)."""
     presign_expiry_s: int = 24 * 3600
     """Lifetime of presigned URLs handed to workers (asset download, result upload) and REST clients; at most
     7 days (S3's limit), and more than ``job_timeout_s`` + 30 min in distributed mode. A task message that waits

@@ -30,6 +30,11 @@ class ServiceMetrics:
         self.requests = Counter(
             "nbvh_requests", "API calls, by surface, method and outcome", ["surface", "method", "code"], registry=r
         )
+        self.staging_swept = Counter(
+            "nbvh_staging_runs_swept",
+            "Runs whose leftover staging objects the staging sweep deleted (distributed mode)",
+            registry=r,
+        )
 
     def observe_event(self, event) -> None:
         """Count a job's terminal event (every path that ends a job writes exactly one)."""

@@ -18,6 +18,11 @@ with its keys and encodings in ``nbvh.proto.worker``).
 * **Lost workers**: a RUNNING job whose worker claim expired (no heartbeat for ``heartbeat_timeout_s``) is
   dispatched again with a new run id, until ``max_attempts``; then it fails with WORKER_LOST.
 * **Lost sends**: a QUEUED job whose message was never confirmed sent (Redis down at that moment) is sent again.
+* **Staging**: ``staging/<job>/<run>/`` holds a run's uploaded results only while that run is its job's current,
+  unfinished run. It is deleted when the run's results are adopted ("done"), when the run ends any other way
+  (failed, stopped, crashed), when it is judged lost or superseded (in the same step that decides the retry), and
+  when its job is deleted; a worker that uploads after that (a zombie that lost its claim but not its network)
+  leaves objects that the watchdog's staging sweep removes (every ``staging_sweep_interval_s``).
 """
 
 from __future__ import annotations
@@ -135,6 +140,7 @@ class CeleryDispatcher:
         self._missing_since: dict[str, float] = {}  # run id -> when its claim was first seen missing
         self._sending: set[str] = set()  # run ids whose message this replica is sending now
         self._redis_ok = False
+        self._next_sweep = 0.0  # the first scan as the lease holder sweeps the staging prefix
 
     @property
     def has_gpu(self) -> bool:
@@ -271,6 +277,14 @@ class CeleryDispatcher:
         except Exception:
             log.warning("could not delete the staging objects of job %s", job_id, exc_info=True)
 
+    def _drop_staging(self, job_id: str, run_id: str) -> None:
+        """Delete run ``run_id``'s staging prefix: the run is over and nothing of it will be adopted. A failure is
+        only logged: the staging sweep deletes what is left."""
+        try:
+            self.blobs.delete_staging(f"{job_id}/{run_id}")
+        except Exception:
+            log.warning("could not delete the staging objects of job %s run %s", job_id, run_id, exc_info=True)
+
     # -- events ------------------------------------------------------------------------------------------------------
     async def _consume(self) -> None:
         backlog = True  # first this consumer's own unacknowledged entries (a crash mid-apply), then new ones
@@ -327,6 +341,10 @@ class CeleryDispatcher:
                 self._retry_or_fail(event)
             else:
                 self.runs.apply(event)
+            if kind in wire.OUTCOMES and kind != "done":
+                # Failed, stopped or crashed: the run is over without results (a worker may have uploaded some
+                # before it failed); a retry is a new run with a prefix of its own.
+                self._drop_staging(event.job_id, event.run_id)
         except NotFound:
             self.forget(event.job_id)  # deleted meanwhile
 
@@ -377,7 +395,15 @@ class CeleryDispatcher:
                 job.run_id = new_run
             return change
 
-        _, change = self.runs.change(job_id, decide)
+        try:
+            job, change = self.runs.change(job_id, decide)
+        except NotFound:
+            self.forget(job_id)
+            return
+        if job.run_id != run_id or job.done:
+            # Decided (a retry on a new run, or the job failed), or decided already elsewhere: whatever the run
+            # staged (a worker killed right after an upload) will never be adopted.
+            self._drop_staging(job_id, run_id)
         if change is not None and change.type == pb.EVENT_RETRY:
             asyncio.run_coroutine_threadsafe(self._send(job_id, new_run), self._loop)
 
@@ -398,6 +424,7 @@ class CeleryDispatcher:
                     continue
                 await self._check_running()
                 await self._check_queued()
+                await self._sweep_staging_when_due()
             except asyncio.CancelledError:
                 raise
             except (aioredis.ConnectionError, aioredis.TimeoutError, OSError):
@@ -440,6 +467,36 @@ class CeleryDispatcher:
         for run_id in list(self._missing_since):
             if run_id not in seen:
                 del self._missing_since[run_id]
+
+    async def _sweep_staging_when_due(self) -> None:
+        interval = self.config.staging_sweep_interval_s
+        if interval <= 0 or time.monotonic() < self._next_sweep:
+            return
+        self._next_sweep = time.monotonic() + interval
+        swept = await asyncio.to_thread(self.sweep_staging)
+        if swept:
+            log.info("staging sweep: deleted the staged objects of %d runs that are no longer current", swept)
+
+    def sweep_staging(self) -> int:
+        """Delete the staging prefix of every run that is not its job's current, unfinished run (a job that is
+        gone, done, or on a later run); returns how many. Safe beside other replicas and live workers: a run is
+        current exactly when the job store says so, run ids only move forward, so a prefix judged stale here
+        stays stale, and the results of the current run, which only its "done" event adopts, are never touched."""
+        stale = 0
+        jobs: dict[str, pb.Job | None] = {}
+        for job_id, run_id in list(self.blobs.staging_runs()):
+            if job_id not in jobs:
+                try:
+                    jobs[job_id] = self.store.get(job_id)
+                except NotFound:
+                    jobs[job_id] = None
+            job = jobs[job_id]
+            if job is not None and job.run_id == run_id and not job.done:
+                continue
+            self._drop_staging(job_id, run_id)
+            stale += 1
+        self.metrics.staging_swept.inc(stale)
+        return stale
 
     async def _check_queued(self) -> None:
         """Queued jobs whose send was never confirmed (Redis was away) are sent again; a message that waited so

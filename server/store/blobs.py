@@ -7,6 +7,7 @@ real name, and writing the same content twice is harmless.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -45,6 +46,7 @@ class BlobStore(Protocol):
     def staging_url(self, key: str, expires_s: int) -> str: ...
     def adopt_staging(self, key: str, expected_sha256: str) -> int: ...
     def delete_staging(self, prefix: str) -> None: ...
+    def staging_runs(self) -> Iterator[tuple[str, str]]: ...
     def download_url(self, digest: str, filename: str, expires_s: int) -> str | None: ...
 
 
@@ -200,7 +202,21 @@ class LocalBlobStore:
         return size
 
     def delete_staging(self, prefix: str) -> None:
-        shutil.rmtree(self._staging_path(prefix), ignore_errors=True)
+        path = self._staging_path(prefix)
+        shutil.rmtree(path, ignore_errors=True)
+        staging = (self.root / "staging").resolve()
+        if path.parent != staging:  # a run's folder: its job's folder goes too once it is empty
+            with contextlib.suppress(OSError):
+                path.parent.rmdir()
+
+    def staging_runs(self) -> Iterator[tuple[str, str]]:
+        """(job id, run id) of every run folder under ``staging/``."""
+        staging = self.root / "staging"
+        for job in sorted(staging.iterdir()) if staging.is_dir() else ():
+            if job.is_dir():
+                for run in sorted(job.iterdir()):
+                    if run.is_dir():
+                        yield job.name, run.name
 
     def download_url(self, digest: str, filename: str, expires_s: int) -> str | None:
         return None  # served by the API itself

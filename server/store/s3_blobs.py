@@ -197,6 +197,17 @@ class S3BlobStore:
         for start in range(0, len(keys), 1000):
             self.s3.delete_objects(Bucket=self.bucket, Delete={"Objects": keys[start : start + 1000]})
 
+    def staging_runs(self) -> Iterator[tuple[str, str]]:
+        """(job id, run id) of every run with an object under ``staging/`` (one listing of the prefix)."""
+        root = self._key("staging") + "/"
+        seen: set[tuple[str, str]] = set()
+        for obj in self._list(root):
+            job, _, rest = obj["Key"][len(root) :].partition("/")
+            run, _, name = rest.partition("/")
+            if job and run and name and (job, run) not in seen:
+                seen.add((job, run))
+                yield job, run
+
     def download_url(self, digest: str, filename: str, expires_s: int) -> str | None:
         return self.presigner.generate_presigned_url(
             "get_object",

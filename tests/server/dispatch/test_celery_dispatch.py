@@ -254,3 +254,67 @@ def test_presigned_urls_must_outlive_the_longest_job(tmp_path):
         with pytest.raises(ValueError, match=what):
             check_presign_expiry(ServerConfig(data_dir=tmp_path, presign_expiry_s=expiry, job_timeout_s=timeout))
     check_presign_expiry(ServerConfig(data_dir=tmp_path))  # the defaults pass
+
+
+def stage(replica: CeleryDispatcher, job_id: str, run_id: str, name: str = "bundle.nbvh") -> None:
+    """What a worker's presigned PUT leaves (the local store's URLs are file paths)."""
+    path = Path(replica.blobs.staging_url(f"{job_id}/{run_id}/{name}", 60).removeprefix("file://"))
+    path.write_bytes(b"a result nobody will adopt")
+
+
+def staged(replica: CeleryDispatcher) -> set[tuple[str, str]]:
+    """(job, run) of every staged object (the local store's URLs come with their run's folder, so a folder alone
+    says nothing: a retry's task made one)."""
+    root = replica.blobs.root / "staging"
+    return {(f.parent.parent.name, f.parent.name) for f in root.glob("*/*/*") if f.is_file()}
+
+
+def test_a_lost_or_ended_run_leaves_no_staging_and_the_sweep_keeps_only_current_runs(broker, tmp_path):
+    """A worker killed right after its upload: the retry decision deletes that run's staging prefix. The sweep
+    deletes what zombies upload later (a superseded run, a job that ended or was deleted) and nothing of a current
+    run, however many replicas sweep at once."""
+    r = redis.Redis.from_url(broker.url)
+    r.flushdb()
+
+    async def scenario() -> None:
+        a, b = replicas(tmp_path, broker.url)
+        for replica in (a, b):
+            replica._loop = asyncio.get_running_loop()
+        lost, crashed, running = queued_job(a), queued_job(a), queued_job(a)
+        first = {}
+        for job_id in (lost, crashed, running):
+            await a._first_run(job_id)
+            first[job_id] = a.store.get(job_id).run_id
+            a._apply(RunEvent(job_id=job_id, run_id=first[job_id], started=RunStarted()))
+            stage(a, job_id, first[job_id])
+        assert len(list(a.blobs.staging_runs())) == 3 and len(staged(a)) == 3
+
+        a._lost(lost, first[lost], "WORKER_LOST", "no heartbeat")  # the retry is decided: its staging goes
+        b._lost(lost, first[lost], "WORKER_LOST", "no heartbeat")  # the other replica's verdict: nothing more
+        assert run_generation(a.store.get(lost).run_id) == 2
+        a._apply(RunEvent(job_id=crashed, run_id=first[crashed], crashed=RunCrashed(reason="segfault")))
+        assert run_generation(a.store.get(crashed).run_id) == 2
+        assert staged(a) == {(running, first[running])}
+
+        # Zombies of the superseded runs upload late; a deleted job's worker too; a cancelled job's worker too.
+        stage(a, lost, first[lost])
+        stage(a, crashed, first[crashed], "report.json")
+        stage(a, "0" * 23, "1-gone")
+        cancelled = queued_job(a)
+        await a._first_run(cancelled)
+        a._apply(RunEvent(job_id=cancelled, run_id=a.store.get(cancelled).run_id, started=RunStarted()))
+        a.runs.change(cancelled, lambda j: transitions.cancelled(j, "by the client"))
+        stage(a, cancelled, a.store.get(cancelled).run_id)
+        retried = a.store.get(lost).run_id
+        stage(a, lost, retried)  # the retry's own upload, not adopted yet: current, kept
+        swept = await asyncio.gather(*(asyncio.to_thread(rep.sweep_staging) for rep in (a, b)))
+        assert sum(swept) >= 4
+        assert staged(a) == {(running, first[running]), (lost, retried)}
+        assert a.sweep_staging() == 0 and (tmp_path / "blobs" / "staging" / ("0" * 23)).exists() is False
+        metric = a.metrics.staging_swept._value.get() + b.metrics.staging_swept._value.get()
+        assert metric == sum(swept)
+        for replica in (a, b):
+            await replica.redis.aclose()
+            replica.store.close()
+
+    asyncio.run(scenario())

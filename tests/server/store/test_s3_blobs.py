@@ -67,8 +67,13 @@ def test_staging_is_adopted_only_with_the_reported_digest(store, minio, tmp_path
         store.adopt_staging("job1/run1/bundle.nbvh", file_sha256(result))
     httpx.put(store.staging_url("job1/run2/bundle.nbvh", 600), content=b"superseded")
     assert minio.keys(f"{store.prefix}/staging/") == [f"{store.prefix}/staging/job1/run2/bundle.nbvh"]
+    for name in ("bundle.nbvh", "report.json"):
+        httpx.put(store.staging_url(f"job1/run3/{name}", 600), content=b"x")
+    assert sorted(store.staging_runs()) == [("job1", "run2"), ("job1", "run3")]  # one entry per run
+    store.delete_staging("job1/run3")
+    assert list(store.staging_runs()) == [("job1", "run2")]
     store.delete_staging("job1")
-    assert minio.keys(f"{store.prefix}/staging/") == []
+    assert minio.keys(f"{store.prefix}/staging/") == [] and list(store.staging_runs()) == []
 
 
 def test_presigned_urls_fetch_assets_and_bundles(store, tmp_path):
