@@ -15,6 +15,7 @@ from nbvh.worker.intake.formats import FORMATS, TRIMESH_FORMATS, USD_FORMATS
 from .finalize import assemble
 from .limits import ImportLimits
 from .materials import MaterialTable
+from .mesh_part import ImportedParts
 from .options import ImportOptions
 from .paths import ENTRY, AssetRoot, check_file_size
 from .report import ImportReport, WarningLog
@@ -53,6 +54,47 @@ def detect_format(path: PathLike) -> str:
     return ext
 
 
+@dataclass
+class RawImport:
+    """An import before it is flattened: the placed parts and the tables they index (:func:`read_parts`)."""
+
+    entry: Path
+    """The entry file (absolute)."""
+    format: str
+    parts: ImportedParts
+    table: MaterialTable
+    limits: ImportLimits
+    log: WarningLog
+
+    def flatten(self) -> ImportedAsset:
+        """The world-space scene of every placement and its report (what :func:`load_asset` returns)."""
+        scene, degenerate = assemble(self.parts.instances, self.table, self.limits, self.log, source=str(self.entry))
+        textures = [t.name for t in scene.textures]
+        return ImportedAsset(scene, self.report(scene.triangle_count, scene.vertex_count, degenerate, textures))
+
+    def report(self, triangles: int, vertices: int, degenerate: int, textures: list[str]) -> ImportReport:
+        """The import report of the scene these placements make (its counts, and the textures it decoded)."""
+        parts = self.parts
+        return ImportReport(
+            source=str(self.entry),
+            format=self.format,
+            triangles=triangles,
+            vertices=vertices,
+            degenerate_triangles=degenerate,
+            meshes=parts.meshes,
+            instances=sum(i.count for i in parts.instances if i.part.triangle_count),
+            meters_per_unit=float(parts.meters_per_unit),
+            up_axis=parts.up_axis,
+            warnings=self.log.as_list(),
+            textures=textures,
+            missing_textures=list(self.table.missing_textures),
+            subdivision_cages=list(parts.subdivision_cages),
+            subdivided=list(parts.subdivided),
+            skipped_prims=list(parts.skipped_prims),
+            variant_sets=list(parts.variant_sets),
+        )
+
+
 def load_asset(
     path: PathLike,
     *,
@@ -69,6 +111,18 @@ def load_asset(
     Every other failure raises :class:`AssetError` with a specific ``code``. ``options`` chooses what is read
     (variant selections).
     """
+    return read_parts(path, asset_root=asset_root, limits=limits, options=options).flatten()
+
+
+def read_parts(
+    path: PathLike,
+    *,
+    asset_root: PathLike | None = None,
+    limits: ImportLimits | None = None,
+    options: ImportOptions | None = None,
+) -> RawImport:
+    """The import of :func:`load_asset` up to its placements, not yet flattened: what the instancing of a scene
+    (:mod:`.instancing`) reads. Same arguments and errors."""
     limits = limits or ImportLimits()
     options = options or ImportOptions()
     entry = Path(os.path.abspath(os.fspath(path)))
@@ -82,6 +136,7 @@ def load_asset(
     log = WarningLog()
     table = MaterialTable(limits, log)
     material_variant = _gltf_variant(entry, fmt, options)
+    parts: ImportedParts
     if fmt == "ply":
         from .ply_import import import_ply  # plyfile: strips, any index type, the header's own layout
 
@@ -94,27 +149,7 @@ def load_asset(
         from .usd_import import import_usd  # pxr is heavy to import; only pay for it when needed
 
         parts = import_usd(entry, fmt, root, table, limits, log, options)
-
-    scene, degenerate = assemble(parts.instances, table, limits, log, source=str(entry))
-    report = ImportReport(
-        source=str(entry),
-        format=fmt,
-        triangles=scene.triangle_count,
-        vertices=scene.vertex_count,
-        degenerate_triangles=degenerate,
-        meshes=parts.meshes,
-        instances=sum(i.count for i in parts.instances if i.part.triangle_count),
-        meters_per_unit=float(parts.meters_per_unit),
-        up_axis=parts.up_axis,
-        warnings=log.as_list(),
-        textures=[t.name for t in scene.textures],
-        missing_textures=list(table.missing_textures),
-        subdivision_cages=list(parts.subdivision_cages),
-        subdivided=list(parts.subdivided),
-        skipped_prims=list(parts.skipped_prims),
-        variant_sets=list(parts.variant_sets),
-    )
-    return ImportedAsset(scene=scene, report=report)
+    return RawImport(entry=entry, format=fmt, parts=parts, table=table, limits=limits, log=log)
 
 
 def _gltf_variant(entry: Path, fmt: str, options: ImportOptions) -> str | None:

@@ -48,6 +48,27 @@ class MeshPart:
 
 
 @dataclass
+class Owner:
+    """The instancing a placement came through (a USD native instance or PointInstancer prototype), kept for
+    :mod:`.instancing`: row ``i`` of :attr:`MeshInstance.matrices` is ``local @ frames[i]``, the part placed in its
+    prototype, the prototype placed in the world. Flattening ignores it."""
+
+    kind: str
+    """What placed it: "usd_instance" (a native instance, ``instanceable = true``) or "point_instancer" (an
+    instance of a PointInstancer)."""
+    key: str
+    """What it instances: a USD prototype's path (``/__Prototype_1``; a PointInstancer prototype that is an
+    instanceable reference shares it with the native instances) or, for a PointInstancer prototype that is not
+    instanceable, that prototype's path."""
+    group: str
+    """Placements sharing a group and a row are one instance (the meshes of one prototype, placed together)."""
+    local: np.ndarray
+    """(4, 4) float64 part-to-prototype transform, row-vector convention."""
+    frames: np.ndarray
+    """(N, 4, 4) float64 prototype-to-world transforms, one per row of the placement, row-vector convention."""
+
+
+@dataclass
 class MeshInstance:
     """One or more placements of a :class:`MeshPart`."""
 
@@ -59,6 +80,9 @@ class MeshInstance:
     """(S,) int32 scene material index for every slot of the part."""
     path: str = ""
     """Where it was placed (node name, prim path), used in messages."""
+    owner: Owner | None = None
+    """The instance of a prototype these placements belong to (USD instancing), else None: each placement is
+    then its own instance of the part."""
 
     @property
     def count(self) -> int:

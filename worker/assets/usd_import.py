@@ -19,7 +19,7 @@ from nbvh.worker.intake.errors import AssetError
 from . import subdivision
 from .limits import ImportLimits
 from .materials import MaterialTable
-from .mesh_part import ImportedParts, MeshInstance, MeshPart
+from .mesh_part import ImportedParts, MeshInstance, MeshPart, Owner
 from .options import ImportOptions
 from .paths import AssetRoot
 from .report import WarningLog
@@ -92,6 +92,7 @@ class _Walker:
         self._other_gprims: dict[str, int] = {}
         self._triangles = 0
         self._placed = 0
+        self._walks = 0  # numbers the walks, so that instances placed by different ones stay apart
 
     # -- traversal -----------------------------------------------------------------------------------------
     def walk(self, root: Usd.Prim, frames: np.ndarray | None) -> None:
@@ -99,6 +100,8 @@ class _Walker:
         transform) or (N, 4, 4): the N placements of ``root`` by a PointInstancer, prims being placed by their
         transform relative to ``root`` times each frame."""
         it = iter(Usd.PrimRange(root, Usd.TraverseInstanceProxies()))
+        self._walks += 1
+        walk = self._walks
         for prim in it:
             if not self._renderable(prim):
                 it.PruneChildren()
@@ -107,7 +110,7 @@ class _Walker:
                 self._point_instancer(prim, root, frames)
                 it.PruneChildren()  # prototypes under an instancer are drawn only through it
             elif prim.IsA(UsdGeom.Mesh):
-                self._mesh(prim, root, frames)
+                self._mesh(prim, root, frames, walk)
             elif prim.IsA(UsdGeom.Gprim):
                 kind = prim.GetTypeName()
                 self._other_gprims[kind] = self._other_gprims.get(kind, 0) + 1
@@ -192,7 +195,7 @@ class _Walker:
             # instance m of prototype p, placed by frame k: proto-local -> instancer -> world.
             self.walk(proto, np.matmul(selected[:, None], world[None]).reshape(-1, 4, 4))
 
-    def _mesh(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None) -> None:
+    def _mesh(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None, walk: int = 0) -> None:
         path = str(prim.GetPath())
         key_prim = prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim
         key_path = str(key_prim.GetPath())
@@ -238,8 +241,36 @@ class _Walker:
             for k, s in enumerate(slots)
         ]
         self.instances.append(
-            MeshInstance(part=part, matrices=matrices, slot_materials=np.asarray(slot_ids, np.int32), path=path)
+            MeshInstance(
+                part=part,
+                matrices=matrices,
+                slot_materials=np.asarray(slot_ids, np.int32),
+                path=path,
+                owner=self._owner(prim, root, frames, walk),
+            )
         )
+
+    def _owner(self, prim: Usd.Prim, root: Usd.Prim, frames: np.ndarray | None, walk: int) -> Owner | None:
+        """The innermost instancing that places ``prim``: the nearest native instance above it (its USD
+        prototype), else the PointInstancer prototype ``root`` this walk expands; None outside both, or where a
+        transform in between resets the xform stack (the prototype's frame would not place it)."""
+        anchor, key, group = None, "", ""
+        up = prim
+        while up != root and not up.IsPseudoRoot():  # the ancestors up to root, root included
+            up = up.GetParent()
+            if up.IsInstance():
+                anchor, key, group = up, str(up.GetPrototype().GetPath()), f"{walk}:{up.GetPath()}"
+                break
+        if anchor is None and frames is not None:
+            anchor, key, group = root, str(root.GetPath()), f"{walk}:{root.GetPath()}"
+        if anchor is None:
+            return None
+        kind = "usd_instance" if frames is None else "point_instancer"  # what placed it (key: what it instances)
+        local, reset = self.xforms.ComputeRelativeTransform(prim, anchor)
+        if reset:
+            return None
+        frames_of_anchor = frames if anchor == root and frames is not None else self._world(anchor, root, frames)
+        return Owner(kind=kind, key=key, group=group, local=np.array(local, dtype=np.float64), frames=frames_of_anchor)
 
     # -- subdivision surfaces ------------------------------------------------------------------------------
     def refine_subdivision_surfaces(self) -> None:
