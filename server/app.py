@@ -20,6 +20,7 @@ from nbvh.server.auth import Authenticator, is_loopback
 from nbvh.server.config import ServerConfig
 from nbvh.server.core import ServiceCore
 from nbvh.server.grpc_api import build_grpc_server
+from nbvh.server.rate_limit import RateLimiter
 from nbvh.server.rest_api import build_rest_app
 
 log = logging.getLogger("nbvh.server")
@@ -74,6 +75,7 @@ class Server:
         self.config = config
         self.core = ServiceCore(config)
         self.auth = Authenticator(self.core.store, config.require_auth)
+        self.limiter = RateLimiter(config, self.core.metrics)
         self._grpc: grpc.aio.Server | None = None
         self._http: uvicorn.Server | None = None
         self._http_task: asyncio.Task | None = None
@@ -89,7 +91,13 @@ class Server:
             )
         await self.core.start()
         self._grpc, grpc_port, self._health = await build_grpc_server(
-            self.core, self.auth, config.host, config.grpc_port, credentials, config.grpc_max_message_bytes
+            self.core,
+            self.auth,
+            config.host,
+            config.grpc_port,
+            credentials,
+            config.grpc_max_message_bytes,
+            limiter=self.limiter,
         )
         await self._grpc.start()
         self._health_task = asyncio.create_task(self._follow_readiness(), name="nbvh-health")
@@ -100,7 +108,7 @@ class Server:
             sock.bind((config.host, config.http_port))
             http_port = sock.getsockname()[1]
             uv = uvicorn.Config(
-                build_rest_app(self.core, self.auth),
+                build_rest_app(self.core, self.auth, self.limiter),
                 log_level="warning",
                 lifespan="off",
                 ssl_certfile=config.tls_cert or None,
@@ -143,6 +151,7 @@ class Server:
                 await asyncio.gather(self._http_task, return_exceptions=True)
         if self._grpc is not None:
             await self._grpc.stop(grace=2.0)
+        await self.limiter.close()
         await self.core.stop()
 
 

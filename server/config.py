@@ -69,6 +69,21 @@ class ServerConfig:
     """Most files in an uploaded zip."""
     max_active_jobs_per_tenant: int = 20
     """Queued plus running jobs one tenant may have; more are refused (RESOURCE_EXHAUSTED / HTTP 429)."""
+    rate_limit_requests_per_s: float = 0.0
+    """API calls one tenant may make per second, on average (0: unlimited). Every REST ``/v1/...`` request and
+    gRPC CompressionService call counts, submissions included; health, readiness, metrics and the OpenAPI document
+    do not. A token bucket per tenant, shared by its tokens and, with ``broker_url``, by every replica (in Redis);
+    a call over it is refused with RESOURCE_EXHAUSTED / HTTP 429 ``TOO_MANY_REQUESTS`` and the time until the next
+    one would pass (``Retry-After``, gRPC ``google.rpc.RetryInfo``)."""
+    rate_limit_requests_burst: int = 0
+    """API calls a tenant may make at once before ``rate_limit_requests_per_s`` paces it (the bucket's size;
+    0: one second's worth, at least 1)."""
+    rate_limit_submissions_per_min: float = 0.0
+    """Submissions (CreateJob, ``POST /v1/jobs``) one tenant may make per minute, on average (0: unlimited), a
+    token bucket like the one on calls; over it: RESOURCE_EXHAUSTED / HTTP 429 ``TOO_MANY_SUBMISSIONS``. Refused
+    before a byte of the upload is read."""
+    rate_limit_submissions_burst: int = 0
+    """Submissions a tenant may make at once (the bucket's size; 0: one minute's worth, at least 1)."""
     job_timeout_s: float = 6 * 3600.0
     """A job running longer is killed and failed with TIMEOUT."""
     max_attempts: int = 2

@@ -46,6 +46,8 @@ class ServiceError(Exception):
     """Stable machine-readable code (e.g. "ASSET_UNSAFE_ARCHIVE", "UPLOAD_TOO_LARGE")."""
     field_violations: list[tuple[str, str]] = field(default_factory=list)
     """(field, what is wrong) for INVALID_ARGUMENT."""
+    retry_after_s: float = 0.0
+    """For a rate limit: when to try again (REST ``Retry-After``, gRPC ``google.rpc.RetryInfo``); 0: not said."""
 
     def __str__(self) -> str:
         return self.message

@@ -1,11 +1,13 @@
 """The gRPC face of the service (grpc.aio): CompressionService, health checking and reflection.
 
 Errors carry google.rpc.Status details: ErrorInfo (the stable reason code) and, for INVALID_ARGUMENT,
-BadRequest field violations, so a client can tell exactly which part of its request is wrong.
+BadRequest field violations, so a client can tell exactly which part of its request is wrong; a rate limit's
+refusal carries RetryInfo (when to try again).
 """
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import logging
 from collections.abc import AsyncIterator
@@ -21,10 +23,13 @@ from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError
+from nbvh.server.rate_limit import RateLimiter
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["CompressionService"].full_name
 ERROR_DOMAIN = "nbvh.dev"
 log = logging.getLogger("nbvh.server.grpc")
+_TENANT: contextvars.ContextVar[str | None] = contextvars.ContextVar("nbvh_tenant", default=None)
+"""The caller's tenant once the rate limit authenticated it, for the rest of the same RPC."""
 
 
 def error_status(exc: ServiceError) -> grpc.Status:
@@ -41,6 +46,12 @@ def error_status(exc: ServiceError) -> grpc.Status:
             )
         )
         details.append(bad)
+    if exc.retry_after_s > 0:
+        retry = error_details_pb2.RetryInfo()
+        retry.retry_delay.FromMilliseconds(max(1, round(exc.retry_after_s * 1000)))
+        packed = any_pb2.Any()
+        packed.Pack(retry)
+        details.append(packed)
     return rpc_status.to_status(
         status_pb2.Status(code=code_pb2.Code.Value(exc.status), message=exc.message, details=details)
     )
@@ -66,7 +77,9 @@ def _handles_errors(method):
 
         @functools.wraps(method)
         async def streaming(self, request, context):
+            _TENANT.set(None)  # (each RPC runs in a task of its own, on a copy of the server's context)
             try:
+                await self._admit(method.__name__, context)
                 async for item in method(self, request, context):
                     yield item
             except grpc.aio.AbortError:
@@ -80,7 +93,9 @@ def _handles_errors(method):
 
     @functools.wraps(method)
     async def unary(self, request, context):
+        _TENANT.set(None)
         try:
+            await self._admit(method.__name__, context)
             result = await method(self, request, context)
         except grpc.aio.AbortError:
             raise
@@ -98,13 +113,25 @@ def _streams(method):
 
 
 class CompressionServicer(pb_grpc.CompressionServiceServicer):
-    def __init__(self, core: ServiceCore, auth: Authenticator):
+    def __init__(self, core: ServiceCore, auth: Authenticator, limiter: RateLimiter | None = None):
         self.core = core
         self.auth = auth
+        self.limiter = limiter
 
     def _tenant(self, context: grpc.aio.ServicerContext) -> str:
+        known = _TENANT.get()
+        if known is not None:
+            return known
         metadata = dict(context.invocation_metadata() or ())
         return self.auth.tenant_for(metadata.get("authorization"))
+
+    async def _admit(self, method: str, context: grpc.aio.ServicerContext) -> None:
+        """The tenant's rate limits (``rate_limit.py``), before the RPC reads anything of its request stream."""
+        if self.limiter is None or not self.limiter.enabled:
+            return
+        tenant = self._tenant(context)
+        _TENANT.set(tenant)
+        await self.limiter.admit(tenant, "grpc", submission=method == "CreateJob")
 
     def _count(self, method: str, code: str) -> None:
         self.core.metrics.requests.labels(surface="grpc", method=method, code=code).inc()
@@ -194,6 +221,7 @@ async def build_grpc_server(
     port: int,
     credentials: grpc.ServerCredentials | None = None,
     max_message_bytes: int = 8 << 20,
+    limiter: RateLimiter | None = None,
 ) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
     """The server with every service registered (not started yet), the port it bound and its health servicer."""
     server = grpc.aio.server(
@@ -202,7 +230,7 @@ async def build_grpc_server(
             ("grpc.max_send_message_length", max_message_bytes),
         ]
     )
-    pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth), server)
+    pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth, limiter), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME], server)

@@ -30,6 +30,17 @@ class ServiceMetrics:
         self.requests = Counter(
             "nbvh_requests", "API calls, by surface, method and outcome", ["surface", "method", "code"], registry=r
         )
+        self.rate_limited = Counter(
+            "nbvh_rate_limited",
+            "API calls refused by a tenant's rate limit, by limit (requests, submissions) and surface",
+            ["limit", "surface"],
+            registry=r,
+        )
+        self.rate_limit_fallbacks = Counter(
+            "nbvh_rate_limit_fallbacks",
+            "Times Redis was unreachable for a rate-limit check, so this replica limited on its own for a while",
+            registry=r,
+        )
         self.staging_swept = Counter(
             "nbvh_staging_runs_swept",
             "Runs whose leftover staging objects the staging sweep deleted (distributed mode)",

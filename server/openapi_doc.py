@@ -183,7 +183,8 @@ class Operation:
     body: Schema | None = None
     ok: dict[int, Schema] = field(default_factory=dict)
     """Success status -> response object."""
-    errors: tuple[int, ...] = (401, 404, 500)
+    errors: tuple[int, ...] = (401, 404, 429, 500)
+    """Error statuses; 429 on every operation (the tenant's rate limits, rate_limit.py)."""
     path_params: dict[str, str] = field(default_factory=lambda: {"job_id": JOB_ID})
 
 
@@ -243,12 +244,12 @@ OPERATIONS: dict[tuple[str, str], Operation] = {
         path_params={},
     ),
     ("/v1/jobs", "get"): Operation(
-        LIST_PARAMS, ok={200: _json("ListJobsResponse", "a page of jobs")}, errors=(400, 401, 500), path_params={}
+        LIST_PARAMS, ok={200: _json("ListJobsResponse", "a page of jobs")}, errors=(400, 401, 429, 500), path_params={}
     ),
     ("/v1/jobs/{job_id}", "get"): Operation(ok={200: _json("Job", "the job")}),
     ("/v1/jobs/{job_id}", "delete"): Operation(ok={200: _json("DeleteJobResponse", "deleted")}),
     ("/v1/jobs/{job_id}:cancel", "post"): Operation(
-        ok={200: _json("Job", "the job, CANCELLED")}, errors=(401, 404, 409, 500)
+        ok={200: _json("Job", "the job, CANCELLED")}, errors=(401, 404, 409, 429, 500)
     ),
     ("/v1/jobs/{job_id}/events", "get"): Operation(
         EVENT_PARAMS,
@@ -274,7 +275,7 @@ OPERATIONS: dict[tuple[str, str], Operation] = {
                 },
             }
         },
-        errors=(400, 401, 404, 500),
+        errors=(400, 401, 404, 429, 500),
     ),
     ("/v1/jobs/{job_id}/bundle", "get"): Operation(
         (RANGE,),
@@ -290,13 +291,13 @@ OPERATIONS: dict[tuple[str, str], Operation] = {
                 "content": {"application/octet-stream": _BINARY},
             },
         },
-        errors=(401, 404, 409, 416, 500),
+        errors=(401, 404, 409, 416, 429, 500),
     ),
     ("/v1/jobs/{job_id}/bundle:url", "get"): Operation(
-        ok={200: _json("BundleUrl", "a presigned URL")}, errors=(401, 404, 409, 500)
+        ok={200: _json("BundleUrl", "a presigned URL")}, errors=(401, 404, 409, 429, 500)
     ),
     ("/v1/jobs/{job_id}/report", "get"): Operation(
-        ok={200: _json("ReportBody", "the report")}, errors=(401, 404, 409, 500)
+        ok={200: _json("ReportBody", "the report")}, errors=(401, 404, 409, 429, 500)
     ),
     ("/v1/jobs/{job_id}/report/{name}", "get"): Operation(
         ok={200: {"description": "the image", "content": {"image/png": _BINARY}}},
@@ -351,6 +352,18 @@ def _problem(status: int) -> Schema:
                 "application/problem+json": {"schema": {"$ref": REF + "Problem"}},
                 "text/plain": {"schema": {"type": "string"}},
             },
+        }
+    if status == 429:
+        return {
+            "description": "problem+json: TOO_MANY_REQUESTS or TOO_MANY_SUBMISSIONS (a rate limit; Retry-After says "
+            "when to retry), or TOO_MANY_ACTIVE_JOBS (no Retry-After: it depends on jobs ending)",
+            "headers": {
+                "Retry-After": {
+                    "description": "seconds until the rate limit lets the call through",
+                    "schema": {"type": "integer", "minimum": 1},
+                }
+            },
+            "content": {"application/problem+json": {"schema": {"$ref": REF + "Problem"}}},
         }
     return {
         "description": f"problem+json ({status})",

@@ -52,6 +52,8 @@ SERVICE_CODES: dict[str, tuple[int, str]] = {
     "BAD_RANGE": (416, "the Range lies outside the bundle"),
     "BAD_OFFSET": (416, "the offset lies past the bundle's end"),
     "TOO_MANY_ACTIVE_JOBS": (429, "the tenant has max_active_jobs_per_tenant queued or running jobs"),
+    "TOO_MANY_REQUESTS": (429, "the tenant is over rate_limit_requests_per_s; Retry-After says when to retry"),
+    "TOO_MANY_SUBMISSIONS": (429, "the tenant is over rate_limit_submissions_per_min; Retry-After says when to retry"),
     "INTERNAL": (500, "a bug: the server log has the details"),
     "REQUEST_ID_RACE": (503, "a concurrent submission with this key was just deleted; send again"),
 }

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 from collections.abc import AsyncIterator, Sequence
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from google.protobuf import json_format
@@ -39,6 +40,7 @@ from nbvh.server.openapi_doc import (
     read_params,
 )
 from nbvh.server.openapi_errors import HTTP_STATUS
+from nbvh.server.rate_limit import RateLimiter
 
 
 class _JobId(Convertor):
@@ -102,13 +104,24 @@ def _parse_spec(raw: str | None) -> pb.JobSpec:
     return spec
 
 
-def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
+def build_rest_app(core: ServiceCore, auth: Authenticator, limiter: RateLimiter | None = None) -> FastAPI:
+    async def rate_limit(request: Request) -> None:
+        """Every /v1 call takes a token from its tenant's call bucket, a submission one from its submission
+        bucket too (``rate_limit.py``), before the handler runs (so before an upload's first byte is read). The
+        tenant found here is kept for the handler."""
+        if limiter is None or not limiter.enabled or not request.url.path.startswith("/v1/"):
+            return
+        who = request.state.nbvh_tenant = auth.tenant_for(request.headers.get("authorization"))
+        route = getattr(request.scope.get("route"), "path", "")
+        await limiter.admit(who, "rest", submission=request.method == "POST" and route == "/v1/jobs")
+
     app = FastAPI(
         title="nbvh compression service",
         version="v1",
         description="Submit a 3D asset, follow the training, download the N-BVH bundle. "
         "The same service is served over gRPC (nbvh.v1.CompressionService).",
         generate_unique_id_function=lambda route: route.name,  # stable operationIds, which the links name
+        dependencies=[Depends(rate_limit)],
     )
 
     def openapi() -> dict[str, Any]:
@@ -155,6 +168,7 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
             exc.message,
             exc.reason or exc.status,
             exc.field_violations,
+            headers={"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))} if exc.retry_after_s > 0 else None,
         )
 
     @app.exception_handler(Unauthenticated)
@@ -173,7 +187,8 @@ def build_rest_app(core: ServiceCore, auth: Authenticator) -> FastAPI:
         return response
 
     def tenant(request: Request) -> str:
-        return auth.tenant_for(request.headers.get("authorization"))
+        known = getattr(request.state, "nbvh_tenant", None)  # authenticated already by the rate limit
+        return known if known is not None else auth.tenant_for(request.headers.get("authorization"))
 
     @app.post(
         "/v1/jobs",

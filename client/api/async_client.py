@@ -10,9 +10,15 @@ from pathlib import Path
 
 import grpc
 
-from nbvh.client.api.errors import ApiError, from_rpc_error
+from nbvh.client.api.errors import ApiError, from_rpc_error, submit_retry_delay
 from nbvh.client.api.settings import ClientSettings
-from nbvh.client.api.sync_client import SUBMIT_RETRIES, TERMINAL_EVENTS, channel_options, credentials_for
+from nbvh.client.api.sync_client import (
+    RATE_LIMIT_MAX_WAIT_S,
+    SUBMIT_RETRIES,
+    TERMINAL_EVENTS,
+    channel_options,
+    credentials_for,
+)
 from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
 from nbvh.client.digest import file_sha256
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -64,7 +70,8 @@ class AsyncClient:
         retries: int = SUBMIT_RETRIES,
         **spec_fields,
     ) -> pb.Job:
-        """As :meth:`Client.submit` (retried on UNAVAILABLE with the same request id)."""
+        """As :meth:`Client.submit` (retried on UNAVAILABLE, and after a rate limit's delay, with the same request
+        id)."""
         full_spec = make_spec(spec, **spec_fields)
         request_id = request_id or new_request_id()
         with prepare_upload(asset, root_file) as upload:
@@ -74,9 +81,11 @@ class AsyncClient:
                         request_stream(upload, full_spec, on_upload, request_id=request_id), metadata=self._metadata
                     )
                 except grpc.RpcError as exc:
-                    if exc.code() != grpc.StatusCode.UNAVAILABLE or attempt == retries:
-                        raise from_rpc_error(exc) from None
-                await asyncio.sleep(min(5.0, 0.5 * 2**attempt))
+                    error = from_rpc_error(exc)
+                    delay = submit_retry_delay(error, attempt, RATE_LIMIT_MAX_WAIT_S)
+                    if delay is None or attempt == retries:
+                        raise error from None
+                await asyncio.sleep(delay)
         raise AssertionError("unreachable")
 
     async def get(self, job_id: str) -> pb.Job:

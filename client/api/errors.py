@@ -17,6 +17,8 @@ class ApiError(Exception):
     reason: str = ""
     """The server's stable reason code (ErrorInfo.reason), e.g. "ASSET_UNSAFE_ARCHIVE"."""
     field_violations: list[tuple[str, str]] = field(default_factory=list)
+    retry_after_s: float | None = None
+    """When the server said to try again (google.rpc.RetryInfo: a rate limit's refusal); None when it did not."""
 
     def __str__(self) -> str:
         where = "; ".join(f"{f}: {d}" for f, d in self.field_violations if d != self.message)
@@ -41,4 +43,20 @@ def from_rpc_error(exc: grpc.RpcError) -> ApiError:
             bad = error_details_pb2.BadRequest()
             detail.Unpack(bad)
             error.field_violations = [(v.field, v.description) for v in bad.field_violations]
+        elif detail.Is(error_details_pb2.RetryInfo.DESCRIPTOR):
+            retry = error_details_pb2.RetryInfo()
+            detail.Unpack(retry)
+            error.retry_after_s = retry.retry_delay.ToMilliseconds() / 1000.0
     return error
+
+
+def submit_retry_delay(error: ApiError, attempt: int, max_wait_s: float) -> float | None:
+    """How long to wait before sending a submission again after ``error`` on attempt ``attempt`` (0, 1, ...), or
+    None when it must not be retried: a lost connection (UNAVAILABLE) backs off exponentially; a rate limit
+    (RESOURCE_EXHAUSTED with a RetryInfo) is waited out as the server says, unless that is over ``max_wait_s``.
+    RESOURCE_EXHAUSTED without one (too many active jobs, a message too large) is not retried."""
+    if error.status == "UNAVAILABLE":
+        return min(5.0, 0.5 * 2**attempt)
+    if error.status == "RESOURCE_EXHAUSTED" and error.retry_after_s is not None and error.retry_after_s <= max_wait_s:
+        return error.retry_after_s
+    return None

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import grpc
 
-from nbvh.client.api.errors import ApiError, from_rpc_error
+from nbvh.client.api.errors import ApiError, from_rpc_error, submit_retry_delay
 from nbvh.client.api.settings import ClientSettings
 from nbvh.client.api.upload import UploadProgress, make_spec, new_request_id, prepare_upload, request_stream
 from nbvh.client.digest import file_sha256
@@ -18,7 +18,9 @@ from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 
 TERMINAL_EVENTS = frozenset({pb.EVENT_DONE, pb.EVENT_FAILED, pb.EVENT_CANCELLED})
 SUBMIT_RETRIES = 3
-"""How many times a submit is sent again after a connection failure (with the same request id)."""
+"""How many times a submit is sent again after a connection failure or a rate limit (with the same request id)."""
+RATE_LIMIT_MAX_WAIT_S = 60.0
+"""A submission refused by a rate limit is sent again after the server's retry delay when that is at most this."""
 DownloadProgress = Callable[[int, int], None]
 MAX_MESSAGE = 8 << 20
 
@@ -90,7 +92,9 @@ class Client:
 
         The submission carries ``request_id`` (a new UUID when not given). When the connection fails (UNAVAILABLE)
         the upload is sent again, up to ``retries`` times, with the same id, so a lost answer never makes a second
-        job: the server answers the job the first attempt created."""
+        job: the server answers the job the first attempt created. A refusal by the server's rate limit
+        (RESOURCE_EXHAUSTED with a retry delay) is sent again after that delay, within the same ``retries``, when
+        the delay is at most ``RATE_LIMIT_MAX_WAIT_S``."""
         full_spec = make_spec(spec, **spec_fields)
         request_id = request_id or new_request_id()
         with prepare_upload(asset, root_file) as upload:
@@ -100,9 +104,10 @@ class Client:
                         self._stub.CreateJob, request_stream(upload, full_spec, on_upload, request_id=request_id)
                     )
                 except ApiError as exc:
-                    if exc.status != "UNAVAILABLE" or attempt == retries:
+                    delay = submit_retry_delay(exc, attempt, RATE_LIMIT_MAX_WAIT_S)
+                    if delay is None or attempt == retries:
                         raise
-                    time.sleep(min(5.0, 0.5 * 2**attempt))
+                    time.sleep(delay)
         raise AssertionError("unreachable")
 
     def get(self, job_id: str) -> pb.Job:

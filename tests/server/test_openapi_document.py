@@ -47,6 +47,7 @@ def test_every_raised_code_is_in_the_catalogue_with_its_status():
         if status is not None:
             assert ERROR_CODES[code][0] == status, code
     assert {"ASSET_TRUNCATED", "ASSET_UNSAFE_ARCHIVE", "ASSET_EMPTY"} <= set(ERROR_CODES)
+    assert codes["TOO_MANY_REQUESTS"] == codes["TOO_MANY_SUBMISSIONS"] == 429  # the rate limits' refusals
 
 
 def test_message_schemas_follow_the_proto3_json_mapping():
@@ -120,6 +121,8 @@ def test_document_operations(document):
     for path, methods in paths.items():
         for method, op in methods.items():
             assert "401" in op["responses"] and "500" in op["responses"], (method, path)
+            limited = op["responses"]["429"]  # every call counts against the tenant's rate limit
+            assert limited["headers"]["Retry-After"]["schema"] == {"type": "integer", "minimum": 1}, (method, path)
             assert all(r["content"] for s, r in op["responses"].items() if s >= "400"), (method, path)
             for param in op["parameters"]:
                 if param["in"] == "path":
