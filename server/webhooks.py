@@ -1,0 +1,215 @@
+"""Webhook deliveries the Standard Webhooks way (standardwebhooks.com): what a job event's POST holds, how it is
+signed, which destinations are refused, and one delivery with its retries.
+
+Not wired into the service yet (issue 16, item 4, first slice): subscriptions, the delivery log in the job store,
+the API and the once-per-event claim across replicas come next; see docs/service.md, "Webhooks".
+
+* **Payload**: ``{"type": "job.succeeded", "timestamp": RFC 3339, "data": {"job": Job, "event": JobEvent}}``, the
+  job and event in the proto3 JSON mapping the REST API uses.
+* **Signature**: headers ``webhook-id`` (``msg_<job>_<sequence>``: the same for every attempt and every replica,
+  so a receiver can drop repeats), ``webhook-timestamp`` (Unix seconds of this attempt) and ``webhook-signature``
+  (``v1,`` + base64 HMAC-SHA256 of ``id.timestamp.body`` under the subscription's ``whsec_`` secret).
+* **Destinations**: http(s) URLs without credentials whose host resolves only to public addresses; loopback,
+  private, link-local, shared, reserved and multicast addresses are refused unless ``allow_private`` (an operator
+  setting; tests allow loopback explicitly). Checked again before every attempt, and redirects are not followed,
+  so a destination cannot point the server at an internal address by a redirect.
+* **Retries**: at least once: an attempt that gets no 2xx answer is retried after ``first_delay_s``, then
+  ``factor`` times longer each time (capped at ``max_delay_s``), up to ``max_attempts`` attempts.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import hmac
+import ipaddress
+import json
+import secrets
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from urllib.parse import urlsplit
+
+import httpx
+from google.protobuf import json_format
+
+from nbvh.proto.nbvh.v1 import service_pb2 as pb
+
+SECRET_PREFIX = "whsec_"
+EVENT_TYPES = {
+    pb.EVENT_DONE: "job.succeeded",
+    pb.EVENT_FAILED: "job.failed",
+    pb.EVENT_CANCELLED: "job.cancelled",
+    pb.EVENT_PROGRESS: "job.progress",
+}
+"""Job events a subscription can ask for, by their webhook type."""
+
+
+class DestinationRefused(ValueError):
+    """A webhook URL the server will not call (its message says why)."""
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    max_attempts: int = 8
+    """Attempts in all, the first included (8: the last about 7.6 hours after the first)."""
+    first_delay_s: float = 5.0
+    """Wait after the first failed attempt."""
+    factor: float = 4.0
+    """Each later wait is this many times the one before."""
+    max_delay_s: float = 6 * 3600.0
+    """No wait is longer than this."""
+    timeout_s: float = 10.0
+    """An attempt whose answer takes longer failed."""
+
+    def delay_after(self, attempt: int) -> float | None:
+        """Seconds to wait after failed attempt ``attempt`` (1, 2, ...); None when it was the last."""
+        if attempt >= self.max_attempts:
+            return None
+        return min(self.max_delay_s, self.first_delay_s * self.factor ** (attempt - 1))
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One POST of a delivery, as the delivery log records it."""
+
+    number: int
+    time: float
+    """Unix time it was sent."""
+    status: int
+    """The destination's HTTP status; 0 when there was none (refused, unreachable, timed out)."""
+    error: str = ""
+    duration_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return 200 <= self.status < 300
+
+
+@dataclass
+class Delivery:
+    """A delivery's attempts, in order; ``delivered`` when the last one got a 2xx answer."""
+
+    msg_id: str
+    attempts: list[Attempt] = field(default_factory=list)
+
+    @property
+    def delivered(self) -> bool:
+        return bool(self.attempts) and self.attempts[-1].ok
+
+
+def new_secret() -> str:
+    """A subscription's signing secret: ``whsec_`` and 24 random bytes in base64 (as Standard Webhooks spells it)."""
+    return SECRET_PREFIX + base64.b64encode(secrets.token_bytes(24)).decode()
+
+
+def _key(secret: str) -> bytes:
+    if not secret.startswith(SECRET_PREFIX):
+        raise ValueError("a webhook secret starts with whsec_")
+    return base64.b64decode(secret.removeprefix(SECRET_PREFIX), validate=True)
+
+
+def sign(secret: str, msg_id: str, timestamp: int, payload: bytes) -> str:
+    """The ``webhook-signature`` value: ``v1,`` + base64 HMAC-SHA256 of ``msg_id.timestamp.payload``."""
+    digest = hmac.new(_key(secret), f"{msg_id}.{timestamp}.".encode() + payload, hashlib.sha256).digest()
+    return "v1," + base64.b64encode(digest).decode()
+
+
+def signed_headers(secret: str, msg_id: str, timestamp: int, payload: bytes) -> dict[str, str]:
+    return {
+        "webhook-id": msg_id,
+        "webhook-timestamp": str(timestamp),
+        "webhook-signature": sign(secret, msg_id, timestamp, payload),
+        "content-type": "application/json",
+    }
+
+
+def message_id(job_id: str, sequence: int) -> str:
+    """One id per job event, whoever sends it and however often."""
+    return f"msg_{job_id}_{sequence}"
+
+
+def event_payload(job: pb.Job, event: pb.JobEvent) -> bytes:
+    if event.type not in EVENT_TYPES:
+        raise ValueError(f"no webhook type for {pb.EventType.Name(event.type)}")
+    when = event.time.ToDatetime(tzinfo=timezone.utc) if event.HasField("time") else datetime.now(timezone.utc)
+    body = {
+        "type": EVENT_TYPES[event.type],
+        "timestamp": when.isoformat().replace("+00:00", "Z"),
+        "data": {
+            "job": json_format.MessageToDict(job, preserving_proto_field_name=True),
+            "event": json_format.MessageToDict(event, preserving_proto_field_name=True),
+        },
+    }
+    return json.dumps(body, separators=(",", ":")).encode()
+
+
+def _refused_address(ip: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return not ip.is_global or ip.is_multicast
+
+
+def check_destination(url: str, allow_private: bool = False) -> None:
+    """Raise DestinationRefused unless ``url`` is an http(s) URL without credentials whose host resolves, and
+    (without ``allow_private``) only to public unicast addresses."""
+    parts = urlsplit(url)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise DestinationRefused(f"{url!r}: a webhook URL is http:// or https:// with a host")
+    if parts.username or parts.password:
+        raise DestinationRefused("a webhook URL carries no credentials (the signature authenticates the server)")
+    try:
+        port = parts.port or (443 if parts.scheme == "https" else 80)
+        found = socket.getaddrinfo(parts.hostname, port, type=socket.SOCK_STREAM)
+    except (OSError, ValueError) as exc:
+        raise DestinationRefused(f"{parts.hostname}: cannot resolve it ({exc})") from None
+    if allow_private:
+        return
+    for *_, address in found:
+        ip = ipaddress.ip_address(str(address[0]).split("%", 1)[0])
+        if _refused_address(ip):
+            raise DestinationRefused(
+                f"{parts.hostname} resolves to {ip}, not a public address: webhooks to loopback, private, "
+                "link-local or reserved addresses need the operator's allow-private setting"
+            )
+
+
+def attempt(
+    client: httpx.Client, url: str, secret: str, msg_id: str, payload: bytes, number: int, allow_private: bool
+) -> Attempt:
+    """One signed POST; never raises for the destination's faults (they are the attempt's outcome)."""
+    started = time.time()
+    try:
+        check_destination(url, allow_private)
+        response = client.post(
+            url, content=payload, headers=signed_headers(secret, msg_id, int(started), payload), follow_redirects=False
+        )
+        error = "" if response.is_success else f"HTTP {response.status_code}"
+        return Attempt(number, started, response.status_code, error, time.time() - started)
+    except DestinationRefused as exc:
+        return Attempt(number, started, 0, f"refused: {exc}", time.time() - started)
+    except httpx.HTTPError as exc:
+        return Attempt(number, started, 0, f"{type(exc).__name__}: {exc}", time.time() - started)
+
+
+def deliver(
+    url: str,
+    secret: str,
+    msg_id: str,
+    payload: bytes,
+    policy: RetryPolicy = RetryPolicy(),
+    allow_private: bool = False,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Delivery:
+    """Attempts until one gets a 2xx answer or the policy's attempts are spent (blocking: a worker thread's)."""
+    delivery = Delivery(msg_id)
+    with httpx.Client(timeout=policy.timeout_s) as client:
+        for number in range(1, policy.max_attempts + 1):
+            delivery.attempts.append(attempt(client, url, secret, msg_id, payload, number, allow_private))
+            wait = policy.delay_after(number)
+            if delivery.delivered or wait is None:
+                break
+            sleep(wait)
+    return delivery
