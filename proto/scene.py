@@ -39,8 +39,9 @@ class SceneManifestError(ValueError):
 
 
 def manifest_json(manifest: SceneManifest) -> str:
-    """The manifest as its stored JSON (field names as in the proto, every set field)."""
-    return json.dumps(json_format.MessageToDict(manifest, preserving_proto_field_name=True), indent=1) + "\n"
+    """The manifest as its stored JSON (field names as in the proto, every set field; compact: a scene may have
+    many instances)."""
+    return json.dumps(json_format.MessageToDict(manifest, preserving_proto_field_name=True), separators=(",", ":"))
 
 
 def parse_manifest(text: str | bytes, where: str = MANIFEST_NAME) -> SceneManifest:

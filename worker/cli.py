@@ -17,14 +17,16 @@ from nbvh.client.bundle import BundleError
 from nbvh.client.command_line import CommandLine
 from nbvh.client.import_report_view import report_rows
 from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_values, knob_values
+from nbvh.proto.nbvh.v1 import scene_pb2 as scene_pb
 from nbvh.worker import settings
-from nbvh.worker.assets import AssetError, ImportOptions
+from nbvh.worker.assets import AssetError, ImportedAsset, ImportOptions
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
 from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
 from nbvh.worker.jobs.worker_settings import ENV_PREFIX as WORKER_ENV_PREFIX
 from nbvh.worker.jobs.worker_settings import WorkerSettings
+from nbvh.worker.scene.job import SCENE_MODES, SceneResult
 from nbvh.worker.settings import field_docs
 
 console = Console(stderr=True)
@@ -67,6 +69,7 @@ def run_compress(
     quiet: bool = False,
     asset_root: Path | None = None,
     options: ImportOptions | None = None,
+    imported: ImportedAsset | None = None,
 ) -> CompressResult:
     columns = [
         TextColumn("[bold]{task.description}"),
@@ -86,7 +89,74 @@ def run_compress(
             loss = sum(p.losses.values())
             bar.update(task, completed=p.step, info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}")
 
-        return compress_asset(asset, out, config, on_progress, on_stage, asset_root, options)
+        return compress_asset(asset, out, config, on_progress, on_stage, asset_root, options, imported)
+
+
+def run_compress_scene(
+    asset: Path, out: Path, config: CompressConfig, instanced, quiet: bool = False, **kwargs
+) -> SceneResult:
+    """A scene job with two bars: the prototypes, and the training of the current one."""
+    from nbvh.worker.scene.job import compress_scene
+
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(),
+    ]
+    with Progress(*columns, console=console, disable=quiet, transient=False) as bar:
+        protos = bar.add_task("prototypes", total=len(instanced.prototypes), info="")
+        steps = bar.add_task("import", total=config.train.steps, info="")
+
+        def on_prototype(k: int, total: int, name: str, neural: bool) -> None:
+            bar.update(protos, completed=k, info=f"{name} ({'bundle' if neural else 'kept as triangles'})")
+            bar.reset(steps, total=config.train.steps if neural else 1, description="training" if neural else "mesh")
+
+        def on_progress(p: TrainProgress) -> None:
+            loss = sum(p.losses.values())
+            bar.update(steps, completed=p.step, info=f"loss {loss:.4f}  nodes {p.nodes}  lod {p.lod}")
+
+        result = compress_scene(
+            asset,
+            out,
+            config,
+            instanced=instanced,
+            progress=on_progress,
+            stage=lambda name: bar.update(steps, description=name),
+            on_prototype=on_prototype,
+            **kwargs,
+        )
+        bar.update(protos, completed=len(instanced.prototypes), info="")
+        return result
+
+
+def print_scene_summary(result: SceneResult) -> None:
+    m = result.manifest
+    b = m.budget
+    table = Table(title=f"nbvh scene: {result.import_report.source}")
+    for column in ("prototype", "as", "instances", "triangles", "bytes", "mesh bytes", "FLIP", "train s"):
+        table.add_column(column)
+    for p in m.prototypes:
+        neural = p.representation == scene_pb.PROTOTYPE_REPRESENTATION_NEURAL
+        table.add_row(
+            p.name,
+            "bundle" if neural else "triangles",
+            f"{p.instance_count:,}",
+            f"{p.triangles:,}",
+            f"{p.memory_bytes:,}",
+            f"{p.mesh_bytes:,}",
+            f"{p.quality.flip:.4f}" if neural and p.HasField("quality") else "",
+            f"{p.train_seconds:.1f}" if neural else "",
+        )
+    Console().print(table)
+    mb = 1e6
+    Console().print(
+        f"package {result.package}: {len(m.prototypes)} prototypes, {len(m.instances):,} instances; "
+        f"{b.total_bytes / mb:.3f} MB (bundles {b.neural_bytes / mb:.3f} + kept meshes {b.triangle_bytes / mb:.3f})"
+        + (f" of --max-bytes {b.max_bytes / mb:.3f}" if b.max_bytes else "")
+        + f"; all triangles {b.all_triangles_bytes / mb:.3f} MB, flattened {b.flattened_triangle_bytes / mb:.3f} MB"
+    )
 
 
 def print_summary(result: CompressResult) -> None:
@@ -128,7 +198,26 @@ def print_summary(result: CompressResult) -> None:
 
 def cmd_compress(args: argparse.Namespace) -> int:
     config = config_from_args(args)
-    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, import_options_from_args(args))
+    options = import_options_from_args(args)
+    imported = None
+    if args.scene_mode != "flatten":  # the instancing decides (auto) or is needed (per-prototype)
+        from nbvh.worker.assets.instancing import load_instanced
+        from nbvh.worker.scene.job import choose_mode
+
+        instanced = load_instanced(args.asset, asset_root=args.asset_root, options=options)
+        mode, why = choose_mode(args.scene_mode, instanced, args.output)
+        if not args.quiet:
+            console.print(f"scene mode {mode}: {why}")
+        if mode == "per-prototype":
+            scene = run_compress_scene(
+                args.asset, args.output, config, instanced, args.quiet, asset_root=args.asset_root, options=options
+            )
+            print_scene_summary(scene)
+            if args.json:
+                args.json.write_text(json.dumps(scene.summary(), indent=2))
+            return 0
+        imported = instanced.flatten()  # not imported twice
+    result = run_compress(args.asset, args.output, config, args.quiet, args.asset_root, options, imported)
     print_summary(result)
     if args.json:
         args.json.write_text(json.dumps(result.summary(), indent=2))
@@ -255,7 +344,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("compress", help="train an N-BVH bundle from a USD/glTF/OBJ/PLY/STL asset")
     p.add_argument("asset", type=Path)
-    p.add_argument("-o", "--output", type=Path, required=True, help="bundle to write (.nbvh)")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        required=True,
+        help="bundle to write (.nbvh); for a scene package (--scene-mode per-prototype) a folder or a .zip",
+    )
+    p.add_argument(
+        "--scene-mode",
+        choices=SCENE_MODES,
+        default="auto",
+        help="per-prototype: one bundle per repeated object (or its triangles kept where a bundle would not be "
+        "smaller), written as a scene package; flatten: one bundle over every triangle; auto (default): "
+        "per-prototype when the asset's instancing repeats triangles and -o is not a .nbvh file, else flatten "
+        "(docs/engine.md, Scenes)",
+    )
     add_compress_options(p)
     p.set_defaults(func=cmd_compress)
     p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")

@@ -58,7 +58,7 @@ def test_round_trip_keeps_instances_transforms_and_lods():
     back = parse_manifest(text)
     assert back == manifest()
     assert not back.instances[0].HasField("lod") and back.instances[1].HasField("lod") and back.instances[1].lod == 0
-    assert '"representation": "PROTOTYPE_REPRESENTATION_NEURAL"' in text
+    assert '"representation":"PROTOTYPE_REPRESENTATION_NEURAL"' in text
 
 
 @pytest.mark.parametrize(

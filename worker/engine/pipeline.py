@@ -16,7 +16,7 @@ from google.protobuf import json_format
 from nbvh.client.digest import file_sha256
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.manifest import Quality
-from nbvh.worker.assets import ImportOptions, ImportReport, load_asset
+from nbvh.worker.assets import ImportedAsset, ImportOptions, ImportReport, load_asset
 from nbvh.worker.bvh import BVHConfig, build_bvh
 from nbvh.worker.engine.config import CompressConfig
 from nbvh.worker.engine.evaluate import AccuracyReport, compare, held_out_rays
@@ -77,10 +77,12 @@ def compress_asset(
     stage: StageCallback | None = None,
     asset_root: str | os.PathLike | None = None,
     options: ImportOptions | None = None,
+    imported: ImportedAsset | None = None,
 ) -> CompressResult:
     """``asset_root``: the folder every file the asset references must stay inside (default: the entry file's
     folder). ``options``: what the import reads (variant selections). ``config.targets`` may ask for a byte budget
-    and/or a FLIP target."""
+    and/or a FLIP target. ``imported``: the scene to train instead of importing ``asset`` (a scene job's prototype,
+    worker/scene/job.py); ``asset`` still names the source in the manifest."""
     from nbvh.worker.engine.budget import fit_to_budget, predicted_bytes
     from nbvh.worker.fidelity.render import framing_points
     from nbvh.worker.fidelity.validation import ValidationRenders
@@ -94,7 +96,7 @@ def compress_asset(
     t = time.perf_counter()
     stage("importing")
     options = options or ImportOptions()
-    imported = load_asset(asset, asset_root=asset_root, options=options)
+    imported = imported or load_asset(asset, asset_root=asset_root, options=options)
     scene, report = imported.scene, imported.report
     timings["import"] = time.perf_counter() - t
 
