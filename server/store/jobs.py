@@ -87,6 +87,40 @@ tokens_table = sa.Table(
     sa.Column("revoked", sa.Float, nullable=True),
 )
 
+# Webhook subscriptions and their deliveries (server/store/webhooks.py): one delivery per subscription and job
+# event, its id "<webhook>:<job>:<sequence>", so whoever records it twice records it once.
+webhooks_table = sa.Table(
+    "webhooks",
+    metadata,
+    sa.Column("id", sa.String(16), primary_key=True),
+    sa.Column("tenant", sa.String(128), nullable=False, index=True),
+    sa.Column("url", sa.Text, nullable=False),
+    sa.Column("secret", sa.String(64), nullable=False),
+    sa.Column("events", sa.String(256), nullable=False),
+    sa.Column("description", sa.Text, nullable=False),
+    sa.Column("created", sa.Float, nullable=False),
+)
+deliveries_table = sa.Table(
+    "webhook_deliveries",
+    metadata,
+    sa.Column("id", sa.String(96), primary_key=True),
+    sa.Column(
+        "webhook_id", sa.String(16), sa.ForeignKey("webhooks.id", ondelete="CASCADE"), nullable=False, index=True
+    ),
+    sa.Column("tenant", sa.String(128), nullable=False, index=True),
+    sa.Column("job_id", sa.String(40), nullable=False),
+    sa.Column("msg_id", sa.String(80), nullable=False),
+    sa.Column("event_type", sa.String(32), nullable=False),
+    sa.Column("payload", sa.LargeBinary, nullable=False),
+    sa.Column("state", sa.String(16), nullable=False),
+    sa.Column("attempts", sa.Integer, nullable=False),
+    sa.Column("next_time", sa.Float, nullable=True, index=True),
+    sa.Column("lease_owner", sa.String(64), nullable=True),
+    sa.Column("lease_until", sa.Float, nullable=False),
+    sa.Column("log", sa.Text, nullable=False),
+    sa.Column("created", sa.Float, nullable=False),
+)
+
 
 def new_job_id() -> str:
     """Sortable by creation time (millisecond hex prefix), unguessable (random suffix)."""

@@ -192,7 +192,7 @@ def test_upgrade_to_request_ids_keeps_existing_jobs(database_url):
         engine.dispose()
     store = JobStore(database_url)
     try:
-        assert migrate.current_revision(database_url) == migrate.head_revision() == "0002"
+        assert migrate.current_revision(database_url) == migrate.head_revision() >= "0002"
         assert store.get(old.id).asset_sha256 == "a" * 64 and store.find_by_request("studio", "") is None
         new = pb.Job(id=new_job_id(), tenant="studio", asset_sha256="b" * 64, request_id="r-1")
         new.create_time.CopyFrom(now_timestamp())
