@@ -22,6 +22,7 @@ from nbvh.server.core import ServiceCore
 from nbvh.server.grpc_api import build_grpc_server
 from nbvh.server.rate_limit import RateLimiter
 from nbvh.server.rest_api import build_rest_app
+from nbvh.server.webhook_sender import WebhookSender
 
 log = logging.getLogger("nbvh.server")
 
@@ -76,6 +77,7 @@ class Server:
         self.core = ServiceCore(config)
         self.auth = Authenticator(self.core.store, config.require_auth)
         self.limiter = RateLimiter(config, self.core.metrics)
+        self.webhooks = WebhookSender(self.core.store, config, self.core.metrics)  # before any event is written
         self._grpc: grpc.aio.Server | None = None
         self._http: uvicorn.Server | None = None
         self._http_task: asyncio.Task | None = None
@@ -90,6 +92,7 @@ class Server:
                 [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())]
             )
         await self.core.start()
+        await self.webhooks.start()
         self._grpc, grpc_port, self._health = await build_grpc_server(
             self.core,
             self.auth,
@@ -152,6 +155,7 @@ class Server:
         if self._grpc is not None:
             await self._grpc.stop(grace=2.0)
         await self.limiter.close()
+        await self.webhooks.stop()
         await self.core.stop()
 
 

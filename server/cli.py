@@ -1,4 +1,4 @@
-"""``nbvh-server``: run the service, manage API tokens, sweep expired jobs, run the end-to-end demo."""
+"""``nbvh-server``: run the service, manage API tokens and webhooks, sweep expired jobs, run the end-to-end demo."""
 
 from __future__ import annotations
 
@@ -78,6 +78,59 @@ def cmd_token_revoke(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hooks(args: argparse.Namespace):
+    from nbvh.server.store.webhooks import WebhookStore
+
+    return WebhookStore(_store(args))
+
+
+def cmd_hooks_add(args: argparse.Namespace) -> int:
+    from nbvh.server.webhooks import EVENT_TYPES, check_destination
+
+    check_destination(args.url, config_from_args(args).webhook_allow_private)
+    events = tuple(args.event or sorted(set(EVENT_TYPES.values()) - {"job.progress"}))
+    made, secret = _hooks(args).add(args.tenant, args.url, events, args.description)
+    if args.quiet:
+        print(made.id, secret)
+    else:
+        console.print(f"webhook [bold]{made.id}[/bold] for tenant [bold]{made.tenant}[/bold]: {' '.join(made.events)}")
+        console.print("its signing secret (shown once; verify webhook-signature with it):")
+        print(secret)
+    return 0
+
+
+def cmd_hooks_list(args: argparse.Namespace) -> int:
+    table = Table("id", "url", "events", "description")
+    for hook in _hooks(args).subscriptions(args.tenant):
+        table.add_row(hook.id, hook.url, " ".join(hook.events), hook.description)
+    console.print(table)
+    return 0
+
+
+def cmd_hooks_remove(args: argparse.Namespace) -> int:
+    if not _hooks(args).remove(args.tenant, args.id):
+        console.print(f"[red]error:[/red] tenant {args.tenant!r} has no webhook {args.id!r}")
+        return 1
+    console.print(f"removed webhook {args.id} and its deliveries")
+    return 0
+
+
+def cmd_hooks_deliveries(args: argparse.Namespace) -> int:
+    table = Table("message", "type", "webhook", "state", "attempts", "last")
+    for d in _hooks(args).deliveries(args.tenant, args.hook, args.limit):
+        last = d.log[-1] if d.log else {}
+        table.add_row(
+            d.msg_id,
+            d.event_type,
+            d.webhook_id,
+            d.state,
+            str(d.attempts),
+            last.get("error") or str(last.get("status", "")),
+        )
+    console.print(table)
+    return 0
+
+
 def cmd_cleanup(args: argparse.Namespace) -> int:
     from nbvh.server.core import ServiceCore
 
@@ -116,6 +169,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("id")
     _add_config_flags(p, ("data_dir", "database_url"))
     p.set_defaults(func=cmd_token_revoke)
+
+    hooks = sub.add_parser("hooks", help="a tenant's webhooks: add, list, remove, the delivery log").add_subparsers(
+        dest="hooks_command", required=True
+    )
+    p = hooks.add_parser("add", help="subscribe a URL to a tenant's job events and print its signing secret (once)")
+    p.add_argument("--tenant", required=True)
+    p.add_argument("--url", required=True)
+    p.add_argument(
+        "--event",
+        action="append",
+        choices=["job.succeeded", "job.failed", "job.cancelled", "job.progress"],
+        help="an event type (repeat for more; default: succeeded, failed, cancelled)",
+    )
+    p.add_argument("--description", default="")
+    _add_config_flags(p, ("data_dir", "database_url", "webhook_allow_private"))
+    p.set_defaults(func=cmd_hooks_add)
+    for name, func, text in (
+        ("list", cmd_hooks_list, "list a tenant's webhooks (never their secrets)"),
+        ("remove", cmd_hooks_remove, "remove a webhook and its deliveries"),
+        ("deliveries", cmd_hooks_deliveries, "a tenant's delivery log, newest first"),
+    ):
+        p = hooks.add_parser(name, help=text)
+        p.add_argument("--tenant", required=True)
+        if name == "remove":
+            p.add_argument("id")
+        if name == "deliveries":
+            p.add_argument("--hook", default="", help="only this webhook's")
+            p.add_argument("--limit", type=int, default=50)
+        _add_config_flags(p, ("data_dir", "database_url"))
+        p.set_defaults(func=func)
 
     p = sub.add_parser("cleanup", help="delete expired jobs and unreferenced blobs now")
     _add_config_flags(p, ("data_dir", "database_url", "retention_s"))

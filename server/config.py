@@ -84,6 +84,13 @@ class ServerConfig:
     before a byte of the upload is read."""
     rate_limit_submissions_burst: int = 0
     """Submissions a tenant may make at once (the bucket's size; 0: one minute's worth, at least 1)."""
+    webhook_allow_private: bool = False
+    """Let webhooks call loopback, private, link-local and other non-public addresses (a closed network, tests);
+    by default a subscription to one is refused, and so is every attempt whose host resolves to one."""
+    webhook_max_attempts: int = 8
+    """Attempts per webhook delivery, the first included; without a 2xx answer by then it is marked failed."""
+    webhook_first_retry_s: float = 5.0
+    """Wait after a delivery's first failed attempt; each later wait is 4 times longer (at most 6 h)."""
     job_timeout_s: float = 6 * 3600.0
     """A job running longer is killed and failed with TIMEOUT."""
     max_attempts: int = 2

@@ -41,6 +41,12 @@ class ServiceMetrics:
             "Times Redis was unreachable for a rate-limit check, so this replica limited on its own for a while",
             registry=r,
         )
+        self.webhook_attempts = Counter(
+            "nbvh_webhook_attempts",
+            "Webhook delivery attempts, by outcome (delivered, retry: failed and rescheduled, failed: out of attempts)",
+            ["outcome"],
+            registry=r,
+        )
         self.staging_swept = Counter(
             "nbvh_staging_runs_swept",
             "Runs whose leftover staging objects the staging sweep deleted (distributed mode)",

@@ -1,9 +1,8 @@
 """Webhook deliveries the Standard Webhooks way (standardwebhooks.com): what a job event's POST holds, how it is
 signed, which destinations are refused, and one delivery with its retries.
 
-Not wired into the service yet (issue 16, item 4): subscriptions, the delivery log and the once-per-event leases
-are in ``store/webhooks.py``; recording deliveries with their job events, the sending loop and the API come next
-(docs/service.md, "Webhooks").
+Subscriptions, the delivery log and the once-per-event leases are in ``store/webhooks.py``, each replica's sending
+loop in ``webhook_sender.py`` (docs/service.md, "Webhooks").
 
 * **Payload**: ``{"type": "job.succeeded", "timestamp": RFC 3339, "data": {"job": Job, "event": JobEvent}}``, the
   job and event in the proto3 JSON mapping the REST API uses.

@@ -194,6 +194,9 @@ class JobStore:
         self._writer = self.engine.execution_options(**{_WRITE_OPTION: True})
         # An in-memory SQLite database exists only inside this engine, so it is migrated through it.
         upgrade(self.engine if sqlite and parsed.database in (None, "", ":memory:") else url)
+        self.event_hooks: builtins.list[Callable[[sa.Connection, pb.Job, pb.JobEvent], object]] = []
+        """Called with every job event inside the transaction that writes it (webhook deliveries are recorded
+        this way: with their event, or not at all)."""
 
     def close(self) -> None:
         self.engine.dispose()
@@ -246,6 +249,8 @@ class JobStore:
                 )
             if first_event is not None:
                 db.execute(events_table.insert().values(job_id=job.id, seq=1, data=first_event.SerializeToString()))
+                for hook in self.event_hooks:
+                    hook(db, job, first_event)
 
     def get(self, job_id: str) -> pb.Job:
         return self.get_row(job_id).job
@@ -287,6 +292,8 @@ class JobStore:
                 if not event.HasField("time"):
                     event.time.CopyFrom(now_timestamp())
                 db.execute(events_table.insert().values(job_id=job_id, seq=seq, data=event.SerializeToString()))
+                for hook in self.event_hooks:
+                    hook(db, job, event)
             db.execute(jobs_table.update().where(jobs_table.c.id == job_id).values(last_seq=seq, **values))
         return job, event
 

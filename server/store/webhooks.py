@@ -134,38 +134,45 @@ class WebhookStore:
     def enqueue(self, job: pb.Job, event: pb.JobEvent, now: float | None = None) -> int:
         """One pending delivery per subscription of the job's tenant that asks for this event's type (none twice,
         whoever calls this and however often); returns how many rows were new."""
+        if event.type not in EVENT_TYPES:
+            return 0
+        with self.store._lock, self.store._writer.begin() as db:
+            return self.enqueue_in(db, job, event, now)
+
+    def enqueue_in(self, db: sa.Connection, job: pb.Job, event: pb.JobEvent, now: float | None = None) -> int:
+        """:meth:`enqueue` inside the caller's transaction (``JobStore.event_hooks``: the event's own)."""
         kind = EVENT_TYPES.get(event.type)
         if kind is None:
+            return 0
+        hooks = db.execute(
+            sa.select(webhooks_table.c.id, webhooks_table.c.events).where(webhooks_table.c.tenant == job.tenant)
+        ).all()
+        hooks = [h for h in hooks if kind in h.events.split()]
+        if not hooks:
             return 0
         now = time.time() if now is None else now
         payload = event_payload(job, event)
         inserted = 0
-        with self.store._lock, self.store._writer.begin() as db:
-            hooks = db.execute(
-                sa.select(webhooks_table.c.id, webhooks_table.c.events).where(webhooks_table.c.tenant == job.tenant)
-            ).all()
-            for hook in hooks:
-                if kind not in hook.events.split():
-                    continue
-                values = dict(
-                    id=f"{hook.id}:{job.id}:{event.sequence}",
-                    webhook_id=hook.id,
-                    tenant=job.tenant,
-                    job_id=job.id,
-                    msg_id=message_id(job.id, event.sequence),
-                    event_type=kind,
-                    payload=payload,
-                    state=PENDING,
-                    attempts=0,
-                    next_time=now,
-                    lease_owner=None,
-                    lease_until=0.0,
-                    log="[]",
-                    created=now,
-                )
-                insert = (postgresql.insert if self._postgres else sqlite.insert)(deliveries_table)
-                statement = insert.values(**values).on_conflict_do_nothing(index_elements=["id"])
-                inserted += db.execute(statement.returning(deliveries_table.c.id)).first() is not None
+        for hook in hooks:
+            values = dict(
+                id=f"{hook.id}:{job.id}:{event.sequence}",
+                webhook_id=hook.id,
+                tenant=job.tenant,
+                job_id=job.id,
+                msg_id=message_id(job.id, event.sequence),
+                event_type=kind,
+                payload=payload,
+                state=PENDING,
+                attempts=0,
+                next_time=now,
+                lease_owner=None,
+                lease_until=0.0,
+                log="[]",
+                created=now,
+            )
+            insert = (postgresql.insert if self._postgres else sqlite.insert)(deliveries_table)
+            statement = insert.values(**values).on_conflict_do_nothing(index_elements=["id"])
+            inserted += db.execute(statement.returning(deliveries_table.c.id)).first() is not None
         return inserted
 
     def claim(self, owner: str, lease_s: float, limit: int = 20, now: float | None = None) -> list[DeliveryRow]:
