@@ -24,8 +24,9 @@ The C++ rows come from ``nbvh_runtime_bench`` (client/runtime/tools/bench_main.c
 phase and the top functions) is written next to the JSON (``<out>.profile.txt``) and into it.
 
 ``--baseline-lib`` times the native rows of a second build of ``libnbvh_runtime.so`` in the same run, interleaved
-with the current one (best of the repeats each), and prints the ratio: how changes are compared on a noisy
-machine.
+with the current one (best of the repeats each), and prints the ratio; ``--baseline-tool`` does the same for the C++
+rows with a second build's ``nbvh_runtime_bench`` (the two tools alternate, two rounds each): how changes are
+compared on a noisy machine.
 
 Exits 1 when the native runtime's hits disagree with the reference on more than 0.1 % of the camera or bounce rays
 (so the short run in scripts/test.sh is a check, not only a timing).
@@ -294,6 +295,9 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=RESULTS / "runtime.json")
     parser.add_argument("--no-profile", action="store_true", help="skip the profile of the native 1-thread row")
     parser.add_argument("--baseline-lib", type=Path, help="a second libnbvh_runtime.so to time side by side")
+    parser.add_argument(
+        "--baseline-tool", type=Path, help="a second build's nbvh_runtime_bench: its native rows, alternated with ours"
+    )
     args = parser.parse_args()
     scene = load_asset(args.asset).scene
     lo, hi = scene.bounds()
@@ -316,6 +320,7 @@ def main() -> int:
     rows.append({"path": "onnxruntime (reference)", "rays": "camera", "threads": os.cpu_count(), "seconds": t})
 
     # Native, through the Python binding (what NeuralBVH users get), interleaved with --baseline-lib if given.
+    print(f"load average {os.getloadavg()[0]:.1f} at the start", file=sys.stderr)
     natives = {threads: NeuralBVH.open(args.bundle, backend="native", threads=threads) for threads in (1, 2)}
     native_hits = natives[1].closest_hit(o32, d32)
     agreement = {"camera": float(np.mean(native_hits.hit == ref_hits.hit))}
@@ -372,24 +377,40 @@ def main() -> int:
         np.ascontiguousarray(scene.positions, np.float32).tofile(mesh_dir / "positions.f32")
         np.ascontiguousarray(scene.triangles, np.uint32).tofile(mesh_dir / "triangles.u32")
         if tool.is_file():
-            tool_json = run_tool(
-                [
-                    str(tool),
-                    str(args.bundle),
-                    "--rays",
-                    f"camera={cam_dir}",
-                    "--rays",
-                    f"bounce={bounce_dir}",
-                    "--mesh",
-                    str(mesh_dir),
-                    "--rows",
-                    "native,triangles,adapter-callback,adapter-stream,adapter-batch",
-                    "--threads",
-                    "1,2",
-                    "--repeat",
-                    str(args.repeat),
-                ]
-            )
+            common = [
+                str(args.bundle),
+                "--rays",
+                f"camera={cam_dir}",
+                "--rays",
+                f"bounce={bounce_dir}",
+                "--mesh",
+                str(mesh_dir),
+                "--threads",
+                "1,2",
+            ]
+            rows_arg = ["--rows", "native,triangles,adapter-callback,adapter-stream,adapter-batch"]
+            if args.baseline_tool:
+                # Two processes cannot interleave their rounds: alternate them instead, best of each row kept.
+                rounds = max(1, (args.repeat + 1) // 2)
+                runs = []
+                for _ in range(2):
+                    runs.append(("", run_tool([str(tool), *common, *rows_arg, "--repeat", str(rounds)])))
+                    runs.append(
+                        (
+                            ", baseline",
+                            run_tool([str(args.baseline_tool), *common, "--rows", "native", "--repeat", str(rounds)]),
+                        )
+                    )
+                tool_json = {"kernels": runs[0][1].get("kernels", ""), "rows": []}
+                bests: dict[tuple, dict] = {}
+                for suffix, out in runs:
+                    for r in out["rows"]:
+                        key = (r["row"] + suffix, r["rays"], r["threads"])
+                        if key not in bests or r["seconds"] < bests[key]["seconds"]:
+                            bests[key] = {**r, "row": r["row"] + suffix}
+                tool_json["rows"] = list(bests.values())
+            else:
+                tool_json = run_tool([str(tool), *common, *rows_arg, "--repeat", str(args.repeat)])
             if not args.no_profile:
                 prof_args = [
                     str(tool),
@@ -419,6 +440,7 @@ def main() -> int:
     tool_rows = tool_json.get("rows", [])
     names = {
         "native": "native C++ (C++ caller)",
+        "native, baseline": "native C++ (C++ caller), baseline build",
         "triangles": "Embree 3 on the original triangles (C++, rtcIntersect1)",
         "adapter-callback": "Embree adapter: rtcIntersect1, a callback per ray",
         "adapter-stream": "Embree adapter: rtcIntersect1M streams",
@@ -465,6 +487,13 @@ def main() -> int:
     py_tri = row("Embree on the original triangles (Python oracle)", "camera", 1)
     ratios["embree_oracle_over_native_1_thread"] = py_tri["rays_per_s"] / native_1["rays_per_s"]
     ratios["native_over_onnxruntime"] = native_1["rays_per_s"] / rows[0]["rays_per_s"]
+    for threads in (1, 2):
+        a, b = row(names["native"], "camera", threads), row(names["native, baseline"], "camera", threads)
+        if a and b:
+            ratios[f"cxx_native_{threads}_over_baseline_build"] = a["rays_per_s"] / b["rays_per_s"]
+        a, b = row(names["native"], "bounce", threads), row(names["native, baseline"], "bounce", threads)
+        if a and b:
+            ratios[f"cxx_native_bounce_{threads}_over_baseline_build"] = a["rays_per_s"] / b["rays_per_s"]
     if args.baseline_lib:
         for threads in (1, 2):
             b = row(f"native C++, baseline {args.baseline_lib}", "camera", threads)

@@ -170,6 +170,7 @@ if(NBVH_WITH_EMBREE)
   target_include_directories(nbvh_embree PUBLIC
     $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/embree/include>
     $<INSTALL_INTERFACE:${CMAKE_INSTALL_INCLUDEDIR}>)
+  target_include_directories(nbvh_embree PRIVATE ${NBVH_NATIVE_COMMON_DIR})
   target_link_libraries(nbvh_embree PUBLIC nbvh_runtime embree)
   nbvh_apply_flags(nbvh_embree)
   add_library(nbvh::embree ALIAS nbvh_embree)

@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
+#include <string>
 #include <utility>
 
 #include "half.hpp"
@@ -22,8 +24,9 @@
 namespace nbvh::detail {
 
 namespace portable {
-#define NBVH_KERNEL_AVX2 0
+#define NBVH_KERNEL_ISA 0
 #include "kernels.inc"
+#undef NBVH_KERNEL_ISA
 #undef NBVH_KERNEL_AVX2
 }  // namespace portable
 
@@ -31,12 +34,46 @@ namespace portable {
 #pragma GCC push_options
 #pragma GCC target("avx2,fma,f16c")
 namespace avx2 {
-#define NBVH_KERNEL_AVX2 1
+#define NBVH_KERNEL_ISA 1
 #include "kernels.inc"
+#undef NBVH_KERNEL_ISA
 #undef NBVH_KERNEL_AVX2
 }  // namespace avx2
 #pragma GCC pop_options
+
+// GCC 12 reports its own AVX-512 intrinsics' _mm512_undefined_* operands as maybe uninitialized (a false positive).
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512bw,avx512vl,avx512dq,avx2,fma,f16c")
+namespace avx512 {
+#define NBVH_KERNEL_ISA 2
+#include "kernels.inc"
+#undef NBVH_KERNEL_ISA
+#undef NBVH_KERNEL_AVX2
+}  // namespace avx512
+#pragma GCC pop_options
+#pragma GCC diagnostic pop
 #endif
+
+namespace {
+
+// The widest kernels this CPU runs, capped by $NBVH_RUNTIME_ISA ("portable", "avx2", "avx512"; unset or anything
+// else: no cap). Read at every open, so tests and benchmarks can force each path in one process.
+int kernel_isa(bool portable_kernels) {
+  if (portable_kernels || !NBVH_HAVE_X86) return 0;
+  int cap = 2;
+  if (const char* env = std::getenv("NBVH_RUNTIME_ISA")) {
+    const std::string v = env;
+    if (v == "portable") cap = 0;
+    else if (v == "avx2") cap = 1;
+  }
+  if (cap >= 2 && cpu_has_avx512()) return 2;
+  if (cap >= 1 && cpu_has_avx2_fma_f16c()) return 1;
+  return 0;
+}
+
+}  // namespace
 
 Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kernels) : fp32_mode_(fp32_weights) {
   const ModelHeader& h = bundle.model();
@@ -62,6 +99,7 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
   m.normal_count = h.has_point_normals ? int(h.point_normal_layers) + 1 : 0;
   m.normal_width = h.has_point_normals ? int(h.point_normal_width) : 0;
   m.hash_mask = (1u << h.log2_table_size) - 1u;
+  m.grid_gather_ok = std::uint64_t(h.grid_entries) * h.features_per_level < (std::uint64_t(1) << 31);
   for (int l = 0; l < m.levels; ++l) {
     const GridLevel& g = h.grid[l];
     m.level[l].resolution = g.resolution;
@@ -106,15 +144,20 @@ Evaluator::Evaluator(const Bundle& bundle, bool fp32_weights, bool portable_kern
       at += count;
     }
   }
-  const bool fast = NBVH_HAVE_X86 && !portable_kernels && cpu_has_avx2_fma_f16c();
+  const int isa = kernel_isa(portable_kernels);
 #if NBVH_HAVE_X86
-  if (fast) {
+  if (isa == 2) {
+    kernel_ = avx512::pick_kernel(fp32_mode_, grid8);
+    kernel_name_ = "avx512-fma-f16c";
+    return;
+  }
+  if (isa == 1) {
     kernel_ = avx2::pick_kernel(fp32_mode_, grid8);
     kernel_name_ = "avx2-fma-f16c";
     return;
   }
 #endif
-  (void)fast;
+  (void)isa;
   kernel_ = portable::pick_kernel(fp32_mode_, grid8);
   kernel_name_ = "portable";
 }

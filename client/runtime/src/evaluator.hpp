@@ -41,6 +41,7 @@ struct KernelModel {
   int normal_first, normal_count;  ///< its tensors (first index, layer count)
   int normal_width;
   std::uint32_t hash_mask;
+  bool grid_gather_ok;  ///< every grid element index (rows x F) fits a signed 32-bit gather index
   struct Level {
     std::int64_t resolution;
     float res_m1, res_m2;  ///< float32(R - 1), float32(R - 2)

@@ -32,6 +32,8 @@ inline float half_to_float(std::uint16_t h) noexcept {
 bool cpu_has_f16c() noexcept;
 /// True when the CPU has AVX2, FMA and F16C (the fast evaluator kernels).
 bool cpu_has_avx2_fma_f16c() noexcept;
+/// AVX-512 F, BW, VL and DQ (with the OS's support for the zmm state), besides AVX2, FMA and F16C.
+bool cpu_has_avx512() noexcept;
 
 /// Convert n halves; uses F16C when available unless `portable`.
 void halves_to_floats(const std::uint16_t* src, float* dst, std::size_t n, bool portable = false) noexcept;

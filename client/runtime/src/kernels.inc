@@ -1,10 +1,13 @@
-// Evaluator kernels, included twice by evaluator.cpp: once for the baseline ISA (NBVH_KERNEL_AVX2 = 0) and once
-// inside `#pragma GCC target("avx2,fma,f16c")` (NBVH_KERNEL_AVX2 = 1), each time in its own namespace. Every
+// Evaluator kernels, included three times by evaluator.cpp: for the baseline ISA (NBVH_KERNEL_ISA 0), inside
+// `#pragma GCC target("avx2,fma,f16c")` (1) and inside the AVX-512 target (2), each time in its own namespace. Every
 // function here therefore gets the target attributes of its region; the caller dispatches at run time.
 //
 // Arithmetic follows the reference ONNX graph operation by operation, in float32. Blocks are laid out
-// [feature][lane] so the MLP is a broadcast-multiply-accumulate over 16-lane groups; every lane of a group runs the
-// same instructions, so a chord's result never depends on which other chords share its block.
+// [feature][lane] so the MLP is a broadcast-multiply-accumulate over groups of 16 lanes; every lane of a group runs
+// the same instructions, so a chord's result never depends on which other chords share its block. The AVX2 and
+// AVX-512 kernels run the same operations per lane in the same order (one FMA per weight, the grid's products and
+// sums unfused), only on 8 or 16 lanes per instruction, so they give bit-identical answers.
+#define NBVH_KERNEL_AVX2 (NBVH_KERNEL_ISA >= 1)
 
 typedef float v8 __attribute__((vector_size(32)));
 
@@ -22,6 +25,40 @@ static inline v8 vmadd(v8 acc, v8 a, v8 b) {
   return acc + a * b;
 #endif
 }
+
+// The widest vector of the ISA (8 lanes for the portable and AVX2 kernels, 16 for AVX-512), for the MLP tiles and
+// the vectorised grid encoding.
+#if NBVH_KERNEL_ISA == 2
+constexpr int kVW = 16;
+typedef __m512 vw;
+typedef __m512i vwi;
+static inline vw wload(const float* p) { return _mm512_loadu_ps(p); }
+static inline void wstore(float* p, vw v) { _mm512_storeu_ps(p, v); }
+static inline vw wset1(float s) { return _mm512_set1_ps(s); }
+static inline vw wmadd(vw acc, vw a, vw b) { return _mm512_fmadd_ps(a, b, acc); }
+static inline vw wrelu(vw v) { return _mm512_max_ps(v, _mm512_setzero_ps()); }  // max(NaN, 0) = 0, as the scalar
+#elif NBVH_KERNEL_ISA == 1
+constexpr int kVW = 8;
+typedef __m256 vw;
+typedef __m256i vwi;
+static inline vw wload(const float* p) { return _mm256_loadu_ps(p); }
+static inline void wstore(float* p, vw v) { _mm256_storeu_ps(p, v); }
+static inline vw wset1(float s) { return _mm256_set1_ps(s); }
+static inline vw wmadd(vw acc, vw a, vw b) { return _mm256_fmadd_ps(a, b, acc); }
+static inline vw wrelu(vw v) { return _mm256_max_ps(v, _mm256_setzero_ps()); }
+#else
+constexpr int kVW = 8;
+typedef v8 vw;
+static inline vw wload(const float* p) { return vload(p); }
+static inline void wstore(float* p, vw v) { vstore(p, v); }
+static inline vw wset1(float s) { return vbroadcast(s); }
+static inline vw wmadd(vw acc, vw a, vw b) { return vmadd(acc, a, b); }
+static inline vw wrelu(vw v) {
+  for (int k = 0; k < 8; ++k) v[k] = v[k] > 0.0f ? v[k] : 0.0f;
+  return v;
+}
+#endif
+constexpr int kGroupVectors = kLaneGroup / kVW;  // vectors per 16-lane group
 
 // Grid table storage, a template parameter of the encoding: fp32 (owned copy), fp16 or int8 (into the mapping).
 enum GridKind : int { kGridF32 = 0, kGridF16 = 1, kGridI8 = 2 };
@@ -171,6 +208,129 @@ static void encode_level(const KernelModel& m, int level, const float* const q[3
   }
 }
 
+#if NBVH_KERNEL_AVX2
+// encode_level for F = 4 on kVW lanes per instruction: the same operations as the scalar code, lane for lane (floor,
+// Min, Max, the weights' products, the hash in wrapping 32-bit integers, then f = f + row * w per corner, unfused),
+// with the corner rows fetched by gathers (an int8 row is one 32-bit word, an fp16 row two).
+#if NBVH_KERNEL_ISA == 2
+static inline vwi iset1(std::uint32_t v) { return _mm512_set1_epi32(int(v)); }
+static inline vwi iadd(vwi a, vwi b) { return _mm512_add_epi32(a, b); }
+static inline vwi imul(vwi a, vwi b) { return _mm512_mullo_epi32(a, b); }
+static inline vwi ixor(vwi a, vwi b) { return _mm512_xor_si512(a, b); }
+static inline vwi iand(vwi a, vwi b) { return _mm512_and_si512(a, b); }
+static inline vw wfloor(vw v) { return _mm512_roundscale_ps(v, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC); }
+static inline vw wmin(vw a, vw b) { return _mm512_min_ps(a, b); }
+static inline vw wmax(vw a, vw b) { return _mm512_max_ps(a, b); }
+static inline vw wmul(vw a, vw b) { return _mm512_mul_ps(a, b); }
+static inline vw wadd(vw a, vw b) { return _mm512_add_ps(a, b); }
+static inline vw wsub(vw a, vw b) { return _mm512_sub_ps(a, b); }
+static inline vwi wtoi(vw v) { return _mm512_cvttps_epi32(v); }
+static inline vwi gather32(const void* base, vwi index) { return _mm512_i32gather_epi32(index, base, 4); }
+static inline vwi gather32x8(const void* base, vwi index) { return _mm512_i32gather_epi32(index, base, 8); }
+static inline vw gatherps16(const float* base, vwi index) {  // rows of 4 floats: index * 4 floats (< 2^31)
+  return _mm512_i32gather_ps(_mm512_slli_epi32(index, 2), base, 4);
+}
+static inline vw sbyte(vwi x, int j) {  // signed byte j of each 32-bit word, as float
+  return _mm512_cvtepi32_ps(_mm512_srai_epi32(_mm512_slli_epi32(x, 24 - 8 * j), 24));
+}
+static inline void halves(vwi x, vw& lo, vw& hi) {  // the two halves of each 32-bit word, as floats
+  lo = _mm512_cvtph_ps(_mm512_cvtepi32_epi16(x));
+  hi = _mm512_cvtph_ps(_mm512_cvtepi32_epi16(_mm512_srli_epi32(x, 16)));
+}
+#else
+static inline vwi iset1(std::uint32_t v) { return _mm256_set1_epi32(int(v)); }
+static inline vwi iadd(vwi a, vwi b) { return _mm256_add_epi32(a, b); }
+static inline vwi imul(vwi a, vwi b) { return _mm256_mullo_epi32(a, b); }
+static inline vwi ixor(vwi a, vwi b) { return _mm256_xor_si256(a, b); }
+static inline vwi iand(vwi a, vwi b) { return _mm256_and_si256(a, b); }
+static inline vw wfloor(vw v) { return _mm256_floor_ps(v); }
+static inline vw wmin(vw a, vw b) { return _mm256_min_ps(a, b); }
+static inline vw wmax(vw a, vw b) { return _mm256_max_ps(a, b); }
+static inline vw wmul(vw a, vw b) { return _mm256_mul_ps(a, b); }
+static inline vw wadd(vw a, vw b) { return _mm256_add_ps(a, b); }
+static inline vw wsub(vw a, vw b) { return _mm256_sub_ps(a, b); }
+static inline vwi wtoi(vw v) { return _mm256_cvttps_epi32(v); }
+static inline vwi gather32(const void* base, vwi index) {
+  return _mm256_i32gather_epi32(static_cast<const int*>(base), index, 4);
+}
+static inline vwi gather32x8(const void* base, vwi index) {
+  return _mm256_i32gather_epi32(static_cast<const int*>(base), index, 8);
+}
+static inline vw gatherps16(const float* base, vwi index) {
+  return _mm256_i32gather_ps(base, _mm256_slli_epi32(index, 2), 4);
+}
+static inline vw sbyte(vwi x, int j) {
+  return _mm256_cvtepi32_ps(_mm256_srai_epi32(_mm256_slli_epi32(x, 24 - 8 * j), 24));
+}
+static inline void halves(vwi x, vw& lo, vw& hi) {
+  const __m256i mask = _mm256_set1_epi32(0xFFFF);
+  // packus of two zero-extended halves per word gives the words in 128-bit lane order; the permute restores it.
+  const __m256i packed =
+      _mm256_permute4x64_epi64(_mm256_packus_epi32(_mm256_and_si256(x, mask), _mm256_srli_epi32(x, 16)), 0xD8);
+  lo = _mm256_cvtph_ps(_mm256_castsi256_si128(packed));
+  hi = _mm256_cvtph_ps(_mm256_extracti128_si256(packed, 1));
+}
+#endif
+
+template <int G>
+static void encode_level4_simd(const KernelModel& m, int level, const float* const q[3], int lanes, float* out) {
+  const KernelModel::Level& lv = m.level[level];
+  const std::uint32_t offset = lv.entry_offset;
+  const vw res_m1 = wset1(lv.res_m1), res_m2 = wset1(lv.res_m2), zero = wset1(0.0f), one = wset1(1.0f);
+  const std::uint32_t R = static_cast<std::uint32_t>(lv.resolution);
+  const vwi vr = iset1(R), vrr = iset1(R * R), voff = iset1(offset), mask = iset1(m.hash_mask), k1 = iset1(1);
+  for (int b = 0; b < lanes; b += kVW) {
+    vwi cell[3];
+    vw w0[3], w1[3];
+    for (int axis = 0; axis < 3; ++axis) {
+      const vw pos = wmul(wload(q[axis] + b), res_m1);
+      const vw c = wmax(wmin(wfloor(pos), res_m2), zero);  // Min(floor, R-2) then Max(., 0), NaN-free here
+      const vw frac = wsub(pos, c);
+      cell[axis] = wtoi(c);
+      w0[axis] = wsub(one, frac);
+      w1[axis] = frac;
+    }
+    vwi index[8];
+    if (lv.dense) {
+      const vwi base = iadd(iadd(cell[0], imul(cell[1], vr)), imul(cell[2], vrr));
+      for (int c = 0; c < 8; ++c) {
+        vwi i = base;
+        if (c & 1) i = iadd(i, k1);
+        if (c & 2) i = iadd(i, vr);
+        if (c & 4) i = iadd(i, vrr);
+        index[c] = iadd(i, voff);
+      }
+    } else {
+      const vwi p1 = iset1(2654435761u), p2 = iset1(805459861u);
+      const vwi hx[2] = {cell[0], iadd(cell[0], k1)};
+      const vwi hy[2] = {imul(cell[1], p1), imul(iadd(cell[1], k1), p1)};
+      const vwi hz[2] = {imul(cell[2], p2), imul(iadd(cell[2], k1), p2)};
+      for (int c = 0; c < 8; ++c)
+        index[c] = iadd(iand(ixor(ixor(hx[c & 1], hy[(c >> 1) & 1]), hz[(c >> 2) & 1]), mask), voff);
+    }
+    vw f[4] = {zero, zero, zero, zero};
+    for (int c = 0; c < 8; ++c) {
+      const vw w = wmul(wmul((c & 1) ? w1[0] : w0[0], ((c >> 1) & 1) ? w1[1] : w0[1]), ((c >> 2) & 1) ? w1[2] : w0[2]);
+      vw row[4];
+      if constexpr (G == kGridI8) {
+        const vwi x = gather32(m.w8[0], index[c]);
+        for (int j = 0; j < 4; ++j) row[j] = sbyte(x, j);
+      } else if constexpr (G == kGridF16) {
+        halves(gather32x8(m.w16[0], index[c]), row[0], row[1]);
+        halves(gather32x8(m.w16[0] + 2, index[c]), row[2], row[3]);
+      } else {
+        for (int j = 0; j < 4; ++j) row[j] = gatherps16(m.w32[0] + j, index[c]);
+      }
+      for (int j = 0; j < 4; ++j) f[j] = wadd(f[j], wmul(row[j], w));
+    }
+    for (int j = 0; j < 4; ++j) {
+      const vw v = G == kGridI8 ? wmul(f[j], wset1(m.grid_scale[std::size_t(level) * 4 + j])) : f[j];
+      wstore(out + std::size_t(j) * kLanes + b, v);
+    }
+  }
+}
+#endif
+
 // Every level's features of one point per lane (q: [axis][lane], in [0, 1]) into act[l*F + j][lane].
 template <int G>
 static void encode_point(const KernelModel& m, const float* const q[3], int lanes, float* act) {
@@ -180,7 +340,15 @@ static void encode_point(const KernelModel& m, const float* const q[3], int lane
     switch (F) {
       case 1: encode_level<G, 1>(m, l, q, lanes, out); break;
       case 2: encode_level<G, 2>(m, l, q, lanes, out); break;
-      case 4: encode_level<G, 4>(m, l, q, lanes, out); break;
+      case 4:
+#if NBVH_KERNEL_AVX2
+        if (m.grid_gather_ok) {
+          encode_level4_simd<G>(m, l, q, lanes, out);
+          break;
+        }
+#endif
+        encode_level<G, 4>(m, l, q, lanes, out);
+        break;
       case 8: encode_level<G, 8>(m, l, q, lanes, out); break;
       default: encode_level<G, 0>(m, l, q, lanes, out); break;
     }
@@ -211,29 +379,83 @@ static void encode(const KernelModel& m, const float* lane_in, int lanes, float*
   }
 }
 
-// y[o][lane] = (relu?) sum_i W[o][i] * x[i][lane] for `groups` groups of 16 lanes.
-template <bool Half, int NR>
-static inline void dense_rows(const float* const* r, int in, const float* x, float* y, int groups, bool relu) {
-  for (int g = 0; g < groups; ++g) {
-    v8 acc[NR][2];
-    for (int k = 0; k < NR; ++k) acc[k][0] = acc[k][1] = v8{};
-    const float* xg = x + g * kLaneGroup;
-    for (int i = 0; i < in; ++i) {
-      const v8 x0 = vload(xg + std::size_t(i) * kLanes), x1 = vload(xg + std::size_t(i) * kLanes + 8);
-      for (int k = 0; k < NR; ++k) {
-        const v8 w = vbroadcast(r[k][i]);
-        acc[k][0] = vmadd(acc[k][0], w, x0);
-        acc[k][1] = vmadd(acc[k][1], w, x1);
-      }
-    }
+// y[o][lane] = (relu?) sum_i W[o][i] * x[i][lane] for NR rows and NV vectors of lanes from lane `at`: a register
+// tile of NR x NV accumulators, one broadcast weight and NV activation loads per input. Each accumulator starts at
+// zero and adds one FMA per input in input order, whatever the tile's shape.
+template <int NR, int NV>
+static inline void dense_tile(const float* const* r, int in, const float* x, float* y, int at, bool relu) {
+  vw acc[NR][NV];
+  for (int k = 0; k < NR; ++k)
+    for (int v = 0; v < NV; ++v) acc[k][v] = wset1(0.0f);
+  const float* xa = x + at;
+  for (int i = 0; i < in; ++i) {
+    vw xv[NV];
+    for (int v = 0; v < NV; ++v) xv[v] = wload(xa + std::size_t(i) * kLanes + v * kVW);
     for (int k = 0; k < NR; ++k) {
-      float* dst = y + std::size_t(k) * kLanes + g * kLaneGroup;
-      vstore(dst, acc[k][0]);
-      vstore(dst + 8, acc[k][1]);
-      if (relu)
-        for (int b = 0; b < kLaneGroup; ++b) dst[b] = dst[b] > 0.0f ? dst[b] : 0.0f;
+      const vw w = wset1(r[k][i]);
+      for (int v = 0; v < NV; ++v) acc[k][v] = wmadd(acc[k][v], w, xv[v]);
     }
   }
+  for (int k = 0; k < NR; ++k)
+    for (int v = 0; v < NV; ++v) {
+      float* dst = y + std::size_t(k) * kLanes + at + v * kVW;
+      wstore(dst, relu ? wrelu(acc[k][v]) : acc[k][v]);
+    }
+}
+
+// NR rows over `groups` groups of 16 lanes: whole-block tiles where the ISA has the registers (AVX-512: 4 x 64
+// lanes), else one group at a time.
+template <int NR>
+static inline void dense_rows(const float* const* r, int in, const float* x, float* y, int groups, bool relu) {
+#if NBVH_KERNEL_ISA == 2
+  if (groups == 4) {
+    dense_tile<NR, 4>(r, in, x, y, 0, relu);
+    return;
+  }
+  if (groups == 2) {
+    dense_tile<NR, 2>(r, in, x, y, 0, relu);
+    return;
+  }
+#endif
+  for (int g = 0; g < groups; ++g) dense_tile<NR, kGroupVectors>(r, in, x, y, g * kLaneGroup, relu);
+}
+
+// One weight row as float32 into dst: fp16 converted, or int8 cast and multiplied by the row's scale (the graph's
+// Cast then Mul; float(q) is exact, the product rounds once, as the scalar code's).
+static inline void convert_row(const KernelModel& m, int tensor, int o, int in, float* dst) {
+  if (m.w8[tensor]) {
+    const std::int8_t* src = m.w8[tensor] + std::size_t(o) * in;
+    const float s = m.row_scale[tensor][o];
+    int i = 0;
+#if NBVH_KERNEL_ISA == 2
+    const __m512 sv = _mm512_set1_ps(s);
+    for (; i + 16 <= in; i += 16) {
+      const __m128i q = _mm_loadu_si128(reinterpret_cast<const __m128i*>(src + i));
+      _mm512_storeu_ps(dst + i, _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(q)), sv));
+    }
+#elif NBVH_KERNEL_ISA == 1
+    const __m256 sv = _mm256_set1_ps(s);
+    for (; i + 8 <= in; i += 8) {
+      const __m128i q = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(src + i));
+      _mm256_storeu_ps(dst + i, _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(q)), sv));
+    }
+#endif
+    for (; i < in; ++i) dst[i] = float(src[i]) * s;
+    return;
+  }
+  const std::uint16_t* src = m.w16[tensor] + std::size_t(o) * in;
+#if NBVH_KERNEL_AVX2
+  int i = 0;
+#if NBVH_KERNEL_ISA == 2
+  for (; i + 16 <= in; i += 16)
+    _mm512_storeu_ps(dst + i, _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(src + i))));
+#endif
+  for (; i + 8 <= in; i += 8)
+    _mm256_storeu_ps(dst + i, _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(src + i))));
+  for (; i < in; ++i) dst[i] = _cvtsh_ss(src[i]);
+#else
+  for (int i = 0; i < in; ++i) dst[i] = half_to_float(src[i]);
+#endif
 }
 
 template <bool Half>
@@ -245,21 +467,7 @@ static void dense_layer(const KernelModel& m, int tensor, const float* x, float*
   auto row_ptr = [&](int o, int k) -> const float* {
     if constexpr (Half) {
       float* dst = rowbuf + std::size_t(k) * in;
-      if (m.w8[tensor]) {  // int8: Cast then Mul by the row's scale, as the graph
-        const std::int8_t* src = m.w8[tensor] + std::size_t(o) * in;
-        const float s = m.row_scale[tensor][o];
-        for (int i = 0; i < in; ++i) dst[i] = float(src[i]) * s;
-        return dst;
-      }
-      const std::uint16_t* src = m.w16[tensor] + std::size_t(o) * in;
-#if NBVH_KERNEL_AVX2
-      int i = 0;
-      for (; i + 8 <= in; i += 8)
-        _mm256_storeu_ps(dst + i, _mm256_cvtph_ps(_mm_loadu_si128(reinterpret_cast<const __m128i*>(src + i))));
-      for (; i < in; ++i) dst[i] = _cvtsh_ss(src[i]);
-#else
-      for (int i = 0; i < in; ++i) dst[i] = half_to_float(src[i]);
-#endif
+      convert_row(m, tensor, o, in, dst);
       return dst;
     } else {
       return m.w32[tensor] + std::size_t(o) * in;
@@ -268,11 +476,11 @@ static void dense_layer(const KernelModel& m, int tensor, const float* x, float*
   int o = 0;
   for (; o + NR <= out; o += NR) {
     for (int k = 0; k < NR; ++k) r[k] = row_ptr(o + k, k);
-    dense_rows<Half, NR>(r, in, x, y + std::size_t(o) * kLanes, groups, relu);
+    dense_rows<NR>(r, in, x, y + std::size_t(o) * kLanes, groups, relu);
   }
   for (; o < out; ++o) {
     r[0] = row_ptr(o, 0);
-    dense_rows<Half, 1>(r, in, x, y + std::size_t(o) * kLanes, groups, relu);
+    dense_rows<1>(r, in, x, y + std::size_t(o) * kLanes, groups, relu);
   }
 }
 

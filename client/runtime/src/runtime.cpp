@@ -2,11 +2,13 @@
 // runtime (nbvh.client.query.runtime / traversal): float64 ray arithmetic, near child first, culling against the
 // best hit when an entry is popped, one leaf per ray per round, leaves evaluated in batches by the network.
 //
-// Each task takes a chunk of rays and runs the reference's wavefront on it: every active ray is advanced to its
-// next leaf, all these leaf chords are evaluated (blocks of 64), hits are accepted, repeat. Per ray this is
-// exactly the sequence of decisions of the reference, so results do not depend on chunking or threads.
+// Each task takes a chunk of rays and runs a wavefront on it that keeps the network's blocks full: a queue of leaf
+// chords, one per ray at most, evaluated 64 at a time, each ray advanced to its next leaf after its chord's answer.
+// Per ray this is exactly the sequence of decisions of the reference, so results do not depend on the chunking,
+// the threads or which rays share a block.
 #include <algorithm>
 #include <cmath>
+#include <condition_variable>
 #include <cstring>
 #include <limits>
 #include <mutex>
@@ -25,9 +27,10 @@ using detail::AlignedBuffer;
 using detail::kLanes;
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
-constexpr std::size_t kMaxChunk = 512;                      // rays per task
+constexpr std::size_t kMaxChunk = 1024;                     // rays per task
 constexpr std::size_t kStackBudget = std::size_t(4) << 20;  // bytes of traversal stack per thread, at most
 constexpr std::size_t kSegmentsPerTask = 4 * kLanes;
+constexpr unsigned kMaxSoloSlots = 8;  // concurrent queries beyond the pool's, side by side (more wait for a slot)
 
 struct ThreadScratch {
   detail::EvalScratch eval;
@@ -38,18 +41,18 @@ struct ThreadScratch {
   AlignedBuffer<std::uint32_t> sp;
   AlignedBuffer<std::uint32_t> stack_node;  // capacity per ray
   AlignedBuffer<double> stack_t;
-  AlignedBuffer<std::uint32_t> active;
   AlignedBuffer<std::uint32_t> seg_ray, seg_node;
   alignas(64) float entry[3 * kLanes];
   alignas(64) float exit[3 * kLanes];
   double seg_ta[kLanes], seg_tb[kLanes];
   bool seg_inside[kLanes];
+  std::uint32_t block_ray[kLanes];
   std::uint64_t segments = 0;
 
   std::size_t bytes() const {
     return eval.bytes() + o.bytes() + d.bytes() + inv.bytes() + tmin.bytes() + tmax.bytes() + best.bytes() +
-           lod.bytes() + hit.bytes() + sp.bytes() + stack_node.bytes() + stack_t.bytes() + active.bytes() +
-           seg_ray.bytes() + seg_node.bytes() + sizeof(*this);
+           lod.bytes() + hit.bytes() + sp.bytes() + stack_node.bytes() + stack_t.bytes() + seg_ray.bytes() +
+           seg_node.bytes() + sizeof(*this);
   }
 };
 
@@ -74,8 +77,14 @@ struct Runtime::Impl {
   Bundle bundle;
   detail::Evaluator evaluator;
   ThreadPool pool;
-  std::vector<ThreadScratch> scratch;
-  std::mutex query_mutex;
+  std::vector<ThreadScratch> scratch;  // the pool's workers', 0 .. threads-1
+  std::mutex pool_mutex;               // held by the query that runs on the pool
+  // Concurrent queries: when the pool is busy, a query runs on its calling thread alone with one of these (made
+  // at open, so queries still allocate nothing); when all are taken it waits for one.
+  std::vector<ThreadScratch> solo;
+  std::vector<ThreadScratch*> solo_free;
+  std::mutex solo_mutex;
+  std::condition_variable solo_cv;
   const Node* nodes;
   std::uint32_t stack_capacity;
   std::size_t chunk;
@@ -87,6 +96,7 @@ struct Runtime::Impl {
         evaluator(bundle, options.fp32_weights, options.portable_kernels),
         pool(options.threads),  // 0: hardware threads
         scratch(pool.size()),
+        solo(std::min<unsigned>(hardware_threads(), kMaxSoloSlots)),
         nodes(bundle.nodes()) {
     const ModelHeader& m = bundle.model();
     depth_epsilon = m.depth_epsilon;
@@ -107,7 +117,9 @@ struct Runtime::Impl {
     stack_capacity = deepest + 2;
     const std::size_t per_ray = std::size_t(stack_capacity) * (sizeof(std::uint32_t) + sizeof(double));
     chunk = std::clamp<std::size_t>(kStackBudget / per_ray, 16, kMaxChunk);
-    for (ThreadScratch& s : scratch) {
+    for (ThreadScratch& s : solo) solo_free.push_back(&s);
+    for (ThreadScratch* sp : all_scratch()) {
+      ThreadScratch& s = *sp;
       evaluator.init_scratch(s.eval);
       s.o.resize(3 * chunk);
       s.d.resize(3 * chunk);
@@ -120,10 +132,52 @@ struct Runtime::Impl {
       s.sp.resize(chunk);
       s.stack_node.resize(chunk * stack_capacity);
       s.stack_t.resize(chunk * stack_capacity);
-      s.active.resize(chunk);
       s.seg_ray.resize(chunk);
       s.seg_node.resize(chunk);
     }
+  }
+
+  std::vector<ThreadScratch*> all_scratch() {
+    std::vector<ThreadScratch*> out;
+    for (ThreadScratch& s : scratch) out.push_back(&s);
+    for (ThreadScratch& s : solo) out.push_back(&s);
+    return out;
+  }
+
+  // Runs body(n, chunk, fn(begin, end, scratch)) on the pool when it is free, else on the calling thread with a solo
+  // scratch: concurrent queries on one handle proceed side by side instead of queueing behind each other.
+  template <class Fn>
+  std::uint64_t run_query(std::size_t n, std::size_t chunk, Fn&& fn) {
+    std::unique_lock<std::mutex> pool_lock(pool_mutex, std::try_to_lock);
+    if (pool_lock.owns_lock()) {
+      for (ThreadScratch& s : scratch) s.segments = 0;
+      pool.parallel_for(
+          n, [&](std::size_t begin, std::size_t end, unsigned worker) { fn(begin, end, scratch[worker]); }, chunk);
+      std::uint64_t segments = 0;
+      for (const ThreadScratch& s : scratch) segments += s.segments;
+      return segments;
+    }
+    ThreadScratch* s;
+    {
+      std::unique_lock<std::mutex> lock(solo_mutex);
+      solo_cv.wait(lock, [&] { return !solo_free.empty(); });
+      s = solo_free.back();
+      solo_free.pop_back();
+    }
+    struct Release {  // the slot goes back even when fn throws
+      Impl& impl;
+      ThreadScratch* s;
+      ~Release() {
+        {
+          std::lock_guard<std::mutex> lock(impl.solo_mutex);
+          impl.solo_free.push_back(s);
+        }
+        impl.solo_cv.notify_one();
+      }
+    } release{*this, s};
+    s->segments = 0;
+    for (std::size_t begin = 0; begin < n; begin += chunk) fn(begin, std::min(n, begin + chunk), *s);
+    return s->segments;
   }
 
   bool is_leaf(std::uint32_t node, std::int32_t lod) const {
@@ -224,62 +278,67 @@ struct Runtime::Impl {
         h.hit = 0;
       }
     }
-    std::size_t n_active = 0;
-    for (std::size_t i = 0; i < count; ++i)
-      if (s.sp[i]) s.active[n_active++] = std::uint32_t(i);
-
+    // The wavefront, kept full: a queue of pending leaf chords (at most one per ray). A block takes the 64 oldest;
+    // while fewer than 64 are pending, rays not yet started are advanced to their first leaf. After its block each
+    // ray is advanced to its next leaf and queued again. Per ray this is the same sequence of decisions as one leaf
+    // per ray per round, so the answers do not change; only the blocks are fuller.
     const double eps = depth_epsilon, guard = self_hit_guard;
     const ModelHeader& model = bundle.model();
     const std::array<float, 3>* constant_albedo = model.has_constant_albedo ? &model.constant_albedo : nullptr;
-    while (n_active) {
-      // One round: every active ray to its next leaf.
-      std::size_t n_seg = 0, kept = 0;
-      for (std::size_t a = 0; a < n_active; ++a) {
-        const std::uint32_t r = s.active[a];
+    std::uint32_t* pend_ray = s.seg_ray.data();
+    std::uint32_t* pend_node = s.seg_node.data();
+    std::size_t n_pend = 0, next_ray = 0;
+    constexpr std::uint32_t kNone = std::numeric_limits<std::uint32_t>::max();
+    for (;;) {
+      while (n_pend < std::size_t(kLanes) && next_ray < count) {
+        const std::uint32_t r = std::uint32_t(next_ray++);
+        if (!s.sp[r]) continue;
         const std::uint32_t leaf = advance(s, r);
-        if (leaf == std::numeric_limits<std::uint32_t>::max()) continue;
-        s.seg_ray[n_seg] = r;
-        s.seg_node[n_seg] = leaf;
-        ++n_seg;
-        s.active[kept++] = r;
+        if (leaf == kNone) continue;
+        pend_ray[n_pend] = r;
+        pend_node[n_pend] = leaf;
+        ++n_pend;
       }
-      n_active = kept;
-      s.segments += n_seg;
-      // Evaluate the round's leaf chords, 64 at a time.
-      for (std::size_t b0 = 0; b0 < n_seg; b0 += kLanes) {
-        const int nb = int(std::min<std::size_t>(kLanes, n_seg - b0));
-        for (int j = 0; j < nb; ++j) {
-          const std::uint32_t r = s.seg_ray[b0 + j];
-          const double* o = s.o.data() + 3 * r;
-          const double* d = s.d.data() + 3 * r;
-          double ta, tb;
-          slab(o, s.inv.data() + 3 * r, nodes[s.seg_node[b0 + j]], ta, tb);
-          const bool inside = ta < s.tmin[r];  // the ray starts inside the box: reversed chord
-          const double t_from = inside ? tb : ta, t_to = inside ? ta : tb;
-          for (int k = 0; k < 3; ++k) {
-            s.entry[3 * j + k] = float(o[k] + t_from * d[k]);
-            s.exit[3 * j + k] = float(o[k] + t_to * d[k]);
-          }
-          s.seg_ta[j] = ta;
-          s.seg_tb[j] = tb;
-          s.seg_inside[j] = inside;
+      if (n_pend == 0) break;
+      const int nb = int(std::min<std::size_t>(kLanes, n_pend));
+      s.segments += std::uint64_t(nb);
+      for (int j = 0; j < nb; ++j) {
+        const std::uint32_t r = pend_ray[j];
+        const double* o = s.o.data() + 3 * r;
+        const double* d = s.d.data() + 3 * r;
+        double ta, tb;
+        slab(o, s.inv.data() + 3 * r, nodes[pend_node[j]], ta, tb);
+        const bool inside = ta < s.tmin[r];  // the ray starts inside the box: reversed chord
+        const double t_from = inside ? tb : ta, t_to = inside ? ta : tb;
+        for (int k = 0; k < 3; ++k) {
+          s.entry[3 * j + k] = float(o[k] + t_from * d[k]);
+          s.exit[3 * j + k] = float(o[k] + t_to * d[k]);
         }
-        evaluator.evaluate(s.entry, s.exit, nb, s.eval);
-        const detail::BlockOutput& out = s.eval.out;
-        for (int j = 0; j < nb; ++j) {
-          const std::uint32_t r = s.seg_ray[b0 + j];
-          const double* d = s.d.data() + 3 * r;
-          const double ta = s.seg_ta[j], tb = s.seg_tb[j];
-          const bool inside = s.seg_inside[j];
-          const double length = tb - ta;
-          const double norm = std::sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]);
-          // depth_epsilon is a world length; t is in units of the direction's length.
-          const double step = double(out.depth[j]) * (length + eps / norm);
-          const double t_hit = inside ? tb - step : ta + step;
-          const double tmin = s.tmin[r];
-          const bool accept = out.visibility[j] > 0.5f && t_hit >= tmin && t_hit <= s.best[r] &&
-                              (!inside || t_hit - tmin >= guard * length);
-          if (!accept) continue;
+        s.seg_ta[j] = ta;
+        s.seg_tb[j] = tb;
+        s.seg_inside[j] = inside;
+        s.block_ray[j] = r;
+      }
+      evaluator.evaluate(s.entry, s.exit, nb, s.eval);
+      // The block's entries leave the queue; the chords still pending move to its front.
+      std::memmove(pend_ray, pend_ray + nb, (n_pend - std::size_t(nb)) * sizeof(std::uint32_t));
+      std::memmove(pend_node, pend_node + nb, (n_pend - std::size_t(nb)) * sizeof(std::uint32_t));
+      n_pend -= std::size_t(nb);
+      const detail::BlockOutput& out = s.eval.out;
+      for (int j = 0; j < nb; ++j) {
+        const std::uint32_t r = s.block_ray[j];
+        const double* d = s.d.data() + 3 * r;
+        const double ta = s.seg_ta[j], tb = s.seg_tb[j];
+        const bool inside = s.seg_inside[j];
+        const double length = tb - ta;
+        const double norm = std::sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]);
+        // depth_epsilon is a world length; t is in units of the direction's length.
+        const double step = double(out.depth[j]) * (length + eps / norm);
+        const double t_hit = inside ? tb - step : ta + step;
+        const double tmin = s.tmin[r];
+        const bool accept = out.visibility[j] > 0.5f && t_hit >= tmin && t_hit <= s.best[r] &&
+                            (!inside || t_hit - tmin >= guard * length);
+        if (accept) {
           s.best[r] = t_hit;
           s.hit[r] = 1;
           if (hits) {
@@ -291,6 +350,11 @@ struct Runtime::Impl {
           }
           if (any_hit) s.sp[r] = 0;
         }
+        const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
+        if (leaf == kNone) continue;
+        pend_ray[n_pend] = r;
+        pend_node[n_pend] = leaf;
+        ++n_pend;
       }
     }
     for (std::size_t i = 0; i < count; ++i) {
@@ -312,26 +376,20 @@ struct Runtime::Impl {
           throw Error(Status::invalid_argument, "lod must be in 0.." + std::to_string(finest) + " (ray " +
                                                     std::to_string(i) + " asks for " + std::to_string(rays.lods[i]) +
                                                     ")");
-    std::lock_guard<std::mutex> lock(query_mutex);
     // Enough tasks for every thread to get several (dynamic balance), none larger than the scratch.
     const std::size_t per_thread = (rays.count + 4 * pool.size() - 1) / (4 * pool.size());
     const std::size_t size = std::clamp<std::size_t>((per_thread + 15) / 16 * 16, 64, chunk);
-    for (ThreadScratch& s : scratch) s.segments = 0;
-    auto task = [&](std::size_t begin, std::size_t end, unsigned worker) {
-      trace_chunk(scratch[worker], rays, begin, end - begin, any_hit, hits, occluded);
-    };
-    pool.parallel_for(rays.count, task, size);
     QueryStats stats;
-    for (const ThreadScratch& s : scratch) stats.segments_evaluated += s.segments;
+    stats.segments_evaluated = run_query(rays.count, size, [&](std::size_t begin, std::size_t end, ThreadScratch& s) {
+      trace_chunk(s, rays, begin, end - begin, any_hit, hits, occluded);
+    });
     return stats;
   }
 
   void segment_query(const float* entry, const float* exit, std::size_t n, const SegmentOutputs& out) {
     if (n == 0) return;
     if (!entry || !exit) throw Error(Status::invalid_argument, "entry and exit must not be null");
-    std::lock_guard<std::mutex> lock(query_mutex);
-    auto task = [&](std::size_t begin, std::size_t end, unsigned worker) {
-      ThreadScratch& s = scratch[worker];
+    auto task = [&](std::size_t begin, std::size_t end, ThreadScratch& s) {
       for (std::size_t b0 = begin; b0 < end; b0 += kLanes) {
         const int nb = int(std::min<std::size_t>(kLanes, end - b0));
         evaluator.evaluate(entry + 3 * b0, exit + 3 * b0, nb, s.eval);
@@ -347,7 +405,7 @@ struct Runtime::Impl {
         }
       }
     };
-    pool.parallel_for(n, task, kSegmentsPerTask);
+    run_query(n, kSegmentsPerTask, task);
   }
 };
 
@@ -395,6 +453,7 @@ nbvh_bundle_info Runtime::info() const {
   info.weight_bytes = b.weights_size();
   std::uint64_t owned = impl_->evaluator.owned_bytes();
   for (const ThreadScratch& s : impl_->scratch) owned += s.bytes();
+  for (const ThreadScratch& s : impl_->solo) owned += s.bytes();
   info.owned_bytes = owned;
   return info;
 }

@@ -181,6 +181,63 @@ TEST_F(EmbreeAdapter, ClosestOfNeuralAndTriangles) {
   rtcReleaseScene(tri_scene);
 }
 
+// The two-pass BatchIntersector gives exactly the per-ray callbacks' answers (neural and triangle geometry mixed,
+// clipped intervals, a scaled second instance of the bundle), with albedo per ray; occlusion likewise.
+TEST_F(EmbreeAdapter, BatchIntersectorEqualsThePerRayCallbacks) {
+  RTCScene scene = rtcNewScene(device);
+  add_quad(device, scene, front);
+  add_quad(device, scene, back);
+  nbvh::embree::NeuralGeometry geom(device, runtime);
+  const unsigned neural_id = geom.attach(scene);
+  nbvh::embree::GeometryOptions moved;  // a second copy, shifted half a box along x and scaled by 0.8
+  moved.transform = {0.8f, 0, 0, 0.5f * ext[0], 0, 0.8f, 0, 0, 0, 0, 0.8f, 0, 0, 0, 0, 1};
+  nbvh::embree::NeuralGeometry second(device, runtime, moved);
+  const unsigned second_id = second.attach(scene);
+  rtcCommitScene(scene);
+  std::vector<RTCRayHit> batch(count), single(count);
+  std::vector<RTCRay> occ_batch(count);
+  std::vector<nbvh::embree::HitAttributes> attr(count);
+  for (std::size_t r = 0; r < count; ++r) {
+    const float tfar = r % 7 == 3 ? (neural[r].hit ? neural[r].t * 0.9f : 1.f) : kInf;  // some end before the hit
+    batch[r] = single[r] = make_ray(&origins[3 * r], &directions[3 * r], r % 5 == 1 ? 0.5f : 0.f, tfar);
+    occ_batch[r] = batch[r].ray;
+  }
+  for (unsigned threads : {1u, 2u}) {
+    std::vector<RTCRayHit> rays = batch;
+    std::vector<RTCRay> occ = occ_batch;
+    nbvh::embree::BatchIntersector tracer(threads);
+    tracer.intersect(scene, rays.data(), count, attr.data());
+    EXPECT_GT(tracer.neural_queries(), count / 4);
+    tracer.occluded(scene, occ.data(), count);
+    EXPECT_EQ(tracer.failures(), 0u);
+    int neural_hits = 0, second_hits = 0;
+    for (std::size_t r = 0; r < count; ++r) {
+      nbvh::embree::HitAttributes a;
+      nbvh::embree::IntersectContext ctx(&a);
+      RTCRayHit rh = single[r];
+      rtcIntersect1(scene, ctx.embree(), &rh);
+      ASSERT_EQ(rays[r].hit.geomID, rh.hit.geomID) << "ray " << r;
+      EXPECT_EQ(rays[r].ray.tfar, rh.ray.tfar) << "ray " << r;
+      EXPECT_EQ(rays[r].hit.primID, rh.hit.primID);
+      EXPECT_EQ(rays[r].hit.Ng_x, rh.hit.Ng_x);
+      EXPECT_EQ(rays[r].hit.Ng_y, rh.hit.Ng_y);
+      EXPECT_EQ(rays[r].hit.Ng_z, rh.hit.Ng_z);
+      EXPECT_EQ(rays[r].hit.u, rh.hit.u);
+      EXPECT_EQ(rays[r].hit.instID[0], rh.hit.instID[0]);
+      if (rh.hit.geomID == neural_id || rh.hit.geomID == second_id) {
+        (rh.hit.geomID == neural_id ? neural_hits : second_hits)++;
+        for (int c = 0; c < 3; ++c) EXPECT_EQ(attr[r].albedo[c], a.albedo[c]) << "ray " << r;
+      }
+      RTCRay o = single[r].ray;
+      rtcOccluded1(scene, ctx.embree(), &o);
+      EXPECT_EQ(occ[r].tfar, o.tfar) << "ray " << r;
+    }
+    EXPECT_GT(neural_hits, 0);
+    EXPECT_GT(second_hits, 0);
+  }
+  rtcReleaseScene(scene);
+}
+
 TEST_F(EmbreeAdapter, RespectsTnearTfar) {
   RTCScene scene = rtcNewScene(device);
   nbvh::embree::NeuralGeometry geom(device, runtime);

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <random>
 
 #include "bundle_builder.hpp"
@@ -194,6 +195,58 @@ TEST(Evaluator, PortableAndVectorKernelsAgree) {
       EXPECT_NEAR(a.vis[i], b.vis[i], 1e-5);
       EXPECT_NEAR(a.depth[i], b.depth[i], 1e-5);
       for (int k = 0; k < 3; ++k) EXPECT_NEAR(a.albedo[3 * i + k], b.albedo[3 * i + k], 1e-5);
+    }
+  }
+}
+
+// $NBVH_RUNTIME_ISA caps the kernels of the runtimes opened while it is set.
+struct IsaCap {
+  explicit IsaCap(const char* isa) { setenv("NBVH_RUNTIME_ISA", isa, 1); }
+  ~IsaCap() { unsetenv("NBVH_RUNTIME_ISA"); }
+};
+
+TEST(Evaluator, IsaCapPicksTheKernels) {
+  const auto file = small_bundle();
+  {
+    IsaCap cap("portable");
+    EXPECT_STREQ(runtime(file)->kernels(), "portable");
+  }
+  if (!detail::cpu_has_avx2_fma_f16c()) GTEST_SKIP() << "no AVX2/FMA/F16C on this CPU";
+  {
+    IsaCap cap("avx2");
+    EXPECT_STREQ(runtime(file)->kernels(), "avx2-fma-f16c");
+  }
+  EXPECT_STREQ(runtime(file)->kernels(), detail::cpu_has_avx512() ? "avx512-fma-f16c" : "avx2-fma-f16c");
+  EXPECT_STREQ(runtime(file, 1, false, true)->kernels(), "portable");  // the open option still wins
+}
+
+// The AVX2 and AVX-512 kernels run the same operations per lane in the same order: identical answers, for every
+// model shape (1-16 features, dense and hashed levels, fp16 and fp32 weights; F = 4 takes the gather path).
+TEST(Evaluator, Avx2AndAvx512KernelsAreBitIdentical) {
+  if (!detail::cpu_has_avx512()) GTEST_SKIP() << "no AVX-512 on this CPU";
+  std::mt19937 rng(11);
+  std::vector<ModelSpec> specs = model_variety();
+  ModelSpec g;  // F = 4 with dense and hashed levels: the gather path
+  g.levels = 5, g.features = 4, g.log2_table = 9, g.base_resolution = 4, g.scale = 2.0f, g.points = 3, g.width = 64,
+  g.hidden = 3;
+  specs.push_back(g);
+  for (const ModelSpec& spec : specs) {
+    const auto file = build_bundle(spec, {Node{{0, 0, 0}, {1, 1, 1}, 0, 0, 0, 0}}, random_tensors(spec, rng, 0.7f));
+    std::vector<float> entry, exit;
+    random_chords(rng, 333, entry, exit);
+    for (bool fp32 : {false, true}) {
+      std::unique_ptr<Runtime> a, b;
+      {
+        IsaCap cap("avx2");
+        a = runtime(file, 1, fp32);
+      }
+      b = runtime(file, 2, fp32);
+      ASSERT_STREQ(b->kernels(), "avx512-fma-f16c");
+      const Outputs x = query(*a, entry, exit), y = query(*b, entry, exit);
+      EXPECT_EQ(x.vis, y.vis);
+      EXPECT_EQ(x.depth, y.depth);
+      EXPECT_EQ(x.normal, y.normal);
+      EXPECT_EQ(x.albedo, y.albedo);
     }
   }
 }

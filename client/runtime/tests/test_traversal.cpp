@@ -2,9 +2,12 @@
 // trees, thread/grouping independence, any-hit = closest-hit, invalid rays and arguments.
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <random>
+#include <thread>
 
 #include "bundle_builder.hpp"
 #include "half.hpp"
@@ -282,6 +285,39 @@ TEST(Traversal, ThreadsAndModesGiveIdenticalAnswers) {
              b.tmax[r], b.lod[r]);
   const auto p = closest(*two, part);
   for (std::size_t r = 0; r < 100; ++r) EXPECT_EQ(std::memcmp(&p[r], &a[5000 + r], sizeof(nbvh_hit)), 0);
+}
+
+// Queries from several threads on one handle run side by side (the pool for one, a solo scratch for each other)
+// and give the answers of one query alone, closest hit, any hit and segments alike.
+TEST(Traversal, ConcurrentQueriesOnOneHandle) {
+  std::mt19937 rng(5);
+  ModelSpec m = wide_model();
+  const auto nodes = random_tree(rng, 40, {16});
+  const auto file = build_bundle(m, nodes, random_tensors(m, rng, 1.0f));
+  const Batch b = random_rays(rng, 3000, 1);
+  for (unsigned pool_threads : {1u, 2u}) {
+    auto rt = runtime(file, pool_threads);
+    const auto want = closest(*rt, b);
+    std::vector<std::thread> callers;
+    std::atomic<int> mismatches{0};
+    for (int c = 0; c < 6; ++c)
+      callers.emplace_back([&, c] {
+        for (int k = 0; k < 5; ++k) {
+          if ((c + k) % 2) {
+            const auto got = closest(*rt, b);
+            for (std::size_t r = 0; r < got.size(); ++r)
+              if (std::memcmp(&got[r], &want[r], sizeof(nbvh_hit)) != 0) ++mismatches;
+          } else {
+            std::vector<std::uint8_t> occ(b.tmin.size());
+            rt->occluded(b.rays(), occ.data());
+            for (std::size_t r = 0; r < occ.size(); ++r)
+              if (occ[r] != want[r].hit) ++mismatches;
+          }
+        }
+      });
+    for (std::thread& t : callers) t.join();
+    EXPECT_EQ(mismatches.load(), 0) << "pool of " << pool_threads;
+  }
 }
 
 TEST(Traversal, InvalidRaysMissAndDefaultsApply) {

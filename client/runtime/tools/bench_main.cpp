@@ -8,6 +8,7 @@
 //
 // Rows (each for every ray set and thread count; repeats interleave the rows, and the best repeat is kept):
 //   native            Runtime::closest_hit on the whole batch, a handle with T threads
+//   native@ISA        the same with the kernels capped at ISA (portable, avx2, avx512: $NBVH_RUNTIME_ISA)
 //   adapter-callback  the bundle as Embree user geometry; T renderer threads each call rtcIntersect1 per ray (one
 //                     user-geometry callback per ray), sharing one runtime handle of 1 thread
 //   adapter-stream    the same scene through rtcIntersect1M streams of 256 rays per call
@@ -30,6 +31,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <fstream>
 #include <functional>
@@ -106,6 +108,7 @@ double seconds_since(std::chrono::steady_clock::time_point t0) {
 struct Row {
   std::string rays, row;
   unsigned threads = 1;
+  std::string kernels;
   std::function<std::size_t()> run;
   double best = std::numeric_limits<double>::infinity();
   std::size_t hits = 0, calls = 0;
@@ -331,11 +334,15 @@ int run(int argc, char** argv) {
         row.row = name;
         row.threads = t;
         const RaySet* r = &set;
-        if (name == "native") {
+        if (name == "native" || name.rfind("native@", 0) == 0) {
           nbvh::OpenOptions opt;
           opt.threads = t;
+          // native@ISA: the kernels capped at ISA (portable, avx2, avx512), side by side with the others.
+          if (name != "native") setenv("NBVH_RUNTIME_ISA", name.substr(7).c_str(), 1);
           auto rt = std::shared_ptr<nbvh::Runtime>(nbvh::Runtime::open(bundle, opt));
-          kernels = rt->kernels();
+          if (name != "native") unsetenv("NBVH_RUNTIME_ISA");
+          row.kernels = rt->kernels();
+          if (name == "native") kernels = rt->kernels();
           keep.push_back(rt);
           auto hits = std::make_shared<std::vector<nbvh_hit>>(r->n);
           row.run = [rt, r, hits]() {
@@ -354,6 +361,22 @@ int run(int argc, char** argv) {
           RTCScene scene = scenes.back()->scene;
           if (name == "adapter-callback") row.run = [scene, r, t]() { return trace_each(scene, *r, t, true); };
           else row.run = [scene, r, t]() { return trace_streams(scene, *r, t); };
+        } else if (name == "adapter-batch") {
+          nbvh::OpenOptions opt;
+          opt.threads = t;  // pass 2 runs on the runtime's threads, pass 1 on the intersector's
+          auto rt = std::shared_ptr<nbvh::Runtime>(nbvh::Runtime::open(bundle, opt));
+          scenes.push_back(neural_scene(rt));
+          RTCScene scene = scenes.back()->scene;
+          auto tracer = std::make_shared<nbvh::embree::BatchIntersector>(t);
+          auto rays = std::make_shared<std::vector<RTCRayHit>>(r->n);
+          auto attr = std::make_shared<std::vector<nbvh::embree::HitAttributes>>(r->n);
+          row.run = [scene, r, tracer, rays, attr]() {
+            for (std::size_t i = 0; i < r->n; ++i) (*rays)[i] = make_ray(*r, i);
+            tracer->intersect(scene, rays->data(), r->n, attr->data());
+            std::size_t n = 0;
+            for (const RTCRayHit& h : *rays) n += h.hit.geomID != RTC_INVALID_GEOMETRY_ID;
+            return n;
+          };
         } else if (name == "triangles") {
           if (mesh.empty()) continue;
           scenes.push_back(triangle_scene(mesh));
@@ -403,9 +426,9 @@ int run(int argc, char** argv) {
     for (const RaySet& s : sets)
       if (s.name == r.rays) n = s.n;
     json << (i ? ",\n  " : "\n  ") << "{\"rays\": " << quote(r.rays) << ", \"row\": " << quote(r.row)
-         << ", \"threads\": " << r.threads << ", \"count\": " << n << ", \"seconds\": " << r.best
-         << ", \"rays_per_s\": " << double(n) / r.best << ", \"hits\": " << r.hits << ", \"segments\": " << r.segments
-         << "}";
+         << ", \"kernels\": " << quote(r.kernels) << ", \"threads\": " << r.threads << ", \"count\": " << n
+         << ", \"seconds\": " << r.best << ", \"rays_per_s\": " << double(n) / r.best << ", \"hits\": " << r.hits
+         << ", \"segments\": " << r.segments << "}";
   }
   json << "\n]}\n";
   std::cout << json.str();

@@ -8,6 +8,7 @@ and runs the C++ parity tool on them. The tool reports agreement per bundle; the
 from __future__ import annotations
 
 import json
+import os
 import struct
 import subprocess
 import zlib
@@ -168,8 +169,12 @@ def vectors(tmp_path_factory, parity_exe) -> Path:
     return folder
 
 
-def test_native_runtime_matches_the_python_reference(vectors, parity_exe):
-    proc = subprocess.run([str(parity_exe), str(vectors)], capture_output=True, text=True, timeout=600)
+@pytest.mark.parametrize("isa", ["portable", "avx2", "avx512"])
+def test_native_runtime_matches_the_python_reference(vectors, parity_exe, isa):
+    """Every kernel path of the runtime, forced by $NBVH_RUNTIME_ISA (a cap: on a CPU without AVX-512 the avx512 run
+    takes the AVX2 kernels, without AVX2 the portable ones)."""
+    env = {**os.environ, "NBVH_RUNTIME_ISA": isa}
+    proc = subprocess.run([str(parity_exe), str(vectors)], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode in (0, 1), f"parity tool failed ({proc.returncode}): {proc.stderr}"
     report = json.loads(proc.stdout)
     index = json.loads((vectors / "index.json").read_text())
@@ -180,6 +185,7 @@ def test_native_runtime_matches_the_python_reference(vectors, parity_exe):
             k: case[k]
             for k in (
                 "name",
+                "kernels",
                 "hit_agreement",
                 "t_agreement",
                 "t_max_abs_error",

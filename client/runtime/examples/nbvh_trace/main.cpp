@@ -314,7 +314,7 @@ int run(int argc, char** argv) {
     if (o.contains("bundle")) {
       const std::string p = resolve(scene_path, o["bundle"].get<std::string>());
       nbvh::OpenOptions opt;
-      opt.threads = 1;  // the renderer's threads share the handle; it serialises its queries
+      opt.threads = 1;  // the renderer's threads share the handle, each query on its calling thread
       auto rt = std::shared_ptr<nbvh::Runtime>(nbvh::Runtime::open(p, opt));
       nbvh::embree::GeometryOptions go;
       go.transform = m;

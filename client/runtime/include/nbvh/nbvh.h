@@ -8,8 +8,8 @@
  *  - Arrays of 3-vectors are packed x, y, z (n * 3 floats).
  *  - Every function returns an nbvh_status; on failure nbvh_last_error_message() (thread-local) says what went
  *    wrong. No function throws or aborts on bad input.
- *  - A bundle handle may be used from several threads; queries on one handle are serialised internally (each
- *    query already uses the handle's own worker threads).
+ *  - A bundle handle may be used from several threads at once: one query runs on the handle's worker threads,
+ *    queries made while it runs each run on their calling thread alone, side by side (up to 8; more wait).
  */
 #ifndef NBVH_NBVH_H
 #define NBVH_NBVH_H

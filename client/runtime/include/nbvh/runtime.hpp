@@ -227,8 +227,9 @@ struct QueryStats {
 };
 
 /// A bundle ready for queries: the evaluator (fp16 weights read in place, or an owned fp32 copy), a thread pool
-/// and per-thread scratch, all made at construction. Queries never allocate. Thread-safe: concurrent queries
-/// on one Runtime are serialised (each already runs on all of the Runtime's threads).
+/// and per-thread scratch, all made at construction. Queries never allocate. Thread-safe: a query runs on the
+/// Runtime's threads when they are free, else on its calling thread alone, so concurrent queries (a renderer's
+/// threads sharing one handle) proceed side by side (up to 8 besides the pool's; more wait for a slot).
 class NBVH_API Runtime {
  public:
   static std::unique_ptr<Runtime> open(const std::string& path, const OpenOptions& options = {});

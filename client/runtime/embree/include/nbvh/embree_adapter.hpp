@@ -28,15 +28,20 @@
 // this adapter cannot map back to stream indices: use them without an IntersectContext (albedo not reported) or use
 // rtcIntersect1/4/8/16.
 //
-// Threading: callbacks may run concurrently; Runtime serialises its queries (open it with threads = 1 when the
-// renderer itself is multi-threaded). Exceptions never cross Embree: a failing query counts as a miss and is
-// counted in failures(). Intersection filter functions are not invoked for neural hits.
+// Batches: BatchIntersector (below) traces many rays in two passes -- Embree first, the network afterwards in full
+// blocks -- and gives the callbacks' answers at the runtime's own speed; use it wherever rays come in batches.
+//
+// Threading: callbacks may run concurrently; a Runtime answers concurrent queries side by side, each on its
+// calling thread when its pool is busy (open it with threads = 1 when the renderer itself is multi-threaded).
+// Exceptions never cross Embree: a failing query counts as a miss and is counted in failures(). Intersection filter
+// functions are not invoked for neural hits.
 #ifndef NBVH_EMBREE_ADAPTER_HPP
 #define NBVH_EMBREE_ADAPTER_HPP
 
 #include <embree3/rtcore.h>
 
 #include <array>
+#include <cstddef>
 #include <cstdint>
 #include <memory>
 
@@ -85,8 +90,8 @@ struct GeometryOptions {
 
 /// RAII owner of one Embree user geometry that traces a bundle. Movable (the callbacks' state lives on the heap),
 /// not copyable. The geometry is committed at construction; attach() it to any number of scenes. Destroying it
-/// releases this reference to the RTCGeometry (scenes it is attached to keep theirs). The Runtime is shared and
-/// must not be used for other queries in a way that conflicts with its own serialisation (it is thread-safe).
+/// releases this reference to the RTCGeometry (scenes it is attached to keep theirs). The Runtime is shared; it is
+/// thread-safe and answers concurrent callbacks side by side.
 class NeuralGeometry {
  public:
   /// Throws nbvh::Error(invalid_argument) for a null device/runtime, a singular or non-affine transform or a
@@ -112,6 +117,45 @@ class NeuralGeometry {
 
  private:
   std::unique_ptr<State> state_;
+};
+
+/// Many rays through a scene with NeuralGeometry at the runtime's own speed: two passes instead of one network
+/// query per ray inside Embree's traversal (docs/runtime.md, "Embree adapter").
+///   1. collect: each ray is traced by rtcIntersect1 (rtcOccluded1) with a context the callbacks recognise; a
+///      NeuralGeometry the ray reaches records the ray in its object space (with tnear, geomID, instance IDs)
+///      instead of answering, so Embree finds the closest hit among the other geometry;
+///   2. evaluate: per geometry, one Runtime::closest_hit (occluded) over all its records, tmax = the ray's tfar after
+///      pass 1: full network blocks, on the runtime's threads;
+///   3. resolve: a neural hit within the ray's interval is written as the callback writes it (tfar, Ng, u = v = 0,
+///      primID, geomID, instID) with its albedo slot; for occlusion tfar = -inf.
+/// The answers are rtcIntersect1's with an IntersectContext per ray (the closest of all geometries: the runtime's
+/// closest hit below tmax is the same whatever tmax, docs/bundle-format.md §8.6), up to exact ties in t. Rays are
+/// initialised as for rtcIntersect1 (tnear, tfar, mask, flags, hit.geomID = RTC_INVALID_GEOMETRY_ID). Intersection
+/// filters run for the other geometry as usual and, as with the callbacks, not for neural hits. Open the runtimes
+/// with the threads they may use (pass 2 is one query per geometry); pass 1 runs on `threads` threads of its own.
+/// Not thread-safe: one BatchIntersector per renderer thread that batches. Its buffers grow to the largest batch and
+/// are kept.
+class BatchIntersector {
+ public:
+  /// threads: pass 1's threads (0 = hardware threads).
+  explicit BatchIntersector(unsigned threads = 0);
+  ~BatchIntersector();
+  BatchIntersector(const BatchIntersector&) = delete;
+  BatchIntersector& operator=(const BatchIntersector&) = delete;
+
+  /// Closest hits of rays[0..n) in a committed scene; attributes: n albedo slots (slot i for ray i), or null.
+  void intersect(RTCScene scene, RTCRayHit* rays, std::size_t n, HitAttributes* attributes = nullptr);
+  /// Any hit: rays[i].tfar = -inf where something lies within [tnear, tfar].
+  void occluded(RTCScene scene, RTCRay* rays, std::size_t n);
+  /// Neural queries of the last call (ray-geometry pairs that reached a NeuralGeometry's bounds).
+  std::size_t neural_queries() const;
+  /// Runtime queries of the last call that threw (their rays count as neural misses).
+  std::uint64_t failures() const;
+
+  struct Impl;
+
+ private:
+  std::unique_ptr<Impl> impl_;
 };
 
 }  // namespace embree
