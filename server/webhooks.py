@@ -11,8 +11,9 @@ loop in ``webhook_sender.py`` (docs/service.md, "Webhooks").
   (``v1,`` + base64 HMAC-SHA256 of ``id.timestamp.body`` under the subscription's ``whsec_`` secret).
 * **Destinations**: http(s) URLs without credentials whose host resolves only to public addresses; loopback,
   private, link-local, shared, reserved and multicast addresses are refused unless ``allow_private`` (an operator
-  setting; tests allow loopback explicitly). Checked again before every attempt, and redirects are not followed,
-  so a destination cannot point the server at an internal address by a redirect.
+  setting; tests allow loopback explicitly). Checked again before every attempt, which then connects to an
+  address the check passed (no second DNS lookup: no rebinding), and redirects are not followed, so a destination
+  cannot point the server at an internal address.
 * **Retries**: at least once: an attempt that gets no 2xx answer is retried after ``first_delay_s``, then
   ``factor`` times longer each time (capped at ``max_delay_s``), up to ``max_attempts`` attempts.
 """
@@ -30,7 +31,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from urllib.parse import urlsplit
+from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 from google.protobuf import json_format
@@ -82,6 +83,8 @@ class Attempt:
     """The destination's HTTP status; 0 when there was none (refused, unreachable, timed out)."""
     error: str = ""
     duration_s: float = 0.0
+    address: str = ""
+    """The address it connected to (the destination check's; empty when it never connected)."""
 
     @property
     def ok(self) -> bool:
@@ -152,9 +155,9 @@ def _refused_address(ip: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
     return not ip.is_global or ip.is_multicast
 
 
-def check_destination(url: str, allow_private: bool = False) -> None:
-    """Raise DestinationRefused unless ``url`` is an http(s) URL without credentials whose host resolves, and
-    (without ``allow_private``) only to public unicast addresses."""
+def check_destination(url: str, allow_private: bool = False) -> list[str]:
+    """The addresses ``url``'s host resolves to; DestinationRefused unless it is an http(s) URL without credentials
+    whose host resolves, and (without ``allow_private``) only to public unicast addresses."""
     parts = urlsplit(url)
     if parts.scheme not in ("http", "https") or not parts.hostname:
         raise DestinationRefused(f"{url!r}: a webhook URL is http:// or https:// with a host")
@@ -165,33 +168,55 @@ def check_destination(url: str, allow_private: bool = False) -> None:
         found = socket.getaddrinfo(parts.hostname, port, type=socket.SOCK_STREAM)
     except (OSError, ValueError) as exc:
         raise DestinationRefused(f"{parts.hostname}: cannot resolve it ({exc})") from None
-    if allow_private:
-        return
-    for *_, address in found:
-        ip = ipaddress.ip_address(str(address[0]).split("%", 1)[0])
+    addresses = list(dict.fromkeys(str(address[0]).split("%", 1)[0] for *_, address in found))
+    for address in addresses if not allow_private else ():
+        ip = ipaddress.ip_address(address)
         if _refused_address(ip):
             raise DestinationRefused(
                 f"{parts.hostname} resolves to {ip}, not a public address: webhooks to loopback, private, "
                 "link-local or reserved addresses need the operator's allow-private setting"
             )
+    return addresses
+
+
+def _pinned(url: str, address: str) -> tuple[str, dict[str, str], dict[str, str]]:
+    """``url`` with its host replaced by the checked ``address``, the Host header it had, and for https the name
+    the TLS handshake sends and verifies (SNI): the connection goes where the check looked, not wherever a second
+    DNS answer points (rebinding)."""
+    parts = urlsplit(url)
+    host = f"[{address}]" if ":" in address else address
+    netloc = host + (f":{parts.port}" if parts.port else "")
+    pinned = urlunsplit((parts.scheme, netloc, parts.path or "/", parts.query, ""))
+    extensions = {"sni_hostname": parts.hostname or ""} if parts.scheme == "https" else {}
+    return pinned, {"Host": parts.netloc}, extensions
 
 
 def attempt(
     client: httpx.Client, url: str, secret: str, msg_id: str, payload: bytes, number: int, allow_private: bool
 ) -> Attempt:
-    """One signed POST; never raises for the destination's faults (they are the attempt's outcome)."""
+    """One signed POST; never raises for the destination's faults (they are the attempt's outcome). It connects to
+    an address the destination check passed (the next one when a connection is refused), never resolving again."""
     started = time.time()
     try:
-        check_destination(url, allow_private)
-        response = client.post(
-            url, content=payload, headers=signed_headers(secret, msg_id, int(started), payload), follow_redirects=False
-        )
-        error = "" if response.is_success else f"HTTP {response.status_code}"
-        return Attempt(number, started, response.status_code, error, time.time() - started)
+        addresses = check_destination(url, allow_private)
     except DestinationRefused as exc:
         return Attempt(number, started, 0, f"refused: {exc}", time.time() - started)
-    except httpx.HTTPError as exc:
-        return Attempt(number, started, 0, f"{type(exc).__name__}: {exc}", time.time() - started)
+    error = "no address"
+    for address in addresses:
+        pinned, host, extensions = _pinned(url, address)
+        headers = {**signed_headers(secret, msg_id, int(started), payload), **host}
+        try:
+            response = client.post(
+                pinned, content=payload, headers=headers, extensions=extensions, follow_redirects=False
+            )
+        except httpx.ConnectError as exc:
+            error = f"ConnectError: {exc} ({address})"
+            continue  # another of the host's addresses may answer
+        except httpx.HTTPError as exc:
+            return Attempt(number, started, 0, f"{type(exc).__name__}: {exc}", time.time() - started, address)
+        status_error = "" if response.is_success else f"HTTP {response.status_code}"
+        return Attempt(number, started, response.status_code, status_error, time.time() - started, address)
+    return Attempt(number, started, 0, error, time.time() - started)
 
 
 def deliver(

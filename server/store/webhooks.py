@@ -215,6 +215,7 @@ class WebhookStore:
                 "status": attempt.status,
                 "error": attempt.error,
                 "duration_s": round(attempt.duration_s, 3),
+                "address": attempt.address,
             }
             log = [*json.loads(row.log), entry]
             attempts = row.attempts + 1

@@ -131,3 +131,16 @@ def test_redirects_are_not_followed_and_refused_destinations_are_not_called(rece
     refused = deliver(receiver.url, new_secret(), "msg_x_2", b"{}", policy, allow_private=False)
     assert refused.attempts[0].status == 0 and "refused" in refused.attempts[0].error
     assert len(receiver.requests) == 1  # the refused delivery never reached the receiver
+
+
+@pytest.mark.parametrize("receiver", [[]], indirect=True)
+def test_an_attempt_connects_to_the_checked_address_with_the_url_s_host(receiver):
+    """No second DNS lookup between the check and the connection (rebinding): the POST goes to an address the
+    check passed, with the URL's own Host header (and, for https, its name as SNI)."""
+    port = receiver.server.server_address[1]
+    named = f"http://localhost:{port}/hooks/nbvh?team=a"
+    delivery = deliver(named, new_secret(), "msg_x_1", b"{}", RetryPolicy(max_attempts=1), True)
+    assert delivery.delivered and delivery.attempts[0].address == "127.0.0.1"  # ::1 (nothing listens) skipped
+    headers, _ = receiver.requests[0]
+    assert headers["host"] == f"localhost:{port}"
+    assert "127.0.0.1" in check_destination(named, allow_private=True)
