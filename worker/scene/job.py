@@ -43,6 +43,7 @@ from nbvh.worker.engine.config import CompressConfig
 from nbvh.worker.engine.export_bundle import PRODUCER
 from nbvh.worker.engine.pipeline import CompressResult, StageCallback, _inside, compress_asset
 from nbvh.worker.engine.trainer import ProgressCallback
+from nbvh.worker.intake.formats import USD_FORMATS
 
 from . import budget
 from .mesh_file import write_glb
@@ -163,6 +164,12 @@ def compress_scene(
         )
         stage("writing the package")
         manifest = _manifest(asset, asset_root, options, scene_asset, report, costs, outcomes, work, config)
+        if report.format in USD_FORMATS:
+            from .usd_layer import write_usd_layer  # pxr only for USD assets
+
+            manifest.usd_layer = write_usd_layer(
+                manifest, work, Path(asset), out.with_suffix("") if zipped else out
+            ).name
         (work / MANIFEST_NAME).write_text(manifest_json(manifest))
         if zipped:
             _zip(work, out)

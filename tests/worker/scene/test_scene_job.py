@@ -186,7 +186,8 @@ def test_compress_per_prototype_writes_a_scene_package(balls, tmp_path):
         manifest = parse_manifest(z.read(MANIFEST_NAME))
         z.extractall(tmp_path / "unpacked")
     assert json.loads(summary.read_text())["scene_mode"] == "per-prototype"
-    assert {p.file for p in manifest.prototypes} | {MANIFEST_NAME} == names
+    assert {p.file for p in manifest.prototypes} | {MANIFEST_NAME, manifest.usd_layer} == names
+    assert manifest.usd_layer == "scene.nbvh.usda"  # a USD asset: the layer over its stage (test_usd_layer.py)
     ball, box = sorted(manifest.prototypes, key=lambda p: -p.triangles)
     assert (ball.representation, ball.instance_count, ball.triangles) == (PROTOTYPE_REPRESENTATION_NEURAL, 6, 5120)
     assert (box.representation, box.instance_count, box.triangles) == (PROTOTYPE_REPRESENTATION_TRIANGLES, 1, 12)
