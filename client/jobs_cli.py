@@ -1,4 +1,4 @@
-"""``nbvh submit`` and ``nbvh jobs ...``: the service from the command line.
+"""``nbvh submit``, ``nbvh jobs ...`` and ``nbvh hooks ...``: the service from the command line.
 
 Server and token come from ``--server`` / ``--token``, else ``NBVH_SERVER`` / ``NBVH_TOKEN``, else the config
 file's profile (see nbvh.client.api.settings). Exit status: 0 success, 1 the job failed or was cancelled,
@@ -282,6 +282,51 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_hooks_add(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        made = client.add_webhook(args.url, args.event or (), args.description)
+    if args.quiet:
+        print(made.webhook.id, made.secret)
+        return 0
+    console.print(f"webhook [bold]{made.webhook.id}[/bold]: {' '.join(made.webhook.events)} -> {made.webhook.url}")
+    console.print("its signing secret (shown once; verify webhook-signature with it):")
+    print(made.secret)
+    return 0
+
+
+def cmd_hooks_list(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        hooks = client.webhooks()
+    table = Table("id", "url", "events", "created", "description")
+    for hook in hooks:
+        table.add_row(hook.id, hook.url, " ".join(hook.events), _when(hook.create_time), hook.description)
+    out.print(table)
+    return 0
+
+
+def cmd_hooks_remove(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        client.remove_webhook(args.id)
+    console.print(f"removed webhook {args.id}")
+    return 0
+
+
+def cmd_hooks_deliveries(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        deliveries = client.webhook_deliveries(args.hook or "", args.limit)
+    if args.json:
+        rows = [json_format.MessageToDict(d, preserving_proto_field_name=True) for d in deliveries]
+        print(json.dumps(rows, indent=2))
+        return 0
+    table = Table("message", "type", "webhook", "state", "attempts", "last")
+    for d in deliveries:
+        last = d.log[-1] if d.log else None
+        outcome = (last.error or str(last.status)) if last else ""
+        table.add_row(d.message_id, d.event_type, d.webhook_id, d.state, str(d.attempts), outcome)
+    out.print(table)
+    return 0
+
+
 def add_commands(sub) -> None:
     conn = argparse.ArgumentParser(add_help=False)
     conn.add_argument("--server", help="host:port, grpc://host:port or grpcs://host:port (env NBVH_SERVER)")
@@ -320,6 +365,30 @@ def add_commands(sub) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the job as JSON")
     p.set_defaults(func=cmd_submit)
+
+    hooks = sub.add_parser("hooks", help="webhooks: push this tenant's job events to a URL").add_subparsers(
+        dest="hooks_command", required=True
+    )
+    p = hooks.add_parser("add", parents=[conn], help="subscribe a URL and print its signing secret (once)")
+    p.add_argument("url")
+    p.add_argument(
+        "--event",
+        action="append",
+        choices=["job.succeeded", "job.failed", "job.cancelled", "job.progress"],
+        help="an event type (repeat for more; default: succeeded, failed, cancelled)",
+    )
+    p.add_argument("--description", default="")
+    p.set_defaults(func=cmd_hooks_add)
+    p = hooks.add_parser("list", parents=[conn], help="this tenant's webhooks (never their secrets)")
+    p.set_defaults(func=cmd_hooks_list)
+    p = hooks.add_parser("remove", parents=[conn], help="remove a webhook and its delivery log")
+    p.add_argument("id")
+    p.set_defaults(func=cmd_hooks_remove)
+    p = hooks.add_parser("deliveries", parents=[conn], help="the delivery log, newest first")
+    p.add_argument("--hook", help="only this webhook's")
+    p.add_argument("--limit", type=int, default=50)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_hooks_deliveries)
 
     jobs = sub.add_parser("jobs", help="list, show, watch, cancel, delete, download jobs").add_subparsers(
         dest="jobs_command", required=True

@@ -22,6 +22,7 @@ from nbvh.server.core import ServiceCore
 from nbvh.server.grpc_api import build_grpc_server
 from nbvh.server.rate_limit import RateLimiter
 from nbvh.server.rest_api import build_rest_app
+from nbvh.server.webhook_api import WebhookApi
 from nbvh.server.webhook_sender import WebhookSender
 
 log = logging.getLogger("nbvh.server")
@@ -101,6 +102,7 @@ class Server:
             credentials,
             config.grpc_max_message_bytes,
             limiter=self.limiter,
+            webhooks=WebhookApi(self.webhooks.hooks, config),
         )
         await self._grpc.start()
         self._health_task = asyncio.create_task(self._follow_readiness(), name="nbvh-health")

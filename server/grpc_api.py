@@ -24,6 +24,7 @@ from nbvh.proto.nbvh.v1 import service_pb2_grpc as pb_grpc
 from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError
 from nbvh.server.rate_limit import RateLimiter
+from nbvh.server.webhook_api import WebhookApi
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["CompressionService"].full_name
 ERROR_DOMAIN = "nbvh.dev"
@@ -113,10 +114,17 @@ def _streams(method):
 
 
 class CompressionServicer(pb_grpc.CompressionServiceServicer):
-    def __init__(self, core: ServiceCore, auth: Authenticator, limiter: RateLimiter | None = None):
+    def __init__(
+        self,
+        core: ServiceCore,
+        auth: Authenticator,
+        limiter: RateLimiter | None = None,
+        webhooks: WebhookApi | None = None,
+    ):
         self.core = core
         self.auth = auth
         self.limiter = limiter
+        self.webhooks = webhooks
 
     def _tenant(self, context: grpc.aio.ServicerContext) -> str:
         known = _TENANT.get()
@@ -213,6 +221,31 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
             images=[pb.ReportImage(name=n, media_type=t, data=d) for n, t, d in report.images],
         )
 
+    def _webhook_api(self) -> WebhookApi:
+        if self.webhooks is None:  # a servicer built without the app's (tests): subscriptions work, nothing sends
+            from nbvh.server.store.webhooks import WebhookStore
+
+            self.webhooks = WebhookApi(WebhookStore(self.core.store), self.core.config)
+        return self.webhooks
+
+    @_handles_errors
+    async def CreateWebhook(self, request: pb.CreateWebhookRequest, context) -> pb.CreateWebhookResponse:
+        return await self._webhook_api().create(self._tenant(context), request)
+
+    @_handles_errors
+    async def ListWebhooks(self, request: pb.ListWebhooksRequest, context) -> pb.ListWebhooksResponse:
+        return await self._webhook_api().list(self._tenant(context))
+
+    @_handles_errors
+    async def DeleteWebhook(self, request: pb.DeleteWebhookRequest, context) -> pb.DeleteWebhookResponse:
+        return await self._webhook_api().delete(self._tenant(context), request.id)
+
+    @_handles_errors
+    async def ListWebhookDeliveries(
+        self, request: pb.ListWebhookDeliveriesRequest, context
+    ) -> pb.ListWebhookDeliveriesResponse:
+        return await self._webhook_api().deliveries(self._tenant(context), request)
+
 
 async def build_grpc_server(
     core: ServiceCore,
@@ -222,6 +255,7 @@ async def build_grpc_server(
     credentials: grpc.ServerCredentials | None = None,
     max_message_bytes: int = 8 << 20,
     limiter: RateLimiter | None = None,
+    webhooks: WebhookApi | None = None,
 ) -> tuple[grpc.aio.Server, int, health.aio.HealthServicer]:
     """The server with every service registered (not started yet), the port it bound and its health servicer."""
     server = grpc.aio.server(
@@ -230,7 +264,7 @@ async def build_grpc_server(
             ("grpc.max_send_message_length", max_message_bytes),
         ]
     )
-    pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth, limiter), server)
+    pb_grpc.add_CompressionServiceServicer_to_server(CompressionServicer(core, auth, limiter, webhooks), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME], server)

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import builtins
 import os
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
 
 import grpc
@@ -143,6 +144,23 @@ class AsyncClient:
 
     async def report(self, job_id: str) -> pb.Report:
         return await self._call(self._stub.GetReport, pb.GetReportRequest(id=job_id))
+
+    async def add_webhook(
+        self, url: str, events: Sequence[str] = (), description: str = ""
+    ) -> pb.CreateWebhookResponse:
+        """As :meth:`Client.add_webhook`."""
+        request = pb.CreateWebhookRequest(url=url, events=list(events), description=description)
+        return await self._call(self._stub.CreateWebhook, request)
+
+    async def webhooks(self) -> builtins.list[pb.Webhook]:
+        return list((await self._call(self._stub.ListWebhooks, pb.ListWebhooksRequest())).webhooks)
+
+    async def remove_webhook(self, webhook_id: str) -> None:
+        await self._call(self._stub.DeleteWebhook, pb.DeleteWebhookRequest(id=webhook_id))
+
+    async def webhook_deliveries(self, webhook_id: str = "", page_size: int = 50) -> builtins.list[pb.WebhookDelivery]:
+        request = pb.ListWebhookDeliveriesRequest(webhook_id=webhook_id, page_size=page_size)
+        return list((await self._call(self._stub.ListWebhookDeliveries, request)).deliveries)
 
     async def download(self, job_id: str, out: str | os.PathLike, resume: bool = True) -> Path:
         """As :meth:`Client.download`: via ``out.part`` (resumed), offsets checked, the sha256 checked."""

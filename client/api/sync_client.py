@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import builtins
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import grpc
@@ -172,6 +173,24 @@ class Client:
 
     def report(self, job_id: str) -> pb.Report:
         return self._call(self._stub.GetReport, pb.GetReportRequest(id=job_id))
+
+    # -- webhooks ----------------------------------------------------------------------------------------------
+    def add_webhook(self, url: str, events: Sequence[str] = (), description: str = "") -> pb.CreateWebhookResponse:
+        """Subscribe ``url`` to this tenant's job events (default: succeeded, failed, cancelled); the response's
+        ``secret`` (shown once) verifies each POST's ``webhook-signature`` (Standard Webhooks)."""
+        request = pb.CreateWebhookRequest(url=url, events=list(events), description=description)
+        return self._call(self._stub.CreateWebhook, request)
+
+    def webhooks(self) -> builtins.list[pb.Webhook]:
+        return list(self._call(self._stub.ListWebhooks, pb.ListWebhooksRequest()).webhooks)
+
+    def remove_webhook(self, webhook_id: str) -> None:
+        self._call(self._stub.DeleteWebhook, pb.DeleteWebhookRequest(id=webhook_id))
+
+    def webhook_deliveries(self, webhook_id: str = "", page_size: int = 50) -> builtins.list[pb.WebhookDelivery]:
+        """The delivery log, newest first (one webhook's with ``webhook_id``)."""
+        request = pb.ListWebhookDeliveriesRequest(webhook_id=webhook_id, page_size=page_size)
+        return list(self._call(self._stub.ListWebhookDeliveries, request).deliveries)
 
     def download(
         self, job_id: str, out: str | os.PathLike, on_progress: DownloadProgress | None = None, resume: bool = True

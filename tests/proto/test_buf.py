@@ -88,7 +88,8 @@ def _raised_reasons(path: Path) -> set[str]:
 
 
 def test_service_proto_documents_every_error_reason_the_grpc_service_returns():
-    raised = set().union(*(_raised_reasons(ROOT / "server" / f) for f in ("core.py", "grpc_api.py", "rate_limit.py")))
+    modules = ("core.py", "grpc_api.py", "rate_limit.py", "webhook_api.py")
+    raised = set().union(*(_raised_reasons(ROOT / "server" / f) for f in modules))
     assert {"JOB_NOT_FOUND", "MISSING_HEADER", "ASSET_<CODE>"} <= raised  # the scan finds them
     comments = "\n".join(re.findall(r"//(.*)", SERVICE_PROTO.read_text()))
     documented = set(re.findall(r"\b[A-Z][A-Z0-9_]*(?:<CODE>)?", comments))
