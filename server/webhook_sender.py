@@ -9,6 +9,7 @@ import logging
 import os
 import secrets
 import socket
+import time
 
 import httpx
 
@@ -45,12 +46,17 @@ class WebhookSender:
             self._client.close()
 
     async def _loop(self) -> None:
+        next_prune = 0.0
         while True:
             await asyncio.sleep(POLL_S)
             try:
                 lease = self.policy.timeout_s + 30.0
                 for delivery in await asyncio.to_thread(self.hooks.claim, self.owner, lease):
                     await asyncio.to_thread(self.send, delivery)
+                if self.config.retention_s > 0 and time.monotonic() >= next_prune:
+                    # Settled deliveries go with the jobs' retention (every replica may run this: a delete).
+                    next_prune = time.monotonic() + self.config.cleanup_interval_s
+                    await asyncio.to_thread(self.hooks.prune, time.time() - self.config.retention_s)
             except asyncio.CancelledError:
                 raise
             except Exception:  # the database may be briefly away: the leases lapse and the next round retries

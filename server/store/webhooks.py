@@ -235,6 +235,16 @@ class WebhookStore:
             )
         return state
 
+    def prune(self, settled_before: float) -> int:
+        """Delete delivered and failed deliveries made before ``settled_before`` (the job retention's horizon);
+        returns how many."""
+        c = deliveries_table.c
+        with self.store._lock, self.store._writer.begin() as db:
+            gone = db.execute(
+                deliveries_table.delete().where(c.state.in_((DELIVERED, FAILED)), c.created < settled_before)
+            )
+        return gone.rowcount or 0
+
     def deliveries(self, tenant: str, webhook_id: str = "", limit: int = 100) -> list[DeliveryRow]:
         """The tenant's delivery log, newest first."""
         c = deliveries_table.c

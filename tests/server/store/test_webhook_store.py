@@ -106,3 +106,17 @@ def test_a_claimed_delivery_reaches_a_loopback_receiver_signed(store: JobStore):
         assert Webhook(secret).verify(body, headers)["data"]["job"]["id"] == "1a2b3c4d5e6f708192a3b4c"
     finally:
         receiver.close()
+
+
+def test_settled_deliveries_are_pruned_with_the_retention_and_pending_ones_kept(store: JobStore):
+    hooks = WebhookStore(store)
+    hooks.add("studio", "https://a.example/hook", ("job.succeeded",))
+    for sequence in (1, 2, 3):
+        hooks.enqueue(*ended(sequence=sequence), now=1000.0)
+    policy = RetryPolicy(max_attempts=1)
+    first, second, _ = hooks.claim("r1", lease_s=60, now=2000.0)
+    hooks.record(first.id, "r1", Attempt(1, 0.0, 200), policy)
+    hooks.record(second.id, "r1", Attempt(1, 0.0, 500, "HTTP 500"), policy)  # failed: its one attempt spent
+    assert hooks.prune(settled_before=500.0) == 0  # made after the horizon
+    assert hooks.prune(settled_before=1500.0) == 2
+    assert [d.state for d in hooks.deliveries("studio")] == [PENDING]  # never a delivery still to make
