@@ -56,11 +56,16 @@ struct ThreadScratch {
   }
 };
 
-inline void slab(const double* o, const double* inv, const Node& n, double& t0, double& t1) {
+// A node's box as float64 (bmin xyz, bmax xyz), converted once at open: the slab test runs on every visit.
+struct Box {
+  double lo[3], hi[3];
+};
+
+inline void slab(const double* o, const double* inv, const Box& n, double& t0, double& t1) {
   double lo = -kInf, hi = kInf;
   for (int k = 0; k < 3; ++k) {
-    const double a = (double(n.bmin[k]) - o[k]) * inv[k];
-    const double b = (double(n.bmax[k]) - o[k]) * inv[k];
+    const double a = (n.lo[k] - o[k]) * inv[k];
+    const double b = (n.hi[k] - o[k]) * inv[k];
     const double mn = a < b ? a : b, mx = a < b ? b : a;  // np.minimum / np.maximum (no NaN can occur here)
     lo = k == 0 ? mn : (lo < mn ? mn : lo);
     hi = k == 0 ? mx : (hi < mx ? hi : mx);
@@ -86,6 +91,7 @@ struct Runtime::Impl {
   std::mutex solo_mutex;
   std::condition_variable solo_cv;
   const Node* nodes;
+  std::vector<Box> boxes;  // the nodes' boxes in float64
   std::uint32_t stack_capacity;
   std::size_t chunk;
   double depth_epsilon, self_hit_guard;
@@ -105,6 +111,12 @@ struct Runtime::Impl {
     // Depth of the tree (children come after their parents, so one forward pass). A ray's stack never holds
     // more than depth + 1 entries: each expansion pops one entry and pushes at most two, one level deeper.
     const std::uint32_t n = bundle.node_count();
+    boxes.resize(n);
+    for (std::uint32_t i = 0; i < n; ++i)
+      for (int k = 0; k < 3; ++k) {
+        boxes[i].lo[k] = nodes[i].bmin[k];
+        boxes[i].hi[k] = nodes[i].bmax[k];
+      }
     std::vector<std::uint32_t> depth(n, 0);
     std::uint32_t deepest = 0;
     for (std::uint32_t i = 0; i < n; ++i) {
@@ -206,8 +218,8 @@ struct Runtime::Impl {
       }
       const std::uint32_t c = nodes[node].child;
       double ta0, ta1, tb0, tb1;
-      slab(o, inv, nodes[c], ta0, ta1);
-      slab(o, inv, nodes[c + 1], tb0, tb1);
+      slab(o, inv, boxes[c], ta0, ta1);
+      slab(o, inv, boxes[c + 1], tb0, tb1);
       const bool a_first = max_d(ta0, tmin) <= max_d(tb0, tmin);  // a tie goes to the first child
       const std::uint32_t near = a_first ? c : c + 1, far = a_first ? c + 1 : c;
       const double n0 = a_first ? ta0 : tb0, n1 = a_first ? ta1 : tb1;
@@ -264,7 +276,7 @@ struct Runtime::Impl {
       s.hit[i] = 0;
       s.sp[i] = 0;
       double t0, t1;
-      slab(s.o.data() + 3 * i, s.inv.data() + 3 * i, nodes[0], t0, t1);
+      slab(s.o.data() + 3 * i, s.inv.data() + 3 * i, boxes[0], t0, t1);
       if (t0 <= t1 && t1 >= tmin && t0 <= tmax) {
         s.stack_node[i * stack_capacity] = 0;
         s.stack_t[i * stack_capacity] = max_d(t0, tmin);
@@ -307,7 +319,7 @@ struct Runtime::Impl {
         const double* o = s.o.data() + 3 * r;
         const double* d = s.d.data() + 3 * r;
         double ta, tb;
-        slab(o, s.inv.data() + 3 * r, nodes[pend_node[j]], ta, tb);
+        slab(o, s.inv.data() + 3 * r, boxes[pend_node[j]], ta, tb);
         const bool inside = ta < s.tmin[r];  // the ray starts inside the box: reversed chord
         const double t_from = inside ? tb : ta, t_to = inside ? ta : tb;
         for (int k = 0; k < 3; ++k) {
@@ -451,7 +463,7 @@ nbvh_bundle_info Runtime::info() const {
   info.self_hit_guard = m.self_hit_guard;
   info.file_bytes = b.file_size();
   info.weight_bytes = b.weights_size();
-  std::uint64_t owned = impl_->evaluator.owned_bytes();
+  std::uint64_t owned = impl_->evaluator.owned_bytes() + impl_->boxes.size() * sizeof(Box);
   for (const ThreadScratch& s : impl_->scratch) owned += s.bytes();
   for (const ThreadScratch& s : impl_->solo) owned += s.bytes();
   info.owned_bytes = owned;

@@ -328,7 +328,9 @@ std::uint64_t NeuralGeometry::failures() const { return state_->failures.load(st
 // ---- BatchIntersector ---------------------------------------------------------------------------------------------
 
 struct BatchIntersector::Impl {
+  explicit Impl(unsigned t) : threads(nbvh::resolve_threads(t)), pool(threads) {}
   unsigned threads;
+  nbvh::ThreadPool pool;  // pass 1's threads, kept between calls
   std::vector<Collector> collectors;
   std::vector<Record> records;  // pass 1's, every thread's, in ray order per thread
   std::vector<float> o, d, tmin, tmax;
@@ -346,8 +348,8 @@ struct BatchIntersector::Impl {
       rtcInitIntersectContext(&c.context);
       c.records.clear();
     }
-    nbvh::parallel_for(
-        n, threads,
+    pool.parallel_for(
+        n,
         [&](std::size_t begin, std::size_t end, unsigned worker) {
           Collector& c = collectors[worker];
           struct Current {  // the callbacks see this thread's collector while it traces
@@ -409,9 +411,7 @@ struct BatchIntersector::Impl {
   }
 };
 
-BatchIntersector::BatchIntersector(unsigned threads) : impl_(std::make_unique<Impl>()) {
-  impl_->threads = nbvh::resolve_threads(threads);
-}
+BatchIntersector::BatchIntersector(unsigned threads) : impl_(std::make_unique<Impl>(threads)) {}
 BatchIntersector::~BatchIntersector() = default;
 
 void BatchIntersector::intersect(RTCScene scene, RTCRayHit* rays, std::size_t n, HitAttributes* attributes) {

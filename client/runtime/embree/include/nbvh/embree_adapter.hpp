@@ -137,7 +137,7 @@ class NeuralGeometry {
 /// are kept.
 class BatchIntersector {
  public:
-  /// threads: pass 1's threads (0 = hardware threads).
+  /// threads: pass 1's threads (0 = hardware threads), a pool started here (threads - 1 threads; the caller is one).
   explicit BatchIntersector(unsigned threads = 0);
   ~BatchIntersector();
   BatchIntersector(const BatchIntersector&) = delete;
