@@ -36,7 +36,8 @@ def buf() -> Path:
 def test_the_protos_pass_buf_lint_and_buf_breaking_against_the_released_api(buf):
     run = _run(SCRIPT)
     assert run.returncode == 0, run.stdout + run.stderr
-    assert "4 proto files pass buf lint and buf breaking" in run.stdout
+    count = len(list((ROOT / "proto" / "nbvh" / "v1").glob("*.proto")))  # every API proto, however many
+    assert f"{count} proto files pass buf lint and buf breaking" in run.stdout
 
 
 @pytest.mark.slow
