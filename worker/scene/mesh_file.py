@@ -11,12 +11,7 @@ import trimesh
 from PIL import Image
 
 from nbvh.worker.assets.scene import TriangleScene
-
-
-def linear_to_srgb(c: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] to sRGB-encoded [0, 1] (the inverse of the importer's decoding)."""
-    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+from nbvh.worker.fidelity.metrics import linear_to_srgb
 
 
 def glb_bytes(scene: TriangleScene) -> bytes:

@@ -154,3 +154,16 @@ def test_scene_tracer_equals_the_per_instance_reference(tmp_path):
     same = np.isclose(got.t[both], best[both], rtol=1e-6)
     np.testing.assert_allclose(got.normal[both][same], normal[both][same], atol=1e-4)
     np.testing.assert_allclose(got.albedo[both][same], albedo[both][same], atol=1e-5)
+
+
+def test_evaluate_an_all_triangle_package_matches_its_asset(triangles_package, tmp_path):
+    from nbvh.worker.fidelity.report import EvalConfig
+    from nbvh.worker.scene.evaluate import evaluate_package
+
+    config = EvalConfig(views=2, width=64, height=48, baseline=False)
+    report = evaluate_package(triangles_package, tmp_path / "scene.usda", tmp_path / "eval", config)
+    assert report["mean"]["hybrid"]["flip"] < 1e-3 and report["mean"]["hybrid"]["hit_mismatch"] < 0.01
+    memory = report["memory"]
+    assert memory["hybrid_bytes"] == memory["hybrid_triangle_bytes"] == memory["instanced_triangles_bytes"]
+    assert memory["flattened_triangles_bytes"] > memory["instanced_triangles_bytes"]  # 5 balls and 2 boxes, once each
+    assert (tmp_path / "eval" / "metrics.json").is_file() and (tmp_path / "eval" / "view00_hybrid.png").is_file()
