@@ -20,6 +20,7 @@ from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_valu
 from nbvh.proto.nbvh.v1 import scene_pb2 as scene_pb
 from nbvh.worker import settings
 from nbvh.worker.assets import AssetError, ImportedAsset, ImportOptions
+from nbvh.worker.assets.instancing import InstancedAsset
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
 from nbvh.worker.engine.pipeline import CompressResult, compress_asset
 from nbvh.worker.engine.trainer import TrainProgress
@@ -93,7 +94,7 @@ def run_compress(
 
 
 def run_compress_scene(
-    asset: Path, out: Path, config: CompressConfig, instanced, quiet: bool = False, **kwargs
+    asset: Path, out: Path, config: CompressConfig, instanced: InstancedAsset, quiet: bool = False, **kwargs
 ) -> SceneResult:
     """A scene job with two bars: the prototypes, and the training of the current one."""
     from nbvh.worker.scene.job import compress_scene
@@ -357,8 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="per-prototype: one bundle per repeated object (or its triangles kept where a bundle would not be "
         "smaller), written as a scene package; flatten: one bundle over every triangle; auto (default): "
-        "per-prototype when the asset's instancing repeats triangles and -o is not a .nbvh file, else flatten "
-        "(docs/engine.md, Scenes)",
+        "per-prototype when -o is a .zip or a folder, or the asset's instancing repeats triangles and -o is not a "
+        ".nbvh file; else flatten (docs/engine.md, Scenes)",
     )
     add_compress_options(p)
     p.set_defaults(func=cmd_compress)

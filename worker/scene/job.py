@@ -49,9 +49,9 @@ from . import budget
 from .mesh_file import write_glb
 
 SCENE_MODES = ("auto", "per-prototype", "flatten")
-"""``--scene-mode``: "auto" (per-prototype when the asset's instancing repeats triangles and the output is not a
-.nbvh file, else flatten), "per-prototype" (a scene package), "flatten" (one bundle over every triangle, as
-before scenes)."""
+"""``--scene-mode``: "auto" (per-prototype when the output is a .zip or an existing folder, or when the asset's
+instancing repeats triangles and the output is not a .nbvh file; else flatten), "per-prototype" (a scene
+package), "flatten" (one bundle over every triangle, as before scenes)."""
 
 PrototypeCallback = Callable[[int, int, str, bool], None]
 """Called with (prototype index, prototypes, name, neural) as each prototype starts."""
@@ -69,6 +69,8 @@ def choose_mode(requested: str, asset: InstancedAsset, out: str | os.PathLike) -
     if requested == "flatten":
         return requested, "asked for"
     counts = asset.instance_counts
+    if Path(out).suffix.lower() == ".zip" or Path(out).is_dir():
+        return "per-prototype", "the output is a .zip or a folder: a scene package"
     if not asset.repeats_triangles:
         return "flatten", "no prototype is placed more than once"
     why = (

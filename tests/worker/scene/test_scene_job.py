@@ -82,6 +82,7 @@ def test_auto_mode_follows_the_assets_instancing_and_the_output(balls, tmp_path)
         "flatten",
         "no prototype is placed more than once",
     )
+    assert choose_mode("auto", load_instanced(single), tmp_path / "pkg.zip")[0] == "per-prototype"  # asked for
     with pytest.raises(ValueError, match="--scene-mode"):
         choose_mode("every", instanced, tmp_path / "pkg")
 
