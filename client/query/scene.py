@@ -64,7 +64,7 @@ class ScenePackage:
         # more than that, so no hit a bundle can report is culled.
         margin = BOX_MARGIN * np.linalg.norm(boxes[:, 1] - boxes[:, 0], axis=1)[:, None]
         boxes = np.stack([boxes[:, 0] - margin, boxes[:, 1] + margin], axis=1)
-        self.world_boxes = _world_boxes(boxes[self.instance_prototype], self.transforms)
+        self.instance_boxes = world_boxes(boxes[self.instance_prototype], self.transforms)
 
     @classmethod
     def open(cls, path: str | os.PathLike, **bundle_options) -> ScenePackage:
@@ -153,7 +153,7 @@ class ScenePackage:
         return result
 
     def _trace_instances(self, proto, group, o, d, inv_d, lo, best, result, triangles) -> None:
-        boxes = self.world_boxes[group]  # (K, 2, 3)
+        boxes = self.instance_boxes[group]  # (K, 2, 3)
         with np.errstate(invalid="ignore"):  # 0 * inf where a ray lies in a box's face plane: no crossing
             a = (boxes[None, :, 0] - o[:, None]) * inv_d[:, None]
             b = (boxes[None, :, 1] - o[:, None]) * inv_d[:, None]
@@ -191,7 +191,7 @@ class ScenePackage:
         result.albedo[r] = h.albedo[first]
 
 
-def _world_boxes(boxes: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+def world_boxes(boxes: np.ndarray, transforms: np.ndarray) -> np.ndarray:
     """(M, 2, 3) world bounds of (M, 2, 3) local boxes under (M, 4, 4) column-vector transforms."""
     if not len(boxes):
         return np.zeros((0, 2, 3))

@@ -24,6 +24,7 @@ import numpy as np
 from google.protobuf import json_format
 
 from nbvh.client.digest import file_sha256
+from nbvh.client.query.scene import world_boxes
 from nbvh.proto.manifest import Bounds, Vec3
 from nbvh.proto.scene import (
     MANIFEST_NAME,
@@ -299,10 +300,8 @@ def _texture_bytes(scene) -> int:
 def _scene_bounds(asset: InstancedAsset) -> tuple[np.ndarray, np.ndarray]:
     """Bounds of every instance's prototype box, transformed (tight for the prototypes' boxes, not their points)."""
     boxes = np.array([np.stack(p.scene.bounds()) for p in asset.prototypes])  # (P, 2, 3)
-    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    local = boxes[asset.instance_prototype][:, corners, [0, 1, 2]]  # (M, 8, 3)
-    world = np.einsum("mij,mcj->mci", asset.transforms[:, :3, :3], local) + asset.transforms[:, None, :3, 3]
-    return world.reshape(-1, 3).min(0), world.reshape(-1, 3).max(0)
+    world = world_boxes(boxes[asset.instance_prototype], asset.transforms)
+    return world[:, 0].min(0), world[:, 1].max(0)
 
 
 def _bounds(lo: np.ndarray, hi: np.ndarray) -> Bounds:

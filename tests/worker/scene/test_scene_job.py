@@ -16,6 +16,7 @@ import trimesh
 
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom  # noqa: E402
+from scene_builders import usd_trimesh  # noqa: E402
 
 from nbvh.client.query import NeuralBVH  # noqa: E402
 from nbvh.proto.scene import (  # noqa: E402
@@ -36,15 +37,6 @@ BIN = Path(sys.executable).parent
 ASSETS = os.environ.get("NBVH_TEST_ASSETS")
 
 
-def _points(stage, path, mesh: trimesh.Trimesh):
-    m = UsdGeom.Mesh.Define(stage, path)
-    m.CreatePointsAttr([tuple(map(float, p)) for p in mesh.vertices])
-    m.CreateFaceVertexCountsAttr([3] * len(mesh.faces))
-    m.CreateFaceVertexIndicesAttr([int(i) for i in mesh.faces.reshape(-1)])
-    m.CreateSubdivisionSchemeAttr("none")
-    return m
-
-
 @pytest.fixture
 def balls(tmp_path) -> Path:
     """A detailed ball (5,120 triangles) instanced 6 times (an in-file class referenced instanceable) and a box
@@ -54,14 +46,14 @@ def balls(tmp_path) -> Path:
     protos = stage.CreateClassPrim("/Protos")
     assert protos
     UsdGeom.Xform.Define(stage, "/Protos/Ball")
-    _points(stage, "/Protos/Ball/Mesh", trimesh.creation.icosphere(subdivisions=4, radius=0.5))
+    usd_trimesh(stage, "/Protos/Ball/Mesh", trimesh.creation.icosphere(subdivisions=4, radius=0.5))
     for k in range(6):
         xf = UsdGeom.Xform.Define(stage, f"/World/Ball{k}")
         xf.AddTranslateOp().Set((1.5 * k, 0, 0))
         xf.AddRotateYOp().Set(15.0 * k)
         xf.GetPrim().GetReferences().AddInternalReference(Sdf.Path("/Protos/Ball"))
         xf.GetPrim().SetInstanceable(True)
-    box = _points(stage, "/World/Box", trimesh.creation.box(extents=(8, 0.1, 2)))
+    box = usd_trimesh(stage, "/World/Box", trimesh.creation.box(extents=(8, 0.1, 2)))
     box.AddTranslateOp().Set((3.5, -0.6, 0))
     stage.Save()
     return path

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 pxr = pytest.importorskip("pxr")
-from pxr import Sdf, Usd, UsdGeom  # noqa: E402
+from scene_builders import write_scene  # noqa: E402
 
 from nbvh.client.query.scene import ScenePackage  # noqa: E402
 from nbvh.proto.scene import MANIFEST_NAME, SceneManifestError  # noqa: E402
@@ -21,35 +20,6 @@ from nbvh.worker.engine.config import preset  # noqa: E402
 from nbvh.worker.oracle import EmbreeOracle  # noqa: E402
 from nbvh.worker.scene.job import compress_scene  # noqa: E402
 from nbvh.worker.scene.trace import triangle_tracer  # noqa: E402
-
-
-def _mesh(stage, path, mesh: trimesh.Trimesh):
-    m = UsdGeom.Mesh.Define(stage, path)
-    m.CreatePointsAttr([tuple(map(float, p)) for p in mesh.vertices])
-    m.CreateFaceVertexCountsAttr([3] * len(mesh.faces))
-    m.CreateFaceVertexIndicesAttr([int(i) for i in mesh.faces.reshape(-1)])
-    m.CreateSubdivisionSchemeAttr("none")
-    return m
-
-
-def write_scene(path: Path, ball_subdivisions: int) -> Path:
-    """A ball instanced 5 times (one mirrored, one scaled) and a box placed twice as separate prims."""
-    stage = Usd.Stage.CreateNew(str(path))
-    stage.CreateClassPrim("/Protos")
-    UsdGeom.Xform.Define(stage, "/Protos/Ball")
-    _mesh(stage, "/Protos/Ball/Mesh", trimesh.creation.icosphere(subdivisions=ball_subdivisions, radius=0.5))
-    for k, scale in enumerate((1, 1, -1, 1.6, 0.7)):
-        xf = UsdGeom.Xform.Define(stage, f"/World/Ball{k}")
-        xf.AddTranslateOp().Set((1.4 * k, 0.1 * k, 0))
-        xf.AddRotateZOp().Set(20.0 * k)
-        xf.AddScaleOp().Set((scale, abs(scale), abs(scale)))
-        xf.GetPrim().GetReferences().AddInternalReference(Sdf.Path("/Protos/Ball"))
-        xf.GetPrim().SetInstanceable(True)
-    for k in range(2):
-        box = _mesh(stage, f"/World/Box{k}", trimesh.creation.box(extents=(1.0, 0.3, 0.6)))
-        box.AddTranslateOp().Set((2.5 * k, -1.0, 0.3))
-    stage.Save()
-    return path
 
 
 def camera_rays(lo, hi, n=3000, seed=0):

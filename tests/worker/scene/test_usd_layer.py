@@ -10,7 +10,7 @@ import pytest
 
 pxr = pytest.importorskip("pxr")
 from pxr import Usd, UsdGeom  # noqa: E402
-from test_scene_trace import write_scene  # noqa: E402
+from scene_builders import write_scene  # noqa: E402
 
 from nbvh.proto.manifest import Bounds, Vec3  # noqa: E402
 from nbvh.proto.scene import (  # noqa: E402
