@@ -10,7 +10,9 @@ Variants (each in its own process, since OpenMP's wait policy is fixed when torc
   native-spin    fused hash encoding, native sampler, OpenMP spinning
   native         fused hash encoding, native sampler, OpenMP passive (the default kernels)
   int8-qat       native, with int8 weights in their quantization-aware phase (fake quantization each step)
-  int8-qat-points  int8-qat with the point-normal MLP (the fast preset's model in its last steps)
+  int8-qat-points  int8-qat with the point-normal MLP (the fast preset's model in its last steps), fp32 MLPs
+  int8-qat-points-bf16  the same under bfloat16 autocast (the trainer's default on CPUs with AMX or
+                 AVX512_BF16, see nbvh.worker.engine.cpu_features; emulated, hence slow, elsewhere)
 The first four train fp16 weights with the chord network's normals (the model before format 1.2), so their
 figures compare with earlier runs.
 The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
@@ -44,6 +46,14 @@ VARIANTS = {
         "omp": "PASSIVE",
         "model": {**INT8, "point_normals": True},
         "qat": True,
+    },
+    "int8-qat-points-bf16": {
+        "fused_grid": True,
+        "native_sampler": True,
+        "omp": "PASSIVE",
+        "model": {**INT8, "point_normals": True},
+        "qat": True,
+        "amp": True,
     },
 }
 
@@ -84,7 +94,9 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     )
     phases = {"sample": 0.0, "forward": 0.0, "backward": 0.0, "optimizer": 0.0, "cut": 0.0}
     drawn = 0
+    cpu_seconds = 0.0
     for i in range(steps + 3):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         tree, compact_to_full = cut.tree()
         err = cut.error(compact_to_full, step + i)
@@ -96,7 +108,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
             k: torch.from_numpy(getattr(batch, k))
             for k in ("entry", "exit", "visibility", "depth", "normal01", "albedo")
         }
-        losses = step_losses(model, t, config, DEPTH_EPSILON * diag)
+        losses = step_losses(model, t, config, DEPTH_EPSILON * diag, variant.get("amp", False))
         per_sample = sum(losses.values())
         t3 = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
@@ -107,6 +119,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         cut.record(compact_to_full[batch.nodes], per_sample.detach().numpy())
         t6 = time.perf_counter()
         if i >= 3:
+            cpu_seconds += time.process_time() - c0
             drawn += batch.rays_drawn
             for name, a, b in (
                 ("cut", t0, t1),
@@ -120,6 +133,9 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     total = sum(phases.values())
     return {
         "ms_per_step": 1000 * total / steps,
+        # CPU time of all the process's threads: what a step costs when other work shares the cores, which wall
+        # time hides (on an idle machine it is about threads x the wall time of the parallel phases).
+        "cpu_ms_per_step": 1000 * cpu_seconds / steps,
         "samples_per_s": tc.batch_size * steps / total,
         "phases_ms": {k: 1000 * v / steps for k, v in phases.items()},
         "rays_per_sample": drawn / (tc.batch_size * steps),
@@ -199,7 +215,18 @@ def main() -> int:
                 best[name] = row
             print(f"{name}: {row['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
     ref = best.get("before")
-    header = ["variant", "ms/step", "sample", "forward", "backward", "optimizer", "cut", "samples/s", "vs before"]
+    header = [
+        "variant",
+        "ms/step",
+        "CPU ms/step",
+        "sample",
+        "forward",
+        "backward",
+        "optimizer",
+        "cut",
+        "samples/s",
+        "vs before",
+    ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for name, r in best.items():
         p = r["phases_ms"]
@@ -208,6 +235,7 @@ def main() -> int:
                 [
                     name,
                     f"{r['ms_per_step']:.1f}",
+                    f"{r['cpu_ms_per_step']:.1f}",
                     *(f"{p[k]:.1f}" for k in ("sample", "forward", "backward", "optimizer", "cut")),
                     f"{r['samples_per_s']:,.0f}",
                     f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-",

@@ -171,7 +171,9 @@ class TrainConfig:
     device: str = "auto"
     """"auto" (CUDA when available), "cpu" or "cuda[:N]"."""
     mixed_precision: bool = True
-    """Use bfloat16 autocast for the MLP on CUDA (ignored on CPU)."""
+    """Run the MLPs under bfloat16 autocast (fp32 weights, optimiser and losses) on CUDA, and on CPUs that multiply
+    bf16 matrices natively (AMX or AVX512_BF16, see ``cpu_features``); ignored on other CPUs, where bf16 is emulated
+    and slower. On an AMX CPU the matrix products of a step take 14 ms instead of 35 (docs/engine.md)."""
     threads: int = 0
     """CPU threads for PyTorch, the sampler and the oracle (0 = all cores)."""
     native_kernels: bool = True

@@ -15,6 +15,7 @@ import torch
 from nbvh.worker.assets.scene import TriangleScene
 from nbvh.worker.bvh import FullBVH
 from nbvh.worker.engine.config import CompressConfig, TrainConfig
+from nbvh.worker.engine.cpu_features import cpu_has_native_bfloat16
 from nbvh.worker.engine.cut import CutState, split_schedule
 from nbvh.worker.engine.losses import point_normal_loss, segment_losses
 from nbvh.worker.engine.model import NeuralBVHModel
@@ -71,6 +72,11 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("device 'cuda' requested but no CUDA device is available")
     return device
+
+
+def uses_mixed_precision(device: torch.device, tc: TrainConfig) -> bool:
+    """Whether the MLPs run under bfloat16 autocast: asked for, and native on the device (see TrainConfig)."""
+    return tc.mixed_precision and (device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bfloat16()))
 
 
 def seed_everything(seed: int) -> None:
@@ -167,7 +173,7 @@ def train_nbvh(
         outside_fraction=tc.outside_rays,
         outside_distance=tc.outside_ray_distance,
     )
-    use_amp = device.type == "cuda" and tc.mixed_precision
+    use_amp = uses_mixed_precision(device, tc)
     start = time.perf_counter()
     losses_mean: dict[str, float] = {}
     split_end = max([0, *list(schedule)])

@@ -53,7 +53,10 @@ def test_trained_bundle_agrees_with_the_oracle(two_shapes_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_training_is_reproducible(two_shapes_scene):
+@pytest.mark.parametrize("bf16", ["0", "1"], ids=["fp32", "bf16-autocast"])
+def test_training_is_reproducible(two_shapes_scene, monkeypatch, bf16):
+    # Both CPU paths: fp32, and bf16 autocast (native on AMX/AVX512_BF16 CPUs, emulated elsewhere, still exact).
+    monkeypatch.setenv("NBVH_CPU_BF16", bf16)
     scene = two_shapes_scene
     bvh = build_bvh(scene.positions, scene.triangles)
     oracle = EmbreeOracle(scene)

@@ -8,7 +8,6 @@
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
-#include <cmath>
 #include <cstdint>
 #include <stdexcept>
 #include <vector>
@@ -42,7 +41,8 @@ inline void corners_of(const float* p, const Level& level, uint32_t mask, Corner
   float frac[3];
   for (int a = 0; a < 3; ++a) {
     const float x = std::min(std::max(p[a], 0.0f), 1.0f) * scale;
-    const float cell = std::max(std::min(std::floor(x), top), 0.0f);
+    // x >= 0, so truncation is floor: a conversion instruction instead of a libm call on baseline x86-64.
+    const float cell = std::max(std::min(static_cast<float>(static_cast<int32_t>(x)), top), 0.0f);
     base[a] = static_cast<uint32_t>(cell);
     frac[a] = x - cell;
   }
