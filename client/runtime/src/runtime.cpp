@@ -7,6 +7,7 @@
 // Per ray this is exactly the sequence of decisions of the reference, so results do not depend on the chunking,
 // the threads or which rays share a block.
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <condition_variable>
 #include <cstring>
@@ -30,6 +31,7 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr std::size_t kMaxChunk = 1024;                     // rays per task
 constexpr std::size_t kStackBudget = std::size_t(4) << 20;  // bytes of traversal stack per thread, at most
 constexpr std::size_t kSegmentsPerTask = 4 * kLanes;
+constexpr std::size_t kClaim = 64;     // rays a worker claims at a time
 constexpr unsigned kMaxSoloSlots = 8;  // concurrent queries beyond the pool's, side by side (more wait for a slot)
 
 struct ThreadScratch {
@@ -41,18 +43,20 @@ struct ThreadScratch {
   AlignedBuffer<std::uint32_t> sp;
   AlignedBuffer<std::uint32_t> stack_node;  // capacity per ray
   AlignedBuffer<double> stack_t;
-  AlignedBuffer<std::uint32_t> seg_ray, seg_node;
+  AlignedBuffer<std::uint32_t> seg_ray, seg_node;  // the pending chords' slots and leaves
+  AlignedBuffer<std::uint32_t> gidx;               // per slot: the ray's index in the batch
+  AlignedBuffer<std::uint32_t> free_slots, fresh;  // free slots; claimed rays not yet started
   alignas(64) float entry[3 * kLanes];
   alignas(64) float exit[3 * kLanes];
   double seg_ta[kLanes], seg_tb[kLanes];
   bool seg_inside[kLanes];
   std::uint32_t block_ray[kLanes];
-  std::uint64_t segments = 0;
+  std::uint64_t segments = 0, blocks = 0;  // of the current query
 
   std::size_t bytes() const {
     return eval.bytes() + o.bytes() + d.bytes() + inv.bytes() + tmin.bytes() + tmax.bytes() + best.bytes() +
            lod.bytes() + hit.bytes() + sp.bytes() + stack_node.bytes() + stack_t.bytes() + seg_ray.bytes() +
-           seg_node.bytes() + sizeof(*this);
+           seg_node.bytes() + gidx.bytes() + free_slots.bytes() + fresh.bytes() + sizeof(*this);
   }
 };
 
@@ -146,6 +150,9 @@ struct Runtime::Impl {
       s.stack_t.resize(chunk * stack_capacity);
       s.seg_ray.resize(chunk);
       s.seg_node.resize(chunk);
+      s.gidx.resize(chunk);
+      s.free_slots.resize(chunk);
+      s.fresh.resize(chunk);
     }
   }
 
@@ -159,15 +166,18 @@ struct Runtime::Impl {
   // Runs body(n, chunk, fn(begin, end, scratch)) on the pool when it is free, else on the calling thread with a solo
   // scratch: concurrent queries on one handle proceed side by side instead of queueing behind each other.
   template <class Fn>
-  std::uint64_t run_query(std::size_t n, std::size_t chunk, Fn&& fn) {
+  QueryStats run_query(std::size_t n, std::size_t chunk, Fn&& fn) {
     std::unique_lock<std::mutex> pool_lock(pool_mutex, std::try_to_lock);
     if (pool_lock.owns_lock()) {
-      for (ThreadScratch& s : scratch) s.segments = 0;
+      for (ThreadScratch& s : scratch) s.segments = s.blocks = 0;
       pool.parallel_for(
           n, [&](std::size_t begin, std::size_t end, unsigned worker) { fn(begin, end, scratch[worker]); }, chunk);
-      std::uint64_t segments = 0;
-      for (const ThreadScratch& s : scratch) segments += s.segments;
-      return segments;
+      QueryStats stats;
+      for (const ThreadScratch& s : scratch) {
+        stats.segments_evaluated += s.segments;
+        stats.blocks_evaluated += s.blocks;
+      }
+      return stats;
     }
     ThreadScratch* s;
     {
@@ -187,9 +197,9 @@ struct Runtime::Impl {
         impl.solo_cv.notify_one();
       }
     } release{*this, s};
-    s->segments = 0;
+    s->segments = s->blocks = 0;
     for (std::size_t begin = 0; begin < n; begin += chunk) fn(begin, std::min(n, begin + chunk), *s);
-    return s->segments;
+    return QueryStats{s->segments, s->blocks};
   }
 
   bool is_leaf(std::uint32_t node, std::int32_t lod) const {
@@ -239,57 +249,61 @@ struct Runtime::Impl {
     return found;
   }
 
-  // Traces rays [begin, begin + count) of the batch with scratch s.
-  void trace_chunk(ThreadScratch& s, const Rays& rays, std::size_t begin, std::size_t count, bool any_hit,
-                   nbvh_hit* hits, std::uint8_t* occluded) const {
-    for (std::size_t i = 0; i < count; ++i) {
-      const std::size_t g = begin + i;
-      double o[3], d[3];
-      bool valid = true;
-      double abs_sum = 0;
-      for (int k = 0; k < 3; ++k) {
-        o[k] = rays.origins[3 * g + k];
-        d[k] = rays.directions[3 * g + k];
-        valid = valid && std::isfinite(o[k]) && std::isfinite(d[k]);
-      }
-      abs_sum = (std::fabs(d[0]) + std::fabs(d[1])) + std::fabs(d[2]);
-      valid = valid && abs_sum > 0;
-      const double tmin = rays.tmin ? double(rays.tmin[g]) : 0.0;
-      double tmax = rays.tmax ? double(rays.tmax[g]) : kInf;
-      if (!valid) {  // invalid rays overlap nothing and simply miss
-        for (int k = 0; k < 3; ++k) {
-          o[k] = 0;
-          d[k] = 1;
-        }
-        tmax = -kInf;
-      }
-      for (int k = 0; k < 3; ++k) {
-        s.o[3 * i + k] = o[k];
-        s.d[3 * i + k] = d[k];
-        const double dk = std::fabs(d[k]) < 1e-30 ? std::copysign(1e-30, d[k]) : d[k];
-        s.inv[3 * i + k] = 1.0 / dk;
-      }
-      s.tmin[i] = tmin;
-      s.tmax[i] = tmax;
-      s.best[i] = tmax;
-      s.lod[i] = rays.lods ? rays.lods[g] : finest;
-      s.hit[i] = 0;
-      s.sp[i] = 0;
-      double t0, t1;
-      slab(s.o.data() + 3 * i, s.inv.data() + 3 * i, boxes[0], t0, t1);
-      if (t0 <= t1 && t1 >= tmin && t0 <= tmax) {
-        s.stack_node[i * stack_capacity] = 0;
-        s.stack_t[i * stack_capacity] = max_d(t0, tmin);
-        s.sp[i] = 1;
-      }
-      if (hits) {
-        nbvh_hit& h = hits[g];
-        h.t = std::numeric_limits<float>::infinity();
-        h.normal[0] = h.normal[1] = h.normal[2] = 0;
-        h.albedo[0] = h.albedo[1] = h.albedo[2] = 0;
-        h.hit = 0;
-      }
+  // Ray g of the batch into slot i of the scratch: float64 state, the root on its stack, its output a miss.
+  void init_ray(ThreadScratch& s, std::size_t i, std::size_t g, const Rays& rays, nbvh_hit* hits) const {
+    s.gidx[i] = std::uint32_t(g);
+    double o[3], d[3];
+    bool valid = true;
+    double abs_sum = 0;
+    for (int k = 0; k < 3; ++k) {
+      o[k] = rays.origins[3 * g + k];
+      d[k] = rays.directions[3 * g + k];
+      valid = valid && std::isfinite(o[k]) && std::isfinite(d[k]);
     }
+    abs_sum = (std::fabs(d[0]) + std::fabs(d[1])) + std::fabs(d[2]);
+    valid = valid && abs_sum > 0;
+    const double tmin = rays.tmin ? double(rays.tmin[g]) : 0.0;
+    double tmax = rays.tmax ? double(rays.tmax[g]) : kInf;
+    if (!valid) {  // invalid rays overlap nothing and simply miss
+      for (int k = 0; k < 3; ++k) {
+        o[k] = 0;
+        d[k] = 1;
+      }
+      tmax = -kInf;
+    }
+    for (int k = 0; k < 3; ++k) {
+      s.o[3 * i + k] = o[k];
+      s.d[3 * i + k] = d[k];
+      const double dk = std::fabs(d[k]) < 1e-30 ? std::copysign(1e-30, d[k]) : d[k];
+      s.inv[3 * i + k] = 1.0 / dk;
+    }
+    s.tmin[i] = tmin;
+    s.tmax[i] = tmax;
+    s.best[i] = tmax;
+    s.lod[i] = rays.lods ? rays.lods[g] : finest;
+    s.hit[i] = 0;
+    s.sp[i] = 0;
+    double t0, t1;
+    slab(s.o.data() + 3 * i, s.inv.data() + 3 * i, boxes[0], t0, t1);
+    if (t0 <= t1 && t1 >= tmin && t0 <= tmax) {
+      s.stack_node[i * stack_capacity] = 0;
+      s.stack_t[i * stack_capacity] = max_d(t0, tmin);
+      s.sp[i] = 1;
+    }
+    if (hits) {
+      nbvh_hit& h = hits[g];
+      h.t = std::numeric_limits<float>::infinity();
+      h.normal[0] = h.normal[1] = h.normal[2] = 0;
+      h.albedo[0] = h.albedo[1] = h.albedo[2] = 0;
+      h.hit = 0;
+    }
+  }
+
+  // One worker's share of a query: rays are claimed kClaim at a time from `next` into free slots of the scratch
+  // whenever fewer than 64 leaf chords are pending, so the network's blocks stay full across the whole batch (a
+  // task's last blocks were partly empty when each task of rays ran its own wavefront).
+  void trace_worker(ThreadScratch& s, const Rays& rays, std::atomic<std::size_t>& next, bool any_hit, nbvh_hit* hits,
+                    std::uint8_t* occluded) const {
     // The wavefront, kept full: a queue of pending leaf chords (at most one per ray). A block takes the 64 oldest;
     // while fewer than 64 are pending, rays not yet started are advanced to their first leaf. After its block each
     // ray is advanced to its next leaf and queued again. Per ray this is the same sequence of decisions as one leaf
@@ -299,14 +313,46 @@ struct Runtime::Impl {
     const std::array<float, 3>* constant_albedo = model.has_constant_albedo ? &model.constant_albedo : nullptr;
     std::uint32_t* pend_ray = s.seg_ray.data();
     std::uint32_t* pend_node = s.seg_node.data();
-    std::size_t n_pend = 0, next_ray = 0;
+    std::uint32_t* free_slots = s.free_slots.data();
+    std::uint32_t* fresh = s.fresh.data();
+    std::size_t n_pend = 0, n_fresh = 0, n_free = chunk;
+    for (std::size_t i = 0; i < chunk; ++i) free_slots[i] = std::uint32_t(chunk - 1 - i);
+    const std::size_t claim = std::min(kClaim, chunk);
+    bool exhausted = false;
     constexpr std::uint32_t kNone = std::numeric_limits<std::uint32_t>::max();
+    // A ray without further leaves: its answer out, its slot free.
+    auto finish = [&](std::uint32_t r) {
+      const std::size_t g = s.gidx[r];
+      if (hits && s.hit[r]) {
+        hits[g].hit = 1;
+        hits[g].t = float(s.best[r]);
+      }
+      if (occluded) occluded[g] = s.hit[r];
+      free_slots[n_free++] = r;
+    };
     for (;;) {
-      while (n_pend < std::size_t(kLanes) && next_ray < count) {
-        const std::uint32_t r = std::uint32_t(next_ray++);
-        if (!s.sp[r]) continue;
-        const std::uint32_t leaf = advance(s, r);
-        if (leaf == kNone) continue;
+      while (n_pend < std::size_t(kLanes)) {
+        if (n_fresh == 0) {
+          if (exhausted || n_free < claim) break;
+          const std::size_t b = next.fetch_add(claim, std::memory_order_relaxed);
+          if (b >= rays.count) {
+            exhausted = true;
+            break;
+          }
+          const std::size_t e = std::min(rays.count, b + claim);
+          for (std::size_t g = b; g < e; ++g) {
+            const std::uint32_t slot = free_slots[--n_free];
+            init_ray(s, slot, g, rays, hits);
+            fresh[n_fresh++] = slot;
+          }
+          std::reverse(fresh, fresh + n_fresh);  // started in batch order
+        }
+        const std::uint32_t r = fresh[--n_fresh];
+        const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
+        if (leaf == kNone) {
+          finish(r);
+          continue;
+        }
         pend_ray[n_pend] = r;
         pend_node[n_pend] = leaf;
         ++n_pend;
@@ -314,6 +360,7 @@ struct Runtime::Impl {
       if (n_pend == 0) break;
       const int nb = int(std::min<std::size_t>(kLanes, n_pend));
       s.segments += std::uint64_t(nb);
+      ++s.blocks;
       for (int j = 0; j < nb; ++j) {
         const std::uint32_t r = pend_ray[j];
         const double* o = s.o.data() + 3 * r;
@@ -354,7 +401,7 @@ struct Runtime::Impl {
           s.best[r] = t_hit;
           s.hit[r] = 1;
           if (hits) {
-            nbvh_hit& h = hits[begin + r];
+            nbvh_hit& h = hits[s.gidx[r]];
             for (int k = 0; k < 3; ++k) {
               h.normal[k] = out.normal[k][j];
               h.albedo[k] = constant_albedo ? (*constant_albedo)[k] : out.albedo[k][j];
@@ -363,18 +410,14 @@ struct Runtime::Impl {
           if (any_hit) s.sp[r] = 0;
         }
         const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
-        if (leaf == kNone) continue;
+        if (leaf == kNone) {
+          finish(r);
+          continue;
+        }
         pend_ray[n_pend] = r;
         pend_node[n_pend] = leaf;
         ++n_pend;
       }
-    }
-    for (std::size_t i = 0; i < count; ++i) {
-      if (hits && s.hit[i]) {
-        hits[begin + i].hit = 1;
-        hits[begin + i].t = float(s.best[i]);
-      }
-      if (occluded) occluded[begin + i] = s.hit[i];
     }
   }
 
@@ -388,14 +431,11 @@ struct Runtime::Impl {
           throw Error(Status::invalid_argument, "lod must be in 0.." + std::to_string(finest) + " (ray " +
                                                     std::to_string(i) + " asks for " + std::to_string(rays.lods[i]) +
                                                     ")");
-    // Enough tasks for every thread to get several (dynamic balance), none larger than the scratch.
-    const std::size_t per_thread = (rays.count + 4 * pool.size() - 1) / (4 * pool.size());
-    const std::size_t size = std::clamp<std::size_t>((per_thread + 15) / 16 * 16, 64, chunk);
-    QueryStats stats;
-    stats.segments_evaluated = run_query(rays.count, size, [&](std::size_t begin, std::size_t end, ThreadScratch& s) {
-      trace_chunk(s, rays, begin, end - begin, any_hit, hits, occluded);
+    // One call per worker; each claims rays until none is left (dynamic balance, kClaim rays at a time).
+    std::atomic<std::size_t> next{0};
+    return run_query(pool.size(), 1, [&](std::size_t, std::size_t, ThreadScratch& s) {
+      trace_worker(s, rays, next, any_hit, hits, occluded);
     });
-    return stats;
   }
 
   void segment_query(const float* entry, const float* exit, std::size_t n, const SegmentOutputs& out) {

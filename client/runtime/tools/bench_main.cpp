@@ -112,7 +112,7 @@ struct Row {
   std::function<std::size_t()> run;
   double best = std::numeric_limits<double>::infinity();
   std::size_t hits = 0, calls = 0;
-  std::uint64_t segments = 0;
+  std::uint64_t segments = 0, blocks = 0;
 };
 
 // ---- the SIGPROF sampler (--sample-out) ---------------------------------------------------------------------
@@ -351,7 +351,9 @@ int run(int argc, char** argv) {
             for (const nbvh_hit& h : *hits) n += h.hit;
             return n;
           };
-          row.segments = rt->closest_hit(r->rays(), hits->data()).segments_evaluated;
+          const nbvh::QueryStats st = rt->closest_hit(r->rays(), hits->data());
+          row.segments = st.segments_evaluated;
+          row.blocks = st.blocks_evaluated;
 #ifdef NBVH_BENCH_EMBREE
         } else if (name == "adapter-callback" || name == "adapter-stream") {
           nbvh::OpenOptions opt;
@@ -428,7 +430,7 @@ int run(int argc, char** argv) {
     json << (i ? ",\n  " : "\n  ") << "{\"rays\": " << quote(r.rays) << ", \"row\": " << quote(r.row)
          << ", \"kernels\": " << quote(r.kernels) << ", \"threads\": " << r.threads << ", \"count\": " << n
          << ", \"seconds\": " << r.best << ", \"rays_per_s\": " << double(n) / r.best << ", \"hits\": " << r.hits
-         << ", \"segments\": " << r.segments << "}";
+         << ", \"segments\": " << r.segments << ", \"blocks\": " << r.blocks << "}";
   }
   json << "\n]}\n";
   std::cout << json.str();

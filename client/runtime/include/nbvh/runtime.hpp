@@ -224,6 +224,7 @@ struct SegmentOutputs {
 
 struct QueryStats {
   std::uint64_t segments_evaluated = 0;  ///< leaf chords sent to the network
+  std::uint64_t blocks_evaluated = 0;    ///< network blocks (of up to 64 chords) they were sent in
 };
 
 /// A bundle ready for queries: the evaluator (fp16 weights read in place, or an owned fp32 copy), a thread pool
