@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -292,9 +294,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         lod=args.lod,
     )
     log = (lambda m: None) if args.quiet else (lambda m: console.print(m))
+    if args.scene and is_scene_package(args.scene):
+        return eval_scene_package(args, config, log)
     if args.scene:
         if args.bundle or args.asset:
-            raise ValueError("give either --scene or BUNDLE ASSET, not both")
+            raise ValueError("give either --scene SCENE.json or BUNDLE ASSET, not both")
         report = evaluate_scene(args.scene, args.out, config, log)
         memory = report["memory"]
         table = Table(title=f"hybrid scene {args.scene}", show_header=False)
@@ -322,6 +326,40 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
         table.add_row("original MB / ratio", f"{sizes['original_bytes'] / 1e6:.3f} / {sizes['ratio']:.1f}x")
         table.add_row("Draco on disk MB", f"{sizes['draco_bytes'] / 1e6:.3f}")
+    Console().print(table)
+    Console().print(f"renders, EXRs and metrics.json in {args.out}")
+    return 0
+
+
+def is_scene_package(path: Path) -> bool:
+    """A scene package (a folder or .zip holding scene.nbvh.json, from ``compress --scene-mode per-prototype``), as
+    opposed to the older hybrid-scene JSON that ``eval --scene`` also reads."""
+    return path.is_dir() or path.suffix.lower() == ".zip"
+
+
+def eval_scene_package(args: argparse.Namespace, config: Any, log: Callable[[str], None]) -> int:
+    """``eval --scene PACKAGE ASSET``: the package's every instance against the flattened asset's triangles."""
+    from nbvh.worker.scene.evaluate import evaluate_package
+
+    asset = args.asset or args.bundle  # the one positional lands in the first slot
+    if asset is None or (args.asset and args.bundle):
+        raise ValueError("eval --scene PACKAGE needs the package's ASSET (one positional argument)")
+    options = import_options_from_args(args) if (args.variants or args.subdivision) else None
+    report = evaluate_package(
+        args.scene,
+        asset,
+        args.out,
+        replace(config, baseline=False),
+        asset_root=args.asset_root,
+        options=options,
+        log=log,
+    )
+    memory, mean = report["memory"], report["mean"]
+    table = Table(title=f"scene package {args.scene} vs {asset}", show_header=False)
+    table.add_row("prototypes / instances", f"{report['prototypes']} / {report['instances']}")
+    table.add_row("mean FLIP (package vs triangles)", f"{mean['hybrid']['flip']:.4f}")
+    for key, value in memory.items():
+        table.add_row(key.replace("_", " "), f"{value / 1e6:.3f} MB")
     Console().print(table)
     Console().print(f"renders, EXRs and metrics.json in {args.out}")
     return 0
@@ -366,7 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="render a bundle and its original from the same cameras and score it")
     p.add_argument("bundle", type=Path, nargs="?")
     p.add_argument("asset", type=Path, nargs="?")
-    p.add_argument("--scene", type=Path, help="hybrid scene JSON (bundles + triangle assets) instead")
+    p.add_argument(
+        "--scene",
+        type=Path,
+        help="a scene package (folder or .zip from compress --scene-mode per-prototype; give its ASSET too) or a "
+        "hybrid scene JSON (bundles + triangle assets) instead of BUNDLE ASSET",
+    )
     p.add_argument("--out", type=Path, required=True, help="folder for EXRs, PNGs and metrics.json")
     p.add_argument("--cameras", type=Path, help="JSON list of cameras (default: --views cameras framing the asset)")
     from nbvh.worker.fidelity.report import EvalConfig  # the renderer's imports only when the CLI is built

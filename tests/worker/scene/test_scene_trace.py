@@ -137,3 +137,16 @@ def test_evaluate_an_all_triangle_package_matches_its_asset(triangles_package, t
     assert memory["hybrid_bytes"] == memory["hybrid_triangle_bytes"] == memory["instanced_triangles_bytes"]
     assert memory["flattened_triangles_bytes"] > memory["instanced_triangles_bytes"]  # 5 balls and 2 boxes, once each
     assert (tmp_path / "eval" / "metrics.json").is_file() and (tmp_path / "eval" / "view00_hybrid.png").is_file()
+
+
+def test_worker_cli_evaluates_a_scene_package(triangles_package, tmp_path, capsys):
+    from nbvh.worker.cli import main
+
+    out = tmp_path / "cli-eval"
+    args = ["eval", "--scene", str(triangles_package), str(tmp_path / "scene.usda"), "--out", str(out)]
+    assert main([*args, "--views", "1", "--width", "48", "--height", "32"]) == 0
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["instances"] == 7 and report["mean"]["hybrid"]["flip"] < 1e-3
+    assert "mean FLIP (package vs triangles)" in capsys.readouterr().out
+    assert main(["eval", "--scene", str(triangles_package), "--out", str(out)]) != 0
+    assert "needs the package's ASSET" in capsys.readouterr().err
