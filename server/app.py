@@ -113,7 +113,7 @@ class Server:
             sock.bind((config.host, config.http_port))
             http_port = sock.getsockname()[1]
             uv = uvicorn.Config(
-                build_rest_app(self.core, self.auth, self.limiter),
+                build_rest_app(self.core, self.auth, self.limiter, WebhookApi(self.webhooks.hooks, config)),
                 log_level="warning",
                 lifespan="off",
                 ssl_certfile=config.tls_cert or None,

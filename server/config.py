@@ -87,6 +87,9 @@ class ServerConfig:
     webhook_allow_private: bool = False
     """Let webhooks call loopback, private, link-local and other non-public addresses (a closed network, tests);
     by default a subscription to one is refused, and so is every attempt whose host resolves to one."""
+    webhook_allowed_hosts: str = ""
+    """Comma-separated host names or addresses that webhooks may go to, checked before any DNS lookup (empty: any
+    host that resolves to public addresses, or any at all with ``webhook_allow_private``): an egress allowlist."""
     webhook_max_attempts: int = 8
     """Attempts per webhook delivery, the first included; without a 2xx answer by then it is marked failed."""
     webhook_first_retry_s: float = 5.0

@@ -173,6 +173,17 @@ EVENT_PARAMS = (
 )
 RANGE = Param("Range", "header", {"type": "string", "maxLength": 256}, "one byte range (bytes=a-b, a-, -n)")
 REPORT_IMAGE = "[A-Za-z0-9._-]{1,128}"
+WEBHOOK_ID = "[0-9a-f]{12}"
+"""``store.webhooks``: 12 random hex digits."""
+WEBHOOK_BODY_BYTES = 16 << 10
+DELIVERY_PARAMS = (
+    Param(
+        "page_size",
+        "query",
+        {"type": "integer", "minimum": 0, "maximum": 2**32 - 1, "default": 0},
+        f"deliveries, newest first: 0 means 50, more than {MAX_PAGE_SIZE} means {MAX_PAGE_SIZE}",
+    ),
+)
 
 
 @dataclass(frozen=True)
@@ -299,6 +310,36 @@ OPERATIONS: dict[tuple[str, str], Operation] = {
     ("/v1/jobs/{job_id}/report", "get"): Operation(
         ok={200: _json("ReportBody", "the report")}, errors=(401, 404, 409, 429, 500)
     ),
+    ("/v1/webhooks", "post"): Operation(
+        body={
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": REF + "CreateWebhookRequest"}}},
+        },
+        ok={
+            201: _json(
+                "CreateWebhookResponse",
+                "the webhook and its signing secret (shown this once)",
+                headers={"Location": {"schema": {"type": "string"}}},
+            )
+        },
+        errors=(400, 401, 429, 500),
+        path_params={},
+    ),
+    ("/v1/webhooks", "get"): Operation(
+        ok={200: _json("ListWebhooksResponse", "the tenant's webhooks, oldest first")},
+        errors=(401, 429, 500),
+        path_params={},
+    ),
+    ("/v1/webhooks/{webhook_id}", "delete"): Operation(
+        ok={200: _json("DeleteWebhookResponse", "removed, with its delivery log")},
+        path_params={"webhook_id": WEBHOOK_ID},
+    ),
+    ("/v1/webhooks/{webhook_id}/deliveries", "get"): Operation(
+        DELIVERY_PARAMS,
+        ok={200: _json("ListWebhookDeliveriesResponse", "the webhook's deliveries, newest first")},
+        errors=(400, 401, 404, 429, 500),
+        path_params={"webhook_id": WEBHOOK_ID},
+    ),
     ("/v1/jobs/{job_id}/report/{name}", "get"): Operation(
         ok={200: {"description": "the image", "content": {"image/png": _BINARY}}},
         path_params={"job_id": JOB_ID, "name": REPORT_IMAGE},
@@ -371,9 +412,32 @@ def _problem(status: int) -> Schema:
     }
 
 
+def _limit_webhook_request(schema: Schema) -> None:
+    """What ``webhook_api`` checks of a CreateWebhookRequest, beyond the message's shape."""
+    from nbvh.server.webhook_api import MAX_DESCRIPTION_CHARS, MAX_URL_CHARS
+    from nbvh.server.webhooks import EVENT_TYPES
+
+    fields = schema["properties"]
+    fields["url"].update(
+        {"format": "uri", "pattern": "^https?://", "maxLength": MAX_URL_CHARS, "description": "http(s), public host"}
+    )
+    fields["events"]["items"] = {"type": "string", "enum": sorted(set(EVENT_TYPES.values()))}
+    fields["description"]["maxLength"] = MAX_DESCRIPTION_CHARS
+
+
 def complete_document(document: Schema) -> Schema:
     """FastAPI's document with the declared parameters, bodies, responses, schemas and security filled in."""
-    schemas = message_schemas(pb.Job.DESCRIPTOR, pb.JobEvent.DESCRIPTOR, pb.ListJobsResponse.DESCRIPTOR)
+    schemas = message_schemas(
+        pb.Job.DESCRIPTOR,
+        pb.JobEvent.DESCRIPTOR,
+        pb.ListJobsResponse.DESCRIPTOR,
+        pb.CreateWebhookRequest.DESCRIPTOR,
+        pb.CreateWebhookResponse.DESCRIPTOR,
+        pb.ListWebhooksResponse.DESCRIPTOR,
+        pb.DeleteWebhookResponse.DESCRIPTOR,
+        pb.ListWebhookDeliveriesResponse.DESCRIPTOR,
+    )
+    _limit_webhook_request(schemas["CreateWebhookRequest"])
     components = document.setdefault("components", {})
     components["schemas"] = {**schemas, **REST_BODIES, "Problem": problem_schema()}
     components["securitySchemes"] = {

@@ -29,6 +29,7 @@ from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError, invalid
 from nbvh.server.openapi_doc import (
     CREATE_PARAMS,
+    DELIVERY_PARAMS,
     EVENT_PARAMS,
     JOB_ID,
     LIST_PARAMS,
@@ -36,11 +37,14 @@ from nbvh.server.openapi_doc import (
     MULTIPART_SPEC_CHARS,
     RANGE,
     REPORT_IMAGE,
+    WEBHOOK_BODY_BYTES,
+    WEBHOOK_ID,
     complete_document,
     read_params,
 )
 from nbvh.server.openapi_errors import HTTP_STATUS
 from nbvh.server.rate_limit import RateLimiter
+from nbvh.server.webhook_api import WebhookApi
 
 
 class _JobId(Convertor):
@@ -60,8 +64,14 @@ class _ReportImage(_JobId):
     regex = REPORT_IMAGE
 
 
+class _WebhookId(_JobId):
+    regex = WEBHOOK_ID
+
+
 register_url_convertor("nbvh_job_id", _JobId())
 register_url_convertor("nbvh_report_image", _ReportImage())
+register_url_convertor("nbvh_webhook_id", _WebhookId())
+W = "{webhook_id:nbvh_webhook_id}"
 J = "{job_id:nbvh_job_id}"
 
 PROBLEM_TYPE = "https://nbvh.dev/problems/"
@@ -104,7 +114,31 @@ def _parse_spec(raw: str | None) -> pb.JobSpec:
     return spec
 
 
-def build_rest_app(core: ServiceCore, auth: Authenticator, limiter: RateLimiter | None = None) -> FastAPI:
+async def _read_message(request: Request, message: Message) -> Message:
+    """The request's JSON body as ``message`` (proto3 JSON, snake_case or camelCase), at most 16 KiB."""
+    body = b""
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > WEBHOOK_BODY_BYTES:
+            raise invalid(f"the body holds at most {WEBHOOK_BODY_BYTES} bytes", "BAD_BODY", "body")
+    try:
+        json_format.Parse(body.decode("utf-8") or "{}", message)
+    except (json_format.ParseError, UnicodeDecodeError) as exc:
+        raise invalid(f"the body is not a {message.DESCRIPTOR.name} in JSON: {exc}", "BAD_BODY", "body") from None
+    return message
+
+
+def build_rest_app(
+    core: ServiceCore,
+    auth: Authenticator,
+    limiter: RateLimiter | None = None,
+    webhooks: WebhookApi | None = None,
+) -> FastAPI:
+    if webhooks is None:  # an app built without the server's (tests): subscriptions work, nothing sends
+        from nbvh.server.store.webhooks import WebhookStore
+
+        webhooks = WebhookApi(WebhookStore(core.store), core.config)
+
     async def rate_limit(request: Request) -> None:
         """Every /v1 call takes a token from its tenant's call bucket, a submission one from its submission
         bucket too (``rate_limit.py``), before the handler runs (so before an upload's first byte is read). The
@@ -382,6 +416,36 @@ def build_rest_app(core: ServiceCore, auth: Authenticator, limiter: RateLimiter 
         if found is None:
             raise ServiceError("NOT_FOUND", f"job {job_id} has no report image {name!r}", "REPORT_NOT_FOUND")
         return Response(found[1], media_type=found[0])
+
+    @app.post(
+        "/v1/webhooks",
+        status_code=201,
+        summary="Subscribe a URL to this tenant's job events",
+        description="Each event of the chosen types (default job.succeeded, job.failed, job.cancelled) is POSTed "
+        "to the URL, signed the Standard Webhooks way with the secret this answers (once), and retried with "
+        "backoff until it answers 2xx. URLs whose host is not public are refused unless the server allows them.",
+    )
+    async def create_webhook(request: Request) -> JSONResponse:
+        who = tenant(request)
+        wanted = await _read_message(request, pb.CreateWebhookRequest())
+        assert isinstance(wanted, pb.CreateWebhookRequest)
+        made = await webhooks.create(who, wanted)
+        return JSONResponse(to_json(made), status_code=201, headers={"Location": f"/v1/webhooks/{made.webhook.id}"})
+
+    @app.get("/v1/webhooks", summary="List this tenant's webhooks (never their secrets)")
+    async def list_webhooks(request: Request) -> dict:
+        return to_json(await webhooks.list(tenant(request)))
+
+    @app.delete(f"/v1/webhooks/{W}", summary="Remove a webhook and its delivery log")
+    async def delete_webhook(request: Request, webhook_id: str) -> dict:
+        return to_json(await webhooks.delete(tenant(request), webhook_id))
+
+    @app.get(f"/v1/webhooks/{W}/deliveries", summary="A webhook's deliveries, newest first, with every attempt")
+    async def webhook_deliveries(request: Request, webhook_id: str) -> dict:
+        who = tenant(request)
+        params = read_params(DELIVERY_PARAMS, request.query_params, request.headers)
+        wanted = pb.ListWebhookDeliveriesRequest(webhook_id=webhook_id, page_size=min(params["page_size"], 2**32 - 1))
+        return to_json(await webhooks.deliveries(who, wanted))
 
     @app.get("/healthz", include_in_schema=False)
     async def healthz() -> dict:

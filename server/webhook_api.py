@@ -18,6 +18,10 @@ MAX_URL_CHARS = 2048
 MAX_DESCRIPTION_CHARS = 1024
 
 
+def allowed_hosts(config: ServerConfig) -> frozenset[str]:
+    return frozenset(h.strip().lower() for h in config.webhook_allowed_hosts.split(",") if h.strip())
+
+
 def _timestamp(seconds: float) -> Timestamp:
     ts = Timestamp()
     ts.FromNanoseconds(int(seconds * 1e9))
@@ -80,7 +84,9 @@ class WebhookApi:
                 "url",
             )
         try:  # resolves the host: off the event loop
-            await asyncio.to_thread(check_destination, request.url, self.config.webhook_allow_private)
+            await asyncio.to_thread(
+                check_destination, request.url, self.config.webhook_allow_private, allowed_hosts(self.config)
+            )
         except DestinationRefused as exc:
             raise invalid(str(exc), "BAD_WEBHOOK_URL", "url") from None
         made, secret = await asyncio.to_thread(self.hooks.add, tenant, request.url, events, request.description)

@@ -17,6 +17,7 @@ from nbvh.server.config import ServerConfig
 from nbvh.server.metrics import ServiceMetrics
 from nbvh.server.store.jobs import JobStore
 from nbvh.server.store.webhooks import DELIVERED, PENDING, DeliveryRow, WebhookStore
+from nbvh.server.webhook_api import allowed_hosts
 from nbvh.server.webhooks import RetryPolicy, attempt
 
 log = logging.getLogger("nbvh.server.webhooks")
@@ -76,6 +77,7 @@ class WebhookSender:
             delivery.payload,
             delivery.attempts + 1,
             self.config.webhook_allow_private,
+            allowed_hosts(self.config),
         )
         state = self.hooks.record(delivery.id, self.owner, tried, self.policy)
         if state:

@@ -25,10 +25,11 @@ import hashlib
 import hmac
 import ipaddress
 import json
+import re
 import secrets
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from urllib.parse import urlsplit, urlunsplit
@@ -149,20 +150,43 @@ def event_payload(job: pb.Job, event: pb.JobEvent) -> bytes:
     return json.dumps(body, separators=(",", ":")).encode()
 
 
+# A DNS host name as urlsplit gives it (lower case): LDH labels of at most 63 characters, at most 253 in all.
+_HOSTNAME = re.compile(
+    r"(?=.{1,253}\.?$)[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?(?:\.[a-z0-9](?:[a-z0-9-]{0,61}[a-z0-9])?)*\.?"
+)
+
+
+def _is_address(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return False
+
+
 def _refused_address(ip: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
     if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
         ip = ip.ipv4_mapped
     return not ip.is_global or ip.is_multicast
 
 
-def check_destination(url: str, allow_private: bool = False) -> list[str]:
+def check_destination(url: str, allow_private: bool = False, allowed_hosts: Collection[str] = ()) -> list[str]:
     """The addresses ``url``'s host resolves to; DestinationRefused unless it is an http(s) URL without credentials
-    whose host resolves, and (without ``allow_private``) only to public unicast addresses."""
+    whose host is a well-formed name or address (one of ``allowed_hosts`` when given: checked before any DNS
+    lookup) that resolves, and (without ``allow_private``) only to public unicast addresses."""
     parts = urlsplit(url)
+    try:
+        parts.port  # noqa: B018 (a malformed port raises here)
+    except ValueError:
+        raise DestinationRefused(f"{url!r}: not a valid port") from None
     if parts.scheme not in ("http", "https") or not parts.hostname:
         raise DestinationRefused(f"{url!r}: a webhook URL is http:// or https:// with a host")
     if parts.username or parts.password:
         raise DestinationRefused("a webhook URL carries no credentials (the signature authenticates the server)")
+    if not _is_address(parts.hostname) and not _HOSTNAME.fullmatch(parts.hostname):
+        raise DestinationRefused(f"{parts.hostname!r} is not a host name")
+    if allowed_hosts and parts.hostname not in allowed_hosts:
+        raise DestinationRefused(f"{parts.hostname} is not one of the hosts this server sends webhooks to")
     try:
         port = parts.port or (443 if parts.scheme == "https" else 80)
         found = socket.getaddrinfo(parts.hostname, port, type=socket.SOCK_STREAM)
@@ -192,13 +216,20 @@ def _pinned(url: str, address: str) -> tuple[str, dict[str, str], dict[str, str]
 
 
 def attempt(
-    client: httpx.Client, url: str, secret: str, msg_id: str, payload: bytes, number: int, allow_private: bool
+    client: httpx.Client,
+    url: str,
+    secret: str,
+    msg_id: str,
+    payload: bytes,
+    number: int,
+    allow_private: bool,
+    allowed_hosts: Collection[str] = (),
 ) -> Attempt:
     """One signed POST; never raises for the destination's faults (they are the attempt's outcome). It connects to
     an address the destination check passed (the next one when a connection is refused), never resolving again."""
     started = time.time()
     try:
-        addresses = check_destination(url, allow_private)
+        addresses = check_destination(url, allow_private, allowed_hosts)
     except DestinationRefused as exc:
         return Attempt(number, started, 0, f"refused: {exc}", time.time() - started)
     error = "no address"

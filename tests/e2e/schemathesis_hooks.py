@@ -3,7 +3,8 @@
 They add domain knowledge the document cannot carry as JSON Schema, and weaken no check: a schema-valid upload
 is a real asset (random bytes are rightly refused as ASSET_NOT_AN_ASSET), its sha256 is the bytes' own, and page
 tokens are ones the server could have issued. Only positive cases are changed; negative ones stay as generated.
-Created jobs are dry runs, which end in about a second, so event streams of created jobs end too.
+Created jobs are dry runs, which end in about a second, so event streams of created jobs end too. Created
+webhooks point at loopback, the one host the test server sends webhooks to.
 """
 
 from __future__ import annotations
@@ -39,8 +40,15 @@ def _positive(case) -> bool:
     return meta is not None and meta.generation.mode.is_positive
 
 
+_HOOK = {"url": "http://127.0.0.1:9/nbvh-hook", "events": ["job.succeeded"], "description": "contract"}
+"""A schema-valid webhook the server accepts (loopback is allowed there; nothing listens on port 9)."""
+
+
 @schemathesis.hook
 def map_case(context, case):
+    if case.operation.method.upper() == "POST" and case.operation.path == "/v1/webhooks" and _positive(case):
+        case.body = dict(_HOOK)  # a random public host is rightly refused: the server sends only to loopback
+        return case
     if case.operation.method.upper() != "POST" or case.operation.path != "/v1/jobs" or not _positive(case):
         return case
     query = dict(case.query or {})

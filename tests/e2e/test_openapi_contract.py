@@ -32,7 +32,11 @@ def served(tmp_path) -> Iterator[tuple[str, str]]:
     from nbvh.server.app import BackgroundServer
     from nbvh.server.auth import create_token
 
-    background = BackgroundServer(fast_config(tmp_path / "data", workers=2, max_active_jobs_per_tenant=4))
+    # Webhooks only to loopback, checked before any DNS lookup: the random hosts Schemathesis tries are refused
+    # (400) without a query leaving the machine.
+    config = fast_config(tmp_path / "data", workers=2, max_active_jobs_per_tenant=4)
+    config.webhook_allow_private, config.webhook_allowed_hosts = True, "127.0.0.1"
+    background = BackgroundServer(config)
     with background as endpoints:
         assert background.server is not None
         token = create_token(background.server.core.store, "contract")

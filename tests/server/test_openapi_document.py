@@ -118,6 +118,12 @@ def test_document_operations(document):
     assert list(bundle["206"]["content"]) == ["application/octet-stream"]
     assert {"ETag", "Accept-Ranges", "Content-Range"} <= set(bundle["206"]["headers"])
     assert "416" in bundle
+    hook = paths["/v1/webhooks"]["post"]
+    body = hook["requestBody"]["content"]["application/json"]["schema"]
+    assert body == {"$ref": "#/components/schemas/CreateWebhookRequest"} and set(hook["responses"]) >= {"201", "400"}
+    request = document["components"]["schemas"]["CreateWebhookRequest"]["properties"]
+    assert request["url"]["pattern"] == "^https?://" and "job.succeeded" in request["events"]["items"]["enum"]
+    assert "404" in paths["/v1/webhooks/{webhook_id}/deliveries"]["get"]["responses"]
     for path, methods in paths.items():
         for method, op in methods.items():
             assert "401" in op["responses"] and "500" in op["responses"], (method, path)

@@ -1,4 +1,4 @@
-"""A tenant's webhooks through the gRPC API, the SDK and ``nbvh hooks``, against a real server on loopback (which
+"""A tenant's webhooks through the gRPC API, REST, the SDK and ``nbvh hooks``, against a real server on loopback (which
 allows loopback destinations, as an operator setting must): subscribe, list, the tenant boundary, a signed
 delivery of a job's end, the delivery log, remove."""
 
@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 
+import httpx
 import pytest
 from standardwebhooks import Webhook
 
@@ -72,6 +73,31 @@ def test_webhooks_through_the_api_sdk_and_cli(tmp_path, test_glb):
                 assert [(a.status, a.address) for a in delivery.log] == [(200, "127.0.0.1")]
                 assert delivery.message_id == headers["webhook-id"]
                 assert stranger.webhook_deliveries() == []
+            with httpx.Client(base_url=server.http_url, timeout=30) as http:  # the same over REST
+                auth = {"Authorization": f"Bearer {studio}"}
+                made = http.post("/v1/webhooks", json={"url": receiver.url, "events": ["job.failed"]}, headers=auth)
+                assert made.status_code == 201 and made.json()["secret"].startswith("whsec_")
+                rest_id = made.json()["webhook"]["id"]
+                assert made.headers["Location"] == f"/v1/webhooks/{rest_id}"
+                assert {h["id"] for h in http.get("/v1/webhooks", headers=auth).json()["webhooks"]} == {
+                    hook_id,
+                    rest_id,
+                }
+                assert http.get(f"/v1/webhooks/{rest_id}/deliveries", headers=auth).json() == {}
+                logged = http.get(f"/v1/webhooks/{hook_id}/deliveries", params={"page_size": 5}, headers=auth).json()
+                assert logged["deliveries"][0]["state"] == "delivered"
+                for body, code in (
+                    (b"{not json", "BAD_BODY"),
+                    (b'{"url": "ftp://ci.example/x"}', "BAD_WEBHOOK_URL"),
+                    (b'{"url": "https://ci.example/x", "events": ["job.exploded"]}', "BAD_WEBHOOK_EVENTS"),
+                ):
+                    refused = http.post("/v1/webhooks", content=body, headers=auth)
+                    assert refused.status_code == 400 and refused.json()["code"] == code, refused.text
+                stranger = {"Authorization": f"Bearer {other}"}
+                gone = http.get(f"/v1/webhooks/{rest_id}/deliveries", headers=stranger)
+                assert gone.status_code == 404 and gone.json()["code"] == "WEBHOOK_NOT_FOUND"
+                assert http.delete(f"/v1/webhooks/{rest_id}", headers=auth).json() == {"id": rest_id}
+                assert http.delete(f"/v1/webhooks/{rest_id}", headers=auth).status_code == 404
             listed = nbvh("hooks", "deliveries", "--json", *connect)
             assert json.loads(listed.stdout)[0]["state"] == "delivered", listed.stderr
             assert nbvh("hooks", "remove", hook_id, *connect).returncode == 0
