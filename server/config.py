@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from nbvh.worker import settings
+from nbvh.worker.jobs.sandbox import Sandbox, cpu_budget_s, memory_share_mb
 
 ENV_PREFIX = "NBVH_SERVER_"
 
@@ -96,6 +97,21 @@ class ServerConfig:
     """Wait after a delivery's first failed attempt; each later wait is 4 times longer (at most 6 h)."""
     job_timeout_s: float = 6 * 3600.0
     """A job running longer is killed and failed with TIMEOUT."""
+    job_memory_limit_mb: int = 0
+    """Memory (``RLIMIT_DATA``, MiB) of one job process; a job that needs more fails with RESOURCE_EXHAUSTED
+    (0: three quarters of the machine's memory divided among ``workers``). See docs/security.md."""
+    job_cpu_limit_s: int = 0
+    """CPU seconds (``RLIMIT_CPU``, all threads together) of one job process; past it the job fails with
+    RESOURCE_EXHAUSTED (0: ``job_timeout_s`` times the job's threads, plus a minute)."""
+    job_file_size_mb: int = 8192
+    """Largest file (``RLIMIT_FSIZE``, MiB) a job process may write (0: no limit)."""
+    job_open_files: int = 4096
+    """Files a job process may hold open at once (``RLIMIT_NOFILE``; 0: the server's own limit)."""
+    job_sandbox_network: bool = True
+    """Run each job process in a network namespace of its own (no network); where the kernel refuses one, the
+    server says so once and jobs run with the network."""
+    job_sandbox_user: str = "nobody"
+    """User (name or uid) job processes run as when the server runs as root; empty: the server's user."""
     max_attempts: int = 2
     """Worker runs per job: a job whose worker crashed or was lost (server restart) runs again until this."""
     retention_s: float = 7 * 24 * 3600.0
@@ -122,6 +138,18 @@ class ServerConfig:
     @property
     def tls(self) -> bool:
         return bool(self.tls_cert and self.tls_key)
+
+    def job_sandbox(self) -> Sandbox:
+        """What each job process is confined to, as these settings ask (``sandbox.effective`` trims it to what
+        the machine allows)."""
+        return Sandbox(
+            memory_mb=self.job_memory_limit_mb or memory_share_mb(self.workers),
+            cpu_s=self.job_cpu_limit_s or cpu_budget_s(self.job_timeout_s, self.threads_per_job()),
+            file_size_mb=self.job_file_size_mb,
+            open_files=self.job_open_files,
+            network=self.job_sandbox_network,
+            user=self.job_sandbox_user,
+        )
 
     def threads_per_job(self) -> int:
         return self.worker_threads or max(1, (os.cpu_count() or 1) // max(1, self.workers))

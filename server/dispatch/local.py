@@ -24,6 +24,7 @@ from nbvh.server import transitions
 from nbvh.server.dispatch.protocol import DispatchContext
 from nbvh.server.dispatch.runs import RunRecorder
 from nbvh.server.store.jobs import NotFound
+from nbvh.worker.jobs import sandbox
 from nbvh.worker.jobs.devices import cuda_available
 from nbvh.worker.jobs.process import JobProcess, Launcher, RunIdentity, launcher
 from nbvh.worker.jobs.runner import JobFiles
@@ -59,6 +60,8 @@ class LocalDispatcher:
         if c.config.workers > 0:  # a server without slots runs no job: no fork server either
             # The fork server starts importing now, so the first job starts warm too.
             self._launcher = await asyncio.to_thread(launcher, c.config.warm_runner)
+            # What the machine refuses of the job sandbox is logged now, at start, rather than at the first job.
+            await asyncio.to_thread(sandbox.effective, c.config.job_sandbox(), self.work_dir)
         await asyncio.to_thread(self._recover)
         for job in c.store.jobs_in_states([pb.QUEUED]):
             if not job.follows:  # a follower waits for its leader's outcome (followers.py), not for a slot
@@ -168,6 +171,7 @@ class LocalDispatcher:
             threads=c.config.threads_per_job(),
             preview=c.config.preview,
             limits=dataclasses.asdict(c.limits),
+            sandbox=sandbox.effective(c.config.job_sandbox(), self.work_dir).to_json(),
         ).save(job_dir)
         assert self._launcher is not None  # slots exist only when start() chose one
         self._launching.add(job_id)

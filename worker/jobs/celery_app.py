@@ -57,6 +57,9 @@ def serve(settings) -> None:
     for noisy in ("httpx", "httpcore"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     settings.scratch_dir.mkdir(parents=True, exist_ok=True)
+    from nbvh.worker.jobs.sandbox import effective
+
+    effective(settings.job_sandbox(3600.0), settings.scratch_dir)  # what the machine refuses is logged now
     if settings.warm_runner:
         from nbvh.worker.jobs.warm import shared_runner
 

@@ -44,8 +44,9 @@ from nbvh.proto.worker import (
     RunSucceeded,
     StopReason,
 )
+from nbvh.worker.jobs import sandbox
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line, progress_of, stage_of
-from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, LOG_NAME, PARENT_PID_VARIABLE, log_tail
+from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, LOG_NAME, PARENT_PID_VARIABLE, JobFiles, log_tail
 
 log = logging.getLogger("nbvh.worker.process")
 
@@ -167,6 +168,7 @@ class JobProcess:
         self._lock = threading.Lock()
         self._stop: tuple[StopReason, str] | None = None
         self._ended = False
+        self._sandbox = _sandbox_of(job_dir)
         self.process: JobHandle = launcher.start(job_dir, job_dir / LOG_NAME)
         self._timer: threading.Timer | None = None
         if deadline is not None:
@@ -244,8 +246,12 @@ class JobProcess:
                     message=str(final.get("message") or log_tail(self.job_dir)),
                 )
             )
+        tail = log_tail(self.job_dir)
+        exhausted = sandbox.limit_of_exit(code, self._sandbox, tail)
+        if exhausted:  # the kernel enforced a limit of the job's sandbox: the job, not the worker, is at fault
+            return self.run.event(failed=RunFailed(code=sandbox.RESOURCE_EXHAUSTED, message=exhausted))
         how = f"was killed by signal {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
-        return self.run.event(crashed=RunCrashed(reason=f"the job process {how}", log_tail=log_tail(self.job_dir)))
+        return self.run.event(crashed=RunCrashed(reason=f"the job process {how}", log_tail=tail))
 
     def _done(self, final: dict[str, Any]) -> RunEvent:
         dry_run = bool(final.get("dry_run"))
@@ -275,6 +281,14 @@ class JobProcess:
             os.killpg(self.process.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):
             pass
+
+
+def _sandbox_of(job_dir: Path) -> sandbox.Sandbox:
+    """The sandbox the job's ``job.json`` asks for (none when it cannot be read: the job process says why)."""
+    try:
+        return sandbox.Sandbox.from_json(JobFiles.load(job_dir).sandbox)
+    except (OSError, ValueError, TypeError):
+        return sandbox.Sandbox()
 
 
 def bundle_info(digest: str, size: int, summary: dict[str, Any]) -> pb.BundleInfo:

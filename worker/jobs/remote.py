@@ -48,7 +48,7 @@ from nbvh.proto.worker import (
     kind,
     run_key,
 )
-from nbvh.worker.jobs import transport
+from nbvh.worker.jobs import sandbox, transport
 from nbvh.worker.jobs.limits import limits_fields
 from nbvh.worker.jobs.process import JobProcess, RunIdentity, launcher
 from nbvh.worker.jobs.runner import JobFiles
@@ -193,6 +193,7 @@ def _run(
         threads=settings.threads,
         preview=task.preview,
         limits=limits_fields(task.limits),
+        sandbox=sandbox.effective(settings.job_sandbox(task.timeout_s), settings.scratch_dir).to_json(),
     ).save(job_dir)
     process = JobProcess(launcher(settings.warm_runner), job_dir, run, events.emit, deadline)
     heartbeat.process = process

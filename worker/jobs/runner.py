@@ -23,6 +23,7 @@ from google.protobuf import json_format
 from nbvh.proto.job_spec import SpecError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
+from nbvh.worker.jobs import sandbox
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
 from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
 
@@ -49,6 +50,9 @@ class JobFiles:
     """Render reference | neural | error after training (adds an import and two small renders)."""
     limits: dict = field(default_factory=dict)
     """PackageLimits fields for unpacking the upload (empty: the defaults)."""
+    sandbox: dict = field(default_factory=dict)
+    """``sandbox.Sandbox`` fields: what the job process confines itself to before it reads the upload (empty:
+    nothing)."""
 
     def save(self, job_dir: Path) -> None:
         (job_dir / "job.json").write_text(json.dumps(asdict(self), indent=2))
@@ -113,7 +117,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
         events.emit(FAILED, code="INVALID_SPEC", message=str(exc))
         return EXIT_JOB_FAILED
     except AssetError as exc:
-        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
+        _asset_failed(events, exc, job, job_dir)
         return EXIT_JOB_FAILED
 
     if spec.dry_run:
@@ -145,7 +149,7 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
             options=options,
         )
     except AssetError as exc:
-        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
+        _asset_failed(events, exc, job, job_dir)
         return EXIT_JOB_FAILED
     summary = result.summary()
     summary["bundle"] = BUNDLE_NAME
@@ -168,7 +172,7 @@ def _dry_run(job: JobFiles, job_dir: Path, unpacked, options, events: EventWrite
     try:
         imported = load_asset(unpacked.entry, asset_root=unpacked.root, options=options)
     except AssetError as exc:
-        events.emit(FAILED, code=f"ASSET_{exc.code.upper()}", message=_tenant_view(exc.message, job_dir))
+        _asset_failed(events, exc, job, job_dir)
         return EXIT_JOB_FAILED
     # The job id makes the file, so its blob, this job's alone: deleting the job may delete it (core._drop_blobs).
     summary = {"dry_run": True, "job": job.job_id, "import_report": _tenant_values(imported.summary(), job_dir)}
@@ -176,6 +180,17 @@ def _dry_run(job: JobFiles, job_dir: Path, unpacked, options, events: EventWrite
     report.write_text(json.dumps(summary, indent=2))
     events.emit(DONE, bundle="", report=str(report), images=[], summary=summary, dry_run=True)
     return EXIT_DONE
+
+
+def _asset_failed(events: EventWriter, exc: Exception, job: JobFiles, job_dir: Path) -> None:
+    """The ``failed`` event of an importer's error; one caused by a sandbox limit (an importer that wraps every
+    exception, a ``MemoryError`` too) says which limit rather than blaming the asset's bytes."""
+    exhausted = sandbox.limit_of_exception(exc, sandbox.Sandbox.from_json(job.sandbox))
+    if exhausted:
+        events.emit(FAILED, code=sandbox.RESOURCE_EXHAUSTED, message=exhausted)
+    else:
+        code, message = getattr(exc, "code", "corrupt"), getattr(exc, "message", str(exc))
+        events.emit(FAILED, code=f"ASSET_{code.upper()}", message=_tenant_view(message, job_dir))
 
 
 def _tenant_values(value, job_dir: Path):
@@ -214,9 +229,17 @@ def _write_preview(unpacked, options, bundle: Path, png: Path, up_axis: str, sum
 def main(job_dir: Path, events_fd: int) -> int:
     die_with_parent()
     events = EventWriter(events_fd)
+    limits = sandbox.Sandbox()
     try:
+        limits = sandbox.Sandbox.from_json(JobFiles.load(job_dir).sandbox)
+        sandbox.enter(limits, job_dir)
         return run_job(job_dir, events)
-    except Exception:  # a bug or an environment failure: report it, exit non-zero so the dispatcher may retry
+    except Exception as exc:  # a bug or an environment failure: report it, exit non-zero so the dispatcher may retry
+        exhausted = sandbox.limit_of_exception(exc, limits)
+        if exhausted:  # the job is too large for its limits: running it again would end the same way
+            traceback.print_exc(file=sys.stderr)
+            events.emit(FAILED, code=sandbox.RESOURCE_EXHAUSTED, message=exhausted)
+            return EXIT_JOB_FAILED
         traceback.print_exc(file=sys.stderr)
         raise
     finally:

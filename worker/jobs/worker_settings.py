@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from nbvh.worker import settings
+from nbvh.worker.jobs.sandbox import Sandbox, cpu_budget_s, memory_share_mb
 
 ENV_PREFIX = "NBVH_WORKER_"
 
@@ -35,6 +36,32 @@ class WorkerSettings:
     warm_runner: bool = True
     """Fork each job from a process that imported torch and the engine once (``warm.py``) instead of starting a
     fresh ``nbvh-worker run-job`` interpreter (1.5 to 2.5 s of imports per job)."""
+    job_memory_limit_mb: int = 0
+    """Memory (``RLIMIT_DATA``, MiB) of the job process; a job that needs more fails with RESOURCE_EXHAUSTED (0:
+    three quarters of the machine's memory)."""
+    job_cpu_limit_s: int = 0
+    """CPU seconds (``RLIMIT_CPU``, all threads together) of the job process (0: the task's timeout times
+    ``threads`` (or the cores), plus a minute)."""
+    job_file_size_mb: int = 8192
+    """Largest file (``RLIMIT_FSIZE``, MiB) the job process may write (0: no limit)."""
+    job_open_files: int = 4096
+    """Files the job process may hold open at once (``RLIMIT_NOFILE``; 0: the worker's own limit)."""
+    job_sandbox_network: bool = True
+    """Run the job process in a network namespace of its own: it needs none (this worker downloads the upload
+    and uploads the results); where the kernel refuses one, the worker says so once."""
+    job_sandbox_user: str = "nobody"
+    """User (name or uid) the job process runs as when the worker runs as root; empty: the worker's user."""
+
+    def job_sandbox(self, timeout_s: float) -> Sandbox:
+        """What the job process of a task with ``timeout_s`` is confined to, as these settings ask."""
+        return Sandbox(
+            memory_mb=self.job_memory_limit_mb or memory_share_mb(1),
+            cpu_s=self.job_cpu_limit_s or cpu_budget_s(timeout_s, self.threads or os.cpu_count() or 1),
+            file_size_mb=self.job_file_size_mb,
+            open_files=self.job_open_files,
+            network=self.job_sandbox_network,
+            user=self.job_sandbox_user,
+        )
 
     @classmethod
     def from_env(cls, **overrides: Any) -> WorkerSettings:
