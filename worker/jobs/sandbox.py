@@ -102,16 +102,27 @@ def effective(wanted: Sandbox, work_dir: Path) -> Sandbox:
         if reason:
             _warn_once(f"job sandbox: job processes run as this process's user: {reason}")
             user = ""
-    return dataclasses.replace(wanted, network=network, user=user)
+    applied = dataclasses.replace(wanted, network=network, user=user)
+    _say_once(
+        logging.INFO,
+        f"job sandbox: memory {applied.memory_mb or 'unlimited'} MiB, cpu {applied.cpu_s or 'unlimited'} s, "
+        f"files up to {applied.file_size_mb or 'unlimited'} MiB, {applied.open_files or 'inherited'} open files, "
+        f"network {'cut' if applied.network else 'kept'}, user {applied.user or 'unchanged'}",
+    )
+    return applied
 
 
-_warned: set[str] = set()
+_said: set[str] = set()
 
 
 def _warn_once(message: str) -> None:
-    if message not in _warned:
-        _warned.add(message)
-        log.warning("%s", message)
+    _say_once(logging.WARNING, message)
+
+
+def _say_once(level: int, message: str) -> None:
+    if message not in _said:
+        _said.add(message)
+        log.log(level, "%s", message)
 
 
 @functools.lru_cache(maxsize=1)

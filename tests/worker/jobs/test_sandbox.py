@@ -95,3 +95,34 @@ def test_each_limit_has_its_own_message():
     assert (sandbox.limit_of_exception(OSError(24, "Too many open files"), box) or "").startswith("open files")
     assert (sandbox.limit_of_exit(-24, box) or "").startswith("cpu time limit")  # SIGXCPU
     assert sandbox.limit_of_exit(-9, box) is None and sandbox.limit_of_exception(ValueError("x"), box) is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("warm", "spec", "box", "limit"),
+    [
+        (False, {"preset": "tiny", "steps": 1000000}, Sandbox(cpu_s=6), "cpu time limit"),
+        (True, {"preset": "tiny", "steps": 40}, Sandbox(open_files=12), "open files limit"),
+    ],
+    ids=["fresh-cpu", "warm-open-files"],
+)
+def test_a_job_process_past_a_limit_fails_with_resource_exhausted(tmp_path, warm, spec, box, limit):
+    from nbvh.worker.jobs.process import JobProcess, RunIdentity, launcher
+    from nbvh.worker.jobs.runner import JobFiles
+    from tests.support.assets import write_test_glb
+
+    asset = write_test_glb(tmp_path / "asset.glb")
+    folder = tmp_path / "job"
+    folder.mkdir()
+    JobFiles(
+        job_id="j",
+        upload=str(asset),
+        filename="asset.glb",
+        spec_json=json.dumps(spec),
+        threads=1,
+        preview=False,
+        sandbox=box.to_json(),
+    ).save(folder)
+    outcome = JobProcess(launcher(warm), folder, RunIdentity("j", "1"), lambda event: None).wait(timeout=300)
+    assert outcome.WhichOneof("kind") == "failed", outcome
+    assert outcome.failed.code == "RESOURCE_EXHAUSTED" and outcome.failed.message.startswith(limit), outcome
