@@ -159,6 +159,9 @@ def _train_shapes(folder: Path) -> tuple[Path, Path]:
     mesh.export(folder / "shapes.obj")
     config = preset("tiny")
     config.train.threads = 2
+    # The same bundle on every CPU: bf16 autocast is on only where the CPU has native bf16 (AMX), and it trains a
+    # slightly different network (excess speckle over the floor 7.6 -> 4.4 points fp32, 6.8 -> 4.2 bf16).
+    config.train.mixed_precision = False
     bundle = folder / "shapes.nbvh"
     compress_asset(asset, bundle, config)
     return bundle, asset
