@@ -2,11 +2,24 @@
 
 #include <immintrin.h>
 
+#if defined(__x86_64__) || defined(__i386__)
+#include <cpuid.h>
+#endif
+
 namespace nbvh::detail {
+
+#if defined(__x86_64__) || defined(__i386__)
+// F16C from CPUID leaf 1 (ECX bit 29): clang (14 at least) has no "f16c" for __builtin_cpu_supports, GCC does.
+// The instructions use the YMM state, which the "avx" check below confirms the OS saves.
+static bool cpuid_f16c() noexcept {
+  unsigned eax = 0, ebx = 0, ecx = 0, edx = 0;
+  return __get_cpuid(1, &eax, &ebx, &ecx, &edx) && (ecx & bit_F16C) != 0;
+}
+#endif
 
 bool cpu_has_f16c() noexcept {
 #if defined(__x86_64__) || defined(__i386__)
-  static const bool has = __builtin_cpu_supports("avx") && __builtin_cpu_supports("f16c");
+  static const bool has = __builtin_cpu_supports("avx") && cpuid_f16c();
   return has;
 #else
   return false;
@@ -15,8 +28,7 @@ bool cpu_has_f16c() noexcept {
 
 bool cpu_has_avx2_fma_f16c() noexcept {
 #if defined(__x86_64__) || defined(__i386__)
-  static const bool has =
-      __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("f16c");
+  static const bool has = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && cpu_has_f16c();
   return has;
 #else
   return false;
