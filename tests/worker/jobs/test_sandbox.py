@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -16,9 +17,12 @@ from nbvh.worker.jobs import sandbox
 from nbvh.worker.jobs.sandbox import Sandbox
 
 CHILD = """
-import json, os, socket, sys
+import importlib.util, json, os, socket, sys
 from pathlib import Path
-from nbvh.worker.jobs.sandbox import Sandbox, enter
+spec = importlib.util.spec_from_file_location("sandbox", os.environ["NBVH_SANDBOX_MODULE"])
+module = sys.modules["sandbox"] = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(module)  # by path: the system Python runs it too, without the venv
+Sandbox, enter = module.Sandbox, module.enter
 box, job_dir, port = Sandbox.from_json(json.loads(sys.argv[1])), Path(sys.argv[2]), int(sys.argv[3])
 enter(box, job_dir)
 seen = {"uid": os.getuid(), "cwd": os.getcwd(), "tmp": os.environ["TMPDIR"]}
@@ -37,12 +41,13 @@ print(json.dumps(seen))
 """
 
 
-def enter_in_child(box: Sandbox, job_dir: Path, port: int, elsewhere: Path) -> dict:
+def enter_in_child(box: Sandbox, job_dir: Path, port: int, elsewhere: Path, python: str = sys.executable) -> dict:
     done = subprocess.run(
-        [sys.executable, "-c", CHILD, json.dumps(box.to_json()), str(job_dir), str(port), str(elsewhere)],
+        [python, "-c", CHILD, json.dumps(box.to_json()), str(job_dir), str(port), str(elsewhere)],
         capture_output=True,
         text=True,
         timeout=60,
+        env={**os.environ, "NBVH_SANDBOX_MODULE": sandbox.__file__},
     )
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
@@ -72,9 +77,12 @@ def test_as_root_the_job_runs_as_nobody_and_writes_only_its_folder(listener):
         job_dir.mkdir()
         elsewhere.mkdir(mode=0o755)
         (job_dir / "job.json").write_text("{}")
+        python = sys.executable
         if not sandbox.effective(Sandbox(user="nobody"), job_dir).user:
-            pytest.skip("nobody cannot reach this interpreter (or the folder): the sandbox leaves the user out")
-        seen = enter_in_child(Sandbox(user="nobody"), job_dir, listener, elsewhere)
+            # This interpreter is out of nobody's reach (a Python under /root): the sandbox would leave the user
+            # out, so the switch itself is checked in the system Python, which nobody can read.
+            python = shutil.which("python3", path="/usr/bin:/bin") or pytest.skip("nobody cannot reach a Python")
+        seen = enter_in_child(Sandbox(user="nobody"), job_dir, listener, elsewhere, python)
         assert seen["uid"] == 65534 and seen["job_dir"] == "written" and seen["elsewhere"] == "PermissionError"
         assert (job_dir / "job.json").stat().st_uid == 65534
 
