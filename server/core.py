@@ -340,21 +340,24 @@ class ServiceCore:
         """Every event after ``after``, live, until the job ends (or immediately, for an ended job)."""
         await asyncio.to_thread(self.get_job, tenant, job_id)
         seq = after
-        while True:
-            events = await asyncio.to_thread(self.store.events_after, job_id, seq)
-            for event in events:
-                seq = event.sequence
-                yield event
-                if event.type in TERMINAL_EVENTS:
-                    return
-            if not events:
-                try:
-                    job = await asyncio.to_thread(self.store.get, job_id)
-                except NotFound:
-                    return
-                if job.done and not await asyncio.to_thread(self.store.events_after, job_id, seq):
-                    return
-                await self.hub.wait(job_id, WATCH_POLL_S)
+        # Listening before the first read: a wake-up that comes while a read is under way is kept, so after a
+        # batch of events the watcher can wait straight away (one store read per event, not three).
+        with self.hub.listen(job_id) as wakeups:
+            while True:
+                events = await asyncio.to_thread(self.store.events_after, job_id, seq)
+                for event in events:
+                    seq = event.sequence
+                    yield event
+                    if event.type in TERMINAL_EVENTS:
+                        return
+                if not events:
+                    try:
+                        job = await asyncio.to_thread(self.store.get, job_id)
+                    except NotFound:
+                        return
+                    if job.done and not await asyncio.to_thread(self.store.events_after, job_id, seq):
+                        return
+                await wakeups.wait(WATCH_POLL_S)
 
     # -- change ------------------------------------------------------------------------------------------------------
     async def cancel(self, tenant: str, job_id: str, reason: str = "cancelled by the client") -> pb.Job:

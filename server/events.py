@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import asyncio
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 
 def record_change(store, hub, metrics, job_id: str, mutate: Callable) -> tuple:
@@ -50,16 +51,39 @@ class EventHub:
         self._on_loop(self.wake_local, job_id)
 
     async def wait(self, job_id: str, timeout: float) -> None:
+        with self.listen(job_id) as wakeups:
+            await wakeups.wait(timeout)
+
+    @contextmanager
+    def listen(self, job_id: str) -> Iterator[Wakeups]:
+        """The job's wake-ups from now until the block ends. A watcher reads the store inside the block, so a
+        notify that lands while it reads is kept for its next ``wait`` instead of falling between the read and
+        the wait (which cost up to a poll interval, and under load, with store reads queued on a busy thread
+        pool, happened to most watchers for most events)."""
         waiter = asyncio.Event()
         self._waiters[job_id].add(waiter)
         try:
-            await asyncio.wait_for(waiter.wait(), timeout)
-        except asyncio.TimeoutError:
-            pass
+            yield Wakeups(waiter)
         finally:
             self._waiters[job_id].discard(waiter)
             if not self._waiters[job_id]:
                 del self._waiters[job_id]
+
+
+class Wakeups:
+    """The wake-ups of one ``EventHub.listen`` block: ``wait`` returns at once when one came since the last."""
+
+    def __init__(self, event: asyncio.Event) -> None:
+        self._event = event
+
+    async def wait(self, timeout: float) -> bool:
+        """Until a wake-up (True) or ``timeout`` seconds (False)."""
+        try:
+            await asyncio.wait_for(self._event.wait(), timeout)
+        except asyncio.TimeoutError:
+            return False
+        self._event.clear()
+        return True
 
 
 class RedisEventHub(EventHub):
