@@ -187,7 +187,15 @@ class LocalBlobStore:
 
     def staging_url(self, key: str, expires_s: int) -> str:
         path = self._staging_path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        for attempt in range(8):
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                break
+            except FileNotFoundError:
+                # mkdir -p made the job's folder, then a concurrent delete_staging of the job's previous run
+                # removed it as empty before the run's folder went in (two replicas judging one lost run).
+                if attempt == 7:
+                    raise
         return path.as_uri()
 
     def adopt_staging(self, key: str, expected_sha256: str) -> int:
