@@ -14,7 +14,7 @@ import urllib.parse
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import trimesh
@@ -241,6 +241,22 @@ class _Converter:
     source: str
     cache: dict[str, tuple[MeshPart, int]] = field(default_factory=dict)
 
+    def _triples(self, name: str, values: Any, dtype: type, what: str) -> np.ndarray:
+        """``values`` as an (N, 3) array. A damaged file (an OBJ ``v`` line with two numbers, found by fuzzing) can
+        leave trimesh with a flat or ragged array, which is an unreadable file, not an internal error."""
+        array: np.ndarray = np.asarray(values, dtype=dtype)
+        if array.size == 0:
+            return array.reshape(0, 3)
+        if array.ndim != 2 or array.shape[1] != 3:
+            raise AssetError(
+                errors.UNREADABLE,
+                f"{self.source}: mesh {name!r} has malformed {what} (an array of shape {array.shape}, not (N, 3)); "
+                "the file's records are damaged or truncated",
+                source=self.source,
+                where=name,
+            )
+        return array
+
     def part(self, name: str, geom: trimesh.Trimesh) -> tuple[MeshPart, int]:
         hit = self.cache.get(name)
         if hit is None:
@@ -248,8 +264,8 @@ class _Converter:
         return hit
 
     def _build(self, name: str, geom: trimesh.Trimesh) -> tuple[MeshPart, int]:
-        positions = np.asarray(geom.vertices, dtype=np.float64).reshape(-1, 3)
-        faces = np.asarray(geom.faces, dtype=np.int64).reshape(-1, 3)
+        positions = self._triples(name, geom.vertices, np.float64, "vertex positions")
+        faces = self._triples(name, geom.faces, np.int64, "triangles")
         v = positions.shape[0]
         if faces.size and (faces.min() < 0 or faces.max() >= v):
             bad = int(faces.min()) if faces.min() < 0 else int(faces.max())

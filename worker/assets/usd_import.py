@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pxr import Usd, UsdGeom
+from pxr import Tf, Usd, UsdGeom
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
@@ -27,7 +27,7 @@ from .subdivision import SubdivisionOptions
 from .usd_materials import UsdMaterialResolver
 from .usd_mesh import read_mesh, value_at_default
 from .usd_mtlx_network import transform_uvs
-from .usd_stage import open_stage
+from .usd_stage import open_stage, tf_message
 from .usd_variants import list_variant_sets
 
 FORMATS = ("usda", "usdc", "usd", "usdz")
@@ -46,14 +46,20 @@ def import_usd(
     options = options or ImportOptions()
     stage = open_stage(path, root, limits, log, options.variants)
     walker = _Walker(stage, table, root, limits, log, str(path), options.subdivision)
-    walker.walk(stage.GetPseudoRoot(), frames=None)
-    walker.refine_subdivision_surfaces()
-    walker.summarize()
-    up = str(UsdGeom.GetStageUpAxis(stage))
+    try:
+        walker.walk(stage.GetPseudoRoot(), frames=None)
+        walker.refine_subdivision_surfaces()
+        walker.summarize()
+        up = str(UsdGeom.GetStageUpAxis(stage))
+        meters_per_unit = float(UsdGeom.GetStageMetersPerUnit(stage))
+    except Tf.ErrorException as exc:
+        # usd-core raises its own errors for values the file holds but the schema cannot use (an xformOp whose
+        # value does not fit its op type, found by fuzzing): the stage is unreadable, not the importer broken.
+        raise AssetError(errors.UNREADABLE, f"{path}: {tf_message(exc)}", source=str(path)) from exc
     return ImportedParts(
         instances=walker.instances,
         meshes=len(walker.mesh_keys),
-        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        meters_per_unit=meters_per_unit,
         up_axis=up if up in ("Y", "Z") else "Y",
         subdivision_cages=walker.cages,
         subdivided=walker.subdivided,

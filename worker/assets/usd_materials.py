@@ -371,7 +371,12 @@ def _uv_primvar(tex: UsdShade.Shader, time: Usd.TimeCode) -> str | None:
 
 
 def _rgb(value: Any) -> tuple[float, float, float]:
-    a = np.asarray(value, dtype=np.float64).reshape(-1)
+    try:
+        a = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        # Not numbers: a value of a type usd-core does not know (``color6f``, found by fuzzing) reads as
+        # UnregisteredValue. Treated like a too-short colour: the fallback grey.
+        return FALLBACK_GREY
     if a.size == 1:
         return (float(a[0]),) * 3
     return (float(a[0]), float(a[1]), float(a[2])) if a.size >= 3 else FALLBACK_GREY

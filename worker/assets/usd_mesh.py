@@ -55,6 +55,27 @@ def value_at_default(attr: Usd.Attribute):
     return value
 
 
+def _numbers(attr: Usd.Attribute, dtype: type, width: int, source: str, name: str) -> np.ndarray:
+    """An array attribute as (N, width) numbers. An attribute authored with a type usd-core does not know
+    (``int6[] faceVertexIndices``, found by fuzzing) holds an UnregisteredValue, and a wrong-width one numbers
+    that do not group: both are an unreadable mesh, not an internal error."""
+    value = value_at_default(attr)
+    array: np.ndarray | None
+    try:
+        array = np.asarray(value if value is not None else [], dtype=dtype)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or (array.size and array.size % width):
+        raise AssetError(
+            errors.UNREADABLE,
+            f"{source}: mesh {name}: {attr.GetName()} is not an array of {width}-component numbers "
+            f"(authored as {attr.GetTypeName() or 'an unknown type'})",
+            source=source,
+            where=name,
+        )
+    return array.reshape(-1, width)
+
+
 def _primvar_time(pv: UsdGeom.Primvar) -> Usd.TimeCode:
     attr = pv.GetAttr()
     if attr.Get(DEFAULT) is None and attr.GetNumTimeSamples():
@@ -84,9 +105,9 @@ def read_mesh(
     slots that want none get white, so a per-slot colour source never tints other slots.
     """
     mesh = UsdGeom.Mesh(prim)
-    points = np.asarray(value_at_default(mesh.GetPointsAttr()) or [], dtype=np.float64).reshape(-1, 3)
-    counts = np.asarray(value_at_default(mesh.GetFaceVertexCountsAttr()) or [], dtype=np.int64).reshape(-1)
-    indices = np.asarray(value_at_default(mesh.GetFaceVertexIndicesAttr()) or [], dtype=np.int64).reshape(-1)
+    points = _numbers(mesh.GetPointsAttr(), np.float64, 3, source, name)
+    counts = _numbers(mesh.GetFaceVertexCountsAttr(), np.int64, 1, source, name).reshape(-1)
+    indices = _numbers(mesh.GetFaceVertexIndicesAttr(), np.int64, 1, source, name).reshape(-1)
     if not len(points) or not len(counts):
         log.warn(f"{source}: mesh {name} has no points or faces; skipped")
         return None
@@ -351,7 +372,11 @@ def _map_interpolation(
     because a broken optional attribute should not reject the geometry."""
     if values is None:
         return None
-    a = np.asarray(values, dtype=np.float64)
+    try:
+        a = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):  # a type usd-core does not know (found by fuzzing): an UnregisteredValue
+        log.warn(f"{what} does not hold numbers ({type(values).__name__}); ignored")
+        return None
     if a.ndim == 1:
         a = a.reshape(-1, 1)
     n = len(a)

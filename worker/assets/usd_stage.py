@@ -37,7 +37,7 @@ def open_stage(
         stage = Usd.Stage.Open(source, Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
         raise AssetError(
-            errors.UNREADABLE, f"{source}: cannot open USD stage: {_tf_message(exc)}", source=source
+            errors.UNREADABLE, f"{source}: cannot open USD stage: {tf_message(exc)}", source=source
         ) from exc
     if stage is None:
         raise AssetError(errors.UNREADABLE, f"{source}: cannot open USD stage", source=source)
@@ -80,7 +80,7 @@ def confine_layer_graph(
         except Tf.ErrorException as exc:
             via = "" if referrer == ENTRY else f" (referenced by {referrer})"
             raise AssetError(
-                errors.UNREADABLE, f"{identifier}: cannot read USD layer{via}: {_tf_message(exc)}", source=identifier
+                errors.UNREADABLE, f"{identifier}: cannot read USD layer{via}: {tf_message(exc)}", source=identifier
             ) from exc
         if layer is None:
             raise AssetError(
@@ -108,9 +108,14 @@ def confine_layer_graph(
 _TF_ERROR = re.compile(r"Error in '[^']*' at line \d+ in file [^:]* : '(.*?)'\s*(?=Error in|$)", re.DOTALL)
 
 
-def _tf_message(exc: Exception) -> str:
+def tf_message(exc: Exception) -> str:
     """The human part of a pxr error ("Error in 'Func' at line N in file F : 'message'"), without C++ noise."""
-    text = str(exc).strip()
+    try:
+        text = str(exc).strip()
+    except UnicodeDecodeError:
+        # pxr quotes the offending bytes of the layer in its message and then fails to decode its own text as
+        # UTF-8 (found by fuzzing): say what is wrong instead of raising from the error path.
+        return "its text is not valid UTF-8 where the USD parser stopped (damaged or not a .usda file)"
     messages = [m.strip() for m in _TF_ERROR.findall(text)] or [text]
     joined = "; ".join(m.replace("pxrInternal_v0_", "").strip() for m in messages if m)
     joined = re.sub(r"\d+_\d+__pxrReserved__::", "", joined)
