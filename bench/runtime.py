@@ -49,13 +49,17 @@ from pathlib import Path
 
 import numpy as np
 
-from nbvh.client.bundle import read_bundle
 from nbvh.client.query import NeuralBVH
 from nbvh.worker.assets import load_asset
 from nbvh.worker.fidelity.render import orbit_cameras
 from nbvh.worker.oracle import EmbreeOracle
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))  # for tests.support, the helpers the secondary-ray tests use too
+
+from tests.support.secondary_rays import cosine_directions, held_out_depth_error  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results"
 MIN_AGREEMENT = 0.999
 BOUNCE_TNEAR_ERRORS = 3.0  # nbvh-trace's --neural-tnear default
@@ -163,28 +167,6 @@ class LibraryBundle:
         if self._handle:
             self._lib.nbvh_close(self._handle)
             self._handle = None
-
-
-def held_out_depth_error(bundle: Path) -> float:
-    """Mean |t - t_ref| of the bundle's held-out rays at the finest LoD, world units (what nbvh-trace reads)."""
-    manifest = read_bundle(bundle).manifest
-    if not manifest.accuracy:
-        return 0.0
-    finest = max(manifest.accuracy, key=lambda a: a.lod)
-    lo, hi = manifest.asset_bounds.min, manifest.asset_bounds.max
-    diag = float(np.linalg.norm([hi.x - lo.x, hi.y - lo.y, hi.z - lo.z]))
-    return float(finest.depth_error_rel_diag) * diag
-
-
-def cosine_directions(rng: np.random.Generator, normals: np.ndarray) -> np.ndarray:
-    """Cosine-weighted unit directions about each unit normal, as nbvh-trace samples them."""
-    r1, r2 = rng.random(len(normals)), rng.random(len(normals))
-    phi, sr = 2 * np.pi * r1, np.sqrt(r2)
-    helper = np.where(np.abs(normals[:, :1]) > 0.5, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-    t = np.cross(normals, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    b = np.cross(normals, t)
-    return t * (np.cos(phi) * sr)[:, None] + b * (np.sin(phi) * sr)[:, None] + normals * np.sqrt(1 - r2)[:, None]
 
 
 def bounce_rays(o, d, hits, radius: float, tnear: float, seed: int = 0):

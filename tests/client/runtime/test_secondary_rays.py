@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nbvh.client.bundle import read_bundle
 from nbvh.client.query import NeuralBVH, native
+from tests.support.secondary_rays import cosine_directions, held_out_depth_error
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -41,26 +41,6 @@ TNEAR_ERRORS = 3.0
 errors."""
 SURFACE_OFFSET = 1e-4
 """Origin offset of the surface family and of the tracer's bounces, as a fraction of the radius."""
-
-
-def held_out_depth_error(bundle_path: Path) -> float:
-    """Mean |t - t_ref| of the bundle's held-out rays at the finest LoD, in world units (what nbvh-trace reads)."""
-    manifest = read_bundle(bundle_path).manifest
-    finest = max(manifest.accuracy, key=lambda a: a.lod)
-    lo, hi = manifest.asset_bounds.min, manifest.asset_bounds.max
-    diag = float(np.linalg.norm([hi.x - lo.x, hi.y - lo.y, hi.z - lo.z]))
-    return float(finest.depth_error_rel_diag) * diag
-
-
-def cosine_directions(rng: np.random.Generator, normals: np.ndarray) -> np.ndarray:
-    """Cosine-weighted unit directions about each (unit) normal, as nbvh-trace samples them."""
-    r1, r2 = rng.random(len(normals)), rng.random(len(normals))
-    phi, sr = 2 * np.pi * r1, np.sqrt(r2)
-    helper = np.where(np.abs(normals[:, :1]) > 0.5, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-    t = np.cross(normals, helper)
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    b = np.cross(normals, t)
-    return t * (np.cos(phi) * sr)[:, None] + b * (np.sin(phi) * sr)[:, None] + normals * np.sqrt(1 - r2)[:, None]
 
 
 def facing(normals: np.ndarray, directions: np.ndarray) -> np.ndarray:
