@@ -29,6 +29,7 @@ from nbvh.client.api.errors import ApiError
 from nbvh.client.import_report_view import report_rows
 from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_values, knob_values
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.webhooks import WEBHOOK_EVENT_NAMES
 
 console = Console(stderr=True, soft_wrap=True)  # no hard wraps: paths and ids stay greppable
 out = Console()
@@ -374,7 +375,7 @@ def add_commands(sub) -> None:
     p.add_argument(
         "--event",
         action="append",
-        choices=["job.succeeded", "job.failed", "job.cancelled", "job.progress"],
+        choices=WEBHOOK_EVENT_NAMES,
         help="an event type (repeat for more; default: succeeded, failed, cancelled)",
     )
     p.add_argument("--description", default="")

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from nbvh.client.command_line import CommandLine
+from nbvh.proto.webhooks import DEFAULT_EVENTS, WEBHOOK_EVENT_NAMES
 from nbvh.server.config import ENV_PREFIX, ServerConfig
 from nbvh.worker import settings
 
@@ -85,10 +86,10 @@ def _hooks(args: argparse.Namespace):
 
 
 def cmd_hooks_add(args: argparse.Namespace) -> int:
-    from nbvh.server.webhooks import EVENT_TYPES, check_destination
+    from nbvh.server.webhooks import check_destination
 
     check_destination(args.url, config_from_args(args).webhook_allow_private)
-    events = tuple(args.event or sorted(set(EVENT_TYPES.values()) - {"job.progress"}))
+    events = tuple(args.event or DEFAULT_EVENTS)
     made, secret = _hooks(args).add(args.tenant, args.url, events, args.description)
     if args.quiet:
         print(made.id, secret)
@@ -179,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--event",
         action="append",
-        choices=["job.succeeded", "job.failed", "job.cancelled", "job.progress"],
+        choices=WEBHOOK_EVENT_NAMES,
         help="an event type (repeat for more; default: succeeded, failed, cancelled)",
     )
     p.add_argument("--description", default="")

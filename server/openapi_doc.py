@@ -414,8 +414,8 @@ def _problem(status: int) -> Schema:
 
 def _limit_webhook_request(schema: Schema) -> None:
     """What ``webhook_api`` checks of a CreateWebhookRequest, beyond the message's shape."""
+    from nbvh.proto.webhooks import EVENT_TYPES
     from nbvh.server.webhook_api import MAX_DESCRIPTION_CHARS, MAX_URL_CHARS
-    from nbvh.server.webhooks import EVENT_TYPES
 
     fields = schema["properties"]
     fields["url"].update(

@@ -8,12 +8,12 @@ import asyncio
 from google.protobuf.timestamp_pb2 import Timestamp
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.webhooks import DEFAULT_EVENTS, EVENT_TYPES
 from nbvh.server.config import ServerConfig
 from nbvh.server.core import MAX_PAGE_SIZE, ServiceError, invalid
 from nbvh.server.store.webhooks import DeliveryRow, Subscription, WebhookStore
-from nbvh.server.webhooks import EVENT_TYPES, DestinationRefused, check_destination
+from nbvh.server.webhooks import DestinationRefused, check_destination
 
-DEFAULT_EVENTS = ("job.cancelled", "job.failed", "job.succeeded")
 MAX_URL_CHARS = 2048
 MAX_DESCRIPTION_CHARS = 1024
 

@@ -38,15 +38,9 @@ import httpx
 from google.protobuf import json_format
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.webhooks import EVENT_TYPES
 
 SECRET_PREFIX = "whsec_"
-EVENT_TYPES = {
-    pb.EVENT_DONE: "job.succeeded",
-    pb.EVENT_FAILED: "job.failed",
-    pb.EVENT_CANCELLED: "job.cancelled",
-    pb.EVENT_PROGRESS: "job.progress",
-}
-"""Job events a subscription can ask for, by their webhook type."""
 
 
 class DestinationRefused(ValueError):

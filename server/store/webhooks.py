@@ -22,8 +22,9 @@ import sqlalchemy as sa
 from sqlalchemy.dialects import postgresql, sqlite
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.webhooks import EVENT_TYPES
 from nbvh.server.store.jobs import JobStore, deliveries_table, webhooks_table
-from nbvh.server.webhooks import EVENT_TYPES, Attempt, RetryPolicy, event_payload, message_id, new_secret
+from nbvh.server.webhooks import Attempt, RetryPolicy, event_payload, message_id, new_secret
 
 PENDING, DELIVERED, FAILED = "pending", "delivered", "failed"
 
