@@ -116,8 +116,13 @@ def available() -> bool:
     return load_library() is not None
 
 
-def _f32(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float32)
+def _f32(a: np.ndarray | None) -> np.ndarray | None:
+    """float32 and contiguous (no copy when it already is); None stays None (the C API's "default")."""
+    return None if a is None else np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _i32(a: np.ndarray | None) -> np.ndarray | None:
+    return None if a is None else np.ascontiguousarray(a, dtype=np.int32)
 
 
 def _ptr(a: np.ndarray | None, ctype=ctypes.c_float):
@@ -153,10 +158,11 @@ class NativeBundle:
             message = (self._lib.nbvh_last_error_message() or b"").decode("utf-8", "replace")
             raise ValueError(message or f"nbvh runtime call failed with status {status}")
 
-    def closest_hit(self, o, d, tmin, tmax, lods) -> np.ndarray:
-        o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
-        lods = np.ascontiguousarray(lods, np.int32)
-        out = np.zeros(len(o), HIT_DTYPE)
+    def closest_hit(self, o, d, tmin=None, tmax=None, lods=None) -> np.ndarray:
+        """(N,) HIT_DTYPE records; tmin/tmax/lods None mean 0, +inf and the finest LoD for every ray."""
+        o, d, tmin, tmax, lods = _f32(o), _f32(d), _f32(tmin), _f32(tmax), _i32(lods)
+        assert o is not None and d is not None
+        out = np.empty(len(o), HIT_DTYPE)  # the runtime writes every record, misses included
         self._check(
             self._lib.nbvh_closest_hit(
                 self._handle,
@@ -171,9 +177,9 @@ class NativeBundle:
         )
         return out
 
-    def occluded(self, o, d, tmin, tmax, lods) -> np.ndarray:
-        o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
-        lods = np.ascontiguousarray(lods, np.int32)
+    def occluded(self, o, d, tmin=None, tmax=None, lods=None) -> np.ndarray:
+        o, d, tmin, tmax, lods = _f32(o), _f32(d), _f32(tmin), _f32(tmax), _i32(lods)
+        assert o is not None and d is not None
         out = np.zeros(len(o), np.uint8)
         self._check(
             self._lib.nbvh_occluded(
@@ -191,6 +197,7 @@ class NativeBundle:
 
     def segment_query(self, entry, exit_) -> dict[str, np.ndarray]:
         entry, exit_ = _f32(entry), _f32(exit_)
+        assert entry is not None and exit_ is not None
         n = len(entry)
         vis, depth = np.zeros(n, np.float32), np.zeros(n, np.float32)
         normal, albedo = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)

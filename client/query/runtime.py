@@ -133,6 +133,8 @@ class NeuralBVH:
         return self._trace(origins, directions, tmin, tmax, lod, any_hit=True).hit
 
     def _trace(self, origins, directions, tmin, tmax, lod, any_hit: bool) -> QueryResult:
+        if self.native is not None:
+            return self._trace_native(origins, directions, tmin, tmax, lod, any_hit)
         o = np.asarray(origins, np.float64)
         d = np.asarray(directions, np.float64)
         if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
@@ -141,25 +143,6 @@ class NeuralBVH:
         tmin = np.broadcast_to(np.asarray(tmin, np.float64), (n,))
         tmax = np.broadcast_to(np.asarray(tmax, np.float64), (n,))
         lods = self._lods(lod, n)
-        if self.native is not None:
-            if any_hit:
-                hit = self.native.occluded(o, d, tmin, tmax, lods)
-                return QueryResult(
-                    hit,
-                    np.where(hit, 0, np.inf).astype(np.float32),
-                    np.zeros((n, 3), np.float32),
-                    np.zeros((n, 3), np.float32),
-                )
-            out = self.native.closest_hit(o, d, tmin, tmax, lods)
-            hit = out["hit"].astype(bool)
-            if self.model.constant_albedo is not None:  # a 1.0 native library would not apply it
-                out["albedo"] = np.broadcast_to(self.model.constant_albedo, (n, 3))
-            return QueryResult(
-                hit,
-                np.where(hit, out["t"], np.inf).astype(np.float32),
-                np.where(hit[:, None], out["normal"], 0).astype(np.float32),
-                np.where(hit[:, None], out["albedo"], 0).astype(np.float32),
-            )
         result = QueryResult(
             np.zeros(n, bool),
             np.full(n, np.inf, np.float32),
@@ -172,6 +155,34 @@ class NeuralBVH:
                 o[sl], d[sl], tmin[sl], tmax[sl], lods[sl], any_hit, result, start
             )
         return result
+
+    def _trace_native(self, origins, directions, tmin, tmax, lod, any_hit: bool) -> QueryResult:
+        """The C++ runtime's answer with as few copies as the C API allows: float32 rays passed as they are when
+        they already are, the defaults (tmin 0, tmax +inf, finest LoD) passed as NULL instead of full arrays, and
+        the hit records split without masking (the runtime writes t = +inf and zero vectors on misses)."""
+        o = np.ascontiguousarray(origins, np.float32)
+        d = np.ascontiguousarray(directions, np.float32)
+        if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
+            raise ValueError(f"origins {o.shape} and directions {d.shape} must both be (N, 3)")
+        n = len(o)
+        assert self.native is not None
+        lo = None if np.ndim(tmin) == 0 and float(tmin) == 0.0 else np.broadcast_to(np.asarray(tmin, np.float32), (n,))
+        hi = (
+            None
+            if np.ndim(tmax) == 0 and float(tmax) == np.inf
+            else np.broadcast_to(np.asarray(tmax, np.float32), (n,))
+        )
+        lods = None if lod is None else self._lods(lod, n)
+        if any_hit:
+            hit = self.native.occluded(o, d, lo, hi, lods)
+            zeros = np.zeros((n, 3), np.float32)
+            return QueryResult(hit, np.where(hit, 0, np.inf).astype(np.float32), zeros, zeros.copy())
+        out = self.native.closest_hit(o, d, lo, hi, lods)
+        hit = out["hit"].astype(bool)
+        albedo = np.ascontiguousarray(out["albedo"])
+        if self.model.constant_albedo is not None:  # a 1.0 native library would not apply it
+            albedo[hit] = self.model.constant_albedo
+        return QueryResult(hit, np.ascontiguousarray(out["t"]), np.ascontiguousarray(out["normal"]), albedo)
 
     def _trace_chunk(self, o, d, tmin, tmax, lods, any_hit, result: QueryResult, offset: int) -> int:
         valid = np.isfinite(o).all(1) & np.isfinite(d).all(1) & (np.abs(d).sum(1) > 0)

@@ -375,3 +375,15 @@ def test_native_backend_agrees_with_onnxruntime(setup):
     both = a.hit & b.hit
     np.testing.assert_allclose(a.t[both], b.t[both], rtol=1e-3, atol=1e-4)
     np.testing.assert_array_equal(fast.occluded(o, d), b.hit)
+    # Misses read as the reference writes them (the native path passes the runtime's records through).
+    assert np.isinf(b.t[~b.hit]).all() and not b.normal[~b.hit].any() and not b.albedo[~b.hit].any()
+    # Per-ray windows and LoDs (arrays passed to the C API) against the same calls on the reference.
+    tmin = rng.uniform(0, 0.5, len(o))
+    tmax = tmin + rng.uniform(0.5, 4, len(o))
+    lods = rng.integers(0, setup.rt.lod_count, len(o))
+    a, b = setup.rt.closest_hit(o, d, tmin, tmax, lods), fast.closest_hit(o.astype(np.float32), d, tmin, tmax, lods)
+    assert np.mean(a.hit == b.hit) >= 0.999
+    both = a.hit & b.hit
+    np.testing.assert_allclose(a.t[both], b.t[both], rtol=1e-3, atol=1e-4)
+    assert ((b.t[b.hit] >= tmin[b.hit] - 1e-6) & (b.t[b.hit] <= tmax[b.hit] + 1e-6)).all()
+    np.testing.assert_array_equal(fast.occluded(o, d, tmin, tmax, lods), b.hit)
