@@ -28,6 +28,7 @@ from rich.table import Table
 from nbvh.client.api.errors import ApiError
 from nbvh.client.import_report_view import report_rows
 from nbvh.client.spec_flags import add_import_flags, add_knob_flags, import_values, knob_values
+from nbvh.proto import scene_mode
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.webhooks import WEBHOOK_EVENT_NAMES
 
@@ -118,9 +119,13 @@ def _finish(client, job: pb.Job, output: Path | None, quiet: bool) -> int:
         console.print(f"[red]job {job.id} {_state(job)}[/red]: {job.error.code}: {job.error.message}")
         return EXIT_JOB_FAILED
     b = job.bundle
+    detail = (
+        f"scene package, {b.prototypes} prototypes, {b.instances:,} instances"
+        if b.scene_package
+        else f"{b.cut_nodes:,} cut nodes, held-out hit agreement {b.hit_agreement:.2%}"
+    )
     console.print(
-        f"job {job.id} SUCCEEDED{' (cached)' if job.cached else ''}: {b.size:,} bytes, {b.ratio:.1f}x, "
-        f"{b.cut_nodes:,} cut nodes, held-out hit agreement {b.hit_agreement:.2%}"
+        f"job {job.id} SUCCEEDED{' (cached)' if job.cached else ''}: {b.size:,} bytes, {b.ratio:.1f}x, {detail}"
     )
     if output is not None:
         _download(client, job.id, output, quiet)
@@ -129,13 +134,13 @@ def _finish(client, job: pb.Job, output: Path | None, quiet: bool) -> int:
 
 def _download(client, job_id: str, output: Path, quiet: bool) -> Path:
     if output.is_dir():
-        output = output / f"{job_id}.nbvh"
+        output = output / scene_mode.result_filename(job_id, client.get(job_id).bundle)
     with _transfer_bar(quiet) as bar:
         task = bar.add_task("download", total=None)
         path = client.download(
             job_id, output, on_progress=lambda done, total: bar.update(task, completed=done, total=total)
         )
-    console.print(f"bundle written to {path} (sha256 verified)")
+    console.print(f"result written to {path} (sha256 verified)")
     return path
 
 
@@ -159,6 +164,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 labels=_labels(args.label),
                 **import_values(args),
                 dry_run=args.dry_run,
+                scene_mode=args.scene_mode,
                 request_id=args.request_id,
                 **knob_values(args),
                 on_upload=lambda sent, total: bar.update(task, completed=sent, total=total),
@@ -347,6 +353,12 @@ def add_commands(sub) -> None:
         action="store_true",
         help="import only: wait for the service's import of the asset and print its report (counts, units, "
         "variant sets, warnings); no training, no bundle",
+    )
+    p.add_argument(
+        "--scene-mode",
+        choices=tuple(scene_mode.MODES),
+        help="flatten (default): one bundle over every triangle; per-prototype: a scene package (.scene.zip: one "
+        "bundle per repeated piece worth compressing, the others kept as triangles, the instances placed)",
     )
     p.add_argument("--name", help="display name (default: the file name)")
     p.add_argument("--label", action="append", metavar="KEY=VALUE", help="repeatable")

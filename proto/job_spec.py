@@ -17,7 +17,7 @@ from typing import Any
 from google.protobuf import json_format
 from google.protobuf.descriptor import EnumDescriptor, FieldDescriptor
 
-from nbvh.proto import subdivision_choice
+from nbvh.proto import scene_mode, subdivision_choice
 from nbvh.proto.nbvh.v1 import options_pb2
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.variants import VariantSyntaxError, parse_variants
@@ -206,7 +206,7 @@ BY_FIELD = {k.field: k for k in KNOBS}
 def validate(spec: pb.JobSpec) -> None:
     """Raise :class:`SpecError` for the first field that holds a refused value: a knob outside its
     declaration, too many or malformed labels, an overlong display name, a malformed variant selection, an
-    unknown subdivision mode or a tolerance out of range."""
+    unknown subdivision mode, a tolerance out of range or an unknown scene mode."""
     for knob in KNOBS:
         if knob.is_set(spec):
             knob.check(knob.value(spec))
@@ -232,6 +232,10 @@ def validate(spec: pb.JobSpec) -> None:
     problem = subdivision_choice.tolerance_problem(spec.subdivision_tolerance)
     if problem:
         raise SpecError("subdivision_tolerance", problem)
+    try:
+        scene_mode.mode_word(spec.scene_mode)
+    except ValueError as exc:
+        raise SpecError("scene_mode", str(exc)) from None
 
 
 def spec_key(spec: pb.JobSpec) -> str:

@@ -14,7 +14,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nbvh.proto import job_spec
+from nbvh.proto import job_spec, scene_mode
 from nbvh.proto.job_spec import SpecError, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server import transitions
@@ -441,7 +441,8 @@ class ServiceCore:
     def download_url(self, tenant: str, job_id: str) -> str | None:
         """A presigned URL of the bundle when the blob store can make one (S3), for clients that fetch directly."""
         info = self.bundle_info(tenant, job_id)
-        return self.blobs.download_url(info.sha256, f"{job_id}.nbvh", self.config.presign_expiry_s)
+        filename = scene_mode.result_filename(job_id, info)
+        return self.blobs.download_url(info.sha256, filename, self.config.presign_expiry_s)
 
     def report_image(self, tenant: str, job_id: str, name: str) -> tuple[str, bytes] | None:
         return report_image(self.blobs, self.get_job(tenant, job_id), name)

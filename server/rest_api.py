@@ -24,6 +24,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
+from nbvh.proto import scene_mode
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.auth import Authenticator, Unauthenticated
 from nbvh.server.core import ServiceCore, ServiceError, invalid
@@ -354,7 +355,7 @@ def build_rest_app(
             "Accept-Ranges": "bytes",
             "ETag": f'"{info.sha256}"',
             "X-Nbvh-Sha256": info.sha256,
-            "Content-Disposition": f'attachment; filename="{job_id}.nbvh"',
+            "Content-Disposition": f'attachment; filename="{scene_mode.result_filename(job_id, info)}"',
         }
         span = _parse_range(read_params((RANGE,), request.query_params, request.headers)["range"], info.size)
         if span is None:

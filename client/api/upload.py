@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from nbvh.client.digest import file_sha256
+from nbvh.proto import scene_mode as scene_modes
 from nbvh.proto import subdivision_choice
 from nbvh.proto.job_spec import set_fields
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
@@ -32,6 +33,7 @@ def make_spec(
     dry_run: bool = False,
     subdivision: str | None = None,
     subdivision_tolerance: float | None = None,
+    scene_mode: str | None = None,
     **knobs: Any,
 ) -> pb.JobSpec:
     """A JobSpec: ``spec`` (copied) with the given knobs set on top, by JobSpec field name (preset, max_bytes,
@@ -40,7 +42,9 @@ def make_spec(
     on a field without presence, leave the field as it is. ``name`` is the display name. ``variants`` (each
     "SET=NAME" or "/Prim/Path{SET=NAME}") are appended to the spec's own, so they win over them. ``dry_run``: import
     only, for the import report (``Client.report``), no bundle. ``subdivision``: "refine" or "cage" (USD
-    subdivision surfaces), with ``subdivision_tolerance`` for refinement; None leaves the spec's."""
+    subdivision surfaces), with ``subdivision_tolerance`` for refinement; None leaves the spec's. ``scene_mode``:
+    "flatten" (one bundle, the default) or "per-prototype" (a scene package: ``Client.download`` then writes a
+    .zip)."""
     out = pb.JobSpec()
     if spec is not None:
         out.CopyFrom(spec)
@@ -57,6 +61,10 @@ def make_spec(
         out.subdivision = subdivision_choice.MODES[subdivision]
     if subdivision_tolerance is not None:
         out.subdivision_tolerance = subdivision_tolerance
+    if scene_mode is not None:
+        if scene_mode not in scene_modes.MODES:
+            raise ValueError(f"scene_mode {scene_mode!r}: choose one of {', '.join(scene_modes.MODES)}")
+        out.scene_mode = scene_modes.MODES[scene_mode]
     return out
 
 

@@ -7,7 +7,7 @@ from nbvh.proto.job_spec import BY_FIELD, KNOBS, SpecError, set_fields, spec_key
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 # Its name and labels, then what the import reads and whether it trains: not knobs of the engine's configuration.
-META_FIELDS = {"display_name", "labels", "variants", "dry_run", "subdivision", "subdivision_tolerance"}
+META_FIELDS = {"display_name", "labels", "variants", "dry_run", "subdivision", "subdivision_tolerance", "scene_mode"}
 
 
 def test_every_jobspec_field_but_the_meta_fields_is_a_knob():

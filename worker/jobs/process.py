@@ -292,7 +292,21 @@ def _sandbox_of(job_dir: Path) -> sandbox.Sandbox:
 
 
 def bundle_info(digest: str, size: int, summary: dict[str, Any]) -> pb.BundleInfo:
-    """What the job record says of its bundle, from the engine's summary (the finest LoD's accuracy)."""
+    """What the job record says of its bundle, from the engine's summary (the finest LoD's accuracy), or of its
+    scene package (SceneMode PER_PROTOTYPE: the summary of worker/scene/job.py)."""
+    if summary.get("scene_mode") == "per-prototype":
+        budget = summary.get("budget") or {}
+        flattened, total = int(budget.get("flattened_triangle_bytes", 0)), int(budget.get("total_bytes", 0))
+        return pb.BundleInfo(
+            size=size,
+            sha256=digest,
+            original_bytes=flattened,
+            ratio=flattened / total if total else 0.0,
+            triangles=int(summary.get("triangles", 0)),
+            scene_package=True,
+            prototypes=int(summary.get("prototypes", 0)),
+            instances=int(summary.get("instances", 0)),
+        )
     accuracy = summary.get("accuracy") or [{}]
     return pb.BundleInfo(
         size=size,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from google.protobuf import json_format
 
+from nbvh.proto import scene_mode
 from nbvh.proto.job_spec import SpecError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
@@ -28,6 +29,8 @@ from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
 from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
 
 EXIT_DONE, EXIT_JOB_FAILED, EXIT_ORPHANED = 0, 2, 3
+SCENE_PACKAGE_NAME = "scene.zip"
+"""A scene job's package in the job's out/ folder; it travels in the bundle's result slot."""
 
 
 @dataclass
@@ -137,6 +140,9 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
             eta_s=p.eta_s,
         )
 
+    if scene_mode.mode_word(spec.scene_mode) == "per-prototype":
+        return _scene_job(job, job_dir, unpacked, config, options, events, on_progress)
+
     bundle = out / BUNDLE_NAME
     try:
         result = compress_asset(
@@ -161,6 +167,33 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
     report = out / REPORT_NAME
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
+    return EXIT_DONE
+
+
+def _scene_job(job: JobFiles, job_dir: Path, unpacked, config, options, events: EventWriter, on_progress) -> int:
+    """SceneMode PER_PROTOTYPE: a scene package (worker/scene/job.py) as the job's result, in the bundle's slot."""
+    from nbvh.worker.assets import AssetError
+    from nbvh.worker.scene.job import compress_scene
+
+    package = job_dir / "out" / SCENE_PACKAGE_NAME
+    try:
+        result = compress_scene(
+            unpacked.entry,
+            package,
+            config,
+            asset_root=unpacked.root,
+            options=options,
+            progress=on_progress,
+            stage=lambda name: events.emit(STAGE, stage=name.split(" ")[0], message=name),
+        )
+    except AssetError as exc:
+        _asset_failed(events, exc, job, job_dir)
+        return EXIT_JOB_FAILED
+    summary = _tenant_values(result.summary(), job_dir)
+    summary["package"] = SCENE_PACKAGE_NAME
+    report = job_dir / "out" / REPORT_NAME
+    report.write_text(json.dumps(summary, indent=2, default=str))
+    events.emit(DONE, bundle=str(package), report=str(report), images=[], summary=summary)
     return EXIT_DONE
 
 

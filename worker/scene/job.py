@@ -112,6 +112,7 @@ class SceneResult:
             "prototypes": len(self.prototypes),
             "neural_prototypes": sum(p.neural for p in self.prototypes),
             "instances": len(self.manifest.instances),
+            "triangles": self.import_report.triangles,  # the asset's, every instance placed
             "budget": json_format.MessageToDict(b, preserving_proto_field_name=True),
             "timings_s": {k: round(v, 3) for k, v in self.timings.items()},
             "prototype_results": [
