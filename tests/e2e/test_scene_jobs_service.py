@@ -81,4 +81,3 @@ def test_a_scene_job_returns_a_scene_package(server, balls, tmp_path):
         assert response.status_code == 200
         assert response.headers["content-disposition"] == f'attachment; filename="{job.id}.scene.zip"'
         assert response.content == package.read_bytes()
-
