@@ -7,6 +7,9 @@
 # inputs of fuzz/regressions/TARGET, and what earlier runs found. A crash input is copied to fuzz/regressions/TARGET
 # (commit it with the fix: tests/fuzz replays every file there) and the script exits 1. Each run's last libFuzzer
 # line (executions, exec/s, coverage) is appended to build/fuzz/stats.tsv.
+#
+# For a reproducible run (the test command's): NBVH_FUZZ_SEED (libFuzzer -seed), NBVH_FUZZ_RUNS (-runs: stop after
+# that many inputs, with SECONDS only as a cap) and NBVH_FUZZ_CORPUS (a fresh corpus root instead of build/fuzz/corpus).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
@@ -30,12 +33,14 @@ build_native() {
 }
 
 run_one() {
-  local name=$1 corpus=build/fuzz/corpus/$1 crashes=build/fuzz/crashes/$1 log=build/fuzz/logs/$1.log
+  local name=$1 corpus=${NBVH_FUZZ_CORPUS:-build/fuzz/corpus}/$1 crashes=build/fuzz/crashes/$1 log=build/fuzz/logs/$1.log
   rm -rf "$crashes"  # only this run's findings are copied out
   mkdir -p "$corpus" "$crashes" build/fuzz/logs
   $PY -m tests.support.fuzz_seeds "$name" "$corpus"
   [ -d "fuzz/regressions/$name" ] && cp -n fuzz/regressions/"$name"/* "$corpus"/ 2>/dev/null || true
   local flags=(-max_total_time="$seconds" -timeout=30 -rss_limit_mb=4096 -max_len=65536 -artifact_prefix="$crashes/")
+  [ -n "${NBVH_FUZZ_SEED:-}" ] && flags+=(-seed="$NBVH_FUZZ_SEED")
+  [ -n "${NBVH_FUZZ_RUNS:-}" ] && flags+=(-runs="$NBVH_FUZZ_RUNS")
   local status=0
   if [[ " $NATIVE_TARGETS " == *" $name "* ]]; then
     build/fuzz/native/fuzz_"$name" "${flags[@]}" "$corpus" >"$log" 2>&1 || status=$?

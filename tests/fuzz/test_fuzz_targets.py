@@ -16,8 +16,12 @@ from tests.support.fuzz_targets import NATIVE_TARGETS, PYTHON_TARGET_NAMES, pyth
 
 ROOT = Path(__file__).resolve().parents[2]
 REGRESSIONS = ROOT / "fuzz" / "regressions"
-SHORT_RUN_S = 6
-"""Seconds of fuzzing per target in the test command (8 targets, about 2 minutes with the native build)."""
+SHORT_RUNS = {"bundle_reader": 100_000, "bundle_query": 100_000, "bundle": 100_000}
+"""Inputs per target in the test command's short runs (the importers and the intake: 1,500, a few seconds each).
+A count and a fixed seed, from a fresh corpus, so the run is the same on every machine: a time limit let a
+faster or slower machine explore differently (CI's first run found a PLY bug here that this machine's had not)."""
+SHORT_RUN_CAP_S = 120
+"""A time cap per target in case a machine is far slower than this one (the runs above take seconds)."""
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +52,7 @@ def test_findings_are_specific_refusals(targets):
     """What the fuzzer found, each now a named error (docs/fuzzing.md lists them)."""
     expected = {
         "obj/short_vertex_line.obj": "malformed vertex positions",
+        "ply/scalar_vertex_indices.ply": "declares vertex_indices as one number per face, not a list",
         "usda/invalid_utf8_in_error.usda": "not valid UTF-8",
         "usda/unregistered_index_type.usda": "is not an array of 1-component numbers",
         "usda/xform_op_value_mismatch.usda": "Invalid combination of opType",
@@ -78,13 +83,21 @@ def test_short_fuzzing_run_finds_nothing(name, tmp_path):
                 pytest.fail("NBVH_REQUIRE_FUZZ=1 but atheris is not installed (pip install atheris)")
             pytest.skip("atheris is not installed (pip install atheris): the Python fuzz targets need it")
     before = set((REGRESSIONS / name).glob("*")) if (REGRESSIONS / name).is_dir() else set()
+    env = {
+        **os.environ,
+        "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+        "NBVH_FUZZ_SEED": "1",
+        "PYTHONHASHSEED": "0",  # the Python targets' iteration orders too
+        "NBVH_FUZZ_RUNS": str(SHORT_RUNS.get(name, 1500)),
+        "NBVH_FUZZ_CORPUS": str(tmp_path / "corpus"),
+    }
     out = subprocess.run(
-        ["scripts/fuzz.sh", name, str(SHORT_RUN_S)],
+        ["scripts/fuzz.sh", name, str(SHORT_RUN_CAP_S)],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=580,
-        env={**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"},
+        env=env,
     )
     found = set((REGRESSIONS / name).glob("*")) - before
     for path in found:  # a finding belongs in a commit with its fix, not in the tree of a test run

@@ -23,7 +23,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from plyfile import PlyData, PlyElement, PlyParseError
+from plyfile import PlyData, PlyElement, PlyListProperty, PlyParseError
 
 from nbvh.worker.intake import errors
 from nbvh.worker.intake.errors import AssetError
@@ -137,13 +137,22 @@ def _colours(vertex: PlyElement) -> np.ndarray | None:
 
 def _index_lists(element: PlyElement, source: str, log: WarningLog) -> tuple[np.ndarray, np.ndarray] | None:
     """(counts, all indices concatenated) of the element's vertex index lists, or None (warned) without one."""
-    name = next((p.name for p in element.properties if p.name in _INDEX_LISTS), None)
-    if name is None:
+    prop = next((p for p in element.properties if p.name in _INDEX_LISTS), None)
+    if prop is None:
         log.warn(
             f"{source}: element {element.name!r} has no vertex_indices list "
             f"(properties: {', '.join(p.name for p in element.properties)}); ignored"
         )
         return None
+    name = prop.name
+    if not isinstance(prop, PlyListProperty):  # "property int vertex_indices" (found by fuzzing): not a face list
+        raise AssetError(
+            errors.UNREADABLE,
+            f"{source}: element {element.name!r} declares {name} as one number per {element.name}, not a list "
+            f"(the header needs `property list <count type> <index type> {name}`)",
+            source=source,
+            where=element.name,
+        )
     column = element.data[name]
     counts = np.fromiter((len(row) for row in column), np.int64, len(column))
     flat = np.concatenate(column).astype(np.int64) if len(column) else np.zeros(0, np.int64)
