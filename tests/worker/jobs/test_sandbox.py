@@ -105,12 +105,17 @@ def test_each_limit_has_its_own_message():
     assert sandbox.limit_of_exit(-9, box) is None and sandbox.limit_of_exception(ValueError("x"), box) is None
 
 
+OPEN_FILES_BOMB = 5
+"""A warm fork starts with its standard streams, its events pipe and its log open: at 5 the job's first open of
+the upload fails. 12 left room for a run that opens few files (seen in CI: the job succeeded)."""
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("warm", "spec", "box", "limit"),
     [
         (False, {"preset": "tiny", "steps": 1000000}, Sandbox(cpu_s=6), "cpu time limit"),
-        (True, {"preset": "tiny", "steps": 40}, Sandbox(open_files=12), "open files limit"),
+        (True, {"preset": "tiny", "steps": 40}, Sandbox(open_files=OPEN_FILES_BOMB), "open files limit"),
     ],
     ids=["fresh-cpu", "warm-open-files"],
 )
