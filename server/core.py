@@ -33,6 +33,8 @@ WATCH_POLL_S = 2.0
 DOWNLOAD_CHUNK = 1 << 20
 log = logging.getLogger("nbvh.server.core")
 MAX_PAGE_SIZE = 500
+SEQUENCE_MAX = 2**63 - 1
+"""The largest event sequence the store can hold (a signed 64-bit column)."""
 REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
 
 
@@ -339,7 +341,9 @@ class ServiceCore:
     async def watch(self, tenant: str, job_id: str, after: int = 0) -> AsyncIterator[pb.JobEvent]:
         """Every event after ``after``, live, until the job ends (or immediately, for an ended job)."""
         await asyncio.to_thread(self.get_job, tenant, job_id)
-        seq = after
+        # gRPC's after_sequence is a uint64 and the store's sequences are signed 64-bit: nothing lies past 2^63 - 1,
+        # and a larger value would overflow the query (REST refuses it at its parameter check instead).
+        seq = min(after, SEQUENCE_MAX)
         # Listening before the first read: a wake-up that comes while a read is under way is kept, so after a
         # batch of events the watcher can wait straight away (one store read per event, not three).
         with self.hub.listen(job_id) as wakeups:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-from nbvh.server.core import MAX_PAGE_SIZE, ServiceError
+from nbvh.server.core import MAX_PAGE_SIZE, SEQUENCE_MAX, ServiceError
 from nbvh.server.openapi_errors import problem_schema
 from nbvh.server.openapi_schema import REF, message_schemas
 
@@ -20,8 +20,6 @@ JOB_ID = "[0-9a-f]{23}"
 UINT64_MAX = 2**64 - 1
 MULTIPART_SPEC_CHARS = 65536
 MULTIPART_ROOT_FILE_CHARS = 4096
-SEQUENCE_MAX = 2**63 - 1
-"""Event sequences are stored as signed 64-bit integers (SQLite, PostgreSQL BIGINT)."""
 
 
 @dataclass(frozen=True)

@@ -87,6 +87,8 @@ def test_identical_submission_returns_the_bundle_at_once(server, test_glb, tmp_p
         assert again.state == pb.SUCCEEDED and again.cached and again.done
         assert again.bundle.sha256 == first.bundle.sha256 and again.id != first.id
         assert [e.type for e in client.watch(again.id)] == [pb.EVENT_DONE]
+        # after_sequence is a uint64: past the store's signed 64-bit sequences there is nothing (not an overflow).
+        assert list(client.watch(again.id, after_sequence=2**64 - 1)) == []
         assert client.download(again.id, tmp_path / "b.nbvh").stat().st_size == first.bundle.size
         other = client.submit(test_glb, preset="tiny", steps=TINY_SPEC["steps"] + 1)
         assert not other.cached and other.state == pb.QUEUED  # a different spec trains again
