@@ -152,6 +152,18 @@ def _timed_out(job_id: str, timeout_s: float) -> int:
     return EXIT_TIMEOUT
 
 
+def add_webhook_flags(parser: argparse.ArgumentParser) -> None:
+    """``--event`` (repeatable) and ``--description`` of a new webhook: ``nbvh hooks add`` and the operator's
+    ``nbvh-server hooks add``."""
+    parser.add_argument(
+        "--event",
+        action="append",
+        choices=WEBHOOK_EVENT_NAMES,
+        help="an event type (repeat for more; default: succeeded, failed, cancelled)",
+    )
+    parser.add_argument("--description", default="")
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
     with _client(args) as client:
         size = args.asset.stat().st_size if args.asset.is_file() else None
@@ -384,13 +396,7 @@ def add_commands(sub) -> None:
     )
     p = hooks.add_parser("add", parents=[conn], help="subscribe a URL and print its signing secret (once)")
     p.add_argument("url")
-    p.add_argument(
-        "--event",
-        action="append",
-        choices=WEBHOOK_EVENT_NAMES,
-        help="an event type (repeat for more; default: succeeded, failed, cancelled)",
-    )
-    p.add_argument("--description", default="")
+    add_webhook_flags(p)
     p.set_defaults(func=cmd_hooks_add)
     p = hooks.add_parser("list", parents=[conn], help="this tenant's webhooks (never their secrets)")
     p.set_defaults(func=cmd_hooks_list)

@@ -3,6 +3,7 @@ validation and the job process share. Stdlib and the generated contract only."""
 
 from __future__ import annotations
 
+from nbvh.proto.enum_words import word_of
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 MODES = {"flatten": pb.SCENE_MODE_FLATTEN, "per-prototype": pb.SCENE_MODE_PER_PROTOTYPE}
@@ -13,12 +14,7 @@ PACKAGE_SUFFIX = ".scene.zip"
 
 def mode_word(value: int) -> str:
     """ "flatten" or "per-prototype" for a SceneMode value (UNSPECIFIED: "flatten"); ValueError for an unknown one."""
-    if value == pb.SCENE_MODE_UNSPECIFIED:
-        return "flatten"
-    for word, number in MODES.items():
-        if number == value:
-            return word
-    raise ValueError(f"unknown scene mode {value!r}; choose one of {', '.join(MODES)}")
+    return word_of(value, MODES, "flatten", "scene mode")
 
 
 def result_filename(job_id: str, bundle: pb.BundleInfo) -> str:

@@ -3,6 +3,7 @@ the server's validation and the importer's options share. Stdlib and the generat
 
 from __future__ import annotations
 
+from nbvh.proto.enum_words import word_of
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 
 MODES = {"refine": pb.SUBDIVISION_REFINE, "cage": pb.SUBDIVISION_CAGE}
@@ -15,12 +16,7 @@ MIN_TOLERANCE, MAX_TOLERANCE = 1e-6, 0.1
 
 def mode_word(value: int) -> str:
     """ "refine" or "cage" for a Subdivision enum value (UNSPECIFIED: "refine"); ValueError for an unknown one."""
-    if value == pb.SUBDIVISION_UNSPECIFIED:
-        return "refine"
-    for word, number in MODES.items():
-        if number == value:
-            return word
-    raise ValueError(f"unknown subdivision {value!r}; choose one of {', '.join(MODES)}")
+    return word_of(value, MODES, "refine", "subdivision")
 
 
 def tolerance_problem(tolerance: float) -> str:

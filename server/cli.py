@@ -13,7 +13,8 @@ from rich.console import Console
 from rich.table import Table
 
 from nbvh.client.command_line import CommandLine
-from nbvh.proto.webhooks import DEFAULT_EVENTS, WEBHOOK_EVENT_NAMES
+from nbvh.client.jobs_cli import add_webhook_flags
+from nbvh.proto.webhooks import DEFAULT_EVENTS
 from nbvh.server.config import ENV_PREFIX, ServerConfig
 from nbvh.worker import settings
 
@@ -177,13 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = hooks.add_parser("add", help="subscribe a URL to a tenant's job events and print its signing secret (once)")
     p.add_argument("--tenant", required=True)
     p.add_argument("--url", required=True)
-    p.add_argument(
-        "--event",
-        action="append",
-        choices=WEBHOOK_EVENT_NAMES,
-        help="an event type (repeat for more; default: succeeded, failed, cancelled)",
-    )
-    p.add_argument("--description", default="")
+    add_webhook_flags(p)
     _add_config_flags(p, ("data_dir", "database_url", "webhook_allow_private"))
     p.set_defaults(func=cmd_hooks_add)
     for name, func, text in (
