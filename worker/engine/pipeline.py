@@ -118,7 +118,7 @@ def compress_asset(
         "meters_per_unit": report.meters_per_unit,
         "up_axis": report.up_axis,
         # A bundle travels: its warnings name files relative to the asset root, never the machine it was made on.
-        "import_warnings": [_inside(w, asset_root or Path(asset).parent) for w in report.warnings],
+        "import_warnings": portable_warnings(report.warnings, asset, asset_root),
     }
     if options.variants:
         source["variants"] = [str(v) for v in options.variants]
@@ -201,6 +201,13 @@ def compress_asset(
         flip_checks=checks,
         config=config,
     )
+
+
+def portable_warnings(warnings: list[str], asset: str | os.PathLike, asset_root: str | os.PathLike | None) -> list[str]:
+    """Import warnings as a bundle or scene manifest stores them: paths relative to the asset root (default: the
+    asset's folder), never the machine the job ran on."""
+    root = asset_root or Path(asset).parent
+    return [_inside(w, root) for w in warnings]
 
 
 def _inside(message: str, root: str | os.PathLike) -> str:

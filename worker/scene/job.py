@@ -42,7 +42,7 @@ from nbvh.worker.assets.instancing import InstancedAsset, load_instanced
 from nbvh.worker.bvh import BVHConfig, build_bvh
 from nbvh.worker.engine.config import CompressConfig
 from nbvh.worker.engine.export_bundle import PRODUCER
-from nbvh.worker.engine.pipeline import CompressResult, StageCallback, _inside, compress_asset
+from nbvh.worker.engine.pipeline import CompressResult, StageCallback, compress_asset, portable_warnings
 from nbvh.worker.engine.trainer import ProgressCallback
 from nbvh.worker.intake.formats import USD_FORMATS
 
@@ -244,7 +244,7 @@ def _manifest(asset, asset_root, options, scene_asset, report, costs, outcomes, 
     s.name, s.sha256, s.format = Path(asset).name, file_sha256(asset), report.format
     s.triangles, s.vertices = report.triangles, report.vertices
     s.meters_per_unit, s.up_axis = report.meters_per_unit, report.up_axis
-    s.import_warnings.extend(_inside(w, asset_root or Path(asset).parent) for w in report.warnings)
+    s.import_warnings.extend(portable_warnings(report.warnings, asset, asset_root))
     s.variants.extend(str(v) for v in options.variants)
     s.subdivision = options.subdivision.mode
     if options.subdivision.mode == "refine":

@@ -330,6 +330,17 @@ struct Runtime::Impl {
       if (occluded) occluded[g] = s.hit[r];
       free_slots[n_free++] = r;
     };
+    // A ray's next leaf chord into the queue, or its answer out when it has none.
+    auto queue_next_leaf = [&](std::uint32_t r) {
+      const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
+      if (leaf == kNone) {
+        finish(r);
+        return;
+      }
+      pend_ray[n_pend] = r;
+      pend_node[n_pend] = leaf;
+      ++n_pend;
+    };
     for (;;) {
       while (n_pend < std::size_t(kLanes)) {
         if (n_fresh == 0) {
@@ -347,15 +358,7 @@ struct Runtime::Impl {
           }
           std::reverse(fresh, fresh + n_fresh);  // started in batch order
         }
-        const std::uint32_t r = fresh[--n_fresh];
-        const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
-        if (leaf == kNone) {
-          finish(r);
-          continue;
-        }
-        pend_ray[n_pend] = r;
-        pend_node[n_pend] = leaf;
-        ++n_pend;
+        queue_next_leaf(fresh[--n_fresh]);
       }
       if (n_pend == 0) break;
       const int nb = int(std::min<std::size_t>(kLanes, n_pend));
@@ -409,14 +412,7 @@ struct Runtime::Impl {
           }
           if (any_hit) s.sp[r] = 0;
         }
-        const std::uint32_t leaf = s.sp[r] ? advance(s, r) : kNone;
-        if (leaf == kNone) {
-          finish(r);
-          continue;
-        }
-        pend_ray[n_pend] = r;
-        pend_node[n_pend] = leaf;
-        ++n_pend;
+        queue_next_leaf(r);
       }
     }
   }
