@@ -1,5 +1,6 @@
-"""The job sandbox through the real service: memory, CPU and file-size bombs built by their specs end FAILED
-with RESOURCE_EXHAUSTED naming the limit, while the server stays up and a normal job beside them succeeds."""
+"""The job sandbox through the real service: memory, CPU and file-size bombs built by their specs, and a memory
+bomb built from a legal asset file (10 kB of nested PointInstancers placing 40.5M triangles), end FAILED with
+RESOURCE_EXHAUSTED naming the limit, while the server stays up and a normal job beside them succeeds."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-from tests.support.assets import write_test_glb
+from tests.support.assets import write_nested_instancer_usda, write_test_glb
 from tests.support.service import TINY_SPEC, fast_config
 
 pytestmark = pytest.mark.slow
@@ -41,8 +42,12 @@ def test_jobs_past_their_limits_fail_with_resource_exhausted_and_a_neighbour_suc
             bombs[limit] = client.submit(asset, **spec)
             done = client.wait(neighbour.id, timeout_s=300)
             assert done.state == pb.SUCCEEDED, done.error  # ran beside the bomb, on the same server
+        asset_bomb = write_nested_instancer_usda(tmp_path / "nested.usda", fanout=150, depth=3)
+        bombs["memory limit (asset)"] = client.submit(asset_bomb, **TINY_SPEC)
         for limit, job in bombs.items():
             ended = client.wait(job.id, timeout_s=300)
             assert ended.state == pb.FAILED and ended.error.code == "RESOURCE_EXHAUSTED", (limit, ended.error)
-            assert ended.error.message.startswith(limit) and ended.attempts == 1, ended.error
+            assert ended.error.message.startswith(limit.split(" (")[0]) and ended.attempts == 1, ended.error
+        # Refused before the flattening allocated anything, with the figures rather than a bare "needed more".
+        assert "40,500,000 triangles" in client.get(bombs["memory limit (asset)"].id).error.message
         assert client.get(bombs["memory limit"].id).state == pb.FAILED  # the server is still up and answering

@@ -21,3 +21,42 @@ def write_test_glb(path: Path, seed: int = 0, subdivisions: int = 3) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     scene.export(path)
     return path
+
+
+_CUBE_USDA = """def Mesh "Cube"
+{
+    int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]
+    int[] faceVertexIndices = [0, 1, 3, 2, 2, 3, 5, 4, 4, 5, 7, 6, 6, 7, 1, 0, 1, 7, 5, 3, 6, 0, 2, 4]
+    point3f[] points = [(-0.5, -0.5, 0.5), (0.5, -0.5, 0.5), (-0.5, 0.5, 0.5), (0.5, 0.5, 0.5),
+        (-0.5, 0.5, -0.5), (0.5, 0.5, -0.5), (-0.5, -0.5, -0.5), (0.5, -0.5, -0.5)]
+    uniform token subdivisionScheme = "none"
+}"""
+
+
+def write_nested_instancer_usda(path: Path, fanout: int, depth: int) -> Path:
+    """A memory bomb made of a legal asset: a cube (12 triangles) placed by ``depth`` nested PointInstancers of
+    ``fanout`` points each, so ``fanout ** depth`` cubes from a file of a few kB (150 x 3 levels: 40.5M
+    triangles, under the default import limits, from 10 kB)."""
+
+    def level(k: int, indent: str) -> list[str]:
+        if k == 0:
+            return [indent + line for line in _CUBE_USDA.splitlines()]
+        step = 2.0 * 1.5**k  # each level's grid spaced past the extent of the one it places
+        points = ", ".join(f"({(i % 32) * step}, {(i // 32) * step}, {3.0 * k})" for i in range(fanout))
+        return [
+            f'{indent}def PointInstancer "Level{k}"',
+            f"{indent}{{",
+            f"{indent}    point3f[] positions = [{points}]",
+            f"{indent}    int[] protoIndices = [{', '.join('0' * fanout)}]",
+            f"{indent}    rel prototypes = <Prototypes{k}>",
+            f'{indent}    def Scope "Prototypes{k}"',
+            f"{indent}    {{",
+            *level(k - 1, indent + "        "),
+            f"{indent}    }}",
+            f"{indent}}}",
+        ]
+
+    header = ["#usda 1.0", "(", '    defaultPrim = "World"', '    upAxis = "Y"', ")", "", 'def Xform "World"', "{"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join([*header, *level(depth, "    "), "}"]) + "\n")
+    return path

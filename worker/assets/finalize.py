@@ -15,11 +15,27 @@ from nbvh.worker.intake.errors import AssetError
 
 from .limits import ImportLimits
 from .materials import MaterialTable
+from .memory_budget import check_flatten_memory
 from .mesh_part import MeshInstance, MeshPart, check_finite_positions
 from .normals import normal_matrices
 from .report import WarningLog
 from .sanity import check_geometry
 from .scene import Material, Texture, TriangleScene
+
+ASSEMBLE_CHUNK_VERTICES = 1 << 18
+"""Vertices placed per batch while flattening: bounds the float64 temporaries (~100 bytes a vertex)."""
+
+
+@dataclass
+class _Arrays:
+    """The flattened scene's arrays, preallocated and filled part by part."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    triangles: np.ndarray
+    material_ids: np.ndarray
+    uvs: np.ndarray | None
+    colors: np.ndarray | None
 
 
 @dataclass
@@ -59,61 +75,43 @@ def assemble(
         raise AssetError(errors.EMPTY, f"{source}: the asset contains no triangles to render", source=source)
     total_t, total_v, _ = check_limits(instances, limits, source=source)
 
+    any_uv = any(i.part.uvs is not None for i in instances)
+    any_color = any(i.part.colors is not None for i in instances)
+    check_flatten_memory(total_v, total_t, uvs=any_uv, colors=any_color, source=source)
     groups = _group(instances)
-    any_uv = any(g.part.uvs is not None for g in groups)
-    any_color = any(g.part.colors is not None for g in groups)
 
-    positions = np.empty((total_v, 3), np.float32)
-    normals = np.empty((total_v, 3), np.float32)
-    triangles = np.empty((total_t, 3), np.int32)
-    material_ids = np.empty(total_t, np.int32)
     # Parts without UVs sample (0, 0) (their textured materials were swapped for untextured ones below);
     # parts without colours multiply by white.
-    uvs = np.zeros((total_v, 2), np.float32) if any_uv else None
-    colors = np.ones((total_v, 3), np.float32) if any_color else None
+    out = _Arrays(
+        positions=np.empty((total_v, 3), np.float32),
+        normals=np.empty((total_v, 3), np.float32),
+        triangles=np.empty((total_t, 3), np.int32),
+        material_ids=np.empty(total_t, np.int32),
+        uvs=np.zeros((total_v, 2), np.float32) if any_uv else None,
+        colors=np.ones((total_v, 3), np.float32) if any_color else None,
+    )
 
     v0 = t0 = 0
     for g in groups:
-        part, n = g.part, g.matrices.shape[0]
-        nv, nt = part.vertex_count, part.triangle_count
-        lin, trans = g.matrices[:, :3, :3], g.matrices[:, 3, :3]
-        world = np.matmul(part.positions, lin) + trans[:, None, :]  # (V,3) @ (N,3,3) -> (N,V,3), batched BLAS
-        if not np.isfinite(world).all():
-            bad = int(np.argmin(np.isfinite(world).reshape(n, -1).all(axis=1)))
-            check_finite_positions(world[bad], source=source, mesh=f"{part.name} (placed at {g.paths[bad]})")
-        positions[v0 : v0 + n * nv] = world.reshape(-1, 3)
-        nmat = normal_matrices(lin)
-        wn = np.matmul(part.normals, nmat).reshape(-1, 3)
-        normals[v0 : v0 + n * nv] = _unit(wn, part.normals, n)
-
-        # A mirroring transform (negative determinant) turns counter-clockwise faces clockwise: swap two
-        # corners so front faces stay front faces (glTF and USD both specify this).
-        det = np.linalg.det(lin)
-        offsets = (v0 + nv * np.arange(n, dtype=np.int64))[:, None, None]
-        tri = np.broadcast_to(part.triangles[None], (n, nt, 3)) + offsets
-        mirrored = det < 0
-        if mirrored.any():
-            tri = tri.copy()
-            tri[mirrored] = tri[mirrored][:, :, [0, 2, 1]]
-        triangles[t0 : t0 + n * nt] = tri.reshape(-1, 3)
-
-        slot_mats = g.slot_materials
-        if part.uvs is None:
-            slot_mats = np.vectorize(table.untextured, otypes=[np.int32])(slot_mats) if slot_mats.size else slot_mats
-            if any(table.materials[int(m)].texture is not None for m in g.slot_materials.reshape(-1)):
-                log.warn(
-                    f"mesh {part.name!r} has a textured material but no texture coordinates; "
-                    f"the texture is ignored for it"
-                )
-        material_ids[t0 : t0 + n * nt] = np.take_along_axis(
-            slot_mats, np.broadcast_to(part.slots[None], (n, nt)).astype(np.int64), axis=1
-        ).reshape(-1)
-        if uvs is not None and part.uvs is not None:
-            uvs[v0 : v0 + n * nv] = np.tile(part.uvs, (n, 1))
-        if colors is not None and part.colors is not None:
-            colors[v0 : v0 + n * nv] = np.tile(part.colors, (n, 1))
-        v0 += n * nv
-        t0 += n * nt
+        # A few placements at a time: the float64 temporaries of one batch are ~100 bytes a vertex, so one batch of
+        # every placement of a part (millions, from a few kB of nested instancers) would need many times the
+        # scene's own size.
+        per_chunk = max(1, ASSEMBLE_CHUNK_VERTICES // max(1, g.part.vertex_count))
+        for first in range(0, g.matrices.shape[0], per_chunk):
+            chunk = slice(first, first + per_chunk)
+            _place(g.part, g.matrices[chunk], g.slot_materials[chunk], g.paths[chunk], table, v0, t0, out, source)
+            n = g.matrices[chunk].shape[0]
+            v0 += n * g.part.vertex_count
+            t0 += n * g.part.triangle_count
+        if g.part.uvs is None and any(
+            table.materials[int(m)].texture is not None for m in g.slot_materials.reshape(-1)
+        ):
+            log.warn(
+                f"mesh {g.part.name!r} has a textured material but no texture coordinates; "
+                "the texture is ignored for it"
+            )
+    positions, normals, triangles, material_ids = out.positions, out.normals, out.triangles, out.material_ids
+    uvs, colors = out.uvs, out.colors
 
     degenerates = check_geometry(positions, triangles, source=source)
     if degenerates.dropped:
@@ -135,6 +133,49 @@ def assemble(
     except ValueError as exc:  # an importer bug, but report it in the same vocabulary
         raise AssetError(errors.UNREADABLE, f"{source}: imported scene is inconsistent: {exc}", source=source) from exc
     return scene, degenerates.dropped
+
+
+def _place(
+    part: MeshPart,
+    matrices: np.ndarray,
+    slot_materials: np.ndarray,
+    paths: list[str],
+    table: MaterialTable,
+    v0: int,
+    t0: int,
+    out: _Arrays,
+    source: str,
+) -> None:
+    """Write ``part`` under each of ``matrices`` into ``out`` from vertex ``v0`` and triangle ``t0`` on."""
+    n, nv, nt = matrices.shape[0], part.vertex_count, part.triangle_count
+    lin, trans = matrices[:, :3, :3], matrices[:, 3, :3]
+    world = np.matmul(part.positions, lin) + trans[:, None, :]  # (V,3) @ (N,3,3) -> (N,V,3), batched BLAS
+    if not np.isfinite(world).all():
+        bad = int(np.argmin(np.isfinite(world).reshape(n, -1).all(axis=1)))
+        check_finite_positions(world[bad], source=source, mesh=f"{part.name} (placed at {paths[bad]})")
+    out.positions[v0 : v0 + n * nv] = world.reshape(-1, 3)
+    wn = np.matmul(part.normals, normal_matrices(lin)).reshape(-1, 3)
+    out.normals[v0 : v0 + n * nv] = _unit(wn, part.normals, n)
+
+    # A mirroring transform (negative determinant) turns counter-clockwise faces clockwise: swap two
+    # corners so front faces stay front faces (glTF and USD both specify this).
+    offsets = (v0 + nv * np.arange(n, dtype=np.int64))[:, None, None]
+    tri = np.broadcast_to(part.triangles[None], (n, nt, 3)) + offsets
+    mirrored = np.linalg.det(lin) < 0
+    if mirrored.any():
+        tri[mirrored] = tri[mirrored][:, :, [0, 2, 1]]
+    out.triangles[t0 : t0 + n * nt] = tri.reshape(-1, 3)
+
+    slot_mats = slot_materials
+    if part.uvs is None and slot_mats.size:
+        slot_mats = np.vectorize(table.untextured, otypes=[np.int32])(slot_mats)
+    out.material_ids[t0 : t0 + n * nt] = np.take_along_axis(
+        slot_mats, np.broadcast_to(part.slots[None], (n, nt)).astype(np.int64), axis=1
+    ).reshape(-1)
+    if out.uvs is not None and part.uvs is not None:
+        out.uvs[v0 : v0 + n * nv] = np.tile(part.uvs, (n, 1))
+    if out.colors is not None and part.colors is not None:
+        out.colors[v0 : v0 + n * nv] = np.tile(part.colors, (n, 1))
 
 
 def _compact(
@@ -175,7 +216,10 @@ def _group(instances: list[MeshInstance]) -> list[_Group]:
         entry[1].append(mats)
         entry[2].append(np.repeat(slot_row, mats.shape[0], axis=0))
         entry[3].extend([inst.path] * mats.shape[0])
-    return [
-        _Group(part, np.concatenate(mats), np.concatenate(slots), paths)
-        for part, mats, slots, paths in pending.values()
-    ]
+    return [_Group(part, _joined(mats), _joined(slots), paths) for part, mats, slots, paths in pending.values()]
+
+
+def _joined(arrays: list[np.ndarray]) -> np.ndarray:
+    """One array of them all; the array itself when there is one (a PointInstancer's millions of placements
+    should not be copied to be grouped with nothing)."""
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)

@@ -14,6 +14,9 @@ MAX_COORDINATE = 1e18
 """Largest accepted |coordinate|. Ray-box and ray-triangle tests square differences of coordinates and sum three
 of them; past ~1.8e19 those overflow float32 (3.4e38) and every query degenerates to inf/NaN."""
 
+CHECK_CHUNK = 1 << 18
+"""Triangles whose areas are computed at once (float64 temporaries of about 100 bytes each)."""
+
 
 @dataclass(frozen=True)
 class Degenerates:
@@ -30,7 +33,11 @@ class Degenerates:
 def check_geometry(positions: np.ndarray, triangles: np.ndarray, *, source: str) -> Degenerates:
     """Raise ``coordinate_range`` or ``degenerate`` for a scene nothing sensible can be trained on; otherwise say
     which triangles have zero area (repeated or collinear corners: they can never be hit)."""
-    used = positions[np.unique(triangles)] if triangles.size else positions[:0]
+    # In chunks, and the used vertices as a mask rather than np.unique: a scene of tens of millions of triangles
+    # (a few kB of nested instancers can be one) must not need several times its own size in temporaries here.
+    used_mask = np.zeros(positions.shape[0], bool)
+    used_mask[triangles.reshape(-1)] = True
+    used = positions[used_mask]
     biggest = float(np.abs(used).max()) if used.size else 0.0
     if biggest > MAX_COORDINATE:
         raise AssetError(
@@ -39,10 +46,12 @@ def check_geometry(positions: np.ndarray, triangles: np.ndarray, *, source: str)
             "ray arithmetic overflows; rescale the asset (or fix its units)",
             source=source,
         )
-    p = positions.astype(np.float64)
-    a, b, c = p[triangles[:, 0]], p[triangles[:, 1]], p[triangles[:, 2]]
-    twice_area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    keep = twice_area > 0.0
+    keep = np.empty(triangles.shape[0], bool)
+    for start in range(0, triangles.shape[0], CHECK_CHUNK):
+        tri = triangles[start : start + CHECK_CHUNK]
+        a, b, c = (positions[tri[:, k]].astype(np.float64) for k in range(3))
+        twice_area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        keep[start : start + CHECK_CHUNK] = twice_area > 0.0
     if not keep.any():
         extent = float(np.ptp(used, axis=0).max()) if used.size else 0.0
         what = (

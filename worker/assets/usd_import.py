@@ -329,8 +329,9 @@ def _world_bounds(instances: list[MeshInstance]) -> tuple[np.ndarray, np.ndarray
             continue
         a, b = i.part.positions.min(axis=0), i.part.positions.max(axis=0)
         corners = np.array([[x[0], y[1], z[2], 1.0] for x in (a, b) for y in (a, b) for z in (a, b)])
-        world = np.einsum("ck,nkj->ncj", corners, i.matrices)[..., :3]
-        lo, hi = np.minimum(lo, world.min(axis=(0, 1))), np.maximum(hi, world.max(axis=(0, 1)))
+        for first in range(0, len(i.matrices), 1 << 16):  # bounded temporaries, whatever the placement count
+            world = np.einsum("ck,nkj->ncj", corners, i.matrices[first : first + (1 << 16)])[..., :3]
+            lo, hi = np.minimum(lo, world.min(axis=(0, 1))), np.maximum(hi, world.max(axis=(0, 1)))
     return (lo, hi) if np.isfinite(lo).all() else (np.zeros(3), np.zeros(3))
 
 

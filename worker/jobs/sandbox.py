@@ -225,6 +225,8 @@ def limit_of_exception(exc: BaseException, sandbox: Sandbox) -> str | None:
 
 def _limit_message(exc: BaseException, sandbox: Sandbox) -> str | None:
     text = str(exc)
+    if isinstance(exc, MemoryError) and getattr(exc, "refused_before_allocating", False):
+        return f"memory limit: {text}"  # a check's own message, with the figures (this module imports nothing of ours)
     if isinstance(exc, MemoryError) or (isinstance(exc, OSError) and exc.errno == errno.ENOMEM):
         return memory_message(sandbox)
     if isinstance(exc, RuntimeError) and ("can't allocate memory" in text or "Cannot allocate memory" in text):
