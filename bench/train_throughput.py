@@ -15,6 +15,12 @@ Variants (each in its own process, since OpenMP's wait policy is fixed when torc
                  AVX512_BF16, see nbvh.worker.engine.cpu_features; emulated, hence slow, elsewhere)
 The first four train fp16 weights with the chord network's normals (the model before format 1.2), so their
 figures compare with earlier runs.
+With ``--baseline REV`` each variant also runs as ``NAME@REV``: the worker package as committed at REV (git
+archive, its native engine kernels compiled from REV's sources), in the same rounds, so a change is measured
+against the code before it side by side on the same busy cores:
+
+    python bench/train_throughput.py --variants int8-qat-points-bf16 --baseline HEAD~1
+
 The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
 table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json and a stacked
 bar chart of the phases, bench/results/train_throughput.png.
@@ -24,14 +30,25 @@ Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 from __future__ import annotations
 
 import argparse
+import importlib.abc
+import importlib.machinery
+import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
+import sysconfig
+import tempfile
 import time
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
+REPO = Path(__file__).resolve().parents[1]
+TREE_ENV = "NBVH_BENCH_WORKER_TREE"
+"""A worker run with this set imports ``nbvh.worker`` from that folder (a baseline snapshot) instead of the repo."""
+ENGINE_KERNELS = ("hashgrid", "first_leaf")
+"""worker/engine/native/<name>_cpu.cpp, built as nbvh.worker.engine._<name>_cpu."""
 FP16_CHORD = {"grid_precision": "fp16", "mlp_precision": "fp16", "point_normals": False}
 INT8 = {"grid_precision": "int8", "mlp_precision": "int8", "point_normals": False}
 VARIANTS = {
@@ -58,6 +75,41 @@ VARIANTS = {
 }
 
 
+class _WorkerTree(importlib.abc.MetaPathFinder):
+    """Resolves ``nbvh.worker`` and its submodules inside another checkout's worker folder."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+
+    def find_spec(self, fullname, path=None, target=None):  # type: ignore[no-untyped-def]
+        if fullname == "nbvh.worker":
+            init = self.root / "__init__.py"
+            return importlib.util.spec_from_file_location(fullname, init, submodule_search_locations=[str(self.root)])
+        if fullname.startswith("nbvh.worker."):
+            return importlib.machinery.PathFinder.find_spec(fullname, path)
+        return None
+
+
+def snapshot(rev: str, into: Path) -> Path:
+    """The worker package as committed at ``rev``, with its engine kernels compiled from that revision's sources
+    (the same flags as setup.py) and the other native modules copied from this checkout; returns its folder."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "worker"], check=True, capture_output=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    root = into / "worker"
+    suffix = sysconfig.get_config_var("EXT_SUFFIX")
+    for built in (REPO / "worker").rglob(f"*{suffix}"):
+        shutil.copy2(built, root / built.relative_to(REPO / "worker"))
+    includes = subprocess.run(
+        [sys.executable, "-m", "pybind11", "--includes"], check=True, capture_output=True, text=True
+    ).stdout.split()
+    for name in ENGINE_KERNELS:
+        source = root / "engine" / "native" / f"{name}_cpu.cpp"
+        cmd = ["c++", "-O3", "-std=c++17", "-shared", "-fPIC", "-fvisibility=hidden", "-pthread", *includes]
+        cmd += [f"-I{REPO / 'client' / 'native'}", str(source), "-o", str(root / "engine" / f"_{name}_cpu{suffix}")]
+        subprocess.run(cmd, check=True)
+    return root
+
+
 def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     """Time ``steps`` training steps (after 3 warm-up steps) of the trainer's loop, phase by phase."""
     import torch
@@ -69,6 +121,14 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     from nbvh.worker.engine.model import NeuralBVHModel
     from nbvh.worker.engine.sampling import SegmentSampler
     from nbvh.worker.engine.trainer import DEPTH_EPSILON, normalization_box, step_losses, survival_probabilities
+
+    try:
+        from nbvh.worker.engine.trainer import make_optimizer
+    except ImportError:  # a baseline snapshot from before the trainer chose its optimiser in one place
+
+        def make_optimizer(model, tc, device):  # type: ignore[no-untyped-def]
+            return torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
+
     from nbvh.worker.oracle import EmbreeOracle
 
     config = preset(preset_name)
@@ -88,9 +148,17 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     model = NeuralBVHModel(config.model, norm_min, norm_max)
     model.grid.use_fused = model.grid.use_fused and variant["fused_grid"]
     model.set_quantization_aware(variant.get("qat", False))
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
+    optimizer = make_optimizer(model, tc, torch.device("cpu"))
+    # The preset's ray distribution, camera-like rays included (runs before 2026-12-18 drew the recipe's only).
     sampler = SegmentSampler(
-        oracle, scene.bounds(), tc.ray_box_scale, DEPTH_EPSILON * diag, 1, native=variant["native_sampler"]
+        oracle,
+        scene.bounds(),
+        tc.ray_box_scale,
+        DEPTH_EPSILON * diag,
+        1,
+        native=variant["native_sampler"],
+        outside_fraction=tc.outside_rays,
+        outside_distance=tc.outside_ray_distance,
     )
     phases = {"sample": 0.0, "forward": 0.0, "backward": 0.0, "optimizer": 0.0, "cut": 0.0}
     drawn = 0
@@ -177,18 +245,30 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=30, help="timed steps per variant and round")
     parser.add_argument("--rounds", type=int, default=2, help="variants alternate; the best round is kept")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument(
+        "--baseline", metavar="REV", help="also run each variant from the worker package at this git revision"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=RESULTS / "train_throughput.json")
     args = parser.parse_args()
     root = Path(os.environ.get("NBVH_BENCH_ASSETS", Path(__file__).resolve().parents[1] / "../shared/assets"))
     asset = Path(args.asset) if Path(args.asset).exists() else root / args.asset
     if args.worker:
+        if os.environ.get(TREE_ENV):
+            sys.meta_path.insert(0, _WorkerTree(Path(os.environ[TREE_ENV])))
         print(json.dumps(measure(asset, args.preset, args.steps, VARIANTS[args.worker])))
         return 0
+    runs = [(name, name, None) for name in args.variants]
+    scratch = tempfile.TemporaryDirectory(prefix="nbvh-baseline-")
+    if args.baseline:
+        tree = snapshot(args.baseline, Path(scratch.name))
+        runs = [run for name in args.variants for run in ((f"{name}@{args.baseline}", name, tree), (name, name, None))]
     best: dict[str, dict] = {}
     for _ in range(args.rounds):
-        for name in args.variants:
+        for label, name, tree in runs:
             env = dict(os.environ, OMP_WAIT_POLICY=VARIANTS[name]["omp"])
+            if tree is not None:
+                env[TREE_ENV] = str(tree)
             out = (
                 subprocess.run(
                     [
@@ -211,10 +291,11 @@ def main() -> int:
                 .splitlines()[-1]
             )
             row = json.loads(out)
-            if name not in best or row["samples_per_s"] > best[name]["samples_per_s"]:
-                best[name] = row
-            print(f"{name}: {row['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
-    ref = best.get("before")
+            if label not in best or row["samples_per_s"] > best[label]["samples_per_s"]:
+                best[label] = row
+            print(f"{label}: {row['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
+    scratch.cleanup()
+    ref = best.get("before") or (best.get(runs[0][0]) if args.baseline else None)
     header = [
         "variant",
         "ms/step",
@@ -225,7 +306,7 @@ def main() -> int:
         "optimizer",
         "cut",
         "samples/s",
-        "vs before",
+        "vs before" if "before" in best or not args.baseline else f"vs {runs[0][0]}",
     ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
     for name, r in best.items():

@@ -26,35 +26,56 @@ except ImportError:  # pragma: no cover - only on a tree whose native part was n
 
 
 class _FusedEncoding(torch.autograd.Function):
-    """Hash encoding on the CPU through the fused native kernels; gradient w.r.t. the table only."""
+    """Hash encoding of one or more point sets on the CPU through the fused native kernels, one output per set;
+    gradient w.r.t. the table only. Several sets share one pass over the table (and one fake quantization)
+    without concatenating their points or splitting their features and gradients (16 MB of copies and zero
+    fills a step at the fast preset's batch).
+
+    With ``quant_entries`` (the rows of each level), the forward pass reads the table as the bundle's int8
+    would store it (the native twin of :func:`quantize.fake_quantize_grid`, bit for bit) and the gradient
+    passes straight through to the float table, as the straight-through estimator of ``fake_quantize`` does."""
 
     @staticmethod
     def forward(
-        ctx, x: torch.Tensor, table: torch.Tensor, levels: torch.Tensor, log2_table: int, threads: int
-    ) -> torch.Tensor:
-        x = x.detach().contiguous().float()
-        out = torch.empty(x.shape[0], levels.shape[0] * table.shape[1], dtype=torch.float32)
-        _hashgrid_cpu.encode_forward(
-            x.numpy(), table.detach().contiguous().numpy(), levels.numpy(), log2_table, threads, out.numpy()
-        )
-        ctx.save_for_backward(x, levels)
+        ctx,
+        table: torch.Tensor,
+        levels: torch.Tensor,
+        log2_table: int,
+        threads: int,
+        quant_entries: torch.Tensor | None,
+        *points: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        table = table.detach().contiguous()
+        if quant_entries is not None:
+            quantized = torch.empty_like(table)
+            _hashgrid_cpu.fake_quantize_grid(table.numpy(), quant_entries.numpy(), threads, quantized.numpy())
+            table = quantized
+        xs = [x.detach().contiguous().float() for x in points]
+        outs = []
+        for x in xs:
+            out = torch.empty(x.shape[0], levels.shape[0] * table.shape[1], dtype=torch.float32)
+            _hashgrid_cpu.encode_forward(x.numpy(), table.numpy(), levels.numpy(), log2_table, threads, out.numpy())
+            outs.append(out)
+        ctx.save_for_backward(levels, *xs)
         ctx.table_shape = table.shape
         ctx.log2_table, ctx.threads = log2_table, threads
-        return out
+        return tuple(outs)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        x, levels = ctx.saved_tensors
+    def backward(ctx, *grads: torch.Tensor):
+        levels, *xs = ctx.saved_tensors
         grad_table = torch.zeros(ctx.table_shape, dtype=torch.float32)
+        # A set whose output took no part in the loss has no gradient (None): it adds nothing to the table.
+        parts = [(x, g) for x, g in zip(xs, grads) if g is not None]
         _hashgrid_cpu.encode_backward(
-            x.numpy(),
-            grad.contiguous().float().numpy(),
+            [x.numpy() for x, _ in parts],
+            [g.contiguous().float().numpy() for _, g in parts],
             levels.numpy(),
             ctx.log2_table,
             ctx.threads,
             grad_table.numpy(),
         )
-        return None, grad_table, None, None, None
+        return (grad_table, None, None, None, None, *(None for _ in xs))
 
 
 class HashGrid(nn.Module):
@@ -89,6 +110,7 @@ class HashGrid(nn.Module):
         self.entries = [lv.entries for lv in levels]
         self.fake_quantize = False
         """Forward through the int8 values the bundle will store (quantization-aware training)."""
+        self._entries_arr = torch.tensor(self.entries, dtype=torch.int64)
 
     def effective_table(self) -> torch.Tensor:
         return qz.fake_quantize_grid(self.table, self.entries) if self.fake_quantize else self.table
@@ -124,13 +146,22 @@ class HashGrid(nn.Module):
         return index, weights.reshape(m, levels, 8)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.encode_sets(x)[0]
+
+    def encode_sets(self, *xs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Features (M_k, L*F) of each point set, through one grid evaluation (one fake quantization, and on the
+        native path one gradient pass over the table for all sets)."""
+        if self.use_fused and self.table.device.type == "cpu" and self.table.dtype == torch.float32:
+            quant = self._entries_arr if self.fake_quantize else None
+            return _FusedEncoding.apply(
+                self.table, self.level_table, self.config.log2_table_size, self.threads, quant, *xs
+            )
         table = self.effective_table()
-        if self.use_fused and table.device.type == "cpu" and table.dtype == torch.float32:
-            return _FusedEncoding.apply(x, table, self.level_table, self.config.log2_table_size, self.threads)
+        x = xs[0] if len(xs) == 1 else torch.cat(xs)
         index, weights = self.corner_indices(x)
         rows = table[index]  # (M, L, 8, F)
-        features = (rows * weights[..., None].to(rows.dtype)).sum(dim=2)  # (M, L, F)
-        return features.reshape(x.shape[0], -1)
+        features = (rows * weights[..., None].to(rows.dtype)).sum(dim=2).reshape(x.shape[0], -1)  # (M, L*F)
+        return tuple(features.split([len(p) for p in xs]))
 
 
 class NeuralBVHModel(nn.Module):
@@ -198,11 +229,12 @@ class NeuralBVHModel(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``forward(entry, exit_)`` and ``point_normal_logits(points)`` through one grid evaluation: one pass
         over the table (and its fake quantization) and one gradient scatter per step instead of two."""
-        b, p = entry.shape[0], self.config.points_per_segment
+        b = entry.shape[0]
         chord = entry[:, None, :] + (exit_ - entry)[:, None, :] * self.along[None, :, None]  # (B, P, 3)
-        x = torch.cat([((chord - self.norm_min) / self.norm_extent).reshape(-1, 3), self._normalised_points(points)])
-        features = self.grid(x)
-        return self.mlp(features[: b * p].reshape(b, -1)), self.normal_mlp(features[b * p :])
+        chord_features, point_features = self.grid.encode_sets(
+            ((chord - self.norm_min) / self.norm_extent).reshape(-1, 3), self._normalised_points(points)
+        )
+        return self.mlp(chord_features.reshape(b, -1)), self.normal_mlp(point_features)
 
     def _normalised_points(self, points: torch.Tensor) -> torch.Tensor:
         return ((points - self.norm_min) / self.norm_extent).clamp(0.0, 1.0)

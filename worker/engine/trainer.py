@@ -79,6 +79,19 @@ def uses_mixed_precision(device: torch.device, tc: TrainConfig) -> bool:
     return tc.mixed_precision and (device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bfloat16()))
 
 
+def make_optimizer(model: NeuralBVHModel, tc: TrainConfig, device: torch.device) -> torch.optim.Adam:
+    """The recipe's Adam. Fused (one kernel over each tensor instead of about eight element-wise passes) where
+    PyTorch has it, CPU and CUDA: at the fast preset on 2 cores the step takes 2 ms instead of 4 to 20, and its
+    results differ from the unfused loop's in the last bit only (a different, equally deterministic rounding)."""
+    return torch.optim.Adam(
+        model.parameters(),
+        lr=tc.learning_rate,
+        betas=tc.adam_betas,
+        eps=tc.adam_eps,
+        fused=device.type in ("cpu", "cuda"),
+    )
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -158,7 +171,7 @@ def train_nbvh(
     norm_min, norm_max, diag = normalization_box(scene)
     depth_eps = DEPTH_EPSILON * diag
     model = NeuralBVHModel(config.model, norm_min, norm_max).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
+    optimizer = make_optimizer(model, tc, device)
     cut = CutState(bvh, config.cut)
     schedule = {event.step: event.splits for event in split_schedule(tc.steps, config.cut)}
     model.grid.use_fused = model.grid.use_fused and tc.native_kernels

@@ -76,3 +76,52 @@ def test_parameter_counts_match_the_recipe():
         model = NeuralBVHModel(ModelConfig(grid=HashGridConfig(log2_table_size=log2)), np.zeros(3), np.ones(3))
         assert model.grid.table.numel() == grid_params
         assert sum(layer.weight.numel() for layer in model.layers) == 96 * 64 + 3 * 64 * 64 + 64 * 8
+
+
+def test_native_fake_quantization_is_the_reference_bit_for_bit():
+    from nbvh.worker.engine import quantize as qz
+    from nbvh.worker.engine.model import _hashgrid_cpu
+
+    grid = HashGrid(CONFIG)
+    with torch.no_grad():
+        grid.table.uniform_(-1, 1)
+        grid.table[: grid.entries[0]] = 0.0  # an all-zero level gets scale 1
+    want = qz.fake_quantize_grid(grid.table, grid.entries).detach()
+    got = torch.empty_like(want)
+    _hashgrid_cpu.fake_quantize_grid(grid.table.detach().numpy(), grid._entries_arr.numpy(), 2, got.numpy())
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("quantized", [False, True])
+def test_point_sets_encode_as_their_concatenation_and_grads_match_autograd(quantized):
+    grid = HashGrid(CONFIG)
+    grid.fake_quantize = quantized
+    with torch.no_grad():
+        grid.table.uniform_(-1, 1)
+    xs = (torch.rand(300, 3), torch.rand(120, 3))
+    g = (torch.randn(300, 10), torch.randn(120, 10))
+    results = []
+    for fused, sets in ((True, True), (True, False), (False, True)):
+        grid.use_fused = fused
+        grid.table.grad = None
+        if sets:
+            out = torch.cat(grid.encode_sets(*xs))
+        else:
+            out = grid(torch.cat(xs))
+        out.backward(torch.cat(g))
+        results.append((out.detach(), grid.table.grad.clone()))
+    # Two sets through one native pass: the very bits of one set made of both (same accumulation order)...
+    assert torch.equal(results[0][0], results[1][0]) and torch.equal(results[0][1], results[1][1])
+    # ...and, fake quantization included, PyTorch autograd's values and straight-through gradient.
+    torch.testing.assert_close(results[0][0], results[2][0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(results[0][1], results[2][1], atol=1e-5, rtol=1e-5)
+
+
+def test_a_point_set_without_gradient_adds_nothing():
+    grid = HashGrid(CONFIG)
+    xs = (torch.rand(50, 3), torch.rand(40, 3))
+    grid.encode_sets(*xs)[0].sum().backward()
+    first = grid.table.grad.clone()
+    grid.table.grad = None
+    grid(xs[0]).sum().backward()
+    assert torch.equal(first, grid.table.grad)

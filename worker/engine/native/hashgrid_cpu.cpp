@@ -6,8 +6,10 @@
 // stay identical to nbvh.worker.engine.model.HashGrid.corner_indices and to the ONNX export.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <stdexcept>
 #include <vector>
@@ -152,17 +154,31 @@ void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast
   });
 }
 
-// grad_table[index_c, f] += w_c * grad[m, l*F + f]. Threads own whole levels (disjoint table rows), so the
-// accumulation needs no atomics and its order, hence the result, is deterministic.
-void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecast> points,
-                     py::array_t<float, py::array::c_style | py::array::forcecast> grad,
+// grad_table[index_c, f] += w_c * grad[m, l*F + f], over the points of all parts in turn (the parts' rows are
+// one point list, so a model that encodes two point sets feeds both gradients to one pass, without concatenating
+// them). Threads own whole levels (disjoint table rows), so the accumulation needs no atomics and its order, hence
+// the result, is deterministic and the same however the points are split into parts.
+void encode_backward(std::vector<py::array_t<float, py::array::c_style | py::array::forcecast>> points,
+                     std::vector<py::array_t<float, py::array::c_style | py::array::forcecast>> grads,
                      py::array_t<int64_t, py::array::c_style> levels_arr, int log2_table, int threads,
                      py::array_t<float, py::array::c_style> grad_table) {
   const auto levels = read_levels(levels_arr);
-  const int64_t m = points.shape(0), n_levels = static_cast<int64_t>(levels.size()), F = grad_table.shape(1);
-  if (grad.shape(0) != m || grad.shape(1) != n_levels * F) throw std::invalid_argument("grad shape");
-  const float* P = points.data();
-  const float* G = grad.data();
+  const int64_t n_levels = static_cast<int64_t>(levels.size()), F = grad_table.shape(1);
+  if (points.size() != grads.size()) throw std::invalid_argument("one gradient per point set");
+  struct Part {
+    const float* P;
+    const float* G;
+    int64_t m;
+  };
+  std::vector<Part> parts;
+  for (size_t k = 0; k < points.size(); ++k) {
+    const auto& p = points[k];
+    const auto& g = grads[k];
+    if (p.ndim() != 2 || p.shape(1) != 3) throw std::invalid_argument("points must be (M, 3)");
+    if (g.ndim() != 2 || g.shape(0) != p.shape(0) || g.shape(1) != n_levels * F)
+      throw std::invalid_argument("grad shape");
+    parts.push_back({p.data(), g.data(), p.shape(0)});
+  }
   float* out = grad_table.mutable_data();
   if (log2_table < 1 || log2_table > 24) throw std::invalid_argument("log2_table must be in 1..24");
   const uint32_t mask = (uint32_t{1} << log2_table) - 1;
@@ -172,16 +188,57 @@ void encode_backward(py::array_t<float, py::array::c_style | py::array::forcecas
   auto accumulate_levels = [&](int64_t level_begin, int64_t level_end) {
     Corners cs;
     for (int64_t l = level_begin; l < level_end; ++l) {
-      for (int64_t i = 0; i < m; ++i) {
-        corners_of(P + 3 * i, levels[l], mask, cs);
-        const float* g = G + i * n_levels * F + l * F;
-        if (F == 4) scatter<4>(out, cs, g);
-        else if (F == 2) scatter<2>(out, cs, g);
-        else scatter_any(out, cs, g, F);
+      for (const Part& part : parts) {
+        for (int64_t i = 0; i < part.m; ++i) {
+          corners_of(part.P + 3 * i, levels[l], mask, cs);
+          const float* g = part.G + i * n_levels * F + l * F;
+          if (F == 4) scatter<4>(out, cs, g);
+          else if (F == 2) scatter<2>(out, cs, g);
+          else scatter_any(out, cs, g, F);
+        }
       }
     }
   };
   nbvh::parallel_for(static_cast<size_t>(n_levels), workers, accumulate_levels, /*chunk=*/1);
+}
+
+// The table as quantization-aware training's forward pass sees it, written to `out`: per level (`entries[l]`
+// consecutive rows) and feature, scale = max|v| / 127 (1 where all are 0), q = clamp(round-half-even(v / scale),
+// -127, 127), and out = v + (q * scale - v), the very float operations of nbvh.worker.engine.quantize's
+// fake_quantize_grid (so both give the same bits; tested), in two passes over the table instead of a dozen
+// tensor operations with their temporaries.
+void fake_quantize_grid(py::array_t<float, py::array::c_style> table, py::array_t<int64_t, py::array::c_style> entries,
+                        int threads, py::array_t<float, py::array::c_style> out) {
+  if (table.ndim() != 2 || out.ndim() != 2 || out.shape(0) != table.shape(0) || out.shape(1) != table.shape(1))
+    throw std::invalid_argument("table and out must be (rows, F) alike");
+  const int64_t rows = table.shape(0), F = table.shape(1), n_levels = entries.shape(0);
+  std::vector<int64_t> begin(static_cast<size_t>(n_levels) + 1, 0);
+  for (int64_t l = 0; l < n_levels; ++l) {
+    if (entries.data()[l] < 0) throw std::invalid_argument("negative level size");
+    begin[l + 1] = begin[l] + entries.data()[l];
+  }
+  if (begin[n_levels] != rows) throw std::invalid_argument("level sizes must add up to the table's rows");
+  const float* T = table.data();
+  float* O = out.mutable_data();
+  constexpr float kQmax = 127.0f;
+  py::gil_scoped_release release;
+  auto quantize_levels = [&](int64_t level_begin, int64_t level_end) {
+    std::vector<float> scale(static_cast<size_t>(F));
+    for (int64_t l = level_begin; l < level_end; ++l) {
+      std::fill(scale.begin(), scale.end(), 0.0f);
+      for (int64_t r = begin[l]; r < begin[l + 1]; ++r)
+        for (int64_t f = 0; f < F; ++f) scale[f] = std::max(scale[f], std::fabs(T[r * F + f]));
+      for (auto& s : scale) s = s > 0.0f ? s / kQmax : 1.0f;
+      for (int64_t r = begin[l]; r < begin[l + 1]; ++r)
+        for (int64_t f = 0; f < F; ++f) {
+          const float v = T[r * F + f];
+          const float q = std::min(std::max(std::nearbyint(v / scale[f]), -kQmax), kQmax);
+          O[r * F + f] = v + (q * scale[f] - v);
+        }
+    }
+  };
+  const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n_levels)));
+  nbvh::parallel_for(static_cast<size_t>(n_levels), workers, quantize_levels, /*chunk=*/1);
 }
 
 }  // namespace
@@ -190,6 +247,8 @@ PYBIND11_MODULE(_hashgrid_cpu, mod) {
   mod.doc() = "Fused CPU kernels of the N-BVH multiresolution hash encoding.";
   mod.def("encode_forward", &encode_forward, py::arg("points"), py::arg("table"), py::arg("levels"),
           py::arg("log2_table"), py::arg("threads"), py::arg("features"));
-  mod.def("encode_backward", &encode_backward, py::arg("points"), py::arg("grad"), py::arg("levels"),
+  mod.def("encode_backward", &encode_backward, py::arg("points"), py::arg("grads"), py::arg("levels"),
           py::arg("log2_table"), py::arg("threads"), py::arg("grad_table"));
+  mod.def("fake_quantize_grid", &fake_quantize_grid, py::arg("table"), py::arg("entries"), py::arg("threads"),
+          py::arg("out"));
 }
