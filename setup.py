@@ -149,6 +149,7 @@ packages, package_dir = _packages()
 PACKAGE_DATA = {
     "nbvh.proto": ["nbvh/v1/*.proto", "nbvh/v1/*.pyi"],  # the contracts and the generated modules' type stubs
     "nbvh.server.store": ["migrations/script.py.mako"],  # Alembic's template for new revisions
+    "nbvh.server": ["console/dist/**/*"],  # the built web console, when npm run build ran first (docs/console.md)
 }
 NATIVE = {
     "nbvh.worker.bvh._sah": "worker/bvh/native/sah_builder.cpp",

@@ -338,6 +338,9 @@ OPERATIONS: dict[tuple[str, str], Operation] = {
         errors=(400, 401, 404, 429, 500),
         path_params={"webhook_id": WEBHOOK_ID},
     ),
+    ("/v1/whoami", "get"): Operation(
+        ok={200: _json("Whoami", "the tenant of the caller's token")}, errors=(401, 429, 500), path_params={}
+    ),
     ("/v1/jobs/{job_id}/report/{name}", "get"): Operation(
         ok={200: {"description": "the image", "content": {"image/png": _BINARY}}},
         path_params={"job_id": JOB_ID, "name": REPORT_IMAGE},
@@ -354,6 +357,14 @@ REST_BODIES: dict[str, Schema] = {
             "expires_in": {"type": "number", "description": "seconds"},
             "sha256": {"type": "string"},
             "size": {"type": "string", "format": "uint64", "pattern": "^[0-9]+$"},
+        },
+    },
+    "Whoami": {
+        "type": "object",
+        "required": ["tenant", "open_mode"],
+        "properties": {
+            "tenant": {"type": "string"},
+            "open_mode": {"type": "boolean", "description": "the server takes calls without a token (loopback only)"},
         },
     },
     "ReportBody": {

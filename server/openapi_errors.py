@@ -62,6 +62,7 @@ SERVICE_CODES: dict[str, tuple[int, str]] = {
     "TOO_MANY_REQUESTS": (429, "the tenant is over rate_limit_requests_per_s; Retry-After says when to retry"),
     "TOO_MANY_SUBMISSIONS": (429, "the tenant is over rate_limit_submissions_per_min; Retry-After says when to retry"),
     "INTERNAL": (500, "a bug: the server log has the details"),
+    "CONSOLE_NOT_BUILT": (503, "/ui: the web console's files were not built (docs/console.md)"),
     "REQUEST_ID_RACE": (503, "a concurrent submission with this key was just deleted; send again"),
 }
 """The service's own reason codes: code -> (HTTP status, when)."""

@@ -27,6 +27,7 @@ from starlette.routing import Match
 from nbvh.proto import scene_mode
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
 from nbvh.server.auth import Authenticator, Unauthenticated
+from nbvh.server.console_app import mount_console
 from nbvh.server.core import ServiceCore, ServiceError, invalid
 from nbvh.server.openapi_doc import (
     CREATE_PARAMS,
@@ -461,6 +462,7 @@ def build_rest_app(
     async def metrics() -> Response:
         return Response(core.metrics.exposition(), media_type="text/plain; version=0.0.4")
 
+    mount_console(app, auth)  # /ui (the web console) and /v1/whoami: docs/console.md
     return app
 
 
