@@ -1,0 +1,230 @@
+"""The web console in headless Chromium (Playwright) against a real ``nbvh-server serve`` on loopback, with two
+tenants' tokens: sign in, submit a tiny job from the page, watch its events to the end, open its quality report
+and switch what it shows, cancel a second job, and find the other tenant's job unreachable (API and page).
+
+Skips, saying why, without Chromium, Playwright or the console build; with CI=true those are failures instead.
+Screenshots go to out/console-screenshots/ (tests/support/browser.py). About 1 to 2 minutes on a 2-core machine,
+most of it the two trainings (docs/console.md)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.support.assets import write_test_glb
+from tests.support.processes import MissingBinary
+from tests.support.service import ONE_SLOT, ServerProcess
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+JOB_TIMEOUT_MS = 240_000
+"""A tiny job trains in seconds, but the machine may be busy."""
+
+
+def _require(find):
+    try:
+        return find()
+    except (MissingBinary, ImportError) as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI must run the console's browser tests: {exc}")
+        pytest.skip(str(exc))
+
+
+def make_token(data_dir: Path, tenant: str) -> str:
+    cli = [sys.executable, "-m", "nbvh.server.cli"]
+    done = subprocess.run(
+        [*cli, "token", "create", "--tenant", tenant, "-q", "--data-dir", str(data_dir)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return done.stdout.strip()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator:
+    from tests.support import browser as support
+
+    _require(support.console_built)
+    _require(support.chromium_path)
+    sync_api = _require(lambda: __import__("playwright.sync_api", fromlist=["sync_playwright"]))
+    with sync_api.sync_playwright() as pw:
+        chromium = _require(lambda: support.launch(pw))
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+@pytest.fixture
+def service(tmp_path) -> Iterator[tuple[ServerProcess, dict[str, str]]]:
+    data = tmp_path / "data"
+    tokens = {t: make_token(data, t) for t in ("studio-a", "studio-b")}
+    server = ServerProcess(data, *ONE_SLOT)
+    try:
+        server.start(ready=True)
+        yield server, tokens
+    finally:
+        server.stop()
+
+
+def sign_in(page, url: str, token: str) -> None:
+    page.goto(f"{url}/ui/")
+    page.get_by_label("API token").fill(token)
+    page.get_by_role("button", name="Sign in").click()
+
+
+def test_console_end_to_end(browser, service, tmp_path):
+    from playwright.sync_api import expect
+
+    from tests.support.browser import LAPTOP, TABLET, screenshot, screenshot_dir
+
+    server, tokens = service
+    url = server.url
+    asset = write_test_glb(tmp_path / "parts.glb")
+    other_asset = write_test_glb(tmp_path / "other.glb", seed=1)
+    context = browser.new_context(viewport=LAPTOP)
+    page = context.new_page()
+    failures: list[str] = []
+    page.on("pageerror", lambda exc: failures.append(str(exc)))
+    # The page's Content-Security-Policy must not be refusing any of its own parts (styles, scripts, images).
+    page.on("console", lambda m: failures.append(m.text) if "Content Security Policy" in m.text else None)
+
+    # Sign in: a wrong token shows the problem's title and detail; the right one shows the tenant.
+    sign_in(page, url, "nbvh_not_a_token")
+    alert = page.get_by_role("alert")
+    expect(alert).to_contain_text("Unauthenticated")
+    expect(alert).to_contain_text("unknown or revoked token")
+    screenshot(page, "01-sign-in-refused")
+    page.get_by_label("API token").fill(tokens["studio-a"])
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#tenant")).to_have_text("studio-a")
+    assert tokens["studio-a"] not in page.url
+    assert page.evaluate("() => sessionStorage.getItem('nbvh.console.token')") == tokens["studio-a"]
+
+    # Submit a tiny job from the page: the upload, then the job page following its events to the end.
+    page.get_by_role("link", name="Submit", exact=True).click()
+    page.locator("#asset-file").set_input_files(str(asset))
+    expect(page.locator("#chosen")).to_contain_text("parts.glb")
+    page.get_by_label("Preset").select_option("tiny")
+    page.get_by_label("Training steps (optional)").fill("40")
+    page.get_by_label("Labels (optional)").fill("suite=console\nrun=first")
+    page.get_by_role("button", name="Upload and start").click()
+    page.wait_for_url(re.compile(r"#/jobs/[0-9a-f]{23}$"), timeout=60_000)
+    job_id = page.url.rsplit("/", 1)[1]
+    expect(page.locator(".stream-status")).to_contain_text("ended", timeout=JOB_TIMEOUT_MS)
+    expect(page.locator("h1 [data-state]")).to_have_attribute("data-state", "SUCCEEDED")
+    expect(page.locator('.events li[data-type="done"]')).to_have_count(1)
+    assert page.locator('.events li[data-type="progress"]').count() >= 1
+    screenshot(page, "02-job-succeeded")
+
+    # The list: filtered by label, the job with its state word, stage and size.
+    page.goto(f"{url}/ui/#/jobs?label=suite%3Dconsole")
+    row = page.locator(f'tr[data-job="{job_id}"]')
+    expect(row).to_contain_text("succeeded")
+    expect(row).to_contain_text("suite=console")
+    page.goto(f"{url}/ui/#/jobs?state=FAILED")
+    expect(page.locator(f'tr[data-job="{job_id}"]')).to_have_count(0)
+    expect(page.get_by_text("No job matches these filters.")).to_be_visible()
+
+    # The quality report: its views, the panels, the slider and the flip-book, the numbers.
+    page.goto(f"{url}/ui/#/jobs/{job_id}")
+    page.get_by_role("link", name="Quality report").click()
+    tabs = page.get_by_role("tab")
+    expect(tabs.first).to_have_attribute("aria-selected", "true")
+    panel = page.get_by_role("tabpanel")
+    expect(panel.locator("figure img").first).to_be_visible()
+    for k in range(tabs.count()):  # every view, by keyboard
+        tabs.nth(k).focus() if k == 0 else page.keyboard.press("ArrowRight")
+        expect(tabs.nth(k)).to_have_attribute("aria-selected", "true")
+        expect(panel.locator("img[alt^='Reference render']")).to_be_visible()
+    slider = page.locator("#compare-slider")
+    slider.fill("20")
+    expect(page.locator("#compare-output")).to_contain_text("neural on the left 20%")
+    page.get_by_role("button", name="Flip-book").click()
+    expect(page.locator(".which")).to_contain_text("Showing:")
+    page.get_by_role("button", name="Flip-book").click()
+    metrics = page.locator("table.metrics")
+    expect(metrics).to_contain_text("Triangles")
+    expect(page.locator("table.sizes")).to_contain_text("Neural bundle")
+    screenshot(page, "03-report")
+    # The bundle preview's mount (src/preview_mount.ts), when the console was built with src/preview/.
+    start_preview = page.get_by_role("button", name="Render the bundle in this page")
+    if start_preview.count():
+        start_preview.click()
+        expect(page.locator("#preview-mount")).to_contain_text("Rendered in this page", timeout=120_000)
+        page.locator("#preview-mount").screenshot(path=str(screenshot_dir() / "03-report-preview.png"))
+
+    # A second bundle of the same asset, at another budget: the report plots FLIP against bytes for both.
+    httpx.post(
+        f"{url}/v1/jobs",
+        headers={"Authorization": f"Bearer {tokens['studio-a']}"},
+        files={"file": ("parts.glb", asset.read_bytes())},
+        data={"spec": '{"preset": "tiny", "steps": 40, "table_log2": 10, "display_name": "smaller"}'},
+        timeout=60,
+    ).raise_for_status()
+
+    # Cancel another job while it waits (one worker slot: it queues behind the second bundle).
+    page.goto(f"{url}/ui/#/submit")
+    page.locator("#asset-file").set_input_files(str(other_asset))
+    page.get_by_label("Preset").select_option("tiny")
+    page.get_by_role("button", name="Upload and start").click()
+    page.wait_for_url(re.compile(r"#/jobs/[0-9a-f]{23}$"), timeout=60_000)
+    cancelled_id = page.url.rsplit("/", 1)[1]
+    page.get_by_role("button", name="Cancel job").click()
+    dialog = page.get_by_role("dialog")
+    expect(dialog).to_contain_text("Cancel this job?")
+    expect(dialog.get_by_role("button", name="Keep")).to_be_focused()
+    page.keyboard.press("Escape")  # Escape keeps the job
+    expect(dialog).to_have_count(0)
+    page.get_by_role("button", name="Cancel job").click()
+    page.get_by_role("dialog").get_by_role("button", name="Cancel job").click()
+    expect(page.locator("h1 [data-state]")).to_have_attribute("data-state", "CANCELLED")
+    expect(page.locator('.events li[data-type="cancelled"]')).to_have_count(1)
+    screenshot(page, "04-cancelled")
+
+    # The plot, once the second bundle exists.
+    page.goto(f"{url}/ui/#/jobs")
+    expect(page.locator("tr", has_text="smaller")).to_contain_text("succeeded", timeout=JOB_TIMEOUT_MS)
+    page.goto(f"{url}/ui/#/jobs/{job_id}/report")
+    expect(page.locator("svg.plot")).to_be_visible(timeout=30_000)
+    expect(page.locator("table.plot-table tbody tr")).to_have_count(2)
+    page.set_viewport_size({"width": 1100, "height": 760})
+    page.locator("#views-title").scroll_into_view_if_needed()
+    screenshot(page, "readme-report", full_page=False)  # the README's (docs/images/console_report.png)
+    page.set_viewport_size(TABLET)
+    screenshot(page, "05-report-tablet")
+    page.set_viewport_size(LAPTOP)
+
+    # Delete the cancelled job, confirming.
+    page.goto(f"{url}/ui/#/jobs/{cancelled_id}")
+    page.get_by_role("button", name="Delete job").click()
+    page.get_by_role("dialog").get_by_role("button", name="Delete job").click()
+    page.wait_for_url(re.compile(r"#/jobs$"))
+    expect(page.locator(f'tr[data-job="{cancelled_id}"]')).to_have_count(0)
+
+    # The other tenant: the API answers 404 for studio-a's job, and so does the page, with the problem's words.
+    other = httpx.get(f"{url}/v1/jobs/{job_id}", headers={"Authorization": f"Bearer {tokens['studio-b']}"})
+    assert other.status_code == 404 and other.json()["code"] == "JOB_NOT_FOUND"
+    page.get_by_role("button", name="Sign out").click()
+    assert page.evaluate("() => sessionStorage.getItem('nbvh.console.token')") is None
+    page.get_by_label("API token").fill(tokens["studio-b"])
+    page.get_by_role("button", name="Sign in").click()
+    expect(page.locator("#tenant")).to_have_text("studio-b")
+    page.goto(f"{url}/ui/#/jobs/{job_id}")
+    expect(page.get_by_role("alert")).to_contain_text("Not found")
+    expect(page.get_by_role("alert")).to_contain_text("JOB_NOT_FOUND")
+    page.goto(f"{url}/ui/#/jobs/{job_id}/report")
+    expect(page.get_by_role("alert")).to_contain_text("JOB_NOT_FOUND")
+    page.goto(f"{url}/ui/#/jobs")
+    expect(page.get_by_text("No jobs yet.")).to_be_visible()
+    screenshot(page, "06-other-tenant")
+    assert not failures, failures
+    context.close()
