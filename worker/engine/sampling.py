@@ -32,7 +32,8 @@ class SegmentBatch:
     lods: np.ndarray
     """(B,) int64 LoD each sample was drawn for."""
     rays_drawn: int = 0
-    """Rays generated to fill the batch (acceptance statistics)."""
+    """Rays generated to fill the batch (acceptance statistics): on the native path, the rays of the stream up
+    to the chunk of 2,048 that completed it (rays traced past it in parallel, then skipped, are not counted)."""
 
 
 def random_rays(

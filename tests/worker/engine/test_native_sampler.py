@@ -25,7 +25,7 @@ def tree(make_scene):
     return cut.tree()[0]
 
 
-def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5, outside=0.0):
+def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5, outside=0.0, hint=0.2):
     return _first_leaf_cpu.draw_segments(
         tree.bmin,
         tree.bmax,
@@ -39,7 +39,7 @@ def draw(tree, survival, batch, start=0, threads=2, max_lod=1, seed=5, outside=0
         batch,
         seed,
         start,
-        0.2,
+        hint,
         threads,
         outside,
         2.0,
@@ -64,7 +64,7 @@ def test_every_kept_segment_is_its_rays_first_leaf_and_every_other_ray_was_rejec
     rng = np.random.default_rng(0)
     survival = rng.uniform(0.05, 1.0, tree.node_count)
     entry, exit_, leaf, lods, rays, drawn, next_ray, _ = draw(tree, survival, 3000)
-    assert len(entry) == 3000 and next_ray == drawn and (np.diff(rays.astype(np.int64)) > 0).all()
+    assert len(entry) == 3000 and drawn <= next_ray and (np.diff(rays.astype(np.int64)) > 0).all()
     last = int(rays[-1]) + 1
     o, d, all_lods, keep = _first_leaf_cpu.training_rays(LO, HI, 1.5, 1, 5, 0, last)
     ref_leaf, t0, t1 = first_leaf(tree, o, d, all_lods)
@@ -85,6 +85,16 @@ def test_the_batch_depends_on_the_stream_not_on_threads(tree):
         np.testing.assert_array_equal(a, b)
     following = draw(tree, survival, 5000, start=one[6])
     assert following[4].min() >= one[6]  # the next batch continues the stream
+
+
+def test_the_batch_is_the_streams_first_accepted_rays_however_rounds_are_sized(tree):
+    # A hint of 0.9 draws many small rounds; 1e-3 one round of 4,096 chunks, of which all but the few that
+    # fill the batch are skipped, never traced.
+    survival = np.full(tree.node_count, 0.5)
+    small, huge = draw(tree, survival, 4000, hint=0.9), draw(tree, survival, 4000, hint=1e-3)
+    for a, b in zip(small[:6], huge[:6]):  # the segments, and the rays drawn up to the last one used
+        np.testing.assert_array_equal(a, b)
+    assert huge[6] > 1000 * 2048 > 50 * huge[5]  # the stream moves past the whole round
 
 
 def test_survival_shapes_where_samples_land(tree):

@@ -5,9 +5,11 @@
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
+#include <mutex>
 #include <stdexcept>
 #include <vector>
 
@@ -27,14 +29,18 @@ struct Tree {
   const int64_t* child;
   const int64_t* lod;
   int64_t size;
+  // Each node's box widened to double once per call, [lo x y z, hi x y z]: the slab tests read one 48-byte record
+  // instead of converting six floats from two arrays at every visit (the same doubles, so the same results).
+  std::vector<f64> box;
 };
 
 inline void slab(const Tree& tree, int64_t node, const f64 o[3], const f64 inv[3], f64& t0, f64& t1) {
+  const f64* b = tree.box.data() + 6 * node;
   t0 = -std::numeric_limits<f64>::infinity();
   t1 = std::numeric_limits<f64>::infinity();
   for (int a = 0; a < 3; ++a) {
-    const f64 lo = (static_cast<f64>(tree.bmin[3 * node + a]) - o[a]) * inv[a];
-    const f64 hi = (static_cast<f64>(tree.bmax[3 * node + a]) - o[a]) * inv[a];
+    const f64 lo = (b[a] - o[a]) * inv[a];
+    const f64 hi = (b[3 + a] - o[a]) * inv[a];
     t0 = std::max(t0, std::min(lo, hi));
     t1 = std::min(t1, std::max(lo, hi));
   }
@@ -46,18 +52,14 @@ inline bool is_leaf(const Tree& tree, int64_t node, int64_t lod) {
 }
 
 // The first leaf (in near-child-first order) that ray (o, inv) enters at or after tmin, for the ray's LoD; -1 when
-// it misses every leaf. The stacks are the caller's, reused across rays.
+// it misses every leaf. The stack is the caller's, reused across rays.
 inline int64_t first_leaf_of(const Tree& tree, const f64 o[3], const f64 inv[3], int64_t lod, f64 tmin,
-                             std::vector<int64_t>& stack, std::vector<f64>& stack_t, f64& t0, f64& t1) {
+                             std::vector<int64_t>& stack, f64& t0, f64& t1) {
   size_t sp = 0;
   auto push = [&](int64_t node, f64 a, f64 b) {
     if (a <= b && b >= tmin) {
-      if (sp == stack.size()) {
-        stack.resize(2 * sp);
-        stack_t.resize(2 * sp);
-      }
-      stack[sp] = node;
-      stack_t[sp++] = std::max(a, tmin);
+      if (sp == stack.size()) stack.resize(2 * sp);
+      stack[sp++] = node;
     }
   };
   f64 a, b;
@@ -94,10 +96,14 @@ Tree checked_tree(const Array<float>& bmin, const Array<float>& bmax, const Arra
   const int64_t m = child.shape(0);
   if (bmin.shape(0) != m || bmax.shape(0) != m || node_lod.shape(0) != m || m < 1)
     throw std::invalid_argument("tree arrays disagree in length");
-  const Tree tree{bmin.data(), bmax.data(), child.data(), node_lod.data(), m};
+  Tree tree{bmin.data(), bmax.data(), child.data(), node_lod.data(), m, std::vector<f64>(static_cast<size_t>(6 * m))};
   for (int64_t i = 0; i < m; ++i) {
     const int64_t c = tree.child[i];
     if (c != 0 && (c <= i || c + 1 >= m)) throw std::invalid_argument("child index out of range");
+    for (int a = 0; a < 3; ++a) {
+      tree.box[6 * i + a] = tree.bmin[3 * i + a];
+      tree.box[6 * i + 3 + a] = tree.bmax[3 * i + a];
+    }
   }
   return tree;
 }
@@ -119,11 +125,10 @@ py::tuple first_leaf(Array<float> bmin, Array<float> bmax, Array<int64_t> child,
     py::gil_scoped_release release;
     auto work = [&](int64_t begin, int64_t end) {
       std::vector<int64_t> stack(2 * 128 + 2);
-      std::vector<f64> stack_t(stack.size());
       for (int64_t r = begin; r < end; ++r) {
         f64 inv[3];
         inverse(D + 3 * r, inv);
-        leaf[r] = first_leaf_of(tree, O + 3 * r, inv, L[r], tmin, stack, stack_t, out0[r], out1[r]);
+        leaf[r] = first_leaf_of(tree, O + 3 * r, inv, L[r], tmin, stack, out0[r], out1[r]);
       }
     };
     const int workers = std::max(1, std::min<int>(threads, static_cast<int>(n / 4096 + 1)));
@@ -225,6 +230,8 @@ py::tuple training_rays(Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max
 // Fills a batch of training segments: rays of the stream from `start` on, each the first cut leaf it enters,
 // kept with probability survival[leaf]. Rays are drawn in chunks, chunks in rounds; a round's chunks are used in
 // index order and the unused rest of the last round is skipped, so the batch depends on (seed, start) only.
+// Chunks are handed out one at a time in index order, and a chunk is not traced once the finished chunks before
+// it already hold the batch: the round may be sized generously without tracing rays that would be thrown away.
 py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> child, Array<int64_t> node_lod,
                         Array<f64> survival, Array<f64> lo, Array<f64> hi, f64 box_scale, int64_t max_lod,
                         int64_t batch, uint64_t seed, uint64_t start, f64 acceptance_hint, int threads,
@@ -250,12 +257,18 @@ py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> chi
     while (static_cast<int64_t>(kept.size()) < batch) {
       const int64_t needed = batch - static_cast<int64_t>(kept.size());
       const int64_t chunks = std::min<int64_t>(
-          4096, std::max<int64_t>(4, static_cast<int64_t>(std::ceil(1.1 * needed / acceptance / kChunk))));
+          4096, std::max<int64_t>(4, static_cast<int64_t>(std::ceil(1.3 * needed / acceptance / kChunk))));
       std::vector<std::vector<Kept>> out(static_cast<size_t>(chunks));
+      // The finished prefix of the round: chunks [0, prefix) are done and hold prefix_found segments.
+      std::vector<char> done(static_cast<size_t>(chunks), 0);
+      std::mutex prefix_mutex;
+      int64_t prefix = 0;
+      std::atomic<int64_t> prefix_found{0};
       auto work = [&](int64_t begin, int64_t end) {
         std::vector<int64_t> stack(2 * 128 + 2);
-        std::vector<f64> stack_t(stack.size());
         for (int64_t c = begin; c < end; ++c) {
+          // Chunks after a finished prefix that holds the batch can never be used.
+          if (prefix_found.load(std::memory_order_acquire) >= needed) return;
           auto& dst = out[static_cast<size_t>(c)];
           for (int64_t k = 0; k < kChunk; ++k) {
             f64 o[3], d[3], inv[3], t0, t1, keep;
@@ -263,7 +276,7 @@ py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> chi
             const uint64_t ray = next + static_cast<uint64_t>(c * kChunk + k);
             make_ray(box, seed, ray, max_lod, o, d, lod, keep);
             inverse(d, inv);
-            const int64_t leaf = first_leaf_of(tree, o, inv, lod, 0.0, stack, stack_t, t0, t1);
+            const int64_t leaf = first_leaf_of(tree, o, inv, lod, 0.0, stack, t0, t1);
             if (leaf < 0 || !(t1 - t0 > 0) || !(keep < S[leaf])) continue;
             Kept s;
             for (int a = 0; a < 3; ++a) {
@@ -273,21 +286,32 @@ py::tuple draw_segments(Array<float> bmin, Array<float> bmax, Array<int64_t> chi
             s.leaf = leaf, s.lod = lod, s.ray = ray;
             dst.push_back(s);
           }
+          std::lock_guard<std::mutex> lock(prefix_mutex);
+          done[static_cast<size_t>(c)] = 1;
+          int64_t found = prefix_found.load(std::memory_order_relaxed);
+          while (prefix < chunks && done[static_cast<size_t>(prefix)])
+            found += out[static_cast<size_t>(prefix++)].size();
+          prefix_found.store(found, std::memory_order_release);
         }
       };
       const int workers = std::max(1, std::min<int>(threads, static_cast<int>(chunks)));
-      nbvh::parallel_for(static_cast<size_t>(chunks), workers, work);
-      int64_t found = 0;
-      for (const auto& part : out) {
-        found += static_cast<int64_t>(part.size());
+      nbvh::parallel_for(static_cast<size_t>(chunks), workers, work, /*chunk=*/1);
+      // Every chunk before the first skipped one was traced (a skip needs the batch in a finished prefix), so
+      // the segments taken here are the first ones of the stream in index order, whatever the threads did. The
+      // statistics count the chunks up to the one that completed the batch: how many were traced past it
+      // depends on the threads' timing, and the next round's size must not.
+      int64_t found = 0, used_chunks = 0;
+      for (int64_t c = 0; c < chunks && static_cast<int64_t>(kept.size()) < batch; ++c, ++used_chunks) {
+        const auto& part = out[static_cast<size_t>(c)];
         for (const auto& s : part) {
           if (static_cast<int64_t>(kept.size()) == batch) break;
           kept.push_back(s);
         }
+        found += static_cast<int64_t>(part.size());
       }
       next += static_cast<uint64_t>(chunks * kChunk);
-      drawn += chunks * kChunk;
-      acceptance = std::max(1e-4, static_cast<f64>(found) / static_cast<f64>(chunks * kChunk));
+      drawn += used_chunks * kChunk;
+      acceptance = std::max(1e-4, static_cast<f64>(found) / static_cast<f64>(used_chunks * kChunk));
       if (found == 0 && drawn > 64 * batch + (int64_t{1} << 26))
         throw std::runtime_error("no training ray enters a leaf of the cut that survives (empty or degenerate cut)");
     }
