@@ -3,7 +3,7 @@
 
 import { BundleError, decodeBundle, networkTensorCount, tensorNames, type Bundle } from "./bundle";
 import { pixelDirection, type CameraView } from "./camera";
-import { mountPreview, type PreviewHandle } from "./index";
+import { mountPreview, renderPreview, type PreviewHandle } from "./index";
 import { renderView } from "./renderer";
 import { RayTraversal, type Ray } from "./traversal";
 
@@ -137,6 +137,47 @@ const api = {
       directions: rays.flatMap((r) => r.direction),
       eye: rays[0].origin,
     };
+  },
+  /** The orbit camera's state and the canvas's frame once the latest view is fully rendered (after input). */
+  settled: async () => {
+    const { camera, renderer } = await ready;
+    await renderer.settled();
+    const frame = renderer.current;
+    return {
+      yaw: camera.yaw,
+      pitch: camera.pitch,
+      distance: camera.distance,
+      target: camera.target,
+      hits: frame.hit.reduce((sum, h) => sum + h, 0),
+      traced: frame.traced.reduce((sum, t) => sum + t, 0),
+      pixels: frame.width * frame.height,
+      status: document.querySelector(".preview-status")?.textContent ?? "",
+    };
+  },
+  /** The console's entry point on a canvas of its own: render the harness's bundle with a fixed ``view``, then end it
+   *  through the abort signal; reports what was shown and what was left behind. */
+  consoleContract: async (view: CameraView | undefined, width: number, height: number) => {
+    const url = new URLSearchParams(location.search).get("bundle")!;
+    const bytes = new Uint8Array(await (await fetch(url)).arrayBuffer());
+    const canvas = document.createElement("canvas");
+    canvas.width = width;
+    canvas.height = height;
+    const section = document.createElement("section");
+    section.append(canvas);
+    document.body.append(section);
+    const controller = new AbortController();
+    const handle = await renderPreview(canvas, bytes, view, controller.signal);
+    const frame = handle.renderer.current;
+    const shown = {
+      hits: frame.hit.reduce((sum, h) => sum + h, 0),
+      traced: frame.traced.reduce((sum, t) => sum + t, 0),
+      controlsAfterCanvas: canvas.nextElementSibling === handle.controls,
+      focusable: canvas.tabIndex === 0,
+    };
+    controller.abort();
+    const left = section.children.length;
+    section.remove();
+    return { ...shown, elementsAfterAbort: left };
   },
   /** The progressive renderer's state: the frame shown in the canvas, after its last pass. */
   progressive: async () => {

@@ -174,6 +174,8 @@ export class ProgressiveRenderer {
   /** Coarsest pass stride (a power of two). */
   coarsest = 8;
   onProgress: (info: ProgressInfo) => void = () => {};
+  /** The render started last (true when it finished, false when a newer view replaced it). */
+  latest: Promise<boolean> = Promise.resolve(true);
 
   constructor(
     private readonly scene: Scene,
@@ -192,7 +194,21 @@ export class ProgressiveRenderer {
   }
 
   /** Start rendering ``view``; resolves true when every pass finished, false when a newer view replaced it. */
-  async render(view: CameraView): Promise<boolean> {
+  render(view: CameraView): Promise<boolean> {
+    this.latest = this.renderPasses(view);
+    return this.latest;
+  }
+
+  /** Resolves when the renderer has nothing left to do: the latest view fully rendered. */
+  async settled(): Promise<void> {
+    let waited: Promise<boolean>;
+    do {
+      waited = this.latest;
+      await waited;
+    } while (waited !== this.latest);
+  }
+
+  private async renderPasses(view: CameraView): Promise<boolean> {
     const generation = ++this.generation;
     const stillCurrent = () => generation === this.generation;
     const { width, height } = this.canvas;
