@@ -185,6 +185,15 @@ export function halfToFloat(bits: number): number {
   return sign * (1 + mantissa / 1024) * 2 ** (exponent - 15);
 }
 
+/** A tensor's values as stored in ``weights`` (the WGHT section), copied so the typed array is aligned whatever the
+ *  section's offset in the file. */
+function readTensor(weights: Uint8Array, t: TensorEntry): Uint16Array | Int8Array | Float32Array {
+  const copy = weights.slice(t.offset, t.offset + t.rows * t.cols * DTYPE_SIZE[t.dtype]);
+  if (t.dtype === DTYPE_FP16) return new Uint16Array(copy.buffer);
+  if (t.dtype === DTYPE_INT8) return new Int8Array(copy.buffer);
+  return new Float32Array(copy.buffer);
+}
+
 /** A decoded, fully validated bundle. Sections are views of the caller's bytes. */
 export class Bundle {
   constructor(
@@ -202,12 +211,7 @@ export class Bundle {
 
   /** Tensor ``index`` as stored: Uint16Array of fp16 bits, Int8Array or Float32Array (rows * cols values). */
   tensor(index: number): Uint16Array | Int8Array | Float32Array {
-    const t = this.model.tensors[index];
-    const bytes = this.weights.subarray(t.offset, t.offset + t.rows * t.cols * DTYPE_SIZE[t.dtype]);
-    const copy = bytes.slice(); // aligned for the typed array whatever the section's offset in the file
-    if (t.dtype === DTYPE_FP16) return new Uint16Array(copy.buffer);
-    if (t.dtype === DTYPE_INT8) return new Int8Array(copy.buffer);
-    return new Float32Array(copy.buffer);
+    return readTensor(this.weights, this.model.tensors[index]);
   }
 
   /** Network tensor ``index`` (0 grid table, 1.. layers) as float32 values with int8 scales applied (§7). */
@@ -492,9 +496,8 @@ export function decodeBundle(bytes: Uint8Array, maxBytes: number = DEFAULT_MAX_B
   const weights = section("WGHT");
   const model = parseModel(section("MODL"), weights.length);
   const nodes = parseNodes(section("NODE"), model);
-  const bundle = new Bundle(major, minor, bytes.length, sections, {}, model, nodes, weights, section("ONNX"));
   for (let index = networkTensorCount(model); index < model.tensors.length; index++) {
-    const scales = bundle.tensor(index) as Float32Array;
+    const scales = readTensor(weights, model.tensors[index]) as Float32Array;
     if (!scales.every((s) => Number.isFinite(s) && s > 0)) {
       throw corrupt(`MODL: scale tensor ${index} holds a value that is not finite and positive`);
     }

@@ -59,18 +59,6 @@ export class CutTree {
     return c === 0 || this.nodes.lod[c] > lod;
   }
 
-  /** Depth of the deepest node (root = 0). */
-  depth(): number {
-    let deepest = 0;
-    const depth = new Uint32Array(this.count);
-    for (let n = 0; n < this.count; n++) {
-      const c = this.nodes.child[n];
-      if (c !== 0) depth[c] = depth[c + 1] = depth[n] + 1; // children come after their parent
-      deepest = Math.max(deepest, depth[n]);
-    }
-    return deepest;
-  }
-
   /** The root box, [bmin, bmax]. */
   rootBox(): [Vec3, Vec3] {
     const { bmin, bmax } = this.nodes;
