@@ -152,6 +152,61 @@ def test_preview_agrees_with_the_python_runtime_on_random_weights(chromium_brows
     preview.page.close()
 
 
+def _rays(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, lod_count: int, n: int):
+    """Rays beyond a camera's: from outside and from inside the tree's box (the reversed chords and their guard),
+    non-unit and axis-parallel directions, clipped intervals, mixed LoDs, and a few invalid rays (§8.1)."""
+    centre, extent = (lo + hi) / 2, hi - lo
+    radius = float(np.linalg.norm(extent))
+    half = n // 2
+    o = np.concatenate([centre + radius * _unit(rng.normal(size=(half, 3))), rng.uniform(lo, hi, (n - half, 3))])
+    d = rng.uniform(lo + 0.2 * extent, hi - 0.2 * extent, (n, 3)) - o
+    d[half:] = rng.normal(size=(n - half, 3))
+    d = _unit(d) * rng.uniform(0.25, 4.0, (n, 1))
+    axis = rng.random(n) < 0.05
+    d[axis, rng.integers(0, 3, axis.sum())] = 0.0
+    tmin = np.where(rng.random(n) < 0.2, rng.uniform(0, 0.3, n) * radius, 0.0)
+    tmax = np.where(rng.random(n) < 0.2, tmin + rng.uniform(0.2, 2.0, n) * radius, np.inf)
+    o[0], d[1], d[2], tmin[3] = (np.nan, 0, 0), 0.0, (np.inf, 0, 0), np.nan
+    f32 = np.float32
+    return o.astype(f32), d.astype(f32), tmin.astype(f32), tmax.astype(f32), rng.integers(0, lod_count, n)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("name", ["random-fp16", "random-int8"])
+def test_arbitrary_ray_queries_agree_with_the_python_runtime(chromium_browser, preview_site, random_bundles, name):
+    """Closest-hit and any-hit queries of rays no camera makes (inside starts, intervals, LoDs, invalid rays)."""
+    path = random_bundles[name]
+    bundle = read_bundle(path)
+    lo, hi = bundle.nodes["bmin"][0].astype(float), bundle.nodes["bmax"][0].astype(float)
+    o, d, tmin, tmax, lods = _rays(np.random.default_rng(7), lo, hi, bundle.model.lod_count, 3000)
+    flat = [o.reshape(-1).tolist(), d.reshape(-1).tolist(), tmin.tolist(), tmax.tolist(), lods.tolist()]
+    preview = open_preview(chromium_browser, preview_site, path.name)
+    closest = preview.call("query", *flat, False)
+    occluded = np.array(preview.call("query", *flat, True)["hit"])
+    preview.page.close()
+    hit = np.array(closest["hit"])
+    t = np.array([np.inf if v is None else v for v in closest["t"]])
+    normal = np.array(closest["normal"]).reshape(-1, 3)
+    scale = np.linalg.norm(d.astype(float), axis=1) / np.linalg.norm(hi - lo)  # ray units -> of the diagonal
+    assert 0.1 < hit.mean() < 0.9 and not hit[:4].any()  # the invalid rays miss
+    for backend, runtime in _backends(path).items():
+        ref = runtime.closest_hit(o, d, tmin, tmax, lods)
+        both = hit & ref.hit
+        close = np.abs(t[both] - ref.t[both]) * scale[both] <= DEPTH_TOLERANCE
+        same_normal = np.abs(normal[both] - ref.normal[both]).max(axis=1) <= 1e-4
+        figures = {
+            "hit_agreement": float((hit == ref.hit).mean()),
+            "depth_within_tolerance": float(close.mean()),
+            "normal_within_1e-4": float(same_normal.mean()),
+            "occluded_agreement": float((occluded == runtime.occluded(o, d, tmin, tmax, lods)).mean()),
+        }
+        print(name, backend, json.dumps(figures))
+        assert min(figures.values()) >= 0.999, f"{name}/{backend}: {figures}"
+
+
 def _train(asset: Path, out: Path, *, lods: int = 1, int8: bool = False, point_normals: bool = False) -> Path:
     from nbvh.worker.engine.config import preset
     from nbvh.worker.engine.pipeline import compress_asset

@@ -5,7 +5,7 @@ import { BundleError, decodeBundle, networkTensorCount, tensorNames, type Bundle
 import { pixelDirection, type CameraView } from "./camera";
 import { mountPreview, renderPreview, type PreviewHandle } from "./index";
 import { renderView } from "./renderer";
-import { RayTraversal, type Ray } from "./traversal";
+import { RayTraversal, traceRays, type Ray } from "./traversal";
 
 function fromBase64(text: string): Uint8Array {
   const binary = atob(text);
@@ -110,6 +110,31 @@ const api = {
       tb.push(chord ? chord.tb : NaN);
     }
     return { leaf, ta, tb };
+  },
+  /** Closest-hit (or any-hit) queries of arbitrary rays: flat x, y, z lists and per-ray interval and LoD. */
+  query: async (
+    origins: number[],
+    directions: number[],
+    tmin: number[],
+    tmax: number[],
+    lod: number[],
+    anyHit: boolean,
+  ) => {
+    const { scene } = await ready;
+    const rays: Ray[] = tmin.map((_, r) => ({
+      origin: [origins[3 * r], origins[3 * r + 1], origins[3 * r + 2]],
+      direction: [directions[3 * r], directions[3 * r + 1], directions[3 * r + 2]],
+      tmin: tmin[r],
+      tmax: tmax[r],
+      lod: lod[r],
+    }));
+    const hits = (await traceRays(scene.tree, scene.bundle.model, rays, scene.evaluate, { anyHit }))!;
+    return {
+      hit: hits.map((h) => h.hit),
+      t: hits.map((h) => (Number.isFinite(h.t) ? Math.fround(h.t) : null)),
+      normal: hits.flatMap((h) => h.normal),
+      albedo: hits.flatMap((h) => h.albedo),
+    };
   },
   /** Raw network answers for chords (flat float32 x, y, z lists). */
   segments: async (entry: number[], exit: number[]) => {
