@@ -1,7 +1,8 @@
 """The bundle preview's harness page (server/console/src/preview/harness.html) in headless Chromium, for the preview
 tests: a build of the console into a test folder (so a build the console tests or a developer run at the same time
 is left alone), a loopback HTTP server for that build and the bundles, Playwright on Debian's ``chromium``, and the
-preview's camera rays computed here the way docs/console-preview.md writes them.
+preview's camera rays computed here the way docs/console-preview.md writes them. Chromium is found and launched
+as for the console tests (tests/support/browser.py).
 
 Without Chromium, Playwright, node or server/console/node_modules the tests are skipped saying which is missing;
 under CI=true they fail instead."""
@@ -25,11 +26,12 @@ from typing import Any, ClassVar, NoReturn
 import numpy as np
 import pytest
 
-from tests.support.processes import REPO
+from tests.support.browser import SCREENSHOTS, chromium_path, launch
+from tests.support.processes import REPO, MissingBinary
 
 CONSOLE = REPO / "server" / "console"
-RESULTS = Path(os.environ.get("NBVH_CONSOLE_SCREENSHOTS") or REPO / "out" / "console-screenshots")
-"""Where the preview tests leave their images, beside the console tests' screenshots (out/ is ignored by git)."""
+RESULTS = SCREENSHOTS
+"""Where the preview tests leave their images: beside the console tests' screenshots (out/ is ignored by git)."""
 HARNESS = "/ui/src/preview/harness.html"
 """The harness page's path: the build's base is /ui/ (as nbvh-server serves it) and Vite keeps the page's folder."""
 
@@ -42,10 +44,10 @@ def missing(reason: str) -> NoReturn:
 
 
 def chromium() -> str:
-    for candidate in (os.environ.get("CHROMIUM"), "/usr/bin/chromium", shutil.which("chromium")):
-        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
-            return candidate
-    missing("no chromium (apt-get install chromium, or set CHROMIUM)")
+    try:
+        return chromium_path()
+    except MissingBinary as exc:
+        missing(str(exc))
 
 
 def build_console(out: Path) -> Path:
@@ -132,13 +134,16 @@ def built_console() -> Path:
 
 @contextmanager
 def launch_chromium() -> Iterator[Any]:
-    """Headless Chromium through Playwright (Debian's binary: Playwright's own downloads are not needed)."""
+    """Headless Chromium through Playwright (tests/support/browser.py: Debian's binary, no Playwright download)."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         missing("Playwright is not installed in the venv (pip install playwright)")
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium(), headless=True, args=["--no-sandbox"])
+        try:
+            browser = launch(p)
+        except MissingBinary as exc:
+            missing(str(exc))
         try:
             yield browser
         finally:
