@@ -8,10 +8,13 @@ most of it the two trainings (docs/console.md)."""
 
 from __future__ import annotations
 
+import base64
+import json
 import os
 import re
 import subprocess
 import sys
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -73,6 +76,22 @@ def service(tmp_path) -> Iterator[tuple[ServerProcess, dict[str, str]]]:
         yield server, tokens
     finally:
         server.stop()
+
+
+def drop_file(page, path: Path) -> None:
+    """Drops ``path`` on the submit page's drop zone, as a drag from the desktop does (a DataTransfer holding it)."""
+    page.evaluate(
+        """([name, b64]) => {
+            const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+            const data = new DataTransfer();
+            data.items.add(new File([bytes], name));
+            const zone = document.getElementById("dropzone");
+            for (const type of ["dragenter", "dragover", "drop"]) {
+                zone.dispatchEvent(new DragEvent(type, { dataTransfer: data, bubbles: true, cancelable: true }));
+            }
+        }""",
+        [path.name, base64.b64encode(path.read_bytes()).decode()],
+    )
 
 
 def sign_in(page, url: str, token: str) -> None:
@@ -160,24 +179,39 @@ def test_console_end_to_end(browser, service, tmp_path):
     if start_preview.count():
         start_preview.click()
         expect(page.locator("#preview-mount")).to_contain_text("Rendered in this page", timeout=120_000)
+        expect(start_preview).to_be_hidden()
         page.locator("#preview-mount").screenshot(path=str(screenshot_dir() / "03-report-preview.png"))
 
-    # A second bundle of the same asset, at another budget: the report plots FLIP against bytes for both.
-    httpx.post(
-        f"{url}/v1/jobs",
-        headers={"Authorization": f"Bearer {tokens['studio-a']}"},
-        files={"file": ("parts.glb", asset.read_bytes())},
-        data={"spec": '{"preset": "tiny", "steps": 40, "table_log2": 10, "display_name": "smaller"}'},
-        timeout=60,
-    ).raise_for_status()
-
-    # Cancel another job while it waits (one worker slot: it queues behind the second bundle).
+    # A second bundle of the same asset, dropped on the page with a byte budget under the first bundle's size:
+    # the report then plots FLIP against bytes for both. It trains longer, so the next job queues behind it.
     page.goto(f"{url}/ui/#/submit")
-    page.locator("#asset-file").set_input_files(str(other_asset))
+    drop_file(page, asset)
+    expect(page.locator("#chosen")).to_contain_text("parts.glb")
+    page.get_by_label("Name (optional)").fill("smaller")
+    page.get_by_label("Preset").select_option("tiny")
+    page.get_by_label("Byte budget (optional)").fill("100000")
+    page.get_by_label("Training steps (optional)").fill("300")
+    page.get_by_role("button", name="Upload and start").click()
+    page.wait_for_url(re.compile(r"#/jobs/[0-9a-f]{23}$"), timeout=60_000)
+    smaller_id = page.url.rsplit("/", 1)[1]
+    expect(page.locator(".facts")).to_contain_text("97.7 KiB")  # the byte budget, as the job records it
+
+    # Cancel another job while it waits: a folder, zipped in the page (one worker slot: it queues).
+    folder = tmp_path / "kit"
+    folder.mkdir()
+    other_asset.rename(folder / "other.glb")
+    (folder / "notes.txt").write_text("not an asset")
+    write_test_glb(folder / "props" / "alt.glb", seed=2)
+    page.goto(f"{url}/ui/#/submit")
+    page.locator("#asset-folder").set_input_files(str(folder))
+    expect(page.locator("#chosen")).to_contain_text("kit.zip")
+    # Two asset files in it: the upload names the one to import (the server refuses the zip otherwise).
+    page.get_by_label("Asset file inside the archive").select_option("other.glb")
     page.get_by_label("Preset").select_option("tiny")
     page.get_by_role("button", name="Upload and start").click()
     page.wait_for_url(re.compile(r"#/jobs/[0-9a-f]{23}$"), timeout=60_000)
     cancelled_id = page.url.rsplit("/", 1)[1]
+    expect(page.locator(".facts")).to_contain_text("kit.zip")
     page.get_by_role("button", name="Cancel job").click()
     dialog = page.get_by_role("dialog")
     expect(dialog).to_contain_text("Cancel this job?")
@@ -189,10 +223,39 @@ def test_console_end_to_end(browser, service, tmp_path):
     expect(page.locator("h1 [data-state]")).to_have_attribute("data-state", "CANCELLED")
     expect(page.locator('.events li[data-type="cancelled"]')).to_have_count(1)
     screenshot(page, "04-cancelled")
+    jobs = httpx.get(f"{url}/v1/jobs/{cancelled_id}", headers={"Authorization": f"Bearer {tokens['studio-a']}"})
+    assert jobs.json()["asset_filename"] == "kit.zip" and jobs.json()["state"] == "CANCELLED"
+
+    # Paging, one job a page: forward through all three, and back.
+    page.goto(f"{url}/ui/#/jobs?size=1")
+    seen = []
+    for _ in range(3):
+        expect(page.locator("tbody tr")).to_have_count(1)
+        seen.append(page.locator("tbody tr").get_attribute("data-job"))
+        if len(seen) < 3:
+            page.get_by_role("link", name="Next page →").click()
+            expect(page.locator("tbody tr")).not_to_have_attribute("data-job", seen[-1])
+    assert set(seen) == {job_id, smaller_id, cancelled_id}
+    expect(page.get_by_role("link", name="Next page →")).to_have_count(0)
+    page.get_by_role("link", name="← Previous page").click()
+    expect(page.locator("tbody tr")).to_have_attribute("data-job", seen[1])
+
+    # The downloads: the bundle, byte for byte, and the report as a zip of metrics.json and its images.
+    page.goto(f"{url}/ui/#/jobs/{job_id}")
+    with page.expect_download() as got:
+        page.get_by_role("button", name="Download bundle").click()
+    bundle = httpx.get(f"{url}/v1/jobs/{job_id}/bundle", headers={"Authorization": f"Bearer {tokens['studio-a']}"})
+    assert Path(got.value.path()).read_bytes() == bundle.content and got.value.suggested_filename.endswith(".nbvh")
+    with page.expect_download() as got:
+        page.get_by_role("button", name="Download report (.zip)").click()
+    with zipfile.ZipFile(got.value.path()) as report_zip:
+        names = set(report_zip.namelist())
+        assert {"metrics.json", "preview.png"} <= names
+        assert json.loads(report_zip.read("metrics.json"))["bundle_bytes"] == len(bundle.content)
 
     # The plot, once the second bundle exists.
     page.goto(f"{url}/ui/#/jobs")
-    expect(page.locator("tr", has_text="smaller")).to_contain_text("succeeded", timeout=JOB_TIMEOUT_MS)
+    expect(page.locator(f'tr[data-job="{smaller_id}"]')).to_contain_text("succeeded", timeout=JOB_TIMEOUT_MS)
     page.goto(f"{url}/ui/#/jobs/{job_id}/report")
     expect(page.locator("svg.plot")).to_be_visible(timeout=30_000)
     expect(page.locator("table.plot-table tbody tr")).to_have_count(2)
