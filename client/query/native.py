@@ -10,8 +10,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +45,38 @@ class _Hit(ctypes.Structure):
 
 HIT_DTYPE = np.dtype([("t", "<f4"), ("normal", "<f4", 3), ("albedo", "<f4", 3), ("hit", "<u4")])
 assert HIT_DTYPE.itemsize == ctypes.sizeof(_Hit)
+SCENE_HIT_DTYPE = np.dtype(
+    [
+        ("t", "<f4"),
+        ("normal", "<f4", 3),
+        ("albedo", "<f4", 3),
+        ("hit", "<u4"),
+        ("instance", "<u4"),
+        ("prototype", "<u4"),
+    ]
+)
+"""nbvh_scene_hit: a hit record plus the instance and prototype hit (UINT32_MAX on a miss)."""
+NO_INSTANCE = 0xFFFFFFFF
+
+
+class _SceneOptions(ctypes.Structure):
+    _fields_ = [("bundle", _OpenOptions), ("max_manifest_bytes", ctypes.c_uint64)]
+
+
+_F32P = ctypes.POINTER(ctypes.c_float)
+_TRIANGLE_TRACER = ctypes.CFUNCTYPE(
+    ctypes.c_int,
+    ctypes.c_void_p,
+    ctypes.c_uint32,
+    _F32P,
+    _F32P,
+    _F32P,
+    _F32P,
+    ctypes.c_size_t,
+    ctypes.c_int,
+    ctypes.c_void_p,
+)
+"""nbvh_triangle_tracer (nbvh.h)."""
 
 
 def _candidates() -> list[str]:
@@ -110,10 +144,28 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.nbvh_occluded.restype = ctypes.c_int
     lib.nbvh_segment_query.argtypes = [ctypes.c_void_p, f32p, f32p, ctypes.c_size_t, f32p, f32p, f32p, f32p]
     lib.nbvh_segment_query.restype = ctypes.c_int
+    if not hasattr(lib, "nbvh_scene_open"):  # a library built before scene packages: bundles only
+        return
+    lib.nbvh_scene_open.argtypes = [ctypes.c_char_p, ctypes.POINTER(_SceneOptions), ctypes.POINTER(ctypes.c_void_p)]
+    lib.nbvh_scene_open.restype = ctypes.c_int
+    lib.nbvh_scene_close.argtypes = [ctypes.c_void_p]
+    lib.nbvh_scene_close.restype = None
+    lib.nbvh_scene_set_triangle_tracer.argtypes = [ctypes.c_void_p, _TRIANGLE_TRACER, ctypes.c_void_p]
+    lib.nbvh_scene_set_triangle_tracer.restype = ctypes.c_int
+    for name, out in (("nbvh_scene_closest_hit", ctypes.c_void_p), ("nbvh_scene_occluded", ctypes.c_void_p)):
+        fn = getattr(lib, name)
+        fn.argtypes = [ctypes.c_void_p, f32p, f32p, f32p, f32p, ctypes.c_size_t, out]
+        fn.restype = ctypes.c_int
 
 
 def available() -> bool:
     return load_library() is not None
+
+
+def scene_available() -> bool:
+    """Whether the loaded runtime has the scene-package API (nbvh_scene_open)."""
+    lib = load_library()
+    return lib is not None and hasattr(lib, "nbvh_scene_open")
 
 
 def _f32(a: np.ndarray | None) -> np.ndarray | None:
@@ -207,3 +259,107 @@ class NativeBundle:
             )
         )
         return {"visibility": vis, "depth": depth, "normal": normal, "albedo": albedo}
+
+
+TriangleCallback = Callable[[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray], object]
+"""(prototype, origins, directions, tmin, tmax) in the prototype's frame -> an object with ``hit``, ``t``,
+``normal`` and ``albedo`` arrays (a QueryResult)."""
+
+
+class NativeScene:
+    """An open scene package folder in the C++ runtime (nbvh_scene_open). Closed when garbage-collected or by
+    :meth:`close`."""
+
+    def __init__(self, folder: str | os.PathLike, threads: int = 0) -> None:
+        lib = load_library()
+        if lib is None or not hasattr(lib, "nbvh_scene_open"):
+            raise RuntimeError("the C++ runtime with scene packages is not built (scripts/build_runtime.sh)")
+        self._lib = lib
+        handle = ctypes.c_void_p()
+        options = _SceneOptions(_OpenOptions(threads, 0, 0), 0)
+        status = lib.nbvh_scene_open(os.fsencode(folder), ctypes.byref(options), ctypes.byref(handle))
+        if status != 0:
+            message = (lib.nbvh_last_error_message() or b"").decode("utf-8", "replace")
+            raise NativeSceneError(status, message or f"nbvh_scene_open failed ({status})")
+        self._handle: ctypes.c_void_p | None = handle
+        self._callback: Any = None  # the ctypes trampoline must live as long as the runtime may call it
+        self._failure: BaseException | None = None
+
+    def close(self) -> None:
+        if getattr(self, "_handle", None):
+            self._lib.nbvh_scene_close(self._handle)
+            self._handle = None
+
+    def __del__(self) -> None:
+        self.close()
+
+    def set_triangle_tracer(self, tracer: TriangleCallback | None) -> None:
+        """Route the package's kept meshes to ``tracer`` (None removes it). An exception it raises fails the query
+        and is raised again from it."""
+        if tracer is None:
+            self._callback = None
+            self._check(self._lib.nbvh_scene_set_triangle_tracer(self._handle, _TRIANGLE_TRACER(), None))
+            return
+
+        def trampoline(_user, prototype, o, d, tmin, tmax, n, any_hit, out) -> int:
+            try:
+                shape = (int(n), 3)
+                result = tracer(
+                    int(prototype),
+                    np.ctypeslib.as_array(o, shape).copy(),
+                    np.ctypeslib.as_array(d, shape).copy(),
+                    np.ctypeslib.as_array(tmin, (int(n),)).copy(),
+                    np.ctypeslib.as_array(tmax, (int(n),)).copy(),
+                )
+                buffer = memoryview((ctypes.c_char * (int(n) * HIT_DTYPE.itemsize)).from_address(out)).cast("B")
+                records = np.frombuffer(buffer, HIT_DTYPE)
+                answer: Any = result
+                hit = np.asarray(answer.hit, np.bool_)
+                records["hit"] = hit
+                records["t"] = np.where(hit, np.asarray(answer.t, np.float32), np.inf)
+                records["normal"] = np.asarray(answer.normal, np.float32)
+                records["albedo"] = np.asarray(answer.albedo, np.float32)
+                return 0
+            except BaseException as exc:  # carried across the C call and raised again there
+                self._failure = exc
+                return 10  # NBVH_ERROR_INTERNAL
+
+        self._callback = _TRIANGLE_TRACER(trampoline)
+        self._check(self._lib.nbvh_scene_set_triangle_tracer(self._handle, self._callback, None))
+
+    def _check(self, status: int) -> None:
+        failure, self._failure = self._failure, None
+        if failure is not None:
+            raise failure
+        if status != 0:
+            message = (self._lib.nbvh_last_error_message() or b"").decode("utf-8", "replace")
+            raise ValueError(message or f"nbvh scene call failed with status {status}")
+
+    def closest_hit(self, o, d, tmin=None, tmax=None) -> np.ndarray:
+        """(N,) SCENE_HIT_DTYPE records, world frame; tmin/tmax None mean 0 and +inf."""
+        o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
+        assert o is not None and d is not None
+        out = np.empty(len(o), SCENE_HIT_DTYPE)
+        status = self._lib.nbvh_scene_closest_hit(
+            self._handle, _ptr(o), _ptr(d), _ptr(tmin), _ptr(tmax), len(o), out.ctypes.data
+        )
+        self._check(status)
+        return out
+
+    def occluded(self, o, d, tmin=None, tmax=None) -> np.ndarray:
+        o, d, tmin, tmax = _f32(o), _f32(d), _f32(tmin), _f32(tmax)
+        assert o is not None and d is not None
+        out = np.zeros(len(o), np.uint8)
+        status = self._lib.nbvh_scene_occluded(
+            self._handle, _ptr(o), _ptr(d), _ptr(tmin), _ptr(tmax), len(o), out.ctypes.data
+        )
+        self._check(status)
+        return out.astype(bool)
+
+
+class NativeSceneError(ValueError):
+    """nbvh_scene_open refused a package: ``status`` is the nbvh_status, the message the runtime's."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status

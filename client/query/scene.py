@@ -10,7 +10,12 @@ the inverse transpose. Per prototype, only the (ray, instance) pairs whose ray c
 before the best hit so far are traced, all in one batched query (``tmax`` = that best hit), so an instance costs a
 transform and a box test, not a copy. Prototypes kept as triangles need a triangle tracer, which this SDK does not
 have (no Embree in the base install): pass ``triangles`` (the engine's is ``nbvh.worker.scene.trace``), or the
-query refuses a package that has them."""
+query refuses a package that has them.
+
+With the C++ runtime built (client/query/native.py finds it), the package is also opened there
+(``nbvh_scene_open``, docs/runtime.md "Scenes") and queries go through its top-level BVH over the instances'
+world boxes; the numpy path below stays the reference (``backend="onnxruntime"`` or ``native=False`` keeps it),
+and a test holds the two equal."""
 
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +47,22 @@ PAIRS_PER_BATCH = 1 << 20
 """(ray, instance) box tests done at once: bounds memory for many rays times many instances."""
 
 
+@dataclass
+class SceneResult(QueryResult):
+    """A scene query's answer: a :class:`QueryResult` in the world frame, and what was hit."""
+
+    instance: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """(N,) int64 index of the instance hit, -1 where no hit."""
+    prototype: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """(N,) int64 index of its prototype, -1 where no hit."""
+
+
 class ScenePackage:
     """An opened scene package: its manifest, its bundles (opened on first use) and its instances."""
 
-    def __init__(self, root: Path, manifest: SceneManifest, *, keep: object = None, **bundle_options) -> None:
+    def __init__(
+        self, root: Path, manifest: SceneManifest, *, keep: object = None, native: bool | None = None, **bundle_options
+    ) -> None:
         self.root = root
         self.manifest = manifest
         self._keep = keep  # a temporary folder holding an unpacked .zip, removed with this object
@@ -65,10 +83,26 @@ class ScenePackage:
         margin = BOX_MARGIN * np.linalg.norm(boxes[:, 1] - boxes[:, 0], axis=1)[:, None]
         boxes = np.stack([boxes[:, 0] - margin, boxes[:, 1] + margin], axis=1)
         self.instance_boxes = world_boxes(boxes[self.instance_prototype], self.transforms)
+        self.native = self._open_native(native)
+
+    def _open_native(self, native: bool | None):
+        """The package in the C++ runtime: when ``native`` is True (an error when it is not built), or when it is
+        None, the runtime is built and the bundles' backend is not pinned to onnxruntime."""
+        from nbvh.client.query import native as native_runtime
+
+        backend = self._bundle_options.get("backend", "auto")
+        if native is False or (native is None and (backend == "onnxruntime" or not native_runtime.scene_available())):
+            return None
+        try:
+            return native_runtime.NativeScene(self.root, int(self._bundle_options.get("threads", 0)))
+        except native_runtime.NativeSceneError as exc:  # the Python reader accepted it: the two must agree
+            raise SceneManifestError(f"{self.root}: the native runtime refuses the package: {exc}") from exc
 
     @classmethod
-    def open(cls, path: str | os.PathLike, **bundle_options) -> ScenePackage:
-        """Open a package folder or .zip (``bundle_options`` go to every :class:`NeuralBVH`: threads, backend)."""
+    def open(cls, path: str | os.PathLike, *, native: bool | None = None, **bundle_options) -> ScenePackage:
+        """Open a package folder or .zip (``bundle_options`` go to every :class:`NeuralBVH`: threads, backend).
+        ``native``: None uses the C++ runtime's scene query when it is built (and the backend is not
+        onnxruntime), True insists on it, False keeps the numpy reference path."""
         path = Path(path)
         keep = None
         if path.is_file() and zipfile.is_zipfile(path):
@@ -90,7 +124,7 @@ class ScenePackage:
         for k, proto in enumerate(manifest.prototypes):
             if not (root / proto.file).is_file():
                 raise SceneManifestError(f"{path}: prototype {k} ({proto.name}): {proto.file} is missing")
-        return cls(root, manifest, keep=keep, **bundle_options)
+        return cls(root, manifest, keep=keep, native=native, **bundle_options)
 
     @property
     def instance_count(self) -> int:
@@ -120,9 +154,10 @@ class ScenePackage:
         *,
         triangles: TriangleTracer | None = None,
         instances: np.ndarray | None = None,
-    ) -> QueryResult:
+    ) -> SceneResult:
         """Closest hit of every ray over all instances (or the ``instances`` given), world frame. Each instance is
-        drawn at its manifest LoD (the finest when it has none)."""
+        drawn at its manifest LoD (the finest when it has none). At an exactly equal t the native path reports the
+        lower instance index; the numpy path the one it traced first."""
         o = np.asarray(origins, np.float64)
         d = np.asarray(directions, np.float64)
         if o.ndim != 2 or o.shape[1] != 3 or o.shape != d.shape:
@@ -130,12 +165,6 @@ class ScenePackage:
         n = len(o)
         lo = np.broadcast_to(np.asarray(tmin, np.float64), (n,)).copy()
         best = np.broadcast_to(np.asarray(tmax, np.float64), (n,)).copy()
-        result = QueryResult(
-            np.zeros(n, bool),
-            np.full(n, np.inf, np.float32),
-            np.zeros((n, 3), np.float32),
-            np.zeros((n, 3), np.float32),
-        )
         chosen = np.arange(self.instance_count) if instances is None else np.asarray(instances, np.int64)
         kept = [p for p in np.unique(self.instance_prototype[chosen]) if not self.is_neural(int(p))]
         if kept and triangles is None:
@@ -144,6 +173,16 @@ class ScenePackage:
                 f"the package keeps {len(kept)} prototype(s) as triangles ({names}); pass triangles= (a triangle "
                 "tracer, e.g. nbvh.worker.scene.trace.triangle_tracer(package)) to trace them"
             )
+        if self.native is not None and instances is None:
+            return self._closest_hit_native(o, d, lo, best, triangles)
+        result = SceneResult(
+            np.zeros(n, bool),
+            np.full(n, np.inf, np.float32),
+            np.zeros((n, 3), np.float32),
+            np.zeros((n, 3), np.float32),
+            instance=np.full(n, -1, np.int64),
+            prototype=np.full(n, -1, np.int64),
+        )
         inv_d = np.divide(1.0, d, out=np.full_like(d, np.inf), where=d != 0)
         for proto in np.unique(self.instance_prototype[chosen]):
             mine = chosen[self.instance_prototype[chosen] == proto]
@@ -151,6 +190,51 @@ class ScenePackage:
                 group = mine[start : start + max(1, PAIRS_PER_BATCH // max(1, n))]
                 self._trace_instances(int(proto), group, o, d, inv_d, lo, best, result, triangles)
         return result
+
+    def occluded(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tmin: float | np.ndarray = 0.0,
+        tmax: float | np.ndarray = np.inf,
+        *,
+        triangles: TriangleTracer | None = None,
+    ) -> np.ndarray:
+        """(N,) bool: whether each ray hits any instance within [tmin, tmax] (closest_hit's ``hit``; the native
+        path stops each ray at its first hit)."""
+        if self.native is None or (triangles is None and any(not self.is_neural(p) for p in self._placed())):
+            return self.closest_hit(origins, directions, tmin, tmax, triangles=triangles).hit
+        o = np.asarray(origins, np.float32)
+        n = len(o)
+        lo = np.broadcast_to(np.asarray(tmin, np.float32), (n,))
+        hi = np.broadcast_to(np.asarray(tmax, np.float32), (n,))
+        self.native.set_triangle_tracer(triangles)
+        try:
+            return self.native.occluded(o, directions, lo, hi)
+        finally:
+            self.native.set_triangle_tracer(None)
+
+    def _placed(self) -> list[int]:
+        return [int(p) for p in np.unique(self.instance_prototype)]
+
+    def _closest_hit_native(self, o, d, lo, hi, triangles) -> SceneResult:
+        assert self.native is not None
+        self.native.set_triangle_tracer(triangles)
+        try:
+            out = self.native.closest_hit(o, d, lo, hi)
+        finally:
+            self.native.set_triangle_tracer(None)
+        hit = out["hit"].astype(bool)
+        instance = np.where(hit, out["instance"].astype(np.int64), -1)
+        prototype = np.where(hit, out["prototype"].astype(np.int64), -1)
+        return SceneResult(
+            hit,
+            np.ascontiguousarray(out["t"]),
+            np.ascontiguousarray(out["normal"]),
+            np.ascontiguousarray(out["albedo"]),
+            instance=instance,
+            prototype=prototype,
+        )
 
     def _trace_instances(self, proto, group, o, d, inv_d, lo, best, result, triangles) -> None:
         boxes = self.instance_boxes[group]  # (K, 2, 3)
@@ -189,6 +273,8 @@ class ScenePackage:
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
         result.normal[r] = normal
         result.albedo[r] = h.albedo[first]
+        result.instance[r] = inst[first]
+        result.prototype[r] = proto
 
 
 def world_boxes(boxes: np.ndarray, transforms: np.ndarray) -> np.ndarray:

@@ -1,5 +1,6 @@
 # nbvh native runtime: reads .nbvh bundles (docs/bundle-format.md) and answers ray queries on the CPU.
-# Standard library + threads only.
+# Standard library + threads, and the header-only nlohmann/json (Debian: nlohmann-json3-dev) for scene manifests,
+# compiled in privately (nothing of it is in the installed interface).
 cmake_minimum_required(VERSION 3.16)
 project(nbvh_runtime VERSION 0.1.0 LANGUAGES C CXX)
 
@@ -45,14 +46,18 @@ set(NBVH_SOURCES
   src/bundle.cpp
   src/evaluator.cpp
   src/runtime.cpp
+  src/scene_manifest.cpp
+  src/scene.cpp
   src/c_api.cpp
 )
+find_package(nlohmann_json 3 REQUIRED)
 
 # Compiled once (position independent), linked into both libraries.
 add_library(nbvh_runtime_objects OBJECT ${NBVH_SOURCES})
 target_include_directories(nbvh_runtime_objects
   PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include>
-  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src ${NBVH_NATIVE_COMMON_DIR})
+  PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src ${NBVH_NATIVE_COMMON_DIR}
+  $<TARGET_PROPERTY:nlohmann_json::nlohmann_json,INTERFACE_INCLUDE_DIRECTORIES>)
 target_compile_definitions(nbvh_runtime_objects PRIVATE NBVH_BUILDING_LIBRARY)
 set_target_properties(nbvh_runtime_objects PROPERTIES CXX_VISIBILITY_PRESET hidden VISIBILITY_INLINES_HIDDEN ON)
 target_link_libraries(nbvh_runtime_objects PUBLIC Threads::Threads)
@@ -127,8 +132,7 @@ if(NBVH_BUILD_TESTS)
 
   # The parity tool: compares this runtime with vectors written by the Python reference
   # (tests/client/runtime/test_parity_vectors.py). Usage: nbvh_runtime_parity <folder>.
-  # Test tooling reads the vector index with nlohmann/json (Debian: nlohmann-json3-dev); the library needs nothing.
-  find_package(nlohmann_json 3 REQUIRED)
+  # Test tooling reads the vector index with nlohmann/json (found above for the scene manifest reader).
   add_executable(nbvh_runtime_parity tests/parity_main.cpp)
   target_include_directories(nbvh_runtime_parity PRIVATE tests)
   target_link_libraries(nbvh_runtime_parity PRIVATE nbvh_runtime nlohmann_json::nlohmann_json)
@@ -143,9 +147,10 @@ if(NBVH_BUILD_TESTS)
       tests/test_traversal.cpp
       tests/test_c_api.cpp
       tests/test_bundle_builder.cpp
-      tests/test_parallel_for.cpp)
+      tests/test_parallel_for.cpp
+      tests/test_scene.cpp)
     target_include_directories(nbvh_runtime_tests PRIVATE src tests ${NBVH_NATIVE_COMMON_DIR})
-    target_link_libraries(nbvh_runtime_tests PRIVATE nbvh_runtime GTest::gtest_main)
+    target_link_libraries(nbvh_runtime_tests PRIVATE nbvh_runtime GTest::gtest_main nlohmann_json::nlohmann_json)
     nbvh_apply_flags(nbvh_runtime_tests)
     gtest_discover_tests(nbvh_runtime_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
   else()

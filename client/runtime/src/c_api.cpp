@@ -5,9 +5,14 @@
 
 #include "nbvh/nbvh.h"
 #include "nbvh/runtime.hpp"
+#include "nbvh/scene.hpp"
 
 struct nbvh_bundle {
   std::unique_ptr<nbvh::Runtime> runtime;
+};
+
+struct nbvh_scene {
+  std::unique_ptr<nbvh::Scene> scene;
 };
 
 namespace {
@@ -135,6 +140,68 @@ nbvh_status nbvh_segment_query(nbvh_bundle* bundle, const float* entry, const fl
     o.albedo = albedo;
     bundle->runtime->segment_query(entry, exit, n, o);
   });
+}
+
+nbvh_scene_options nbvh_default_scene_options(void) {
+  nbvh_scene_options o;
+  o.bundle = nbvh_default_open_options();
+  o.max_manifest_bytes = 0;
+  return o;
+}
+
+nbvh_status nbvh_scene_open(const char* path, const nbvh_scene_options* options, nbvh_scene** out) {
+  if (!out) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_open: out must not be NULL");
+  *out = nullptr;
+  if (!path) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_open: path must not be NULL");
+  return guarded([&] {
+    nbvh::SceneOptions o;
+    if (options) {
+      o.bundle.threads = options->bundle.threads;
+      o.bundle.fp32_weights = (options->bundle.flags & NBVH_OPEN_FP32_WEIGHTS) != 0;
+      o.bundle.portable_kernels = (options->bundle.flags & NBVH_OPEN_PORTABLE_KERNELS) != 0;
+      if (options->bundle.max_bytes) o.bundle.max_bytes = options->bundle.max_bytes;
+      if (options->max_manifest_bytes) o.max_manifest_bytes = options->max_manifest_bytes;
+    }
+    auto handle = std::make_unique<nbvh_scene>();
+    handle->scene = nbvh::Scene::open(path, o);
+    *out = handle.release();  // ownership passes to the caller, back in nbvh_scene_close
+  });
+}
+
+void nbvh_scene_close(nbvh_scene* scene) { std::unique_ptr<nbvh_scene> owned(scene); }
+
+nbvh_status nbvh_scene_info(const nbvh_scene* scene, nbvh_scene_properties* out) {
+  if (!scene || !out) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_info: scene and out must not be NULL");
+  return guarded([&] { *out = scene->scene->info(); });
+}
+
+nbvh_status nbvh_scene_prototype(const nbvh_scene* scene, uint32_t prototype, nbvh_scene_prototype_info* out) {
+  if (!scene || !out)
+    return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_prototype: scene and out must not be NULL");
+  return guarded([&] { *out = scene->scene->prototype(prototype); });
+}
+
+nbvh_status nbvh_scene_instance(const nbvh_scene* scene, uint32_t instance, nbvh_scene_instance_info* out) {
+  if (!scene || !out)
+    return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_instance: scene and out must not be NULL");
+  return guarded([&] { *out = scene->scene->instance(instance); });
+}
+
+nbvh_status nbvh_scene_set_triangle_tracer(nbvh_scene* scene, nbvh_triangle_tracer tracer, void* user) {
+  if (!scene) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_set_triangle_tracer: scene must not be NULL");
+  return guarded([&] { scene->scene->set_triangle_tracer(tracer, user); });
+}
+
+nbvh_status nbvh_scene_closest_hit(nbvh_scene* scene, const float* origins, const float* directions, const float* tmin,
+                                   const float* tmax, size_t n, nbvh_scene_hit* out) {
+  if (!scene) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_closest_hit: scene must not be NULL");
+  return guarded([&] { scene->scene->closest_hit(make_rays(origins, directions, tmin, tmax, nullptr, n), out); });
+}
+
+nbvh_status nbvh_scene_occluded(nbvh_scene* scene, const float* origins, const float* directions, const float* tmin,
+                                const float* tmax, size_t n, uint8_t* out) {
+  if (!scene) return set_error(NBVH_ERROR_INVALID_ARGUMENT, "nbvh_scene_occluded: scene must not be NULL");
+  return guarded([&] { scene->scene->occluded(make_rays(origins, directions, tmin, tmax, nullptr, n), out); });
 }
 
 }  // extern "C"

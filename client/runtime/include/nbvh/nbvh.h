@@ -129,6 +129,122 @@ NBVH_API nbvh_status nbvh_occluded(nbvh_bundle* bundle, const float* origins, co
 NBVH_API nbvh_status nbvh_segment_query(nbvh_bundle* bundle, const float* entry, const float* exit, size_t n,
                                         float* visibility, float* depth, float* normal, float* albedo);
 
+/* ---- Scene packages ---------------------------------------------------------------------------------------------
+ * A scene package (`nbvh-worker compress --scene-mode per-prototype`, docs/runtime.md "Scenes") is a folder holding
+ * `scene.nbvh.json` (the proto3 JSON of nbvh.v1.SceneManifest, proto/nbvh/v1/scene.proto), one .nbvh bundle per
+ * neural prototype and one GLB per prototype kept as triangles. A .zip package must be unpacked first.
+ *
+ * nbvh_scene_open reads the manifest as strictly as the Python reader (nbvh.proto.scene.parse_manifest: unknown
+ * fields, wrong types, a prototype index out of range, a transform that is not 16 finite numbers with an affine last
+ * row and an invertible linear part, a LoD the prototype lacks, a file outside the package: NBVH_ERROR_CORRUPT;
+ * a missing file: NBVH_ERROR_UNREADABLE) and opens every bundle once, fully validated.
+ *
+ * Queries go through a top-level BVH over the instances' world boxes (each prototype's bounds, grown by 2e-3 of its
+ * diagonal, joined with its bundle's root box, under the instance's transform). A ray visits the instances whose box
+ * it crosses in order of entry, skipping those it enters after its best hit so far; the instances of one prototype
+ * are traced as one batch. Rays enter an instance's frame through the inverse transform, unnormalised, so t is the
+ * same number in both frames; normals come back through the inverse transpose, normalised. The closest hit over all
+ * instances wins; at an exactly equal t the lower instance index wins. Each instance is drawn at its manifest LoD
+ * (the finest when it has none).
+ *
+ * Prototypes kept as triangles are traced by the caller: this runtime reads no glTF. Install a triangle tracer with
+ * nbvh_scene_set_triangle_tracer (nbvh_scene_prototype gives each prototype's GLB path); without one, a query
+ * whose rays reach a triangle instance's box fails with NBVH_ERROR_INVALID_ARGUMENT. */
+
+typedef struct nbvh_scene nbvh_scene;
+
+/** How a prototype is stored (the values of nbvh.v1.PrototypeRepresentation). */
+typedef enum nbvh_representation {
+  NBVH_REPRESENTATION_NEURAL = 1,   /* a .nbvh bundle, traced by this runtime */
+  NBVH_REPRESENTATION_TRIANGLES = 2 /* a GLB mesh, traced by the caller's triangle tracer */
+} nbvh_representation;
+
+/** Options of nbvh_scene_open: `bundle` applies to every bundle of the package (threads, flags, max_bytes);
+ * max_manifest_bytes refuses larger manifests (too_large; 0 = 256 MiB). NULL means the defaults. */
+typedef struct nbvh_scene_options {
+  nbvh_open_options bundle;
+  uint64_t max_manifest_bytes;
+} nbvh_scene_options;
+
+NBVH_API nbvh_scene_options nbvh_default_scene_options(void);
+
+/** Open the scene package in folder `path`. On success *out owns the handle (release with nbvh_scene_close); on
+ * failure *out is NULL and nbvh_last_error_message() names the field, prototype or instance at fault. */
+NBVH_API nbvh_status nbvh_scene_open(const char* path, const nbvh_scene_options* options, nbvh_scene** out);
+
+/** Release a scene (NULL is ignored). Must not race with queries on the same handle. */
+NBVH_API void nbvh_scene_close(nbvh_scene* scene);
+
+typedef struct nbvh_scene_properties {
+  uint32_t prototype_count;
+  uint32_t neural_prototypes;   /* of which bundles */
+  uint32_t triangle_prototypes; /* of which kept meshes */
+  uint32_t instance_count;
+  uint32_t tlas_nodes;                /* nodes of the top-level BVH over the instances */
+  uint32_t has_triangle_tracer;       /* 1 once nbvh_scene_set_triangle_tracer installed one */
+  float bounds_min[3], bounds_max[3]; /* union of the instances' (grown) world boxes */
+  uint64_t bundle_bytes;              /* the bundles' files, each once */
+  uint64_t owned_bytes;               /* heap of the handle and its bundles' handles */
+} nbvh_scene_properties;
+
+NBVH_API nbvh_status nbvh_scene_info(const nbvh_scene* scene, nbvh_scene_properties* out);
+
+typedef struct nbvh_scene_prototype_info {
+  const char* name;        /* as in the manifest; valid while the scene is open */
+  const char* file;        /* absolute-or-as-given path of its bundle or GLB (the package folder joined with the
+                              manifest's relative path); valid while the scene is open */
+  uint32_t representation; /* nbvh_representation */
+  uint32_t lod_count;      /* the bundle's LoDs; 0 for triangles */
+  uint32_t instance_count; /* instances placing it */
+  uint32_t reserved;
+  float bounds_min[3], bounds_max[3]; /* its triangles' bounds in its own frame (manifest) */
+} nbvh_scene_prototype_info;
+
+NBVH_API nbvh_status nbvh_scene_prototype(const nbvh_scene* scene, uint32_t prototype, nbvh_scene_prototype_info* out);
+
+typedef struct nbvh_scene_instance_info {
+  uint32_t prototype;
+  int32_t lod;          /* the LoD it is drawn at; -1 for a triangle prototype */
+  double transform[16]; /* prototype-to-world, row-major, column vectors (p_world = M [p, 1]) */
+  double inverse[16];   /* its inverse, as the queries use it */
+} nbvh_scene_instance_info;
+
+NBVH_API nbvh_status nbvh_scene_instance(const nbvh_scene* scene, uint32_t instance, nbvh_scene_instance_info* out);
+
+/** The caller's tracer of prototype `prototype`'s triangles (a NBVH_REPRESENTATION_TRIANGLES one): closest hit of
+ * n rays in the prototype's frame, t in units of the given directions, within [tmin[i], tmax[i]]; out[i] as
+ * nbvh_closest_hit writes it (normal in the prototype's frame, any length; misses: hit = 0). With any_hit set only
+ * out[i].hit is read. Return NBVH_OK, or a status that fails the query (its message: "triangle tracer failed").
+ * Called on the thread that made the query, never on two threads at once for one query; concurrent queries on one
+ * scene call it concurrently. */
+typedef nbvh_status (*nbvh_triangle_tracer)(void* user, uint32_t prototype, const float* origins,
+                                            const float* directions, const float* tmin, const float* tmax, size_t n,
+                                            int any_hit, nbvh_hit* out);
+
+/** Install (or, with NULL, remove) the triangle tracer. Must not race with queries on the same handle. */
+NBVH_API nbvh_status nbvh_scene_set_triangle_tracer(nbvh_scene* scene, nbvh_triangle_tracer tracer, void* user);
+
+/** One closest-hit answer of a scene (40 bytes): nbvh_hit's fields in the world frame (normal through the inverse
+ * transpose, unit length), and which instance and prototype were hit (UINT32_MAX for both on a miss). */
+typedef struct nbvh_scene_hit {
+  float t;
+  float normal[3];
+  float albedo[3];
+  uint32_t hit;
+  uint32_t instance;
+  uint32_t prototype;
+} nbvh_scene_hit;
+
+/** Closest hit of n world rays o + t d, t in [tmin, tmax] (NULL: 0 and +inf) over every instance. Rays with a
+ * non-finite component, a zero direction or a NaN tmin/tmax miss. */
+NBVH_API nbvh_status nbvh_scene_closest_hit(nbvh_scene* scene, const float* origins, const float* directions,
+                                            const float* tmin, const float* tmax, size_t n, nbvh_scene_hit* out);
+
+/** Any-hit query over every instance: out[i] = 1 when ray i hits one within [tmin, tmax] (the same answer as
+ * nbvh_scene_closest_hit's hit). */
+NBVH_API nbvh_status nbvh_scene_occluded(nbvh_scene* scene, const float* origins, const float* directions,
+                                         const float* tmin, const float* tmax, size_t n, uint8_t* out);
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif
