@@ -125,3 +125,29 @@ def test_a_point_set_without_gradient_adds_nothing():
     grid.table.grad = None
     grid(xs[0]).sum().backward()
     assert torch.equal(first, grid.table.grad)
+
+
+@pytest.mark.parametrize("features", [4, 2])
+def test_vector_forward_kernel_is_the_scalar_kernel_bit_for_bit(features):
+    from nbvh.worker.engine.model import _hashgrid_cpu
+
+    if not _hashgrid_cpu.has_vector_kernels():
+        pytest.skip("no AVX-512 on this CPU: the scalar kernel is the only one")
+    config = HashGridConfig(levels=6, features_per_level=features, log2_table_size=10, base_resolution=4)
+    grid = HashGrid(config)
+    with torch.no_grad():
+        grid.table.uniform_(-1, 1)
+    # Blocks of 16 and a tail; corners and faces of the cube, points outside it, a NaN, signed zeros.
+    x = torch.rand(16 * 40 + 5, 3)
+    special = [[0, 0, 0], [1, 1, 1], [-0.1, 1.2, 0.5], [0.5, float("nan"), 0.2], [-0.0, 0.9999999, 1e-9]]
+    special += [[0.25, 0.5, 0.75], [1e-30, 1 - 1e-7, 0.5], [2.0, -3.0, 0.0]]
+    x[:8] = torch.tensor(special)
+    outs = []
+    for vector in (False, True):
+        out = np.empty((len(x), config.levels * features), np.float32)
+        _hashgrid_cpu.encode_forward(
+            x.numpy(), grid.table.detach().numpy(), grid.level_table.numpy(), 10, 2, out, vector
+        )
+        outs.append(out)
+    np.testing.assert_array_equal(outs[0], outs[1])  # NaN where NaN, else identical bits
+    assert outs[0].tobytes() == outs[1].tobytes()

@@ -14,6 +14,11 @@
 #include <stdexcept>
 #include <vector>
 
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#define NBVH_HASHGRID_AVX512 1
+#endif
+
 #include "common/parallel_for.hpp"
 
 namespace py = pybind11;
@@ -106,6 +111,82 @@ inline void scatter_any(float* G, const Corners& cs, const float* g, int64_t F) 
   }
 }
 
+#ifdef NBVH_HASHGRID_AVX512
+// 16 points at a time of one level with F = 4, for CPUs with AVX-512 (chosen at run time): the corners' indices
+// and weights in vector registers and the rows read by gathers. Every lane performs corners_of's and gather<4>'s
+// float operations in their order, and no product may be fused into a multiply-add (`rounded` hides each product
+// from the compiler's contraction), so the features are bit for bit the scalar kernel's (tested). Needs every
+// row * 4 + 3 to fit an int32 (checked by the caller).
+// GCC 12's AVX-512 headers initialise their "undefined" vectors from themselves, which -Wall reports when the
+// intrinsics are inlined into a target("avx512f") function: a false alarm, silenced for this kernel alone.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#ifndef __clang__
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
+__attribute__((target("avx512f"))) inline __m512 rounded(__m512 v) {
+  __asm__("" : "+v"(v));
+  return v;
+}
+
+__attribute__((target("avx512f"))) void gather16_f4(const float* P, const Level& level, uint32_t mask, const float* T,
+                                                    float* out, int64_t stride) {
+  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512i point3 = _mm512_mullo_epi32(lane, _mm512_set1_epi32(3));
+  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
+  const __m512 scale = _mm512_set1_ps(static_cast<float>(level.resolution - 1));
+  const __m512 top = _mm512_set1_ps(static_cast<float>(level.resolution - 2));
+  __m512i lo[3], hi[3];
+  __m512 w0[3], w1[3];
+  for (int a = 0; a < 3; ++a) {
+    const __m512 p = _mm512_i32gather_ps(point3, P + a, 4);
+    // Operand order as std::max / std::min's: the scalar result, NaN and signed zeros included.
+    const __m512 x = rounded(_mm512_mul_ps(_mm512_min_ps(one, _mm512_max_ps(zero, p)), scale));
+    const __m512 cell = _mm512_max_ps(_mm512_min_ps(_mm512_cvtepi32_ps(_mm512_cvttps_epi32(x)), top), zero);
+    const __m512i base = _mm512_cvttps_epi32(cell);
+    const __m512 frac = _mm512_sub_ps(x, cell);
+    w0[a] = _mm512_sub_ps(one, frac);
+    w1[a] = frac;
+    lo[a] = base;
+    hi[a] = _mm512_add_epi32(base, _mm512_set1_epi32(1));
+  }
+  if (level.dense) {
+    const __m512i r = _mm512_set1_epi32(static_cast<int32_t>(level.resolution));
+    lo[1] = _mm512_mullo_epi32(lo[1], r), hi[1] = _mm512_mullo_epi32(hi[1], r);
+    lo[2] = _mm512_mullo_epi32(_mm512_mullo_epi32(lo[2], r), r);
+    hi[2] = _mm512_mullo_epi32(_mm512_mullo_epi32(hi[2], r), r);
+  } else {
+    const __m512i p1 = _mm512_set1_epi32(static_cast<int32_t>(kPrime1));
+    const __m512i p2 = _mm512_set1_epi32(static_cast<int32_t>(kPrime2));
+    lo[1] = _mm512_mullo_epi32(lo[1], p1), hi[1] = _mm512_mullo_epi32(hi[1], p1);
+    lo[2] = _mm512_mullo_epi32(lo[2], p2), hi[2] = _mm512_mullo_epi32(hi[2], p2);
+  }
+  const __m512i offset = _mm512_set1_epi32(static_cast<int32_t>(level.offset));
+  const __m512i vmask = _mm512_set1_epi32(static_cast<int32_t>(mask));
+  __m512 acc[4] = {zero, zero, zero, zero};
+  for (int c = 0; c < 8; ++c) {
+    const int bx = c & 1, by = (c >> 1) & 1, bz = (c >> 2) & 1;
+    const __m512i ix = bx ? hi[0] : lo[0], iy = by ? hi[1] : lo[1], iz = bz ? hi[2] : lo[2];
+    const __m512i idx = level.dense ? _mm512_add_epi32(_mm512_add_epi32(ix, iy), iz)
+                                    : _mm512_and_si512(_mm512_xor_si512(_mm512_xor_si512(ix, iy), iz), vmask);
+    const __m512i row4 = _mm512_slli_epi32(_mm512_add_epi32(idx, offset), 2);
+    const __m512 w = _mm512_mul_ps(_mm512_mul_ps(bx ? w1[0] : w0[0], by ? w1[1] : w0[1]), bz ? w1[2] : w0[2]);
+    for (int f = 0; f < 4; ++f) {
+      const __m512 v = _mm512_i32gather_ps(_mm512_add_epi32(row4, _mm512_set1_epi32(f)), T, 4);
+      acc[f] = _mm512_add_ps(acc[f], rounded(_mm512_mul_ps(w, v)));
+    }
+  }
+  const __m512i rows = _mm512_mullo_epi32(lane, _mm512_set1_epi32(static_cast<int32_t>(stride)));
+  for (int f = 0; f < 4; ++f) _mm512_i32scatter_ps(out + f, rows, acc[f], 4);
+}
+#pragma GCC diagnostic pop
+
+bool has_avx512f() {
+  static const bool yes = __builtin_cpu_supports("avx512f");
+  return yes;
+}
+#endif
+
 std::vector<Level> read_levels(const py::array_t<int64_t, py::array::c_style>& levels) {
   if (levels.ndim() != 2 || levels.shape(1) != 3) throw std::invalid_argument("levels must be (L, 3) int64");
   std::vector<Level> out;
@@ -117,7 +198,7 @@ std::vector<Level> read_levels(const py::array_t<int64_t, py::array::c_style>& l
 // features[m, l*F + f] = sum_c w_c * table[index_c, f]
 void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast> points,
                     py::array_t<float, py::array::c_style> table, py::array_t<int64_t, py::array::c_style> levels_arr,
-                    int log2_table, int threads, py::array_t<float, py::array::c_style> features) {
+                    int log2_table, int threads, py::array_t<float, py::array::c_style> features, bool vector_kernels) {
   const auto levels = read_levels(levels_arr);
   const int64_t m = points.shape(0), n_levels = static_cast<int64_t>(levels.size()), F = table.shape(1);
   const int64_t entries = table.shape(0);
@@ -131,6 +212,9 @@ void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast
   if (entries >= (int64_t{1} << 32)) throw std::invalid_argument("table too large for 32-bit rows");
   for (const auto& lv : levels)
     if (lv.offset < 0 || lv.offset >= entries) throw std::invalid_argument("level offset outside the table");
+#ifdef NBVH_HASHGRID_AVX512
+  const bool vector16 = F == 4 && has_avx512f() && entries * F < (int64_t{1} << 31) && vector_kernels;
+#endif
   py::gil_scoped_release release;
   // Level-major within blocks of points: one level's table slice (256 kB at 2^14 x 4 features) stays in cache
   // while a block's points read it, instead of every point touching all levels' slices in turn.
@@ -142,7 +226,13 @@ void encode_forward(py::array_t<float, py::array::c_style | py::array::forcecast
     for (int64_t b = block_begin; b < block_end; ++b) {
       const int64_t begin = b * kBlock, end = std::min(m, begin + kBlock);
       for (int64_t l = 0; l < n_levels; ++l) {
-        for (int64_t i = begin; i < end; ++i) {
+        int64_t i = begin;
+#ifdef NBVH_HASHGRID_AVX512
+        if (vector16)
+          for (; i + 16 <= end; i += 16)
+            gather16_f4(P + 3 * i, levels[l], mask, T, out + i * n_levels * F + l * F, n_levels * F);
+#endif
+        for (; i < end; ++i) {
           corners_of(P + 3 * i, levels[l], mask, cs);
           float* o = out + i * n_levels * F + l * F;
           if (F == 4) gather<4>(T, cs, o);
@@ -246,7 +336,14 @@ void fake_quantize_grid(py::array_t<float, py::array::c_style> table, py::array_
 PYBIND11_MODULE(_hashgrid_cpu, mod) {
   mod.doc() = "Fused CPU kernels of the N-BVH multiresolution hash encoding.";
   mod.def("encode_forward", &encode_forward, py::arg("points"), py::arg("table"), py::arg("levels"),
-          py::arg("log2_table"), py::arg("threads"), py::arg("features"));
+          py::arg("log2_table"), py::arg("threads"), py::arg("features"), py::arg("vector_kernels") = true);
+  mod.def("has_vector_kernels", [] {
+#ifdef NBVH_HASHGRID_AVX512
+    return has_avx512f();
+#else
+    return false;
+#endif
+  });
   mod.def("encode_backward", &encode_backward, py::arg("points"), py::arg("grads"), py::arg("levels"),
           py::arg("log2_table"), py::arg("threads"), py::arg("grad_table"));
   mod.def("fake_quantize_grid", &fake_quantize_grid, py::arg("table"), py::arg("entries"), py::arg("threads"),
