@@ -29,6 +29,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 
 JOB_TIMEOUT_MS = 240_000
 """A tiny job trains in seconds, but the machine may be busy."""
+FITS_WIDTH = "() => document.documentElement.scrollWidth <= window.innerWidth"
 
 
 def _require(find):
@@ -264,6 +265,11 @@ def test_console_end_to_end(browser, service, tmp_path):
     screenshot(page, "readme-report", full_page=False)  # the README's (docs/images/console_report.png)
     page.set_viewport_size(TABLET)
     screenshot(page, "05-report-tablet")
+    assert page.evaluate(FITS_WIDTH), "the report scrolls sideways at tablet width"
+    page.goto(f"{url}/ui/#/jobs")
+    expect(page.locator("tbody tr")).to_have_count(3)
+    assert page.evaluate(FITS_WIDTH), "the jobs list scrolls sideways at tablet width"
+    screenshot(page, "05-jobs-tablet")
     page.set_viewport_size(LAPTOP)
 
     # Delete the cancelled job, confirming.
@@ -290,4 +296,52 @@ def test_console_end_to_end(browser, service, tmp_path):
     expect(page.get_by_text("No jobs yet.")).to_be_visible()
     screenshot(page, "06-other-tenant")
     assert not failures, failures
+    context.close()
+
+
+def test_event_stream_resumes_from_the_last_event_after_a_server_restart(browser, service, tmp_path):
+    """The job page's stream (fetch + Last-Event-ID, src/events.ts) across a crash of the server: it says it is
+    reconnecting, comes back by itself, and shows each event once, in order, to the end."""
+    from playwright.sync_api import expect
+
+    from tests.support.browser import LAPTOP, screenshot
+
+    server, tokens = service
+    url = server.url
+    auth = {"Authorization": f"Bearer {tokens['studio-a']}"}
+    asset = write_test_glb(tmp_path / "long.glb", seed=5)
+    made = httpx.post(
+        f"{url}/v1/jobs",
+        headers=auth,
+        files={"file": ("long.glb", asset.read_bytes())},
+        data={"spec": '{"preset": "tiny", "steps": 300}'},
+        timeout=60,
+    )
+    job_id = made.json()["id"]
+    context = browser.new_context(viewport=LAPTOP)
+    page = context.new_page()
+    resumed_from: list[str] = []
+    page.on(
+        "request",
+        lambda r: resumed_from.append(r.headers.get("last-event-id", "")) if r.url.endswith("/events") else None,
+    )
+    sign_in(page, url, tokens["studio-a"])
+    expect(page.locator("#tenant")).to_have_text("studio-a")
+    page.goto(f"{url}/ui/#/jobs/{job_id}")
+    expect(page.locator('.events li[data-type="progress"]').first).to_be_visible(timeout=JOB_TIMEOUT_MS)
+
+    server.kill()  # SIGKILL, mid-training: the stream breaks without a final event
+    expect(page.locator(".stream-status")).to_have_attribute("data-status", "reconnecting", timeout=30_000)
+    screenshot(page, "07-reconnecting")
+    server.start(ready=True)  # the same ports; the job runs again (a retry)
+    expect(page.locator(".stream-status")).to_have_attribute("data-status", "ended", timeout=JOB_TIMEOUT_MS)
+    expect(page.locator("h1 [data-state]")).to_have_attribute("data-state", "SUCCEEDED")
+    expect(page.locator('.events li[data-type="retry"]')).to_have_count(1)
+    expect(page.locator('.events li[data-type="done"]')).to_have_count(1)
+
+    shown = [int(t.lstrip("#")) for t in page.locator(".events .seq").all_inner_texts()]
+    assert shown == sorted(set(shown)), "an event shown twice, or out of order"
+    replayed = httpx.get(f"{url}/v1/jobs/{job_id}/events", headers=auth, timeout=30).text
+    assert len(shown) == replayed.count("\nevent: "), "the page missed events the server has"
+    assert resumed_from[0] == "" and any(r.isdigit() and int(r) > 0 for r in resumed_from[1:]), resumed_from
     context.close()
