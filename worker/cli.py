@@ -332,9 +332,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def is_scene_package(path: Path) -> bool:
-    """A scene package (a folder or .zip holding scene.nbvh.json, from ``compress --scene-mode per-prototype``), as
-    opposed to the older hybrid-scene JSON that ``eval --scene`` also reads."""
-    return path.is_dir() or path.suffix.lower() == ".zip"
+    """A scene package (a folder or .zip holding scene.nbvh.json, from ``compress --scene-mode per-prototype``) or
+    its USD layer (``scene.nbvh.usda``, or a stage composed over it), as opposed to the older hybrid-scene JSON
+    that ``eval --scene`` also reads."""
+    return path.is_dir() or path.suffix.lower() in {".zip", ".usd", ".usda", ".usdc"}
 
 
 def eval_scene_package(args: argparse.Namespace, config: Any, log: Callable[[str], None]) -> int:
@@ -342,7 +343,8 @@ def eval_scene_package(args: argparse.Namespace, config: Any, log: Callable[[str
     from nbvh.worker.scene.evaluate import evaluate_package
 
     asset = args.asset or args.bundle  # the one positional lands in the first slot
-    if asset is None or (args.asset and args.bundle):
+    layer = args.scene.suffix.lower() in {".usd", ".usda", ".usdc"}  # its own triangles variant is the reference
+    if (asset is None and not layer) or (args.asset and args.bundle):
         raise ValueError("eval --scene PACKAGE needs the package's ASSET (one positional argument)")
     options = import_options_from_args(args) if (args.variants or args.subdivision) else None
     report = evaluate_package(
@@ -355,7 +357,7 @@ def eval_scene_package(args: argparse.Namespace, config: Any, log: Callable[[str
         log=log,
     )
     memory, mean = report["memory"], report["mean"]
-    table = Table(title=f"scene package {args.scene} vs {asset}", show_header=False)
+    table = Table(title=f"scene package {args.scene} vs {asset or 'its triangles'}", show_header=False)
     table.add_row("prototypes / instances", f"{report['prototypes']} / {report['instances']}")
     table.add_row("mean FLIP (package vs triangles)", f"{mean['hybrid']['flip']:.4f}")
     for key, value in memory.items():
@@ -407,8 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scene",
         type=Path,
-        help="a scene package (folder or .zip from compress --scene-mode per-prototype; give its ASSET too) or a "
-        "hybrid scene JSON (bundles + triangle assets) instead of BUNDLE ASSET",
+        help="a scene package (folder or .zip from compress --scene-mode per-prototype; give its ASSET too), its USD "
+        "layer scene.nbvh.usda or a stage over it (the stage places the instances; ASSET optional: its triangles "
+        "variant is the reference), or a hybrid scene JSON (bundles + triangle assets) instead of BUNDLE ASSET",
     )
     p.add_argument("--out", type=Path, required=True, help="folder for EXRs, PNGs and metrics.json")
     p.add_argument("--cameras", type=Path, help="JSON list of cameras (default: --views cameras framing the asset)")

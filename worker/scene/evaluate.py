@@ -3,6 +3,7 @@ placed) and, optionally, of one bundle trained over the flattened scene, against
 through Embree, from the same cameras; FLIP and the other view metrics, and the memory figures side by side.
 
     python -m nbvh.worker.scene.evaluate PACKAGE ASSET --out DIR [--asset-root DIR] [--flattened-bundle B.nbvh]
+    python -m nbvh.worker.scene.evaluate PACKAGE/scene.nbvh.usda --out DIR   (the stage places; its triangles score)
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+from pxr import Usd
 
 from nbvh.client.query import NeuralBVH
 from nbvh.client.query.scene import ScenePackage, TriangleTracer
@@ -26,6 +28,7 @@ from nbvh.worker.fidelity.report import EvalConfig, eval_cameras, framing_record
 from nbvh.worker.oracle import EmbreeOracle
 
 from .trace import triangle_tracer
+from .usd_scene import default_asset_root, is_usd_layer, open_usd_layer, triangles_options
 
 
 class PackageTracer:
@@ -41,7 +44,7 @@ class PackageTracer:
 
 def evaluate_package(
     package_path: str | os.PathLike,
-    asset: str | os.PathLike,
+    asset: str | os.PathLike | None,
     out_dir: str | os.PathLike,
     config: EvalConfig = EvalConfig(views=3, width=480, height=270, baseline=False),
     *,
@@ -50,28 +53,39 @@ def evaluate_package(
     flattened_bundle: str | os.PathLike | None = None,
     log: Callable[[str], None] = lambda _m: None,
 ) -> dict:
-    """Render and score (see the module docstring); writes EXRs, PNGs and metrics.json into ``out_dir``."""
+    """Render and score (see the module docstring); writes EXRs, PNGs and metrics.json into ``out_dir``.
+    ``package_path`` may be the package's USD layer (or a stage composed over it): its stage then places the
+    instances, and without ``asset`` its ``triangles`` representation is the reference."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    package = ScenePackage.open(package_path)
+    if is_usd_layer(package_path):  # the stage places the instances (usd_scene.py), its triangles are the reference
+        layer = open_usd_layer(package_path, asset_root=asset_root, options=options)
+        package, triangles, package_memory = layer.package, layer.triangles, layer.memory()
+        if asset is None:
+            asset, options = package_path, triangles_options(options, Usd.Stage.Open(str(package_path)))
+            asset_root = asset_root if asset_root is not None else default_asset_root(Path(package_path))
+    else:
+        package = ScenePackage.open(package_path)
+        triangles, b = triangle_tracer(package), package.manifest.budget
+        package_memory = {
+            "instanced_triangles_bytes": b.all_triangles_bytes,
+            "hybrid_bytes": b.total_bytes,
+            "hybrid_neural_bytes": b.neural_bytes,
+            "hybrid_triangle_bytes": b.triangle_bytes,
+        }
+    if asset is None:
+        raise ValueError(f"{package_path}: a scene package is scored against its ASSET")
     flat = load_asset(asset, asset_root=asset_root, options=options)
     tracers: dict[str, Tracer] = {
         "reference": EmbreeTracer(EmbreeOracle(flat.scene)),
-        "hybrid": PackageTracer(package, triangle_tracer(package)),
+        "hybrid": PackageTracer(package, triangles),
     }
     if flattened_bundle:
         tracers["flattened_bundle"] = NeuralTracer(NeuralBVH.open(flattened_bundle))
     lo, hi = flat.scene.bounds()
     cameras = eval_cameras(config, framing_points(flat.scene.referenced_positions()), flat.report.up_axis)
     per_view, coverage = render_views(out, cameras, tracers, float(np.linalg.norm(hi - lo)), log)
-    b = package.manifest.budget
-    memory = {
-        "flattened_triangles_bytes": runtime_bytes(flat.scene),
-        "instanced_triangles_bytes": b.all_triangles_bytes,
-        "hybrid_bytes": b.total_bytes,
-        "hybrid_neural_bytes": b.neural_bytes,
-        "hybrid_triangle_bytes": b.triangle_bytes,
-    }
+    memory = {"flattened_triangles_bytes": runtime_bytes(flat.scene), **package_memory}
     if flattened_bundle:
         memory["flattened_bundle_bytes"] = Path(flattened_bundle).stat().st_size
     report = {
@@ -92,7 +106,7 @@ def evaluate_package(
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m nbvh.worker.scene.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("package", type=Path)
-    p.add_argument("asset", type=Path)
+    p.add_argument("asset", type=Path, nargs="?", help="the asset (optional when PACKAGE is a USD layer)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--asset-root", type=Path)
     p.add_argument("--flattened-bundle", type=Path, help="also score one bundle trained over the flattened asset")
