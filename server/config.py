@@ -100,6 +100,11 @@ class ServerConfig:
     job_memory_limit_mb: int = 0
     """Memory (``RLIMIT_DATA``, MiB) of one job process; a job that needs more fails with RESOURCE_EXHAUSTED
     (0: three quarters of the machine's memory divided among ``workers``). See docs/security.md."""
+    job_memory_cgroup: bool = True
+    """Also hold ``job_memory_limit_mb`` with a memory cgroup of each job's own where this machine lets the
+    server make one (cgroup v2 delegated to it, or a writable v1 memory hierarchy): it counts shared and
+    child-process memory too, and the kernel's OOM kill then fails the job RESOURCE_EXHAUSTED instead of reading
+    as a crash. Where it cannot, the server says why once at start. See docs/security.md."""
     job_cpu_limit_s: int = 0
     """CPU seconds (``RLIMIT_CPU``, all threads together) of one job process; past it the job fails with
     RESOURCE_EXHAUSTED (0: ``job_timeout_s`` times the job's threads, plus a minute)."""
@@ -149,6 +154,7 @@ class ServerConfig:
             open_files=self.job_open_files,
             network=self.job_sandbox_network,
             user=self.job_sandbox_user,
+            memory_cgroup=self.job_memory_cgroup,
         )
 
     def threads_per_job(self) -> int:

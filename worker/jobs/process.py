@@ -44,7 +44,7 @@ from nbvh.proto.worker import (
     RunSucceeded,
     StopReason,
 )
-from nbvh.worker.jobs import sandbox
+from nbvh.worker.jobs import cgroup_leaf, sandbox
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, parse_event_line, progress_of, stage_of
 from nbvh.worker.jobs.runner import EXIT_JOB_FAILED, LOG_NAME, PARENT_PID_VARIABLE, JobFiles, log_tail
 
@@ -205,7 +205,7 @@ class JobProcess:
                 self._ended = True
             if self._timer is not None:
                 self._timer.cancel()
-            self.outcome.set_result(self._outcome(code, final))
+            self.outcome.set_result(self._outcome(code, final, self._collect_leaf()))
         except BaseException as exc:  # a bug here must still end the run for whoever waits on it
             log.exception("reading job %s", self.run.job_id)
             self._kill_quietly()
@@ -233,12 +233,26 @@ class JobProcess:
         except Exception:  # the receiver's trouble (a database hiccup) must not leave the job unread
             log.warning("job %s: an event could not be delivered", self.run.job_id, exc_info=True)
 
-    def _outcome(self, code: int, final: dict[str, Any]) -> RunEvent:
+    def _collect_leaf(self) -> cgroup_leaf.LeafUsage | None:
+        """The job's memory cgroup leaf, read and removed (None without one)."""
+        if not self._sandbox.cgroup:
+            return None
+        parent = cgroup_leaf.LeafParent(self._sandbox.cgroup, self._sandbox.cgroup_version)
+        try:
+            return cgroup_leaf.collect_leaf(parent, self.process.pid)
+        except OSError:  # still busy: the starter's next sweep removes it
+            log.warning("job %s: its memory cgroup could not be removed", self.run.job_id, exc_info=True)
+            return cgroup_leaf.read_usage(cgroup_leaf.leaf_of(parent, self.process.pid), parent.version)
+
+    def _outcome(self, code: int, final: dict[str, Any], leaf: cgroup_leaf.LeafUsage | None = None) -> RunEvent:
         if code == 0 and final.get("type") == DONE:
             return self._done(final)  # finished before a stop could take effect: the results are whole
         if self._stop is not None:
             reason, message = self._stop
             return self.run.event(stopped=RunStopped(reason=reason, message=message))
+        killed = sandbox.limit_of_leaf(leaf, self._sandbox) if code != 0 else None
+        if killed:  # the kernel's OOM killer, inside the job's own cgroup: the job's memory, not the worker
+            return self.run.event(failed=RunFailed(code=sandbox.RESOURCE_EXHAUSTED, message=killed))
         if final.get("type") == FAILED or code == EXIT_JOB_FAILED:
             return self.run.event(
                 failed=RunFailed(

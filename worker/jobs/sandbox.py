@@ -65,6 +65,14 @@ class Sandbox:
     """Cut the network (a network namespace of its own)."""
     user: str = ""
     """Run as this user (name or uid) when started as root."""
+    memory_cgroup: bool = False
+    """Also hold ``memory_mb`` with a memory cgroup leaf of the job's own (:mod:`.cgroup_leaf`), where this machine
+    lets the starter make one: it counts what ``RLIMIT_DATA`` does not (shared memory, child processes, native
+    mappings), and an OOM kill then ends the job RESOURCE_EXHAUSTED instead of reading as a crash."""
+    cgroup: str = ""
+    """Set by :func:`effective`: the folder the job's leaf is made in ("" for none)."""
+    cgroup_version: int = 0
+    """Set by :func:`effective`: 1 or 2, the cgroup version of ``cgroup``."""
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -102,10 +110,18 @@ def effective(wanted: Sandbox, work_dir: Path) -> Sandbox:
         if reason:
             _warn_once(f"job sandbox: job processes run as this process's user: {reason}")
             user = ""
-    applied = dataclasses.replace(wanted, network=network, user=user)
+    cgroup, version = "", 0
+    if wanted.memory_cgroup and wanted.memory_mb:
+        parent = _leaf_parent()
+        if isinstance(parent, str):
+            _warn_once(f"job sandbox: job memory is held by RLIMIT_DATA alone: {parent}")
+        else:
+            cgroup, version = parent.path, parent.version
+    applied = dataclasses.replace(wanted, network=network, user=user, cgroup=cgroup, cgroup_version=version)
+    held = f"RLIMIT_DATA + cgroup v{version} {cgroup}" if cgroup else "RLIMIT_DATA"
     _say_once(
         logging.INFO,
-        f"job sandbox: memory {applied.memory_mb or 'unlimited'} MiB, cpu {applied.cpu_s or 'unlimited'} s, "
+        f"job sandbox: memory {applied.memory_mb or 'unlimited'} MiB ({held}), cpu {applied.cpu_s or 'unlimited'} s, "
         f"files up to {applied.file_size_mb or 'unlimited'} MiB, {applied.open_files or 'inherited'} open files, "
         f"network {'cut' if applied.network else 'kept'}, user {applied.user or 'unchanged'}",
     )
@@ -123,6 +139,19 @@ def _say_once(level: int, message: str) -> None:
     if message not in _said:
         _said.add(message)
         log.log(level, "%s", message)
+
+
+@functools.lru_cache(maxsize=1)
+def _leaf_parent():
+    """Where this starter's job leaves go (once per process: v2 moves the starter itself), or why none."""
+    from nbvh.worker.jobs import cgroup_leaf  # not at the top: job processes load this module under a bare Python
+
+    try:
+        parent = cgroup_leaf.leaf_parent()
+    except cgroup_leaf.CgroupUnavailable as exc:
+        return exc.strerror or str(exc)
+    cgroup_leaf.sweep_stale_leaves(parent)
+    return parent
 
 
 @functools.lru_cache(maxsize=1)
@@ -173,6 +202,10 @@ def _unshare_net() -> None:
 def enter(sandbox: Sandbox, job_dir: Path) -> None:
     """Confine this process (the job process, before it reads its upload). Raises OSError when a part
     :func:`effective` allowed fails now: a job must not run with less than its starter was told."""
+    if sandbox.cgroup:  # first, as root: the leaf must hold everything the job allocates from here on
+        from nbvh.worker.jobs import cgroup_leaf
+
+        cgroup_leaf.enter_leaf(cgroup_leaf.LeafParent(sandbox.cgroup, sandbox.cgroup_version), sandbox.memory_mb << 20)
     _limit(resource.RLIMIT_DATA, sandbox.memory_mb << 20)
     if sandbox.cpu_s:
         used = resource.getrusage(resource.RUSAGE_SELF)  # a fresh interpreter's imports count against it too
@@ -242,6 +275,18 @@ def memory_message(sandbox: Sandbox) -> str:
     return (
         f"memory limit: the job needed more than its {sandbox.memory_mb} MiB (the asset or its spec needs more "
         "memory than this service gives one job)"
+    )
+
+
+def limit_of_leaf(usage: Any, sandbox: Sandbox) -> str | None:
+    """The user's message when the job's memory cgroup leaf (a :class:`.cgroup_leaf.LeafUsage`) saw the kernel
+    kill a process of the job for its limit."""
+    if usage is None or not usage.oom_kills:
+        return None
+    peak = f", peak {usage.peak_bytes >> 20} MiB" if usage.peak_bytes else ""
+    return (
+        f"memory limit: the kernel ended the job at its {sandbox.memory_mb} MiB (the job's memory cgroup: native, "
+        f"shared and child-process memory included{peak})"
     )
 
 

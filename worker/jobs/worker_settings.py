@@ -39,6 +39,10 @@ class WorkerSettings:
     job_memory_limit_mb: int = 0
     """Memory (``RLIMIT_DATA``, MiB) of the job process; a job that needs more fails with RESOURCE_EXHAUSTED (0:
     three quarters of the machine's memory)."""
+    job_memory_cgroup: bool = True
+    """Also hold ``job_memory_limit_mb`` with a memory cgroup of the job's own where this machine lets the worker
+    make one (cgroup v2 delegated to it, or a writable v1 memory hierarchy): it counts shared and child-process
+    memory too, and the kernel's OOM kill then fails the job RESOURCE_EXHAUSTED instead of reading as a crash."""
     job_cpu_limit_s: int = 0
     """CPU seconds (``RLIMIT_CPU``, all threads together) of the job process (0: the task's timeout times
     ``threads`` (or the cores), plus a minute)."""
@@ -61,6 +65,7 @@ class WorkerSettings:
             open_files=self.job_open_files,
             network=self.job_sandbox_network,
             user=self.job_sandbox_user,
+            memory_cgroup=self.job_memory_cgroup,
         )
 
     @classmethod
