@@ -1,7 +1,7 @@
 // The console's build: index.html (the app) plus any *.html page the preview adds under src/preview/, into dist/,
 // which nbvh-server serves at /ui (server/console_app.py). onnxruntime-web loads its WebAssembly at run time from
 // a URL rather than through the bundler, so its CPU build (.wasm and the .mjs loader beside it) is copied to
-// dist/ort/ as is; the preview points ort.env.wasm.wasmPaths there. See docs/console.md.
+// dist/ort/ as is, once; the preview points ort.env.wasm.wasmPaths there. See docs/console.md.
 import { copyFileSync, existsSync, mkdirSync, readdirSync } from "node:fs";
 import { dirname, join, resolve } from "node:path";
 import { fileURLToPath } from "node:url";
@@ -16,6 +16,14 @@ function copyOrtRuntime(): Plugin {
   return {
     name: "nbvh-copy-ort-runtime",
     apply: "build",
+    // onnxruntime-web names its .wasm through new URL(..., import.meta.url) as a fallback for when wasmPaths is
+    // not set, so Vite would emit a second 15 MB copy under assets/; the preview sets wasmPaths to ort/, and that
+    // copy is never fetched.
+    generateBundle(_options, bundle) {
+      for (const name of Object.keys(bundle)) {
+        if (/^assets\/ort-wasm[^/]*\.wasm$/.test(name)) delete bundle[name];
+      }
+    },
     writeBundle(options) {
       const out = join(options.dir ?? join(here, "dist"), "ort");
       mkdirSync(out, { recursive: true });
