@@ -183,6 +183,17 @@ def test_console_end_to_end(browser, service, tmp_path):
         expect(start_preview).to_be_hidden()
         page.locator("#preview-mount").screenshot(path=str(screenshot_dir() / "03-report-preview.png"))
 
+    # A refused upload shows the server's problem: bytes that are no glTF binary, under a .glb name.
+    page.goto(f"{url}/ui/#/submit")
+    broken = tmp_path / "broken.glb"
+    broken.write_bytes(b"these bytes are not a glTF binary" * 4)
+    page.locator("#asset-file").set_input_files(str(broken))
+    page.get_by_role("button", name="Upload and start").click()
+    refusal = page.get_by_role("alert")
+    expect(refusal).to_contain_text("The upload was refused")
+    expect(refusal).to_contain_text("ASSET_")
+    assert "#/submit" in page.url
+
     # A second bundle of the same asset, dropped on the page with a byte budget under the first bundle's size:
     # the report then plots FLIP against bytes for both. It trains longer, so the next job queues behind it.
     page.goto(f"{url}/ui/#/submit")

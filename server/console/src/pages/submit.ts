@@ -24,6 +24,13 @@ interface Chosen {
   assets: string[];
 }
 
+/** A fresh Idempotency-Key: 128 random bits in hex. (crypto.randomUUID exists only in secure contexts, and a
+ * server may be reached over plain HTTP on a private network; getRandomValues works everywhere.) */
+function submissionId(): string {
+  const bytes = crypto.getRandomValues(new Uint8Array(16));
+  return Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
 const extension = (name: string) => (name.includes(".") ? name.split(".").pop()!.toLowerCase() : "");
 
 /** Reads every file under a dropped folder entry, with its path relative to the folder's parent. */
@@ -236,7 +243,7 @@ export async function renderSubmit(main: HTMLElement, scope: AbortSignal): Promi
     const xhr = new XMLHttpRequest();
     xhr.open("POST", "/v1/jobs");
     for (const [k, v] of Object.entries(authHeaders())) xhr.setRequestHeader(k, v);
-    xhr.setRequestHeader("Idempotency-Key", crypto.randomUUID());
+    xhr.setRequestHeader("Idempotency-Key", submissionId());
     submit.disabled = true;
     progress.hidden = false;
     progress.value = 0;
