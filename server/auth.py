@@ -42,6 +42,10 @@ def create_token(store: JobStore, tenant: str, description: str = "") -> NewToke
     return NewToken(token_id, tenant, secret)
 
 
+OPEN_CALLER = "open"
+"""The token key of every caller of a server in open mode (no tokens exist): they share one."""
+
+
 class Authenticator:
     def __init__(self, store: JobStore, require_auth: bool = False):
         self.store = store
@@ -53,17 +57,24 @@ class Authenticator:
 
     def tenant_for(self, authorization: str | None) -> str:
         """The tenant of an ``Authorization`` header value ("Bearer <token>"); raises Unauthenticated."""
+        return self.caller(authorization)[0]
+
+    def caller(self, authorization: str | None) -> tuple[str, str]:
+        """(tenant, token key) of an ``Authorization`` header value; the key names the token without revealing it
+        (the first 16 hex digits of the hash the store keeps; ``OPEN_CALLER`` in open mode). Raises
+        Unauthenticated."""
         if not authorization:
             if self.open_mode():
-                return DEFAULT_TENANT
+                return DEFAULT_TENANT, OPEN_CALLER
             raise Unauthenticated("missing bearer token (Authorization: Bearer nbvh_...)")
         scheme, _, secret = authorization.partition(" ")
         if scheme.lower() != "bearer" or not secret.strip():
             raise Unauthenticated("Authorization must be 'Bearer <token>'")
-        tenant = self.store.token_tenant(hash_token(secret.strip()))
+        hashed = hash_token(secret.strip())
+        tenant = self.store.token_tenant(hashed)
         if tenant is None:
             raise Unauthenticated("unknown or revoked token")
-        return tenant
+        return tenant, hashed[:16]
 
 
 def is_loopback(host: str) -> bool:

@@ -71,20 +71,23 @@ class ServerConfig:
     max_active_jobs_per_tenant: int = 20
     """Queued plus running jobs one tenant may have; more are refused (RESOURCE_EXHAUSTED / HTTP 429)."""
     rate_limit_requests_per_s: float = 0.0
-    """API calls one tenant may make per second, on average (0: unlimited). Every REST ``/v1/...`` request and
-    gRPC CompressionService call counts, submissions included; health, readiness, metrics and the OpenAPI document
-    do not. A token bucket per tenant, shared by its tokens and, with ``broker_url``, by every replica (in Redis);
-    a call over it is refused with RESOURCE_EXHAUSTED / HTTP 429 ``TOO_MANY_REQUESTS`` and the time until the next
-    one would pass (``Retry-After``, gRPC ``google.rpc.RetryInfo``)."""
+    """API calls one token (or tenant, ``rate_limit_scope``) may make per second, on average (0: unlimited).
+    Every REST ``/v1/...`` request and gRPC CompressionService call counts, submissions included; health,
+    readiness, metrics and the OpenAPI document do not. A token bucket per token, shared with ``broker_url`` by
+    every replica (in Redis); a call over it is refused with RESOURCE_EXHAUSTED / HTTP 429 ``TOO_MANY_REQUESTS``
+    and the time until the next one would pass (``Retry-After``, gRPC ``google.rpc.RetryInfo``)."""
     rate_limit_requests_burst: int = 0
-    """API calls a tenant may make at once before ``rate_limit_requests_per_s`` paces it (the bucket's size;
+    """API calls a token may make at once before ``rate_limit_requests_per_s`` paces it (the bucket's size;
     0: one second's worth, at least 1)."""
     rate_limit_submissions_per_min: float = 0.0
-    """Submissions (CreateJob, ``POST /v1/jobs``) one tenant may make per minute, on average (0: unlimited), a
+    """Submissions (CreateJob, ``POST /v1/jobs``) one token may make per minute, on average (0: unlimited), a
     token bucket like the one on calls; over it: RESOURCE_EXHAUSTED / HTTP 429 ``TOO_MANY_SUBMISSIONS``. Refused
     before a byte of the upload is read."""
     rate_limit_submissions_burst: int = 0
-    """Submissions a tenant may make at once (the bucket's size; 0: one minute's worth, at least 1)."""
+    """Submissions a token may make at once (the bucket's size; 0: one minute's worth, at least 1)."""
+    rate_limit_scope: str = "token"
+    """Whose buckets a call draws on: "token" (each API token its own, so one runaway script does not starve the
+    tenant's other tokens) or "tenant" (all of a tenant's tokens share, so issuing more tokens buys no more)."""
     webhook_allow_private: bool = False
     """Let webhooks call loopback, private, link-local and other non-public addresses (a closed network, tests);
     by default a subscription to one is refused, and so is every attempt whose host resolves to one."""

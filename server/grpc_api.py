@@ -134,12 +134,13 @@ class CompressionServicer(pb_grpc.CompressionServiceServicer):
         return self.auth.tenant_for(metadata.get("authorization"))
 
     async def _admit(self, method: str, context: grpc.aio.ServicerContext) -> None:
-        """The tenant's rate limits (``rate_limit.py``), before the RPC reads anything of its request stream."""
+        """The caller's rate limits (``rate_limit.py``), before the RPC reads anything of its request stream."""
         if self.limiter is None or not self.limiter.enabled:
             return
-        tenant = self._tenant(context)
+        metadata = dict(context.invocation_metadata() or ())
+        tenant, token = self.auth.caller(metadata.get("authorization"))
         _TENANT.set(tenant)
-        await self.limiter.admit(tenant, "grpc", submission=method == "CreateJob")
+        await self.limiter.admit(tenant, "grpc", submission=method == "CreateJob", token=token)
 
     def _count(self, method: str, code: str) -> None:
         self.core.metrics.requests.labels(surface="grpc", method=method, code=code).inc()

@@ -1,10 +1,12 @@
-"""Per-tenant rate limits on the API: token buckets, one on API calls in general and one on submissions.
+"""Rate limits on the API, per token (or per tenant): token buckets, one on API calls in general and one on
+submissions.
 
 A bucket holds up to ``burst`` tokens and refills at ``rate_per_s``; a call takes one token or is refused with
 RESOURCE_EXHAUSTED (HTTP 429) and the time until a token is back (``Retry-After``, gRPC ``RetryInfo``). Every call
-of the CompressionService (REST ``/v1/...``, gRPC) takes a token from the tenant's call bucket; a CreateJob /
-``POST /v1/jobs`` also takes one from its submission bucket. Health, readiness, metrics and the OpenAPI document
-are never limited.
+of the CompressionService (REST ``/v1/...``, gRPC) takes a token from its caller's call bucket; a CreateJob /
+``POST /v1/jobs`` also takes one from its submission bucket. The caller is the API token that made the call
+(``rate_limit_scope = "token"``, the default), or its tenant, all of whose tokens then share. Health, readiness,
+metrics and the OpenAPI document are never limited.
 
 With a broker (``broker_url``) the buckets live in Redis, so every replica draws on the same ones: one Lua script
 per call reads, refills and takes in one atomic step, on Redis's own clock (no clock skew between replicas), and
@@ -128,11 +130,19 @@ class LocalBuckets:
                 del self._state[key]
 
 
+SCOPES = ("token", "tenant")
+"""``rate_limit_scope``: whose buckets a call draws on."""
+
+
 class RateLimiter:
-    """``await admit(tenant, surface, submission)`` takes a token from each bucket that applies or raises
-    ``ServiceError`` RESOURCE_EXHAUSTED with ``retry_after_s``."""
+    """``await admit(tenant, surface, submission, token)`` takes a token from each bucket that applies (the
+    caller's API token's, or its tenant's with ``rate_limit_scope = "tenant"``) or raises ``ServiceError``
+    RESOURCE_EXHAUSTED with ``retry_after_s``."""
 
     def __init__(self, config: ServerConfig, metrics: ServiceMetrics):
+        if config.rate_limit_scope not in SCOPES:
+            raise ValueError(f"rate_limit_scope must be one of {', '.join(SCOPES)}, not {config.rate_limit_scope!r}")
+        self.scope = config.rate_limit_scope
         self.requests, self.submissions = buckets_of(config)
         self.metrics = metrics
         self.local = LocalBuckets()
@@ -156,15 +166,18 @@ class RateLimiter:
         """Whether the buckets are in Redis (shared by every replica)."""
         return self.redis is not None
 
-    async def admit(self, tenant: str, surface: str, submission: bool = False) -> None:
+    async def admit(self, tenant: str, surface: str, submission: bool = False, token: str = "") -> None:
+        """``token``: the caller's token key (``Authenticator.caller``); its buckets unless the scope is tenant."""
+        by_tenant = self.scope == "tenant" or not token
+        subject, who = (tenant, f"tenant {tenant!r}") if by_tenant else (f"token:{token}", f"token {token[:8]}...")
         for bucket in (self.requests, self.submissions) if submission else (self.requests,):
             if not bucket.enabled:
                 continue
-            wait = await self._take(f"{KEY_PREFIX}{bucket.name}:{tenant}", bucket)
+            wait = await self._take(f"{KEY_PREFIX}{bucket.name}:{subject}", bucket)
             if wait > 0:
                 self.metrics.rate_limited.labels(limit=bucket.name, surface=surface).inc()
                 message = (
-                    f"tenant {tenant!r} is over its rate limit of {bucket.what} (bursts of {bucket.burst:g}); "
+                    f"{who} is over its rate limit of {bucket.what} (bursts of {bucket.burst:g}); "
                     f"retry in {max(1, math.ceil(wait))} s"
                 )
                 if bucket is self.submissions:

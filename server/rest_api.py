@@ -142,14 +142,15 @@ def build_rest_app(
         webhooks = WebhookApi(WebhookStore(core.store), core.config)
 
     async def rate_limit(request: Request) -> None:
-        """Every /v1 call takes a token from its tenant's call bucket, a submission one from its submission
+        """Every /v1 call takes a token from its caller's call bucket, a submission one from its submission
         bucket too (``rate_limit.py``), before the handler runs (so before an upload's first byte is read). The
         tenant found here is kept for the handler."""
         if limiter is None or not limiter.enabled or not request.url.path.startswith("/v1/"):
             return
-        who = request.state.nbvh_tenant = auth.tenant_for(request.headers.get("authorization"))
+        who, token = auth.caller(request.headers.get("authorization"))
+        request.state.nbvh_tenant = who
         route = getattr(request.scope.get("route"), "path", "")
-        await limiter.admit(who, "rest", submission=request.method == "POST" and route == "/v1/jobs")
+        await limiter.admit(who, "rest", submission=request.method == "POST" and route == "/v1/jobs", token=token)
 
     app = FastAPI(
         title="nbvh compression service",

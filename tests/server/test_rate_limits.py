@@ -57,12 +57,37 @@ def test_buckets_refill_at_their_rate_up_to_their_size():
     assert not buckets_of(ServerConfig())[0].enabled  # off by default
 
 
+def test_buckets_are_per_token_unless_the_scope_is_the_tenant():
+    import asyncio
+
+    from nbvh.server.core import ServiceError
+    from nbvh.server.metrics import ServiceMetrics
+    from nbvh.server.rate_limit import RateLimiter
+
+    async def refused(limiter: RateLimiter, token: str) -> bool:
+        try:
+            await limiter.admit("acme", "rest", token=token)
+        except ServiceError:
+            return True
+        return False
+
+    async def drive(scope: str) -> list[bool]:
+        config = ServerConfig(rate_limit_requests_per_s=0.01, rate_limit_requests_burst=2, rate_limit_scope=scope)
+        limiter = RateLimiter(config, ServiceMetrics())
+        return [await refused(limiter, token) for token in ("a" * 16, "a" * 16, "a" * 16, "b" * 16)]
+
+    assert asyncio.run(drive("token")) == [False, False, True, False]  # token b: a full bucket of its own
+    assert asyncio.run(drive("tenant")) == [False, False, True, True]  # one bucket for all of acme's tokens
+    with pytest.raises(ValueError, match="rate_limit_scope"):
+        RateLimiter(ServerConfig(rate_limit_scope="address"), ServiceMetrics())
+
+
 @pytest.mark.slow
 def test_a_burst_is_refused_over_rest_and_grpc_and_the_bucket_refills(tmp_path):
     data = tmp_path / "data"
     data.mkdir()
     config = fast_config(data, rate_limit_requests_per_s=0.5, rate_limit_requests_burst=4)
-    noisy, quiet = tokens(config.database, "noisy", "quiet")
+    noisy, quiet, noisy_other = tokens(config.database, "noisy", "quiet", "noisy")
     with BackgroundServer(config) as server, httpx.Client(base_url=server.http_url, timeout=30) as http:
         answers = [http.get("/v1/jobs", headers=bearer(noisy)) for _ in range(6)]
         assert [r.status_code for r in answers[:4]] == [200] * 4
@@ -72,6 +97,8 @@ def test_a_burst_is_refused_over_rest_and_grpc_and_the_bucket_refills(tmp_path):
         assert refused.json()["code"] == "TOO_MANY_REQUESTS" and refused.json()["status"] == 429
         assert int(refused.headers["Retry-After"]) >= 1
         assert http.get("/v1/jobs", headers=bearer(quiet)).status_code == 200  # another tenant: its own bucket
+        assert http.get("/v1/jobs", headers=bearer(noisy_other)).status_code == 200  # another token: its own too
+        assert "token " in refused.json()["detail"] and "noisy" not in refused.json()["detail"]
         assert http.get("/healthz").status_code == 200 and http.get("/metrics").status_code == 200  # never limited
 
         # gRPC draws on the same bucket; the refusal says when to come back.
