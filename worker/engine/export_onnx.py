@@ -11,6 +11,9 @@ from nbvh.client.bundle import ModelHeader
 from nbvh.client.bundle import format as fmt
 
 OPSET = 18
+IR_VERSION = 8
+"""The ModelProto IR version that goes with opset 18. Not the onnx package's own (14 with onnx 1.23): the graph uses
+nothing past IR 8, and engines that read only up to some IR version (onnxruntime-web 1.31: 13) then accept it."""
 WEIGHTS_LOCATION = "nbvh:WGHT"
 """external_data location of every initializer: the bundle's WGHT section (offsets are relative to it)."""
 INPUTS = ("entry", "exit")
@@ -240,7 +243,9 @@ def build_graph(model: ModelHeader) -> onnx.ModelProto:
         initializer=weights + consts,
     )
     _compact_names(graph, keep=set(INPUTS) | set(OUTPUTS) | set(names))
-    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="nbvh")
+    proto = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="nbvh", ir_version=IR_VERSION
+    )
     proto.doc_string = (
         "N-BVH per-segment query. Initializers with external location 'nbvh:WGHT' live in the "
         "bundle's WGHT section at the given byte offsets."

@@ -74,6 +74,7 @@ def test_graph_passes_the_onnx_checker(exported):
     _, _, graph, tensors, _, _, _ = exported
     check_graph(graph, tensors)
     assert graph.opset_import[0].version >= 18 == OPSET
+    assert graph.ir_version == 8  # opset 18's, whatever onnx package wrote it (onnxruntime-web reads <= 13)
     assert all(init.data_location == 1 for init in graph.graph.initializer if init.name.startswith(("grid", "layer")))
 
 
