@@ -54,7 +54,11 @@ if command -v npm >/dev/null 2>&1; then
   fi
   sources=$(cd "$CONSOLE" && cat package-lock.json index.html vite.config.ts tsconfig.json $(find src -type f | sort) | sha256sum | cut -c1-16)
   if [ ! -f "$CONSOLE/dist/index.html" ] || [ ! -f "$CONSOLE/node_modules/.nbvh-build-$sources" ]; then
-    (cd "$CONSOLE" && npm run --silent build >/dev/null)
+    if ! built=$(cd "$CONSOLE" && npm run --silent build 2>&1); then
+      echo "$built" >&2  # tsc writes its errors to stdout
+      echo "the web console (server/console) did not build" >&2
+      exit 1
+    fi
     rm -f "$CONSOLE"/node_modules/.nbvh-build-*
     touch "$CONSOLE/node_modules/.nbvh-build-$sources"
   fi

@@ -74,7 +74,8 @@ export async function renderJobs(main: HTMLElement, params: URLSearchParams, sco
     location.hash = `#/jobs?${q}`;
   });
 
-  const region = h("div", { id: "jobs-region", "aria-live": "polite", "aria-busy": "true" });
+  // Not a live region: it is redrawn every few seconds, and a screen reader would read the table out each time.
+  const region = h("div", { id: "jobs-region", "aria-busy": "true" });
   main.append(
     h("div", { class: "title-row" }, h("h1", {}, "Jobs"), h("a", { href: "#/submit", class: "button primary" }, "Submit a job")),
     form,

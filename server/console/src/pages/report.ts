@@ -305,7 +305,10 @@ export async function renderReport(main: HTMLElement, id: string, params: URLSea
       }),
     );
   } else {
-    viewsSection.append(h("p", {}, "This report has no images (the server was started with previews off)."));
+    const why = job.bundle?.scene_package
+      ? "a scene package's report has no renders"
+      : "the server that ran it stores no preview (nbvh-server serve --no-preview)";
+    viewsSection.append(h("p", {}, `This report has no images: ${why}.`));
   }
   const plotSection = h("section", { "aria-labelledby": "plot-title" }, h("h2", { id: "plot-title" }, "FLIP against bytes, this asset"), h("p", {}, "Looking for other bundles of this asset…"));
   main.append(
