@@ -7,16 +7,19 @@
 // the rays of one prototype are traced together, one batch per prototype per round (the bundle's wavefront keeps its
 // network blocks full), each under its instance's inverse transform and with tmax = its best hit. So a ray traces
 // the instances it reaches in order of entry, nearest first, and an instance costs a transform and a box test.
+// Chunks run side by side on the scene's thread pool; each bundle has one thread, and concurrent queries on it from
+// several chunks run on their callers (nbvh::Runtime's solo slots), so nothing is oversubscribed.
 #include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
 #include <limits>
-#include <sstream>
+#include <mutex>
 #include <string>
 #include <vector>
 
+#include "common/parallel_for.hpp"
 #include "nbvh/scene.hpp"
 #include "scene_manifest.hpp"
 
@@ -27,9 +30,11 @@ namespace fs = std::filesystem;
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr std::uint32_t kNone = std::numeric_limits<std::uint32_t>::max();
-// Rays per chunk: bounds the per-query memory (the candidate lists grow with rays x instances crossed) while keeping
-// each prototype's batch large enough for its wavefront.
-constexpr std::size_t kChunk = std::size_t(1) << 14;
+// Rays per chunk, at most: bounds the per-query memory (the candidate lists grow with rays x instances crossed) while
+// keeping each prototype's batch large enough for its wavefront. Chunks are the unit of the scene's parallelism, so
+// a query smaller than threads x kChunk is cut into one chunk per thread (of kMinChunk rays at least).
+constexpr std::size_t kChunk = std::size_t(1) << 12;
+constexpr std::size_t kMinChunk = 256;
 constexpr std::uint32_t kLeafSize = 4;
 // Instance boxes are grown by this fraction of their prototype's diagonal, as the Python tracer grows them
 // (nbvh.client.query.scene.BOX_MARGIN): more than the bundles' 5e-4 dilation, so no hit a bundle reports is culled.
@@ -135,6 +140,9 @@ struct Scene::Impl {
   bool triangle_instances = false;
   nbvh_triangle_tracer tracer = nullptr;
   void* tracer_user = nullptr;
+  std::unique_ptr<ThreadPool> pool;  // the scene's workers: chunks of rays side by side
+  mutable std::mutex pool_mutex;     // held by the query that runs on the pool (others run on their caller)
+  mutable std::mutex tracer_mutex;   // one triangle-tracer call at a time
 
   void build_tlas() {
     const std::size_t n = instances.size();
@@ -396,9 +404,26 @@ struct Scene::Impl {
                                                 " prototype(s) as triangles (" + names +
                                                 "): install a triangle tracer (nbvh_scene_set_triangle_tracer)");
     }
-    Chunk c;
-    for (std::size_t begin = 0; begin < rays.count; begin += kChunk)
-      trace_chunk(c, rays, begin, std::min(kChunk, rays.count - begin), any_hit, hits, occluded);
+    std::unique_lock<std::mutex> pool_lock(pool_mutex, std::try_to_lock);
+    const unsigned workers = pool_lock.owns_lock() ? pool->size() : 1;
+    const std::size_t per_worker = (rays.count + workers - 1) / workers;
+    const std::size_t chunk = std::clamp(per_worker, kMinChunk, kChunk);
+    const std::size_t chunks = (rays.count + chunk - 1) / chunk;
+    if (workers == 1 || chunks == 1) {
+      Chunk c;
+      for (std::size_t k = 0; k < chunks; ++k)
+        trace_chunk(c, rays, k * chunk, std::min(chunk, rays.count - k * chunk), any_hit, hits, occluded);
+      return;
+    }
+    std::vector<Chunk> scratch(workers);
+    pool->parallel_for(
+        chunks,
+        [&](std::size_t begin, std::size_t end, unsigned worker) {
+          for (std::size_t k = begin; k < end; ++k)
+            trace_chunk(scratch[worker], rays, k * chunk, std::min(chunk, rays.count - k * chunk), any_hit, hits,
+                        occluded);
+        },
+        1);
   }
 };
 
@@ -423,7 +448,10 @@ std::unique_ptr<Scene> Scene::open(const std::string& folder, const SceneOptions
     if (!fs::is_regular_file(p.path, ec)) throw Error(Status::unreadable, at + ": " + p.manifest.file + " is missing");
     if (p.manifest.representation != NBVH_REPRESENTATION_NEURAL) continue;
     try {
-      p.runtime = Runtime::open(p.path, options.bundle);
+      // One thread each: the scene runs its chunks side by side, each chunk's bundle queries on its own thread.
+      OpenOptions bundle_options = options.bundle;
+      bundle_options.threads = 1;
+      p.runtime = Runtime::open(p.path, bundle_options);
     } catch (const Error& e) {
       throw Error(e.status(), at + ": " + e.what());
     }
@@ -481,6 +509,7 @@ std::unique_ptr<Scene> Scene::open(const std::string& folder, const SceneOptions
     }
   }
   impl->build_tlas();
+  impl->pool = std::make_unique<ThreadPool>(options.bundle.threads);  // 0: hardware threads
   return std::unique_ptr<Scene>(new Scene(std::move(impl)));
 }
 

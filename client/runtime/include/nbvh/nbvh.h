@@ -148,8 +148,12 @@ NBVH_API nbvh_status nbvh_segment_query(nbvh_bundle* bundle, const float* entry,
  * (the finest when it has none).
  *
  * Prototypes kept as triangles are traced by the caller: this runtime reads no glTF. Install a triangle tracer with
- * nbvh_scene_set_triangle_tracer (nbvh_scene_prototype gives each prototype's GLB path); without one, a query
- * whose rays reach a triangle instance's box fails with NBVH_ERROR_INVALID_ARGUMENT. */
+ * nbvh_scene_set_triangle_tracer (nbvh_scene_prototype gives each prototype's GLB path); without one, a query on a
+ * package that places kept meshes fails with NBVH_ERROR_INVALID_ARGUMENT.
+ *
+ * Threads: a query is cut into chunks of rays that run side by side on the scene's own pool (bundle.threads
+ * workers, 0 = hardware threads); each bundle is opened with one thread and answers the chunks' batches on their
+ * threads. A query made while another runs on the pool runs on its calling thread alone. */
 
 typedef struct nbvh_scene nbvh_scene;
 
@@ -159,8 +163,9 @@ typedef enum nbvh_representation {
   NBVH_REPRESENTATION_TRIANGLES = 2 /* a GLB mesh, traced by the caller's triangle tracer */
 } nbvh_representation;
 
-/** Options of nbvh_scene_open: `bundle` applies to every bundle of the package (threads, flags, max_bytes);
- * max_manifest_bytes refuses larger manifests (too_large; 0 = 256 MiB). NULL means the defaults. */
+/** Options of nbvh_scene_open: `bundle` applies to every bundle of the package (flags, max_bytes; its `threads` are
+ * the scene's, see above); max_manifest_bytes refuses larger manifests (too_large; 0 = 256 MiB). NULL means the
+ * defaults. */
 typedef struct nbvh_scene_options {
   nbvh_open_options bundle;
   uint64_t max_manifest_bytes;
@@ -215,8 +220,7 @@ NBVH_API nbvh_status nbvh_scene_instance(const nbvh_scene* scene, uint32_t insta
  * n rays in the prototype's frame, t in units of the given directions, within [tmin[i], tmax[i]]; out[i] as
  * nbvh_closest_hit writes it (normal in the prototype's frame, any length; misses: hit = 0). With any_hit set only
  * out[i].hit is read. Return NBVH_OK, or a status that fails the query (its message: "triangle tracer failed").
- * Called on the thread that made the query, never on two threads at once for one query; concurrent queries on one
- * scene call it concurrently. */
+ * Called on any of the scene's worker threads (or the querying thread), never on two threads at once for one scene. */
 typedef nbvh_status (*nbvh_triangle_tracer)(void* user, uint32_t prototype, const float* origins,
                                             const float* directions, const float* tmin, const float* tmax, size_t n,
                                             int any_hit, nbvh_hit* out);
