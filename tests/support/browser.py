@@ -10,7 +10,6 @@ from pathlib import Path
 
 from tests.support.processes import REPO, MissingBinary
 
-CONSOLE_DIST = REPO / "server" / "console" / "dist"
 SCREENSHOTS = Path(os.environ.get("NBVH_CONSOLE_SCREENSHOTS") or REPO / "out" / "console-screenshots")
 """Where the console tests leave their screenshots (out/ is ignored by git); NBVH_CONSOLE_SCREENSHOTS moves it."""
 LAPTOP = {"width": 1366, "height": 900}
@@ -28,13 +27,17 @@ def chromium_path() -> str:
 
 
 def console_built() -> Path:
-    """The built console, or MissingBinary saying how to build it."""
-    if not (CONSOLE_DIST / "index.html").is_file():
+    """The built console the server will serve (NBVH_CONSOLE_DIST, else server/console/dist), or MissingBinary
+    saying how to build it."""
+    from nbvh.server.console_app import console_dist
+
+    dist = console_dist()
+    if not (dist / "index.html").is_file():
         raise MissingBinary(
-            f"the web console is not built ({CONSOLE_DIST} has no index.html): "
+            f"the web console is not built ({dist} has no index.html): "
             "npm ci && npm run build in server/console (scripts/bootstrap.sh does it when npm exists)"
         )
-    return CONSOLE_DIST
+    return dist
 
 
 def launch(playwright):
