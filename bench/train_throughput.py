@@ -110,9 +110,13 @@ def snapshot(rev: str, into: Path) -> Path:
     return root
 
 
-def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
-    """Time ``steps`` training steps (after 3 warm-up steps) of the trainer's loop, phase by phase."""
+def measure(asset: Path, preset_name: str, steps: int, variant: dict, threads: int = 0) -> dict:
+    """Time ``steps`` training steps (after 3 warm-up steps) of the trainer's loop, phase by phase, on ``threads``
+    threads (0: all cores), as ``TrainConfig.threads`` would set them."""
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
 
     from nbvh.worker.assets import load_asset
     from nbvh.worker.bvh import build_bvh
@@ -137,7 +141,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
     tc = config.train
     scene = load_asset(asset).scene
     bvh = build_bvh(scene.positions, scene.triangles)
-    oracle = EmbreeOracle(scene)
+    oracle = EmbreeOracle(scene, threads=threads)
     cut = CutState(bvh, config.cut)
     step = 0
     while cut.node_count < config.cut.target_nodes:
@@ -157,6 +161,7 @@ def measure(asset: Path, preset_name: str, steps: int, variant: dict) -> dict:
         DEPTH_EPSILON * diag,
         1,
         native=variant["native_sampler"],
+        threads=threads,
         outside_fraction=tc.outside_rays,
         outside_distance=tc.outside_ray_distance,
     )
@@ -248,6 +253,7 @@ def main() -> int:
     parser.add_argument(
         "--baseline", metavar="REV", help="also run each variant from the worker package at this git revision"
     )
+    parser.add_argument("--threads", type=int, default=0, help="threads of every phase (0: all cores)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=RESULTS / "train_throughput.json")
     args = parser.parse_args()
@@ -256,7 +262,7 @@ def main() -> int:
     if args.worker:
         if os.environ.get(TREE_ENV):
             sys.meta_path.insert(0, _WorkerTree(Path(os.environ[TREE_ENV])))
-        print(json.dumps(measure(asset, args.preset, args.steps, VARIANTS[args.worker])))
+        print(json.dumps(measure(asset, args.preset, args.steps, VARIANTS[args.worker], args.threads)))
         return 0
     runs = [(name, name, None) for name in args.variants]
     scratch = tempfile.TemporaryDirectory(prefix="nbvh-baseline-")
@@ -279,6 +285,8 @@ def main() -> int:
                         args.preset,
                         "--steps",
                         str(args.steps),
+                        "--threads",
+                        str(args.threads),
                         "--worker",
                         name,
                     ],
@@ -306,6 +314,7 @@ def main() -> int:
         "optimizer",
         "cut",
         "samples/s",
+        "samples/CPU s",
         "vs before" if "before" in best or not args.baseline else f"vs {runs[0][0]}",
     ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
@@ -319,6 +328,7 @@ def main() -> int:
                     f"{r['cpu_ms_per_step']:.1f}",
                     *(f"{p[k]:.1f}" for k in ("sample", "forward", "backward", "optimizer", "cut")),
                     f"{r['samples_per_s']:,.0f}",
+                    f"{1000 * r['batch_size'] / r['cpu_ms_per_step']:,.0f}",
                     f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-",
                 ]
             )
