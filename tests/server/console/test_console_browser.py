@@ -338,8 +338,21 @@ def test_event_stream_resumes_from_the_last_event_after_a_server_restart(browser
     )
     sign_in(page, url, tokens["studio-a"])
     expect(page.locator("#tenant")).to_have_text("studio-a")
-    page.goto(f"{url}/ui/#/jobs/{job_id}")
-    expect(page.locator('.events li[data-type="progress"]').first).to_be_visible(timeout=JOB_TIMEOUT_MS)
+    # The list redraws itself while the job is active; the keyboard focus stays on the link it was on.
+    link = page.locator(f'tr[data-job="{job_id}"] a')
+    link.focus()
+    page.evaluate("() => { document.querySelector('table.jobs').dataset.stale = '1'; }")
+    expect(page.locator("table.jobs:not([data-stale])")).to_have_count(1, timeout=30_000)
+    expect(link).to_be_focused()
+    link.press("Enter")
+    page.wait_for_url(f"**/#/jobs/{job_id}")
+    progress = page.locator('.events li[data-type="progress"]')
+    expect(progress.first).to_be_visible(timeout=JOB_TIMEOUT_MS)
+    # Progress events redraw the page's facts, not its buttons: the focus stays where the keyboard put it.
+    cancel = page.get_by_role("button", name="Cancel job")
+    cancel.focus()
+    expect(progress.nth(progress.count())).to_be_attached(timeout=60_000)
+    expect(cancel).to_be_focused()
 
     server.kill()  # SIGKILL, mid-training: the stream breaks without a final event
     expect(page.locator(".stream-status")).to_have_attribute("data-status", "reconnecting", timeout=30_000)

@@ -72,6 +72,11 @@ export async function renderJob(main: HTMLElement, id: string, scope: AbortSigna
       ...fact("Ended", formatTime(job.end_time)),
       ...fact("Attempts", String(job.attempts ?? 0)),
     );
+    // The buttons are rebuilt only when the state changes: a progress event must not take the focus away
+    // from the button a keyboard user is on.
+    if (actions.dataset.state === `${job.state}/${job.done}`) return;
+    actions.dataset.state = `${job.state}/${job.done}`;
+    const focused = actions.contains(document.activeElement) ? document.activeElement?.textContent : null;
     clear(actions);
     if (job.state === "SUCCEEDED") {
       actions.append(
@@ -82,6 +87,8 @@ export async function renderJob(main: HTMLElement, id: string, scope: AbortSigna
     }
     if (!job.done) actions.append(h("button", { type: "button", class: "danger", onclick: () => void cancel() }, "Cancel job"));
     actions.append(h("button", { type: "button", class: "danger", onclick: () => void remove() }, "Delete job"));
+    const again = [...actions.querySelectorAll<HTMLElement>("a, button")].find((b) => b.textContent === focused);
+    (again ?? (focused ? actions.querySelector<HTMLElement>("a, button") : null))?.focus();
   };
 
   const fail = (exc: unknown, what: string) => {

@@ -127,7 +127,13 @@ export async function renderJobs(main: HTMLElement, params: URLSearchParams, sco
     if (page.next_page_token) {
       nav.append(h("a", { href: pageLink(page.next_page_token, [...trail, ...(pageToken ? [pageToken] : [])]), rel: "next" }, "Next page →"));
     }
+    // Keep the keyboard focus across a refresh: on the same job's link, or the same pager link.
+    const active = document.activeElement as HTMLElement | null;
+    const focusedJob = region.contains(active) ? active?.closest("tr")?.dataset.job : undefined;
+    const focusedRel = region.contains(active) ? active?.getAttribute("rel") : null;
     region.replaceChildren(table, nav);
+    if (focusedJob) region.querySelector<HTMLElement>(`tr[data-job="${focusedJob}"] a`)?.focus();
+    else if (focusedRel) region.querySelector<HTMLElement>(`a[rel="${focusedRel}"]`)?.focus();
     region.setAttribute("aria-busy", "false");
     return jobs.some((j) => !j.done);
   };

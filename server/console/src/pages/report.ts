@@ -141,6 +141,7 @@ function viewTabs(views: View[], initial: number, scope: AbortSignal, onChange: 
     h("button", { type: "button", role: "tab", id: `view-tab-${i}`, "aria-controls": "view-panel" }, v.name),
   );
   let scoped = new AbortController();
+  scope.addEventListener("abort", () => scoped.abort());
   const select = (i: number, focus = false) => {
     tabs.forEach((t, k) => {
       t.setAttribute("aria-selected", String(k === i));
@@ -149,7 +150,6 @@ function viewTabs(views: View[], initial: number, scope: AbortSignal, onChange: 
     panel.setAttribute("aria-labelledby", tabs[i].id);
     scoped.abort();
     scoped = new AbortController();
-    scope.addEventListener("abort", () => scoped.abort());
     panel.replaceChildren(viewPanel(views[i], scoped.signal));
     if (focus) tabs[i].focus();
     onChange(i);
