@@ -78,6 +78,32 @@ class _FusedEncoding(torch.autograd.Function):
         return (grad_table, None, None, None, None, *(None for _ in xs))
 
 
+class _FakeQuantizeRows(torch.autograd.Function):
+    """:func:`quantize.fake_quantize_rows` through the native table kernel, bit for bit: a layer's rows are the
+    columns of its transpose, which the kernel scales one by one as one level. One call instead of about ten
+    small tensor operations (and their autograd records) per layer and step; the gradient passes straight
+    through, as the straight-through estimator's."""
+
+    @staticmethod
+    def forward(ctx, weight: torch.Tensor) -> torch.Tensor:
+        columns = weight.detach().t().contiguous()
+        out = torch.empty_like(columns)
+        rows = np.array([columns.shape[0]], np.int64)
+        _hashgrid_cpu.fake_quantize_grid(columns.numpy(), rows, 1, out.numpy())
+        return out.t()
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return grad
+
+
+def fake_quantize_rows(weight: torch.Tensor) -> torch.Tensor:
+    """The int8 rows a bundle stores, in the forward pass (straight-through gradient); native on the CPU."""
+    if _hashgrid_cpu is not None and weight.device.type == "cpu" and weight.dtype == torch.float32:
+        return _FakeQuantizeRows.apply(weight)
+    return qz.fake_quantize_rows(weight)
+
+
 class HashGrid(nn.Module):
     """Trilinearly interpolated multiresolution grid; coarse levels that fit the table are dense, the others use
     the spatial hash of :data:`format.HASH_PRIMES`. Input: points in [0, 1]^3."""
@@ -212,7 +238,7 @@ class NeuralBVHModel(nn.Module):
 
     def layer_weight(self, i: int, layers: nn.ModuleList | None = None) -> torch.Tensor:
         w = cast(nn.Linear, (self.layers if layers is None else layers)[i]).weight
-        return qz.fake_quantize_rows(w) if self.fake_quantize_mlp else w
+        return fake_quantize_rows(w) if self.fake_quantize_mlp else w
 
     def mlp(self, h: torch.Tensor) -> torch.Tensor:
         last = len(self.layers) - 1

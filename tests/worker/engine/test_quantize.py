@@ -79,3 +79,17 @@ def test_quantization_aware_training_starts_after_the_cut_is_frozen():
 def test_unknown_precision_is_refused():
     with pytest.raises(ValueError, match=r"model\.grid_precision must be one of fp16, int8"):
         NeuralBVHModel(ModelConfig(grid_precision="int4"), np.zeros(3), np.ones(3))
+
+
+@pytest.mark.parametrize("shape", [(64, 96), (8, 64), (3, 32)])
+def test_native_row_fake_quantization_is_the_reference_bit_for_bit(shape):
+    from nbvh.worker.engine.model import fake_quantize_rows
+
+    weight = torch.nn.Parameter(torch.randn(shape))
+    with torch.no_grad():
+        weight[1] = 0.0  # an all-zero row gets scale 1
+    grad = torch.randn(shape)
+    want, got = qz.fake_quantize_rows(weight), fake_quantize_rows(weight)
+    assert torch.equal(got, want)
+    # Straight through: the gradient reaches the float weights unchanged, as autograd's through the reference.
+    assert torch.equal(torch.autograd.grad(got, weight, grad)[0], torch.autograd.grad(want, weight, grad)[0])
