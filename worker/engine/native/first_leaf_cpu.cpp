@@ -4,6 +4,8 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <emmintrin.h>  // SSE2: part of baseline x86-64
+
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -32,6 +34,9 @@ struct Tree {
   // Each node's box widened to double once per call, [lo x y z, hi x y z]: the slab tests read one 48-byte record
   // instead of converting six floats from two arrays at every visit (the same doubles, so the same results).
   std::vector<f64> box;
+  // The same boxes of each pair of siblings c, c + 1 (stored at c), axis-interleaved for a two-lane slab test:
+  // [lo_x(c), lo_x(c+1), lo_y(c), lo_y(c+1), lo_z.., hi_x.., hi_y.., hi_z..].
+  std::vector<f64> pair;
 };
 
 inline void slab(const Tree& tree, int64_t node, const f64 o[3], const f64 inv[3], f64& t0, f64& t1) {
@@ -49,6 +54,28 @@ inline void slab(const Tree& tree, int64_t node, const f64 o[3], const f64 inv[3
 inline bool is_leaf(const Tree& tree, int64_t node, int64_t lod) {
   const int64_t c = tree.child[node];
   return c == 0 || tree.lod[c] > lod;
+}
+
+// slab() of both siblings c and c + 1 at once, lane 0 for c: the same operations per lane, and SSE2's min / max
+// take their operands in the order that makes them std::min / std::max exactly (NaN and signed zeros included),
+// so each lane's interval is bit for bit slab()'s.
+inline void slab2(const Tree& tree, int64_t c, const f64 o[3], const f64 inv[3], f64& a0, f64& a1, f64& b0, f64& b1) {
+  const f64* b = tree.pair.data() + 12 * c;
+  __m128d t0 = _mm_set1_pd(-std::numeric_limits<f64>::infinity());
+  __m128d t1 = _mm_set1_pd(std::numeric_limits<f64>::infinity());
+  for (int a = 0; a < 3; ++a) {
+    const __m128d oa = _mm_set1_pd(o[a]), ia = _mm_set1_pd(inv[a]);
+    const __m128d lo = _mm_mul_pd(_mm_sub_pd(_mm_loadu_pd(b + 2 * a), oa), ia);
+    const __m128d hi = _mm_mul_pd(_mm_sub_pd(_mm_loadu_pd(b + 6 + 2 * a), oa), ia);
+    // std::min(lo, hi) is (hi < lo ? hi : lo), which is _mm_min_pd(hi, lo); std::max(lo, hi) likewise.
+    const __m128d near = _mm_min_pd(hi, lo), far = _mm_max_pd(hi, lo);
+    t0 = _mm_max_pd(near, t0);  // std::max(t0, near)
+    t1 = _mm_min_pd(far, t1);   // std::min(t1, far)
+  }
+  alignas(16) f64 lo_t[2], hi_t[2];
+  _mm_store_pd(lo_t, t0);
+  _mm_store_pd(hi_t, t1);
+  a0 = lo_t[0], a1 = hi_t[0], b0 = lo_t[1], b1 = hi_t[1];
 }
 
 // The first leaf (in near-child-first order) that ray (o, inv) enters at or after tmin, for the ray's LoD; -1 when
@@ -73,8 +100,7 @@ inline int64_t first_leaf_of(const Tree& tree, const f64 o[3], const f64 inv[3],
     }
     const int64_t c = tree.child[node];
     f64 a0, a1, b0, b1;
-    slab(tree, c, o, inv, a0, a1);
-    slab(tree, c + 1, o, inv, b0, b1);
+    slab2(tree, c, o, inv, a0, a1, b0, b1);
     if (std::max(a0, tmin) <= std::max(b0, tmin)) {  // left is near: push right (far) first
       push(c + 1, b0, b1);
       push(c, a0, a1);
@@ -96,7 +122,13 @@ Tree checked_tree(const Array<float>& bmin, const Array<float>& bmax, const Arra
   const int64_t m = child.shape(0);
   if (bmin.shape(0) != m || bmax.shape(0) != m || node_lod.shape(0) != m || m < 1)
     throw std::invalid_argument("tree arrays disagree in length");
-  Tree tree{bmin.data(), bmax.data(), child.data(), node_lod.data(), m, std::vector<f64>(static_cast<size_t>(6 * m))};
+  Tree tree{bmin.data(),
+            bmax.data(),
+            child.data(),
+            node_lod.data(),
+            m,
+            std::vector<f64>(static_cast<size_t>(6 * m)),
+            std::vector<f64>(static_cast<size_t>(12 * m))};
   for (int64_t i = 0; i < m; ++i) {
     const int64_t c = tree.child[i];
     if (c != 0 && (c <= i || c + 1 >= m)) throw std::invalid_argument("child index out of range");
@@ -104,6 +136,15 @@ Tree checked_tree(const Array<float>& bmin, const Array<float>& bmax, const Arra
       tree.box[6 * i + a] = tree.bmin[3 * i + a];
       tree.box[6 * i + 3 + a] = tree.bmax[3 * i + a];
     }
+  }
+  for (int64_t i = 0; i < m; ++i) {
+    const int64_t c = tree.child[i];
+    if (c == 0) continue;
+    for (int s = 0; s < 2; ++s)
+      for (int a = 0; a < 3; ++a) {
+        tree.pair[12 * c + 2 * a + s] = tree.bmin[3 * (c + s) + a];
+        tree.pair[12 * c + 6 + 2 * a + s] = tree.bmax[3 * (c + s) + a];
+      }
   }
   return tree;
 }
