@@ -16,9 +16,11 @@ set(NBVH_BUILD_TESTS OFF CACHE BOOL "" FORCE)
 set(NBVH_WITH_EMBREE OFF CACHE BOOL "" FORCE)
 add_subdirectory(${CMAKE_CURRENT_SOURCE_DIR}/../../client/runtime runtime EXCLUDE_FROM_ALL)
 
-foreach(target bundle_reader bundle_query)
+foreach(target bundle_reader bundle_query scene_manifest)
   add_executable(fuzz_${target} fuzz_${target}.cpp)
   target_compile_features(fuzz_${target} PRIVATE cxx_std_17)
   target_link_libraries(fuzz_${target} PRIVATE nbvh::runtime_static)
   target_link_options(fuzz_${target} PRIVATE -fsanitize=fuzzer)
 endforeach()
+# The manifest reader is internal to the runtime (src/scene_manifest.hpp): its target reads it from there.
+target_include_directories(fuzz_scene_manifest PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/../../client/runtime/src)

@@ -16,7 +16,7 @@ from tests.support.fuzz_targets import NATIVE_TARGETS, PYTHON_TARGET_NAMES, pyth
 
 ROOT = Path(__file__).resolve().parents[2]
 REGRESSIONS = ROOT / "fuzz" / "regressions"
-SHORT_RUNS = {"bundle_reader": 100_000, "bundle_query": 100_000, "bundle": 100_000}
+SHORT_RUNS = {"bundle_reader": 100_000, "bundle_query": 100_000, "scene_manifest": 20_000, "bundle": 100_000}
 """Inputs per target in the test command's short runs (the importers and the intake: 1,500, a few seconds each).
 A count and a fixed seed, from a fresh corpus, so the run is the same on every machine: a time limit let a
 faster or slower machine explore differently (CI's first run found a PLY bug here that this machine's had not)."""

@@ -83,6 +83,53 @@ def bundles() -> dict[str, bytes]:
     return {"small.nbvh": data, "small_truncated.nbvh": data[: len(data) // 2], "header_only.nbvh": data[:64]}
 
 
+def scene_manifests() -> dict[str, bytes]:
+    """Scene manifests as the Python writer writes them: a neural and a kept prototype, instances with and without
+    a LoD, and the camelCase spelling of the same."""
+    from google.protobuf import json_format
+
+    from nbvh.proto.manifest import Bounds, Quality, SourceAsset, Vec3
+    from nbvh.proto.scene import (
+        PACKAGE_VERSION,
+        PROTOTYPE_REPRESENTATION_NEURAL,
+        PROTOTYPE_REPRESENTATION_TRIANGLES,
+        SCENE_SCHEMA,
+        SceneBudget,
+        SceneInstance,
+        SceneManifest,
+        ScenePrototype,
+        manifest_json,
+    )
+
+    box = Bounds(min=Vec3(x=-1, y=-1, z=-1), max=Vec3(x=1, y=1, z=1))
+    m = SceneManifest(schema=SCENE_SCHEMA, package_version=PACKAGE_VERSION, scene_mode="per-prototype", bounds=box)
+    m.source.CopyFrom(SourceAsset(name="a.usda", triangles=2**40, meters_per_unit=0.01, import_warnings=["w"]))
+    m.budget.CopyFrom(SceneBudget(max_bytes=1000, rule="r", total_bytes=900))
+    m.prototypes.append(
+        ScenePrototype(
+            name="/a",
+            representation=PROTOTYPE_REPRESENTATION_NEURAL,
+            file="bundles/p000.nbvh",
+            bounds=box,
+            lod_count=2,
+            found_by=["usd_instance"],
+            quality=Quality(flip=0.1, views=3),
+        )
+    )
+    m.prototypes.append(
+        ScenePrototype(name="/b", representation=PROTOTYPE_REPRESENTATION_TRIANGLES, file="meshes/p001.glb")
+    )
+    shifted = [1.0, 0, 0, 2, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
+    m.instances.extend(
+        [
+            SceneInstance(prototype=0, transform=shifted, lod=1, path="/i0"),
+            SceneInstance(prototype=1, transform=shifted, path="/i1"),
+        ]
+    )
+    camel = json_format.MessageToJson(m, indent=None)
+    return {"manifest.json": manifest_json(m).encode(), "manifest_camel.json": camel.encode()}
+
+
 def _box():
     import trimesh
 
@@ -139,6 +186,7 @@ SEEDS = {
     "bundle": bundles,
     "bundle_reader": bundles,
     "bundle_query": bundles,
+    "scene_manifest": scene_manifests,
     "intake": zips,
     "obj": objs,
     "ply": plys,

@@ -146,6 +146,7 @@ NATIVE_TARGETS = {
     for t in (
         Target("bundle_reader", "native", "C++ Bundle::decode", seeds.bundles),
         Target("bundle_query", "native", "C++ Runtime queries on what decode accepts", seeds.bundles),
+        Target("scene_manifest", "native", "C++ scene manifest reader (scene.nbvh.json)", seeds.scene_manifests),
     )
 }
 """The libFuzzer targets (fuzz/native/fuzz_<name>.cpp)."""
