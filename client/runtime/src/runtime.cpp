@@ -16,6 +16,10 @@
 #include <string>
 #include <vector>
 
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+
 #include "aligned_buffer.hpp"
 #include "common/parallel_for.hpp"
 #include "evaluator.hpp"
@@ -60,10 +64,21 @@ struct ThreadScratch {
   }
 };
 
-// A node's box as float64 (bmin xyz, bmax xyz), converted once at open: the slab test runs on every visit.
+// A node's box as float64 (bmin xyz, bmax xyz), converted once at open: the leaf chords' slab test.
 struct Box {
   double lo[3], hi[3];
 };
+
+// What expanding an inner node reads, in one cache line: its children's boxes side by side (float32, as in the
+// file; each axis's two values adjacent, so both slab tests run as one 2-lane float64 computation), its first child
+// and that child's LoD (is_leaf). Made once at open from the NODE records. A leaf node's entry has child = 0.
+struct alignas(64) Expand {
+  float lo[3][2];  // [axis][child a, child b]
+  float hi[3][2];
+  std::uint32_t child = 0;
+  std::int32_t child_lod = 0;
+};
+static_assert(sizeof(Expand) == 64, "one cache line per node");
 
 inline void slab(const double* o, const double* inv, const Box& n, double& t0, double& t1) {
   double lo = -kInf, hi = kInf;
@@ -80,6 +95,41 @@ inline void slab(const double* o, const double* inv, const Box& n, double& t0, d
 
 inline double max_d(double a, double b) { return a < b ? b : a; }
 
+// Both children's slab tests at once: the same float64 operations as slab() on each, lane by lane (SSE2's MINPD
+// is `a < b ? a : b` and MAXPD `a > b ? a : b`, so the operand order below makes every select that of slab(), signed
+// zeros included), hence bit-identical entries and exits.
+inline void slab_pair(const double* o, const double* inv, const Expand& e, double& ta0, double& ta1, double& tb0,
+                      double& tb1) {
+#if defined(__SSE2__)
+  __m128d lo = _mm_setzero_pd(), hi = _mm_setzero_pd();
+  for (int k = 0; k < 3; ++k) {
+    const __m128d ok = _mm_set1_pd(o[k]), ik = _mm_set1_pd(inv[k]);
+    const __m128d blo = _mm_cvtps_pd(_mm_castsi128_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(e.lo[k]))));
+    const __m128d bhi = _mm_cvtps_pd(_mm_castsi128_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(e.hi[k]))));
+    const __m128d a = _mm_mul_pd(_mm_sub_pd(blo, ok), ik);
+    const __m128d b = _mm_mul_pd(_mm_sub_pd(bhi, ok), ik);
+    const __m128d mn = _mm_min_pd(a, b);    // a < b ? a : b
+    const __m128d mx = _mm_max_pd(b, a);    // b > a ? b : a, which is a < b ? b : a
+    lo = k == 0 ? mn : _mm_max_pd(mn, lo);  // lo < mn ? mn : lo
+    hi = k == 0 ? mx : _mm_min_pd(hi, mx);  // hi < mx ? hi : mx
+  }
+  ta0 = _mm_cvtsd_f64(lo);
+  tb0 = _mm_cvtsd_f64(_mm_unpackhi_pd(lo, lo));
+  ta1 = _mm_cvtsd_f64(hi);
+  tb1 = _mm_cvtsd_f64(_mm_unpackhi_pd(hi, hi));
+#else
+  Box a, b;
+  for (int k = 0; k < 3; ++k) {
+    a.lo[k] = e.lo[k][0];
+    b.lo[k] = e.lo[k][1];
+    a.hi[k] = e.hi[k][0];
+    b.hi[k] = e.hi[k][1];
+  }
+  slab(o, inv, a, ta0, ta1);
+  slab(o, inv, b, tb0, tb1);
+#endif
+}
+
 }  // namespace
 
 struct Runtime::Impl {
@@ -95,7 +145,8 @@ struct Runtime::Impl {
   std::mutex solo_mutex;
   std::condition_variable solo_cv;
   const Node* nodes;
-  std::vector<Box> boxes;  // the nodes' boxes in float64
+  std::vector<Box> boxes;      // the nodes' boxes in float64
+  std::vector<Expand> expand;  // per node: what expanding it reads
   std::uint32_t stack_capacity;
   std::size_t chunk;
   double depth_epsilon, self_hit_guard;
@@ -116,11 +167,23 @@ struct Runtime::Impl {
     // more than depth + 1 entries: each expansion pops one entry and pushes at most two, one level deeper.
     const std::uint32_t n = bundle.node_count();
     boxes.resize(n);
-    for (std::uint32_t i = 0; i < n; ++i)
+    expand.resize(n);
+    for (std::uint32_t i = 0; i < n; ++i) {
       for (int k = 0; k < 3; ++k) {
         boxes[i].lo[k] = nodes[i].bmin[k];
         boxes[i].hi[k] = nodes[i].bmax[k];
       }
+      if (const std::uint32_t c = nodes[i].child) {  // validated at open: c + 1 < n
+        Expand& e = expand[i];
+        e.child = c;
+        e.child_lod = std::int32_t(nodes[c].lod);
+        for (int k = 0; k < 3; ++k)
+          for (int j = 0; j < 2; ++j) {
+            e.lo[k][j] = nodes[c + std::uint32_t(j)].bmin[k];
+            e.hi[k][j] = nodes[c + std::uint32_t(j)].bmax[k];
+          }
+      }
+    }
     std::vector<std::uint32_t> depth(n, 0);
     std::uint32_t deepest = 0;
     for (std::uint32_t i = 0; i < n; ++i) {
@@ -203,8 +266,8 @@ struct Runtime::Impl {
   }
 
   bool is_leaf(std::uint32_t node, std::int32_t lod) const {
-    const std::uint32_t c = nodes[node].child;
-    return c == 0 || std::int32_t(nodes[c].lod) > lod;
+    const Expand& e = expand[node];
+    return e.child == 0 || e.child_lod > lod;
   }
 
   // Pops entries of ray r until a leaf not culled by best; returns it, or UINT32_MAX when the stack runs out.
@@ -226,10 +289,10 @@ struct Runtime::Impl {
         found = node;
         break;
       }
-      const std::uint32_t c = nodes[node].child;
+      const Expand& e = expand[node];
+      const std::uint32_t c = e.child;
       double ta0, ta1, tb0, tb1;
-      slab(o, inv, boxes[c], ta0, ta1);
-      slab(o, inv, boxes[c + 1], tb0, tb1);
+      slab_pair(o, inv, e, ta0, ta1, tb0, tb1);
       const bool a_first = max_d(ta0, tmin) <= max_d(tb0, tmin);  // a tie goes to the first child
       const std::uint32_t near = a_first ? c : c + 1, far = a_first ? c + 1 : c;
       const double n0 = a_first ? ta0 : tb0, n1 = a_first ? ta1 : tb1;
@@ -499,7 +562,8 @@ nbvh_bundle_info Runtime::info() const {
   info.self_hit_guard = m.self_hit_guard;
   info.file_bytes = b.file_size();
   info.weight_bytes = b.weights_size();
-  std::uint64_t owned = impl_->evaluator.owned_bytes() + impl_->boxes.size() * sizeof(Box);
+  std::uint64_t owned =
+      impl_->evaluator.owned_bytes() + impl_->boxes.size() * sizeof(Box) + impl_->expand.size() * sizeof(Expand);
   for (const ThreadScratch& s : impl_->scratch) owned += s.bytes();
   for (const ThreadScratch& s : impl_->solo) owned += s.bytes();
   info.owned_bytes = owned;
