@@ -52,7 +52,22 @@ CLAIM_DONE = "done"
 
 BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME = "bundle.nbvh", "metrics.json", "preview.png"
 RESULT_NAMES = (BUNDLE_NAME, REPORT_NAME, PREVIEW_NAME)
-"""The result files of a run, by the names the task's ``result_urls`` and the job's report use."""
+"""The result files every run may have, by the names the task's ``result_urls`` and the job's report use."""
+REPORT_VIEW_PANELS = ("reference", "nbvh", "nbvh_flip", "decimated", "decimated_flip")
+"""What each report view is rendered as (``nbvh-worker eval``'s file names: view00_nbvh_flip.png, ...)."""
+REPORT_VIEW_WIDTH, REPORT_VIEW_HEIGHT = 480, 270
+"""Pixels of a report view when the task does not say."""
+
+
+def report_view_names(views: int) -> tuple[str, ...]:
+    """The result files of ``views`` report views, ``view00_reference.png`` first."""
+    return tuple(f"view{i:02d}_{panel}.png" for i in range(views) for panel in REPORT_VIEW_PANELS)
+
+
+def result_names(report_views: int) -> tuple[str, ...]:
+    """Every result file a run with ``report_views`` report views may have."""
+    return RESULT_NAMES + report_view_names(report_views)
+
 
 OUTCOMES = ("done", "failed", "stopped", "crashed")
 """The ``RunEvent.kind`` values that end a run."""

@@ -128,6 +128,15 @@ class ServerConfig:
     """How often the retention sweep runs."""
     preview: bool = True
     """Render a reference | neural | error preview image into each job's report."""
+    report_views: int = 2
+    """Frame-filling views each job's quality report renders after training (0: none): per view the reference,
+    the bundle, its FLIP map, the original decimated to the bundle's bytes and its FLIP map, with the views' mean
+    FLIP of both in metrics.json (``report_views``). Seconds for a small asset; about the time of an ``eval``
+    at this size for a large one."""
+    report_width: int = 480
+    """Pixels across each report view."""
+    report_height: int = 270
+    """Pixels down each report view."""
     tls_cert: str = ""
     """PEM certificate chain; with ``tls_key``, gRPC and REST serve TLS only."""
     tls_key: str = ""

@@ -404,7 +404,7 @@ def build_rest_app(
                 f"job {job_id} is {pb.JobState.Name(job.state)}; reports exist for succeeded jobs",
                 "REPORT_NOT_READY",
             )
-        stored = core.report(who, job_id, with_images=True)
+        stored = core.report(who, job_id, with_images=False)  # names and links only: the images are fetched one by one
         return {
             "job_id": job_id,
             "metrics": json.loads(stored.metrics_json),

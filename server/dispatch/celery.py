@@ -238,7 +238,8 @@ class CeleryDispatcher:
     def _task(self, job: pb.Job) -> wire.RunTask:
         row = self.store.get_row(job.id)
         expiry = self.config.presign_expiry_s
-        results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry) for name in wire.RESULT_NAMES}
+        names = wire.result_names(self.config.report_views)
+        results = {name: self.blobs.staging_url(f"{job.id}/{job.run_id}/{name}", expiry) for name in names}
         return wire.RunTask(
             job_id=job.id,
             run_id=job.run_id,
@@ -251,6 +252,9 @@ class CeleryDispatcher:
             limits=limits_message(self.context.limits),
             preview=self.config.preview,
             timeout_s=self.config.job_timeout_s,
+            report_views=self.config.report_views,
+            report_width=self.config.report_width,
+            report_height=self.config.report_height,
         )
 
     # -- cancel ------------------------------------------------------------------------------------------------------

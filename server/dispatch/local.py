@@ -170,6 +170,9 @@ class LocalDispatcher:
             root_file=row.root_file,
             threads=c.config.threads_per_job(),
             preview=c.config.preview,
+            report_views=c.config.report_views,
+            report_width=c.config.report_width,
+            report_height=c.config.report_height,
             limits=dataclasses.asdict(c.limits),
             sandbox=sandbox.effective(c.config.job_sandbox(), self.work_dir).to_json(),
         ).save(job_dir)

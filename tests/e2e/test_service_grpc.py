@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import grpc
@@ -13,15 +14,26 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from nbvh.client import ApiError, AsyncClient, Client
 from nbvh.client.query import NeuralBVH
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.worker import report_view_names
 from nbvh.worker.assets import load_asset
 from nbvh.worker.oracle import EmbreeOracle
 from tests.support.assets import write_test_glb
-from tests.support.service import TINY_SPEC
+from tests.support.service import TINY_SPEC, fast_config
 
 pytestmark = pytest.mark.slow
 
 
-def test_submit_watch_download_query(server, test_glb, tmp_path):
+@pytest.fixture
+def report_server(tmp_path):
+    """The in-process server, its jobs rendering one report view each."""
+    from nbvh.server.app import BackgroundServer
+
+    with BackgroundServer(fast_config(tmp_path / "data", report_views=1)) as endpoints:
+        yield endpoints
+
+
+def test_submit_watch_download_query(report_server, test_glb, tmp_path):
+    server = report_server
     with Client(server.grpc_target) as client:
         uploads = []
         job = client.submit(
@@ -73,7 +85,16 @@ def test_submit_watch_download_query(server, test_glb, tmp_path):
 
         report = client.report(job.id)
         assert '"ratio"' in report.metrics_json
-        assert [i.name for i in report.images] == ["preview.png"] and report.images[0].data[:4] == b"\x89PNG"
+        names = [i.name for i in report.images]
+        assert names == ["preview.png", *report_view_names(1)], names
+        assert all(i.data[:4] == b"\x89PNG" for i in report.images)
+        # The report view: the bundle and the original decimated to its bytes, scored on the same framed view.
+        views = json.loads(report.metrics_json)["report_views"]
+        assert (
+            views["views"] == 1 and views["framing"]["resolutions"] == ["480x270"] and views["decimation"]["triangles"]
+        )
+        assert views["decimation"]["runtime_bytes"] <= views["sizes"]["bundle_bytes"]
+        assert 0 < views["mean"]["nbvh"]["flip"] < 1 and 0 <= views["mean"]["decimated"]["flip"] < 1
 
         listed = list(client.list(filter="label.shot=sq010 state=SUCCEEDED"))
         assert [j.id for j in listed] == [job.id]
@@ -261,7 +282,6 @@ def test_submit_retries_until_the_server_answers(tmp_path):
     import threading
 
     from nbvh.server.app import BackgroundServer
-    from tests.support.service import fast_config
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -16,6 +16,7 @@ import pytest
 
 from nbvh.client import Client
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
+from nbvh.proto.worker import report_view_names
 from tests.support.assets import write_test_glb
 from tests.support.backends import MinioServer, RedisServer
 from tests.support.s3_proxy import Forwarded, ObjectStoreProxy
@@ -63,6 +64,8 @@ def test_a_worker_killed_after_its_first_staging_put_leaves_no_staging_object(
         "--broker-url",
         redis_server.url,
         "--no-preview",
+        "--report-views",
+        "1",  # the report's view images travel as result files too
         "--staging-sweep-interval-s",
         "3",
         env={**minio.env, "NBVH_SERVER_HEARTBEAT_TIMEOUT_S": "4"},
@@ -92,6 +95,9 @@ def test_a_worker_killed_after_its_first_staging_put_leaves_no_staging_object(
             wait_until(lambda: staging_keys(minio) == [], 10, "no staging object to remain")
             bundle = client.download(job.id, tmp_path / "job.nbvh")
             assert bundle.stat().st_size == done.bundle.size
+            report = client.report(job.id)
+            assert {i.name for i in report.images} == set(report_view_names(1))  # uploaded by the worker, kept
+            assert '"report_views"' in report.metrics_json
 
             # A zombie of the lost run uploads after all, and so does a worker of a job deleted since: the sweep
             # removes both (every 3 s here), and never the objects of a current run.

@@ -15,15 +15,19 @@ from tests.support.processes import REPO, Child
 TINY_SPEC = dict(preset="tiny", steps=40)
 """A job that trains in seconds (``Client.submit`` keyword arguments)."""
 
-ONE_SLOT = ("--workers", "1", "--worker-threads", "1")
-"""``nbvh-server serve`` arguments: one job at a time, on one thread."""
+ONE_SLOT = ("--workers", "1", "--worker-threads", "1", "--report-views", "0")
+"""``nbvh-server serve`` arguments: one job at a time, on one thread, no report views (each costs a decimation and
+renders; the tests of the report ask for them: a later ``--report-views`` wins)."""
 
 
 def fast_config(data_dir: Path, **overrides):
-    """A ``ServerConfig`` for an in-process server: ports chosen by the system, one worker slot on one thread."""
+    """A ``ServerConfig`` for an in-process server: ports chosen by the system, one worker slot on one thread, no
+    report views (each costs a decimation and renders; the tests of the report ask for them)."""
     from nbvh.server.config import ServerConfig
 
-    config = ServerConfig(data_dir=data_dir, grpc_port=0, http_port=0, preview=True, workers=1, worker_threads=1)
+    config = ServerConfig(
+        data_dir=data_dir, grpc_port=0, http_port=0, preview=True, workers=1, worker_threads=1, report_views=0
+    )
     for key, value in overrides.items():
         setattr(config, key, value)
     return config

@@ -33,6 +33,8 @@ from google.protobuf import json_format
 from nbvh.proto.worker import (
     CLAIM_DONE,
     EVENTS_STREAM,
+    REPORT_VIEW_HEIGHT,
+    REPORT_VIEW_WIDTH,
     STOP_CANCEL,
     STOP_SUPERSEDED,
     ResultFile,
@@ -192,6 +194,9 @@ def _run(
         root_file=task.root_file,
         threads=settings.threads,
         preview=task.preview,
+        report_views=task.report_views,
+        report_width=task.report_width or REPORT_VIEW_WIDTH,
+        report_height=task.report_height or REPORT_VIEW_HEIGHT,
         limits=limits_fields(task.limits),
         sandbox=sandbox.effective(settings.job_sandbox(task.timeout_s), settings.scratch_dir).to_json(),
     ).save(job_dir)

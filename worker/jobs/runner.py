@@ -23,7 +23,14 @@ from google.protobuf import json_format
 from nbvh.proto import scene_mode
 from nbvh.proto.job_spec import SpecError
 from nbvh.proto.nbvh.v1 import service_pb2 as pb
-from nbvh.proto.worker import BUNDLE_NAME, PREVIEW_NAME, REPORT_NAME
+from nbvh.proto.worker import (
+    BUNDLE_NAME,
+    PREVIEW_NAME,
+    REPORT_NAME,
+    REPORT_VIEW_HEIGHT,
+    REPORT_VIEW_WIDTH,
+    report_view_names,
+)
 from nbvh.worker.jobs import sandbox
 from nbvh.worker.jobs.events import DONE, FAILED, PROGRESS, STAGE, EventWriter
 from nbvh.worker.jobs.spec import spec_to_config, spec_to_import_options
@@ -51,6 +58,13 @@ class JobFiles:
     """CPU threads for training and ray tracing (0: all)."""
     preview: bool = True
     """Render reference | neural | error after training (adds an import and two small renders)."""
+    report_views: int = 0
+    """Frame-filling views of the quality report (0: none): each the reference, the bundle, its FLIP map, the
+    original decimated to the bundle's bytes and its FLIP map (``nbvh-worker eval``'s renders and names)."""
+    report_width: int = REPORT_VIEW_WIDTH
+    """Pixels across each report view."""
+    report_height: int = REPORT_VIEW_HEIGHT
+    """Pixels down each report view."""
     limits: dict = field(default_factory=dict)
     """PackageLimits fields for unpacking the upload (empty: the defaults)."""
     sandbox: dict = field(default_factory=dict)
@@ -65,6 +79,9 @@ class JobFiles:
         return cls(**json.loads((job_dir / "job.json").read_text()))
 
 
+REPORT_HELD_OUT_RAYS = 1 << 12
+"""Held-out rays of the report's geometric metrics (the eval's default is 8x more; the training's own validation
+already measures these)."""
 LOG_NAME = "worker.log"
 LOG_TAIL_BYTES = 4000
 
@@ -164,10 +181,39 @@ def run_job(job_dir: Path, events: EventWriter) -> int:
         images.append(
             str(_write_preview(unpacked, options, bundle, out / PREVIEW_NAME, result.import_report.up_axis, summary))
         )
+    if job.report_views:
+        events.emit(STAGE, stage="evaluating", message=f"report: {job.report_views} views against decimation")
+        images += [str(p) for p in _write_report_views(job, unpacked, options, bundle, out, summary)]
     report = out / REPORT_NAME
     report.write_text(json.dumps(summary, indent=2, default=str))
     events.emit(DONE, bundle=str(bundle), report=str(report), images=images, summary=summary)
     return EXIT_DONE
+
+
+def _write_report_views(job: JobFiles, unpacked, options, bundle: Path, out: Path, summary: dict) -> list[Path]:
+    """The quality report's views (``report_view_names``), rendered by the eval of ``nbvh-worker eval`` with its
+    decimation baseline at the bundle's bytes; their scores go into the summary as ``report_views``."""
+    from nbvh.worker.fidelity.report import EvalConfig, evaluate_bundle
+
+    config = EvalConfig(
+        views=job.report_views, width=job.report_width, height=job.report_height, held_out_rays=REPORT_HELD_OUT_RAYS
+    )
+    work = out / "report_views"
+    report = evaluate_bundle(bundle, unpacked.entry, work, config, asset_root=unpacked.root, options=options)
+    summary["report_views"] = {
+        "views": job.report_views,
+        "width": job.report_width,
+        "height": job.report_height,
+        "framing": report["framing"],
+        "mean": report["mean"],
+        "sizes": report["sizes"],
+        "decimation": {k: report["decimation"][k] for k in ("triangles", "runtime_bytes", "texture_halvings")},
+    }
+    kept = []
+    for name in report_view_names(job.report_views):  # flat names beside the bundle: the result files' names
+        if (work / name).is_file():
+            kept.append((work / name).rename(out / name))
+    return kept
 
 
 def _scene_job(job: JobFiles, job_dir: Path, unpacked, config, options, events: EventWriter, on_progress) -> int:

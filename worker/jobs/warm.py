@@ -38,6 +38,7 @@ PRELOAD = (
     "nbvh.worker.assets",
     "nbvh.worker.oracle",
     "nbvh.worker.fidelity.preview",
+    "nbvh.worker.fidelity.report",
     "nbvh.client.query",
 )
 """Imported once by the fork server: what every job needs and what takes long to import."""

@@ -71,7 +71,7 @@ def browser() -> Iterator:
 def service(tmp_path) -> Iterator[tuple[ServerProcess, dict[str, str]]]:
     data = tmp_path / "data"
     tokens = {t: make_token(data, t) for t in ("studio-a", "studio-b")}
-    server = ServerProcess(data, *ONE_SLOT)
+    server = ServerProcess(data, *ONE_SLOT, "--report-views", "1")  # each job renders one report view
     try:
         server.start(ready=True)
         yield server, tokens
@@ -165,6 +165,10 @@ def test_console_end_to_end(browser, service, tmp_path):
         tabs.nth(k).focus() if k == 0 else page.keyboard.press("ArrowRight")
         expect(tabs.nth(k)).to_have_attribute("aria-selected", "true")
         expect(panel.locator("img[alt^='Reference render']")).to_be_visible()
+        # The job's report view: every panel an image, the decimated mesh at the bundle's bytes and both FLIP maps.
+        for label in ("FLIP map (neural)", "Decimated, same bytes", "FLIP map (decimated)"):
+            expect(panel.locator(f"img[alt^='{label}']")).to_be_visible()
+        expect(panel.get_by_text("not in this report")).to_have_count(0)
     slider = page.locator("#compare-slider")
     slider.fill("20")
     expect(page.locator("#compare-output")).to_contain_text("neural on the left 20%")
@@ -173,6 +177,7 @@ def test_console_end_to_end(browser, service, tmp_path):
     page.get_by_role("button", name="Flip-book").click()
     metrics = page.locator("table.metrics")
     expect(metrics).to_contain_text("Triangles")
+    expect(metrics).to_contain_text("mean FLIP of the decimated mesh at the same bytes")
     expect(page.locator("table.sizes")).to_contain_text("Neural bundle")
     screenshot(page, "03-report")
     # The bundle preview's mount (src/preview_mount.ts), when the console was built with src/preview/.
@@ -262,7 +267,7 @@ def test_console_end_to_end(browser, service, tmp_path):
         page.get_by_role("button", name="Download report (.zip)").click()
     with zipfile.ZipFile(got.value.path()) as report_zip:
         names = set(report_zip.namelist())
-        assert {"metrics.json", "preview.png"} <= names
+        assert {"metrics.json", "preview.png", "view00_nbvh_flip.png", "view00_decimated.png"} <= names
         assert json.loads(report_zip.read("metrics.json"))["bundle_bytes"] == len(bundle.content)
 
     # The plot, once the second bundle exists.

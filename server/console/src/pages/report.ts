@@ -23,7 +23,9 @@ const PANELS: [string, string][] = [
   ["decimated", "Decimated, same bytes"],
   ["decimated_flip", "FLIP map (decimated)"],
 ];
-const VIEW_FILE = /^view(\d+)_(reference|neural|decimated)(_flip)?\.png$/;
+// The job's report views are named as nbvh-worker eval names them (view00_nbvh.png is the neural render).
+const VIEW_FILE = /^view(\d+)_(reference|neural|nbvh|decimated)(_flip)?\.png$/;
+const PANEL_OF_RENDER: Record<string, string> = { nbvh: "neural" };
 const PREVIEW_PANELS = ["reference", "neural", "difference"];
 
 /** The report's images as views, fetched with the token (an <img src> could not send it). */
@@ -35,7 +37,7 @@ async function loadViews(report: Report, scope: AbortSignal): Promise<View[]> {
     if (!m) continue;
     const name = `View ${Number(m[1]) + 1}`;
     if (!views.has(name)) views.set(name, { name, panels: new Map() });
-    views.get(name)!.panels.set(`${m[2]}${m[3] ?? ""}`, await urlOf(image.url));
+    views.get(name)!.panels.set(`${PANEL_OF_RENDER[m[2]] ?? m[2]}${m[3] ?? ""}`, await urlOf(image.url));
   }
   const preview = report.images.find((i) => i.name === "preview.png");
   if (!views.size && preview) {
@@ -190,6 +192,12 @@ function metricsTable(metrics: Metrics): HTMLElement {
     ["Triangles", formatNumber(num(metrics, "triangles"))],
     ["Cut nodes", formatNumber(num(metrics, "cut_nodes"))],
     ["Preview hit agreement", formatNumber(num(metrics, "preview", "pixel_hit_agreement"))],
+    ["Report views: mean FLIP of the bundle", formatNumber(num(metrics, "report_views", "mean", "nbvh", "flip"))],
+    [
+      "Report views: mean FLIP of the decimated mesh at the same bytes",
+      formatNumber(num(metrics, "report_views", "mean", "decimated", "flip")),
+    ],
+    ["Report views: decimated triangles", formatNumber(num(metrics, "report_views", "decimation", "triangles"))],
   ];
   for (const a of accuracy) {
     for (const [k, v] of Object.entries(a)) {
