@@ -155,4 +155,17 @@ TEST_F(NbvhTrace, RenderDoesNotDependOnTheThreadCount) {
   for (std::size_t i = 0; i < a.rgb.size(); ++i) ASSERT_EQ(a.rgb[i], b.rgb[i]) << "sample " << i;
 }
 
+// The default wavefront (each bounce of a row's paths through BatchIntersector) renders what rtcIntersect1 per ray
+// renders, value for value.
+TEST_F(NbvhTrace, BatchedBouncesRenderWhatPerRayTracingRenders) {
+  ASSERT_EQ(render(dir + "/batch", "--threads 2"), 0);
+  ASSERT_EQ(render(dir + "/ray", "--threads 2 --batch 0"), 0);
+  std::ifstream log(dir + "/batch.log");
+  const std::string text((std::istreambuf_iterator<char>(log)), {});
+  EXPECT_NE(text.find("through BatchIntersector"), std::string::npos) << text;
+  const Image a = read_exr(dir + "/batch.exr"), b = read_exr(dir + "/ray.exr");
+  ASSERT_EQ(a.rgb.size(), b.rgb.size());
+  for (std::size_t i = 0; i < a.rgb.size(); ++i) ASSERT_EQ(a.rgb[i], b.rgb[i]) << "sample " << i;
+}
+
 }  // namespace

@@ -1,7 +1,9 @@
 // nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles and OBJ triangle meshes.
 //
 //   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.exr (linear float RGB, OpenEXR)
-//   options: --width W --height H --spp N --bounces B --seed S --threads T --neural-tnear K
+//   options: --width W --height H --spp N --bounces B --seed S --threads T --neural-tnear K --batch 0|1
+//   (--batch 1, the default: each row's paths bounce by bounce through nbvh::embree::BatchIntersector, one runtime
+//   query per bundle per bounce; --batch 0: rtcIntersect1 per ray, a network query inside each callback)
 //
 // Scene (JSON, paths relative to the scene file; see docs/runtime.md "Embree adapter and nbvh-trace"):
 //   {"image": {"width": 320, "height": 240, "spp": 16, "bounces": 3, "seed": 1},
@@ -199,47 +201,92 @@ std::string resolve(const std::string& base, const std::string& p) {
 
 struct Settings {
   int width = 320, height = 240, spp = 16, bounces = 3, threads = 0;
+  bool batch = true;  // a row's paths through the BatchIntersector; false: rtcIntersect1 per ray
   std::uint64_t seed = 1;
   double neural_tnear = 3.0;
 };
 
-Vec trace(const Scene& s, Vec o, Vec d, int bounces, float eps, Rng& rng, std::uint64_t& rays) {
-  Vec radiance{0, 0, 0}, beta{1, 1, 1};
+// One path's state between bounces.
+struct Path {
+  Vec o, d, radiance{0, 0, 0}, beta{1, 1, 1};
   float tnear = 0.f;
+  Rng rng{0, 0, 0};
+};
+
+RTCRayHit camera_ray(const Path& p) {
+  RTCRayHit rh{};
+  rh.ray.org_x = p.o[0], rh.ray.org_y = p.o[1], rh.ray.org_z = p.o[2];
+  rh.ray.dir_x = p.d[0], rh.ray.dir_y = p.d[1], rh.ray.dir_z = p.d[2];
+  rh.ray.tnear = p.tnear;
+  rh.ray.tfar = std::numeric_limits<float>::infinity();
+  rh.ray.mask = 0xffffffffu;
+  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+  rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+  return rh;
+}
+
+// What a path does with its ray's answer at bounce `depth`: false when it ends (its radiance final), else its next
+// ray is set up. The same for both ways of tracing, so they render the same image.
+bool shade(const Scene& s, Path& p, const RTCRayHit& rh, const nbvh::embree::HitAttributes& attr, int depth,
+           int bounces, float eps) {
+  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) {
+    p.radiance = add(p.radiance, mul(p.beta, s.environment));
+    return false;
+  }
+  if (depth == bounces) return false;
+  const unsigned id = rh.hit.geomID;
+  const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]} : s.albedo[id];
+  Vec n = normalize({rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z});
+  if (dot(n, p.d) > 0) n = mul(n, -1.f);
+  p.beta = mul(p.beta, albedo);
+  if (std::max({p.beta[0], p.beta[1], p.beta[2]}) <= 0.f) return false;
+  p.o = add(add(p.o, mul(p.d, rh.ray.tfar)), mul(n, eps));
+  // A neural hit point is only as exact as the network's depth: it lies up to a few held-out depth errors in
+  // front of or behind the surface the next ray sees, so a bounce can start under that surface. The runtime's
+  // self-hit guard covers only the leaf boxes the bounce starts in (reversed chords); a box entered just after
+  // the origin is a forward chord, which re-hits the surface at once: a dark speckle. A tnear of a few errors
+  // skips that band, and every box entered before tnear becomes a guarded reversed chord too.
+  p.tnear = s.self_hit[id];
+  // Cosine-weighted direction about n (the Lambertian pdf cancels cos/pi).
+  const float r1 = p.rng.uniform(), r2 = p.rng.uniform();
+  const float phi = 6.2831853f * r1, sr = std::sqrt(r2);
+  const Vec t = normalize(std::fabs(n[0]) > 0.5f ? cross(n, {0, 1, 0}) : cross(n, {1, 0, 0}));
+  const Vec b = cross(n, t);
+  p.d = normalize(add(add(mul(t, std::cos(phi) * sr), mul(b, std::sin(phi) * sr)), mul(n, std::sqrt(1.f - r2))));
+  return true;
+}
+
+// A path traced ray by ray: rtcIntersect1, one network query per ray inside Embree's traversal (--batch 0).
+void trace(const Scene& s, Path& p, int bounces, float eps, std::uint64_t& rays) {
   for (int depth = 0;; ++depth) {
     nbvh::embree::HitAttributes attr;
     nbvh::embree::IntersectContext ctx(&attr);
-    RTCRayHit rh{};
-    rh.ray.org_x = o[0], rh.ray.org_y = o[1], rh.ray.org_z = o[2];
-    rh.ray.dir_x = d[0], rh.ray.dir_y = d[1], rh.ray.dir_z = d[2];
-    rh.ray.tnear = tnear;
-    rh.ray.tfar = std::numeric_limits<float>::infinity();
-    rh.ray.mask = 0xffffffffu;
-    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    RTCRayHit rh = camera_ray(p);
     rtcIntersect1(s.scene, ctx.embree(), &rh);
     ++rays;
-    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return add(radiance, mul(beta, s.environment));
-    if (depth == bounces) return radiance;
-    const unsigned id = rh.hit.geomID;
-    const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]} : s.albedo[id];
-    Vec n = normalize({rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z});
-    if (dot(n, d) > 0) n = mul(n, -1.f);
-    beta = mul(beta, albedo);
-    if (std::max({beta[0], beta[1], beta[2]}) <= 0.f) return radiance;
-    o = add(add(o, mul(d, rh.ray.tfar)), mul(n, eps));
-    // A neural hit point is only as exact as the network's depth: it lies up to a few held-out depth errors in
-    // front of or behind the surface the next ray sees, so a bounce can start under that surface. The runtime's
-    // self-hit guard covers only the leaf boxes the bounce starts in (reversed chords); a box entered just after
-    // the origin is a forward chord, which re-hits the surface at once: a dark speckle. A tnear of a few errors
-    // skips that band, and every box entered before tnear becomes a guarded reversed chord too.
-    tnear = s.self_hit[id];
-    // Cosine-weighted direction about n (the Lambertian pdf cancels cos/pi).
-    const float r1 = rng.uniform(), r2 = rng.uniform();
-    const float phi = 6.2831853f * r1, sr = std::sqrt(r2);
-    const Vec t = normalize(std::fabs(n[0]) > 0.5f ? cross(n, {0, 1, 0}) : cross(n, {1, 0, 0}));
-    const Vec b = cross(n, t);
-    d = normalize(add(add(mul(t, std::cos(phi) * sr), mul(b, std::sin(phi) * sr)), mul(n, std::sqrt(1.f - r2))));
+    if (!shade(s, p, rh, attr, depth, bounces, eps)) return;
+  }
+}
+
+// Many paths as a wavefront (the default): each bounce of all live paths goes through the adapter's
+// BatchIntersector, one full runtime query per bundle instead of one per ray.
+void trace_batch(const Scene& s, std::vector<Path>& paths, int bounces, float eps,
+                 nbvh::embree::BatchIntersector& batch, std::uint64_t& rays, std::uint64_t& failures) {
+  std::vector<std::uint32_t> live(paths.size()), next;
+  for (std::size_t i = 0; i < paths.size(); ++i) live[i] = std::uint32_t(i);
+  std::vector<RTCRayHit> rh;
+  std::vector<nbvh::embree::HitAttributes> attr;
+  for (int depth = 0; !live.empty(); ++depth) {
+    rh.resize(live.size());
+    attr.assign(live.size(), nbvh::embree::HitAttributes{});
+    for (std::size_t j = 0; j < live.size(); ++j) rh[j] = camera_ray(paths[live[j]]);
+    batch.intersect(s.scene, rh.data(), rh.size(), attr.data());
+    failures += batch.failures();  // the last call's
+    rays += live.size();
+    next.clear();
+    for (std::size_t j = 0; j < live.size(); ++j)
+      if (shade(s, paths[live[j]], rh[j], attr[j], depth, bounces, eps)) next.push_back(live[j]);
+    live.swap(next);
   }
 }
 
@@ -296,6 +343,7 @@ int run(int argc, char** argv) {
     else if (k == "--bounces") cfg.bounces = int(v);
     else if (k == "--seed") cfg.seed = std::uint64_t(v);
     else if (k == "--threads") cfg.threads = int(v);
+    else if (k == "--batch") cfg.batch = v != 0;
     else if (k == "--neural-tnear") cfg.neural_tnear = std::stod(argv[i + 1]);
     else throw std::runtime_error("unknown option " + k);
   }
@@ -358,25 +406,39 @@ int run(int argc, char** argv) {
   std::vector<float> image(std::size_t(cfg.width) * cfg.height * 3, 0.f);
   std::atomic<std::uint64_t> total_rays{0};
   const auto t0 = std::chrono::steady_clock::now();
-  // One row at a time, handed out dynamically.
-  auto render_rows = [&](std::size_t row_begin, std::size_t row_end) {
-    std::uint64_t rays = 0;
+  // One row at a time, handed out dynamically; with --batch 1 a row's width x spp paths trace as one wavefront.
+  std::vector<std::unique_ptr<nbvh::embree::BatchIntersector>> batches(threads);
+  for (auto& b : batches) b = std::make_unique<nbvh::embree::BatchIntersector>(1);  // pass 1 on the row's thread
+  std::atomic<std::uint64_t> batch_failures{0};
+  auto render_rows = [&](std::size_t row_begin, std::size_t row_end, unsigned worker) {
+    std::uint64_t rays = 0, failed = 0;
+    std::vector<Path> paths(std::size_t(cfg.width) * cfg.spp);
     for (int y = int(row_begin); y < int(row_end); ++y) {
       for (int x = 0; x < cfg.width; ++x) {
         const std::uint64_t pixel = std::uint64_t(y) * cfg.width + x;
-        Vec sum{0, 0, 0};
         for (int smp = 0; smp < cfg.spp; ++smp) {
-          Rng rng(cfg.seed, pixel, std::uint64_t(smp));
+          Path& p = paths[std::size_t(x) * cfg.spp + smp];
+          p = Path{cam.position, {0, 0, 0}, {0, 0, 0}, {1, 1, 1}, 0.f, Rng(cfg.seed, pixel, std::uint64_t(smp))};
           const float aspect = float(cfg.width) / float(cfg.height);
-          const float px = (2.f * (x + rng.uniform()) / cfg.width - 1.f) * cam.tan_half * aspect;
-          const float py = (1.f - 2.f * (y + rng.uniform()) / cfg.height) * cam.tan_half;
-          const Vec d = normalize(add(cam.forward, add(mul(cam.right, px), mul(cam.up, py))));
-          sum = add(sum, trace(s, cam.position, d, cfg.bounces, eps, rng, rays));
+          const float px = (2.f * (x + p.rng.uniform()) / cfg.width - 1.f) * cam.tan_half * aspect;
+          const float py = (1.f - 2.f * (y + p.rng.uniform()) / cfg.height) * cam.tan_half;
+          p.d = normalize(add(cam.forward, add(mul(cam.right, px), mul(cam.up, py))));
         }
+      }
+      if (cfg.batch) {
+        trace_batch(s, paths, cfg.bounces, eps, *batches[worker], rays, failed);
+      } else {
+        for (Path& p : paths) trace(s, p, cfg.bounces, eps, rays);
+      }
+      for (int x = 0; x < cfg.width; ++x) {
+        const std::uint64_t pixel = std::uint64_t(y) * cfg.width + x;
+        Vec sum{0, 0, 0};
+        for (int smp = 0; smp < cfg.spp; ++smp) sum = add(sum, paths[std::size_t(x) * cfg.spp + smp].radiance);
         for (int c = 0; c < 3; ++c) image[pixel * 3 + c] = sum[c] / float(cfg.spp);
       }
     }
     total_rays += rays;
+    batch_failures += failed;
   };
   nbvh::parallel_for(std::size_t(cfg.height), threads, render_rows, /*chunk=*/1);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
@@ -388,10 +450,12 @@ int run(int argc, char** argv) {
   write_exr(out + ".exr", cfg.width, cfg.height, image);
   std::uint64_t failures = 0;
   for (const auto& g : s.neural) failures += g->failures();
+  failures += batch_failures.load();
   std::printf("rendered %dx%d, %d spp, %d bounces, seed %llu on %u threads: %.2f s, %llu rays (%.0f rays/s)%s\n",
               cfg.width, cfg.height, cfg.spp, cfg.bounces, (unsigned long long)cfg.seed, threads, secs,
               (unsigned long long)total_rays.load(), total_rays.load() / std::max(secs, 1e-9),
               failures ? " (neural query failures!)" : "");
+  std::printf("traced %s\n", cfg.batch ? "bounce by bounce through BatchIntersector" : "ray by ray (rtcIntersect1)");
   std::printf("wrote %s.png and %s.exr\n", out.c_str(), out.c_str());
   return failures ? 1 : 0;
 }
