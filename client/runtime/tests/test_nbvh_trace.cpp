@@ -9,11 +9,14 @@
 #include <stb/stb_image.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <filesystem>
 #include <fstream>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <string>
 #include <vector>
 
@@ -166,6 +169,63 @@ TEST_F(NbvhTrace, BatchedBouncesRenderWhatPerRayTracingRenders) {
   const Image a = read_exr(dir + "/batch.exr"), b = read_exr(dir + "/ray.exr");
   ASSERT_EQ(a.rgb.size(), b.rgb.size());
   for (std::size_t i = 0; i < a.rgb.size(); ++i) ASSERT_EQ(a.rgb[i], b.rgb[i]) << "sample " << i;
+}
+
+// A scene package's instances, traced as Embree instances of one prototype scene, render what the same bundle placed
+// once per transform renders (up to float32 rounding of the two ways of transforming rays: a few grazing samples).
+TEST_F(NbvhTrace, SceneInstancesRenderAsTheBundlePlacedPerTransform) {
+  namespace fs = std::filesystem;
+  const std::string pkg = dir + "/pkg";
+  fs::create_directories(pkg + "/bundles");
+  fs::copy_file(bundle, pkg + "/bundles/p.nbvh");
+  const nbvh_bundle_info info = nbvh::Runtime::open(bundle, nbvh::OpenOptions{1})->info();
+  float ext = 0, c[3];
+  for (int k = 0; k < 3; ++k) {
+    ext = std::max(ext, info.bounds_max[k] - info.bounds_min[k]);
+    c[k] = 0.5f * (info.bounds_min[k] + info.bounds_max[k]);
+  }
+  // Three placements about the bundle's centre: itself, turned 90 degrees about +y and halved, mirrored in x.
+  const double s = 0.5, dx = 0.55 * ext;
+  const std::vector<std::array<double, 16>> transforms = {
+      {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1},
+      {0, 0, s, dx + c[0] - s * c[2], 0, s, 0, (1 - s) * c[1], -s, 0, 0, c[2] + s * c[0], 0, 0, 0, 1},
+      {-1, 0, 0, 2 * c[0] - dx, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1}};
+  nlohmann::json manifest = {{"schema", "nbvh.v1.SceneManifest"}, {"package_version", "1.0"}};
+  manifest["prototypes"] = {{{"name", "/p"},
+                             {"representation", "PROTOTYPE_REPRESENTATION_NEURAL"},
+                             {"file", "bundles/p.nbvh"},
+                             {"lod_count", info.lod_count}}};
+  std::ifstream in(scene);
+  nlohmann::json by_package = nlohmann::json::parse(in), by_bundle = by_package;
+  const nlohmann::json ground = by_package["objects"][1];
+  by_package["objects"] = {{{"scene_package", pkg}}, ground};
+  by_bundle["objects"] = nlohmann::json::array();
+  for (const auto& t : transforms) {
+    manifest["instances"].push_back({{"transform", t}});
+    by_bundle["objects"].push_back({{"bundle", pkg + "/bundles/p.nbvh"}, {"transform", t}});
+  }
+  by_bundle["objects"].push_back(ground);
+  std::ofstream(pkg + "/scene.nbvh.json") << manifest.dump();
+  std::ofstream(dir + "/by_package.json") << by_package.dump();
+  std::ofstream(dir + "/by_bundle.json") << by_bundle.dump();
+  const std::string exe = NBVH_TRACE_EXE;
+  for (const char* name : {"by_package", "by_bundle"}) {
+    const std::string out = dir + "/" + name;
+    const std::string cmd = "'" + exe + "' '" + out + ".json' '" + out + "' > '" + out + ".log' 2>&1";
+    ASSERT_EQ(std::system(cmd.c_str()), 0) << std::ifstream(out + ".log").rdbuf();
+  }
+  std::ifstream log(dir + "/by_package.log");
+  const std::string text((std::istreambuf_iterator<char>(log)), {});
+  EXPECT_NE(text.find("3 instances as Embree instances of 1 prototype scenes"), std::string::npos) << text;
+  const Image a = read_exr(dir + "/by_package.exr"), b = read_exr(dir + "/by_bundle.exr");
+  ASSERT_EQ(a.rgb.size(), b.rgb.size());
+  std::size_t differ = 0, lit = 0;
+  for (std::size_t i = 0; i < a.rgb.size(); ++i) {
+    differ += std::fabs(a.rgb[i] - b.rgb[i]) > 1e-3f;
+    lit += a.rgb[i] < 0.8f * kEnvironment[i % 3];
+  }
+  EXPECT_LT(differ, a.rgb.size() / 100) << "values that differ by more than 1e-3";
+  EXPECT_GT(lit, a.rgb.size() / 10) << "the instances must cover a good part of the view";
 }
 
 }  // namespace

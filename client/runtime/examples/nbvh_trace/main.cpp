@@ -11,6 +11,7 @@
 //    "environment": [r,g,b], "ray_epsilon": 1e-4,  // bounce-origin offset, fraction of the scene radius
 //    "neural_tnear": 3,  // bounces off a bundle ignore hits closer than K x its held-out depth error
 //    "objects": [{"bundle": "a.nbvh", "transform": [16 floats, row-major], "lod": -1},
+//                {"scene_package": "pkg/", "transform": [...]},  // nbvh_scene_open; instances as Embree instances
 //                {"obj": "m.obj", "transform": [...], "albedo": [r,g,b]}]}
 // Diffuse (Lambertian) surfaces only, lit by the constant environment; fixed seed, so renders are reproducible.
 #include <OpenEXR/ImfChannelList.h>
@@ -32,6 +33,7 @@
 #include <cstring>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <stdexcept>
@@ -40,6 +42,7 @@
 
 #include "common/parallel_for.hpp"
 #include "nbvh/embree_adapter.hpp"
+#include "nbvh/scene.hpp"
 
 namespace {
 
@@ -101,10 +104,16 @@ struct Scene {
   std::vector<Vec> albedo;      // by geomID (triangle meshes)
   std::vector<bool> is_neural;  // by geomID
   std::vector<float> self_hit;  // by geomID: tnear of rays leaving that surface (world units)
+  // Scene packages: each instance is an Embree instance (its geomID in `scene`) of its prototype's scene, which holds
+  // the prototype's one NeuralGeometry. Hits on them report the instance in instID[0] and Ng in the prototype's frame.
+  std::vector<std::shared_ptr<nbvh::Scene>> packages;
+  std::vector<RTCScene> prototype_scenes;
+  std::vector<std::array<float, 9>> normal_to_world;  // by instance geomID: the inverse transpose, row-major
   Vec environment{1, 1, 1};
   ~Scene() {
     neural.clear();
     if (scene) rtcReleaseScene(scene);
+    for (RTCScene p : prototype_scenes) rtcReleaseScene(p);
     if (device) rtcReleaseDevice(device);
   }
 };
@@ -118,6 +127,66 @@ void set_slot(Scene& s, unsigned id, bool neural, Vec albedo, float self_hit = 0
   s.albedo[id] = albedo;
   s.is_neural[id] = neural;
   s.self_hit[id] = self_hit;
+}
+
+double surface_error(const nbvh::Bundle& b, std::uint32_t lod);
+double max_scale(const Mat& m);
+
+// A scene package (nbvh_scene_open checks it): one Embree scene per (neural prototype, LoD) holding its bundle as
+// NeuralGeometry, placed by one Embree instance per manifest instance, so an instance costs a transform, not a
+// copy. `m` places the whole package. Prototypes kept as triangles (GLB) are refused: this tracer reads OBJ only.
+void add_scene_package(Scene& s, const std::string& folder, const Mat& m, double neural_tnear) {
+  nbvh::SceneOptions options;
+  options.bundle.threads = 1;  // the renderer's threads share the handles, each query on its calling thread
+  const std::shared_ptr<nbvh::Scene> pkg(nbvh::Scene::open(folder, options));
+  s.packages.push_back(pkg);
+  std::map<std::pair<std::uint32_t, std::int32_t>, RTCScene> scenes;
+  for (std::uint32_t k = 0; k < pkg->instance_count(); ++k) {
+    const nbvh_scene_instance_info inst = pkg->instance(k);
+    nbvh::Runtime* rt = pkg->bundle(inst.prototype);
+    if (!rt)
+      throw std::runtime_error(folder + ": prototype " + std::to_string(inst.prototype) + " (" +
+                               pkg->prototype(inst.prototype).name +
+                               ") is kept as triangles (a GLB); nbvh-trace reads OBJ meshes only");
+    RTCScene& proto = scenes[{inst.prototype, inst.lod}];
+    if (!proto) {
+      proto = rtcNewScene(s.device);
+      s.prototype_scenes.push_back(proto);
+      nbvh::embree::GeometryOptions go;
+      go.lod = inst.lod;
+      // The runtime lives as long as the package (an aliasing shared_ptr).
+      s.neural.push_back(
+          std::make_unique<nbvh::embree::NeuralGeometry>(s.device, std::shared_ptr<nbvh::Runtime>(pkg, rt), go));
+      s.neural.back()->attach(proto);
+      rtcCommitScene(proto);
+    }
+    Mat w{};  // m x the instance's transform
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c) {
+        double v = 0;
+        for (int j = 0; j < 4; ++j) v += double(m[std::size_t(4 * r + j)]) * inst.transform[4 * j + c];
+        w[std::size_t(4 * r + c)] = float(v);
+      }
+    RTCGeometry g = rtcNewGeometry(s.device, RTC_GEOMETRY_TYPE_INSTANCE);
+    rtcSetGeometryInstancedScene(g, proto);
+    rtcSetGeometryTransform(g, 0, RTC_FORMAT_FLOAT3X4_ROW_MAJOR, w.data());
+    rtcCommitGeometry(g);
+    const unsigned id = rtcAttachGeometry(s.scene, g);
+    rtcReleaseGeometry(g);
+    const double error = surface_error(rt->bundle(), std::uint32_t(inst.lod)) * max_scale(w);
+    set_slot(s, id, true, {0, 0, 0}, float(neural_tnear * error));
+    // Inverse transpose of w's linear part: n_world[a] = sum_b inv[b][a] n[b], inv by the adjugate.
+    const double a = w[0], b = w[1], c = w[2], d = w[4], e = w[5], f = w[6], g2 = w[8], h = w[9], i = w[10];
+    const double det = a * (e * i - f * h) - b * (d * i - f * g2) + c * (d * h - e * g2);
+    const double inv[9] = {(e * i - f * h) / det,  (c * h - b * i) / det,  (b * f - c * e) / det,
+                           (f * g2 - d * i) / det, (a * i - c * g2) / det, (c * d - a * f) / det,
+                           (d * h - e * g2) / det, (b * g2 - a * h) / det, (a * e - b * d) / det};
+    if (s.normal_to_world.size() <= id) s.normal_to_world.resize(id + 1);
+    for (int r = 0; r < 3; ++r)
+      for (int col = 0; col < 3; ++col) s.normal_to_world[id][std::size_t(3 * r + col)] = float(inv[3 * col + r]);
+  }
+  std::printf("  scene package %s: %u prototypes, %u instances as Embree instances of %zu prototype scenes\n",
+              folder.c_str(), pkg->prototype_count(), pkg->instance_count(), scenes.size());
 }
 
 void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
@@ -234,9 +303,16 @@ bool shade(const Scene& s, Path& p, const RTCRayHit& rh, const nbvh::embree::Hit
     return false;
   }
   if (depth == bounces) return false;
-  const unsigned id = rh.hit.geomID;
+  const bool instanced = rh.hit.instID[0] != RTC_INVALID_GEOMETRY_ID;  // a scene package's instance
+  const unsigned id = instanced ? rh.hit.instID[0] : rh.hit.geomID;
   const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]} : s.albedo[id];
-  Vec n = normalize({rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z});
+  Vec n{rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z};
+  if (instanced) {  // Embree leaves Ng in the instanced scene's frame
+    const auto& t = s.normal_to_world[id];
+    n = Vec{t[0] * n[0] + t[1] * n[1] + t[2] * n[2], t[3] * n[0] + t[4] * n[1] + t[5] * n[2],
+            t[6] * n[0] + t[7] * n[1] + t[8] * n[2]};
+  }
+  n = normalize(n);
   if (dot(n, p.d) > 0) n = mul(n, -1.f);
   p.beta = mul(p.beta, albedo);
   if (std::max({p.beta[0], p.beta[1], p.beta[2]}) <= 0.f) return false;
@@ -317,7 +393,7 @@ int run(int argc, char** argv) {
   if (argc < 3) {
     std::fprintf(stderr,
                  "usage: nbvh-trace scene.json out [--width W] [--height H] [--spp N] [--bounces B] [--seed S]"
-                 " [--threads T]\n  writes out.png (sRGB) and out.exr (linear)\n");
+                 " [--threads T] [--neural-tnear K] [--batch 0|1]\n  writes out.png (sRGB) and out.exr (linear)\n");
     return 2;
   }
   const std::string scene_path = argv[1], out = argv[2];
@@ -373,11 +449,13 @@ int run(int argc, char** argv) {
       set_slot(s, s.neural.back()->attach(s.scene), true, {0, 0, 0}, float(cfg.neural_tnear * error));
       std::printf("  bundle %s: %u nodes, %u LoDs, kernels %s, held-out depth error %.4g (bounce tnear %.4g)\n",
                   p.c_str(), rt->info().node_count, rt->lod_count(), rt->kernels(), error, cfg.neural_tnear * error);
+    } else if (o.contains("scene_package")) {
+      add_scene_package(s, resolve(scene_path, o["scene_package"].get<std::string>()), m, cfg.neural_tnear);
     } else if (o.contains("obj")) {
       add_obj(s, resolve(scene_path, o["obj"].get<std::string>()), m,
               vec3(o.value("albedo", json()), {0.7f, 0.7f, 0.7f}));
     } else {
-      throw std::runtime_error("object needs \"bundle\" or \"obj\": " + o.dump());
+      throw std::runtime_error("object needs \"bundle\", \"scene_package\" or \"obj\": " + o.dump());
     }
   }
   rtcCommitScene(s.scene);
