@@ -92,7 +92,9 @@ def test_scene_tracer_equals_the_per_instance_reference(tmp_path):
     config.train.steps = 30
     config.targets.max_bytes = 250_000
     compress_scene(asset, tmp_path / "pkg", config)
-    package = ScenePackage.open(tmp_path / "pkg")
+    # The numpy tracer (transforms in the reference's float64 order); the native scene query is held to it in
+    # test_scene_native_trace.py.
+    package = ScenePackage.open(tmp_path / "pkg", native=False)
     neural = [p for p in range(len(package.manifest.prototypes)) if package.is_neural(p)]
     assert len(neural) == 1 and (package.instance_prototype == neural[0]).sum() == 5
     tracer = triangle_tracer(package)
