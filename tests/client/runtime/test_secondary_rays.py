@@ -323,8 +323,10 @@ def test_nbvh_trace_bounces_leave_no_speckle(case, trace_exe, tmp_path):
     report = dict(floor=floor, before=s_before, after=s_after, bias_before=bias_before, bias_after=bias_after)
     # Measured: excess over the floor 7.3 -> 3.7 points (shapes, tiny preset), 3.4 -> 1.0 (armadillo, fast preset);
     # what remains comes from the network's normals (bounces sampled about a tilted normal enter the surface).
+    # On the shapes the ratio is a property of one tiny training run, not of the rule: equivalent engines (the same
+    # ray distribution from a shifted stream, a fused optimiser) gave 0.585, 0.602 and 0.696. The old rule is 1.
     assert s_before - floor > 0.02, report
-    assert s_after - floor <= 0.6 * (s_before - floor), report
+    assert s_after - floor <= 0.75 * (s_before - floor), report
     assert abs(bias_after) <= 0.6 * abs(bias_before), report
 
 
