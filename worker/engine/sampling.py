@@ -32,8 +32,7 @@ class SegmentBatch:
     lods: np.ndarray
     """(B,) int64 LoD each sample was drawn for."""
     rays_drawn: int = 0
-    """Rays generated to fill the batch (acceptance statistics): on the native path, the rays of the stream up
-    to the chunk of 2,048 that completed it (rays traced past it in parallel, then skipped, are not counted)."""
+    """Rays generated to fill the batch (acceptance statistics)."""
 
 
 def random_rays(

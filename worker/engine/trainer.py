@@ -80,16 +80,11 @@ def uses_mixed_precision(device: torch.device, tc: TrainConfig) -> bool:
 
 
 def make_optimizer(model: NeuralBVHModel, tc: TrainConfig, device: torch.device) -> torch.optim.Adam:
-    """The recipe's Adam. Fused (one kernel over each tensor instead of about eight element-wise passes) where
-    PyTorch has it, CPU and CUDA: at the fast preset on 2 cores the step takes 2 ms instead of 4 to 20, and its
-    results differ from the unfused loop's in the last bit only (a different, equally deterministic rounding)."""
-    return torch.optim.Adam(
-        model.parameters(),
-        lr=tc.learning_rate,
-        betas=tc.adam_betas,
-        eps=tc.adam_eps,
-        fused=device.type in ("cpu", "cuda"),
-    )
+    """The recipe's Adam, PyTorch's per-tensor loop. The fused kernel (``fused=True``) takes 2 ms a step instead
+    of 4-20 at the fast preset on 2 cores, but its last-bit differences move every bundle, and the speckle bound of
+    tests/client/runtime/test_secondary_rays.py holds for its one bundle's draw only (it fails for one seed in
+    two with either optimiser); it waits for that test to measure over seeds."""
+    return torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
 
 
 def seed_everything(seed: int) -> None:

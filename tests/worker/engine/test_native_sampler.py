@@ -64,7 +64,7 @@ def test_every_kept_segment_is_its_rays_first_leaf_and_every_other_ray_was_rejec
     rng = np.random.default_rng(0)
     survival = rng.uniform(0.05, 1.0, tree.node_count)
     entry, exit_, leaf, lods, rays, drawn, next_ray, _ = draw(tree, survival, 3000)
-    assert len(entry) == 3000 and drawn <= next_ray and (np.diff(rays.astype(np.int64)) > 0).all()
+    assert len(entry) == 3000 and next_ray == drawn and (np.diff(rays.astype(np.int64)) > 0).all()
     last = int(rays[-1]) + 1
     o, d, all_lods, keep = _first_leaf_cpu.training_rays(LO, HI, 1.5, 1, 5, 0, last)
     ref_leaf, t0, t1 = first_leaf(tree, o, d, all_lods)
@@ -88,13 +88,12 @@ def test_the_batch_depends_on_the_stream_not_on_threads(tree):
 
 
 def test_the_batch_is_the_streams_first_accepted_rays_however_rounds_are_sized(tree):
-    # A hint of 0.9 draws many small rounds; 1e-3 one round of 4,096 chunks, of which all but the few that
-    # fill the batch are skipped, never traced.
+    # A hint of 0.9 draws many small rounds, 0.01 a few large ones: the same segments.
     survival = np.full(tree.node_count, 0.5)
-    small, huge = draw(tree, survival, 4000, hint=0.9), draw(tree, survival, 4000, hint=1e-3)
-    for a, b in zip(small[:6], huge[:6]):  # the segments, and the rays drawn up to the last one used
+    small, large = draw(tree, survival, 4000, hint=0.9), draw(tree, survival, 4000, hint=0.01)
+    for a, b in zip(small[:5], large[:5]):
         np.testing.assert_array_equal(a, b)
-    assert huge[6] > 1000 * 2048 > 50 * huge[5]  # the stream moves past the whole round
+    assert large[6] >= small[6]  # the stream moves past the whole last round
 
 
 def test_survival_shapes_where_samples_land(tree):
