@@ -13,6 +13,7 @@ command -v c++ >/dev/null 2>&1 || missing+=(g++)
 [ -f /usr/include/embree3/rtcore.h ] || missing+=(libembree-dev)
 [ -f /usr/include/tiny_obj_loader.h ] || missing+=(libtinyobjloader-dev)
 [ -f /usr/include/stb/stb_image_write.h ] || missing+=(libstb-dev)
+[ -f /usr/include/tiny_gltf.h ] || missing+=(libtinygltf-dev)
 [ -f /usr/include/OpenEXR/ImfOutputFile.h ] || missing+=(libopenexr-dev)
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then

@@ -199,9 +199,11 @@ if(NBVH_WITH_EMBREE)
   find_package(tinyobjloader QUIET)
   find_package(OpenEXR 3 CONFIG QUIET)
   find_path(NBVH_STB_INCLUDE_DIR stb/stb_image_write.h)
-  if(nlohmann_json_FOUND AND tinyobjloader_FOUND AND OpenEXR_FOUND AND NBVH_STB_INCLUDE_DIR)
+  find_path(NBVH_TINYGLTF_INCLUDE_DIR tiny_gltf.h)  # Debian's libtinygltf-dev: a scene package's kept GLB meshes
+  if(nlohmann_json_FOUND AND tinyobjloader_FOUND AND OpenEXR_FOUND AND NBVH_STB_INCLUDE_DIR AND NBVH_TINYGLTF_INCLUDE_DIR)
     add_executable(nbvh-trace examples/nbvh_trace/main.cpp)
-    target_include_directories(nbvh-trace PRIVATE ${NBVH_STB_INCLUDE_DIR} ${NBVH_NATIVE_COMMON_DIR})
+    target_include_directories(nbvh-trace PRIVATE ${NBVH_STB_INCLUDE_DIR} ${NBVH_TINYGLTF_INCLUDE_DIR}
+      ${NBVH_NATIVE_COMMON_DIR})
     target_link_libraries(nbvh-trace PRIVATE nbvh_embree nlohmann_json::nlohmann_json tinyobjloader::tinyobjloader
       OpenEXR::OpenEXR)
     nbvh_apply_flags(nbvh-trace)
@@ -219,7 +221,7 @@ if(NBVH_WITH_EMBREE)
       gtest_discover_tests(nbvh_trace_tests DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
     endif()
   else()
-    message(STATUS "nbvh-trace not built: needs nlohmann-json3-dev, libtinyobjloader-dev, libopenexr-dev and libstb-dev")
+    message(STATUS "nbvh-trace not built: needs nlohmann-json3-dev, libtinyobjloader-dev, libopenexr-dev, libstb-dev and libtinygltf-dev")
   endif()
 endif()
 

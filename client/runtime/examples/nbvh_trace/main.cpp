@@ -1,4 +1,5 @@
-// nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles and OBJ triangle meshes.
+// nbvh-trace: a small path tracer over Embree 3 that mixes .nbvh bundles, OBJ triangle meshes and scene packages
+// (their bundles and their kept GLB meshes).
 //
 //   nbvh-trace scene.json out            -> out.png (8-bit sRGB) and out.exr (linear float RGB, OpenEXR)
 //   options: --width W --height H --spp N --bounces B --seed S --threads T --neural-tnear K --batch 0|1
@@ -20,6 +21,12 @@
 #include <OpenEXR/ImfOutputFile.h>
 #include <embree3/rtcore.h>
 #include <tiny_obj_loader.h>
+// GLB geometry and factors only: a kept mesh's texture would need a texture lookup this tracer does not do.
+#define TINYGLTF_IMPLEMENTATION
+#define TINYGLTF_NO_STB_IMAGE
+#define TINYGLTF_NO_STB_IMAGE_WRITE
+#define TINYGLTF_NO_EXTERNAL_IMAGE
+#include <tiny_gltf.h>
 #define STB_IMAGE_WRITE_IMPLEMENTATION
 #include <stb/stb_image_write.h>
 
@@ -32,6 +39,7 @@
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <functional>
 #include <limits>
 #include <map>
 #include <memory>
@@ -109,6 +117,8 @@ struct Scene {
   std::vector<std::shared_ptr<nbvh::Scene>> packages;
   std::vector<RTCScene> prototype_scenes;
   std::vector<std::array<float, 9>> normal_to_world;  // by instance geomID: the inverse transpose, row-major
+  // By instance geomID of a triangle prototype: the albedo of each geometry (glTF primitive) of its scene.
+  std::vector<std::vector<Vec>> instance_albedo;
   Vec environment{1, 1, 1};
   ~Scene() {
     neural.clear();
@@ -132,24 +142,160 @@ void set_slot(Scene& s, unsigned id, bool neural, Vec albedo, float self_hit = 0
 double surface_error(const nbvh::Bundle& b, std::uint32_t lod);
 double max_scale(const Mat& m);
 
+// A kept mesh (a GLB the scene job wrote, worker/scene/mesh_file.py) as an Embree scene in its prototype's frame: one
+// triangle geometry per primitive of the default scene's nodes, placed by their node transforms; `albedo` gets
+// each geometry's baseColorFactor (vertex colours and textures are not used: albedo is constant per surface here).
+RTCScene glb_scene(Scene& s, const std::string& path, std::vector<Vec>& albedo) {
+  tinygltf::TinyGLTF loader;
+  loader.SetImageLoader(
+      [](tinygltf::Image*, const int, std::string*, std::string*, int, int, const unsigned char*, int, void*) {
+        return true;  // images are not decoded (see above)
+      },
+      nullptr);
+  tinygltf::Model model;
+  std::string err, warn;
+  if (!loader.LoadBinaryFromFile(&model, &err, &warn, path))
+    throw std::runtime_error("cannot load " + path + ": " + err);
+  // The elements of an accessor as doubles, whatever its component type and stride.
+  auto read = [&](int index, int per_element) {
+    const tinygltf::Accessor& a = model.accessors.at(std::size_t(index));
+    if (a.sparse.isSparse || a.bufferView < 0) throw std::runtime_error(path + ": sparse or empty accessors");
+    const tinygltf::BufferView& view = model.bufferViews.at(std::size_t(a.bufferView));
+    const std::vector<unsigned char>& data = model.buffers.at(std::size_t(view.buffer)).data;
+    const int size = tinygltf::GetComponentSizeInBytes(std::uint32_t(a.componentType));
+    const std::size_t stride = view.byteStride ? view.byteStride : std::size_t(size * per_element);
+    const std::size_t start = view.byteOffset + a.byteOffset;
+    if (size <= 0 || (a.count && start + stride * (a.count - 1) + std::size_t(size * per_element) > data.size()))
+      throw std::runtime_error(path + ": an accessor runs past its buffer");
+    std::vector<double> out(a.count * std::size_t(per_element));
+    for (std::size_t i = 0; i < a.count; ++i)
+      for (int c = 0; c < per_element; ++c) {
+        const unsigned char* at = &data[start + i * stride + std::size_t(c * size)];
+        double v = 0;
+        switch (a.componentType) {
+          case TINYGLTF_COMPONENT_TYPE_FLOAT: {
+            float f;
+            std::memcpy(&f, at, 4);
+            v = f;
+            break;
+          }
+          case TINYGLTF_COMPONENT_TYPE_UNSIGNED_INT: {
+            std::uint32_t u;
+            std::memcpy(&u, at, 4);
+            v = u;
+            break;
+          }
+          case TINYGLTF_COMPONENT_TYPE_UNSIGNED_SHORT: {
+            std::uint16_t u;
+            std::memcpy(&u, at, 2);
+            v = u;
+            break;
+          }
+          case TINYGLTF_COMPONENT_TYPE_UNSIGNED_BYTE: v = *at; break;
+          default: throw std::runtime_error(path + ": unsupported accessor component type");
+        }
+        out[i * std::size_t(per_element) + std::size_t(c)] = v;
+      }
+    return out;
+  };
+  RTCScene scene = rtcNewScene(s.device);
+  s.prototype_scenes.push_back(scene);
+  std::size_t triangles = 0;
+  // Node transforms are column-major 4x4 (glTF); `parent` is row-major, column vectors, as Mat is here.
+  std::function<void(int, const std::array<double, 16>&)> visit = [&](int node_index,
+                                                                      const std::array<double, 16>& parent) {
+    const tinygltf::Node& node = model.nodes.at(std::size_t(node_index));
+    std::array<double, 16> local{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+    if (node.matrix.size() == 16) {
+      for (int r = 0; r < 4; ++r)
+        for (int c = 0; c < 4; ++c) local[std::size_t(4 * r + c)] = node.matrix[std::size_t(4 * c + r)];
+    } else if (!node.rotation.empty() || !node.scale.empty() || !node.translation.empty()) {
+      const double qx = node.rotation.size() == 4 ? node.rotation[0] : 0,
+                   qy = node.rotation.size() == 4 ? node.rotation[1] : 0;
+      const double qz = node.rotation.size() == 4 ? node.rotation[2] : 0,
+                   qw = node.rotation.size() == 4 ? node.rotation[3] : 1;
+      const double rot[9] = {1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw),     2 * (qx * qz + qy * qw),
+                             2 * (qx * qy + qz * qw),     1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw),
+                             2 * (qx * qz - qy * qw),     2 * (qy * qz + qx * qw),     1 - 2 * (qx * qx + qy * qy)};
+      for (int r = 0; r < 3; ++r) {
+        for (int c = 0; c < 3; ++c)
+          local[std::size_t(4 * r + c)] = rot[3 * r + c] * (node.scale.size() == 3 ? node.scale[std::size_t(c)] : 1.0);
+        local[std::size_t(4 * r + 3)] = node.translation.size() == 3 ? node.translation[std::size_t(r)] : 0.0;
+      }
+    }
+    std::array<double, 16> world{};
+    for (int r = 0; r < 4; ++r)
+      for (int c = 0; c < 4; ++c)
+        for (int j = 0; j < 4; ++j)
+          world[std::size_t(4 * r + c)] += parent[std::size_t(4 * r + j)] * local[std::size_t(4 * j + c)];
+    if (node.mesh >= 0) {
+      for (const tinygltf::Primitive& prim : model.meshes.at(std::size_t(node.mesh)).primitives) {
+        const auto position = prim.attributes.find("POSITION");
+        if (prim.mode != TINYGLTF_MODE_TRIANGLES || position == prim.attributes.end()) continue;
+        const std::vector<double> p = read(position->second, 3);
+        const std::size_t nv = p.size() / 3;
+        std::vector<double> index;
+        if (prim.indices >= 0) {
+          index = read(prim.indices, 1);
+        } else {
+          for (std::size_t i = 0; i < nv; ++i) index.push_back(double(i));
+        }
+        const std::size_t nt = index.size() / 3;
+        RTCGeometry g = rtcNewGeometry(s.device, RTC_GEOMETRY_TYPE_TRIANGLE);
+        auto* v = static_cast<float*>(
+            rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), nv));
+        for (std::size_t i = 0; i < nv; ++i)
+          for (int r = 0; r < 3; ++r)
+            v[3 * i + std::size_t(r)] =
+                float(world[std::size_t(4 * r)] * p[3 * i] + world[std::size_t(4 * r + 1)] * p[3 * i + 1] +
+                      world[std::size_t(4 * r + 2)] * p[3 * i + 2] + world[std::size_t(4 * r + 3)]);
+        auto* idx = static_cast<unsigned*>(
+            rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), nt));
+        for (std::size_t k = 0; k < 3 * nt; ++k) {
+          if (index[k] >= double(nv)) throw std::runtime_error(path + ": a triangle names a vertex it lacks");
+          idx[k] = unsigned(index[k]);
+        }
+        rtcCommitGeometry(g);
+        const unsigned id = rtcAttachGeometry(scene, g);
+        rtcReleaseGeometry(g);
+        Vec colour{0.8f, 0.8f, 0.8f};
+        if (prim.material >= 0) {
+          const std::vector<double>& f =
+              model.materials.at(std::size_t(prim.material)).pbrMetallicRoughness.baseColorFactor;
+          if (f.size() >= 3) colour = {float(f[0]), float(f[1]), float(f[2])};
+        }
+        if (albedo.size() <= id) albedo.resize(id + 1);
+        albedo[id] = colour;
+        triangles += nt;
+      }
+    }
+    for (int child : node.children) visit(child, world);
+  };
+  const std::array<double, 16> identity{1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  const int scene_index = model.defaultScene >= 0 ? model.defaultScene : 0;
+  if (!model.scenes.empty())
+    for (int node : model.scenes.at(std::size_t(scene_index)).nodes) visit(node, identity);
+  if (!triangles) throw std::runtime_error(path + ": no triangles");
+  rtcCommitScene(scene);
+  return scene;
+}
+
 // A scene package (nbvh_scene_open checks it): one Embree scene per (neural prototype, LoD) holding its bundle as
-// NeuralGeometry, placed by one Embree instance per manifest instance, so an instance costs a transform, not a
-// copy. `m` places the whole package. Prototypes kept as triangles (GLB) are refused: this tracer reads OBJ only.
+// NeuralGeometry, and one per prototype kept as triangles holding its GLB's meshes, each placed by one Embree
+// instance per manifest instance, so an instance costs a transform, not a copy. `m` places the whole package.
 void add_scene_package(Scene& s, const std::string& folder, const Mat& m, double neural_tnear) {
   nbvh::SceneOptions options;
   options.bundle.threads = 1;  // the renderer's threads share the handles, each query on its calling thread
   const std::shared_ptr<nbvh::Scene> pkg(nbvh::Scene::open(folder, options));
   s.packages.push_back(pkg);
   std::map<std::pair<std::uint32_t, std::int32_t>, RTCScene> scenes;
+  std::map<std::uint32_t, std::vector<Vec>> kept_albedo;  // by triangle prototype: its geometries' albedo
+  std::size_t kept = 0;
   for (std::uint32_t k = 0; k < pkg->instance_count(); ++k) {
     const nbvh_scene_instance_info inst = pkg->instance(k);
     nbvh::Runtime* rt = pkg->bundle(inst.prototype);
-    if (!rt)
-      throw std::runtime_error(folder + ": prototype " + std::to_string(inst.prototype) + " (" +
-                               pkg->prototype(inst.prototype).name +
-                               ") is kept as triangles (a GLB); nbvh-trace reads OBJ meshes only");
     RTCScene& proto = scenes[{inst.prototype, inst.lod}];
-    if (!proto) {
+    if (!proto && rt) {
       proto = rtcNewScene(s.device);
       s.prototype_scenes.push_back(proto);
       nbvh::embree::GeometryOptions go;
@@ -159,6 +305,8 @@ void add_scene_package(Scene& s, const std::string& folder, const Mat& m, double
           std::make_unique<nbvh::embree::NeuralGeometry>(s.device, std::shared_ptr<nbvh::Runtime>(pkg, rt), go));
       s.neural.back()->attach(proto);
       rtcCommitScene(proto);
+    } else if (!proto) {
+      proto = glb_scene(s, pkg->prototype(inst.prototype).file, kept_albedo[inst.prototype]);
     }
     Mat w{};  // m x the instance's transform
     for (int r = 0; r < 4; ++r)
@@ -173,8 +321,15 @@ void add_scene_package(Scene& s, const std::string& folder, const Mat& m, double
     rtcCommitGeometry(g);
     const unsigned id = rtcAttachGeometry(s.scene, g);
     rtcReleaseGeometry(g);
-    const double error = surface_error(rt->bundle(), std::uint32_t(inst.lod)) * max_scale(w);
-    set_slot(s, id, true, {0, 0, 0}, float(neural_tnear * error));
+    if (rt) {
+      const double error = surface_error(rt->bundle(), std::uint32_t(inst.lod)) * max_scale(w);
+      set_slot(s, id, true, {0, 0, 0}, float(neural_tnear * error));
+    } else {
+      set_slot(s, id, false, {0.8f, 0.8f, 0.8f});
+      if (s.instance_albedo.size() <= id) s.instance_albedo.resize(id + 1);
+      s.instance_albedo[id] = kept_albedo[inst.prototype];
+      ++kept;
+    }
     // Inverse transpose of w's linear part: n_world[a] = sum_b inv[b][a] n[b], inv by the adjugate.
     const double a = w[0], b = w[1], c = w[2], d = w[4], e = w[5], f = w[6], g2 = w[8], h = w[9], i = w[10];
     const double det = a * (e * i - f * h) - b * (d * i - f * g2) + c * (d * h - e * g2);
@@ -185,8 +340,10 @@ void add_scene_package(Scene& s, const std::string& folder, const Mat& m, double
     for (int r = 0; r < 3; ++r)
       for (int col = 0; col < 3; ++col) s.normal_to_world[id][std::size_t(3 * r + col)] = float(inv[3 * col + r]);
   }
-  std::printf("  scene package %s: %u prototypes, %u instances as Embree instances of %zu prototype scenes\n",
-              folder.c_str(), pkg->prototype_count(), pkg->instance_count(), scenes.size());
+  std::printf(
+      "  scene package %s: %u prototypes, %u instances as Embree instances of %zu prototype scenes (%zu instances "
+      "of kept meshes)\n",
+      folder.c_str(), pkg->prototype_count(), pkg->instance_count(), scenes.size(), kept);
 }
 
 void add_obj(Scene& s, const std::string& path, const Mat& m, Vec albedo) {
@@ -305,7 +462,10 @@ bool shade(const Scene& s, Path& p, const RTCRayHit& rh, const nbvh::embree::Hit
   if (depth == bounces) return false;
   const bool instanced = rh.hit.instID[0] != RTC_INVALID_GEOMETRY_ID;  // a scene package's instance
   const unsigned id = instanced ? rh.hit.instID[0] : rh.hit.geomID;
-  const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]} : s.albedo[id];
+  const bool kept_mesh = instanced && !s.is_neural[id];  // a scene package's prototype kept as triangles
+  const Vec albedo = s.is_neural[id] ? Vec{attr.albedo[0], attr.albedo[1], attr.albedo[2]}
+                     : kept_mesh     ? s.instance_albedo[id].at(rh.hit.geomID)
+                                     : s.albedo[id];
   Vec n{rh.hit.Ng_x, rh.hit.Ng_y, rh.hit.Ng_z};
   if (instanced) {  // Embree leaves Ng in the instanced scene's frame
     const auto& t = s.normal_to_world[id];
