@@ -22,8 +22,8 @@ against the code before it side by side on the same busy cores:
     python bench/train_throughput.py --variants int8-qat-points-bf16 --baseline HEAD~1
 
 The cut is grown to the preset's node count first (the frozen-cut phase, where most steps are spent). Prints a
-table (ms per phase, samples/s, speed-up over "before"), writes bench/results/train_throughput.json and a stacked
-bar chart of the phases, bench/results/train_throughput.png.
+table (ms per phase of the best round, samples/s, the median over rounds, speed-up over "before"), writes
+bench/results/train_throughput.json and a stacked bar chart of the phases, bench/results/train_throughput.png.
 Assets come from $NBVH_BENCH_ASSETS (default ../shared/assets).
 """
 
@@ -36,6 +36,7 @@ import importlib.util
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import sysconfig
@@ -270,6 +271,7 @@ def main() -> int:
         tree = snapshot(args.baseline, Path(scratch.name))
         runs = [run for name in args.variants for run in ((f"{name}@{args.baseline}", name, tree), (name, name, None))]
     best: dict[str, dict] = {}
+    per_round: dict[str, list[float]] = {}
     for _ in range(args.rounds):
         for label, name, tree in runs:
             env = dict(os.environ, OMP_WAIT_POLICY=VARIANTS[name]["omp"])
@@ -299,10 +301,13 @@ def main() -> int:
                 .splitlines()[-1]
             )
             row = json.loads(out)
+            per_round.setdefault(label, []).append(row["samples_per_s"])
             if label not in best or row["samples_per_s"] > best[label]["samples_per_s"]:
                 best[label] = row
             print(f"{label}: {row['samples_per_s']:,.0f} samples/s", file=sys.stderr, flush=True)
     scratch.cleanup()
+    for label, rates in per_round.items():
+        best[label]["median_samples_per_s"] = statistics.median(rates)
     ref = best.get("before") or (best.get(runs[0][0]) if args.baseline else None)
     header = [
         "variant",
@@ -315,6 +320,7 @@ def main() -> int:
         "cut",
         "samples/s",
         "samples/CPU s",
+        "median samples/s",
         "vs before" if "before" in best or not args.baseline else f"vs {runs[0][0]}",
     ]
     lines = [" | ".join(header), " | ".join("---" for _ in header)]
@@ -329,6 +335,7 @@ def main() -> int:
                     *(f"{p[k]:.1f}" for k in ("sample", "forward", "backward", "optimizer", "cut")),
                     f"{r['samples_per_s']:,.0f}",
                     f"{1000 * r['batch_size'] / r['cpu_ms_per_step']:,.0f}",
+                    f"{r['median_samples_per_s']:,.0f}",
                     f"{r['samples_per_s'] / ref['samples_per_s']:.2f}x" if ref else "-",
                 ]
             )

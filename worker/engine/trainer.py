@@ -81,9 +81,10 @@ def uses_mixed_precision(device: torch.device, tc: TrainConfig) -> bool:
 
 def make_optimizer(model: NeuralBVHModel, tc: TrainConfig, device: torch.device) -> torch.optim.Adam:
     """The recipe's Adam, PyTorch's per-tensor loop. The fused kernel (``fused=True``) takes 2 ms a step instead
-    of 4-20 at the fast preset on 2 cores, but its last-bit differences move every bundle, and the speckle bound of
-    tests/client/runtime/test_secondary_rays.py holds for its one bundle's draw only (it fails for one seed in
-    two with either optimiser); it waits for that test to measure over seeds."""
+    of 4-20 at the fast preset on 2 cores, but its last-bit differences move every bundle's training, and the
+    slow speckle test of tests/client/runtime/test_secondary_rays.py rests on one tiny bundle's draw (its ratio
+    went 0.585 -> 0.602 with the fused kernel, against a bound of 0.6 then, 0.75 since 705aabb; across seeds it
+    spans 0.6-0.85). Kept unfused until that test measures over seeds."""
     return torch.optim.Adam(model.parameters(), lr=tc.learning_rate, betas=tc.adam_betas, eps=tc.adam_eps)
 
 
