@@ -23,13 +23,10 @@ from nbvh.client.query.traversal import CutTree
 from tests.server.console.preview_page import (
     RESULTS,
     View,
-    built_console,
     camera_rays,
-    launch_chromium,
     open_preview,
     orbit_view,
     random_bundle,
-    serve,
     write_png,
 )
 
@@ -40,18 +37,6 @@ MIN_HIT_AGREEMENT = 0.99
 DEPTH_TOLERANCE = 1e-4
 """Of the root box's diagonal: pixels both hit must (nearly all) agree on the depth this closely. The two sides run
 the same float32 graph and the same float64 traversal; they differ by the engines' rounding only."""
-
-
-@pytest.fixture(scope="module")
-def preview_site(tmp_path_factory):
-    with serve(built_console(), tmp_path_factory.mktemp("bundles")) as site:
-        yield site
-
-
-@pytest.fixture(scope="module")
-def chromium_browser(preview_site):
-    with launch_chromium() as browser:
-        yield browser
 
 
 def _backends(path: Path) -> dict[str, NeuralBVH]:

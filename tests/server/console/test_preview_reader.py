@@ -20,29 +20,14 @@ from nbvh.client.bundle import format as fmt
 from nbvh.client.query.traversal import CutTree, first_leaf
 from nbvh.worker.engine.export_onnx import build_graph
 from tests.server.console.preview_page import (
-    built_console,
     camera_rays,
-    launch_chromium,
     open_preview,
     orbit_view,
     random_bundle,
-    serve,
 )
 from tests.support.bundles import small_header, small_manifest, small_nodes, small_tensors
 
 pytestmark = pytest.mark.slow  # a browser and a console build: seconds
-
-
-@pytest.fixture(scope="module")
-def preview_site(tmp_path_factory):
-    with serve(built_console(), tmp_path_factory.mktemp("bundles")) as site:
-        yield site
-
-
-@pytest.fixture(scope="module")
-def chromium_browser(preview_site):
-    with launch_chromium() as browser:
-        yield browser
 
 
 @pytest.fixture(scope="module")
