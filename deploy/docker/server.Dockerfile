@@ -8,8 +8,18 @@
 #   TORCH_INDEX_URL  where torch comes from; the CPU index by default (see below)
 #   TORCH_VERSION    e.g. 2.5.1 to pin torch; empty = the newest the index has
 #   NBVH_EXTRAS      extras of the nbvh package (README.md, "Install"): the service, embedded or distributed
+#   NODE_IMAGE       builds the web console (server/console, docs/console.md); Vite 8 needs Node.js 20.19 or later
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+ARG NODE_IMAGE=node:20-bookworm-slim
+
+# ---- console: the web console's static build (served at /ui); only its dist/ leaves this stage ----
+FROM ${NODE_IMAGE} AS console
+WORKDIR /console
+COPY server/console/package.json server/console/package-lock.json ./
+RUN npm ci --no-audit --no-fund
+COPY server/console/ ./
+RUN npm run build
 
 # ---- build: a virtual environment with nbvh installed (native extensions and protobuf modules compiled here) ----
 FROM ${PYTHON_IMAGE} AS build
@@ -33,6 +43,8 @@ COPY proto/ proto/
 COPY client/ client/
 COPY worker/ worker/
 COPY server/ server/
+# The console's build is package data of nbvh.server (setup.py): in place before the install.
+COPY --from=console /console/dist server/console/dist
 ARG NBVH_EXTRAS=[server,distributed]
 # A regular (not editable) install: the venv must not point back into /src, which the runtime stage lacks.
 # DL3013 (pin pip versions) does not apply: this installs the project itself from /src.
