@@ -51,6 +51,7 @@ def test_seeds_and_findings_replay_cleanly(targets, name):
 def test_findings_are_specific_refusals(targets):
     """What the fuzzer found, each now a named error (docs/fuzzing.md lists them)."""
     expected = {
+        "intake/utf8_flagged_local_name.zip": "file name is flagged UTF-8 but is not",
         "obj/short_vertex_line.obj": "malformed vertex positions",
         "ply/scalar_vertex_indices.ply": "declares vertex_indices as one number per face, not a list",
         "usda/invalid_utf8_in_error.usda": "not valid UTF-8",

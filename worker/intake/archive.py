@@ -395,6 +395,10 @@ def member_chunks(zf: zipfile.ZipFile, info: zipfile.ZipInfo, who: Culprit) -> G
         raise who.error(errors.TRUNCATED, "the compressed data ends early; the archive was probably cut off") from None
     except zipfile.BadZipFile as exc:
         raise who.error(errors.UNREADABLE, f"corrupt member: {exc}") from None
+    except UnicodeDecodeError:  # zipfile decodes the local header's name as UTF-8 when its flag says so
+        raise who.error(
+            errors.UNREADABLE, "corrupt member: its local header's file name is flagged UTF-8 but is not"
+        ) from None
     except NotImplementedError as exc:
         raise who.error(errors.UNSUPPORTED_FORMAT, f"cannot be read: {exc}") from None
     except (zlib.error, lzma.LZMAError, OSError) as exc:  # bz2 reports bad data as OSError
