@@ -164,7 +164,7 @@ class LocalDispatcher:
         row = await asyncio.to_thread(c.store.get_row, job_id)
         JobFiles(
             job_id=job_id,
-            upload=str(upload),
+            upload=str(Path(upload).resolve()),  # the job process works from its own folder (sandbox.enter)
             filename=job.asset_filename,
             spec_json=_spec_json(job.spec),
             root_file=row.root_file,

@@ -307,6 +307,7 @@ def _write_preview(unpacked, options, bundle: Path, png: Path, up_axis: str, sum
 
 def main(job_dir: Path, events_fd: int) -> int:
     die_with_parent()
+    job_dir = Path(job_dir).resolve()  # the sandbox changes into it: a relative path would name nothing after
     events = EventWriter(events_fd)
     limits = sandbox.Sandbox()
     try:

@@ -202,6 +202,7 @@ def _unshare_net() -> None:
 def enter(sandbox: Sandbox, job_dir: Path) -> None:
     """Confine this process (the job process, before it reads its upload). Raises OSError when a part
     :func:`effective` allowed fails now: a job must not run with less than its starter was told."""
+    job_dir = Path(job_dir).resolve()  # a relative folder (a server on a relative data dir) is gone after chdir
     if sandbox.cgroup:  # first, as root: the leaf must hold everything the job allocates from here on
         from nbvh.worker.jobs import cgroup_leaf
 
