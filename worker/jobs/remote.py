@@ -188,7 +188,7 @@ def _run(
     transport.fetch(task.asset_url, upload, task.asset_sha256)
     JobFiles(
         job_id=task.job_id,
-        upload=str(upload),
+        upload=str(upload.resolve()),  # the job process works from its own folder (sandbox.enter)
         filename=task.filename,
         spec_json=json_format.MessageToJson(task.spec),
         root_file=task.root_file,
