@@ -343,3 +343,16 @@ def test_async_client(server, tmp_path):
             assert listed[0] == job.id
 
     asyncio.run(main())
+
+
+def test_a_server_on_a_relative_data_dir_runs_its_jobs(tmp_path, monkeypatch, test_glb):
+    """The demo's layout (``nbvh-server demo --out out/demo``): the job process changes into its folder, so the
+    job folder and the upload must not be relative paths."""
+    from pathlib import Path
+
+    from nbvh.server.app import BackgroundServer
+
+    monkeypatch.chdir(tmp_path)
+    with BackgroundServer(fast_config(Path("data"))) as server, Client(server.grpc_target) as client:
+        done = client.wait(client.submit(test_glb, **TINY_SPEC).id, timeout_s=300)
+        assert done.state == pb.SUCCEEDED, (done.error.code, done.error.message)
