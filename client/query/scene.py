@@ -184,11 +184,13 @@ class ScenePackage:
             prototype=np.full(n, -1, np.int64),
         )
         inv_d = np.divide(1.0, d, out=np.full_like(d, np.inf), where=d != 0)
+        per_batch = max(1, PAIRS_PER_BATCH // max(1, n))  # instances per batch of (ray, instance) pairs
         for proto in np.unique(self.instance_prototype[chosen]):
             mine = chosen[self.instance_prototype[chosen] == proto]
-            for start in range(0, len(mine), max(1, PAIRS_PER_BATCH // max(1, n))):
-                group = mine[start : start + max(1, PAIRS_PER_BATCH // max(1, n))]
-                self._trace_instances(int(proto), group, o, d, inv_d, lo, best, result, triangles)
+            for start in range(0, len(mine), per_batch):
+                self._trace_instances(
+                    int(proto), mine[start : start + per_batch], o, d, inv_d, lo, best, result, triangles
+                )
         return result
 
     def occluded(

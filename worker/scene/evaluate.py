@@ -15,7 +15,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
-from pxr import Usd
 
 from nbvh.client.query import NeuralBVH
 from nbvh.client.query.scene import ScenePackage, TriangleTracer
@@ -28,7 +27,7 @@ from nbvh.worker.fidelity.report import EvalConfig, eval_cameras, framing_record
 from nbvh.worker.oracle import EmbreeOracle
 
 from .trace import triangle_tracer
-from .usd_scene import default_asset_root, is_usd_layer, open_usd_layer, triangles_options
+from .usd_scene import is_usd_layer, open_usd_layer
 
 
 class PackageTracer:
@@ -61,9 +60,8 @@ def evaluate_package(
     if is_usd_layer(package_path):  # the stage places the instances (usd_scene.py), its triangles are the reference
         layer = open_usd_layer(package_path, asset_root=asset_root, options=options)
         package, triangles, package_memory = layer.package, layer.triangles, layer.memory()
-        if asset is None:
-            asset, options = package_path, triangles_options(options, Usd.Stage.Open(str(package_path)))
-            asset_root = asset_root if asset_root is not None else default_asset_root(Path(package_path))
+        if asset is None:  # the stage's own triangles, imported as the layer scene was
+            asset, options, asset_root = package_path, layer.options, layer.asset_root
     else:
         package = ScenePackage.open(package_path)
         triangles, b = triangle_tracer(package), package.manifest.budget

@@ -14,6 +14,7 @@ others none (a prim the pipeline added without the attribute) is split: each pla
 from __future__ import annotations
 
 import os
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,6 +54,10 @@ class UsdLayerScene:
     """Embree over the prototypes drawn as triangles (pass as ``triangles=`` to the package's queries)."""
     scenes: list[TriangleScene]
     """Each package prototype's triangles in its own frame (what its bundle was trained on, for neural ones)."""
+    options: ImportOptions
+    """What the stage was imported with (the ``triangles`` representation selected): its reference as triangles."""
+    asset_root: Path
+    """The import's asset root."""
 
     def memory(self) -> dict[str, int]:
         """Runtime bytes as the scene job counts them: the bundles' files, the kept prototypes' meshes with their
@@ -104,11 +109,12 @@ def open_usd_layer(
     if stage is None:
         raise SceneManifestError(f"{path}: usd-core cannot open the stage")
     root_folder = asset_root if asset_root is not None else default_asset_root(path)
-    instanced = load_instanced(path, asset_root=root_folder, options=triangles_options(options, stage))
+    import_options = triangles_options(options, stage)
+    instanced = load_instanced(path, asset_root=root_folder, options=import_options)
     root = path.parent
     manifest, scenes = _manifest(instanced, _bundles(stage, instanced, path), root)
     package = ScenePackage(root, manifest, native=False, threads=threads, **bundle_options)
-    return UsdLayerScene(package, _tracer(scenes, manifest, threads), scenes)
+    return UsdLayerScene(package, _tracer(scenes, manifest, threads), scenes, import_options, Path(root_folder))
 
 
 def default_asset_root(layer: Path) -> Path:
@@ -186,8 +192,9 @@ def _manifest(
         manifest.instances.append(
             SceneInstance(prototype=index[key], transform=np.asarray(transform).reshape(-1).tolist(), path=where)
         )
+    counts = Counter(i.prototype for i in manifest.instances)
     for k, proto in enumerate(manifest.prototypes):
-        proto.instance_count = sum(1 for i in manifest.instances if i.prototype == k)
+        proto.instance_count = counts[k]
     return manifest, scenes
 
 
